@@ -1,0 +1,1 @@
+"""nli-coach annotation: label utterances with the taxonomy, measure agreement, export gold."""

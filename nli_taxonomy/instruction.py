@@ -1,0 +1,114 @@
+"""What the plug-in hands an agent: an :class:`Instruction` carrying one command.
+
+A command is an :class:`ActionOverride` (replace the sampled action for ``duration_s``), a
+:class:`VoiceReward` (the paper's r_h), or a :class:`NoOp` with the reason nothing is done.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Union
+
+import numpy as np
+
+from nli_taxonomy.taxonomy import Taxonomy
+
+
+@dataclass(frozen=True)
+class ActionOverride:
+    """Replace the agent's action ``[steer, throttle, brake]`` for ``duration_s`` seconds.
+
+    ``steer`` and ``brake`` are absolute; ``throttle_delta`` is added to the agent's own throttle
+    (Table 1: ``throttle += 0.15``). Fields left ``None`` keep the agent's value.
+    """
+
+    steer: float | None
+    throttle_delta: float | None
+    brake: float | None
+    duration_s: float
+    kind: str = field(default="action", init=False)
+
+    def apply(self, action: np.ndarray) -> np.ndarray:
+        """Return the overridden copy of an action vector ``[steer, throttle, brake]``.
+
+        >>> ActionOverride(steer=-0.2, throttle_delta=None, brake=None, duration_s=1.0).apply(np.array([0.5, 0.3, 0.0]))
+        array([-0.2,  0.3,  0. ])
+        """
+        a = np.asarray(action, dtype=np.float64).copy()
+        if a.shape != (3,):
+            raise ValueError(f"expected an action [steer, throttle, brake] of shape (3,), got {a.shape}")
+        if self.steer is not None:
+            a[0] = self.steer
+        if self.throttle_delta is not None:
+            a[1] = a[1] + self.throttle_delta
+        if self.brake is not None:
+            a[2] = self.brake
+            if self.brake > 0:
+                a[1] = 0.0  # braking with the throttle open is never what a coach means by "stop"
+        a[0] = np.clip(a[0], -1.0, 1.0)
+        a[1:] = np.clip(a[1:], 0.0, 1.0)
+        return a
+
+
+@dataclass(frozen=True)
+class VoiceReward:
+    """The voice reward r_h, applied to the state the coach was reacting to."""
+
+    reward: float
+    kind: str = field(default="reward", init=False)
+
+
+@dataclass(frozen=True)
+class NoOp:
+    """Nothing to do, and why (``"abstained: confidence 0.41 < 0.60"``, ``"empty input"``, ...)."""
+
+    reason: str
+    kind: str = field(default="noop", init=False)
+
+
+Command = Union[ActionOverride, VoiceReward, NoOp]
+
+
+@dataclass(frozen=True)
+class Instruction:
+    """One interpreted utterance.
+
+    ``subtype`` is the label the plug-in acts on (the actionable one when an utterance carries
+    several, e.g. Stop + Causal); ``labels`` lists every label above the multi-label threshold.
+    ``type``/``subtype`` are ``None`` when the input was rejected before classification.
+    """
+
+    text: str
+    type: str | None
+    subtype: str | None
+    confidence: float
+    command: Command
+    labels: tuple[str, ...] = ()
+    scores: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def is_noop(self) -> bool:
+        return isinstance(self.command, NoOp)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form: ``type``, ``subtype``, ``confidence``, ``labels``, ``command``."""
+        d = asdict(self)
+        d["labels"] = list(self.labels)
+        d["confidence"] = round(float(self.confidence), 6)
+        d["scores"] = {k: round(float(v), 6) for k, v in self.scores.items()}
+        return d
+
+
+def command_for(taxonomy: Taxonomy, subtype_id: str) -> Command:
+    """The command the taxonomy assigns to a subtype (no-op for Reasoning, State and None)."""
+    impl = taxonomy.subtype(subtype_id).implementation
+    if impl.is_action:
+        return ActionOverride(
+            steer=impl.steer,
+            throttle_delta=impl.throttle_delta,
+            brake=impl.brake,
+            duration_s=impl.duration_s if impl.duration_s is not None else taxonomy.default_duration_s,
+        )
+    if impl.is_reward:
+        return VoiceReward(reward=float(impl.reward))
+    return NoOp(reason=f"{subtype_id} is not actionable ({taxonomy.type_of(subtype_id)})")
