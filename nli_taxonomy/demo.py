@@ -1,0 +1,110 @@
+"""`make demo`: the whole toolkit end to end on the embedded defaults, leaving one readable report.
+
+Each part contributes one step (a CLI command that writes its own REPORT.md and plots into a
+sub-folder). Steps run in order; a failing step is reported and the others still run, and the
+demo exits non-zero if any failed. The index (``<out>/REPORT.md``) links every part's report and
+shows its plots, with the wall time of each step.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import typer
+
+
+@dataclass(frozen=True)
+class Step:
+    name: str
+    title: str
+    commands: tuple[str, ...]  # shell words; {out} = this step's folder, {root} = the demo folder
+    report: str = "report/REPORT.md"
+
+
+NLI = f"{shlex.quote(sys.executable)} -m nli_taxonomy.cli"
+
+STEPS: tuple[Step, ...] = (
+    Step(
+        "classifier",
+        "1. Taxonomy classifier: train, evaluate (BERT + 3-layer MLP, baselines)",
+        (
+            f"{NLI} train --out {{out}}/model --seed 0",
+            f"{NLI} evaluate --model {{out}}/model --split test --out {{out}}/report --seed 0",
+            f"{NLI} predict --model {{out}}/model 'take left take left left'",
+        ),
+    ),
+)
+
+
+def _run_step(step: Step, root: Path) -> dict:
+    out = root / step.name
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / "demo.log"
+    t0 = time.perf_counter()
+    ok = True
+    with open(log_path, "w") as log:
+        for cmd in step.commands:
+            cmd = cmd.format(out=shlex.quote(str(out)), root=shlex.quote(str(root)))
+            log.write(f"$ {cmd}\n")
+            log.flush()
+            typer.echo(f"[{step.name}] $ {cmd}")
+            rc = subprocess.run(cmd, shell=True, stdout=log, stderr=subprocess.STDOUT, env=os.environ).returncode
+            if rc != 0:
+                ok = False
+                typer.echo(f"[{step.name}] FAILED (exit {rc}); see {log_path}", err=True)
+                break
+    return {"name": step.name, "title": step.title, "ok": ok, "seconds": round(time.perf_counter() - t0, 1),
+            "report": str(Path(step.name) / step.report), "log": str(Path(step.name) / "demo.log")}
+
+
+def _write_index(root: Path, results: list[dict]) -> Path:
+    lines = ["# nli-coach demo report", "",
+             "Every part of the toolkit run end to end on the embedded defaults (`make demo`).", "",
+             "| step | status | wall time | report |", "|---|---|---|---|"]
+    for r in results:
+        status = "ok" if r["ok"] else f"FAILED (see `{r['log']}`)"
+        lines.append(f"| {r['title']} | {status} | {r['seconds']:.0f} s | [{r['report']}]({r['report']}) |")
+    lines.append("")
+    for r in results:
+        lines += [f"## {r['title']}", ""]
+        rep = root / r["report"]
+        if rep.is_file():
+            body = rep.read_text()
+            base = Path(r["report"]).parent
+            # re-anchor relative image links so they resolve from the index
+            import re
+
+            body = re.sub(r"\]\((?!https?:|/)([^)]+\.(?:png|jpg|svg|gif|mp4))\)", lambda m: f"]({base / m.group(1)})", body)
+            body = re.sub(r"^(#+) ", lambda m: "#" + m.group(1) + " ", body, flags=re.M)
+            lines += [body, ""]
+        else:
+            lines += [f"(no report: {r['report']} was not written)", ""]
+    path = root / "REPORT.md"
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("\n".join(lines))
+    os.replace(tmp, path)
+    (root / "demo_summary.json").write_text(json.dumps(results, indent=2))
+    return path
+
+
+def main(out: Path = typer.Option(Path("reports/demo"), help="Folder for the demo report."),
+         only: list[str] = typer.Option([], help="Run only these steps (by name).")) -> None:
+    """Run every part's demo step and write <out>/REPORT.md."""
+    out.mkdir(parents=True, exist_ok=True)
+    steps = [s for s in STEPS if not only or s.name in only]
+    results = [_run_step(s, out.resolve()) for s in steps]
+    index = _write_index(out, results)
+    typer.echo(f"report: {index}")
+    if not all(r["ok"] for r in results):
+        raise typer.Exit(1)
+
+
+if __name__ == "__main__":
+    typer.run(main)
