@@ -1,0 +1,168 @@
+"""Audio in, audio out: any container PyAV reads -> 16 kHz mono float32, and atomic WAV writes.
+
+Everything downstream (VAD, STT, sync detection) works on one representation: a 1-D float32
+numpy array at :data:`SAMPLE_RATE` in [-1, 1]. Errors name the file and the problem.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import wave
+from pathlib import Path
+
+import numpy as np
+
+SAMPLE_RATE = 16000
+"""The pipeline's sample rate (Hz): what Silero VAD and Whisper expect."""
+
+MIN_INPUT_RATE_HZ = 4000
+"""Below this an input cannot carry intelligible speech; we refuse instead of upsampling noise."""
+
+
+class AudioError(ValueError):
+    """Audio could not be read or is unusable; the message names the file and the problem."""
+
+
+def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, *,
+               allow_truncated: bool = False) -> np.ndarray:
+    """Decode the first audio stream of ``path`` (wav, flac, mp3, ogg, m4a, or a video's audio track).
+
+    Resamples to ``sample_rate`` Hz and downmixes to mono.
+
+    Args:
+        path: an audio or video file.
+        sample_rate: output rate in Hz (default 16000).
+        allow_truncated: accept a file that ends before the duration its header declares.
+
+    Returns:
+        float32 array, shape ``(n_samples,)``.
+
+    Raises:
+        AudioError: missing, unreadable, no audio stream, no samples, truncated, or too low a rate.
+
+    >>> audio = load_audio("coach.m4a")  # doctest: +SKIP
+    >>> audio.dtype, audio.ndim
+    (dtype('float32'), 1)
+    """
+    import av  # PyAV: imported here so that `import corpus` stays light
+
+    p = Path(path)
+    if not p.exists():
+        raise AudioError(f"{p}: audio file not found")
+    if p.is_dir():
+        raise AudioError(f"{p}: is a directory, expected an audio or video file")
+    if p.stat().st_size == 0:
+        raise AudioError(f"{p}: file is empty (0 bytes)")
+    try:
+        container = av.open(str(p))
+    except (av.error.FFmpegError, OSError, UnicodeDecodeError) as e:
+        raise AudioError(f"{p}: not a readable audio/video file ({e.__class__.__name__}: {e})") from e
+    with container:
+        if not container.streams.audio:
+            raise AudioError(f"{p}: the file has no audio stream (streams: "
+                             f"{[s.type for s in container.streams] or 'none'})")
+        stream = container.streams.audio[0]
+        in_rate = stream.rate or stream.codec_context.sample_rate or 0
+        if in_rate and in_rate < MIN_INPUT_RATE_HZ:
+            raise AudioError(f"{p}: sample rate {in_rate} Hz is too low for speech (need >= {MIN_INPUT_RATE_HZ} Hz)")
+        declared_s = None
+        if stream.duration is not None and stream.time_base is not None:
+            declared_s = float(stream.duration * stream.time_base)
+        resampler = av.AudioResampler(format="flt", layout="mono", rate=sample_rate)
+        chunks: list[np.ndarray] = []
+        try:
+            for frame in container.decode(stream):
+                for out in resampler.resample(frame):
+                    chunks.append(out.to_ndarray().reshape(-1))
+            for out in resampler.resample(None):  # flush the resampler's tail
+                chunks.append(out.to_ndarray().reshape(-1))
+        except av.error.FFmpegError as e:
+            if not chunks or not allow_truncated:
+                raise AudioError(f"{p}: audio stream is corrupt or truncated ({e.__class__.__name__}: {e})") from e
+    wav_short = _wav_truncation(p)
+    if wav_short and not allow_truncated:
+        declared, present = wav_short
+        raise AudioError(f"{p}: truncated WAV: the header declares {declared} bytes of samples but only {present} "
+                         "are in the file (pass allow_truncated=True to use what is there)")
+    audio = np.concatenate(chunks).astype(np.float32, copy=False) if chunks else np.zeros(0, np.float32)
+    if audio.size == 0:
+        raise AudioError(f"{p}: the audio stream decodes to 0 samples (empty recording)")
+    got_s = audio.size / sample_rate
+    if declared_s and declared_s > 1.0 and got_s < 0.9 * declared_s and not allow_truncated:
+        raise AudioError(f"{p}: truncated: the header declares {declared_s:.2f} s but only {got_s:.2f} s decode "
+                         "(pass allow_truncated=True to use what is there)")
+    if not np.all(np.isfinite(audio)):
+        raise AudioError(f"{p}: audio contains NaN/inf samples")
+    return np.clip(audio, -1.0, 1.0)
+
+
+def _wav_truncation(p: Path) -> tuple[int, int] | None:
+    """(declared, present) data-chunk bytes when a RIFF/WAVE file is shorter than its header says."""
+    import struct
+
+    with open(p, "rb") as f:
+        head = f.read(12)
+        if len(head) < 12 or head[:4] != b"RIFF" or head[8:12] != b"WAVE":
+            return None
+        while True:
+            ch = f.read(8)
+            if len(ch) < 8:
+                return None
+            cid, size = ch[:4], struct.unpack("<I", ch[4:])[0]
+            if cid == b"data":
+                present = p.stat().st_size - f.tell()
+                # 0 or ~2^31 (espeak-ng --stdout) = streaming writers that never patched the header: not truncation
+                if size == 0 or size >= 0x7FFF0000 or present >= size:
+                    return None
+                return size, present
+            f.seek(size + (size & 1), 1)
+
+
+def as_mono_16k(audio: np.ndarray, sample_rate: int) -> np.ndarray:
+    """Convert an in-memory array (``(n,)`` or ``(n, channels)``, any rate) to 16 kHz mono float32.
+
+    Uses polyphase resampling (scipy) so live and TTS audio go through the same path as files.
+    """
+    a = np.asarray(audio)
+    if a.ndim == 2:
+        a = a.mean(axis=1)
+    elif a.ndim != 1:
+        raise AudioError(f"audio array has shape {a.shape}; expected (n,) or (n, channels)")
+    if a.dtype.kind == "i":
+        a = a.astype(np.float32) / float(np.iinfo(a.dtype).max)
+    a = a.astype(np.float32, copy=False)
+    if sample_rate == SAMPLE_RATE:
+        return a
+    if sample_rate < MIN_INPUT_RATE_HZ:
+        raise AudioError(f"sample rate {sample_rate} Hz is too low for speech (need >= {MIN_INPUT_RATE_HZ} Hz)")
+    from math import gcd
+
+    from scipy.signal import resample_poly
+
+    g = gcd(int(sample_rate), SAMPLE_RATE)
+    return resample_poly(a, SAMPLE_RATE // g, int(sample_rate) // g).astype(np.float32)
+
+
+def write_wav(path: str | os.PathLike, audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> Path:
+    """Write mono float audio as 16-bit PCM WAV, atomically (temp file in the same folder, then rename)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    pcm = (np.clip(np.asarray(audio, dtype=np.float32), -1.0, 1.0) * 32767.0).astype("<i2")
+    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "wb") as f, wave.open(f, "wb") as w:
+            w.setnchannels(1)
+            w.setsampwidth(2)
+            w.setframerate(int(sample_rate))
+            w.writeframes(pcm.tobytes())
+        os.replace(tmp, p)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return p
+
+
+def duration_s(audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> float:
+    return float(len(audio)) / float(sample_rate)

@@ -1,0 +1,480 @@
+"""Build the instruction corpus splits from the hand-written sources.
+
+    python -m corpus.build_instruction_corpus            # rewrite corpus/data/instructions/*.jsonl
+    python -m corpus.build_instruction_corpus --out DIR  # build elsewhere (e.g. to compare)
+
+Steps (documented in corpus/DATA_CARD.md):
+
+1. Read ``sources/*.txt`` (one utterance a line, see ``sources/README.md``) and expand
+   ``sources/templates.toml`` (slot filling, ``source="template"``).
+2. Normalise the text (whitespace, quotes); validate labels against the taxonomy.
+3. Remove exact duplicates (identical text) and near-duplicates: the same *dedup key*
+   (lowercase, no punctuation or apostrophes, fillers like "um"/"uh" dropped, whitespace
+   collapsed). The same key with different labels is a labelling conflict and stops the build,
+   naming both source lines.
+4. Group similar items (kept, not removed): token-set Jaccard >= 0.9 (repetition and word-order
+   variants, "left left left" / "Left!") or character-trigram Jaccard >= 0.8 (spelling and STT
+   variants, "your on the grass" / "you're on the grass"), joined transitively (union-find).
+   Groups never straddle splits.
+5. Assign groups to train / validation / test (70/15/15), stratified by primary label, in an order
+   fixed by ``--seed`` (a hash, not a stateful RNG): the same sources give the same bytes.
+6. Write the split files, ``stats.json``, ``duplicates.json`` (what was removed, what was grouped)
+   and ``build_config.json`` atomically; with the default output folder also refresh the
+   generated tables in ``corpus/DATA_CARD.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import itertools
+import json
+import os
+import re
+import sys
+import tempfile
+import tomllib
+import unicodedata
+from collections import Counter, defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from corpus.instructions import DEFAULT_DATA_DIR, SOURCES, SPLITS, CorpusError, InstructionRecord
+from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
+
+DEFAULT_SOURCES_DIR = DEFAULT_DATA_DIR / "sources"
+DEFAULT_CARD = Path(__file__).with_name("DATA_CARD.md")
+CARD_BEGIN = "<!-- BEGIN GENERATED: python -m corpus.build_instruction_corpus -->"
+CARD_END = "<!-- END GENERATED -->"
+
+# Hesitation sounds carry no meaning for deduplication ("um take a left" == "take a left").
+FILLERS = frozenset("um umm uhm uh uhh uhhh er erm hmm hm mm mmm mhm ah ahh eh".split())
+_SOURCE_RANK = {s: i for i, s in enumerate(SOURCES)}  # paper first: kept over its duplicates
+
+
+@dataclass
+class BuildConfig:
+    """Everything that decides the build's output; written to ``build_config.json``."""
+
+    seed: int = 13
+    """Orders the groups before the stratified assignment."""
+    split_fractions: tuple[float, float, float] = (0.70, 0.15, 0.15)
+    """train / validation / test share of each primary label."""
+    token_jaccard: float = 0.9
+    """Token-set Jaccard (of dedup keys) at or above which two items share a split group."""
+    trigram_jaccard: float = 0.8
+    """Character-trigram Jaccard (of dedup keys) at or above which two items share a split group."""
+
+
+@dataclass
+class Candidate:
+    text: str
+    labels: tuple[str, ...]
+    source: str
+    where: str  # "file:line"
+    key: str = ""
+    tokens: frozenset[str] = field(default_factory=frozenset)
+    grams: frozenset[str] = field(default_factory=frozenset)
+
+
+# --- text -------------------------------------------------------------------------------------
+def clean_text(text: str) -> str:
+    """The stored form: NFC, straight quotes, collapsed whitespace. Case and punctuation are kept."""
+    t = unicodedata.normalize("NFC", text)
+    t = t.replace("\u2019", "'").replace("\u2018", "'").replace("\u201c", '"').replace("\u201d", '"')
+    return re.sub(r"\s+", " ", t).strip()
+
+
+def dedup_key(text: str) -> str:
+    """Lowercase, drop apostrophes and punctuation, drop fillers; equal keys are duplicates.
+
+    >>> dedup_key("Um, take a LEFT... take a left!")
+    'take a left take a left'
+    """
+    t = clean_text(text).lower().replace("'", "")
+    t = re.sub(r"[^\w\s]", " ", t)
+    words = t.split()
+    kept = [w for w in words if w not in FILLERS]
+    return " ".join(kept or words)
+
+
+def _trigrams(key: str) -> frozenset[str]:
+    s = f" {key} "
+    return frozenset(s[i : i + 3] for i in range(max(1, len(s) - 2)))
+
+
+def _jaccard(a: frozenset, b: frozenset) -> float:
+    if not a and not b:
+        return 1.0
+    return len(a & b) / len(a | b)
+
+
+def _similar_pairs(sets: list[frozenset], threshold: float) -> list[tuple[int, int]]:
+    """All (i, j), i < j, with Jaccard >= threshold; a size filter prunes most comparisons."""
+    order = sorted(range(len(sets)), key=lambda i: (len(sets[i]), i))
+    pairs = []
+    for a_pos, i in enumerate(order):
+        si = sets[i]
+        limit = len(si) / threshold if threshold > 0 else float("inf")
+        for j in order[a_pos + 1 :]:
+            sj = sets[j]
+            if len(sj) > limit:
+                break
+            if _jaccard(si, sj) >= threshold:
+                pairs.append((min(i, j), max(i, j)))
+    return sorted(pairs)
+
+
+# --- sources ----------------------------------------------------------------------------------
+def _order_labels(labels: list[str], tax: Taxonomy, where: str) -> tuple[str, ...]:
+    known = tax.label_names
+    for lab in labels:
+        if lab not in known:
+            raise CorpusError(f"{where}: unknown label {lab!r}; known: {', '.join(known)}")
+    if "none" in labels and len(set(labels)) > 1:
+        raise CorpusError(f"{where}: 'none' cannot be combined with other labels, got {labels}")
+    return tuple(sorted(set(labels), key=known.index))
+
+
+def read_source_file(path: Path, tax: Taxonomy) -> list[Candidate]:
+    """Parse one ``sources/*.txt`` file (format in ``sources/README.md``)."""
+    labels: list[str] | None = [path.stem] if path.stem in tax.label_names else None
+    source = "handwritten"
+    out = []
+    for n, raw in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        where = f"{path}:{n}"
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        if line.startswith("@"):
+            directive, _, value = line[1:].partition(" ")
+            value = value.strip()
+            if directive == "labels":
+                labels = value.split()
+                _order_labels(labels, tax, where)
+            elif directive == "source":
+                if value not in SOURCES:
+                    raise CorpusError(f"{where}: unknown source {value!r}; allowed: {', '.join(SOURCES)}")
+                source = value
+            else:
+                raise CorpusError(f"{where}: unknown directive @{directive}; allowed: @labels, @source")
+            continue
+        text, sep, lab_part = line.partition("|")
+        line_labels = lab_part.split() if sep else labels
+        if not line_labels:
+            raise CorpusError(f"{where}: no labels: add '| label ...' or an '@labels' line above")
+        text = clean_text(text)
+        if not text:
+            raise CorpusError(f"{where}: empty text")
+        out.append(Candidate(text, _order_labels(line_labels, tax, where), source, where))
+    return out
+
+
+def expand_templates(path: Path, tax: Taxonomy, seed: int) -> list[Candidate]:
+    """Slot-filling templates: every ``[[template]]`` yields at most ``max`` filled patterns.
+
+    A template is ``{labels = [...], patterns = ["{verb} {dir}", ...], slots = {verb = [...]}, max = N}``;
+    the filled forms are ordered by a seeded hash, so the pick is deterministic.
+    """
+    if not path.is_file():
+        return []
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise CorpusError(f"{path}: not valid TOML: {e}") from None
+    out = []
+    for i, tpl in enumerate(data.get("template", [])):
+        where = f"{path}: template[{i}]"
+        bad = set(tpl) - {"labels", "patterns", "slots", "max", "name"}
+        if bad:
+            raise CorpusError(f"{where}: unknown key(s) {sorted(bad)}")
+        labels = _order_labels(list(tpl.get("labels", [])), tax, where)
+        if not labels:
+            raise CorpusError(f"{where}: needs 'labels'")
+        slots: dict[str, list[str]] = tpl.get("slots", {})
+        patterns = tpl.get("patterns")
+        if not isinstance(patterns, list) or not patterns or not all(isinstance(x, str) for x in patterns):
+            raise CorpusError(f"{where}: 'patterns' must be a non-empty list of strings (is it below [template.slots]?)")
+        for name, values in slots.items():
+            if not isinstance(values, list) or not all(isinstance(v, str) for v in values):
+                raise CorpusError(f"{where}: slot {name!r} must be a list of strings, got {values!r}")
+        filled = []
+        for pattern in patterns:
+            names = re.findall(r"{(\w+)}", pattern)
+            for n in names:
+                if n not in slots:
+                    raise CorpusError(f"{where}: pattern {pattern!r} uses unknown slot {{{n}}}")
+            uniq = list(dict.fromkeys(names))
+            for combo in itertools.product(*(slots[n] for n in uniq)):
+                filled.append(clean_text(pattern.format(**dict(zip(uniq, combo)))))
+        filled = list(dict.fromkeys(filled))
+        filled.sort(key=lambda t: hashlib.sha1(f"{seed}:{t}".encode()).hexdigest())
+        for t in filled[: int(tpl.get("max", len(filled)))]:
+            out.append(Candidate(t, labels, "template", f"{where} {tpl.get('name', '')}".strip()))
+    return out
+
+
+def read_sources(sources_dir: Path, tax: Taxonomy, seed: int) -> list[Candidate]:
+    if not sources_dir.is_dir():
+        raise CorpusError(f"{sources_dir}: sources folder not found")
+    cands = []
+    for path in sorted(sources_dir.glob("*.txt")):
+        cands.extend(read_source_file(path, tax))
+    cands.extend(expand_templates(sources_dir / "templates.toml", tax, seed))
+    return cands
+
+
+# --- dedup, grouping, splitting ---------------------------------------------------------------
+def deduplicate(cands: list[Candidate]) -> tuple[list[Candidate], dict, list[dict]]:
+    """Drop exact duplicates (identical text) and near-duplicates (same :func:`dedup_key`).
+
+    The earliest item by source rank (paper, handwritten, handwritten-asr, template) and file
+    order is kept. Returns the kept items, the counts, and one entry per removed item.
+    """
+    for c in cands:
+        c.key = dedup_key(c.text)
+        c.tokens = frozenset(c.key.split())
+        c.grams = _trigrams(c.key)
+    ranked = sorted(range(len(cands)), key=lambda i: (_SOURCE_RANK[cands[i].source], i))
+    by_key: dict[str, Candidate] = {}
+    kept: list[Candidate] = []
+    removed: list[dict] = []
+    counts = {"exact_duplicates_removed": 0, "near_duplicates_removed": 0}
+    for i in ranked:
+        c = cands[i]
+        first = by_key.get(c.key)
+        if first is None:
+            by_key[c.key] = c
+            kept.append(c)
+            continue
+        if first.labels != c.labels:
+            raise CorpusError(
+                f"labelling conflict: {c.where} {c.text!r} is {list(c.labels)} but "
+                f"{first.where} {first.text!r} is {list(first.labels)} (same text after normalising)"
+            )
+        kind = "exact" if c.text == first.text else "near"
+        counts[f"{kind}_duplicates_removed"] += 1
+        removed.append({"kind": kind, "text": c.text, "where": c.where, "kept": first.text, "kept_where": first.where})
+    return kept, counts, removed
+
+
+def group_items(items: list[Candidate], cfg: BuildConfig) -> list[list[int]]:
+    """Union-find over similar items (token-set or char-trigram Jaccard); index groups, sorted.
+
+    Similar items stay: "left left left" and "Left!" are both real coach speech. Grouping keeps
+    them in one split, so the held-out splits never test a paraphrase seen in training.
+    """
+    parent = list(range(len(items)))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    pairs = _similar_pairs([c.tokens for c in items], cfg.token_jaccard)
+    pairs += _similar_pairs([c.grams for c in items], cfg.trigram_jaccard)
+    for i, j in sorted(set(pairs)):
+        ri, rj = find(i), find(j)
+        if ri != rj:
+            parent[max(ri, rj)] = min(ri, rj)
+    groups: dict[int, list[int]] = defaultdict(list)
+    for i in range(len(items)):
+        groups[find(i)].append(i)
+    return sorted(groups.values())
+
+
+def assign_splits(
+    items: list[Candidate], groups: list[list[int]], tax: Taxonomy, cfg: BuildConfig
+) -> dict[str, list[Candidate]]:
+    """Stratified by primary label: each group goes to the split furthest below its target share."""
+    fractions = dict(zip(SPLITS, cfg.split_fractions))
+    by_label: dict[str, list[list[int]]] = defaultdict(list)
+    for g in groups:
+        prim = Counter(tax.primary_label(list(items[i].labels)) for i in g)
+        label = min(prim, key=lambda lab: (-prim[lab], tax.label_names.index(lab)))
+        by_label[label].append(g)
+    out: dict[str, list[Candidate]] = {s: [] for s in SPLITS}
+    for label in tax.label_names:
+        gs = sorted(
+            by_label.get(label, []),
+            key=lambda g: hashlib.sha1(f"{cfg.seed}:{items[g[0]].key}".encode()).hexdigest(),
+        )
+        counts = {s: 0 for s in SPLITS}
+        for g in gs:
+            total = sum(counts.values()) + len(g)
+            split = max(SPLITS, key=lambda s: (fractions[s] * total - counts[s], -SPLITS.index(s)))
+            counts[split] += len(g)
+            out[split].extend(items[i] for i in g)
+    return out
+
+
+def record_id(c: Candidate) -> str:
+    return "ins-" + hashlib.sha1(c.key.encode()).hexdigest()[:12]
+
+
+def to_records(splits: dict[str, list[Candidate]], tax: Taxonomy) -> dict[str, list[InstructionRecord]]:
+    out = {}
+    for s, cs in splits.items():
+        recs = [InstructionRecord(record_id(c), c.text, c.labels, tax.primary_label(list(c.labels)), c.source) for c in cs]
+        out[s] = sorted(recs, key=lambda r: r.id)
+    return out
+
+
+# --- stats, card, writing ---------------------------------------------------------------------
+def compute_stats(records: dict[str, list[InstructionRecord]], dedup: dict, groups: list[list[int]], n_read: int, tax: Taxonomy) -> dict:
+    all_recs = [r for s in SPLITS for r in records[s]]
+    per_label = {lab: {s: sum(r.label == lab for r in records[s]) for s in SPLITS} for lab in tax.label_names}
+    for lab in per_label:
+        per_label[lab]["total"] = sum(per_label[lab][s] for s in SPLITS)
+    any_label = {lab: sum(lab in r.labels for r in all_recs) for lab in tax.label_names}
+    src = Counter(r.source for r in all_recs)
+    combos = Counter("+".join(r.labels) for r in all_recs if len(r.labels) > 1)
+    return {
+        "taxonomy_version": tax.version,
+        "candidates_read": n_read,
+        **dedup,
+        "near_duplicate_groups": sum(len(g) > 1 for g in groups),
+        "items_in_near_duplicate_groups": sum(len(g) for g in groups if len(g) > 1),
+        "largest_group": max((len(g) for g in groups), default=0),
+        "total": len(all_recs),
+        "splits": {s: len(records[s]) for s in SPLITS},
+        "primary_label_counts": per_label,
+        "any_label_counts": any_label,
+        "multi_label": len([r for r in all_recs if len(r.labels) > 1]),
+        "multi_label_combinations": dict(sorted(combos.items())),
+        "sources": {s: src.get(s, 0) for s in SOURCES},
+        "source_shares": {s: round(src.get(s, 0) / max(1, len(all_recs)), 4) for s in SOURCES},
+        "asr_style_share": round(sum(_asr_style(r.text) for r in all_recs) / max(1, len(all_recs)), 4),
+        "words_per_utterance": _length_stats([len(r.text.split()) for r in all_recs]),
+    }
+
+
+def _asr_style(text: str) -> bool:
+    """Lowercase without punctuation, the way a speech-to-text engine often writes."""
+    return text == text.lower() and not re.search(r"[.,!?;:]", text)
+
+
+def _length_stats(lengths: list[int]) -> dict:
+    if not lengths:
+        return {}
+    s = sorted(lengths)
+    return {"min": s[0], "median": s[len(s) // 2], "max": s[-1], "mean": round(sum(s) / len(s), 2)}
+
+
+def card_section(stats: dict, cfg: BuildConfig) -> str:
+    lines = [CARD_BEGIN, "", "### Counts per subtype (primary label) and split", ""]
+    lines.append("| subtype | train | validation | test | total | with this label (any position) |")
+    lines.append("|---|---:|---:|---:|---:|---:|")
+    for lab, c in stats["primary_label_counts"].items():
+        lines.append(f"| {lab} | {c['train']} | {c['validation']} | {c['test']} | {c['total']} | {stats['any_label_counts'][lab]} |")
+    sp = stats["splits"]
+    lines.append(f"| **all** | **{sp['train']}** | **{sp['validation']}** | **{sp['test']}** | **{stats['total']}** | |")
+    lines += ["", "### Sources", "", "| source | items | share |", "|---|---:|---:|"]
+    for s in SOURCES:
+        lines.append(f"| {s} | {stats['sources'][s]} | {stats['source_shares'][s]:.1%} |")
+    lines += [
+        "",
+        "### Build",
+        "",
+        f"- candidates read from the sources: {stats['candidates_read']}",
+        f"- exact duplicates removed (identical text): {stats['exact_duplicates_removed']}",
+        f"- near-duplicates removed (same text after lowercasing, dropping punctuation, apostrophes and fillers): "
+        f"{stats['near_duplicates_removed']}",
+        f"- similar items kept but grouped into one split (token-set Jaccard >= {cfg.token_jaccard} or "
+        f"char-trigram Jaccard >= {cfg.trigram_jaccard}): {stats['near_duplicate_groups']} groups, "
+        f"{stats['items_in_near_duplicate_groups']} items (largest: {stats['largest_group']})",
+        f"- multi-label utterances: {stats['multi_label']} "
+        f"({', '.join(f'{k}: {v}' for k, v in stats['multi_label_combinations'].items())})",
+        f"- ASR-style (lowercase, no punctuation): {stats['asr_style_share']:.1%}",
+        f"- words per utterance: {stats['words_per_utterance']}",
+        "",
+        CARD_END,
+    ]
+    return "\n".join(lines)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def update_card(card: Path, stats: dict, cfg: BuildConfig) -> None:
+    section = card_section(stats, cfg)
+    text = card.read_text(encoding="utf-8") if card.is_file() else f"# Instruction corpus\n\n{CARD_BEGIN}\n{CARD_END}\n"
+    if CARD_BEGIN in text and CARD_END in text:
+        head, rest = text.split(CARD_BEGIN, 1)
+        _, tail = rest.split(CARD_END, 1)
+        text = head + section + tail
+    else:
+        text = text.rstrip("\n") + "\n\n" + section + "\n"
+    _atomic_write(card, text)
+
+
+def build(
+    sources_dir: Path = DEFAULT_SOURCES_DIR,
+    out_dir: Path = DEFAULT_DATA_DIR,
+    cfg: BuildConfig | None = None,
+    card: Path | None = None,
+    taxonomy: Taxonomy | None = None,
+) -> dict:
+    """Run the whole build; returns the stats written to ``stats.json``."""
+    cfg = cfg or BuildConfig()
+    if len(cfg.split_fractions) != 3 or abs(sum(cfg.split_fractions) - 1) > 1e-6 or min(cfg.split_fractions) < 0:
+        raise ValueError(f"split_fractions must be 3 non-negative numbers summing to 1, got {cfg.split_fractions}")
+    tax = taxonomy or load_taxonomy()
+    cands = read_sources(Path(sources_dir), tax, cfg.seed)
+    items, dedup, removed = deduplicate(cands)
+    groups = group_items(items, cfg)
+    group_list = [[items[i].text for i in g] for g in groups if len(g) > 1]
+    records = to_records(assign_splits(items, groups, tax, cfg), tax)
+    stats = compute_stats(records, dedup, groups, len(cands), tax)
+    out_dir = Path(out_dir)
+    for s in SPLITS:
+        _atomic_write(out_dir / f"{s}.jsonl", "".join(json.dumps(r.to_json(), ensure_ascii=False) + "\n" for r in records[s]))
+    _atomic_write(out_dir / "stats.json", json.dumps(stats, indent=2) + "\n")
+    _atomic_write(
+        out_dir / "duplicates.json",
+        json.dumps({"removed": removed, "near_duplicate_groups": group_list}, indent=1, ensure_ascii=False) + "\n",
+    )
+    _atomic_write(out_dir / "build_config.json", json.dumps(asdict(cfg), indent=2) + "\n")
+    if card is not None:
+        update_card(Path(card), stats, cfg)
+    return stats
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m corpus.build_instruction_corpus", description=__doc__.split("\n\n")[0])
+    p.add_argument("--sources", type=Path, default=DEFAULT_SOURCES_DIR, help="folder with *.txt and templates.toml")
+    p.add_argument("--out", type=Path, default=DEFAULT_DATA_DIR, help="where the split files and stats.json go")
+    p.add_argument("--seed", type=int, default=BuildConfig.seed, help="orders the groups before splitting")
+    p.add_argument("--token-jaccard", type=float, default=BuildConfig.token_jaccard, help="group items at or above this token-set Jaccard")
+    p.add_argument("--trigram-jaccard", type=float, default=BuildConfig.trigram_jaccard, help="group items at or above this char-trigram Jaccard")
+    p.add_argument("--card", type=Path, default=None, help="data card to refresh (default: corpus/DATA_CARD.md when --out is the default)")
+    a = p.parse_args(argv)
+    card = a.card if a.card is not None else (DEFAULT_CARD if a.out.resolve() == DEFAULT_DATA_DIR.resolve() else None)
+    try:
+        stats = build(a.sources, a.out, BuildConfig(seed=a.seed, token_jaccard=a.token_jaccard, trigram_jaccard=a.trigram_jaccard), card)
+    except (CorpusError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(
+        f"wrote {stats['total']} utterances to {a.out} "
+        f"(train {stats['splits']['train']}, validation {stats['splits']['validation']}, test {stats['splits']['test']}); "
+        f"removed {stats['exact_duplicates_removed']} exact and {stats['near_duplicates_removed']} near duplicates; "
+        f"{stats['near_duplicate_groups']} near-duplicate groups kept within one split"
+    )
+    for lab, c in stats["primary_label_counts"].items():
+        print(f"  {lab:12s} {c['total']:5d}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

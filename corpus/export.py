@@ -1,0 +1,122 @@
+"""Writers for the pipeline's outputs: the utterance dataset (Hugging Face ``save_to_disk`` + Parquet)
+and SRT / WebVTT subtitles per session.
+
+Layout of a dataset folder ``OUT`` (all paths in rows are relative to ``OUT``)::
+
+    OUT/dataset_info.json, state.json, data-*.arrow   # datasets.load_from_disk(OUT)
+    OUT/utterances.parquet                            # the same rows, for pandas/duckdb users
+    OUT/sessions/<session_id>/                        # per session: utterances.jsonl, session.json,
+                                                      #   audio/*.wav, thumbs/*.jpg, <id>.srt, <id>.vtt
+    OUT/transcribe_config.json, OUT/summary.json
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Iterable
+
+from corpus.schema import UTTERANCE_COLUMNS
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, p)
+    return p
+
+
+def _ts(t: float, sep: str) -> str:
+    t = max(t, 0.0)
+    ms = int(round(t * 1000))
+    h, ms = divmod(ms, 3_600_000)
+    m, ms = divmod(ms, 60_000)
+    s, ms = divmod(ms, 1000)
+    return f"{h:02d}:{m:02d}:{s:02d}{sep}{ms:03d}"
+
+
+def to_srt(rows: Iterable[dict]) -> str:
+    """SRT cues on the video clock (``start_s``/``end_s``), one per utterance."""
+    out = []
+    for i, r in enumerate(rows, 1):
+        out.append(f"{i}\n{_ts(r['start_s'], ',')} --> {_ts(r['end_s'], ',')}\n{r['text']}\n")
+    return "\n".join(out)
+
+
+def to_vtt(rows: Iterable[dict]) -> str:
+    """WebVTT cues on the video clock, with the utterance id as cue identifier."""
+    out = ["WEBVTT", ""]
+    for r in rows:
+        out.append(f"{r['utterance_id']}\n{_ts(r['start_s'], '.')} --> {_ts(r['end_s'], '.')}\n{r['text']}\n")
+    return "\n".join(out)
+
+
+def utterance_features():
+    """``datasets.Features`` for :data:`corpus.schema.UTTERANCE_COLUMNS` (one place, used by all writers)."""
+    from datasets import Features, Sequence, Value
+
+    word = {"word": Value("string"), "start_s": Value("float64"), "end_s": Value("float64"),
+            "probability": Value("float64")}
+    kinds = {"string": Value("string"), "float64": Value("float64"), "int64": Value("int64")}
+    feats = {}
+    for name, doc in UTTERANCE_COLUMNS.items():
+        kind = doc.split(":", 1)[0].strip()
+        if name == "words":
+            feats[name] = [word]
+        elif kind.startswith("list<string>"):
+            feats[name] = Sequence(Value("string"))
+        else:
+            feats[name] = kinds[kind]
+    return Features(feats)
+
+
+def read_session_rows(out_dir: str | os.PathLike) -> list[dict]:
+    """All rows of finished sessions under ``OUT/sessions``, ordered by session then utterance."""
+    rows: list[dict] = []
+    sessions = Path(out_dir) / "sessions"
+    if not sessions.is_dir():
+        return rows
+    for d in sorted(p for p in sessions.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        f = d / "utterances.jsonl"
+        if (d / "session.json").exists() and f.exists():
+            rows.extend(json.loads(line) for line in f.read_text(encoding="utf-8").splitlines() if line.strip())
+    return rows
+
+
+def write_dataset(out_dir: str | os.PathLike, rows: list[dict] | None = None) -> int:
+    """(Re)build ``OUT``'s HF dataset and ``utterances.parquet`` from the finished sessions, atomically.
+
+    Returns the number of rows. The Arrow files are written into a temporary folder and moved in
+    (``state.json`` last), so a crash leaves the previous dataset loadable.
+    """
+    from datasets import Dataset
+
+    out = Path(out_dir)
+    rows = read_session_rows(out) if rows is None else rows
+    feats = utterance_features()
+    cols = {k: [r.get(k) for r in rows] for k in UTTERANCE_COLUMNS}
+    ds = Dataset.from_dict(cols, features=feats)
+    tmp = out / f".hf-{os.getpid()}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    ds.save_to_disk(str(tmp))
+    ds.to_parquet(str(tmp / "utterances.parquet"))
+    state = json.loads((tmp / "state.json").read_text())
+    for old in out.glob("data-*.arrow"):
+        if old.name not in {f["filename"] for f in state["_data_files"]}:
+            old.unlink()
+    for f in sorted(tmp.iterdir(), key=lambda p: p.name == "state.json"):
+        os.replace(f, out / f.name)
+    tmp.rmdir()
+    return len(rows)
+
+
+def load_utterances(out_dir: str | os.PathLike):
+    """The utterance dataset a ``nli transcribe`` run wrote (``datasets.Dataset``)."""
+    from datasets import load_from_disk
+
+    return load_from_disk(str(out_dir))

@@ -1,0 +1,171 @@
+"""Sessions and manifests: what ``nli transcribe`` takes in.
+
+A session is the coach's audio, optionally the driving video it was recorded against, and
+metadata. A manifest is a JSON file listing sessions; relative paths are relative to it:
+
+.. code-block:: json
+
+    {"version": 1,
+     "sessions": [{"session_id": "p01-trained", "audio": "p01.wav", "video": "trained.mp4",
+                   "participant_id": "p01", "training_level": "trained", "offset_s": null}]}
+
+``audio`` may be omitted when the video carries the coach's audio track. ``offset_s`` is the audio-clock
+time at which the video starts (``null``: detect the sync tone). A bare audio/video file, or a JSON
+file holding one session object, is a session too. Errors name the manifest, the session and the field.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+TRAINING_LEVELS = ("non_trained", "mid_trained", "trained", "autopilot")
+"""The paper's four agent levels the coach watched (Section 3: non-trained, mid-trained, trained, autopilot)."""
+
+AUDIO_SUFFIXES = {".wav", ".flac", ".mp3", ".ogg", ".oga", ".opus", ".m4a", ".aac", ".wma", ".webm"}
+VIDEO_SUFFIXES = {".mp4", ".mkv", ".mov", ".avi", ".webm", ".m4v"}
+_SESSION_KEYS = {"session_id", "audio", "video", "participant_id", "training_level", "offset_s", "gold", "notes"}
+_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+
+
+class SessionError(ValueError):
+    """A manifest or session is invalid; the message names the file, the session and the field."""
+
+
+@dataclass(frozen=True)
+class Session:
+    """One coaching session. Paths are absolute after loading."""
+
+    session_id: str
+    audio_path: Path
+    video_path: Path | None = None
+    participant_id: str = ""
+    training_level: str = ""
+    offset_s: float | None = None
+    gold_path: Path | None = None
+
+    def as_json(self) -> dict:
+        d = asdict(self)
+        for k in ("audio_path", "video_path", "gold_path"):
+            d[k] = str(d[k]) if d[k] is not None else None
+        return d
+
+
+def _field_error(where: str, sid: str, field: str, problem: str) -> SessionError:
+    return SessionError(f"{where}: session {sid!r}: field {field!r}: {problem}")
+
+
+def session_from_dict(d: dict, base: Path, where: str, index: int = 0, check_files: bool = True) -> Session:
+    """Validate one session object (paths relative to ``base``)."""
+    if not isinstance(d, dict):
+        raise SessionError(f"{where}: session #{index}: expected an object, got {type(d).__name__}")
+    sid = d.get("session_id")
+    label = sid if isinstance(sid, str) else f"#{index}"
+    unknown = set(d) - _SESSION_KEYS
+    if unknown:
+        raise _field_error(where, label, sorted(unknown)[0], f"unknown field (known: {', '.join(sorted(_SESSION_KEYS))})")
+    if not isinstance(sid, str) or not _ID_RE.match(sid):
+        raise _field_error(where, label, "session_id", "required; letters, digits, '_', '-', '.' (max 128), "
+                           f"got {sid!r}")
+
+    def path_field(name: str, required: bool) -> Path | None:
+        v = d.get(name)
+        if v in (None, ""):
+            if required:
+                raise _field_error(where, sid, name, "required")
+            return None
+        if not isinstance(v, str):
+            raise _field_error(where, sid, name, f"expected a path string, got {type(v).__name__}")
+        p = Path(v).expanduser()
+        p = p if p.is_absolute() else (base / p)
+        if check_files and not p.is_file():
+            raise _field_error(where, sid, name, f"file not found: {p}")
+        return p.resolve() if p.exists() else p
+
+    video = path_field("video", required=False)
+    audio = path_field("audio", required=video is None) or video
+    gold = path_field("gold", required=False)
+    level = d.get("training_level", "") or ""
+    if level not in ("",) + TRAINING_LEVELS:
+        raise _field_error(where, sid, "training_level", f"{level!r} is not one of {', '.join(TRAINING_LEVELS)}")
+    off = d.get("offset_s")
+    if off is not None and (isinstance(off, bool) or not isinstance(off, (int, float))):
+        raise _field_error(where, sid, "offset_s", f"expected seconds (number) or null, got {off!r}")
+    pid = d.get("participant_id", "") or ""
+    if not isinstance(pid, str):
+        raise _field_error(where, sid, "participant_id", f"expected a string, got {pid!r}")
+    return Session(sid, audio, video, pid, level, float(off) if off is not None else None, gold)
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """A batch of sessions, with the file it came from."""
+
+    sessions: tuple[Session, ...]
+    path: Path | None = None
+
+    @classmethod
+    def load(cls, path: str | Path, *, check_files: bool = True) -> "Manifest":
+        """Load a manifest JSON, a single-session JSON, or a bare audio/video file."""
+        p = Path(path).expanduser()
+        if not p.exists():
+            raise SessionError(f"{p}: not found")
+        if p.suffix.lower() != ".json":
+            suffix = p.suffix.lower()
+            if suffix not in AUDIO_SUFFIXES | VIDEO_SUFFIXES:
+                raise SessionError(f"{p}: expected a manifest .json or an audio/video file, got {suffix or 'no suffix'}")
+            sid = re.sub(r"[^A-Za-z0-9_.-]", "_", p.stem) or "session"
+            is_video = suffix in VIDEO_SUFFIXES and suffix != ".webm"
+            return cls((Session(sid, p.resolve(), p.resolve() if is_video else None),), p)
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise SessionError(f"{p}: not valid JSON ({e})") from e
+        base = p.parent
+        if isinstance(data, dict) and "sessions" in data:
+            items = data["sessions"]
+            if not isinstance(items, list) or not items:
+                raise SessionError(f"{p}: field 'sessions' must be a non-empty list")
+        elif isinstance(data, dict) and ("audio" in data or "video" in data):
+            items = [data]
+        else:
+            raise SessionError(f"{p}: expected {{'sessions': [...]}} or one session object with 'audio'/'video'")
+        sessions = [session_from_dict(d, base, str(p), i, check_files) for i, d in enumerate(items)]
+        seen: set[str] = set()
+        for s in sessions:
+            if s.session_id in seen:
+                raise _field_error(str(p), s.session_id, "session_id", "duplicated in the manifest")
+            seen.add(s.session_id)
+        return cls(tuple(sessions), p)
+
+    @classmethod
+    def load_lenient(cls, path: str | Path) -> tuple["Manifest", list[tuple[str, str]]]:
+        """Like :meth:`load`, but a session with a bad field is returned as an error instead of failing the
+        batch: ``(manifest of the good sessions, [(session_id, message), ...])``."""
+        p = Path(path).expanduser()
+        if p.suffix.lower() != ".json":
+            return cls.load(p), []
+        cls.load(p, check_files=False)  # structure errors (bad JSON, duplicates) still fail up front
+        data = json.loads(p.read_text(encoding="utf-8"))
+        items = data["sessions"] if "sessions" in data else [data]
+        good, bad = [], []
+        for i, d in enumerate(items):
+            try:
+                good.append(session_from_dict(d, p.parent, str(p), i, check_files=True))
+            except SessionError as e:
+                bad.append((str(d.get("session_id", f"#{i}")) if isinstance(d, dict) else f"#{i}", str(e)))
+        return cls(tuple(good), p), bad
+
+
+def write_manifest(path: str | Path, sessions: list[dict]) -> Path:
+    """Write a manifest atomically (paths in ``sessions`` should be relative to ``path``'s folder)."""
+    import os
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(json.dumps({"version": 1, "sessions": sessions}, indent=2), encoding="utf-8")
+    os.replace(tmp, p)
+    return p

@@ -1,0 +1,188 @@
+"""Voice activity detection (Silero, the ONNX model bundled in the ``silero-vad`` wheel) and
+utterance segmentation.
+
+Two steps, as the issue asks:
+
+1. :class:`SileroVad` turns a recording into speech regions (hysteresis on Silero's per-32-ms
+   speech probability, with ``min_silence_ms`` / ``min_speech_ms`` / ``speech_pad_ms``).
+   faster-whisper's built-in VAD defaults (2 s minimum silence) merge a whole coaching session into
+   one chunk, which is why we segment ourselves.
+2. :func:`split_at_word_pauses` splits a region that is still long (a coach talking without a
+   pause long enough for the VAD) into utterances at its longest word-level pauses, once the words
+   and their times are known from speech-to-text.
+
+The model runs through onnxruntime only (no torch import), via the wheel's batched "sequence"
+export: one ONNX call per ~16 s block instead of one Python step per 32 ms frame.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from corpus.audio import SAMPLE_RATE
+
+FRAME_SAMPLES = 512
+"""Silero's frame at 16 kHz (32 ms)."""
+_CONTEXT_SAMPLES = 64
+_BLOCK_FRAMES = 512
+
+
+@dataclass(frozen=True)
+class VadOptions:
+    """Segmentation parameters; every one is a CLI option of ``nli transcribe``."""
+
+    threshold: float = 0.5
+    """Speech starts when Silero's probability reaches this."""
+    neg_threshold: float | None = None
+    """Speech ends below this (default ``threshold - 0.15``): hysteresis against flicker."""
+    min_silence_ms: int = 300
+    """A pause at least this long ends a region (faster-whisper's default of 2000 merges a session)."""
+    min_speech_ms: int = 200
+    """Regions shorter than this are dropped (clicks, breaths)."""
+    speech_pad_ms: int = 30
+    """Added to both ends of each region (never past the neighbour's midpoint)."""
+    max_utterance_s: float = 8.0
+    """Regions longer than this are split at word pauses after speech-to-text."""
+    min_word_pause_ms: int = 150
+    """Only word gaps at least this long are split candidates."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"VadOptions.threshold must be in (0, 1), got {self.threshold}")
+        if self.neg_threshold is not None and not 0.0 <= self.neg_threshold <= self.threshold:
+            raise ValueError(f"VadOptions.neg_threshold must be in [0, threshold={self.threshold}], "
+                             f"got {self.neg_threshold}")
+        for name in ("min_silence_ms", "min_speech_ms", "speech_pad_ms", "min_word_pause_ms"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"VadOptions.{name} must be >= 0, got {getattr(self, name)}")
+        if self.max_utterance_s <= 0:
+            raise ValueError(f"VadOptions.max_utterance_s must be > 0, got {self.max_utterance_s}")
+
+
+@dataclass(frozen=True)
+class SpeechRegion:
+    """A stretch of speech on the audio clock, seconds."""
+
+    start_s: float
+    end_s: float
+
+    @property
+    def duration_s(self) -> float:
+        return self.end_s - self.start_s
+
+
+def silero_model_path() -> Path:
+    """The batched Silero ONNX file inside the installed ``silero-vad`` wheel (found without importing
+    the package, whose ``__init__`` imports torch)."""
+    spec = importlib.util.find_spec("silero_vad")
+    if spec is None or not spec.submodule_search_locations:
+        raise RuntimeError("silero-vad is not installed: pip install silero-vad")
+    path = Path(list(spec.submodule_search_locations)[0]) / "data" / "silero_vad_16k_sequence.onnx"
+    if not path.exists():
+        raise RuntimeError(f"{path}: Silero sequence model missing from the silero-vad wheel (need silero-vad >= 6)")
+    return path
+
+
+class SileroVad:
+    """Silero VAD on 16 kHz mono audio.
+
+    >>> vad = SileroVad()                     # doctest: +SKIP
+    >>> regions = vad.regions(audio)          # doctest: +SKIP
+    """
+
+    def __init__(self, model_path: str | Path | None = None, threads: int = 1) -> None:
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        so.log_severity_level = 3
+        self.model_path = Path(model_path) if model_path else silero_model_path()
+        self._session = ort.InferenceSession(str(self.model_path), sess_options=so,
+                                             providers=["CPUExecutionProvider"])
+
+    def speech_probs(self, audio: np.ndarray) -> np.ndarray:
+        """Per-frame (32 ms) speech probability, shape ``(ceil(n / 512),)``."""
+        audio = np.ascontiguousarray(audio, dtype=np.float32).reshape(-1)
+        n_frames = (audio.size + FRAME_SAMPLES - 1) // FRAME_SAMPLES
+        if n_frames == 0:
+            return np.zeros(0, np.float32)
+        h = np.zeros((1, 1, 128), np.float32)
+        c = np.zeros((1, 1, 128), np.float32)
+        prev_ctx = np.zeros(_CONTEXT_SAMPLES, np.float32)
+        out = []
+        for first in range(0, n_frames, _BLOCK_FRAMES):
+            k = min(_BLOCK_FRAMES, n_frames - first)
+            seg = audio[first * FRAME_SAMPLES:(first + k) * FRAME_SAMPLES]
+            frames = np.zeros((k, FRAME_SAMPLES), np.float32)
+            frames.reshape(-1)[:seg.size] = seg
+            ctx = np.empty((k, _CONTEXT_SAMPLES), np.float32)
+            ctx[0] = prev_ctx
+            ctx[1:] = frames[:-1, -_CONTEXT_SAMPLES:]
+            prev_ctx = frames[-1, -_CONTEXT_SAMPLES:].copy()
+            probs, h, c = self._session.run(["speech_probs", "hn", "cn"],
+                                            {"input": np.concatenate([ctx, frames], axis=1), "h": h, "c": c})
+            out.append(np.asarray(probs).reshape(-1))
+        return np.concatenate(out)
+
+    def regions(self, audio: np.ndarray, options: VadOptions | None = None) -> list[SpeechRegion]:
+        """Speech regions of ``audio`` (16 kHz mono), ordered, non-overlapping, inside the clip."""
+        opts = options or VadOptions()
+        return regions_from_probs(self.speech_probs(audio), opts, duration_s=len(audio) / SAMPLE_RATE)
+
+
+def regions_from_probs(probs: np.ndarray, options: VadOptions, duration_s: float,
+                       frame_s: float = FRAME_SAMPLES / SAMPLE_RATE) -> list[SpeechRegion]:
+    """Hysteresis state machine over per-frame probabilities (pure function, unit-tested directly)."""
+    neg = options.neg_threshold if options.neg_threshold is not None else max(options.threshold - 0.15, 0.01)
+    raw: list[list[float]] = []
+    start: int | None = None
+    silence_from: int | None = None
+    min_sil = options.min_silence_ms / 1000.0
+    for i, p in enumerate(np.asarray(probs, dtype=np.float64)):
+        if start is None:
+            if p >= options.threshold:
+                start, silence_from = i, None
+            continue
+        if p >= neg:  # still (or again) speech
+            silence_from = None
+            continue
+        if silence_from is None:
+            silence_from = i
+        if (i - silence_from + 1) * frame_s >= min_sil:
+            raw.append([start * frame_s, silence_from * frame_s])
+            start, silence_from = None, None
+    if start is not None:
+        end = silence_from if silence_from is not None else len(probs)
+        raw.append([start * frame_s, min(end * frame_s, duration_s)])
+    min_speech = options.min_speech_ms / 1000.0
+    raw = [r for r in raw if r[1] - r[0] >= min_speech]
+    pad = options.speech_pad_ms / 1000.0
+    out: list[SpeechRegion] = []
+    for k, (s, e) in enumerate(raw):
+        lo = 0.0 if k == 0 else (raw[k - 1][1] + s) / 2.0
+        hi = duration_s if k == len(raw) - 1 else (e + raw[k + 1][0]) / 2.0
+        out.append(SpeechRegion(max(s - pad, lo), min(e + pad, hi)))
+    return out
+
+
+def split_at_word_pauses(words: Sequence, max_utterance_s: float, min_word_pause_ms: int) -> list[list]:
+    """Split a region's words into utterances no longer than ``max_utterance_s`` where possible.
+
+    Recursively cuts at the longest gap between consecutive words (``.start_s``/``.end_s``) that is at
+    least ``min_word_pause_ms``; a region with no such gap stays whole. Returns lists of words.
+    """
+    words = list(words)
+    if len(words) < 2 or words[-1].end_s - words[0].start_s <= max_utterance_s:
+        return [words] if words else []
+    gaps = [(words[i + 1].start_s - words[i].end_s, i) for i in range(len(words) - 1)]
+    gap, i = max(gaps)
+    if gap * 1000.0 < min_word_pause_ms:
+        return [words]
+    return (split_at_word_pauses(words[:i + 1], max_utterance_s, min_word_pause_ms)
+            + split_at_word_pauses(words[i + 1:], max_utterance_s, min_word_pause_ms))

@@ -1,0 +1,103 @@
+"""Video in: real frame timestamps (PyAV), and thumbnails of chosen frames.
+
+We never assume a frame rate: variable-frame-rate phone recordings are the norm, so each frame's
+presentation time is read from the stream and alignment uses those times.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+
+class VideoError(ValueError):
+    """A video could not be read or has no frames; the message names the file and the problem."""
+
+
+def _open(path: str | os.PathLike):
+    import av
+
+    p = Path(path)
+    if not p.exists():
+        raise VideoError(f"{p}: video file not found")
+    if p.stat().st_size == 0:
+        raise VideoError(f"{p}: video file is empty (0 bytes)")
+    try:
+        container = av.open(str(p))
+    except (av.error.FFmpegError, OSError, UnicodeDecodeError) as e:
+        raise VideoError(f"{p}: not a readable video file ({e.__class__.__name__}: {e})") from e
+    if not container.streams.video:
+        container.close()
+        raise VideoError(f"{p}: the file has no video stream")
+    return container
+
+
+def read_frame_times(path: str | os.PathLike) -> np.ndarray:
+    """Presentation time (seconds, from the stream start) of every decodable frame, sorted.
+
+    Raises:
+        VideoError: missing/unreadable file, no video stream, undecodable codec, or no frames.
+    """
+    import av
+
+    p = Path(path)
+    times: list[float] = []
+    container = _open(p)
+    with container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        start = float(stream.start_time * stream.time_base) if stream.start_time is not None else 0.0
+        try:
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    continue
+                times.append(float(frame.pts * stream.time_base) - start)
+        except av.error.FFmpegError as e:
+            if not times:
+                raise VideoError(f"{p}: video stream cannot be decoded ({e.__class__.__name__}: {e})") from e
+        except (NotImplementedError, ValueError) as e:  # unknown codec
+            raise VideoError(f"{p}: video codec not supported ({e})") from e
+    if not times:
+        raise VideoError(f"{p}: the video stream has no frames")
+    return np.sort(np.asarray(times, dtype=np.float64))
+
+
+def save_frames(path: str | os.PathLike, indices: Iterable[int], out_paths: Iterable[str | os.PathLike],
+                max_width: int = 320) -> list[Path]:
+    """Decode the video once and save frame ``indices[k]`` to ``out_paths[k]`` (JPEG/PNG by suffix).
+
+    Frames are numbered in presentation order, as :func:`read_frame_times` numbers them.
+    Each image is written atomically.
+    """
+    wanted: dict[int, list[Path]] = {}
+    for i, op in zip(indices, out_paths):
+        wanted.setdefault(int(i), []).append(Path(op))
+    if not wanted:
+        return []
+    last = max(wanted)
+    written: list[Path] = []
+    container = _open(path)
+    with container:
+        stream = container.streams.video[0]
+        frames = []
+        for frame in container.decode(stream):
+            frames.append((frame.pts or 0, frame))
+            if len(frames) > last + 8:  # small reorder window, then stop decoding
+                break
+        frames.sort(key=lambda x: x[0])
+        for idx, targets in wanted.items():
+            if idx >= len(frames):
+                idx = len(frames) - 1
+            img = frames[idx][1].to_image()
+            if img.width > max_width:
+                img = img.resize((max_width, round(img.height * max_width / img.width)))
+            for t in targets:
+                t.parent.mkdir(parents=True, exist_ok=True)
+                tmp = t.with_name(t.name + ".tmp")
+                img.save(tmp, format="JPEG" if t.suffix.lower() in (".jpg", ".jpeg") else "PNG", quality=85)
+                os.replace(tmp, t)
+                written.append(t)
+    return written

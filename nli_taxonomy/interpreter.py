@@ -1,0 +1,222 @@
+"""The plug-in for agents: an utterance in, an :class:`~nli_taxonomy.instruction.Instruction` out.
+
+>>> from nli_taxonomy.interpreter import Interpreter          # doctest: +SKIP
+>>> it = Interpreter.from_pretrained()                        # the model shipped with nli-coach  # doctest: +SKIP
+>>> it.interpret("take a left").command                       # doctest: +SKIP
+ActionOverride(steer=-0.2, throttle_delta=None, brake=None, duration_s=1.0, kind='action')
+
+Input that is not a usable utterance (empty, whitespace, binary, control characters, too long, not
+English) gives a :class:`~nli_taxonomy.instruction.NoOp` whose reason says why; ``interpret`` never
+raises on input. A prediction whose confidence is below the threshold, or whose top two subtypes
+are too close, is also a no-op ("abstained: ..."), with the model's guess kept in ``subtype``.
+Commands come from the taxonomy (:func:`~nli_taxonomy.instruction.command_for`), optionally with an
+environment profile's overrides.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import unicodedata
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from nli_taxonomy.instruction import Instruction, NoOp, command_for
+from nli_taxonomy.model import InstructionClassifier, ModelLoadError
+from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
+
+log = logging.getLogger("nli_taxonomy")
+
+DEFAULT_MAX_CHARS = 1000
+"""Longer input is refused: a coach speaks sentences; a 10,000-character paste is not an instruction."""
+_WORD = re.compile(r"[^\W\d_]+", re.UNICODE)
+
+
+@dataclass(frozen=True)
+class Screened:
+    """Result of input screening: the cleaned text to classify, or the reason to refuse it."""
+
+    text: str | None
+    reason: str | None
+
+
+def screen_input(raw: Any, max_chars: int = DEFAULT_MAX_CHARS, vocab: set[str] | None = None) -> Screened:
+    """Clean an utterance or say why it cannot be one (the reasons become ``NoOp.reason``)."""
+    if raw is None:
+        return Screened(None, "empty input")
+    if isinstance(raw, (bytes, bytearray, memoryview)):
+        try:
+            raw = bytes(raw).decode("utf-8")
+        except UnicodeDecodeError:
+            return Screened(None, "binary input (not UTF-8 text)")
+    if not isinstance(raw, str):
+        return Screened(None, f"not text (got {type(raw).__name__})")
+    if "\x00" in raw:
+        return Screened(None, "binary input (contains NUL characters)")
+    if not raw.strip():
+        return Screened(None, "empty input" if not raw else "whitespace-only input")
+    control = sum(1 for c in raw if unicodedata.category(c) in ("Cc", "Cs", "Co") and c not in "\t\n\r")
+    if control and control / len(raw) > 0.1:
+        return Screened(None, f"binary or control-character input ({control} of {len(raw)} characters are control characters)")
+    if "\ufffd" in raw and raw.count("\ufffd") / len(raw) > 0.1:
+        return Screened(None, "binary input (undecodable bytes)")
+    if len(raw) > max_chars:
+        return Screened(None, f"input too long ({len(raw)} characters > {max_chars}); a coach utterance is a sentence")
+    text = "".join(c if unicodedata.category(c)[0] != "C" else " " for c in raw)
+    text = " ".join(text.split())
+    if not text:
+        return Screened(None, "control-character input (no visible text)")
+    words = _WORD.findall(text)
+    if not words:
+        return Screened(None, "no words in input")
+    letters = [c for w in words for c in w]
+    non_latin = sum(1 for c in letters if ord(c) > 0x24F)
+    if non_latin / len(letters) > 0.5:
+        return Screened(None, "non-English input (mostly non-Latin script)")
+    if vocab is not None:
+        long_words = [w.lower() for w in words if len(w) >= 3]
+        if len(long_words) >= 3:
+            known = sum(1 for w in long_words if w in vocab)
+            if known / len(long_words) < 0.5:
+                return Screened(None, f"non-English input (only {known} of {len(long_words)} words are English words)")
+    return Screened(text, None)
+
+
+class Interpreter:
+    """Turn coach utterances into commands for an agent.
+
+    Build it with :meth:`from_pretrained`. ``threshold``/``margin`` default to the values chosen on
+    the validation split when the model was trained (saved in its ``config.json``).
+    """
+
+    def __init__(
+        self,
+        classifier: InstructionClassifier,
+        taxonomy: Taxonomy,
+        threshold: float | None = None,
+        margin: float | None = None,
+        max_chars: int = DEFAULT_MAX_CHARS,
+    ) -> None:
+        if list(classifier.label_names) != taxonomy.label_names:
+            raise ModelLoadError(
+                f"the model's labels {classifier.label_names} differ from the taxonomy's {taxonomy.label_names} "
+                f"({taxonomy.source}); retrain the model with `nli train` for this taxonomy"
+            )
+        cfg = classifier.config
+        if cfg.taxonomy_version != taxonomy.version or cfg.taxonomy_name != taxonomy.name:
+            log.warning(
+                "model was trained on taxonomy %s %s, using %s %s (same labels)",
+                cfg.taxonomy_name, cfg.taxonomy_version, taxonomy.name, taxonomy.version,
+            )
+        self.classifier = classifier
+        self.taxonomy = taxonomy
+        self.threshold = float(cfg.threshold if threshold is None else threshold)
+        self.margin = float(cfg.margin if margin is None else margin)
+        for name, v in (("threshold", self.threshold), ("margin", self.margin)):
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {v}")
+        self.max_chars = max_chars
+        self._vocab = _whole_word_vocab(classifier.encoder_dir)
+        self._commands = {s: command_for(taxonomy, s) for s in taxonomy.label_names}
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        path: str | Path | None = None,
+        *,
+        taxonomy: Taxonomy | None = None,
+        profile: str | None = None,
+        threshold: float | None = None,
+        margin: float | None = None,
+        backend: str = "auto",
+        quantize: bool = True,
+        num_threads: int = 0,
+        max_chars: int = DEFAULT_MAX_CHARS,
+    ) -> "Interpreter":
+        """Load a model directory (``None``: the default shipped in ``nli_taxonomy/models/default``).
+
+        Args:
+            path: model directory written by ``nli train`` / ``save_pretrained``.
+            taxonomy: the taxonomy whose commands to emit (default: the shipped ``taxonomy.toml``).
+            profile: an environment profile of the taxonomy (e.g. ``"racetrack"``) whose overrides apply.
+            threshold: abstain below this top-1 probability (default: the model's, chosen on validation).
+            margin: abstain when top-1 minus top-2 is below this (default: the model's).
+            backend: ``auto`` (ONNX Runtime when available), ``onnx`` or ``torch``.
+            quantize: with ONNX, use the int8 encoder (about 2x faster).
+            num_threads: inference threads (0 = one per core).
+            max_chars: longer input is refused with a no-op.
+
+        Raises:
+            ModelLoadError: the model directory is missing or corrupt (the message names the file).
+        """
+        tax = taxonomy or load_taxonomy()
+        if profile:
+            tax = tax.for_environment(profile)
+        clf = InstructionClassifier.from_pretrained(path, backend=backend, quantize=quantize, num_threads=num_threads)
+        return cls(clf, tax, threshold=threshold, margin=margin, max_chars=max_chars)
+
+    # --- the API ----------------------------------------------------------------------------------
+    def interpret(self, text: Any) -> Instruction:
+        """One utterance -> one :class:`Instruction` (never raises on bad input)."""
+        return self.interpret_batch([text])[0]
+
+    def interpret_batch(self, texts: Sequence[Any], batch_size: int = 64) -> list[Instruction]:
+        """Many utterances at once (faster per utterance); results in input order."""
+        screened = [screen_input(t, self.max_chars, self._vocab) for t in texts]
+        todo = [i for i, s in enumerate(screened) if s.text is not None]
+        out: list[Instruction | None] = [None] * len(texts)
+        for i, s in enumerate(screened):
+            if s.text is None:
+                out[i] = Instruction(_as_text(texts[i]), None, None, 0.0, NoOp(reason=s.reason or "rejected"))
+        if todo:
+            scores = self.classifier.predict_scores([screened[i].text for i in todo], batch_size)
+            for row, i in enumerate(todo):
+                out[i] = self._instruction(_as_text(texts[i]), scores.probs[row], scores.multi[row])
+        return out  # type: ignore[return-value]
+
+    __call__ = interpret
+
+    def _instruction(self, text: str, probs: np.ndarray, multi: np.ndarray) -> Instruction:
+        names = self.taxonomy.label_names
+        order = np.argsort(-probs)
+        top, second = int(order[0]), int(order[1])
+        conf = float(probs[top])
+        gap = conf - float(probs[second])
+        subtype = names[top]
+        labels = [n for n, s in zip(names, multi) if s >= self.classifier.config.multilabel_threshold]
+        if subtype not in labels:
+            labels.insert(0, subtype)
+        if subtype == "none" or not labels:
+            labels = [subtype]
+        elif "none" in labels:
+            labels.remove("none")
+        scores = {n: float(p) for n, p in zip(names, probs)}
+        if conf < self.threshold:
+            command = NoOp(reason=f"abstained: confidence {conf:.2f} < threshold {self.threshold:.2f} (best guess {subtype})")
+        elif gap < self.margin:
+            command = NoOp(
+                reason=f"abstained: {subtype} vs {names[second]} too close ({gap:.2f} < margin {self.margin:.2f})"
+            )
+        else:
+            command = self._commands[subtype]
+        return Instruction(text, self.taxonomy.type_of(subtype), subtype, conf, command, tuple(labels), scores)
+
+
+def _as_text(raw: Any) -> str:
+    if isinstance(raw, str):
+        return raw
+    if isinstance(raw, (bytes, bytearray, memoryview)):
+        return bytes(raw).decode("utf-8", errors="replace")
+    return "" if raw is None else repr(raw)
+
+
+def _whole_word_vocab(encoder_dir: Path) -> set[str] | None:
+    """Whole-word entries of the encoder's WordPiece vocabulary: a cheap "is this English?" signal."""
+    vocab_file = encoder_dir / "vocab.txt"
+    if not vocab_file.is_file():
+        return None
+    words = {w for w in vocab_file.read_text(encoding="utf-8").split("\n") if w.isalpha() and w.isascii()}
+    return words if len(words) > 5000 else None  # a tiny test vocabulary says nothing about English

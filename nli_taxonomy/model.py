@@ -1,0 +1,364 @@
+"""The paper's classifier: BERT sentence vectors -> a three-layer MLP, saved as safetensors + JSON.
+
+Two outputs share the MLP trunk: a softmax over the taxonomy's subtypes (the primary label, the one
+the plug-in acts on) and an independent sigmoid per subtype (every label an utterance carries, e.g.
+Stop + Causal). A model directory holds:
+
+* ``config.json`` - encoder reference, label names, taxonomy name + version, abstention thresholds,
+  training arguments and metrics, seed (:class:`ClassifierConfig`);
+* ``head.safetensors`` - the MLP weights;
+* ``encoder/`` - only for a fine-tuned model: its BERT weights (safetensors) and tokenizer files.
+
+Nothing is pickled. Inference runs the encoder with ONNX Runtime (default) or PyTorch and the head
+in numpy; training (:mod:`nli_taxonomy.training`) uses the PyTorch path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Sequence
+
+import numpy as np
+
+from nli_taxonomy.encoder import BUNDLED_MINILM, DEFAULT_MAX_LENGTH, EncoderError, resolve_encoder
+from nli_taxonomy.taxonomy import Taxonomy
+
+if TYPE_CHECKING:  # pragma: no cover
+    import torch
+
+log = logging.getLogger("nli_taxonomy")
+
+CONFIG_NAME = "config.json"
+HEAD_NAME = "head.safetensors"
+ENCODER_SUBDIR = "encoder"
+FORMAT_VERSION = 1
+_TOKENIZER_FILES = ("tokenizer.json", "vocab.txt", "tokenizer_config.json", "special_tokens_map.json")
+
+
+class ModelLoadError(ValueError):
+    """A model directory is missing or corrupt; the message names the file and the problem."""
+
+
+@dataclass
+class ClassifierConfig:
+    """Everything needed to rebuild a classifier, written as ``config.json`` next to its weights."""
+
+    label_names: list[str]
+    """Subtype ids in taxonomy order: output ``i`` of both heads is ``label_names[i]``."""
+    taxonomy_name: str
+    taxonomy_version: str
+    encoder: str = BUNDLED_MINILM
+    """``bundled:all-MiniLM-L6-v2``, a path to a local BERT folder, or ``encoder`` (saved inside the model)."""
+    mode: str = "frozen"
+    """``frozen`` (the paper's: only the MLP is trained) or ``finetune`` (the encoder too)."""
+    embedding_dim: int = 384
+    hidden_sizes: list[int] = field(default_factory=lambda: [256, 128])
+    dropout: float = 0.1
+    normalize: bool = True
+    """L2-normalise sentence vectors before the MLP (all-MiniLM-L6-v2 is trained that way)."""
+    max_length: int = DEFAULT_MAX_LENGTH
+    threshold: float = 0.0
+    """Abstain (no-op) when the top softmax probability is below this."""
+    margin: float = 0.0
+    """Abstain when top-1 minus top-2 probability is below this."""
+    multilabel_threshold: float = 0.5
+    """A label is listed in ``Instruction.labels`` when its sigmoid score reaches this."""
+    seed: int = 0
+    training: dict[str, Any] = field(default_factory=dict)
+    metrics: dict[str, Any] = field(default_factory=dict)
+    format_version: int = FORMAT_VERSION
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("frozen", "finetune"):
+            raise ValueError(f"mode must be 'frozen' or 'finetune', got {self.mode!r}")
+        if len(self.hidden_sizes) != 2:
+            raise ValueError(f"the paper's MLP has three layers (two hidden sizes), got hidden_sizes={self.hidden_sizes}")
+        if len(set(self.label_names)) != len(self.label_names) or len(self.label_names) < 2:
+            raise ValueError(f"label_names must be >= 2 distinct ids, got {self.label_names}")
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any], where: str) -> "ClassifierConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ModelLoadError(f"{where}: unknown key(s) {unknown}; this nli-coach knows {sorted(names)}")
+        missing = [k for k in ("label_names", "taxonomy_name", "taxonomy_version") if k not in d]
+        if missing:
+            raise ModelLoadError(f"{where}: missing key(s) {missing}")
+        if d.get("format_version", FORMAT_VERSION) > FORMAT_VERSION:
+            raise ModelLoadError(f"{where}: format_version {d['format_version']} is newer than this nli-coach reads")
+        try:
+            return cls(**d)
+        except (TypeError, ValueError) as e:
+            raise ModelLoadError(f"{where}: {e}") from None
+
+    @classmethod
+    def for_taxonomy(cls, taxonomy: Taxonomy, **kw: Any) -> "ClassifierConfig":
+        return cls(label_names=taxonomy.label_names, taxonomy_name=taxonomy.name, taxonomy_version=taxonomy.version, **kw)
+
+
+def build_head(config: ClassifierConfig) -> "torch.nn.Module":
+    """The three-layer MLP (two hidden layers + output) with a parallel multi-label output layer."""
+    import torch
+    from torch import nn
+
+    n = len(config.label_names)
+    h1, h2 = config.hidden_sizes
+
+    class MLPHead(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.fc1 = nn.Linear(config.embedding_dim, h1)
+            self.fc2 = nn.Linear(h1, h2)
+            self.out = nn.Linear(h2, n)  # softmax: the primary label
+            self.out_multi = nn.Linear(h2, n)  # sigmoid: every label
+            self.drop = nn.Dropout(config.dropout)
+            self.normalize = config.normalize
+
+        def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            if self.normalize:
+                x = nn.functional.normalize(x, dim=-1)
+            h = self.drop(torch.relu(self.fc1(x)))
+            h = self.drop(torch.relu(self.fc2(h)))
+            return self.out(h), self.out_multi(h)
+
+    return MLPHead()
+
+
+def _softmax(z: np.ndarray) -> np.ndarray:
+    z = z - z.max(axis=-1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def head_forward_numpy(w: dict[str, np.ndarray], x: np.ndarray, normalize: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The head in numpy (eval mode): ``(softmax probabilities, sigmoid probabilities)``."""
+    x = x.astype(np.float32, copy=False)
+    if normalize:
+        x = x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+    h = np.maximum(x @ w["fc1.weight"].T + w["fc1.bias"], 0.0)
+    h = np.maximum(h @ w["fc2.weight"].T + w["fc2.bias"], 0.0)
+    logits = h @ w["out.weight"].T + w["out.bias"]
+    multi = h @ w["out_multi.weight"].T + w["out_multi.bias"]
+    return _softmax(logits), 1.0 / (1.0 + np.exp(-multi))
+
+
+@dataclass
+class Scores:
+    """Classifier outputs for a batch: ``probs`` (softmax) and ``multi`` (sigmoid), both ``(n, n_labels)``."""
+
+    probs: np.ndarray
+    multi: np.ndarray
+
+
+class InstructionClassifier:
+    """BERT encoder + three-layer MLP. Build with :meth:`from_pretrained` or by training.
+
+    Args:
+        config: the :class:`ClassifierConfig`.
+        head_weights: MLP weights (``fc1.weight`` ... ``out_multi.bias``) as float32 arrays.
+        encoder_dir: local BERT folder (resolved from ``config.encoder``).
+        backend: ``onnx`` (fast; the default when onnxruntime is there), ``torch``, or ``auto``.
+        quantize: with ONNX, use int8 dynamic quantisation of the encoder's weights.
+        num_threads: inference threads (0 = library default).
+
+    >>> clf = InstructionClassifier.from_pretrained()          # the shipped default  # doctest: +SKIP
+    >>> clf.predict(["take a left"])[0]                         # doctest: +SKIP
+    'turn_left'
+    """
+
+    def __init__(
+        self,
+        config: ClassifierConfig,
+        head_weights: dict[str, np.ndarray],
+        encoder_dir: Path,
+        backend: str = "auto",
+        quantize: bool = True,
+        num_threads: int = 0,
+        encoder_module: "torch.nn.Module | None" = None,
+    ) -> None:
+        if backend not in ("auto", "onnx", "torch"):
+            raise ValueError(f"backend must be auto, onnx or torch, got {backend!r}")
+        self.config = config
+        self.head_weights = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in head_weights.items()}
+        self.encoder_dir = encoder_dir
+        self.backend = backend
+        self.quantize = quantize
+        self.num_threads = num_threads
+        self._encoder_module = encoder_module
+        self._tokenizer = None
+        self._ort = None
+
+    # --- inference -------------------------------------------------------------------------
+    @property
+    def label_names(self) -> list[str]:
+        return list(self.config.label_names)
+
+    def _use_onnx(self) -> bool:
+        if self.backend == "torch":
+            return False
+        if self._ort is not None:
+            return True
+        try:
+            from nli_taxonomy.onnx_runtime import OrtSentenceEncoder
+
+            self._ort = OrtSentenceEncoder(self.encoder_dir, self.quantize, self.num_threads, self.config.max_length)
+            return True
+        except (ImportError, RuntimeError) as e:
+            if self.backend == "onnx":
+                raise
+            log.warning("ONNX Runtime path unavailable (%s); using PyTorch (slower)", e)
+            self.backend = "torch"
+            return False
+
+    def embed(self, texts: Sequence[str], batch_size: int = 64) -> np.ndarray:
+        """Sentence vectors ``(n, embedding_dim)`` from the encoder."""
+        if self._use_onnx():
+            return self._ort.embed(texts, batch_size)
+        from nli_taxonomy.encoder import build_sentence_encoder, embed_torch, load_tokenizer
+
+        if self.num_threads:
+            import torch
+
+            torch.set_num_threads(self.num_threads)
+        if self._encoder_module is None:
+            self._encoder_module = build_sentence_encoder(self.encoder_dir)
+        if self._tokenizer is None:
+            self._tokenizer = load_tokenizer(self.encoder_dir, self.config.max_length)
+        self._encoder_module.eval()
+        return embed_torch(self._encoder_module, self._tokenizer, texts, batch_size)
+
+    def scores_from_embeddings(self, emb: np.ndarray) -> Scores:
+        probs, multi = head_forward_numpy(self.head_weights, emb, self.config.normalize)
+        return Scores(probs, multi)
+
+    def predict_scores(self, texts: Sequence[str], batch_size: int = 64) -> Scores:
+        """Softmax and sigmoid probabilities for each text."""
+        if len(texts) == 0:
+            n = len(self.config.label_names)
+            return Scores(np.zeros((0, n), np.float32), np.zeros((0, n), np.float32))
+        return self.scores_from_embeddings(self.embed(texts, batch_size))
+
+    def predict(self, texts: Sequence[str]) -> list[str]:
+        """The primary subtype id of each text (no abstention; see :class:`~nli_taxonomy.interpreter.Interpreter`)."""
+        p = self.predict_scores(texts).probs
+        return [self.config.label_names[i] for i in p.argmax(axis=1)]
+
+    # --- persistence -----------------------------------------------------------------------
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write ``config.json`` + ``head.safetensors`` (+ ``encoder/`` when fine-tuned), atomically per file."""
+        from safetensors.numpy import save_file
+
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        cfg = self.config
+        if cfg.mode == "finetune":
+            self._save_encoder(d / ENCODER_SUBDIR)
+            cfg = dataclasses.replace(cfg, encoder=ENCODER_SUBDIR)
+        fd, tmp = tempfile.mkstemp(suffix=".safetensors", dir=d)
+        os.close(fd)
+        save_file(self.head_weights, tmp, metadata={"format": "nli-coach-mlp-head", "version": str(FORMAT_VERSION)})
+        os.replace(tmp, d / HEAD_NAME)
+        _atomic_write_text(d / CONFIG_NAME, json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+        return d
+
+    def _save_encoder(self, target: Path) -> None:
+        if self._encoder_module is None:
+            raise RuntimeError("a fine-tuned classifier needs its encoder module to be saved")
+        if target.resolve() == self.encoder_dir.resolve():
+            return
+        target.mkdir(parents=True, exist_ok=True)
+        bert = self._encoder_module.bert
+        bert.save_pretrained(str(target), safe_serialization=True)
+        for name in _TOKENIZER_FILES:
+            src = self.encoder_dir / name
+            if src.is_file():
+                shutil.copyfile(src, target / name)
+        self.encoder_dir = target
+
+    @classmethod
+    def from_pretrained(
+        cls, directory: str | Path | None = None, *, backend: str = "auto", quantize: bool = True, num_threads: int = 0
+    ) -> "InstructionClassifier":
+        """Load a model directory (default: the one shipped in ``nli_taxonomy/models/default``).
+
+        Raises:
+            ModelLoadError: the folder, ``config.json`` or ``head.safetensors`` is missing or corrupt
+                (the message names the file), or the encoder it refers to cannot be found.
+        """
+        d = Path(directory) if directory is not None else default_model_dir()
+        if not d.is_dir():
+            raise ModelLoadError(f"{d}: model directory not found (train one with `nli train --out {d}`)")
+        cfg_path = d / CONFIG_NAME
+        if not cfg_path.is_file():
+            raise ModelLoadError(f"{cfg_path}: missing; a model directory holds {CONFIG_NAME} and {HEAD_NAME}")
+        try:
+            raw = json.loads(cfg_path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ModelLoadError(f"{cfg_path}: corrupt JSON ({e})") from None
+        if not isinstance(raw, dict):
+            raise ModelLoadError(f"{cfg_path}: expected a JSON object")
+        config = ClassifierConfig.from_json(raw, str(cfg_path))
+        head = load_head_weights(d / HEAD_NAME, config)
+        enc_ref = config.encoder
+        try:
+            if enc_ref == ENCODER_SUBDIR or (enc_ref != BUNDLED_MINILM and not Path(enc_ref).is_absolute() and (d / enc_ref).is_dir()):
+                encoder_dir = resolve_encoder(d / enc_ref)
+            else:
+                encoder_dir = resolve_encoder(enc_ref)
+        except EncoderError as e:
+            raise ModelLoadError(f"{cfg_path}: encoder {enc_ref!r}: {e}") from None
+        return cls(config, head, encoder_dir, backend=backend, quantize=quantize, num_threads=num_threads)
+
+
+def load_head_weights(path: Path, config: ClassifierConfig) -> dict[str, np.ndarray]:
+    """Read and shape-check ``head.safetensors`` against the config."""
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
+
+    if not path.is_file():
+        raise ModelLoadError(f"{path}: missing; the MLP head weights live there")
+    try:
+        w = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise ModelLoadError(f"{path}: corrupt safetensors file ({e})") from None
+    n = len(config.label_names)
+    h1, h2 = config.hidden_sizes
+    want = {
+        "fc1.weight": (h1, config.embedding_dim),
+        "fc1.bias": (h1,),
+        "fc2.weight": (h2, h1),
+        "fc2.bias": (h2,),
+        "out.weight": (n, h2),
+        "out.bias": (n,),
+        "out_multi.weight": (n, h2),
+        "out_multi.bias": (n,),
+    }
+    for k, shape in want.items():
+        if k not in w:
+            raise ModelLoadError(f"{path}: tensor {k!r} missing")
+        if tuple(w[k].shape) != shape:
+            raise ModelLoadError(f"{path}: tensor {k!r} has shape {tuple(w[k].shape)}, config.json implies {shape}")
+    return w
+
+
+def default_model_dir() -> Path:
+    return Path(__file__).with_name("models") / "default"
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)

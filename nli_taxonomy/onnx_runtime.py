@@ -1,0 +1,152 @@
+"""Fast inference: the sentence encoder (BERT + mean pooling) exported once to ONNX, run by ONNX Runtime.
+
+Why: a PyTorch forward of MiniLM-L6 + MLP takes ~16 ms on two cores; the issue asks for <= 10 ms
+per utterance. ONNX Runtime with dynamic int8 weight quantisation and no padding for a single
+utterance runs in ~1.5 ms. The export is made lazily, the first time a model is used, from the
+local encoder folder (never downloaded), and cached under ``$NLI_COACH_CACHE`` (default
+``~/.cache/nli-coach``) keyed by the encoder's weights, so every model sharing an encoder shares it.
+The small MLP head runs in numpy (:mod:`nli_taxonomy.model`), so retraining a head never re-exports.
+
+Exporting needs the ``onnx`` package (``pip install onnx``); running needs only ``onnxruntime``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from nli_taxonomy.encoder import length_sorted_batches, load_tokenizer, tokenize
+
+log = logging.getLogger("nli_taxonomy")
+OPSET = 17
+
+
+def cache_root() -> Path:
+    return Path(os.environ.get("NLI_COACH_CACHE", Path.home() / ".cache" / "nli-coach")).expanduser()
+
+
+def encoder_fingerprint(encoder_dir: Path) -> str:
+    """A key that changes when the encoder's weights change (path, size and mtime of the safetensors)."""
+    w = (encoder_dir / "model.safetensors").resolve()
+    st = w.stat()
+    return hashlib.sha1(f"{w}|{st.st_size}|{st.st_mtime_ns}|opset{OPSET}".encode()).hexdigest()[:16]
+
+
+def onnx_path(encoder_dir: Path, quantize: bool) -> Path:
+    return cache_root() / "onnx" / encoder_fingerprint(encoder_dir) / ("encoder.int8.onnx" if quantize else "encoder.onnx")
+
+
+def export_encoder(encoder_dir: Path, quantize: bool = True, out: Path | None = None) -> Path:
+    """Export ``encoder_dir`` (BERT + mean pooling) to ONNX with dynamic batch and sequence axes.
+
+    Returns the cached file (made only if missing). Writes are atomic (tmp file + ``os.replace``).
+    """
+    target = out or onnx_path(encoder_dir, quantize)
+    if target.is_file():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fp32 = target if not quantize else target.with_name("encoder.onnx")
+    if not fp32.is_file():
+        try:
+            import onnx  # noqa: F401  (torch's exporter needs it)
+        except ImportError:
+            raise RuntimeError("exporting the encoder to ONNX needs the onnx package: pip install onnx") from None
+        import torch
+
+        from nli_taxonomy.encoder import build_sentence_encoder
+
+        enc = build_sentence_encoder(encoder_dir)
+        ids = torch.ones(2, 8, dtype=torch.long)
+        log.info("exporting %s to ONNX (once) -> %s", encoder_dir, fp32)
+        fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=fp32.parent)
+        os.close(fd)
+        try:
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                torch.onnx.export(
+                    enc,
+                    (ids, torch.ones_like(ids)),
+                    tmp,
+                    dynamo=False,
+                    input_names=["input_ids", "attention_mask"],
+                    output_names=["sentence_embedding"],
+                    dynamic_axes={
+                        "input_ids": {0: "batch", 1: "sequence"},
+                        "attention_mask": {0: "batch", 1: "sequence"},
+                        "sentence_embedding": {0: "batch"},
+                    },
+                    opset_version=OPSET,
+                )
+            os.replace(tmp, fp32)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+    if quantize:
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+
+        fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=target.parent)
+        os.close(fd)
+        root = logging.getLogger()
+        level = root.level
+        root.setLevel(logging.ERROR)  # quantize_dynamic logs a pre-processing hint on the root logger
+        try:
+            quantize_dynamic(str(fp32), tmp, weight_type=QuantType.QInt8)
+            os.replace(tmp, target)
+        finally:
+            root.setLevel(level)
+            if os.path.exists(tmp):
+                os.remove(tmp)
+    return target
+
+
+class OrtSentenceEncoder:
+    """Sentence vectors with ONNX Runtime: ``embed(texts) -> (n, hidden)`` float32.
+
+    Args:
+        encoder_dir: the local BERT folder the ONNX file was exported from (for its tokenizer).
+        quantize: use the int8 dynamically quantised export (faster, ~same accuracy).
+        num_threads: ONNX Runtime intra-op threads (0 = one per physical core).
+        max_length: truncation length in tokens.
+    """
+
+    def __init__(self, encoder_dir: Path, quantize: bool = True, num_threads: int = 0, max_length: int = 128) -> None:
+        import onnxruntime as ort
+
+        self.encoder_dir = encoder_dir
+        self.quantize = quantize
+        self.path = export_encoder(encoder_dir, quantize)
+        self.tokenizer = load_tokenizer(encoder_dir, max_length)
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = num_threads
+        so.inter_op_num_threads = 1
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # a truncated cache file: rebuild it once
+            log.warning("%s: unreadable ONNX cache (%s); re-exporting", self.path, e)
+            self.path.unlink(missing_ok=True)
+            self.path = export_encoder(encoder_dir, quantize)
+            self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
+
+    def embed(self, texts: Sequence[str], batch_size: int = 64) -> np.ndarray:
+        if len(texts) == 0:
+            return np.zeros((0, 0), dtype=np.float32)
+        if len(texts) == 1:  # no padding at all for the live, one-utterance case
+            ids, mask = tokenize(self.tokenizer, texts)
+            return self.session.run(None, {"input_ids": ids, "attention_mask": mask})[0].astype(np.float32)
+        out: list[np.ndarray | None] = [None] * len(texts)
+        for idx in length_sorted_batches(self.tokenizer, texts, batch_size):
+            ids, mask = tokenize(self.tokenizer, [texts[i] for i in idx])
+            vec = self.session.run(None, {"input_ids": ids, "attention_mask": mask})[0]
+            for j, i in enumerate(idx):
+                out[int(i)] = vec[j]
+        return np.stack(out).astype(np.float32)  # type: ignore[arg-type]

@@ -1,0 +1,53 @@
+"""The paper's action ``[steer, throttle, brake]`` mapped onto highway-env's vehicle controls.
+
+highway-env's kinematic bicycle takes an acceleration (m/s^2) and a front-wheel angle (rad). A car
+with no throttle should coast down, so the map adds a linear drag: at a steady throttle ``u`` the
+speed settles at ``u * accel_max / drag`` (10 m/s at full throttle with the defaults, so the
+reward's target 6 m/s sits at throttle 0.6 and the coach's ``throttle += 0.15`` is +1.5 m/s).
+Full steer is CARLA's 70 degree wheel angle, so the taxonomy's ``steer = 0.3`` (racetrack profile)
+is 21 degrees: enough for the racetrack's 15 m bends at the target speed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+ACTION_LOW = np.array([-1.0, 0.0, 0.0], dtype=np.float32)
+ACTION_HIGH = np.array([1.0, 1.0, 1.0], dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class ActionMap:
+    """How ``[steer, throttle, brake]`` becomes (acceleration m/s^2, steering rad)."""
+
+    steer_max_rad: float = math.radians(70.0)
+    """wheel angle at steer = +-1: CARLA's default car (the paper's simulator) turns its wheels 70 degrees"""
+    accel_max_mps2: float = 4.0
+    """acceleration at full throttle, standing still"""
+    brake_max_mps2: float = 6.0
+    """deceleration at full brake"""
+    drag_per_s: float = 0.4
+    """linear drag coefficient: deceleration = drag * speed"""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def clip(self, action: np.ndarray) -> np.ndarray:
+        """Clip to the valid box: steer in [-1, 1], throttle and brake in [0, 1]."""
+        return np.clip(np.asarray(action, dtype=np.float64), ACTION_LOW, ACTION_HIGH)
+
+    def controls(self, action: np.ndarray, speed_mps: float) -> tuple[float, float]:
+        """(acceleration, steering) for a (clipped) action at the current speed.
+
+        >>> ActionMap().controls(np.array([0.0, 0.6, 0.0]), 6.0)
+        (0.0, 0.0)
+        """
+        steer, throttle, brake = (float(x) for x in self.clip(action))
+        accel = throttle * self.accel_max_mps2 - self.drag_per_s * speed_mps
+        if speed_mps > 0:  # the env clamps the speed at 0: brakes never drive the car backwards
+            accel -= brake * self.brake_max_mps2
+        accel = round(accel, 12)
+        return accel, round(steer * self.steer_max_rad, 12)

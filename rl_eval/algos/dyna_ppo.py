@@ -1,0 +1,110 @@
+"""Dyna-PPO: PPO policy learning plus model learning of the reward function's coefficients beta.
+
+The paper's model-based agent learns the reward part of the environment model (the simulator gives
+the transitions: "it is not in the interest of this paper"). Our reward model is the paper's
+``r = sum_i beta_i r_i`` over the speed, deviation and orientation factors, with beta learned by
+(ridge) regression on the replay buffer B of observed (factors, reward) pairs. Policy learning
+uses the model's rewards; terminal penalties pass through unchanged.
+
+Voice rewards (Dyna-PPO+NLI, Algorithm 1 lines 12-16): a voice reward r_h heard at step t refers to
+the state g = lat * fps steps earlier. It joins the regression as a target for that state's
+factors, ``beta* = argmin_beta sum ||r^{t-g} - r_h||`` (plus the buffer and a ridge prior, so one
+remark tilts beta rather than replaces it); the reward at t-g becomes the (scaled) r_h itself and
+the rewards from t-g+1 to t are relabeled with beta*, which then holds "until updated by another
+human input".
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from rl_eval.algos.ppo import PPOConfig, train
+
+
+@dataclass
+class RewardModelConfig:
+    """The learned reward model."""
+
+    beta_init: tuple[float, float, float] = (1 / 3, 1 / 3, 1 / 3)
+    """prior / initial weights of (speed, deviation, orientation)"""
+    ridge: float = 0.05
+    """strength of the pull towards beta_init"""
+    buffer_size: int = 20_000
+    """replay buffer B of (factors, reward) pairs"""
+    voice_weight: float = 0.2
+    """total weight of the voice targets relative to the whole env buffer in the regression"""
+    voice_scale: float = 1.0 / 30.0
+    """r_h -> reward units: the taxonomy's r_h = +-30 becomes +-1, a perfect step's reward"""
+    voice_direct: bool = True
+    """set the reward at t-g to the scaled r_h itself (the regression's target for that state)"""
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["beta_init"] = list(self.beta_init)
+        return d
+
+
+class LinearRewardModel:
+    """r_hat(s) = beta . (r_s, r_d, r_o), beta by weighted ridge regression."""
+
+    def __init__(self, cfg: RewardModelConfig | None = None) -> None:
+        self.cfg = cfg or RewardModelConfig()
+        self.beta0 = np.asarray(self.cfg.beta_init, dtype=np.float64)
+        self.beta = self.beta0.copy()
+        self._X = np.zeros((self.cfg.buffer_size, 3))
+        self._y = np.zeros(self.cfg.buffer_size)
+        self._n = 0
+        self._i = 0
+        self._vX: list[np.ndarray] = []
+        self._vy: list[float] = []
+        self.beta_history: list[list[float]] = [self.beta.tolist()]
+
+    def observe(self, features: np.ndarray, reward: float, terminal: bool) -> None:
+        """Add an env transition's (factors, reward) to B (terminal rewards are r_T, not modelled)."""
+        if terminal:
+            return
+        self._X[self._i] = features
+        self._y[self._i] = reward
+        self._i = (self._i + 1) % self.cfg.buffer_size
+        self._n = min(self._n + 1, self.cfg.buffer_size)
+
+    def predict(self, features: np.ndarray) -> np.ndarray | float:
+        return np.asarray(features, dtype=np.float64) @ self.beta
+
+    def fit(self) -> np.ndarray:
+        """beta = argmin mean_B (beta.x - r)^2 + w_v mean_voice (beta.x - r_h)^2 + ridge |beta - beta0|^2."""
+        A = self.cfg.ridge * np.eye(3)
+        b = self.cfg.ridge * self.beta0
+        if self._n:
+            X, y = self._X[: self._n], self._y[: self._n]
+            A = A + X.T @ X / self._n
+            b = b + X.T @ y / self._n
+        if self._vX:
+            V, vy = np.asarray(self._vX), np.asarray(self._vy)
+            w = self.cfg.voice_weight / len(vy)
+            A = A + w * V.T @ V
+            b = b + w * V.T @ vy
+        # the factors are all "more is better": a weight below zero would reward leaving the lane
+        self.beta = np.maximum(np.linalg.solve(A, b), 0.0)
+        self.beta_history.append(self.beta.tolist())
+        return self.beta
+
+    def voice(self, features_prev: np.ndarray, r_h: float, window_features: np.ndarray, window_terminal: np.ndarray) -> np.ndarray:
+        """Apply a voice reward to the state t-g: refit beta, return relabeled rewards for t-g..t."""
+        target = float(r_h) * self.cfg.voice_scale
+        self._vX.append(np.asarray(features_prev, dtype=np.float64))
+        self._vy.append(target)
+        self.fit()
+        new = np.asarray(window_features, dtype=np.float64) @ self.beta
+        if self.cfg.voice_direct:
+            new[0] = target
+        return new
+
+
+def train_dyna_ppo(env, cfg: PPOConfig, rm_cfg: RewardModelConfig | None = None, **kwargs):
+    """Train Dyna-PPO; returns (agent, reward_model)."""
+    model = LinearRewardModel(rm_cfg)
+    agent = train(env, cfg, reward_model=model, **kwargs)
+    return agent, model

@@ -1,0 +1,362 @@
+"""The simulated coach: watches the true state, decides what a driving coach would say, and says it.
+
+What it watches (from the env): lane offset, heading error, speed, the road's bend ahead, the gap
+to a lead vehicle, collisions, and the agent's own steering. What it decides is an *intent*, a
+taxonomy subtype id (``turn_left``, ``slow_down``, ``great``, ...). Like a person it reacts late
+(``reaction_delay_s``), cannot talk non-stop (``min_gap_s``) and sometimes says nothing
+(``silence_prob``).
+
+How the intent reaches the agent is the *channel* (:class:`CoachChannel`):
+
+* ``oracle``: the intent's own command (``command_for``), no language in between;
+* ``text``: an utterance of that subtype from the corpus's held-out TEST split, interpreted by the
+  plug-in classifier (``Interpreter.from_pretrained()``) -- its mistakes reach the agent;
+* ``voice``: that utterance through TTS -> STT -> the classifier (transcripts cached per
+  utterance and voice, so training stays fast).
+
+The coach talks only while ``active`` (the experiment switches it on at ``start_epoch``, the
+paper's 15, and off after ``stop_after_epochs``). Everything it says goes to a
+:class:`~rl_eval.commands.CommandChannel` at the simulated moment it would arrive.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from nli_taxonomy.instruction import Instruction, NoOp, command_for
+from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
+from rl_eval.commands import CommandChannel, TimedInstruction
+
+log = logging.getLogger("rl_eval")
+
+CHANNELS = ("oracle", "text", "voice")
+
+
+@dataclass
+class CoachConfig:
+    """How the simulated coach behaves."""
+
+    channel: str = "text"
+    """oracle | text | voice"""
+    start_epoch: int = 15
+    """first training epoch (rollout) the coach speaks in (the paper: 15)"""
+    stop_after_epochs: int | None = None
+    """stop coaching this many epochs after start (None = coach until the end)"""
+    reaction_delay_s: float = 0.4
+    """mean human reaction time between seeing a situation and the words arriving"""
+    reaction_jitter_s: float = 0.15
+    """standard deviation of the reaction time"""
+    min_gap_s: float = 2.0
+    """shortest time between two utterances (rate of speech)"""
+    silence_prob: float = 0.15
+    """chance the coach lets a situation pass without a word"""
+    praise_every_s: float = 3.0
+    """how often a good stretch of driving earns a reward utterance"""
+    lateral_tol_m: float = 0.7
+    """lane offset beyond which a steering correction is warranted"""
+    steer_margin: float = 0.12
+    """how far (in steer units) the agent's steer must be from a good driver's before the coach says so"""
+    taxonomy_profile: str | None = "racetrack"
+    """taxonomy environment profile for the commands (racetrack: firmer steering)"""
+    voice: str = "default"
+    """TTS voice id for the voice channel"""
+    stt_engine: str = "whisper"
+    """STT engine for the voice channel"""
+    cache_dir: str | None = None
+    """where voice transcripts are cached (None = ~/.cache/nli-coach/voice)"""
+    # robustness injections (rl_eval.report's sensitivity sweep)
+    drop_prob: float = 0.0
+    """inject: this share of utterances is lost"""
+    extra_delay_s: float = 0.0
+    """inject: extra latency added to every utterance"""
+    mislabel_prob: float = 0.0
+    """inject: this share of utterances carries a random wrong actionable subtype"""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.channel not in CHANNELS:
+            raise ValueError(f"CoachConfig.channel: unknown channel {self.channel!r}; expected one of {CHANNELS}")
+        for k in ("drop_prob", "mislabel_prob", "silence_prob"):
+            v = getattr(self, k)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"CoachConfig.{k} must be in [0, 1], got {v}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# ------------------------------------------------------------------------------------------------
+# Channels: intent -> Instruction
+# ------------------------------------------------------------------------------------------------
+class CoachChannel:
+    """Turns an intent (subtype id) into the :class:`Instruction` the agent receives."""
+
+    name = "base"
+
+    def __init__(self, taxonomy: Taxonomy, rng: np.random.Generator) -> None:
+        self.taxonomy = taxonomy
+        self.rng = rng
+
+    def say(self, intent: str) -> Instruction:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class OracleChannel(CoachChannel):
+    """The intent's command, exactly (an upper bound: a perfect listener)."""
+
+    name = "oracle"
+
+    def say(self, intent: str) -> Instruction:
+        return Instruction(
+            text=f"<{intent}>", type=self.taxonomy.type_of(intent), subtype=intent, confidence=1.0,
+            command=command_for(self.taxonomy, intent), labels=(intent,),
+        )
+
+
+def heldout_utterances(taxonomy: Taxonomy, data_dir=None) -> dict[str, list[tuple[str, str]]]:
+    """Held-out TEST utterances per primary label: ``{subtype: [(id, text), ...]}``."""
+    from corpus.instructions import load_instruction_corpus
+
+    test = load_instruction_corpus(data_dir)["test"]
+    names = test.features["label"].names
+    out: dict[str, list[tuple[str, str]]] = {}
+    for row in test:
+        out.setdefault(names[row["label"]], []).append((row["id"], row["text"]))
+    return out
+
+
+class TextChannel(CoachChannel):
+    """A held-out test utterance of the intended subtype, interpreted by the plug-in classifier.
+
+    Every test utterance is interpreted once, up front (``interpret_batch``), so a step costs a dict
+    lookup; what the agent gets is the classifier's reading, right or wrong.
+    """
+
+    name = "text"
+
+    def __init__(self, taxonomy: Taxonomy, rng: np.random.Generator, interpreter=None, utterances=None) -> None:
+        super().__init__(taxonomy, rng)
+        self.utterances = utterances if utterances is not None else heldout_utterances(taxonomy)
+        missing = [s for s in taxonomy.actionable_ids() if not self.utterances.get(s)]
+        if missing:
+            log.warning("coach: the test split has no utterance for %s; those intents stay unsaid", missing)
+        if interpreter is None:
+            interpreter = load_interpreter(taxonomy)
+        self.interpreter = interpreter
+        self._read: dict[str, Instruction] = {}
+        self._prepare()
+
+    def transcript(self, uid: str, text: str) -> str:
+        return text
+
+    def _prepare(self) -> None:
+        pairs = [(uid, self.transcript(uid, text)) for items in self.utterances.values() for uid, text in items]
+        outs = self.interpreter.interpret_batch([t for _, t in pairs]) if pairs else []
+        self._read = {uid: ins for (uid, _), ins in zip(pairs, outs)}
+        self.accuracy = self._accuracy()
+
+    def _accuracy(self) -> float:
+        ok = n = 0
+        for sub, items in self.utterances.items():
+            for uid, _ in items:
+                n += 1
+                ok += int(self._read[uid].subtype == sub)
+        return ok / max(n, 1)
+
+    def say(self, intent: str) -> Instruction | None:
+        items = self.utterances.get(intent)
+        if not items:
+            return None
+        uid, _ = items[int(self.rng.integers(len(items)))]
+        return self._read[uid]
+
+
+class VoiceChannel(TextChannel):
+    """The test utterance spoken by TTS, transcribed by STT, then interpreted (transcripts cached)."""
+
+    name = "voice"
+
+    def __init__(self, taxonomy, rng, interpreter=None, utterances=None, voice="default", stt_engine="whisper", cache_dir=None):
+        from rl_eval.voice_cache import VoiceTranscriptCache
+
+        self.cache = VoiceTranscriptCache(voice=voice, stt_engine=stt_engine, cache_dir=cache_dir)
+        super().__init__(taxonomy, rng, interpreter=interpreter, utterances=utterances)
+
+    def _prepare(self) -> None:
+        items = [(uid, text) for its in self.utterances.values() for uid, text in its]
+        self.cache.ensure(items)
+        super()._prepare()
+
+    def transcript(self, uid: str, text: str) -> str:
+        return self.cache.get(uid, text)
+
+
+def load_interpreter(taxonomy: Taxonomy | None = None):
+    """The plug-in classifier (``nli_taxonomy.interpreter.Interpreter.from_pretrained()``)."""
+    try:
+        from nli_taxonomy.interpreter import Interpreter
+    except ModuleNotFoundError as e:
+        raise RuntimeError(
+            "the text/voice coach channels need nli_taxonomy.interpreter.Interpreter (the plug-in classifier), "
+            f"which could not be imported ({e}); use --channel oracle meanwhile"
+        ) from None
+    return Interpreter.from_pretrained(taxonomy=taxonomy)
+
+
+def make_channel(cfg: CoachConfig, taxonomy: Taxonomy, rng: np.random.Generator, interpreter=None) -> CoachChannel:
+    if cfg.channel == "oracle":
+        return OracleChannel(taxonomy, rng)
+    if cfg.channel == "text":
+        return TextChannel(taxonomy, rng, interpreter=interpreter)
+    return VoiceChannel(taxonomy, rng, interpreter=interpreter, voice=cfg.voice, stt_engine=cfg.stt_engine, cache_dir=cfg.cache_dir)
+
+
+# ------------------------------------------------------------------------------------------------
+# The coach: state -> intent -> (delay, rate, silence) -> channel
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class _Pending:
+    arrive_step: int
+    seen_step: int
+    intent: str
+
+
+@dataclass
+class CoachStats:
+    spoken: int = 0
+    """utterances that reached the channel"""
+    silent: int = 0
+    """situations the coach let pass (silence_prob)"""
+    dropped: int = 0
+    """utterances lost by the robustness injection"""
+    misread: int = 0
+    """utterances the channel delivered with a subtype other than the intent"""
+    by_intent: dict[str, int] = field(default_factory=dict)
+
+
+class SimulatedCoach:
+    """Decides intents from the true state and puts the spoken instructions into a channel.
+
+    Call :meth:`reset` at each episode start and :meth:`tick` after each env step; an instruction
+    decided at step t arrives (is ``put``) at step ``t + delay``. ``TimedInstruction.stamps`` get
+    ``seen_step`` (the state the coach reacted to) and ``spoken_step``.
+    """
+
+    def __init__(self, cfg: CoachConfig, channel: CommandChannel, taxonomy: Taxonomy | None = None,
+                 speaker: CoachChannel | None = None, interpreter=None) -> None:
+        self.cfg = cfg
+        self.rng = np.random.default_rng(cfg.seed)
+        base = taxonomy or load_taxonomy()
+        self.taxonomy = base.for_environment(cfg.taxonomy_profile) if cfg.taxonomy_profile else base
+        self.speaker = speaker or make_channel(cfg, self.taxonomy, self.rng, interpreter=interpreter)
+        self.channel = channel
+        self.active = True
+        self.stats = CoachStats()
+        self._pending: list[_Pending] = []
+        self._last_spoken = -10**9
+        self._last_praise = 0
+        self._steer_hist: list[float] = []
+        self._collided = False
+
+    def reset(self) -> None:
+        self._pending.clear()
+        self._last_spoken = -10**9
+        self._last_praise = 0
+        self._steer_hist = []
+        self._collided = False
+
+    # ---- what would a coach say here? -----------------------------------------------------------
+    def intent(self, env, info: dict, agent_action: np.ndarray) -> str | None:
+        """The subtype a coach would say now, or None."""
+        from rl_eval.envs.track import pure_pursuit_steer
+
+        p = env.task.reward
+        if info.get("crashed") and not self._collided:
+            self._collided = True
+            return "accident"
+        speed = info["speed"]
+        lat = info["lateral_m"]
+        he = info["heading_error_rad"]
+        steer = float(np.clip(agent_action[0], -1, 1))
+        self._steer_hist = (self._steer_hist + [steer])[-10:]
+        gap = env.lead_vehicle_gap_m()
+        if gap < 6.0 and speed > 1.0:
+            return "stop"
+        ref = pure_pursuit_steer(env.track, env._pose, env.vehicle.position, env.vehicle.heading) / env.task.actions.steer_max_rad
+        left = self.taxonomy.subtype("turn_left").implementation.steer
+        right = self.taxonomy.subtype("turn_right").implementation.steer
+        bend = abs(float(env.road_ahead((10.0,))[0])) > 0.15
+        off = abs(lat) > self.cfg.lateral_tol_m or abs(np.degrees(he)) > 8.0
+        if bend or off:
+            if ref < steer - self.cfg.steer_margin and abs(left - ref) < abs(steer - ref):
+                return "turn_left"
+            if ref > steer + self.cfg.steer_margin and abs(right - ref) < abs(steer - ref):
+                return "turn_right"
+        elif abs(ref) < 0.08 and len(self._steer_hist) >= 6:
+            h = np.asarray(self._steer_hist)
+            if np.mean(np.abs(h)) > 0.15 or np.sum(np.diff(np.sign(h)) != 0) >= 3:
+                return "go_straight"
+        if gap < 12.0 and speed > p.s_min_mps:
+            return "slow_down"
+        if speed < p.s_min_mps - 0.5 and gap > 15.0:
+            return "speed_up"
+        if speed > p.s_max_mps - 0.5 or (bend and speed > p.s_target_mps + 1.0):
+            return "slow_down"
+        # evaluative feedback on the stretch just driven
+        if env.t - self._last_praise >= self.cfg.praise_every_s * env.task.policy_hz:
+            self._last_praise = env.t
+            f = info["reward_features"]
+            if abs(lat) > 1.6 or abs(np.degrees(he)) > 15:
+                return "terrible" if abs(lat) > 2.0 else "bad"
+            if f.min() > 0.8:
+                return "great"
+            if f.min() > 0.5:
+                return "good"
+        return None
+
+    # ---- per step ---------------------------------------------------------------------------
+    def tick(self, env, info: dict, agent_action: np.ndarray, step: int) -> None:
+        """Observe the state after env step ``step``; deliver due utterances to the channel."""
+        hz = env.task.policy_hz
+        if self.active and not self._pending and step - self._last_spoken >= self.cfg.min_gap_s * hz:
+            intent = self.intent(env, info, agent_action)
+            if intent is not None:
+                if self.rng.random() < self.cfg.silence_prob:
+                    self.stats.silent += 1
+                    self._last_spoken = step  # it let the moment pass
+                else:
+                    delay = max(self.rng.normal(self.cfg.reaction_delay_s, self.cfg.reaction_jitter_s), 0.1)
+                    delay += self.cfg.extra_delay_s
+                    self._pending.append(_Pending(step + max(int(round(delay * hz)), 1), step, intent))
+                    self._last_spoken = step
+        due = [p for p in self._pending if p.arrive_step <= step + 1]
+        self._pending = [p for p in self._pending if p.arrive_step > step + 1]
+        for p in due:
+            self._deliver(p, step)
+
+    def _deliver(self, p: _Pending, step: int) -> None:
+        if self.rng.random() < self.cfg.drop_prob:
+            self.stats.dropped += 1
+            return
+        intent = p.intent
+        if self.cfg.mislabel_prob and self.rng.random() < self.cfg.mislabel_prob:
+            others = [s for s in self.taxonomy.actionable_ids() if s != intent]
+            intent = others[int(self.rng.integers(len(others)))]
+        ins = self.speaker.say(intent)
+        if ins is None:
+            return
+        self.stats.spoken += 1
+        self.stats.by_intent[p.intent] = self.stats.by_intent.get(p.intent, 0) + 1
+        if ins.subtype != p.intent:
+            self.stats.misread += 1
+        ti = TimedInstruction(instruction=ins, source=f"coach:{self.speaker.name}")
+        ti.stamps.update({"seen_step": float(p.seen_step), "spoken_step": float(step)})
+        self.channel.put(ti)
+
+
+def noop_instruction(text: str, reason: str) -> Instruction:
+    return Instruction(text=text, type=None, subtype=None, confidence=0.0, command=NoOp(reason))

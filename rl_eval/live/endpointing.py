@@ -1,0 +1,212 @@
+"""Streaming endpointing: Silero VAD frame by frame, closing an utterance after a short silence.
+
+The corpus pipeline (``corpus.vad``) segments whole recordings; live speech needs the decision
+"the coach has stopped talking" as soon as possible, because every millisecond of trailing silence
+waited for is latency the agent feels. Silero gives a speech probability per 32 ms frame; an
+utterance opens when it reaches ``threshold`` and closes after ``min_silence_ms`` below
+``neg_threshold`` (hysteresis), so the close decision comes ``min_silence_ms`` (+ <= 1 frame) after
+the last speech frame. The same batched ONNX export as ``corpus.vad`` runs here, with its LSTM state
+carried across calls; onnxruntime only, no torch.
+
+>>> ep = StreamingEndpointer()                       # doctest: +SKIP
+>>> for chunk in source: utterances = ep.feed(chunk.samples, chunk.t_end)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from corpus.audio import SAMPLE_RATE
+from corpus.vad import FRAME_SAMPLES, silero_model_path
+
+FRAME_S = FRAME_SAMPLES / SAMPLE_RATE
+_CONTEXT = 64
+
+
+@dataclass(frozen=True)
+class EndpointerOptions:
+    """When an utterance opens and closes (all times in ms/s of audio)."""
+
+    threshold: float = 0.5
+    """Speech opens when Silero's probability reaches this."""
+    neg_threshold: float | None = None
+    """Speech counts as ended below this (default ``threshold - 0.15``)."""
+    min_silence_ms: int = 250
+    """Trailing silence that closes an utterance: the endpointing part of the latency."""
+    min_speech_ms: int = 150
+    """Shorter bursts (clicks, a cough) are discarded, never transcribed."""
+    pre_roll_ms: int = 200
+    """Audio kept from before the opening frame (Silero opens a frame or two late)."""
+    max_utterance_s: float = 8.0
+    """An utterance is force-closed at this length (a coach talking without pause, or steady noise)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"EndpointerOptions.threshold must be in (0, 1), got {self.threshold}")
+        if self.neg_threshold is not None and not 0.0 <= self.neg_threshold <= self.threshold:
+            raise ValueError(f"EndpointerOptions.neg_threshold must be in [0, threshold], got {self.neg_threshold}")
+        for name in ("min_silence_ms", "min_speech_ms", "pre_roll_ms"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"EndpointerOptions.{name} must be >= 0, got {getattr(self, name)}")
+        if self.min_silence_ms < FRAME_S * 1000:
+            raise ValueError(f"EndpointerOptions.min_silence_ms must be >= one VAD frame ({FRAME_S * 1000:.0f} ms), "
+                             f"got {self.min_silence_ms}")
+        if self.max_utterance_s <= 0.5:
+            raise ValueError(f"EndpointerOptions.max_utterance_s must be > 0.5, got {self.max_utterance_s}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Utterance:
+    """One closed utterance.
+
+    ``start_s``/``end_s`` are on the audio clock (seconds since the source started); the ``t_*``
+    fields are ``time.monotonic()`` wall times: when its first/last speech sample was captured and
+    when the endpointer decided it had ended.
+    """
+
+    audio: np.ndarray
+    start_s: float
+    end_s: float
+    t_speech_start: float
+    t_speech_end: float
+    t_closed: float
+    forced: bool = False
+    """Closed by ``max_utterance_s`` rather than by silence."""
+    index: int = 0
+
+    @property
+    def duration_s(self) -> float:
+        return self.end_s - self.start_s
+
+
+@dataclass
+class _Open:
+    start_frame: int
+    t_start: float
+    last_speech_frame: int
+    t_last_speech: float
+    chunks: list = field(default_factory=list)
+
+
+class StreamingEndpointer:
+    """Feed audio in chunks of any size; get back the utterances that closed in them.
+
+    Args:
+        options: :class:`EndpointerOptions`.
+        model_path: Silero ONNX (default: the batched export inside the ``silero-vad`` wheel).
+        threads: onnxruntime intra-op threads (1: the VAD must not compete with training).
+    """
+
+    def __init__(self, options: EndpointerOptions | None = None, model_path: str | Path | None = None,
+                 threads: int = 1) -> None:
+        import onnxruntime as ort
+
+        self.options = options or EndpointerOptions()
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        so.log_severity_level = 3
+        self._session = ort.InferenceSession(str(model_path or silero_model_path()), sess_options=so,
+                                             providers=["CPUExecutionProvider"])
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all state (a new stream)."""
+        self._h = np.zeros((1, 1, 128), np.float32)
+        self._c = np.zeros((1, 1, 128), np.float32)
+        self._ctx = np.zeros(_CONTEXT, np.float32)
+        self._pending = np.zeros(0, np.float32)
+        self._frame = 0  # frames consumed so far
+        self._open: _Open | None = None
+        self._history: list[np.ndarray] = []  # recent frames for the pre-roll
+        self._n_closed = 0
+        self.frames_seen = 0
+        self.speech_frames = 0
+
+    @property
+    def in_speech(self) -> bool:
+        return self._open is not None
+
+    @property
+    def audio_s(self) -> float:
+        """Audio consumed so far, seconds."""
+        return self._frame * FRAME_S
+
+    def _probs(self, frames: np.ndarray) -> np.ndarray:
+        k = frames.shape[0]
+        ctx = np.empty((k, _CONTEXT), np.float32)
+        ctx[0] = self._ctx
+        ctx[1:] = frames[:-1, -_CONTEXT:]
+        self._ctx = frames[-1, -_CONTEXT:].copy()
+        probs, self._h, self._c = self._session.run(
+            ["speech_probs", "hn", "cn"], {"input": np.concatenate([ctx, frames], axis=1), "h": self._h, "c": self._c})
+        return np.asarray(probs, dtype=np.float64).reshape(-1)
+
+    def feed(self, samples: np.ndarray, t_end: float) -> list[Utterance]:
+        """Consume ``samples`` (16 kHz mono float32) whose last sample was captured at monotonic ``t_end``."""
+        x = np.asarray(samples, dtype=np.float32).reshape(-1)
+        buf = np.concatenate([self._pending, x]) if self._pending.size else x
+        k = buf.size // FRAME_SAMPLES
+        self._pending = buf[k * FRAME_SAMPLES:].copy()
+        if k == 0:
+            return []
+        frames = buf[:k * FRAME_SAMPLES].reshape(k, FRAME_SAMPLES)
+        probs = self._probs(frames)
+        o = self.options
+        neg = o.neg_threshold if o.neg_threshold is not None else max(o.threshold - 0.15, 0.01)
+        sil_frames = int(np.ceil(o.min_silence_ms / 1000.0 / FRAME_S))
+        max_frames = int(o.max_utterance_s / FRAME_S)
+        pre_frames = int(round(o.pre_roll_ms / 1000.0 / FRAME_S))
+        out: list[Utterance] = []
+        for i in range(k):
+            # wall time at which this frame's last sample was captured
+            t_frame = t_end - (self._pending.size + (k - 1 - i) * FRAME_SAMPLES) / SAMPLE_RATE
+            f, p, frame = self._frame, probs[i], frames[i]
+            self._frame += 1
+            self.frames_seen += 1
+            op = self._open
+            if op is None:
+                self._history.append(frame)
+                if len(self._history) > pre_frames + 1:
+                    self._history.pop(0)
+                if p >= o.threshold:
+                    self._open = _Open(f, t_frame - FRAME_S, f, t_frame, list(self._history))
+                    self._history = []
+                continue
+            op.chunks.append(frame)
+            if p >= neg:
+                self.speech_frames += 1
+                op.last_speech_frame, op.t_last_speech = f, t_frame
+            silent_for = f - op.last_speech_frame
+            if silent_for >= sil_frames or f - op.start_frame + 1 >= max_frames:
+                utt = self._close(op, t_frame, forced=silent_for < sil_frames)
+                if utt is not None:
+                    out.append(utt)
+        return out
+
+    def _close(self, op: _Open, t_now: float, forced: bool) -> Utterance | None:
+        self._open = None
+        o = self.options
+        speech_frames = op.last_speech_frame - op.start_frame + 1
+        if speech_frames * FRAME_S * 1000 < o.min_speech_ms:
+            return None
+        n_pre = len(op.chunks) - (self._frame - op.start_frame)  # pre-roll frames kept in front
+        keep_until = n_pre + speech_frames + 2  # +2 frames (64 ms) after the last speech frame
+        audio = np.concatenate(op.chunks[:keep_until])
+        self._n_closed += 1
+        return Utterance(audio=audio, start_s=op.start_frame * FRAME_S, end_s=(op.last_speech_frame + 1) * FRAME_S,
+                         t_speech_start=op.t_start, t_speech_end=op.t_last_speech, t_closed=t_now,
+                         forced=forced, index=self._n_closed - 1)
+
+    def flush(self, t_now: float) -> list[Utterance]:
+        """Close an open utterance at the end of the stream."""
+        if self._open is None:
+            return []
+        utt = self._close(self._open, t_now, forced=True)
+        return [utt] if utt is not None else []

@@ -1,0 +1,321 @@
+"""The live loop: audio source -> endpointer -> speech-to-text -> interpreter -> command channel.
+
+:class:`LiveListener` runs in a background thread next to a training loop or an env episode, and
+puts each interpreted utterance on a :class:`~rl_eval.commands.CommandChannel`, stamped at every
+stage (``speech_start``, ``speech_end``, ``utterance_closed``, ``transcript_ready``,
+``classified``); the env wrapper (:class:`rl_eval.live.wrapper.VoiceCommandWrapper`) stamps
+``applied`` and the step it landed on. :class:`KeyboardShortcuts` is the fallback channel for the
+same commands, keys generated from the taxonomy file.
+
+Failures never stop the training: a source that cannot open or dies mid-run, a transcriber that
+raises on one utterance, an interpreter error: each is recorded in ``failures`` (and logged), the
+listener moves on or ends, the agent keeps stepping.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, TextIO
+
+from nli_taxonomy.instruction import Instruction, command_for
+from rl_eval.commands import CommandChannel, TimedInstruction
+from rl_eval.live.endpointing import EndpointerOptions, StreamingEndpointer, Utterance
+from rl_eval.live.latency import stage_ms
+from rl_eval.live.sources import AudioSource, SourceEnded, SourceError
+
+log = logging.getLogger("rl_eval.live")
+
+
+class Interprets(Protocol):
+    def interpret(self, text: str) -> Instruction: ...
+
+
+def load_interpreter(model: str | None = None, *, profile: str | None = "racetrack") -> Interprets:
+    """The classifier engineer's :class:`nli_taxonomy.interpreter.Interpreter` (``model=None``: the
+    shipped default), with the environment profile of the taxonomy applied when it has one."""
+    try:
+        from nli_taxonomy.interpreter import Interpreter
+    except ImportError as e:
+        raise RuntimeError(f"the interpreter is not available ({e}); nli_taxonomy.interpreter is needed") from e
+    from nli_taxonomy import load_taxonomy
+
+    tax = load_taxonomy()
+    if profile and profile not in tax.environments:
+        profile = None
+    return Interpreter.from_pretrained(model, profile=profile, num_threads=1)
+
+
+def instruction_row(item: TimedInstruction, *, heard_index: int | None = None) -> dict:
+    """One line of the live log as a JSON-ready dict."""
+    ins = item.instruction
+    cmd = ins.command
+    return {
+        "index": heard_index,
+        "text": ins.text,
+        "subtype": ins.subtype,
+        "type": ins.type,
+        "confidence": round(float(ins.confidence), 4),
+        "command": getattr(cmd, "kind", "noop"),
+        "command_detail": {k: v for k, v in cmd.__dict__.items() if k != "kind"},
+        "source": item.source,
+        "applied_step": item.applied_step,
+        "stages_ms": {k: round(v, 2) for k, v in stage_ms(item.stamps).items()},
+        "stamps": dict(item.stamps),
+    }
+
+
+def describe_command(ins: Instruction) -> str:
+    cmd = ins.command
+    kind = getattr(cmd, "kind", "noop")
+    if kind == "action":
+        parts = [f"steer={cmd.steer:g}" if cmd.steer is not None else "",
+                 f"throttle{cmd.throttle_delta:+g}" if cmd.throttle_delta is not None else "",
+                 f"brake={cmd.brake:g}" if cmd.brake is not None else ""]
+        return f"{ins.subtype}: " + " ".join(p for p in parts if p) + f" for {cmd.duration_s:g}s"
+    if kind == "reward":
+        return f"{ins.subtype}: r_h={cmd.reward:+g}"
+    return f"no-op ({getattr(cmd, 'reason', '')})"
+
+
+class LiveLog:
+    """The live log: one line per instruction (with its stage timings) and the rows for the report."""
+
+    def __init__(self, stream: TextIO | None = sys.stderr, t0: float | None = None) -> None:
+        self.stream = stream
+        self.t0 = time.monotonic() if t0 is None else t0
+        self.rows: list[dict] = []
+        self._lock = threading.Lock()
+
+    def _emit(self, line: str) -> None:
+        if self.stream is not None:
+            print(line, file=self.stream, flush=True)
+
+    def applied(self, item: TimedInstruction) -> None:
+        row = instruction_row(item)
+        st = row["stages_ms"]
+        timing = " ".join(f"{k} {st[k]:.0f}" for k in ("endpoint", "stt", "classify", "apply") if k in st)
+        with self._lock:
+            self.rows.append(row)
+        self._emit(f"[{item.stamps.get('applied', time.monotonic()) - self.t0:7.2f}s] step {item.applied_step:>6} "
+                   f"{item.source:8s} {item.instruction.text!r} -> {describe_command(item.instruction)} | {timing}"
+                   + (f" = total {st['total']:.0f} ms" if "total" in st else ""))
+
+    def not_applied(self, item: TimedInstruction, why: str) -> None:
+        row = instruction_row(item)
+        row["not_applied"] = why
+        with self._lock:
+            self.rows.append(row)
+        self._emit(f"[{time.monotonic() - self.t0:7.2f}s] {'':11s} {item.source:8s} {item.instruction.text!r} -> "
+                   f"{why}")
+
+    def note(self, msg: str) -> None:
+        self._emit(f"[{time.monotonic() - self.t0:7.2f}s] {msg}")
+
+
+@dataclass
+class ListenerStats:
+    utterances: int = 0
+    """closed by the endpointer"""
+    empty: int = 0
+    """speech-to-text gave no words (noise, breath, no-speech)"""
+    noop: int = 0
+    """interpreted but not actionable (describe, causal, none, abstained)"""
+    sent: int = 0
+    """put on the channel"""
+    audio_s: float = 0.0
+    failures: list[str] = field(default_factory=list)
+
+
+class LiveListener:
+    """Listen on ``source`` in a background thread and put instructions on ``channel``.
+
+    Args:
+        source: an :class:`~rl_eval.live.sources.AudioSource`.
+        transcriber: a ``corpus.stt.Transcriber`` (default engine: the short-window Whisper).
+        interpreter: anything with ``interpret(text) -> Instruction``.
+        channel: where instructions go.
+        endpointer: a :class:`StreamingEndpointer` (default options: 250 ms trailing silence).
+        live_log: where lines go (``None``: nowhere).
+    """
+
+    def __init__(self, source: AudioSource, transcriber, interpreter: Interprets, channel: CommandChannel, *,
+                 endpointer: StreamingEndpointer | None = None, live_log: LiveLog | None = None) -> None:
+        self.source = source
+        self.transcriber = transcriber
+        self.interpreter = interpreter
+        self.channel = channel
+        self.endpointer = endpointer or StreamingEndpointer(EndpointerOptions())
+        self.live_log = live_log
+        self.stats = ListenerStats()
+        self.state = "idle"
+        self.sent: list[TimedInstruction] = []
+        self._stop = threading.Event()
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def failures(self) -> list[str]:
+        return self.stats.failures
+
+    def _fail(self, msg: str) -> None:
+        self.stats.failures.append(msg)
+        log.error("%s", msg)
+        if self.live_log:
+            self.live_log.note(f"FAILURE: {msg}")
+
+    def start(self) -> "LiveListener":
+        self._thread = threading.Thread(target=self._run, name="nli-live-listener", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Block until the source ended or failed; ``True`` if it did within ``timeout_s``."""
+        return self._done.wait(timeout_s)
+
+    @property
+    def finished(self) -> bool:
+        return self._done.is_set()
+
+    # ------------------------------------------------------------------ the thread
+    def _run(self) -> None:
+        try:
+            try:
+                self.source.open()
+            except SourceError as e:
+                self.state = "failed"
+                self._fail(f"audio source: {e}")
+                return
+            self.state = "listening"
+            while not self._stop.is_set():
+                try:
+                    chunk = self.source.read(timeout_s=0.2)
+                except SourceEnded:
+                    for utt in self.endpointer.flush(time.monotonic()):
+                        self._handle(utt)
+                    self.state = "ended"
+                    return
+                except SourceError as e:
+                    self.state = "failed"
+                    self._fail(f"audio source lost mid-run: {e}; speech input stopped, training continues")
+                    return
+                except Exception as e:  # a buggy source must not take the training down with it
+                    self.state = "failed"
+                    self._fail(f"audio source raised {e.__class__.__name__}: {e}; speech input stopped")
+                    return
+                if chunk is None:
+                    continue
+                self.stats.audio_s += chunk.samples.size / 16000.0
+                for utt in self.endpointer.feed(chunk.samples, chunk.t_end):
+                    self._handle(utt)
+            self.state = "stopped"
+        finally:
+            try:
+                self.source.close()
+            except Exception as e:
+                self._fail(f"closing the audio source: {e}")
+            self._done.set()
+
+    def _handle(self, utt: Utterance) -> None:
+        self.stats.utterances += 1
+        stamps = {"speech_start": utt.t_speech_start, "speech_end": utt.t_speech_end,
+                  "utterance_closed": max(time.monotonic(), utt.t_closed)}
+        try:
+            segments = self.transcriber.transcribe(utt.audio)
+        except Exception as e:
+            self._fail(f"speech-to-text failed on utterance #{utt.index} ({utt.start_s:.2f}-{utt.end_s:.2f} s): "
+                       f"{e.__class__.__name__}: {e}")
+            return
+        stamps["transcript_ready"] = time.monotonic()
+        text = " ".join(s.text.strip() for s in segments if s.text.strip()).strip()
+        if not text:
+            self.stats.empty += 1
+            if self.live_log:
+                self.live_log.note(f"(utterance #{utt.index} {utt.start_s:.2f}-{utt.end_s:.2f} s: no words)")
+            return
+        try:
+            ins = self.interpreter.interpret(text)
+        except Exception as e:
+            self._fail(f"interpreter failed on {text!r}: {e.__class__.__name__}: {e}")
+            return
+        stamps["classified"] = time.monotonic()
+        item = TimedInstruction(ins, stamps=stamps, source="voice")
+        if ins.is_noop:
+            self.stats.noop += 1
+            if self.live_log:
+                self.live_log.not_applied(item, describe_command(ins))
+            return
+        self.stats.sent += 1
+        self.sent.append(item)
+        self.channel.put(item)
+
+
+# --------------------------------------------------------------------------- keyboard fallback
+def keymap(taxonomy) -> dict[str, str]:
+    """One key per actionable subtype, generated from the taxonomy (file order): the first letter of
+    the last word of its name not taken yet ("Turn Left" -> l), then of the other words, then any
+    letter of the name, else a digit. ``{key: subtype_id}``."""
+    keys: dict[str, str] = {}
+    digits = iter("1234567890")
+    for sid in taxonomy.actionable_ids():
+        name = taxonomy.subtype(sid).name.lower()
+        cand = [w[0] for w in reversed(name.split()) if w] + [c for c in name if c.isalpha()]
+        key = next((c for c in cand if c not in keys), None) or next(digits)
+        keys[key] = sid
+    return keys
+
+
+class KeyboardShortcuts:
+    """Fallback channel: type a key (then Enter) to send that subtype's command.
+
+    Reads lines from ``stream`` (default stdin) in a daemon thread; every known key in a line is one
+    instruction, stamped as applied-on-arrival (no speech stages). ``?`` prints the keys.
+    """
+
+    def __init__(self, taxonomy, channel: CommandChannel, *, stream: TextIO | None = None,
+                 live_log: LiveLog | None = None, on_key: Callable[[str], None] | None = None) -> None:
+        self.taxonomy = taxonomy
+        self.channel = channel
+        self.stream = stream if stream is not None else sys.stdin
+        self.keys = keymap(taxonomy)
+        self.live_log = live_log
+        self.sent: list[TimedInstruction] = []
+        self._thread: threading.Thread | None = None
+
+    def help(self) -> str:
+        return "keys: " + "  ".join(f"{k}={sid}" for k, sid in self.keys.items())
+
+    def instruction(self, key: str) -> Instruction:
+        sid = self.keys[key]
+        return Instruction(text=f"[key {key}]", type=self.taxonomy.type_of(sid), subtype=sid, confidence=1.0,
+                           command=command_for(self.taxonomy, sid), labels=(sid,))
+
+    def press(self, key: str) -> TimedInstruction | None:
+        if key not in self.keys:
+            return None
+        t = time.monotonic()
+        stamps = {k: t for k in ("speech_start", "speech_end", "utterance_closed", "transcript_ready", "classified")}
+        item = TimedInstruction(self.instruction(key), stamps=stamps, source="keyboard")
+        self.sent.append(item)
+        self.channel.put(item)
+        return item
+
+    def start(self) -> "KeyboardShortcuts":
+        self._thread = threading.Thread(target=self._run, name="nli-live-keys", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        for line in self.stream:
+            for ch in line.strip().lower():
+                if ch == "?" and self.live_log:
+                    self.live_log.note(self.help())
+                self.press(ch)

@@ -1,0 +1,195 @@
+"""The shipped instruction corpus: loads as a DatasetDict, is big and broad enough, never leaks
+across splits, rebuilds byte for byte, and rejects bad files with the file and line named."""
+
+import json
+import shutil
+
+import pytest
+
+from corpus.build_instruction_corpus import DEFAULT_SOURCES_DIR, BuildConfig, build, dedup_key, read_source_file
+from corpus.instructions import (
+    DEFAULT_DATA_DIR,
+    SPLITS,
+    CorpusError,
+    load_instruction_corpus,
+    load_instruction_records,
+)
+from nli_taxonomy import load_taxonomy
+
+MIN_DISTINCT = 1500  # issue 2: at least 1,500 distinct utterances
+MIN_PER_SUBTYPE = 80  # issue 2: at least 80 per subtype including `none`
+
+
+@pytest.fixture(scope="module")
+def tax():
+    return load_taxonomy()
+
+
+@pytest.fixture(scope="module")
+def records():
+    return load_instruction_records()
+
+
+@pytest.fixture(scope="module")
+def dsd():
+    return load_instruction_corpus()
+
+
+def test_loads_as_datasetdict_with_taxonomy_classlabels(dsd, tax):
+    import datasets
+
+    assert isinstance(dsd, datasets.DatasetDict)
+    assert list(dsd) == ["train", "validation", "test"]
+    for split in dsd.values():
+        assert split.column_names == ["id", "text", "label", "labels", "source"]
+        assert isinstance(split.features["label"], datasets.ClassLabel)
+        assert split.features["label"].names == tax.label_names
+        assert split.features["labels"].feature.names == tax.label_names
+    row = dsd["train"][0]
+    names = dsd["train"].features["label"].names
+    # the primary label is the one the plug-in acts on
+    assert names[row["label"]] == tax.primary_label([names[i] for i in row["labels"]])
+
+
+def test_size_and_every_subtype_covered(records, tax):
+    all_recs = [r for s in SPLITS for r in records[s]]
+    keys = {dedup_key(r.text) for r in all_recs}
+    assert len(keys) == len(all_recs), "two records share a normalised text"
+    assert len(keys) >= MIN_DISTINCT
+    for lab in tax.label_names:
+        n = sum(r.label == lab for r in all_recs)
+        assert n >= MIN_PER_SUBTYPE, f"{lab}: only {n} utterances"
+        for s in SPLITS:  # stratified: every subtype is in every split
+            assert any(r.label == lab for r in records[s]), f"{lab} missing from {s}"
+    multi = [r for r in all_recs if len(r.labels) > 1]
+    assert len(multi) >= 60
+    assert {"causal", "describe"} <= {lab for r in multi for lab in r.labels}
+
+
+def test_split_shares_are_about_70_15_15(records):
+    n = sum(len(records[s]) for s in SPLITS)
+    assert abs(len(records["train"]) / n - 0.70) < 0.03
+    assert abs(len(records["validation"]) / n - 0.15) < 0.03
+    assert abs(len(records["test"]) / n - 0.15) < 0.03
+
+
+def test_no_normalised_text_in_two_splits(records):
+    where = {}
+    for s in SPLITS:
+        for r in records[s]:
+            k = dedup_key(r.text)
+            assert where.setdefault(k, s) == s, f"{r.text!r} is in {where[k]} and {s}"
+
+
+def test_paper_examples_are_there_with_table1_labels(records, tax):
+    by_text = {r.text: r for s in SPLITS for r in records[s]}
+    assert by_text["There's a stop sign so we have to stop."].labels == ("stop", "causal")
+    assert by_text["You blew a stop sign."].label == "accident"
+    assert by_text["Take left, take left, left."].label == "turn_left"
+    paper = [r for r in by_text.values() if r.source == "paper"]
+    # every example in the taxonomy file (Table 1) is in the corpus, with its subtype among the labels
+    for sub in tax.subtypes:
+        for ex in sub.examples:
+            assert sub.id in by_text[ex].labels, ex
+    assert len(paper) >= 25
+
+
+def test_templates_are_a_minority(records):
+    all_recs = [r for s in SPLITS for r in records[s]]
+    share = sum(r.source == "template" for r in all_recs) / len(all_recs)
+    assert share < 0.25
+
+
+def test_builder_is_deterministic_and_matches_the_shipped_files(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    build(out_dir=a)
+    build(out_dir=b)
+    for name in [f"{s}.jsonl" for s in SPLITS] + ["stats.json", "duplicates.json", "build_config.json"]:
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+        # the shipped files are the builder's output (nobody edited them by hand)
+        assert (a / name).read_bytes() == (DEFAULT_DATA_DIR / name).read_bytes(), name
+    stats = json.loads((a / "stats.json").read_text())
+    assert stats["exact_duplicates_removed"] + stats["near_duplicates_removed"] > 0
+
+
+def test_builder_keeps_similar_items_in_one_split(tmp_path, tax):
+    src = tmp_path / "src"
+    src.mkdir()
+    lines = ["Take a left.", "take a left take a left", "Um, take a LEFT!", "your on the grass | mistake"]
+    lines += ["you're on the grass | mistake"] + [f"go left number {i}" for i in range(40)]
+    (src / "turn_left.txt").write_text("\n".join(lines) + "\n")
+    stats = build(sources_dir=src, out_dir=tmp_path / "out", cfg=BuildConfig(seed=1))
+    assert stats["near_duplicates_removed"] == 1  # "Um, take a LEFT!" == "Take a left." after normalising
+    recs = load_instruction_records(tmp_path / "out")
+    split_of = {r.text: s for s in SPLITS for r in recs[s]}
+    assert split_of["Take a left."] == split_of["take a left take a left"]
+    assert split_of["your on the grass"] == split_of["you're on the grass"]
+
+
+def test_builder_rejects_a_labelling_conflict(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "stop.txt").write_text("Stop!\n")
+    (src / "bad.txt").write_text("stop\n")
+    with pytest.raises(CorpusError, match=r"labelling conflict: .*(stop|bad)\.txt:1"):
+        build(sources_dir=src, out_dir=tmp_path / "out")
+
+
+def test_source_file_errors_name_file_and_line(tmp_path, tax):
+    p = tmp_path / "stop.txt"
+    p.write_text("Stop!\nbrake now | stopp\n")
+    with pytest.raises(CorpusError, match=r"stop\.txt:2: unknown label 'stopp'"):
+        read_source_file(p, tax)
+
+
+def _copy_corpus(tmp_path):
+    d = tmp_path / "corpus"
+    d.mkdir()
+    for s in SPLITS:
+        shutil.copy(DEFAULT_DATA_DIR / f"{s}.jsonl", d / f"{s}.jsonl")
+    return d
+
+
+def _append(path, line):
+    with path.open("a", encoding="utf-8") as f:
+        f.write(line + "\n")
+
+
+@pytest.mark.parametrize(
+    "line, message",
+    [
+        ('{"id": "x1", "text": "turn", ', r"bad JSON"),
+        ('{"id": "x1", "text": "   ", "labels": ["stop"], "label": "stop", "source": "handwritten"}', r"empty text"),
+        ('{"id": "x1", "text": "go", "labels": ["fly"], "label": "fly", "source": "handwritten"}', r"unknown label 'fly'"),
+        ('{"id": "x1", "text": "go", "labels": ["stop", "causal"], "label": "causal", "source": "handwritten"}', r"'label' is 'causal' but the primary label"),
+        ('{"id": "x1", "text": "go", "labels": ["stop"], "label": "stop", "source": "gpt"}', r"unknown source 'gpt'"),
+        ('{"id": "x1", "text": "go", "labels": ["stop"], "label": "stop"}', r"missing key"),
+    ],
+)
+def test_bad_line_error_names_file_and_line(tmp_path, line, message):
+    d = _copy_corpus(tmp_path)
+    path = d / "validation.jsonl"
+    n_lines = len(path.read_text().splitlines())
+    _append(path, line)
+    with pytest.raises(CorpusError, match=rf"validation\.jsonl:{n_lines + 1}: {message}"):
+        load_instruction_corpus(d)
+
+
+def test_duplicate_id_across_splits_and_missing_file(tmp_path, records):
+    d = _copy_corpus(tmp_path)
+    _append(d / "test.jsonl", json.dumps(records["train"][0].to_json()))
+    with pytest.raises(CorpusError, match=rf"test\.jsonl: id '{records['train'][0].id}' already used"):
+        load_instruction_records(d)
+    (d / "train.jsonl").unlink()
+    with pytest.raises(CorpusError, match=r"train\.jsonl: split file not found"):
+        load_instruction_corpus(d)
+
+
+def test_sources_exist_and_import_is_light():
+    import subprocess
+    import sys
+
+    assert DEFAULT_SOURCES_DIR.is_dir()
+    code = "import sys, corpus.instructions; print('datasets' in sys.modules, 'torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "False"]
