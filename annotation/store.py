@@ -150,6 +150,12 @@ class AnnotationStore:
         if self.path != ":memory:":
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()  # one connection shared by server threads; SQLite serialises writers across processes
+        self._seen_seq = 0
+        self._item_events: dict[str, list[Event]] = {}
+        self._undone: set[int] = set()
+        self._cur: dict[str, dict[str, ItemLabel]] = {}
+        self._tr: dict[str, tuple[str, int]] = {}
+        self._adj: dict[str, tuple[tuple[str, ...], str]] = {}
         self._conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
         self._conn.row_factory = sqlite3.Row
         with self._lock:
@@ -311,57 +317,81 @@ class AnnotationStore:
         undone = {e.undoes for e in evs if e.action == "undo"}
         return [e for e in evs if e.action != "undo" and e.seq not in undone]
 
+    # Derived state is cached per item and brought up to date incrementally: the log is append-only
+    # and SQLite commits writers one at a time, so "every seq above the last one seen" is exactly
+    # what other connections (threads or processes) added since.
+    def _sync(self) -> None:
+        with self._lock:
+            rows = self._conn.execute("SELECT * FROM events WHERE seq > ? ORDER BY seq", (self._seen_seq,)).fetchall()
+            dirty: set[str] = set()
+            for r in rows:
+                e = self._event(r)
+                self._seen_seq = e.seq
+                self._item_events.setdefault(e.item_id, []).append(e)
+                if e.action == "undo" and e.undoes is not None:
+                    self._undone.add(e.undoes)
+                dirty.add(e.item_id)
+            for item_id in dirty:
+                self._derive_item(item_id)
+
+    def _derive_item(self, item_id: str) -> None:
+        per: dict[str, ItemLabel] = {}
+        transcript: tuple[str, int] | None = None
+        adjudication: tuple[tuple[str, ...], str] | None = None
+        for e in self._item_events.get(item_id, ()):
+            if e.action == "undo" or e.seq in self._undone:
+                continue
+            if e.action == "label" and not e.labels:
+                per.pop(e.annotator, None)  # every toggle switched off: the item is unlabeled again
+            elif e.action in ("label", "skip"):
+                per[e.annotator] = ItemLabel(
+                    status="labeled" if e.action == "label" else "skipped",
+                    labels=tuple(e.labels or ()),
+                    note=e.note or "",
+                    seq=e.seq,
+                    suggestion=e.suggestion,
+                    suggestion_confidence=e.suggestion_confidence,
+                    transcript_version=e.transcript_version,
+                    created_at=e.created_at,
+                )
+            elif e.action == "edit_transcript" and e.transcript is not None:
+                transcript = (e.transcript, e.seq)
+            elif e.action == "adjudicate":
+                adjudication = (tuple(e.labels), e.annotator) if e.labels else None
+        for cache, value in ((self._cur, per or None), (self._tr, transcript), (self._adj, adjudication)):
+            if value is None:
+                cache.pop(item_id, None)
+            else:
+                cache[item_id] = value
+
     def current(self) -> dict[str, dict[str, ItemLabel]]:
         """``{item_id: {annotator: ItemLabel}}``: each annotator's latest effective label or skip.
 
         A label event with no labels (every toggle switched off) clears the item for that annotator.
         """
-        out: dict[str, dict[str, ItemLabel]] = {}
-        for e in self.effective_events():
-            if e.action not in ("label", "skip"):
-                continue
-            per = out.setdefault(e.item_id, {})
-            if e.action == "label" and not e.labels:
-                per.pop(e.annotator, None)
-                continue
-            per[e.annotator] = ItemLabel(
-                status="labeled" if e.action == "label" else "skipped",
-                labels=tuple(e.labels or ()),
-                note=e.note or "",
-                seq=e.seq,
-                suggestion=e.suggestion,
-                suggestion_confidence=e.suggestion_confidence,
-                transcript_version=e.transcript_version,
-                created_at=e.created_at,
-            )
-        return {k: v for k, v in out.items() if v}
+        self._sync()
+        with self._lock:
+            return {k: dict(v) for k, v in self._cur.items()}
 
     def transcripts(self) -> dict[str, tuple[str, int]]:
         """``{item_id: (text, version)}`` for items whose transcript was corrected (version = edit seq)."""
-        out: dict[str, tuple[str, int]] = {}
-        for e in self.effective_events():
-            if e.action == "edit_transcript" and e.transcript is not None:
-                out[e.item_id] = (e.transcript, e.seq)
-        return out
+        self._sync()
+        with self._lock:
+            return dict(self._tr)
 
     def adjudications(self) -> dict[str, tuple[tuple[str, ...], str]]:
         """``{item_id: (labels, adjudicator)}``: the latest effective adjudication (the gold label)."""
-        out: dict[str, tuple[tuple[str, ...], str]] = {}
-        for e in self.effective_events():
-            if e.action == "adjudicate":
-                if e.labels:
-                    out[e.item_id] = (tuple(e.labels), e.annotator)
-                else:
-                    out.pop(e.item_id, None)
-        return out
+        self._sync()
+        with self._lock:
+            return dict(self._adj)
 
     def annotators(self) -> list[str]:
-        """Annotators with at least one effective label or skip, in order of their first one."""
-        seen: dict[str, None] = {}
-        for e in self.effective_events():
-            if e.action in ("label", "skip"):
-                seen.setdefault(e.annotator, None)
-        return list(seen)
+        """Annotators with a current label or skip, in order of their earliest one."""
+        first: dict[str, int] = {}
+        for per in self.current().values():
+            for a, lab in per.items():
+                first[a] = min(first.get(a, lab.seq), lab.seq)
+        return sorted(first, key=first.__getitem__)
 
     def has_event(self, event_id: str) -> bool:
         with self._lock:

@@ -82,7 +82,11 @@ def make_fixture_dataset(
     (out / "audio").mkdir(parents=True, exist_ok=True)
     (out / "frames").mkdir(parents=True, exist_ok=True)
     rng = random.Random(seed)
-    examples = [(ex, s.id) for s in tax.subtypes for ex in s.examples]
+    by_text: dict[str, list[str]] = {}
+    for s in tax.subtypes:  # an example listed under two subtypes (Stop + Causal) is multi-label
+        for ex in s.examples:
+            by_text.setdefault(ex, []).append(s.id)
+    examples = list(by_text.items())
     rng.shuffle(examples)
     rows = []
     k = 0
@@ -91,7 +95,7 @@ def make_fixture_dataset(
         level = si % len(_LEVELS)
         t = 2.0
         for ui in range(per_session):
-            text, label = examples[k % len(examples)]
+            text, labels = examples[k % len(examples)]
             k += 1
             dur = 0.6 + 0.12 * len(text.split())
             uid = f"{session}-{ui:04d}"
@@ -124,8 +128,8 @@ def make_fixture_dataset(
                     "audio_path": audio_rel,
                     "thumbnail_path": thumb_rel,
                     "video_path": "",
-                    "labels": [label],
-                    "label": label,
+                    "labels": list(labels),
+                    "label": tax.primary_label(labels),
                 }
             )
             t = end_s + 1.0 + rng.random() * 2

@@ -1,7 +1,8 @@
 """Build the instruction corpus splits from the hand-written sources.
 
-    python -m corpus.build_instruction_corpus            # rewrite corpus/data/instructions/*.jsonl
-    python -m corpus.build_instruction_corpus --out DIR  # build elsewhere (e.g. to compare)
+    python -m corpus.build_instruction_corpus                        # rewrite corpus/data/instructions/*
+    python -m corpus.build_instruction_corpus --out DIR              # build elsewhere
+    python -m corpus.build_instruction_corpus --check --report DIR   # verify shipped files, write a report
 
 Steps (documented in corpus/DATA_CARD.md):
 
@@ -9,8 +10,8 @@ Steps (documented in corpus/DATA_CARD.md):
    ``sources/templates.toml`` (slot filling, ``source="template"``).
 2. Normalise the text (whitespace, quotes); validate labels against the taxonomy.
 3. Remove exact duplicates (identical text) and near-duplicates: the same *dedup key*
-   (lowercase, no punctuation or apostrophes, fillers like "um"/"uh" dropped, whitespace
-   collapsed). The same key with different labels is a labelling conflict and stops the build,
+   (lowercase, no punctuation or apostrophes, fillers like "um"/"uh" dropped, "OK" = "okay",
+   whitespace collapsed). The same key with different labels is a labelling conflict and stops the build,
    naming both source lines.
 4. Group similar items (kept, not removed): token-set Jaccard >= 0.9 (repetition and word-order
    variants, "left left left" / "Left!") or character-trigram Jaccard >= 0.8 (spelling and STT
@@ -29,6 +30,7 @@ import argparse
 import hashlib
 import itertools
 import json
+import math
 import os
 import re
 import sys
@@ -49,6 +51,8 @@ CARD_END = "<!-- END GENERATED -->"
 
 # Hesitation sounds carry no meaning for deduplication ("um take a left" == "take a left").
 FILLERS = frozenset("um umm uhm uh uhh uhhh er erm hmm hm mm mmm mhm ah ahh eh".split())
+# Spelling variants of one word, which speech-to-text engines write either way.
+SPELLINGS = {"ok": "okay", "alright": "all right"}
 _SOURCE_RANK = {s: i for i, s in enumerate(SOURCES)}  # paper first: kept over its duplicates
 
 
@@ -86,14 +90,15 @@ def clean_text(text: str) -> str:
 
 
 def dedup_key(text: str) -> str:
-    """Lowercase, drop apostrophes and punctuation, drop fillers; equal keys are duplicates.
+    """Lowercase, drop apostrophes and punctuation, drop fillers, unify spellings ("OK" = "okay");
+    equal keys are duplicates.
 
     >>> dedup_key("Um, take a LEFT... take a left!")
     'take a left take a left'
     """
     t = clean_text(text).lower().replace("'", "")
     t = re.sub(r"[^\w\s]", " ", t)
-    words = t.split()
+    words = " ".join(SPELLINGS.get(w, w) for w in t.split()).split()
     kept = [w for w in words if w not in FILLERS]
     return " ".join(kept or words)
 
@@ -110,18 +115,27 @@ def _jaccard(a: frozenset, b: frozenset) -> float:
 
 
 def _similar_pairs(sets: list[frozenset], threshold: float) -> list[tuple[int, int]]:
-    """All (i, j), i < j, with Jaccard >= threshold; a size filter prunes most comparisons."""
-    order = sorted(range(len(sets)), key=lambda i: (len(sets[i]), i))
-    pairs = []
-    for a_pos, i in enumerate(order):
+    """All (i, j), i < j, with Jaccard >= threshold (0 < threshold <= 1).
+
+    Prefix filtering (the All-Pairs set-similarity join): with elements ordered rare-first, two
+    sets this similar must share an element among the first ``|s| - ceil(t |s|) + 1`` of each,
+    so only sets sharing such an element are compared. Exact, and fast enough for a test.
+    """
+    if not 0 < threshold <= 1:
+        raise ValueError(f"similarity threshold must be in (0, 1], got {threshold}")
+    freq = Counter(x for st in sets for x in st)
+    index: dict[str, list[int]] = defaultdict(list)
+    pairs = set()
+    for i in sorted(range(len(sets)), key=lambda k: (len(sets[k]), k)):
         si = sets[i]
-        limit = len(si) / threshold if threshold > 0 else float("inf")
-        for j in order[a_pos + 1 :]:
-            sj = sets[j]
-            if len(sj) > limit:
-                break
-            if _jaccard(si, sj) >= threshold:
-                pairs.append((min(i, j), max(i, j)))
+        prefix = sorted(si, key=lambda x: (freq[x], x))[: len(si) - math.ceil(threshold * len(si) - 1e-9) + 1]
+        candidates = set()
+        for x in prefix:
+            candidates.update(index[x])
+            index[x].append(i)
+        for j in candidates:
+            if _jaccard(si, sets[j]) >= threshold:
+                pairs.add((min(i, j), max(i, j)))
     return sorted(pairs)
 
 
@@ -450,6 +464,104 @@ def build(
     return stats
 
 
+def check(sources_dir: Path, out_dir: Path, cfg: BuildConfig) -> list[str]:
+    """Rebuild into a temporary folder; the names of the files in ``out_dir`` that differ."""
+    with tempfile.TemporaryDirectory() as tmp:
+        build(sources_dir, Path(tmp), cfg)
+        names = [f"{s}.jsonl" for s in SPLITS] + ["stats.json", "duplicates.json", "build_config.json"]
+        return [n for n in names if not (out_dir / n).is_file() or (out_dir / n).read_bytes() != (Path(tmp) / n).read_bytes()]
+
+
+def write_report(data_dir: Path, report_dir: Path, cfg: BuildConfig, up_to_date: bool | None = None) -> Path:
+    """A readable report of the corpus in ``data_dir``: Markdown + PNG plots in ``report_dir``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from corpus.instructions import load_instruction_records
+
+    tax = load_taxonomy()
+    stats = json.loads((data_dir / "stats.json").read_text(encoding="utf-8"))
+    records = load_instruction_records(data_dir, tax)
+    report_dir.mkdir(parents=True, exist_ok=True)
+    labels = tax.label_names
+
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    bottom = [0] * len(labels)
+    for split in SPLITS:
+        vals = [stats["primary_label_counts"][lab][split] for lab in labels]
+        ax.bar(labels, vals, bottom=bottom, label=split)
+        bottom = [b + v for b, v in zip(bottom, vals)]
+    ax.set_ylabel("utterances (primary label)")
+    ax.set_title(f"Instruction corpus: {stats['total']} utterances per subtype and split")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    plt.setp(ax.get_xticklabels(), rotation=45, ha="right")
+    fig.tight_layout()
+    fig.savefig(report_dir / "counts_per_subtype.png", dpi=110)
+    plt.close(fig)
+
+    all_recs = [r for sp in SPLITS for r in records[sp]]
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    bottom = [0] * len(labels)
+    for src in SOURCES:
+        vals = [sum(r.source == src and r.label == lab for r in all_recs) for lab in labels]
+        ax.bar(labels, vals, bottom=bottom, label=src)
+        bottom = [b + v for b, v in zip(bottom, vals)]
+    ax.set_ylabel("utterances")
+    ax.set_title("How each subtype was made (source)")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    plt.setp(ax.get_xticklabels(), rotation=45, ha="right")
+    fig.tight_layout()
+    fig.savefig(report_dir / "sources_per_subtype.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    lengths = [[len(r.text.split()) for r in all_recs if r.source == src] for src in SOURCES]
+    ax.hist(lengths, bins=range(1, max(max(x, default=1) for x in lengths) + 2), stacked=True, label=list(SOURCES))
+    ax.set_xlabel("words per utterance")
+    ax.set_ylabel("utterances")
+    ax.set_title("Utterance length")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(report_dir / "lengths.png", dpi=110)
+    plt.close(fig)
+
+    lines = [
+        "# Instruction corpus report",
+        "",
+        f"Corpus: `{data_dir}` (taxonomy {tax.name} {tax.version}); built with seed {cfg.seed}.",
+    ]
+    if up_to_date is not None:
+        lines.append(
+            "Rebuilding from the sources reproduces the shipped files byte for byte."
+            if up_to_date
+            else "**The shipped files differ from a rebuild of the sources: run `python -m corpus.build_instruction_corpus`.**"
+        )
+    lines += [
+        "",
+        "![counts](counts_per_subtype.png)",
+        "",
+        "![sources](sources_per_subtype.png)",
+        "",
+        "![lengths](lengths.png)",
+        "",
+        card_section(stats, cfg).replace(CARD_BEGIN, "").replace(CARD_END, "").strip(),
+        "",
+        "## Test-split examples (first three by id)",
+        "",
+        "| subtype | examples |",
+        "|---|---|",
+    ]
+    for lab in labels:
+        ex = [r for r in records["test"] if r.label == lab][:3]
+        cells = " / ".join(f"`{r.text}`" + (f" ({'+'.join(r.labels)})" if len(r.labels) > 1 else "") for r in ex)
+        lines.append(f"| {lab} | {cells.replace('|', '/')} |")
+    path = report_dir / "instruction_corpus.md"
+    _atomic_write(path, "\n".join(lines) + "\n")
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m corpus.build_instruction_corpus", description=__doc__.split("\n\n")[0])
     p.add_argument("--sources", type=Path, default=DEFAULT_SOURCES_DIR, help="folder with *.txt and templates.toml")
@@ -458,10 +570,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--token-jaccard", type=float, default=BuildConfig.token_jaccard, help="group items at or above this token-set Jaccard")
     p.add_argument("--trigram-jaccard", type=float, default=BuildConfig.trigram_jaccard, help="group items at or above this char-trigram Jaccard")
     p.add_argument("--card", type=Path, default=None, help="data card to refresh (default: corpus/DATA_CARD.md when --out is the default)")
+    p.add_argument("--check", action="store_true", help="write nothing to --out; exit 1 if its files differ from a fresh build")
+    p.add_argument("--report", type=Path, default=None, metavar="DIR", help="also write a Markdown + PNG report of the corpus into DIR")
     a = p.parse_args(argv)
+    cfg = BuildConfig(seed=a.seed, token_jaccard=a.token_jaccard, trigram_jaccard=a.trigram_jaccard)
     card = a.card if a.card is not None else (DEFAULT_CARD if a.out.resolve() == DEFAULT_DATA_DIR.resolve() else None)
     try:
-        stats = build(a.sources, a.out, BuildConfig(seed=a.seed, token_jaccard=a.token_jaccard, trigram_jaccard=a.trigram_jaccard), card)
+        if a.check:
+            stale = check(a.sources, a.out, cfg)
+            if a.report is not None:
+                print(f"report: {write_report(a.out, a.report, cfg, up_to_date=not stale)}")
+            if stale:
+                print(f"error: {a.out}: {', '.join(stale)} differ from a fresh build; run python -m corpus.build_instruction_corpus", file=sys.stderr)
+                return 1
+            print(f"{a.out}: up to date with {a.sources}")
+            return 0
+        stats = build(a.sources, a.out, cfg, card)
+        if a.report is not None:
+            print(f"report: {write_report(a.out, a.report, cfg)}")
     except (CorpusError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -477,4 +603,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        raise SystemExit(main())
+    except BrokenPipeError:  # `... | head` closed stdout early; not an error of the build
+        sys.stderr.close()
+        raise SystemExit(0)

@@ -28,7 +28,8 @@ def transcribe(
     stt: SttEngine = typer.Option(SttEngine.faster_whisper, "--stt", help="Speech-to-text engine."),
     stt_model: Optional[str] = typer.Option(None, "--stt-model", help="Model folder or name (default: bundled "
                                             "tiny.en; for vosk: a model folder or $NLI_VOSK_MODEL)."),
-    bias: bool = typer.Option(True, "--bias/--no-bias", help="Bias recognition towards the taxonomy vocabulary."),
+    bias: bool = typer.Option(False, "--bias/--no-bias", help="Bias recognition towards the taxonomy vocabulary "
+                              "(Whisper initial prompt; off by default: it raised tiny.en's WER here)."),
     vosk_grammar: bool = typer.Option(False, "--vosk-grammar", help="Vosk: restrict to the taxonomy's words."),
     beam_size: int = typer.Option(1, help="Whisper beam width (1 = greedy, fastest)."),
     workers: int = typer.Option(2, "--workers", "-j", help="Parallel worker processes."),

@@ -53,8 +53,9 @@ class TranscribeConfig:
     """Speech-to-text engine: faster-whisper | vosk."""
     stt_model: str | None = None
     """Model folder or name (default: bundled tiny.en for faster-whisper; $NLI_VOSK_MODEL for vosk)."""
-    bias: bool = True
-    """Bias recognition towards the taxonomy vocabulary (Whisper initial prompt)."""
+    bias: bool = False
+    """Bias recognition towards the taxonomy vocabulary (Whisper initial prompt). Off by default: on the
+    synthetic sessions the prompt raised tiny.en's WER (it makes the model skip or rewrite speech)."""
     vosk_grammar: bool = False
     """Vosk: restrict recognition to the taxonomy's words (needs a model with a dynamic graph)."""
     beam_size: int = 1
@@ -212,6 +213,8 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
     """Transcribe and align one session into ``OUT/sessions/<id>`` (atomically). Raises on bad input."""
     from corpus.video import read_frame_times, save_frames
 
+    t_load = time.perf_counter()
+    vad, stt = _models(config)  # once per worker process; timed apart from the session's own work
     t0 = time.perf_counter()
     out = Path(out_dir)
     final = out / "sessions" / session.session_id
@@ -229,7 +232,6 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
         speech[a:int((sync.tone_end_s + 0.05) * SAMPLE_RATE)] = 0.0
     if float(np.max(np.abs(speech))) < SILENCE_PEAK:
         raise NoSpeechError(f"{session.audio_path}: the recording is silent (peak < -60 dBFS)")
-    vad, stt = _models(config)
     t_vad = time.perf_counter()
     regions = vad.regions(speech, config.vad)
     t_stt = time.perf_counter()
@@ -275,7 +277,7 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
         "session": session.as_json(), "audio_s": audio_s, "n_utterances": len(rows), "n_regions": len(regions),
         "sync": asdict(sync), "n_frames": int(len(frame_times)) if frame_times is not None else 0,
         "stt_engine": stt.engine, "stt_model": stt.model_name,
-        "timings_s": {"load_sync": t_vad - t0, "vad": t_stt - t_vad, "stt": t_align - t_stt,
+        "timings_s": {"model_load": t0 - t_load, "load_sync": t_vad - t0, "vad": t_stt - t_vad, "stt": t_align - t_stt,
                       "align_write": t_end - t_align, "total": t_end - t0},
     }
     (tmp / "session.json").write_text(json.dumps(info, indent=2), encoding="utf-8")

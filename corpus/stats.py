@@ -167,7 +167,7 @@ def _length_summary(lengths: list[int]) -> dict[str, Any]:
     return {
         "n": len(s),
         "mean": round(statistics.fmean(s), 2),
-        "median": statistics.median(s),
+        "median": round(float(statistics.median(s)), 1),
         "p90": s[min(len(s) - 1, int(0.9 * len(s)))],
         "max": s[-1],
     }
@@ -218,7 +218,10 @@ def corpus_stats(rows: list[CorpusRow], taxonomy: Taxonomy) -> dict[str, Any]:
         "by_training_level": cross(lambda r: r.training_level),
         "by_participant": cross(lambda r: r.participant_id),
         "n_sessions": len({r.session_id for r in rows if r.session_id}),
-        "length_words": {"all": _length_summary([r.n_words for r in rows]), **{t: _length_summary(v) for t, v in sorted(lengths_by_type.items())}},
+        "length_words": {
+            "all": _length_summary([r.n_words for r in rows]),
+            **{t: _length_summary(lengths_by_type[t]) for t in taxonomy.type_names + [UNLABELED] if lengths_by_type.get(t)},
+        },
         "share_action": share(action_ids),
         "share_reward": share(reward_ids),
         "share_action_or_reward": share(action_ids | reward_ids),

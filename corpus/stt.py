@@ -145,7 +145,7 @@ class FasterWhisperTranscriber:
     engine = "faster-whisper"
 
     def __init__(self, model: str | os.PathLike | None = None, *, cpu_threads: int = 1,
-                 compute_type: str = "int8", beam_size: int = 1, bias: bool = True,
+                 compute_type: str = "int8", beam_size: int = 1, bias: bool = False,
                  language: str | None = "en", taxonomy=None) -> None:
         from faster_whisper import WhisperModel
 
@@ -263,7 +263,7 @@ ENGINES = ("faster-whisper", "vosk")
 
 
 def load_transcriber(engine: str = "faster-whisper", model: str | os.PathLike | None = None, *,
-                     bias: bool = True, cpu_threads: int = 1, beam_size: int = 1,
+                     bias: bool = False, cpu_threads: int = 1, beam_size: int = 1,
                      vosk_grammar_words: bool = False) -> Transcriber:
     """Build a :class:`Transcriber` by engine name (``faster-whisper`` or ``vosk``)."""
     if engine == "faster-whisper":

@@ -78,7 +78,7 @@ def detect_sync_tone(audio: np.ndarray, sample_rate: int = SAMPLE_RATE, *, freq_
     # fine onset, around the coarse one
     lo = max(first * hop - int(0.05 * sample_rate), 0)
     hi = min(first * hop + win + int(duration_s * sample_rate) + int(0.05 * sample_rate), x.size)
-    sos = butter(4, [freq_hz - 150, freq_hz + 150], btype="bandpass", fs=sample_rate, output="sos")
+    sos = butter(4, [freq_hz - 80, freq_hz + 80], btype="bandpass", fs=sample_rate, output="sos")
     seg = sosfiltfilt(sos, x[lo:hi].astype(np.float64))
     env = np.abs(hilbert(seg))
     plateau = float(np.median(env[np.argmax(env > 0.5 * env.max()):][: int(0.5 * duration_s * sample_rate)]))

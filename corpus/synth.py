@@ -78,7 +78,7 @@ class SynthConfig:
     """Minimum silence between two utterances."""
     idle_after_s: float = 4.0
     """With nothing happening for this long, the coach praises or chats."""
-    env_id: str = "racetrack-v0"
+    env_id: str = "racetrack-v1"
     width: int = 320
     height: int = 192
 
@@ -96,7 +96,10 @@ class SynthConfig:
 
 # --------------------------------------------------------------------------- driving
 def _make_env(cfg: SynthConfig, level: str):
-    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    # highway-env turns rendering OFF (black frames) when SDL_VIDEODRIVER is "dummy"; SDL's "offscreen"
+    # driver needs no display and keeps rendering on
+    if os.environ.get("SDL_VIDEODRIVER", "dummy") == "dummy":
+        os.environ["SDL_VIDEODRIVER"] = "offscreen"
     os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the environments)

@@ -104,24 +104,44 @@ def _mean_pool(hidden: "torch.Tensor", mask: "torch.Tensor") -> "torch.Tensor":
     return (hidden * m).sum(1) / m.sum(1).clamp(min=1e-9)
 
 
-def build_sentence_encoder(path: Path) -> "torch.nn.Module":
-    """A torch module ``(input_ids, attention_mask) -> (batch, hidden)`` mean-pooled sentence vectors."""
+def build_sentence_encoder(path: Path, pool_layers: Sequence[int] = (-1,)) -> "torch.nn.Module":
+    """A torch module ``(input_ids, attention_mask) -> (batch, hidden * len(pool_layers))``.
+
+    Each chosen layer's token vectors are mean-pooled over the real tokens and the pools are
+    concatenated (``-1`` = last layer, ``0`` = the embedding layer). ``(-1,)`` is the classic
+    sentence-transformers vector; several layers keep more of the lexical signal a frozen encoder
+    otherwise averages away (short commands such as "left" vs "right").
+    """
     import torch
     from transformers import BertModel
 
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.set_verbosity_error()  # the "UNEXPECTED pooler" load report is noise for a sentence encoder
+    hf_logging.disable_progress_bar()
     try:
         bert = BertModel.from_pretrained(str(path), use_safetensors=True, add_pooling_layer=False)
     except Exception as e:  # transformers raises OSError/ValueError/RuntimeError for broken folders
         raise EncoderError(f"{path}: cannot load the BERT encoder ({e})") from None
 
+    layers = tuple(int(i) for i in pool_layers)
+    n_states = bert.config.num_hidden_layers + 1
+    for i in layers:
+        if not -n_states <= i < n_states:
+            raise EncoderError(f"{path}: pool layer {i} out of range for a {n_states - 1}-layer encoder")
+
     class SentenceEncoder(torch.nn.Module):
         def __init__(self, bert: torch.nn.Module) -> None:
             super().__init__()
             self.bert = bert
+            self.layers = layers
 
         def forward(self, input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
-            hidden = self.bert(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
-            return _mean_pool(hidden, attention_mask)
+            if self.layers == (-1,):
+                hidden = self.bert(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
+                return _mean_pool(hidden, attention_mask)
+            states = self.bert(input_ids=input_ids, attention_mask=attention_mask, output_hidden_states=True).hidden_states
+            return torch.cat([_mean_pool(states[i], attention_mask) for i in self.layers], dim=-1)
 
     return SentenceEncoder(bert).eval()
 

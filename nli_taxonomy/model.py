@@ -61,8 +61,10 @@ class ClassifierConfig:
     embedding_dim: int = 384
     hidden_sizes: list[int] = field(default_factory=lambda: [256, 128])
     dropout: float = 0.1
+    pool_layers: list[int] = field(default_factory=lambda: [-1])
+    """Encoder layers whose mean-pooled token vectors are concatenated (-1 = last; 0 = embeddings)."""
     normalize: bool = True
-    """L2-normalise sentence vectors before the MLP (all-MiniLM-L6-v2 is trained that way)."""
+    """L2-normalise each pooled layer vector before the MLP (all-MiniLM-L6-v2 is trained that way)."""
     max_length: int = DEFAULT_MAX_LENGTH
     threshold: float = 0.0
     """Abstain (no-op) when the top softmax probability is below this."""
@@ -121,10 +123,11 @@ def build_head(config: ClassifierConfig) -> "torch.nn.Module":
             self.out_multi = nn.Linear(h2, n)  # sigmoid: every label
             self.drop = nn.Dropout(config.dropout)
             self.normalize = config.normalize
+            self.blocks = len(config.pool_layers)
 
         def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            if self.normalize:
-                x = nn.functional.normalize(x, dim=-1)
+            if self.normalize:  # per pooled layer
+                x = nn.functional.normalize(x.reshape(x.shape[0], self.blocks, -1), dim=-1).reshape(x.shape[0], -1)
             h = self.drop(torch.relu(self.fc1(x)))
             h = self.drop(torch.relu(self.fc2(h)))
             return self.out(h), self.out_multi(h)
@@ -138,16 +141,19 @@ def _softmax(z: np.ndarray) -> np.ndarray:
     return e / e.sum(axis=-1, keepdims=True)
 
 
-def head_forward_numpy(w: dict[str, np.ndarray], x: np.ndarray, normalize: bool) -> tuple[np.ndarray, np.ndarray]:
+def head_forward_numpy(
+    w: dict[str, np.ndarray], x: np.ndarray, normalize: bool, blocks: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
     """The head in numpy (eval mode): ``(softmax probabilities, sigmoid probabilities)``."""
     x = x.astype(np.float32, copy=False)
     if normalize:
-        x = x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+        xb = x.reshape(x.shape[0], blocks, -1)
+        x = (xb / np.maximum(np.linalg.norm(xb, axis=-1, keepdims=True), 1e-12)).reshape(x.shape[0], -1)
     h = np.maximum(x @ w["fc1.weight"].T + w["fc1.bias"], 0.0)
     h = np.maximum(h @ w["fc2.weight"].T + w["fc2.bias"], 0.0)
     logits = h @ w["out.weight"].T + w["out.bias"]
     multi = h @ w["out_multi.weight"].T + w["out_multi.bias"]
-    return _softmax(logits), 1.0 / (1.0 + np.exp(-multi))
+    return _softmax(logits), 0.5 * (1.0 + np.tanh(0.5 * multi))  # sigmoid without exp overflow
 
 
 @dataclass
@@ -209,7 +215,9 @@ class InstructionClassifier:
         try:
             from nli_taxonomy.onnx_runtime import OrtSentenceEncoder
 
-            self._ort = OrtSentenceEncoder(self.encoder_dir, self.quantize, self.num_threads, self.config.max_length)
+            self._ort = OrtSentenceEncoder(
+                self.encoder_dir, self.quantize, self.num_threads, self.config.max_length, self.config.pool_layers
+            )
             return True
         except (ImportError, RuntimeError) as e:
             if self.backend == "onnx":
@@ -229,14 +237,14 @@ class InstructionClassifier:
 
             torch.set_num_threads(self.num_threads)
         if self._encoder_module is None:
-            self._encoder_module = build_sentence_encoder(self.encoder_dir)
+            self._encoder_module = build_sentence_encoder(self.encoder_dir, self.config.pool_layers)
         if self._tokenizer is None:
             self._tokenizer = load_tokenizer(self.encoder_dir, self.config.max_length)
         self._encoder_module.eval()
         return embed_torch(self._encoder_module, self._tokenizer, texts, batch_size)
 
     def scores_from_embeddings(self, emb: np.ndarray) -> Scores:
-        probs, multi = head_forward_numpy(self.head_weights, emb, self.config.normalize)
+        probs, multi = head_forward_numpy(self.head_weights, emb, self.config.normalize, len(self.config.pool_layers))
         return Scores(probs, multi)
 
     def predict_scores(self, texts: Sequence[str], batch_size: int = 64) -> Scores:

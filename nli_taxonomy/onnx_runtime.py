@@ -31,23 +31,27 @@ def cache_root() -> Path:
     return Path(os.environ.get("NLI_COACH_CACHE", Path.home() / ".cache" / "nli-coach")).expanduser()
 
 
-def encoder_fingerprint(encoder_dir: Path) -> str:
+def encoder_fingerprint(encoder_dir: Path, pool_layers: Sequence[int] = (-1,)) -> str:
     """A key that changes when the encoder's weights change (path, size and mtime of the safetensors)."""
     w = (encoder_dir / "model.safetensors").resolve()
     st = w.stat()
-    return hashlib.sha1(f"{w}|{st.st_size}|{st.st_mtime_ns}|opset{OPSET}".encode()).hexdigest()[:16]
+    layers = ",".join(str(int(i)) for i in pool_layers)
+    return hashlib.sha1(f"{w}|{st.st_size}|{st.st_mtime_ns}|opset{OPSET}|pool{layers}".encode()).hexdigest()[:16]
 
 
-def onnx_path(encoder_dir: Path, quantize: bool) -> Path:
-    return cache_root() / "onnx" / encoder_fingerprint(encoder_dir) / ("encoder.int8.onnx" if quantize else "encoder.onnx")
+def onnx_path(encoder_dir: Path, quantize: bool, pool_layers: Sequence[int] = (-1,)) -> Path:
+    name = "encoder.int8.onnx" if quantize else "encoder.onnx"
+    return cache_root() / "onnx" / encoder_fingerprint(encoder_dir, pool_layers) / name
 
 
-def export_encoder(encoder_dir: Path, quantize: bool = True, out: Path | None = None) -> Path:
+def export_encoder(
+    encoder_dir: Path, quantize: bool = True, out: Path | None = None, pool_layers: Sequence[int] = (-1,)
+) -> Path:
     """Export ``encoder_dir`` (BERT + mean pooling) to ONNX with dynamic batch and sequence axes.
 
     Returns the cached file (made only if missing). Writes are atomic (tmp file + ``os.replace``).
     """
-    target = out or onnx_path(encoder_dir, quantize)
+    target = out or onnx_path(encoder_dir, quantize, pool_layers)
     if target.is_file():
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -61,7 +65,7 @@ def export_encoder(encoder_dir: Path, quantize: bool = True, out: Path | None = 
 
         from nli_taxonomy.encoder import build_sentence_encoder
 
-        enc = build_sentence_encoder(encoder_dir)
+        enc = build_sentence_encoder(encoder_dir, pool_layers)
         ids = torch.ones(2, 8, dtype=torch.long)
         log.info("exporting %s to ONNX (once) -> %s", encoder_dir, fp32)
         fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=fp32.parent)
@@ -117,12 +121,19 @@ class OrtSentenceEncoder:
         max_length: truncation length in tokens.
     """
 
-    def __init__(self, encoder_dir: Path, quantize: bool = True, num_threads: int = 0, max_length: int = 128) -> None:
+    def __init__(
+        self,
+        encoder_dir: Path,
+        quantize: bool = True,
+        num_threads: int = 0,
+        max_length: int = 128,
+        pool_layers: Sequence[int] = (-1,),
+    ) -> None:
         import onnxruntime as ort
 
         self.encoder_dir = encoder_dir
         self.quantize = quantize
-        self.path = export_encoder(encoder_dir, quantize)
+        self.path = export_encoder(encoder_dir, quantize, pool_layers=pool_layers)
         self.tokenizer = load_tokenizer(encoder_dir, max_length)
         so = ort.SessionOptions()
         so.intra_op_num_threads = num_threads
@@ -134,7 +145,7 @@ class OrtSentenceEncoder:
         except Exception as e:  # a truncated cache file: rebuild it once
             log.warning("%s: unreadable ONNX cache (%s); re-exporting", self.path, e)
             self.path.unlink(missing_ok=True)
-            self.path = export_encoder(encoder_dir, quantize)
+            self.path = export_encoder(encoder_dir, quantize, pool_layers=pool_layers)
             self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
 
     def embed(self, texts: Sequence[str], batch_size: int = 64) -> np.ndarray:

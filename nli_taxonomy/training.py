@@ -51,6 +51,8 @@ class TrainingArguments:
     """Stop after this many epochs without a better validation score (default: 30 frozen, 2 finetune)."""
     seed: int = 0
     max_length: int = DEFAULT_MAX_LENGTH
+    pool_layers: list[int] = field(default_factory=lambda: [-1])
+    """Encoder layers whose mean pools are concatenated as the sentence vector (-1 = last layer)."""
     min_coverage: float = 0.95
     """Abstention thresholds are the strictest that still act on this share of the validation split."""
     log_every: int | None = None
@@ -98,9 +100,16 @@ class TrainResult:
 class EmbeddingCache:
     """Sentence vectors of a frozen encoder, computed once per distinct text (PyTorch, fp32)."""
 
-    def __init__(self, encoder: str | Path = BUNDLED_MINILM, max_length: int = DEFAULT_MAX_LENGTH, batch_size: int = 64):
+    def __init__(
+        self,
+        encoder: str | Path = BUNDLED_MINILM,
+        max_length: int = DEFAULT_MAX_LENGTH,
+        batch_size: int = 64,
+        pool_layers: Sequence[int] = (-1,),
+    ):
         self.encoder_dir = resolve_encoder(encoder)
         self.max_length = max_length
+        self.pool_layers = tuple(pool_layers)
         self.batch_size = batch_size
         self._vectors: dict[str, np.ndarray] = {}
         self._module = None
@@ -114,13 +123,13 @@ class EmbeddingCache:
 
             t0 = time.perf_counter()
             if self._module is None:
-                self._module = build_sentence_encoder(self.encoder_dir)
+                self._module = build_sentence_encoder(self.encoder_dir, self.pool_layers)
                 self._tokenizer = load_tokenizer(self.encoder_dir, self.max_length)
             vecs = embed_torch(self._module, self._tokenizer, missing, self.batch_size)
             self._vectors.update(zip(missing, vecs))
             self.seconds += time.perf_counter() - t0
         if not texts:
-            return np.zeros((0, encoder_hidden_size(self.encoder_dir)), np.float32)
+            return np.zeros((0, encoder_hidden_size(self.encoder_dir) * len(self.pool_layers)), np.float32)
         return np.stack([self._vectors[t] for t in texts])
 
 
@@ -175,7 +184,8 @@ def train_classifier(
         taxonomy,
         encoder=args.encoder,
         mode=args.mode,
-        embedding_dim=encoder_hidden_size(encoder_dir),
+        embedding_dim=encoder_hidden_size(encoder_dir) * len(args.pool_layers),
+        pool_layers=list(args.pool_layers),
         hidden_sizes=list(args.hidden_sizes),
         dropout=args.dropout,
         max_length=args.max_length,
@@ -194,7 +204,12 @@ def train_classifier(
 
     t_embed = 0.0
     if args.mode == "frozen":
-        cache = embeddings if embeddings is not None else EmbeddingCache(encoder_dir, args.max_length)
+        cache = embeddings if embeddings is not None else EmbeddingCache(encoder_dir, args.max_length, pool_layers=args.pool_layers)
+        if cache.pool_layers != tuple(args.pool_layers) or cache.max_length != args.max_length:
+            raise ValueError(
+                f"the embedding cache pools layers {cache.pool_layers} at max_length {cache.max_length}, "
+                f"the arguments ask for {tuple(args.pool_layers)} at {args.max_length}"
+            )
         t0 = time.perf_counter()
         x_tr = torch.from_numpy(cache(train.texts))
         x_va = torch.from_numpy(cache(validation.texts))
@@ -204,7 +219,7 @@ def train_classifier(
     else:
         from nli_taxonomy.encoder import build_sentence_encoder, load_tokenizer, tokenize
 
-        encoder_module = build_sentence_encoder(encoder_dir)
+        encoder_module = build_sentence_encoder(encoder_dir, args.pool_layers)
         tokenizer = load_tokenizer(encoder_dir, args.max_length)
         params = [
             {"params": head.parameters(), "lr": args.lr},
@@ -262,7 +277,7 @@ def train_classifier(
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += loss.item() * len(idx)
         val_loss, val_acc = evaluate()
         improved = (val_acc, -val_loss) > (best[0], -best[1])
         if improved:

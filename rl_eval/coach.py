@@ -56,10 +56,12 @@ class CoachConfig:
     """chance the coach lets a situation pass without a word"""
     praise_every_s: float = 3.0
     """how often a good stretch of driving earns a reward utterance"""
-    lateral_tol_m: float = 0.7
+    lateral_tol_m: float = 1.0
     """lane offset beyond which a steering correction is warranted"""
     steer_margin: float = 0.12
     """how far (in steer units) the agent's steer must be from a good driver's before the coach says so"""
+    kinds: str = "all"
+    """which intents the coach voices: all | actions | rewards"""
     taxonomy_profile: str | None = "racetrack"
     """taxonomy environment profile for the commands (racetrack: firmer steering)"""
     voice: str = "default"
@@ -78,6 +80,8 @@ class CoachConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.kinds not in ("all", "actions", "rewards"):
+            raise ValueError(f"CoachConfig.kinds: expected all, actions or rewards, got {self.kinds!r}")
         if self.channel not in CHANNELS:
             raise ValueError(f"CoachConfig.channel: unknown channel {self.channel!r}; expected one of {CHANNELS}")
         for k in ("drop_prob", "mislabel_prob", "silence_prob"):
@@ -290,8 +294,8 @@ class SimulatedCoach:
         left = self.taxonomy.subtype("turn_left").implementation.steer
         right = self.taxonomy.subtype("turn_right").implementation.steer
         bend = abs(float(env.road_ahead((10.0,))[0])) > 0.15
-        off = abs(lat) > self.cfg.lateral_tol_m or abs(np.degrees(he)) > 8.0
-        if bend or off:
+        off = abs(lat) > self.cfg.lateral_tol_m or abs(np.degrees(he)) > 10.0
+        if off or (bend and abs(ref - steer) > 2 * self.cfg.steer_margin):
             if ref < steer - self.cfg.steer_margin and abs(left - ref) < abs(steer - ref):
                 return "turn_left"
             if ref > steer + self.cfg.steer_margin and abs(right - ref) < abs(steer - ref):
@@ -302,7 +306,7 @@ class SimulatedCoach:
                 return "go_straight"
         if gap < 12.0 and speed > p.s_min_mps:
             return "slow_down"
-        if speed < p.s_min_mps - 0.5 and gap > 15.0:
+        if speed < 0.5 * p.s_min_mps and gap > 15.0:
             return "speed_up"
         if speed > p.s_max_mps - 0.5 or (bend and speed > p.s_target_mps + 1.0):
             return "slow_down"
@@ -324,6 +328,10 @@ class SimulatedCoach:
         hz = env.task.policy_hz
         if self.active and not self._pending and step - self._last_spoken >= self.cfg.min_gap_s * hz:
             intent = self.intent(env, info, agent_action)
+            if intent is not None and self.cfg.kinds != "all":
+                is_action = self.taxonomy.subtype(intent).implementation.is_action
+                if (self.cfg.kinds == "rewards") == is_action:
+                    intent = None
             if intent is not None:
                 if self.rng.random() < self.cfg.silence_prob:
                     self.stats.silent += 1

@@ -83,8 +83,7 @@ class VoiceInstructionWrapper(gym.Wrapper):
         agent_action = np.asarray(action, dtype=np.float64).reshape(-1)
         overridden = self._override is not None and self.t < self._override_until
         if overridden:
-            lo, hi = self.action_space.low, self.action_space.high
-            executed = self._override.apply(np.clip(agent_action, lo, hi)).astype(np.float32)
+            executed = override_action(self._override, agent_action, self.action_space.low, self.action_space.high)
         else:
             executed = action
         obs, reward, terminated, truncated, info = self.env.step(executed)
@@ -113,6 +112,27 @@ class VoiceInstructionWrapper(gym.Wrapper):
         self.global_step += 1
         self._last_obs = obs
         return obs, reward, terminated, truncated, info
+
+
+def override_action(cmd: ActionOverride, agent_action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """a_h: the agent's action with the commanded components replaced (what the agent learns from).
+
+    The env clips it to exactly ``cmd.apply(clip(agent_action))``. Uncommanded components keep the
+    agent's raw (unclipped) sample: replacing them by their clipped values would teach the Gaussian
+    policy to put its mean on the box edge (brake = 0 exactly), which slowly makes it brake.
+    """
+    raw = np.asarray(agent_action, dtype=np.float64).reshape(3)
+    clipped = np.clip(raw, low, high)
+    a = raw.copy()
+    if cmd.steer is not None:
+        a[0] = cmd.steer
+    if cmd.throttle_delta is not None:
+        a[1] = np.clip(clipped[1] + cmd.throttle_delta, low[1], high[1])
+    if cmd.brake is not None:
+        a[2] = cmd.brake
+        if cmd.brake > 0:
+            a[1] = min(raw[1], 0.0)
+    return a.astype(np.float32)
 
 
 def save_override_log(rows: list[dict[str, Any]], path) -> None:

@@ -112,7 +112,7 @@ def test_builder_is_deterministic_and_matches_the_shipped_files(tmp_path):
     assert stats["exact_duplicates_removed"] + stats["near_duplicates_removed"] > 0
 
 
-def test_builder_keeps_similar_items_in_one_split(tmp_path, tax):
+def test_builder_keeps_similar_items_in_one_split(tmp_path):
     src = tmp_path / "src"
     src.mkdir()
     lines = ["Take a left.", "take a left take a left", "Um, take a LEFT!", "your on the grass | mistake"]
@@ -193,3 +193,37 @@ def test_sources_exist_and_import_is_light():
     code = "import sys, corpus.instructions; print('datasets' in sys.modules, 'torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False"]
+
+
+def test_similarity_join_matches_brute_force():
+    import random
+
+    from corpus.build_instruction_corpus import _jaccard, _similar_pairs
+
+    rng = random.Random(0)
+    vocab = [f"w{i}" for i in range(12)]
+    sets = [frozenset(rng.sample(vocab, rng.randint(1, 8))) for _ in range(300)]
+    for t in (0.5, 0.8, 0.9, 1.0):
+        brute = [(i, j) for i in range(len(sets)) for j in range(i + 1, len(sets)) if _jaccard(sets[i], sets[j]) >= t]
+        assert _similar_pairs(sets, t) == brute, t
+
+
+def test_dedup_key_drops_case_punctuation_apostrophes_and_fillers():
+    assert dedup_key("Um, you're on the SIDEWALK!") == dedup_key("youre on the sidewalk")
+    assert dedup_key("Uh...") == "uh"  # filler-only speech keeps its words
+    assert dedup_key("OK, alright") == dedup_key("okay all right")
+    assert dedup_key("take left") != dedup_key("take right")
+
+
+def test_check_and_report_cli(tmp_path, capsys):
+    from corpus.build_instruction_corpus import main
+
+    out = tmp_path / "corpus"
+    assert main(["--out", str(out), "--seed", "13"]) == 0
+    assert main(["--out", str(out), "--check", "--report", str(tmp_path / "report")]) == 0
+    md = (tmp_path / "report" / "instruction_corpus.md").read_text()
+    assert "reproduces the shipped files byte for byte" in md and "| none |" in md
+    assert (tmp_path / "report" / "counts_per_subtype.png").stat().st_size > 1000
+    _append(out / "test.jsonl", "")  # a blank line is a byte change: --check must notice it
+    assert main(["--out", str(out), "--check"]) == 1
+    assert "test.jsonl differ from a fresh build" in capsys.readouterr().err

@@ -99,7 +99,8 @@ async function loadQueue() {
 function showProgress(p) {
   const done = p.labeled + p.skipped;
   $("progress-bar").style.width = (p.total ? (100 * done / p.total) : 0) + "%";
-  $("progress-text").textContent = `${p.labeled} labeled · ${p.skipped} skipped · ${p.remaining} to go (of ${p.total})`;
+  $("progress-text").textContent = `${p.labeled}/${p.total} labeled · ${p.skipped} skipped`;
+  $("progress-text").title = `${p.remaining} to go; ${p.labeled_by_anyone} labeled by anyone; annotators: ${p.annotators.join(", ")}`;
 }
 
 function itemFromHash() {
@@ -163,8 +164,11 @@ function setMedia(item) {
   const img = $("thumb"), vid = $("clip"), au = $("audio");
   img.hidden = !item.image_url;
   if (item.image_url) img.src = item.image_url; else img.removeAttribute("src");
-  vid.hidden = !item.video_url;
+  // the reaction frame is the main picture; the clip around the utterance is one click away
+  S.showClip = !item.image_url && !!item.video_url;
   if (item.video_url) vid.src = item.video_url; else vid.removeAttribute("src");
+  $("clip-toggle").hidden = !(item.image_url && item.video_url);
+  showClip(S.showClip);
   $("no-frame").hidden = !!(item.image_url || item.video_url);
   if (item.audio_url) { au.src = item.audio_url; au.hidden = false; } else { au.removeAttribute("src"); au.hidden = true; }
   $("no-audio").hidden = !!item.audio_url;
@@ -181,6 +185,15 @@ function setMedia(item) {
   $("meta").innerHTML = meta.join("");
 }
 
+function showClip(on) {
+  const item = S.item;
+  S.showClip = on;
+  $("clip").hidden = !(on && item.video_url);
+  $("thumb").hidden = !item.image_url || (on && !!item.video_url);
+  $("clip-toggle").textContent = on ? "Frame" : "Clip";
+  if (!on) $("clip").pause();
+}
+
 function currentLabels() {
   const m = S.item && S.item.mine;
   return m && m.status === "labeled" ? m.labels.slice() : [];
@@ -191,9 +204,15 @@ function ordered(labels) {
   return labels.slice().sort((a, b) => order.indexOf(a) - order.indexOf(b));
 }
 
+// Every user action runs in order, one at a time: fast typing ("2" then "e") never loses a click,
+// and "label then next" saves before it moves.
+S.chain = Promise.resolve();
+function act(fn) {
+  S.chain = S.chain.then(fn).catch((e) => toast(e.message, true));
+  return S.chain;
+}
+
 async function send(path, body, what) {
-  if (S.busy) return null;
-  S.busy = true;
   try {
     const r = await api(path, { ...body, annotator: S.annotator, event_id: uid() });
     if (r.item) renderItem(r.item, false);
@@ -203,35 +222,39 @@ async function send(path, body, what) {
   } catch (e) {
     toast(e.message, true);
     return null;
-  } finally {
-    S.busy = false;
   }
 }
 
-async function toggleLabel(id) {
-  if (!S.item) return;
-  const cur = currentLabels();
-  const i = cur.indexOf(id);
-  if (i >= 0) cur.splice(i, 1); else cur.push(id);
-  const labels = ordered(cur);
-  await send(`/api/items/${encodeURIComponent(S.item.item_id)}/label`, { labels, note: $("note").value || null },
-    labels.length ? "saved: " + labels.map((l) => S.names[l]).join(" + ") : "label cleared");
+function toggleLabel(id) {
+  return act(async () => {
+    if (!S.item) return;
+    const cur = currentLabels();
+    const i = cur.indexOf(id);
+    if (i >= 0) cur.splice(i, 1); else cur.push(id);
+    const labels = ordered(cur);
+    await send(`/api/items/${encodeURIComponent(S.item.item_id)}/label`, { labels, note: $("note").value || null },
+      labels.length ? "saved: " + labels.map((l) => S.names[l]).join(" + ") : "label cleared");
+  });
 }
 
-async function acceptSuggestion() {
+function acceptSuggestion() { return act(acceptSuggestionNow); }
+async function acceptSuggestionNow() {
   if (!S.item || !S.item.suggestion || !S.item.suggestion.labels.length) return;
   const labels = ordered(S.item.suggestion.labels);
   await send(`/api/items/${encodeURIComponent(S.item.item_id)}/label`, { labels, note: $("note").value || null },
     "saved (model's suggestion): " + labels.map((l) => S.names[l]).join(" + "));
 }
 
-async function skipItem() {
-  if (!S.item) return;
-  const r = await send(`/api/items/${encodeURIComponent(S.item.item_id)}/skip`, { note: $("note").value || null }, "skipped");
-  if (r) await move(1);
+function skipItem() {
+  return act(async () => {
+    if (!S.item) return;
+    const r = await send(`/api/items/${encodeURIComponent(S.item.item_id)}/skip`, { note: $("note").value || null }, "skipped");
+    if (r) await moveNow(1);
+  });
 }
 
-async function saveNote() {
+function saveNote() { return act(saveNoteNow); }
+async function saveNoteNow() {
   if (!S.item || !S.item.mine) return; // a note on an unlabeled item goes with its first label
   const m = S.item.mine;
   if (($("note").value || "") === (m.note || "")) return;
@@ -240,7 +263,8 @@ async function saveNote() {
   await send(`/api/items/${encodeURIComponent(S.item.item_id)}/${path}`, body, "note saved");
 }
 
-async function saveTranscript() {
+function saveTranscript() { return act(saveTranscriptNow); }
+async function saveTranscriptNow() {
   if (!S.item) return;
   const text = $("transcript").value.trim();
   if (!text || text === S.item.text) return;
@@ -249,7 +273,8 @@ async function saveTranscript() {
   if (r) { $("transcript").value = r.item.text; renderItem(r.item, false); }
 }
 
-async function undo() {
+function undo() { return act(undoNow); }
+async function undoNow() {
   try {
     const r = await api("/api/undo", { annotator: S.annotator, scope: "annotate", event_id: uid() });
     if (!r.item_id) { toast("nothing to undo"); return; }
@@ -259,7 +284,8 @@ async function undo() {
   } catch (e) { toast(e.message, true); }
 }
 
-async function move(step) {
+function move(step) { return act(() => moveNow(step)); }
+async function moveNow(step) {
   if (!S.queue.length) return;
   const n = S.idx + step;
   if (n < 0 || n >= S.queue.length) { toast(step > 0 ? "last item: all done? see the progress bar" : "first item"); return; }
@@ -367,7 +393,8 @@ async function loadAgreement() {
 // ---------------------------------------------------------------- start
 async function main() {
   S.config = await api("/api/config");
-  $("dataset-name").textContent = `${S.config.dataset} · ${S.config.n_items} utterances`;
+  $("dataset-name").textContent = S.config.dataset;
+  $("dataset-name").title = `${S.config.n_items} utterances`;
   const sel = $("order");
   for (const o of S.config.orders) {
     const opt = document.createElement("option");
@@ -384,6 +411,7 @@ async function main() {
 
   document.addEventListener("keydown", onKey);
   $("play").onclick = () => playAudio(false);
+  $("clip-toggle").onclick = () => showClip(!S.showClip);
   $("replay").onclick = () => playAudio(true);
   $("prev").onclick = () => move(-1);
   $("next").onclick = $("next-big").onclick = () => move(1);

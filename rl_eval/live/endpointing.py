@@ -42,6 +42,9 @@ class EndpointerOptions:
     """Audio kept from before the opening frame (Silero opens a frame or two late)."""
     max_utterance_s: float = 8.0
     """An utterance is force-closed at this length (a coach talking without pause, or steady noise)."""
+    floor_dbfs: float = -70.0
+    """Frames whose peak is below this are silence without asking Silero (speech never is): hours
+    of a muted input cost next to nothing, which keeps the listener off the training's CPU."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.threshold < 1.0:
@@ -157,8 +160,13 @@ class StreamingEndpointer:
         if k == 0:
             return []
         frames = buf[:k * FRAME_SAMPLES].reshape(k, FRAME_SAMPLES)
-        probs = self._probs(frames)
         o = self.options
+        loud = np.abs(frames).max(axis=1) >= 10.0 ** (o.floor_dbfs / 20.0)
+        probs = np.zeros(k, np.float64)
+        if loud.all():
+            probs = self._probs(frames)
+        elif loud.any():
+            probs[loud] = self._probs(np.ascontiguousarray(frames[loud]))
         neg = o.neg_threshold if o.neg_threshold is not None else max(o.threshold - 0.15, 0.01)
         sil_frames = int(np.ceil(o.min_silence_ms / 1000.0 / FRAME_S))
         max_frames = int(o.max_utterance_s / FRAME_S)

@@ -61,6 +61,10 @@ class ShortWindowOptions:
     """Output is dropped when Whisper's no-speech probability is above this AND the mean log
     probability is below ``log_prob_threshold`` (faster-whisper's rule): noise gives no words."""
     log_prob_threshold: float = -1.0
+    no_speech_only_threshold: float = 0.8
+    """Output is dropped whenever the no-speech probability is above this, whatever the log
+    probability: on silence the short window says "you" with p(no speech) = 0.99; espeak-ng
+    commands score <= 0.37 (measured), noise 0.6-0.8."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_window_s <= 30.0:
@@ -171,7 +175,8 @@ class ShortWindowWhisperTranscriber:
         tokens = [t for t in res.sequences_ids[0] if t != self._tok.eot]
         n_tok = max(len(tokens), 1)
         avg_logprob = float(res.scores[0]) * (n_tok ** 1.0) / (n_tok + 1)  # length_penalty 1 (CT2 default)
-        if res.no_speech_prob > o.no_speech_threshold and avg_logprob < o.log_prob_threshold:
+        if (res.no_speech_prob > o.no_speech_only_threshold
+                or (res.no_speech_prob > o.no_speech_threshold and avg_logprob < o.log_prob_threshold)):
             log.debug("no speech (p=%.2f, avg_logprob=%.2f): dropped", res.no_speech_prob, avg_logprob)
             return []
         pieces = self._split_segments(tokens, speech_end_s)
@@ -185,7 +190,7 @@ class ShortWindowWhisperTranscriber:
             prev = key
             words: tuple[Word, ...] = ()
             if self.word_timestamps:
-                words = self._align(toks, encoded, n_frames, offset_s)
+                words = self._align(toks, encoded, n_frames, offset_s, speech_end_s - offset_s)
             out.append(Segment(max(start_s - offset_s, 0.0), max(min(end_s, speech_end_s) - offset_s, 0.0),
                                text, words))
         return out
@@ -215,7 +220,7 @@ class ShortWindowWhisperTranscriber:
             segs.append((start if start is not None else 0.0, speech_end_s, cur))
         return [s for s in segs if s[0] < speech_end_s - 0.1]
 
-    def _align(self, toks: list[int], encoded, n_frames: int, offset_s: float) -> tuple[Word, ...]:
+    def _align(self, toks: list[int], encoded, n_frames: int, offset_s: float, dur_s: float) -> tuple[Word, ...]:
         try:
             aligned = self._wm.find_alignment(self._tok, [toks], encoded, n_frames)
         except Exception as e:  # alignment is a nicety; never lose the transcript over it
@@ -224,9 +229,10 @@ class ShortWindowWhisperTranscriber:
         words = []
         for w in aligned[0] if aligned else []:
             text = w["word"].strip()
-            if text:
-                words.append(Word(text, max(float(w["start"]) - offset_s, 0.0),
-                                  max(float(w["end"]) - offset_s, 0.0), float(w["probability"])))
+            if text:  # times on the clip's clock, clamped to it (the last word tends to run into the padding)
+                start = min(max(float(w["start"]) - offset_s, 0.0), dur_s)
+                end = min(max(float(w["end"]) - offset_s, start), dur_s)
+                words.append(Word(text, start, end, float(w["probability"])))
         return tuple(words)
 
     @property

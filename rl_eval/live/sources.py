@@ -108,6 +108,11 @@ class ArraySource(AudioSource):
     def duration_s(self) -> float:
         return self.audio.size / SAMPLE_RATE
 
+    @property
+    def started_at(self) -> float | None:
+        """``time.monotonic()`` of sample 0 (set by ``open``): maps the audio clock to wall time."""
+        return self._t0
+
     def open(self) -> None:
         self._t0 = time.monotonic()
         self._pos = 0
@@ -233,7 +238,7 @@ class MicrophoneSource(AudioSource):
     def __init__(self, device: int | str | None = None, *, chunk_s: float = CHUNK_S, max_buffer_s: float = 10.0,
                  stall_s: float = 2.0) -> None:
         super().__init__()
-        self.device = device
+        self.device = int(device) if isinstance(device, str) and device.strip().isdigit() else device
         self.chunk_s = chunk_s
         self.stall_s = stall_s
         self._q: "queue.Queue[tuple[np.ndarray, float]]" = queue.Queue(maxsize=max(int(max_buffer_s / chunk_s), 1))

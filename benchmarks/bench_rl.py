@@ -1,0 +1,127 @@
+"""RL harness benchmarks (re-runnable; numbers on a shared machine read slow: say so).
+
+1. Observation: highway-env's pandas ``KinematicObservation.observe()`` vs our numpy
+   ``kinematics_features`` on the same states (target: >= 5x faster).
+2. Env steps/s: stock ``racetrack-v0`` (Kinematics observation) vs our task env, empty and with 3 cars.
+3. Training env steps/s: our PPO vs stable-baselines3 PPO on the same env and budget (target: ours >= SB3).
+4. Optionally (``--compare CONFIG``): wall time of a full ``nli rl compare`` and its targets.
+
+    .venv/bin/python benchmarks/bench_rl.py --out reports/bench_rl
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def bench_observation(n: int = 2000) -> dict:
+    from highway_env.envs.common.observation import KinematicObservation
+
+    from rl_eval.envs import make_env
+    from rl_eval.envs.observation import KINEMATIC_FEATURES, kinematics_features
+
+    env = make_env("avoidance")
+    env.reset(seed=0)
+    ref = KinematicObservation(env, features=list(KINEMATIC_FEATURES), vehicles_count=3)
+    fr = None
+    t_pd = t_np = 0.0
+    for i in range(n):
+        if i % 200 == 0:
+            env.reset(seed=i)
+            ref = KinematicObservation(env, features=list(KINEMATIC_FEATURES), vehicles_count=3)
+            from rl_eval.envs.observation import default_features_range
+
+            fr = default_features_range(env)
+        env.step(np.array([0.0, 0.6, 0.0]))
+        t0 = time.perf_counter()
+        a = ref.observe()
+        t1 = time.perf_counter()
+        b = kinematics_features(env, KINEMATIC_FEATURES, 3, fr)
+        t2 = time.perf_counter()
+        t_pd += t1 - t0
+        t_np += t2 - t1
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    return {"pandas_us": 1e6 * t_pd / n, "numpy_us": 1e6 * t_np / n, "speedup": t_pd / t_np}
+
+
+def bench_env(n: int = 3000) -> dict:
+    import gymnasium as gym
+    import highway_env  # noqa: F401
+
+    from rl_eval.envs import make_env
+
+    out = {}
+    for cars in (0, 3):
+        stock = gym.make("racetrack-v0", config={"observation": {"type": "Kinematics", "vehicles_count": 3}, "other_vehicles": cars}).unwrapped
+        ours = make_env("full_lap", other_vehicles=cars)
+        for name, env, act in (("stock_racetrack_v0", stock, np.array([0.0])), ("ours", ours, np.array([0.0, 0.6, 0.0]))):
+            env.reset(seed=0)
+            t0 = time.perf_counter()
+            for i in range(n):
+                _, _, te, tr, _ = env.step(act)
+                if te or tr:
+                    env.reset(seed=i)
+            out[f"{name}_{cars}cars_steps_per_s"] = n / (time.perf_counter() - t0)
+    return out
+
+
+def bench_training(steps: int = 8192) -> dict:
+    import torch
+
+    from rl_eval.algos.ppo import PPOConfig, train
+    from rl_eval.envs import make_env
+
+    torch.set_num_threads(1)
+    env = make_env("full_lap")
+    t0 = time.perf_counter()
+    train(env, PPOConfig(total_timesteps=steps, num_steps=1024, num_minibatches=8, update_epochs=8, seed=1))
+    ours = steps / (time.perf_counter() - t0)
+    from stable_baselines3 import PPO
+
+    env = make_env("full_lap")
+    model = PPO("MlpPolicy", env, n_steps=1024, batch_size=128, n_epochs=8, seed=1, device="cpu", verbose=0)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    sb3 = steps / (time.perf_counter() - t0)
+    return {"ours_ppo_steps_per_s": ours, "sb3_ppo_steps_per_s": sb3, "ratio": ours / sb3, "steps": steps,
+            "note": "same env (nli/FullLap-v0), rollout 1024, 8 epochs x 8 minibatches of 128, 1 torch thread"}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="reports/bench_rl")
+    ap.add_argument("--steps", type=int, default=8192, help="training steps for the PPO vs SB3 comparison")
+    ap.add_argument("--compare", default=None, help="also time `nli rl compare --config CONFIG`")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    res = {"load_average": os.getloadavg(), "cpus": os.cpu_count()}
+    res["observation"] = bench_observation()
+    print("observation", res["observation"], flush=True)
+    res["env"] = bench_env()
+    print("env", res["env"], flush=True)
+    res["training"] = bench_training(args.steps)
+    print("training", res["training"], flush=True)
+    if args.compare:
+        from rl_eval.experiment import load_config, run_experiment
+        from rl_eval.report import aggregate, gain_summary, write_report
+
+        t0 = time.perf_counter()
+        results = run_experiment(load_config(args.compare), out / "compare", workers=args.workers)
+        res["compare"] = {"config": args.compare, "wall_s": time.perf_counter() - t0, "targets": gain_summary(aggregate(results))}
+        write_report(out / "compare")
+        print("compare", res["compare"], flush=True)
+    res["load_average_end"] = os.getloadavg()
+    (out / "bench_rl.json").write_text(json.dumps(res, indent=2))
+    print(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()

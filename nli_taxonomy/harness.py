@@ -1,0 +1,141 @@
+"""One evaluation run: the trained model and the baselines on the same split, plus k-fold CV.
+
+Builds the report dict that :mod:`nli_taxonomy.report` renders; ``nli evaluate``, the notebook and
+``benchmarks/bench_classifier.py`` all go through :func:`run_evaluation`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from nli_taxonomy.baselines import KeywordMatcher, TfidfLogReg
+from nli_taxonomy.data import LabeledExamples, load_labeled_splits, pick_split
+from nli_taxonomy.evaluation import Predictions, cross_validate, evaluate_predictions
+from nli_taxonomy.model import InstructionClassifier
+from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
+from nli_taxonomy.training import EmbeddingCache, TrainingArguments, train_classifier
+
+log = logging.getLogger("nli_taxonomy")
+MODEL_NAME = "bert_mlp"
+
+
+def _training_args_of(clf: InstructionClassifier) -> TrainingArguments:
+    known = {f.name for f in dataclasses.fields(TrainingArguments)}
+    saved = {k: v for k, v in (clf.config.training or {}).items() if k in known}
+    saved.setdefault("encoder", clf.config.encoder)
+    return TrainingArguments(**saved)
+
+
+def run_evaluation(
+    model: str | Path | InstructionClassifier | None = None,
+    data: Any = None,
+    split: str = "test",
+    *,
+    taxonomy: Taxonomy | None = None,
+    folds: int = 0,
+    baselines: bool = True,
+    baseline_train: Any = None,
+    n_boot: int = 1000,
+    seed: int = 0,
+    backend: str = "auto",
+) -> dict[str, Any]:
+    """Score ``model`` (a directory, a loaded classifier, or ``None`` for the shipped default).
+
+    Args:
+        data: labelled data (see :func:`nli_taxonomy.data.load_labeled_splits`; ``None`` = shipped corpus).
+        split: the split to score (a single-file source is scored whole).
+        folds: ``K >= 2`` adds K-fold cross-validation on train + validation of ``data``, retraining
+            the classifier (with its saved training arguments) and the baselines per fold.
+        baselines: also score TF-IDF + logistic regression and the keyword rules.
+        baseline_train: where the TF-IDF baseline learns from (default: ``data``'s train split, else
+            the shipped corpus's).
+    """
+    tax = taxonomy or load_taxonomy()
+    clf = model if isinstance(model, InstructionClassifier) else InstructionClassifier.from_pretrained(model, backend=backend)
+    splits = load_labeled_splits(data, tax)
+    examples = pick_split(splits, split, str(data or "shipped corpus"))
+    t0 = time.perf_counter()
+    scores = clf.predict_scores(examples.texts)
+    predict_s = time.perf_counter() - t0
+    cfg = clf.config
+    results = {
+        MODEL_NAME: evaluate_predictions(
+            Predictions(MODEL_NAME, scores.probs, scores.multi), examples, tax,
+            threshold=cfg.threshold, margin=cfg.margin, multilabel_threshold=cfg.multilabel_threshold,
+            n_boot=n_boot, seed=seed,
+        )
+    }
+    train_split = None
+    if baselines or folds:
+        train_splits = splits if "train" in splits else load_labeled_splits(baseline_train, tax)
+        train_split = train_splits.get("train")
+    if baselines:
+        if train_split is not None:
+            tfidf = TfidfLogReg(tax.label_names, seed=seed).fit(train_split, tax)
+            results["tfidf_logreg"] = evaluate_predictions(
+                Predictions("tfidf_logreg", tfidf.predict_proba(examples.texts)), examples, tax, n_boot=n_boot, seed=seed
+            )
+        else:
+            log.warning("no train split to fit the TF-IDF baseline on; skipped")
+        kw = KeywordMatcher.from_file(tax)
+        results["keyword_rules"] = evaluate_predictions(
+            Predictions("keyword_rules", kw.predict_proba(examples.texts)), examples, tax, n_boot=n_boot, seed=seed
+        )
+    report: dict[str, Any] = {
+        "model": {
+            "path": str(getattr(model, "name", None) or model or "default (shipped)"),
+            "encoder": cfg.encoder,
+            "mode": cfg.mode,
+            "taxonomy": f"{cfg.taxonomy_name} {cfg.taxonomy_version}",
+            "seed": cfg.seed,
+            "threshold": cfg.threshold,
+            "margin": cfg.margin,
+            "training_metrics": cfg.metrics,
+            "backend": f"{clf.backend}{' int8' if clf.backend != 'torch' and clf.quantize else ''}",
+            "predict_seconds": round(predict_s, 3),
+        },
+        "data": {"source": str(data or "shipped corpus"), "split": split, "n": len(examples)},
+        "types": {s: tax.type_of(s) for s in tax.label_names},
+        "results": results,
+    }
+    if folds:
+        if "train" not in splits or "validation" not in splits:
+            raise ValueError(f"--folds needs data with train and validation splits; {data or 'corpus'} has {list(splits)}")
+        report["cv"] = run_cross_validation(
+            LabeledExamples.concat([splits["train"], splits["validation"]], "train+validation"),
+            tax, _training_args_of(clf), folds, seed=seed, baselines=baselines,
+        )
+    return report
+
+
+def run_cross_validation(
+    examples: LabeledExamples,
+    taxonomy: Taxonomy,
+    args: TrainingArguments,
+    k: int,
+    *,
+    seed: int = 0,
+    baselines: bool = True,
+) -> dict[str, Any]:
+    """K-fold CV of the classifier (retrained per fold with ``args``) and of the TF-IDF baseline."""
+    if args.mode == "finetune":
+        log.warning("k-fold CV of a fine-tuned model retrains the encoder %d times; this takes a while", k)
+    cache = EmbeddingCache(args.encoder, args.max_length, pool_layers=args.pool_layers) if args.mode == "frozen" else None
+    quiet = dataclasses.replace(args, seed=seed)
+
+    def fit_mlp(tr: LabeledExamples, va: LabeledExamples, te: LabeledExamples) -> Predictions:
+        clf, _ = train_classifier(tr, va, taxonomy, quiet, embeddings=cache, on_epoch=lambda e: None, progress=False)
+        s = clf.scores_from_embeddings(cache(te.texts)) if cache is not None else clf.predict_scores(te.texts)
+        return Predictions(MODEL_NAME, s.probs, s.multi)
+
+    def fit_tfidf(tr: LabeledExamples, va: LabeledExamples, te: LabeledExamples) -> Predictions:
+        return Predictions("tfidf_logreg", TfidfLogReg(taxonomy.label_names, seed=seed).fit(tr, taxonomy).predict_proba(te.texts))
+
+    models = {MODEL_NAME: cross_validate(examples, taxonomy, fit_mlp, k, seed)}
+    if baselines:
+        models["tfidf_logreg"] = cross_validate(examples, taxonomy, fit_tfidf, k, seed)
+    return {"k": k, "n": len(examples), "models": models}

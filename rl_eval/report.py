@@ -1,0 +1,221 @@
+"""Reports of a finished comparison: tables shaped like the paper's Tables 2 and 3, learning curves,
+a test-episode video per method, and the robustness (instruction error) sensitivity.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rl_eval.experiment import METHOD_LABELS, collect_results
+from rl_eval.metrics import mean_ci
+
+
+def _label(m: str) -> str:
+    return METHOD_LABELS.get(m, m)
+
+
+def aggregate(results: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """{task: {method: {metric: MeanCI dict}}} across seeds."""
+    by = defaultdict(lambda: defaultdict(list))
+    for r in results:
+        if "error" not in r:
+            by[r["task"]][r["method"]].append(r)
+    keys = ("success_rate", "lap_completion_pct", "cumulative_reward", "avg_deviation_m", "instructions_spoken",
+            "overridden_share", "env_steps_per_s", "steps_to_target", "channel_accuracy")
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for task, methods in by.items():
+        out[task] = {}
+        for m, runs in methods.items():
+            agg = {k: mean_ci([r.get(k) for r in runs]).to_dict() for k in keys}
+            agg["seeds"] = sorted(r["seed"] for r in runs)
+            agg["steps_to_target_reached"] = sum(r.get("steps_to_target") is not None for r in runs)
+            out[task][m] = agg
+    return out
+
+
+def _fmt(d: dict, digits: int = 1) -> str:
+    if d["n"] == 0 or d["mean"] is None or np.isnan(d["mean"]):
+        return "–"
+    if d["n"] < 2 or np.isnan(d["lo"]):
+        return f"{d['mean']:.{digits}f}"
+    return f"{d['mean']:.{digits}f} [{d['lo']:.{digits}f}, {d['hi']:.{digits}f}]"
+
+
+def results_table(agg, success_task: str, lap_task: str, title: str) -> str:
+    """Markdown table like the paper's Table 2 (lane following | full lap) or 3 (avoidance)."""
+    methods = list(dict.fromkeys(list(agg.get(success_task, {})) + list(agg.get(lap_task, {}))))
+    succ_name = "Lane following" if success_task == "lane_following" else "Avoidance"
+    lines = [f"**{title}** (mean [95% CI] across seeds; success rate in % of test episodes)", "",
+             f"| | {succ_name} | Full lap | | | | | |",
+             "|---|---|---|---|---|---|---|---|",
+             "| | Success rate | Lap complete % | Cum. Rw | Avg Dev. (m) | Instructions | Overridden % | Seeds |"]
+    for m in methods:
+        s = agg.get(success_task, {}).get(m)
+        l = agg.get(lap_task, {}).get(m)
+        row = [_label(m), _fmt(s["success_rate"], 0) if s else "–"]
+        if l:
+            ov = dict(l["overridden_share"])
+            for k in ("mean", "lo", "hi"):
+                ov[k] = ov[k] * 100 if ov[k] is not None else None
+            row += [_fmt(l["lap_completion_pct"]), _fmt(l["cumulative_reward"]), _fmt(l["avg_deviation_m"], 2),
+                    _fmt(l["instructions_spoken"], 0), _fmt(ov, 1), str(len(l["seeds"]))]
+        else:
+            row += ["–"] * 6
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def plot_curves(results, out_png: Path, key: str = "lap_completion_pct", ylabel: str = "lap completion (%)") -> list[Path]:
+    """One PNG per task: mean and 95% band across seeds of ``key`` vs env steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by = defaultdict(lambda: defaultdict(list))
+    for r in results:
+        if r.get("curve"):
+            by[r["task"]][r["method"]].append(r["curve"])
+    paths = []
+    for task, methods in sorted(by.items()):
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        for m, curves in methods.items():
+            n = min(len(c) for c in curves)
+            if n == 0:
+                continue
+            x = np.array([p["global_step"] for p in curves[0][:n]])
+            Y = np.array([[p[key] for p in c[:n]] for c in curves], dtype=float)
+            mu = Y.mean(0)
+            ax.plot(x, mu, label=_label(m))
+            if len(curves) > 1:
+                cis = [mean_ci(Y[:, i]) for i in range(n)]
+                ax.fill_between(x, [c.lo for c in cis], [c.hi for c in cis], alpha=0.2)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(ylabel)
+        ax.set_title(task.replace("_", " "))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        p = Path(str(out_png).format(task=task))
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: int = 10) -> Path:
+    """rgb frames -> H.264 mp4 (PyAV)."""
+    import av
+
+    path = Path(path)
+    tmp = path.with_name(path.stem + ".tmp.mp4")
+    h, w = frames[0].shape[:2]
+    h2, w2 = h - h % 2, w - w % 2
+    with av.open(str(tmp), mode="w") as c:
+        s = c.add_stream("libx264", rate=fps)
+        s.width, s.height, s.pix_fmt = w2, h2, "yuv420p"
+        for f in frames:
+            for pkt in s.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f[:h2, :w2, :3]), format="rgb24")):
+                c.mux(pkt)
+        for pkt in s.encode():
+            c.mux(pkt)
+    os.replace(tmp, path)
+    return path
+
+
+def render_videos(root: Path, out_dir: Path, task: str = "full_lap", max_steps: int = 600) -> list[Path]:
+    """One test episode per method (first seed) rendered to mp4."""
+    from rl_eval.algos.ppo import PPOConfig, policy_fn
+    from rl_eval.envs import make_env
+    from rl_eval.experiment import load_agent
+    from rl_eval.metrics import run_episode
+
+    paths = []
+    for d in sorted((Path(root) / task).glob("*")):
+        seeds = sorted(d.glob("seed*/agent.safetensors"))
+        if not seeds:
+            continue
+        cfgd = json.loads((seeds[0].parent / "config.json").read_text())
+        ppo = PPOConfig(**{k: v for k, v in cfgd["experiment"]["ppo"].items()})
+        env = make_env(task, render_mode="rgb_array", episode_s=max_steps / 10)
+        agent = load_agent(seeds[0], env.observation_space.shape[0], env.action_space.shape[0], ppo)
+        frames: list = []
+        run_episode(env, policy_fn(agent), seed=10_000, frames=frames)
+        env.close()
+        paths.append(write_video(frames, Path(out_dir) / f"{task}_{d.name}.mp4"))
+    return paths
+
+
+def gain_summary(agg) -> list[str]:
+    """The issue's targets: NLI vs Dyna-PPO lap completion, voice vs text gain, lane-following success."""
+    lines = []
+    fl = agg.get("full_lap", {})
+    base = fl.get("dyna_ppo")
+    for m in ("dyna_ppo_nli_text", "dyna_ppo_nli_voice", "dyna_ppo_nli_oracle"):
+        if base and m in fl:
+            b, x = base["lap_completion_pct"], fl[m]["lap_completion_pct"]
+            ratio = x["mean"] / b["mean"] if b["mean"] else float("inf")
+            sep = x["lo"] > b["hi"] if not (np.isnan(x["lo"]) or np.isnan(b["hi"])) else False
+            lines.append(f"- full lap: {_label(m)} / DynaPPO lap completion = {ratio:.2f}x "
+                         f"({x['mean']:.1f}% vs {b['mean']:.1f}%); 95% CIs {'do not overlap' if sep else 'overlap'}")
+    if base and "dyna_ppo_nli_text" in fl and "dyna_ppo_nli_voice" in fl:
+        g_t = fl["dyna_ppo_nli_text"]["lap_completion_pct"]["mean"] - base["lap_completion_pct"]["mean"]
+        g_v = fl["dyna_ppo_nli_voice"]["lap_completion_pct"]["mean"] - base["lap_completion_pct"]["mean"]
+        lines.append(f"- voice keeps {100 * g_v / g_t:.0f}% of the text channel's gain" if g_t else "- text channel gain is 0")
+    for m, a in agg.get("lane_following", {}).items():
+        lines.append(f"- lane following success, {_label(m)}: {a['success_rate']['mean']:.0f}%")
+    return lines
+
+
+def write_report(root: str | Path, out: str | Path | None = None, videos: bool = False) -> Path:
+    """REPORT.md (+ PNG curves, mp4 videos, summary.json) for the comparison under ``root``."""
+    root = Path(root)
+    out = Path(out) if out else root
+    out.mkdir(parents=True, exist_ok=True)
+    results = collect_results(root)
+    if not results:
+        raise ValueError(f"{root}: no finished runs (no */*/seed*/result.json)")
+    agg = aggregate(results)
+    exp = json.loads((root / "experiment.json").read_text()) if (root / "experiment.json").is_file() else {}
+    md = [f"# RL comparison: {exp.get('name', root.name)}", ""]
+    if exp:
+        md += [f"Budget {exp['total_timesteps']} env steps per run, {len(exp['seeds'])} seeds, "
+               f"{exp['eval_episodes']} test episodes per run; coach from epoch {exp['coach']['start_epoch']}"
+               f" (stop after {exp['coach']['stop_after_epochs']} epochs), rollout {exp['ppo']['num_steps']} steps/epoch.", ""]
+    if "lane_following" in agg or "full_lap" in agg:
+        md += [results_table(agg, "lane_following", "full_lap", "Table 2 — tasks without other vehicles"), ""]
+    if "avoidance" in agg:
+        md += [results_table(agg, "avoidance", "avoidance", "Table 3 — tasks with other vehicles"), ""]
+    md += ["## Targets", ""] + gain_summary(agg) + [""]
+    md += ["## Learning curves", ""]
+    for p in plot_curves(results, out / "curve_{task}.png"):
+        md.append(f"![{p.stem}]({p.name})")
+    md.append("")
+    # speed and coaching detail
+    md += ["## Per method detail", "", "| task | method | env steps/s (train) | steps to target | channel accuracy | runs |", "|---|---|---|---|---|---|"]
+    for task, ms in agg.items():
+        for m, a in ms.items():
+            md.append(f"| {task} | {_label(m)} | {_fmt(a['env_steps_per_s'], 0)} | {_fmt(a['steps_to_target'], 0)} "
+                      f"({a['steps_to_target_reached']}/{len(a['seeds'])} reached) | {_fmt(a['channel_accuracy'], 2)} | {len(a['seeds'])} |")
+    md.append("")
+    if videos:
+        try:
+            vids = render_videos(root, out)
+            md += ["## Test-episode videos", ""] + [f"- [{v.name}]({v.name})" for v in vids] + [""]
+        except Exception as e:  # rendering needs pygame/libx264; the tables stand without it
+            md += [f"(videos skipped: {type(e).__name__}: {e})", ""]
+    errors = [r for r in results if "error" in r]
+    if errors:
+        md += ["## Failed runs", ""] + [f"- {e['task']}/{e['method']}/seed{e['seed']}: {e['error']}" for e in errors]
+    (out / "summary.json").write_text(json.dumps(agg, indent=2))
+    tmp = out / "REPORT.md.tmp"
+    tmp.write_text("\n".join(md), encoding="utf-8")
+    os.replace(tmp, out / "REPORT.md")
+    return out / "REPORT.md"

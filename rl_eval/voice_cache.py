@@ -1,0 +1,71 @@
+"""Voice-channel transcripts, computed once per (utterance, voice, STT engine) and cached as JSON.
+
+The voice channel is TTS -> STT -> classifier. Synthesising and transcribing at every coach
+remark would make RL runs crawl, and the result depends only on the utterance, the voice and the
+engine, so :class:`VoiceTranscriptCache` computes each transcript once (``corpus.tts.synthesize`` ->
+``corpus.stt.load_transcriber(...).transcribe``) and keeps it in
+``<cache_dir>/<voice>__<engine>.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+from pathlib import Path
+
+log = logging.getLogger("rl_eval")
+
+DEFAULT_CACHE = Path(os.environ.get("NLI_CACHE_DIR", Path.home() / ".cache" / "nli-coach")) / "voice"
+
+
+def _default_voice() -> str:
+    from corpus.tts import DEFAULT_VOICE, espeak_cli_available
+
+    return DEFAULT_VOICE if espeak_cli_available() else "espeaklib:en-us"
+
+
+class VoiceTranscriptCache:
+    def __init__(self, voice: str = "default", stt_engine: str = "whisper", cache_dir: str | os.PathLike | None = None) -> None:
+        self.voice = _default_voice() if voice in ("default", "", None) else voice
+        self.engine = "faster-whisper" if stt_engine in ("whisper", "faster-whisper") else stt_engine
+        self.dir = Path(cache_dir) if cache_dir else DEFAULT_CACHE
+        safe = re.sub(r"[^A-Za-z0-9_.+-]", "_", f"{self.voice}__{self.engine}")
+        self.path = self.dir / f"{safe}.json"
+        self._data: dict[str, dict[str, str]] = {}
+        if self.path.is_file():
+            try:
+                self._data = json.loads(self.path.read_text(encoding="utf-8"))
+            except json.JSONDecodeError:
+                log.warning("%s: corrupt voice cache, recomputing", self.path)
+
+    def ensure(self, items: list[tuple[str, str]]) -> int:
+        """Compute transcripts for the (id, text) pairs not cached yet; returns how many were computed."""
+        todo = [(u, t) for u, t in items if self._data.get(u, {}).get("text") != t]
+        if not todo:
+            return 0
+        from corpus.stt import load_transcriber
+        from corpus.tts import synthesize
+
+        stt = load_transcriber(self.engine)
+        log.info("voice channel: synthesising and transcribing %d utterances (%s, %s)", len(todo), self.voice, self.engine)
+        for uid, text in todo:
+            try:
+                audio = synthesize(text, voice=self.voice)
+                hyp = " ".join(s.text.strip() for s in stt.transcribe(audio)).strip()
+            except Exception as e:  # one bad utterance: record it as heard-nothing, keep going
+                log.warning("voice channel: %s (%r) failed: %s", uid, text, e)
+                hyp = ""
+            self._data[uid] = {"text": text, "transcript": hyp}
+        self.dir.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(self._data, indent=1, ensure_ascii=False), encoding="utf-8")
+        os.replace(tmp, self.path)
+        return len(todo)
+
+    def get(self, uid: str, text: str) -> str:
+        rec = self._data.get(uid)
+        if rec is None or rec.get("text") != text:
+            raise KeyError(f"voice cache {self.path}: no transcript for {uid!r}; call ensure() first")
+        return rec["transcript"]

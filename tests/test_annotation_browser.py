@@ -1,0 +1,176 @@
+"""End to end in a real headless Chromium: open an item, play its audio, press a shortcut, reload,
+see the label persisted; a second annotator labels the same item and the agreement changes."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import threading
+import time
+
+import pytest
+
+from annotation.dataset import load_utterances
+from annotation.server import create_app
+from annotation.session import AnnotationSession
+from annotation.shortcuts import label_shortcuts
+from annotation.store import AnnotationStore
+from annotation.synthetic import make_fixture_dataset
+from nli_taxonomy import load_taxonomy
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture()
+def server(tmp_path):
+    uvicorn = pytest.importorskip("uvicorn")
+    ds = make_fixture_dataset(tmp_path / "data", n_sessions=1, per_session=4)
+    utts = load_utterances(ds)
+    store = AnnotationStore(utts.default_db_path())
+    session = AnnotationSession(utts, store, load_taxonomy())
+    port = _free_port()
+    srv = uvicorn.Server(uvicorn.Config(create_app(session), host="127.0.0.1", port=port, log_level="warning"))
+    t = threading.Thread(target=srv.run, daemon=True)
+    t.start()
+    deadline = time.time() + 30
+    while not srv.started and time.time() < deadline:
+        time.sleep(0.05)
+    assert srv.started, "uvicorn did not start"
+    yield f"http://127.0.0.1:{port}", session
+    srv.should_exit = True
+    t.join(timeout=10)
+
+
+@pytest.fixture()
+def driver(tmp_path):
+    webdriver = pytest.importorskip("selenium.webdriver")
+    if not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)):
+        pytest.skip("needs Debian chromium and chromium-driver (apt-get install chromium chromium-driver)")
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage", "--window-size=1280,900",
+                 f"--user-data-dir={tmp_path / 'profile'}"):
+        opts.add_argument(flag)
+    d = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    d.set_script_timeout(30)
+    yield d
+    d.quit()
+
+
+def _wait(cond, timeout=20.0, what="condition"):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _enter_name(d, name):
+    from selenium.webdriver.common.by import By
+
+    _wait(lambda: d.execute_script("return document.getElementById('name-dialog').open"), what="name dialog")
+    box = d.find_element(By.ID, "name-input")
+    box.clear()
+    box.send_keys(name)
+    d.find_element(By.ID, "name-ok").click()
+
+
+def _press(d, key):
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    ActionChains(d).send_keys(key).perform()
+
+
+def _pressed(d, label):
+    return d.execute_script(f"return document.querySelector('.label-btn[data-label={label}]').getAttribute('aria-pressed')") == "true"
+
+
+def _agreement(d):
+    from selenium.webdriver.common.by import By
+
+    d.find_element(By.ID, "tab-agreement").click()
+    _wait(lambda: d.find_elements(By.CSS_SELECTOR, "#pairs"), what="agreement table")
+    text = d.find_element(By.ID, "pairs").text
+    d.find_element(By.ID, "tab-annotate").click()
+    return text
+
+
+def test_label_play_reload_second_annotator(server, driver, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    url, session = server
+    keys = label_shortcuts(session.taxonomy)
+    d = driver
+    d.get(url + "/")
+    _enter_name(d, "ana")
+    _wait(lambda: d.execute_script("return document.body.dataset.ready === '1'"), what="app ready")
+    first = session.utterances.items[0].item_id
+    assert d.find_element(By.ID, "item-id").text == first
+
+    # play the audio slice: the element really plays (currentTime advances)
+    d.find_element(By.ID, "play").click()
+    _wait(lambda: d.execute_script("const a=document.getElementById('audio'); return !a.paused && a.currentTime > 0.05 || a.ended"),
+          what="audio playing")
+    assert d.execute_script("return document.getElementById('audio').duration") > 0.3
+
+    # press the Stop and Causal shortcuts in quick succession (multi-label): each is saved at once, none lost
+    _press(d, keys["stop"] + keys["causal"])
+    _wait(lambda: _pressed(d, "stop") and _pressed(d, "causal"), what="stop + causal selected")
+    _wait(lambda: (session.store.current().get(first, {}).get("ana") or None) and
+          session.store.current()[first]["ana"].labels == ("stop", "causal"), what="label stored")
+
+    # reload: the same item comes back with the label on
+    d.refresh()
+    _wait(lambda: d.execute_script("return document.body.dataset.ready === '1'"), what="app ready after reload")
+    assert d.find_element(By.ID, "item-id").text == first
+    assert _pressed(d, "stop") and _pressed(d, "causal") and "1/4 labeled" in d.find_element(By.ID, "progress-text").text
+    assert "needs two annotators" in _agreement(d)
+
+    # a second annotator on the same item: first disagrees, then agrees; the agreement follows
+    d.find_element(By.ID, "change-name").click()
+    _enter_name(d, "ben")
+    _wait(lambda: d.find_element(By.ID, "annotator-name").text == "ben", what="ben")
+    _wait(lambda: d.find_element(By.ID, "item-id").text == first and not _pressed(d, "stop"), what="ben's view of the item")
+    _press(d, keys["good"])
+    _wait(lambda: session.store.current()[first].get("ben") is not None, what="ben's label stored")
+    row = _agreement(d)
+    assert "ana / ben" in row and "0.000" in row  # 1 item, they disagree
+    _press(d, keys["good"])  # toggle off
+    _wait(lambda: "ben" not in session.store.current()[first], what="ben's label cleared")
+    _press(d, keys["stop"])
+    _wait(lambda: session.store.current()[first].get("ben") is not None, what="ben agrees")
+    row = _agreement(d)
+    assert "ana / ben" in row and "1.000" in row
+
+    # same primary label but ana also said Causal: the item is listed in the disagreements view
+    d.find_element(By.ID, "tab-adjudicate").click()
+    _wait(lambda: first in d.find_element(By.ID, "dis-list").text, what="the item among the disagreements")
+    # adjudicate it in the web view: choose Stop + Causal and save the gold label
+    card = d.find_element(By.CSS_SELECTOR, f".dis[data-item='{first}']")
+    for lab in ("stop", "causal"):
+        card.find_element(By.CSS_SELECTOR, f".gold-row .label-btn[data-label={lab}]").click()
+    card.find_element(By.CSS_SELECTOR, ".save-gold").click()
+    _wait(lambda: session.store.adjudications().get(first) == (("stop", "causal"), "ben"), what="gold label stored")
+    d.find_element(By.ID, "tab-annotate").click()
+    _press(d, keys["causal"])
+    _wait(lambda: session.store.current()[first]["ben"].labels == ("stop", "causal"), what="ben adds causal")
+    d.find_element(By.ID, "tab-adjudicate").click()
+    _wait(lambda: "No disagreements" in d.find_element(By.ID, "dis-list").text, what="no disagreements")
+    d.find_element(By.ID, "tab-annotate").click()
+    shot = os.environ.get("NLI_SCREENSHOT_DIR")
+    d.save_screenshot(str((shot and os.path.join(shot, "annotate.png")) or tmp_path / "annotate.png"))

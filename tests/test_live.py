@@ -1,0 +1,408 @@
+"""Unit tests of the live path (rl_eval.live): endpointing, sources, the listener's failure
+handling, the env wrapper's exactly-once delivery, keyboard shortcuts, the latency report, the CLI.
+
+Fast: Silero VAD (a tiny ONNX) and highway-env are real; speech-to-text and the classifier are
+replaced by small doubles here (the real ones run in tests/test_live_e2e.py, marked integration).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from corpus.audio import SAMPLE_RATE
+from corpus.stt import Segment
+from nli_taxonomy import load_taxonomy
+from nli_taxonomy.instruction import ActionOverride, Instruction, NoOp, VoiceReward, command_for
+from rl_eval.commands import CommandChannel, TimedInstruction
+from rl_eval.live.endpointing import FRAME_S, EndpointerOptions, StreamingEndpointer
+from rl_eval.live.latency import STAGE_NAMES, stage_ms, summarize, write_report
+from rl_eval.live.loop import KeyboardShortcuts, LiveListener, keymap
+from rl_eval.live.sources import (ArraySource, AudioSource, MicrophoneSource, SourceEnded, SourceError,
+                                  silence_source)
+
+needs_espeak = pytest.mark.skipif(shutil.which("espeak-ng") is None, reason="Debian espeak-ng not installed")
+
+
+# --------------------------------------------------------------------------- doubles
+class KeywordInterpreter:
+    """The taxonomy's keyword-rule baseline as an interpreter (the real BERT one is integration-tested)."""
+
+    def __init__(self) -> None:
+        from nli_taxonomy.baselines import KeywordMatcher
+
+        self.tax = load_taxonomy()
+        self.m = KeywordMatcher.from_file(self.tax)
+
+    def interpret(self, text: str) -> Instruction:
+        s = self.m.predict_one(text)
+        return Instruction(text, self.tax.type_of(s), s, 1.0, command_for(self.tax, s), (s,))
+
+
+class ScriptedTranscriber:
+    """Returns the next scripted transcript for each utterance, and counts calls."""
+
+    engine = "scripted"
+    model_name = "scripted"
+
+    def __init__(self, texts: list[str]) -> None:
+        self.texts = list(texts)
+        self.calls = 0
+
+    def transcribe(self, audio: np.ndarray) -> list[Segment]:
+        self.calls += 1
+        text = self.texts.pop(0) if self.texts else ""
+        return [Segment(0.0, len(audio) / SAMPLE_RATE, text)] if text else []
+
+
+class NeverCalledTranscriber(ScriptedTranscriber):
+    def transcribe(self, audio):
+        raise AssertionError("speech-to-text ran on audio that has no speech")
+
+
+def _tts_track(texts, gap_s=1.0, lead_s=0.6):
+    from corpus.tts import synthesize, voiced_extent
+
+    parts, spans, pos = [np.zeros(int(lead_s * SAMPLE_RATE), np.float32)], [], lead_s
+    for t in texts:
+        a = synthesize(t)
+        s, e = voiced_extent(a)
+        a = a[int(s * SAMPLE_RATE):int(e * SAMPLE_RATE)]
+        spans.append((pos, pos + a.size / SAMPLE_RATE))
+        parts += [a, np.zeros(int(gap_s * SAMPLE_RATE), np.float32)]
+        pos += a.size / SAMPLE_RATE + gap_s
+    return np.concatenate(parts), spans
+
+
+def _env():
+    from rl_eval.envs import make_env
+
+    return make_env("lane_following")
+
+
+# --------------------------------------------------------------------------- endpointing
+@needs_espeak
+def test_endpointer_finds_each_utterance_and_closes_after_min_silence():
+    audio, spans = _tts_track(["take a left", "you need to slow down", "good job"])
+    opts = EndpointerOptions(min_silence_ms=250)
+    ep = StreamingEndpointer(opts)
+    utts = []
+    for i in range(0, audio.size, 480):  # 30 ms chunks, not aligned with the 32 ms frames
+        utts += ep.feed(audio[i:i + 480], t_end=(i + 480) / SAMPLE_RATE)
+    utts += ep.flush(audio.size / SAMPLE_RATE)
+    assert len(utts) == len(spans)
+    for u, (s, e) in zip(utts, spans):
+        assert abs(u.start_s - s) < 0.15 and abs(u.end_s - e) < 0.2, (u.start_s, u.end_s, s, e)
+        # the close decision comes min_silence_ms (+ < 2 frames) after the last speech frame
+        wait = u.t_closed - u.t_speech_end
+        assert 0.25 <= wait <= 0.25 + 2 * FRAME_S + 1e-6, wait
+        assert not u.forced
+        assert u.audio.size / SAMPLE_RATE >= e - s - 0.1  # the whole utterance is kept (pre-roll included)
+    assert [u.index for u in utts] == [0, 1, 2]
+
+
+@needs_espeak
+def test_endpointer_force_closes_long_speech():
+    audio, _ = _tts_track(["keep going straight and keep going straight and keep going straight "
+                           "and do not stop keep going straight"], gap_s=0.5)
+    ep = StreamingEndpointer(EndpointerOptions(max_utterance_s=2.0))
+    utts = ep.feed(audio, t_end=audio.size / SAMPLE_RATE) + ep.flush(0.0)
+    assert len(utts) >= 2
+    assert utts[0].forced and utts[0].duration_s <= 2.0 + 1e-6
+
+
+def test_endpointer_ignores_silence_and_white_noise():
+    ep = StreamingEndpointer()
+    assert ep.feed(np.zeros(SAMPLE_RATE * 20, np.float32), 0.0) == []
+    noise = (np.random.default_rng(0).standard_normal(SAMPLE_RATE * 20) * 0.05).astype(np.float32)
+    assert ep.feed(noise, 0.0) + ep.flush(0.0) == []
+
+
+@pytest.mark.parametrize("kw,match", [
+    ({"threshold": 1.5}, "threshold must be in"),
+    ({"min_silence_ms": 10}, "min_silence_ms must be >= one VAD frame"),
+    ({"max_utterance_s": 0.1}, "max_utterance_s must be > 0.5"),
+    ({"pre_roll_ms": -1}, "pre_roll_ms must be >= 0"),
+])
+def test_endpointer_options_are_validated(kw, match):
+    with pytest.raises(ValueError, match=match):
+        EndpointerOptions(**kw)
+
+
+# --------------------------------------------------------------------------- sources
+def test_array_source_realtime_paces_chunks_and_stamps_capture_time():
+    audio = np.zeros(int(0.5 * SAMPLE_RATE), np.float32)
+    src = ArraySource(audio, realtime=True, chunk_s=0.1)
+    src.open()
+    t0 = time.monotonic()
+    got = []
+    with pytest.raises(SourceEnded):
+        while True:
+            c = src.read(timeout_s=1.0)
+            if c is not None:
+                got.append(c)
+                assert time.monotonic() >= c.t_end - 1e-3  # never delivered before it was "spoken"
+    assert len(got) == 5
+    assert time.monotonic() - t0 >= 0.49
+    assert np.allclose(np.diff([c.t_end for c in got]), 0.1, atol=1e-6)
+    assert [round(c.start_s, 3) for c in got] == [0.0, 0.1, 0.2, 0.3, 0.4]
+
+
+def test_array_source_overrun_drops_oldest_audio_and_reports_it():
+    audio = np.arange(SAMPLE_RATE, dtype=np.float32)  # 1 s; sample value = index
+    src = ArraySource(audio, realtime=True, chunk_s=0.05, max_buffer_s=0.2)
+    src.open()
+    time.sleep(0.7)  # a consumer stuck for 0.7 s with a 0.2 s buffer
+    first = src.read()
+    assert src.overrun_events == 1
+    assert 0.4 <= src.overrun_s <= 0.6
+    assert first.samples[0] == int(round(src.overrun_s * SAMPLE_RATE))  # what's left starts after the gap
+    delivered = first.samples.size
+    with pytest.raises(SourceEnded):
+        while True:
+            c = src.read()
+            delivered += 0 if c is None else c.samples.size
+    assert delivered + round(src.overrun_s * SAMPLE_RATE) == audio.size  # nothing duplicated, loss counted
+
+
+def test_microphone_without_input_device_says_so():
+    sd = pytest.importorskip("sounddevice")
+    try:
+        sd.query_devices(kind="input")
+        pytest.skip("this machine has an input device")
+    except Exception:
+        pass
+    with pytest.raises(SourceError, match="no audio input device.*--source FILE.wav"):
+        MicrophoneSource().open()
+
+
+def test_microphone_lost_mid_run_raises_source_error():
+    mic = MicrophoneSource()
+    mic._finished()  # what PortAudio calls when the stream dies (device unplugged)
+    with pytest.raises(SourceError, match="device unplugged"):
+        mic.read(timeout_s=0.01)
+
+
+def test_microphone_overflow_drops_oldest_block_and_counts_it():
+    mic = MicrophoneSource(chunk_s=0.1, max_buffer_s=0.2)  # room for 2 blocks
+    blocks = [np.full((1600, 1), float(i), np.float32) for i in range(4)]
+    for b in blocks:
+        mic._callback(b, 1600, None, None)
+    assert mic.overrun_events == 2 and abs(mic.overrun_s - 0.2) < 1e-6
+    assert [mic.read().samples[0] for _ in range(2)] == [2.0, 3.0]  # the newest survive, in order
+
+
+# --------------------------------------------------------------------------- the listener
+class _RaisingSource(AudioSource):
+    """Delivers ``n_ok`` chunks of silence, then fails like an unplugged device."""
+
+    name = "flaky-mic"
+    realtime = False
+
+    def __init__(self, n_ok: int) -> None:
+        super().__init__()
+        self.n_ok = n_ok
+
+    def read(self, timeout_s=0.5):
+        if self.n_ok <= 0:
+            raise SourceError("device unplugged")
+        self.n_ok -= 1
+        time.sleep(0.01)
+        return type("C", (), {"samples": np.zeros(512, np.float32), "t_end": time.monotonic(), "start_s": 0.0})()
+
+
+def test_hours_of_silence_cost_no_speech_to_text_and_end_cleanly():
+    src = silence_source(2 * 3600.0, chunk_s=10.0)  # two hours, delivered as fast as read
+    listener = LiveListener(src, NeverCalledTranscriber([]), KeywordInterpreter(), CommandChannel()).start()
+    assert listener.wait(60.0), "two hours of silence should be consumed in seconds"
+    assert listener.state == "ended" and listener.failures == []
+    assert listener.stats.utterances == 0 and listener.stats.audio_s == pytest.approx(7200.0)
+
+
+def test_noise_only_sends_nothing():
+    src = silence_source(120.0, noise_rms=0.08, seed=1)
+    stt = ScriptedTranscriber([])  # whatever closes as an "utterance" transcribes to no words
+    channel = CommandChannel()
+    listener = LiveListener(src, stt, KeywordInterpreter(), channel).start()
+    assert listener.wait(60.0)
+    assert channel.drain() == [] and listener.stats.sent == 0 and listener.failures == []
+
+
+def test_device_lost_mid_run_is_reported_and_training_keeps_stepping():
+    from rl_eval.live.session import LiveConfig, run_live
+
+    res = run_live(LiveConfig(source="flaky", env="lane_following", steps=300, pace=False),
+                   source=_RaisingSource(n_ok=5), transcriber=ScriptedTranscriber([]),
+                   interpreter=KeywordInterpreter(), log_stream=None)
+    assert res.steps == 300  # the env kept running after the microphone died
+    assert res.listener_state == "failed"
+    assert any("audio source lost mid-run: device unplugged" in f for f in res.failures)
+
+
+def test_stt_error_on_one_utterance_is_reported_and_listening_continues():
+    class FlakyStt(ScriptedTranscriber):
+        def transcribe(self, audio):
+            self.calls += 1
+            if self.calls == 1:
+                raise RuntimeError("decoder exploded")
+            return [Segment(0.0, 1.0, "turn left")]
+
+    ep = StreamingEndpointer()
+    stt = FlakyStt([])
+    channel = CommandChannel()
+    lst = LiveListener(ArraySource(np.zeros(16, np.float32), realtime=False), stt, KeywordInterpreter(), channel,
+                       endpointer=ep)
+    from rl_eval.live.endpointing import Utterance
+
+    for i in range(2):
+        lst._handle(Utterance(np.zeros(8000, np.float32), 0.0, 0.5, 0.0, 0.5, 0.75, index=i))
+    assert len(lst.failures) == 1 and "decoder exploded" in lst.failures[0]
+    [item] = channel.drain()
+    assert item.instruction.subtype == "turn_left"
+    assert list(item.stamps) == ["speech_start", "speech_end", "utterance_closed", "transcript_ready", "classified"]
+
+
+# --------------------------------------------------------------------------- the wrapper
+def _timed(subtype: str, lat_s: float = 0.3) -> TimedInstruction:
+    tax = load_taxonomy()
+    ins = Instruction(subtype, tax.type_of(subtype), subtype, 1.0, command_for(tax, subtype), (subtype,))
+    t = time.monotonic() - lat_s
+    return TimedInstruction(ins, stamps={"speech_end": t, "classified": t}, source="test")
+
+
+def test_wrapper_applies_each_instruction_once_in_order():
+    from rl_eval.live.wrapper import VoiceCommandWrapper
+
+    channel = CommandChannel()
+    env = VoiceCommandWrapper(_env(), channel)
+    env.reset(seed=0)
+    a, b = _timed("turn_left"), _timed("great")
+    channel.put(a)
+    channel.put(b)
+    channel.put(a)  # delivered twice by a buggy producer
+    _, _, _, _, info = env.step(np.array([0.0, 0.5, 0.0]))
+    assert [it.instruction.subtype for it in env.applied] == ["turn_left", "great"]
+    assert env.duplicates == 1
+    assert a.applied_step == 0 and b.applied_step == 0 and "applied" in a.stamps
+    assert info["overridden"] and info["voice_override"] == "turn_left"
+    np.testing.assert_allclose(info["executed_action"], [-0.2, 0.5, 0.0])
+    for _ in range(5):
+        env.step(np.zeros(3))
+    assert len(env.applied) == 2  # nothing re-applied on later steps
+
+
+def test_override_lasts_t_d_and_voice_reward_uses_measured_latency():
+    from rl_eval.live.wrapper import VoiceCommandWrapper
+
+    channel = CommandChannel()
+    env = VoiceCommandWrapper(_env(), channel)
+    env.reset(seed=0)
+    tax = load_taxonomy()
+    t_d = tax.subtype("stop").implementation.duration_s
+    channel.put(_timed("stop"))
+    flags = [env.step(np.array([0.0, 0.5, 0.0]))[4]["overridden"] for _ in range(int(t_d * env.fps) + 3)]
+    assert flags == [True] * int(round(t_d * env.fps)) + [False] * 3
+    item = _timed("bad", lat_s=0.7)
+    channel.put(item)
+    _, reward, _, _, info = env.step(np.zeros(3))
+    [(r_h, back)] = info["voice_rewards"]
+    lat = item.stamps["applied"] - item.stamps["speech_end"]
+    assert r_h == tax.subtype("bad").implementation.reward
+    assert back == round(lat * env.fps) and back >= 7  # 0.7 s at 10 Hz, measured not preset
+    assert info["voice_events"][0]["latency_s"] == pytest.approx(lat)
+
+
+def test_immediate_reward_mode_adds_r_h_to_the_step_reward():
+    from rl_eval.live.wrapper import VoiceCommandWrapper
+
+    ch1, ch2 = CommandChannel(), CommandChannel()
+    e1, e2 = VoiceCommandWrapper(_env(), ch1), VoiceCommandWrapper(_env(), ch2, reward_mode="immediate")
+    e1.reset(seed=0)
+    e2.reset(seed=0)
+    ch1.put(_timed("great"))
+    ch2.put(_timed("great"))
+    r1 = e1.step(np.array([0.0, 0.5, 0.0]))[1]
+    r2 = e2.step(np.array([0.0, 0.5, 0.0]))[1]
+    assert r2 - r1 == pytest.approx(load_taxonomy().subtype("great").implementation.reward)
+
+
+# --------------------------------------------------------------------------- keyboard
+def test_keymap_covers_every_actionable_subtype_with_distinct_keys():
+    tax = load_taxonomy()
+    keys = keymap(tax)
+    assert sorted(keys.values()) == sorted(tax.actionable_ids())
+    assert len(set(keys)) == len(keys) and all(len(k) == 1 for k in keys)
+    assert keys["l"] == "turn_left" and keys["r"] == "turn_right"
+
+
+def test_keyboard_shortcuts_send_the_taxonomy_command():
+    import io
+
+    tax = load_taxonomy()
+    channel = CommandChannel()
+    inv = {v: k for k, v in keymap(tax).items()}
+    kb = KeyboardShortcuts(tax, channel, stream=io.StringIO(f"{inv['turn_left']}\nzz{inv['great']}\n"))
+    kb._run()
+    items = channel.drain()
+    assert [i.instruction.subtype for i in items] == ["turn_left", "great"]
+    assert items[0].instruction.command == command_for(tax, "turn_left")
+    assert items[0].source == "keyboard" and stage_ms(items[0].stamps) == {
+        "endpoint": 0.0, "stt": 0.0, "classify": 0.0}
+
+
+# --------------------------------------------------------------------------- latency report
+def test_stage_ms_and_summary():
+    st = stage_ms({"speech_end": 1.0, "utterance_closed": 1.25, "transcript_ready": 1.30, "classified": 1.31,
+                   "applied": 1.40})
+    assert st == pytest.approx({"endpoint": 250, "stt": 50, "classify": 10, "apply": 90, "total": 400})
+    s = summarize([{"total": float(v)} for v in range(1, 101)])
+    assert s["total"].n == 100 and s["total"].p50_ms == pytest.approx(50.5) and s["total"].p95_ms == pytest.approx(95.05)
+
+
+def test_write_report_writes_json_markdown_and_plot(tmp_path):
+    rows = [{"text": "turn left", "subtype": "turn_left", "command": "action", "applied_step": 3,
+             "stages_ms": {"endpoint": 250.0, "stt": 60.0, "classify": 5.0, "apply": 40.0, "total": 355.0}},
+            {"text": "hmm", "subtype": "none", "command": "noop", "applied_step": None, "stages_ms": {}}]
+    paths = write_report(tmp_path, rows, meta={"stt": "whisper-short"}, failures=["audio overrun: 0.5 s"])
+    doc = json.loads(paths["json"].read_text())
+    assert doc["summary"]["total"]["p95_ms"] == 355.0 and doc["meets_target"] is True
+    md = paths["md"].read_text()
+    assert "p95 **355 ms**" in md and "audio overrun" in md and "| turn left |" in md
+    assert paths["png"].stat().st_size > 1000
+    assert set(doc["summary"]) <= set(STAGE_NAMES)
+
+
+# --------------------------------------------------------------------------- CLI
+def _nli(*args):
+    from typer.testing import CliRunner
+
+    from nli_taxonomy.cli import app
+
+    return CliRunner().invoke(app, ["live", *args])
+
+
+def test_cli_missing_file_is_a_clear_error(tmp_path):
+    r = _nli("--source", str(tmp_path / "nope.wav"), "--out", str(tmp_path / "o"))
+    assert r.exit_code == 1
+    assert "nope.wav: no such file" in r.output
+
+
+def test_cli_rejects_unknown_stt_engine():
+    r = _nli("--stt", "bogus")
+    assert r.exit_code == 2
+
+
+def test_cli_mic_without_device_exits_nonzero():
+    sd = pytest.importorskip("sounddevice")
+    try:
+        sd.query_devices(kind="input")
+        pytest.skip("this machine has an input device")
+    except Exception:
+        pass
+    r = _nli("--source", "mic")
+    assert r.exit_code == 1 and "no audio input device" in r.output

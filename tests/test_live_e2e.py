@@ -1,0 +1,128 @@
+"""Integration tests of the live path with the real models: the short-window Whisper engine
+against the standard one, and the whole loop from a WAV played in real time into a real
+highway-env environment, through the real interpreter."""
+
+from __future__ import annotations
+
+import re
+import shutil
+
+import numpy as np
+import pytest
+
+from corpus.audio import SAMPLE_RATE
+
+pytestmark = [pytest.mark.integration,
+              pytest.mark.skipif(shutil.which("espeak-ng") is None, reason="Debian espeak-ng not installed")]
+
+COMMANDS = [("turn left", "turn_left"), ("slow down", "slow_down"), ("stop now", "stop"), ("good job", "good")]
+PHRASES = ["take a left, take left, left", "you need to slow down", "what are you doing", "take a right",
+           "you can probably speed up", "coming up slow, slow down", "yeah you are doing well", "all right it's ok",
+           "that's not good", "keep going straight"]
+
+
+def _words(s: str) -> str:
+    return " ".join(re.findall(r"[a-z0-9']+", s.lower()))
+
+
+@pytest.fixture(scope="module")
+def fast_stt():
+    from rl_eval.live.fast_stt import ShortWindowWhisperTranscriber
+
+    return ShortWindowWhisperTranscriber(cpu_threads=1)
+
+
+@pytest.fixture(scope="module")
+def interpreter():
+    from rl_eval.live.loop import load_interpreter
+
+    try:
+        return load_interpreter(None)
+    except Exception as e:  # the shipped model is trained by `nli train` / make demo
+        pytest.skip(f"no shipped interpreter model ({e})")
+
+
+def _speak(text: str) -> np.ndarray:
+    from corpus.tts import synthesize, voiced_extent
+
+    a = synthesize(text)
+    s, e = voiced_extent(a)
+    return a[int(s * SAMPLE_RATE):int(e * SAMPLE_RATE)]
+
+
+def test_short_window_whisper_is_as_accurate_as_the_standard_engine(fast_stt):
+    import jiwer
+
+    from corpus.stt import FasterWhisperTranscriber
+
+    std = FasterWhisperTranscriber(cpu_threads=1, bias=False)
+    audios = [_speak(p) for p in PHRASES]
+    refs = [_words(p) for p in PHRASES]
+    fast = [_words(" ".join(s.text for s in fast_stt.transcribe(a))) or "x" for a in audios]
+    slow = [_words(" ".join(s.text for s in std.transcribe(a))) or "x" for a in audios]
+    wer_fast, wer_std = jiwer.wer(refs, fast), jiwer.wer(refs, slow)
+    assert wer_fast <= wer_std + 0.05, (wer_fast, wer_std, list(zip(refs, fast)))
+    assert fast[PHRASES.index("you need to slow down")] == "you need to slow down"
+
+
+def test_short_window_segments_and_words_lie_inside_the_clip():
+    from rl_eval.live.fast_stt import ShortWindowWhisperTranscriber
+
+    stt = ShortWindowWhisperTranscriber(cpu_threads=1, word_timestamps=True)
+    a = _speak("take a right and then slow down")
+    segs = stt.transcribe(a)
+    assert segs and _words(" ".join(s.text for s in segs)).endswith("slow down")
+    dur = a.size / SAMPLE_RATE
+    words = [w for s in segs for w in s.words]
+    assert words and all(0.0 <= w.start_s <= w.end_s <= dur + 0.05 for w in words)
+    assert all(x.start_s <= y.start_s for x, y in zip(words, words[1:]))
+
+
+def test_short_window_gives_no_words_for_noise_or_silence(fast_stt):
+    noise = (np.random.default_rng(0).standard_normal(SAMPLE_RATE * 2) * 0.05).astype(np.float32)
+    assert fast_stt.transcribe(noise) == []
+    assert fast_stt.transcribe(np.zeros(SAMPLE_RATE, np.float32)) == []
+
+
+def test_short_window_rejects_a_folder_without_a_model(tmp_path):
+    from corpus.stt import SttError
+    from rl_eval.live.fast_stt import ShortWindowWhisperTranscriber
+
+    with pytest.raises(SttError, match="no model.bin"):
+        ShortWindowWhisperTranscriber(tmp_path)
+
+
+def test_live_loop_from_a_wav_lands_each_command_once_in_order_within_its_latency(fast_stt, interpreter, tmp_path):
+    from rl_eval.live.session import LiveConfig, run_live
+    from rl_eval.live.sources import ArraySource
+
+    gap = np.zeros(int(1.2 * SAMPLE_RATE), np.float32)
+    parts, spans, pos = [gap[:8000]], [], 0.5
+    for text, _ in COMMANDS:
+        a = _speak(text)
+        spans.append((pos, pos + a.size / SAMPLE_RATE))
+        parts += [a, gap]
+        pos += a.size / SAMPLE_RATE + gap.size / SAMPLE_RATE
+    src = ArraySource(np.concatenate(parts), realtime=True, name="commands.wav")
+    res = run_live(LiveConfig(source="commands.wav", env="full_lap", out=str(tmp_path)), source=src,
+                   transcriber=fast_stt, interpreter=interpreter, log_stream=None)
+    assert res.failures == [] and res.duplicates == 0 and res.listener_state == "ended"
+    applied = [r for r in res.rows if r.get("applied_step") is not None]
+    t0 = src.started_at
+    landed = []
+    for (s, e), (text, subtype) in zip(spans, COMMANDS):
+        mine = [r for r in applied if t0 + s <= r["stamps"]["speech_end"] <= t0 + e + 0.3]
+        assert len(mine) == 1, f"{text!r}: landed {len(mine)} times ({[r['text'] for r in res.rows]})"
+        r = mine[0]
+        assert r["subtype"] == subtype, (text, r["text"], r["subtype"])
+        # within the latency it reports: applied no earlier than said, and no later than the
+        # reported latency after the true (TTS) end of speech, give or take the VAD's end estimate
+        true_end = t0 + e
+        assert r["stamps"]["applied"] >= true_end
+        assert r["stamps"]["applied"] - true_end <= r["stages_ms"]["total"] / 1000.0 + 0.15
+        assert abs(r["stamps"]["speech_end"] - true_end) <= 0.15
+        # the step it landed on is the step the env was at when it was applied (10 Hz, paced)
+        assert abs(r["applied_step"] - (r["stamps"]["applied"] - t0) * 10.0) <= 3
+        landed.append(r["applied_step"])
+    assert landed == sorted(landed) and len(set(landed)) == len(landed)
+    assert (tmp_path / "latency.md").exists() and (tmp_path / "latency.png").exists()

@@ -1,0 +1,149 @@
+"""PPO pieces (GAE, the paper's modified ratio), Dyna relabeling, determinism, the wrapper."""
+
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from nli_taxonomy.instruction import ActionOverride, Instruction, VoiceReward  # noqa: E402
+from rl_eval.algos.dyna_ppo import LinearRewardModel, RewardModelConfig  # noqa: E402
+from rl_eval.algos.ppo import PPOConfig, compute_gae, ppo_ratio  # noqa: E402
+from rl_eval.commands import CommandChannel, TimedInstruction  # noqa: E402
+
+
+def test_gae_matches_hand_computation():
+    r = np.array([1.0, 0.0, 2.0])
+    v = np.array([0.5, 0.4, 0.3])
+    dones = np.array([0.0, 0.0, 1.0])  # a new episode starts at t=2
+    g, lam = 0.9, 0.8
+    adv, ret = compute_gae(r, v, dones, next_value=0.7, next_done=0.0, gamma=g, gae_lambda=lam)
+    d2 = 2.0 + g * 0.7 - 0.3
+    d1 = 0.0 + 0 - 0.4  # episode ended after t=1: no bootstrap
+    d0 = 1.0 + g * 0.4 - 0.5
+    a1 = d1
+    a0 = d0 + g * lam * a1
+    np.testing.assert_allclose(adv, [a0, a1, d2])
+    np.testing.assert_allclose(ret, adv + v)
+
+
+def test_modified_ratio_floors_old_probability_only_on_overridden_steps():
+    new = torch.log(torch.tensor([0.2, 0.2, 0.2, 0.5]))
+    old = torch.log(torch.tensor([0.01, 0.01, 0.1, 0.5]))
+    over = torch.tensor([0.0, 1.0, 1.0, 1.0])
+    r = ppo_ratio(new, old, over, 0.05)
+    np.testing.assert_allclose(r.numpy(), [0.2 / 0.01, 0.2 / 0.05, 0.2 / 0.1, 1.0], rtol=1e-5)
+
+
+def test_ppo_config_rejects_bad_minibatching():
+    with pytest.raises(ValueError, match="divisible"):
+        PPOConfig(num_steps=100, num_minibatches=7)
+
+
+def test_reward_model_recovers_beta_and_voice_tilts_it():
+    rng = np.random.default_rng(0)
+    m = LinearRewardModel(RewardModelConfig(ridge=1e-6))
+    true = np.array([0.5, 0.3, 0.2])
+    for _ in range(500):
+        f = rng.uniform(0, 1, 3)
+        m.observe(f, float(f @ true), False)
+    m.observe(np.ones(3), -50.0, True)  # terminal: not modelled
+    np.testing.assert_allclose(m.fit(), true, atol=1e-4)
+    feats = np.array([[0.9, 0.1, 0.9], [0.9, 0.2, 0.9], [0.9, 0.3, 0.9]])
+    new = m.voice(feats[0], -30.0, feats, np.zeros(3, bool))
+    assert new[0] == pytest.approx(-1.0)  # r_h scaled, at t-g
+    assert m.beta[1] > true[1] or m.beta[0] < true[0]  # a low-deviation-factor state scolded -> beta moves
+    np.testing.assert_allclose(new[1:], feats[1:] @ m.beta)
+
+
+def _ins(cmd, sub="turn_left"):
+    return Instruction(text=sub, type="action", subtype=sub, confidence=1.0, command=cmd, labels=(sub,))
+
+
+def test_wrapper_applies_each_instruction_once_for_td_seconds():
+    from rl_eval.envs import make_env
+    from rl_eval.wrappers import VoiceInstructionWrapper
+
+    ch = CommandChannel()
+    env = VoiceInstructionWrapper(make_env("full_lap"), ch, lat_s=0.5)
+    env.reset(seed=0)
+    env.step(np.array([0.1, 0.5, 0.0]))
+    ti = TimedInstruction(_ins(ActionOverride(steer=-0.3, throttle_delta=None, brake=None, duration_s=0.5)))
+    ch.put(ti)
+    flags, execs = [], []
+    for _ in range(8):
+        _, _, _, _, info = env.step(np.array([0.1, 0.5, -0.4]))
+        flags.append(info["overridden"])
+        execs.append(info.get("executed_action"))
+    assert ti.applied_step == 1 and len(env.applied) == 1
+    assert flags == [True] * 5 + [False] * 3  # 0.5 s at 10 Hz
+    np.testing.assert_allclose(execs[0], [-0.3, 0.5, -0.4])  # uncommanded dims keep the raw sample
+    ch.put(TimedInstruction(_ins(VoiceReward(30.0), "great")))
+    _, _, _, _, info = env.step(np.zeros(3))
+    assert info["voice_rewards"] == [(30.0, 5)]  # g = lat * fps = 0.5 s * 10 Hz
+    _, _, _, _, info = env.step(np.zeros(3))
+    assert info["voice_rewards"] == []
+
+
+def test_relabeling_applies_r_h_g_steps_earlier():
+    """A voice reward arriving at step t sets the reward of step t-g (Algorithm 1 lines 12-16)."""
+    import gymnasium as gym
+
+    from rl_eval.algos.ppo import train
+
+    class Toy(gym.Env):
+        observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+        action_space = gym.spaces.Box(np.array([-1, 0, 0], np.float32), np.ones(3, np.float32))
+
+        def reset(self, seed=None, options=None):
+            self.t = 0
+            return np.zeros(2, np.float32), {}
+
+        def step(self, a):
+            self.t += 1
+            info = {"reward_features": np.array([1.0, 1.0, 1.0]), "voice_rewards": [(-30.0, 3)] if self.t == 10 else []}
+            return np.zeros(2, np.float32), 1.0, False, self.t >= 16, info
+
+    seen = {}
+
+    class Spy(LinearRewardModel):
+        def voice(self, fp, r_h, wf, wt):
+            out = super().voice(fp, r_h, wf, wt)
+            seen["len"] = len(wf)
+            seen["first"] = out[0]
+            return out
+
+    rm = Spy(RewardModelConfig())
+    import rl_eval.algos.ppo as ppo
+
+    captured = {}
+    orig = ppo.compute_gae
+
+    def spy_gae(rewards, *a, **k):
+        captured["r"] = rewards.copy()
+        return orig(rewards, *a, **k)
+
+    ppo.compute_gae = spy_gae
+    try:
+        train(Toy(), PPOConfig(total_timesteps=16, num_steps=16, num_minibatches=2, update_epochs=1), reward_model=rm)
+    finally:
+        ppo.compute_gae = orig
+    # the voice reward arrived on the 10th step (index 9): it targets index 6, relabels 6..9
+    assert seen["len"] == 4
+    assert captured["r"][6] == pytest.approx(-1.0)
+    assert captured["r"][5] == pytest.approx(1.0)
+
+
+def test_same_seed_gives_identical_actions():
+    from rl_eval.algos.ppo import policy_fn, train
+    from rl_eval.envs import make_env
+
+    acts = []
+    for _ in range(2):
+        env = make_env("lane_following")
+        agent = train(env, PPOConfig(total_timesteps=256, num_steps=128, num_minibatches=2, update_epochs=1, seed=3))
+        pol = policy_fn(agent, deterministic=False, seed=5)
+        obs, _ = make_env("lane_following").reset(seed=1)
+        acts.append(np.stack([pol(obs) for _ in range(5)]))
+    np.testing.assert_array_equal(acts[0], acts[1])

@@ -1,0 +1,96 @@
+"""The simulated coach and its channels."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("highway_env")
+
+from nli_taxonomy.instruction import ActionOverride, Instruction, NoOp, VoiceReward, command_for  # noqa: E402
+from nli_taxonomy.taxonomy import load_taxonomy  # noqa: E402
+from rl_eval.coach import CoachConfig, SimulatedCoach, TextChannel, heldout_utterances  # noqa: E402
+from rl_eval.commands import CommandChannel  # noqa: E402
+from rl_eval.envs import make_env  # noqa: E402
+from rl_eval.wrappers import VoiceInstructionWrapper  # noqa: E402
+
+
+class WrongAboutLeft:
+    """A stand-in interpreter: reads every 'turn_left' utterance as turn_right (so errors must reach the agent)."""
+
+    def __init__(self, taxonomy, truth):
+        self.tax = taxonomy
+        self.truth = truth
+
+    def interpret_batch(self, texts):
+        out = []
+        for t in texts:
+            sub = self.truth[t]
+            sub = "turn_right" if sub == "turn_left" else sub
+            out.append(Instruction(text=t, type=self.tax.type_of(sub), subtype=sub, confidence=0.9,
+                                   command=command_for(self.tax, sub), labels=(sub,)))
+        return out
+
+
+def test_text_channel_speaks_only_test_utterances_and_passes_on_classifier_errors():
+    tax = load_taxonomy(profile="racetrack")
+    utts = heldout_utterances(tax)
+    truth = {text: sub for sub, items in utts.items() for _, text in items}
+    import json
+    from corpus.instructions import DEFAULT_DATA_DIR
+
+    train_texts = {json.loads(l)["text"] for l in (DEFAULT_DATA_DIR / "train.jsonl").read_text().splitlines() if l.strip()}
+    ch = TextChannel(tax, np.random.default_rng(0), interpreter=WrongAboutLeft(tax, truth), utterances=utts)
+    for _ in range(20):
+        ins = ch.say("turn_left")
+        assert ins.text in truth and truth[ins.text] == "turn_left"
+        assert ins.text not in train_texts
+        assert ins.subtype == "turn_right" and ins.command.steer == pytest.approx(0.3)
+    assert ch.accuracy < 1.0
+
+
+def _drive(coach_cfg, steps=120, steer=0.5):
+    ch = CommandChannel()
+    coach = SimulatedCoach(coach_cfg, ch)
+    env = VoiceInstructionWrapper(make_env("full_lap"), ch, coach=coach)
+    env.reset(seed=0)
+    for _ in range(steps):
+        _, _, te, tr, _ = env.step(np.array([steer, 0.6, 0.0]))
+        if te or tr:
+            break
+    return coach, env
+
+
+def test_coach_corrects_a_car_steering_off_the_road_after_a_reaction_delay():
+    coach, env = _drive(CoachConfig(channel="oracle", silence_prob=0.0, reaction_delay_s=0.5, reaction_jitter_s=0.0))
+    said = [ti for ti in env.applied]
+    assert said, "a car steering hard right must draw a comment"
+    first = said[0]
+    assert first.instruction.subtype == "turn_left"
+    assert first.applied_step - first.stamps["seen_step"] == 5  # 0.5 s at 10 Hz after the state it reacted to
+    gaps = np.diff([ti.stamps["seen_step"] for ti in said])
+    assert (gaps >= 20).all()  # min_gap_s = 2 s
+
+
+def test_coach_is_silent_when_inactive_and_respects_silence_prob():
+    cfg = CoachConfig(channel="oracle", silence_prob=1.0)
+    coach, env = _drive(cfg)
+    assert coach.stats.spoken == 0 and coach.stats.silent > 0
+    ch = CommandChannel()
+    coach = SimulatedCoach(CoachConfig(channel="oracle", silence_prob=0.0), ch)
+    coach.active = False
+    env = VoiceInstructionWrapper(make_env("full_lap"), ch, coach=coach)
+    env.reset(seed=0)
+    for _ in range(50):
+        env.step(np.array([0.5, 0.6, 0.0]))
+    assert coach.stats.spoken == 0 and not env.applied
+
+
+def test_robustness_injection_drops_utterances():
+    coach, _ = _drive(CoachConfig(channel="oracle", silence_prob=0.0, drop_prob=1.0))
+    assert coach.stats.dropped > 0 and coach.stats.spoken == 0
+
+
+def test_coach_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="CoachConfig.channel"):
+        CoachConfig(channel="telepathy")
+    with pytest.raises(ValueError, match="CoachConfig.drop_prob"):
+        CoachConfig(drop_prob=2.0)
