@@ -131,6 +131,7 @@ class AnnotationSession:
             if sug is None
             else {"label": sug.label, "labels": list(sug.labels), "confidence": sug.confidence, "model": sug.model},
             "mine": None if mine is None else {"status": mine.status, "labels": list(mine.labels), "note": mine.note},
+            "model_status": self.suggestions.status,
             "n_other_annotators": len([a for a in per if a != annotator]),
             "position": self.utterances.position(item_id),
         }

@@ -393,7 +393,7 @@ def card_section(stats: dict, cfg: BuildConfig) -> str:
         "",
         f"- candidates read from the sources: {stats['candidates_read']}",
         f"- exact duplicates removed (identical text): {stats['exact_duplicates_removed']}",
-        f"- near-duplicates removed (same text after lowercasing, dropping punctuation, apostrophes and fillers): "
+        f"- near-duplicates removed (same text after lowercasing, dropping punctuation, apostrophes and fillers, unifying OK/okay): "
         f"{stats['near_duplicates_removed']}",
         f"- similar items kept but grouped into one split (token-set Jaccard >= {cfg.token_jaccard} or "
         f"char-trigram Jaccard >= {cfg.trigram_jaccard}): {stats['near_duplicate_groups']} groups, "

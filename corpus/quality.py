@@ -112,6 +112,7 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
     starts, ends, fr_det, fr_known, fr_react = [], [], [], [], []
     pairs_text: list[tuple[str, str, str]] = []  # (gold text, asr text, gold label)
     missed_gold: list[tuple[str, str]] = []
+    by_voice: dict[str, list[tuple[str, str]]] = {}
     refs, hyps = [], []
     timeline = None
     for sid, g in docs.items():
@@ -140,6 +141,7 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
                              abs(frame_at(e_known, frame_times) - q["end_frame"])]
                 fr_react.append(abs(p["reaction_frame"] - q["event_frame"]))
             pairs_text.append((q["text"], p["text"], q["label"]))
+            by_voice.setdefault(q.get("voice", "?"), []).append((q["text"], p["text"]))
         matched_g = {j for _, j in pairs}
         missed_gold += [(q["text"], q["label"]) for j, q in enumerate(gu) if j not in matched_g]
         ref = normalize_text(" ".join(q["text"] for q in gu))
@@ -176,6 +178,9 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
         "frame_error_known_offset_p90": pct(fr_known, 90),
         "reaction_frame_error_median": pct(fr_react, 50),
         "sync_error_ms_max": max((s.sync_error_ms for s in sessions if s.sync_error_ms is not None), default=None),
+        "wer_by_voice": {v: {"wer": float(jiwer.wer([normalize_text(a) for a, _ in ps],
+                                                     [normalize_text(b) for _, b in ps])), "n": len(ps)}
+                         for v, ps in sorted(by_voice.items())},
         "sessions": [s.__dict__ for s in sessions],
         "_boundary_ms": bound, "_timeline": timeline,
     }
@@ -298,6 +303,9 @@ def write_report(dataset: str | os.PathLike, gold: str | os.PathLike, out: str |
                   f"| ASR text, matched utterances | {c['accuracy_asr_text_matched']:.3f} |",
                   f"| ASR end to end (missed utterances count as wrong) | {c['accuracy_end_to_end']:.3f} |",
                   "", f"Speech-to-text costs {c['stt_cost_points']:.1f} accuracy points on matched utterances."]
+    if m.get("wer_by_voice"):
+        lines += ["", "## WER by TTS voice (matched utterances)", "", "| voice | utterances | WER |", "|---|---|---|"]
+        lines += [f"| {v} | {d['n']} | {d['wer'] * 100:.1f} % |" for v, d in m["wer_by_voice"].items()]
     lines += ["", "## Per session", "", "| session | level | gold | pred | matched | WER | sync | sync error |",
               "|---|---|---|---|---|---|---|---|"]
     for s in m["sessions"]:

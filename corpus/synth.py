@@ -51,6 +51,14 @@ EVENT_RESPONSES: dict[str, tuple[str, ...]] = {
 }
 
 
+DEFAULT_VOICE_MIX: tuple[tuple[str, float], ...] = (
+    ("hibari:heart", 0.5), ("espeaklib:en-us", 0.3), ("espeaklib:en-gb-x-rp", 0.2))
+"""Default voices and their shares. Chosen by measured intelligibility to the default STT (tiny.en WER on 20
+test-split utterances, no noise): hibari heart 2 %, espeak en-us 9 %, en-gb-x-rp 18 %; espeak's "+f3"/"+m3"/
+"+klatt2" variants and pitch shifts scored 16-30 %, so they are available (``--voice``) but not the default.
+``espeaklib:`` falls back to the ``espeak:`` command line when only that is installed."""
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """Options of ``nli corpus synth``; written to ``synth_config.json``."""
@@ -65,8 +73,8 @@ class SynthConfig:
     levels: tuple[str, ...] = TRAINING_LEVELS
     """Training levels to cycle through."""
     voices: tuple[str, ...] = ()
-    """TTS voices (engine:voice); empty = every offline voice found (see corpus.tts.list_voices)."""
-    rate_wpm: tuple[int, int] = (135, 185)
+    """TTS voices (engine:voice), drawn uniformly; empty = :data:`DEFAULT_VOICE_MIX` (those available)."""
+    rate_wpm: tuple[int, int] = (140, 180)
     """Speaking rate range (words per minute)."""
     snr_db: float = 20.0
     """Speech-to-noise ratio of the background noise."""
@@ -294,7 +302,7 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
 
 
 def synth_session(cfg: SynthConfig, index: int, out_dir: Path, by_label: dict[str, list[dict]],
-                  voices: list[str]) -> dict:
+                  voices: list[str], weights: list[float] | None = None) -> dict:
     """Render one session into ``out_dir/<session_id>/``; returns its manifest entry."""
     from corpus.tts import synthesize, voiced_extent
 
@@ -328,7 +336,8 @@ def synth_session(cfg: SynthConfig, index: int, out_dir: Path, by_label: dict[st
             k = used.get(label, int(rng.integers(len(pool))))
             used[label] = k + 1
             utt = pool[k % len(pool)]
-            voice = voices[int(rng.integers(len(voices)))]
+            p = np.asarray(weights or [1.0] * len(voices), float)
+            voice = voices[int(rng.choice(len(voices), p=p / p.sum()))]
             rate = int(rng.integers(cfg.rate_wpm[0], cfg.rate_wpm[1] + 1))
             audio = synthesize(utt["text"], voice=voice, rate_wpm=rate, seed=int(rng.integers(1 << 30)))
             v0, v1 = voiced_extent(audio)
@@ -379,19 +388,22 @@ def synth_sessions(cfg: SynthConfig, out_dir: str | os.PathLike, progress=None) 
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    voices = list(cfg.voices)
+    voices, weights = list(cfg.voices), [1.0] * len(cfg.voices)
     if not voices:
-        avail = list_voices()
-        # one synthesiser per voice: prefer the in-process library over the CLI (identical sound, no fork)
-        voices = [v for v in avail if v.startswith("espeaklib:")] or [v for v in avail if v.startswith("espeak:")]
-        voices += [v for v in avail if v.startswith("hibari:")]
+        avail = set(list_voices())
+        for v, w in DEFAULT_VOICE_MIX:
+            alt = v.replace("espeaklib:", "espeak:")
+            if v in avail or alt in avail:
+                voices.append(v if v in avail else alt)
+                weights.append(w)
     if not voices:
         raise TtsError("no TTS voice available: install espeak-ng or espeakng-loader / hibari-tts")
     by_label = _test_utterances(load_taxonomy())
     entries = []
     for i in range(cfg.sessions):
-        entries.append(synth_session(cfg, i, out, by_label, voices))
+        entries.append(synth_session(cfg, i, out, by_label, voices, weights))
         if progress:
             progress(entries[-1]["session_id"])
-    (out / "synth_config.json").write_text(json.dumps({**asdict(cfg), "voices_used": voices}, indent=2))
+    (out / "synth_config.json").write_text(json.dumps({**asdict(cfg), "voices_used": voices,
+                                                       "voice_weights": weights}, indent=2))
     return write_manifest(out / "manifest.json", entries)

@@ -95,7 +95,14 @@ def test_endpointer_finds_each_utterance_and_closes_after_min_silence():
     for i in range(0, audio.size, 480):  # 30 ms chunks, not aligned with the 32 ms frames
         utts += ep.feed(audio[i:i + 480], t_end=(i + 480) / SAMPLE_RATE)
     utts += ep.flush(audio.size / SAMPLE_RATE)
+    tentative = [u for u in utts if not u.final]
+    utts = [u for u in utts if u.final]
     assert len(utts) == len(spans)
+    # each final utterance was announced once, 100 ms into its silence, with the same audio
+    assert [t.key for t in tentative] == [u.key for u in utts]
+    for t, u in zip(tentative, utts):
+        np.testing.assert_array_equal(t.audio, u.audio)
+        assert 0.1 <= t.t_closed - t.t_speech_end <= 0.1 + 2 * FRAME_S and t.t_closed < u.t_closed
     for u, (s, e) in zip(utts, spans):
         assert abs(u.start_s - s) < 0.15 and abs(u.end_s - e) < 0.2, (u.start_s, u.end_s, s, e)
         # the close decision comes min_silence_ms (+ < 2 frames) after the last speech frame
@@ -111,7 +118,7 @@ def test_endpointer_force_closes_long_speech():
     audio, _ = _tts_track(["keep going straight and keep going straight and keep going straight "
                            "and do not stop keep going straight"], gap_s=0.5)
     ep = StreamingEndpointer(EndpointerOptions(max_utterance_s=2.0))
-    utts = ep.feed(audio, t_end=audio.size / SAMPLE_RATE) + ep.flush(0.0)
+    utts = [u for u in ep.feed(audio, t_end=audio.size / SAMPLE_RATE) + ep.flush(0.0) if u.final]
     assert len(utts) >= 2
     assert utts[0].forced and utts[0].duration_s <= 2.0 + 1e-6
 
@@ -128,6 +135,7 @@ def test_endpointer_ignores_silence_and_white_noise():
     ({"min_silence_ms": 10}, "min_silence_ms must be >= one VAD frame"),
     ({"max_utterance_s": 0.1}, "max_utterance_s must be > 0.5"),
     ({"pre_roll_ms": -1}, "pre_roll_ms must be >= 0"),
+    ({"speculate_ms": 300}, "speculate_ms must be in"),
 ])
 def test_endpointer_options_are_validated(kw, match):
     with pytest.raises(ValueError, match=match):
@@ -406,3 +414,22 @@ def test_cli_mic_without_device_exits_nonzero():
         pass
     r = _nli("--source", "mic")
     assert r.exit_code == 1 and "no audio input device" in r.output
+
+
+def test_speculative_transcript_is_used_only_when_the_speech_did_not_resume():
+    from rl_eval.live.endpointing import Utterance
+
+    stt = ScriptedTranscriber(["turn left", "turn left and then right", "slow down"])
+    channel = CommandChannel()
+    lst = LiveListener(ArraySource(np.zeros(16, np.float32), realtime=False), stt, KeywordInterpreter(), channel)
+    a = np.zeros(8000, np.float32)
+    # tentative then final with the same key: one STT call, the tentative transcript is used
+    lst._handle(Utterance(a, 0.0, 0.5, 0.0, 0.5, 0.6, final=False, key=(0, 15)))
+    lst._handle(Utterance(a, 0.0, 0.5, 0.0, 0.5, 0.75, final=True, key=(0, 15)))
+    # tentative, then the coach went on: the final (longer) utterance is transcribed again
+    lst._handle(Utterance(a, 1.0, 1.5, 1.0, 1.5, 1.6, final=False, key=(30, 45)))
+    lst._handle(Utterance(a, 1.0, 2.0, 1.0, 2.0, 2.25, final=True, key=(30, 60)))
+    items = channel.drain()
+    assert stt.calls == 3
+    assert [i.instruction.text for i in items] == ["turn left", "slow down"]
+    assert lst.stats.speculative_hits == 1 and lst.stats.speculative_misses == 1 and lst.stats.utterances == 2

@@ -154,7 +154,7 @@ function renderItem(item, fresh) {
     sug.textContent = `Model abstains (confidence ${Math.round(100 * (item.suggestion.confidence || 0))}%)`;
   } else {
     sug.className = "suggestion off";
-    sug.textContent = "No model suggestion: " + (model.status || "off");
+    sug.textContent = "No model suggestion: " + (item.model_status || model.status || "off");
   }
   const q = S.queue[S.idx];
   if (q) q.status = mine ? mine.status : "todo";

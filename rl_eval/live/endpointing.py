@@ -42,6 +42,11 @@ class EndpointerOptions:
     """Audio kept from before the opening frame (Silero opens a frame or two late)."""
     max_utterance_s: float = 8.0
     """An utterance is force-closed at this length (a coach talking without pause, or steady noise)."""
+    speculate_ms: int | None = 100
+    """After this much trailing silence a *tentative* utterance is emitted, so speech-to-text can
+    run while the endpointer is still waiting for ``min_silence_ms``: if the speech does not resume,
+    the final utterance is the same audio and its transcript is already there (the STT time hides
+    inside the endpointing wait). ``None`` turns speculation off."""
     floor_dbfs: float = -70.0
     """Frames whose peak is below this are silence without asking Silero (speech never is): hours
     of a muted input cost next to nothing, which keeps the listener off the training's CPU."""
@@ -57,6 +62,9 @@ class EndpointerOptions:
         if self.min_silence_ms < FRAME_S * 1000:
             raise ValueError(f"EndpointerOptions.min_silence_ms must be >= one VAD frame ({FRAME_S * 1000:.0f} ms), "
                              f"got {self.min_silence_ms}")
+        if self.speculate_ms is not None and not 0 < self.speculate_ms < self.min_silence_ms:
+            raise ValueError(f"EndpointerOptions.speculate_ms must be in (0, min_silence_ms={self.min_silence_ms}) "
+                             f"or None, got {self.speculate_ms}")
         if self.max_utterance_s <= 0.5:
             raise ValueError(f"EndpointerOptions.max_utterance_s must be > 0.5, got {self.max_utterance_s}")
 
@@ -82,6 +90,11 @@ class Utterance:
     forced: bool = False
     """Closed by ``max_utterance_s`` rather than by silence."""
     index: int = 0
+    final: bool = True
+    """``False`` for a tentative utterance (``speculate_ms`` of silence so far; may still grow)."""
+    key: tuple[int, int] = (0, 0)
+    """(first frame, last speech frame): a tentative and a final utterance with the same key hold
+    the same audio."""
 
     @property
     def duration_s(self) -> float:
@@ -171,6 +184,7 @@ class StreamingEndpointer:
         sil_frames = int(np.ceil(o.min_silence_ms / 1000.0 / FRAME_S))
         max_frames = int(o.max_utterance_s / FRAME_S)
         pre_frames = int(round(o.pre_roll_ms / 1000.0 / FRAME_S))
+        spec_frames = int(np.ceil(o.speculate_ms / 1000.0 / FRAME_S)) if o.speculate_ms else 0
         out: list[Utterance] = []
         for i in range(k):
             # wall time at which this frame's last sample was captured
@@ -192,14 +206,17 @@ class StreamingEndpointer:
                 self.speech_frames += 1
                 op.last_speech_frame, op.t_last_speech = f, t_frame
             silent_for = f - op.last_speech_frame
+            if spec_frames and silent_for == spec_frames and f - op.start_frame + 1 < max_frames:
+                tentative = self._utterance(op, t_frame, forced=False, final=False)
+                if tentative is not None:
+                    out.append(tentative)
             if silent_for >= sil_frames or f - op.start_frame + 1 >= max_frames:
                 utt = self._close(op, t_frame, forced=silent_for < sil_frames)
                 if utt is not None:
                     out.append(utt)
         return out
 
-    def _close(self, op: _Open, t_now: float, forced: bool) -> Utterance | None:
-        self._open = None
+    def _utterance(self, op: _Open, t_now: float, forced: bool, final: bool) -> Utterance | None:
         o = self.options
         speech_frames = op.last_speech_frame - op.start_frame + 1
         if speech_frames * FRAME_S * 1000 < o.min_speech_ms:
@@ -207,10 +224,17 @@ class StreamingEndpointer:
         n_pre = len(op.chunks) - (self._frame - op.start_frame)  # pre-roll frames kept in front
         keep_until = n_pre + speech_frames + 2  # +2 frames (64 ms) after the last speech frame
         audio = np.concatenate(op.chunks[:keep_until])
-        self._n_closed += 1
         return Utterance(audio=audio, start_s=op.start_frame * FRAME_S, end_s=(op.last_speech_frame + 1) * FRAME_S,
                          t_speech_start=op.t_start, t_speech_end=op.t_last_speech, t_closed=t_now,
-                         forced=forced, index=self._n_closed - 1)
+                         forced=forced, index=self._n_closed, final=final,
+                         key=(op.start_frame, op.last_speech_frame))
+
+    def _close(self, op: _Open, t_now: float, forced: bool) -> Utterance | None:
+        self._open = None
+        utt = self._utterance(op, t_now, forced, final=True)
+        if utt is not None:
+            self._n_closed += 1
+        return utt
 
     def flush(self, t_now: float) -> list[Utterance]:
         """Close an open utterance at the end of the stream."""

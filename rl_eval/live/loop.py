@@ -127,6 +127,10 @@ class ListenerStats:
     sent: int = 0
     """put on the channel"""
     audio_s: float = 0.0
+    speculative_hits: int = 0
+    """final utterances whose transcript was ready from the tentative pass"""
+    speculative_misses: int = 0
+    """tentative passes wasted because the speech went on"""
     failures: list[str] = field(default_factory=list)
 
 
@@ -153,6 +157,7 @@ class LiveListener:
         self.stats = ListenerStats()
         self.state = "idle"
         self.sent: list[TimedInstruction] = []
+        self._spec: tuple | None = None  # (key, segments, t_ready) of the last tentative utterance
         self._stop = threading.Event()
         self._done = threading.Event()
         self._thread: threading.Thread | None = None
@@ -225,16 +230,32 @@ class LiveListener:
             self._done.set()
 
     def _handle(self, utt: Utterance) -> None:
+        if not utt.final:  # speculative pass while the endpointer waits for the rest of the silence
+            if self._spec is not None:
+                self.stats.speculative_misses += 1
+            try:
+                self._spec = (utt.key, self.transcriber.transcribe(utt.audio), time.monotonic())
+            except Exception:  # the final pass will try again and report
+                self._spec = None
+            return
         self.stats.utterances += 1
         stamps = {"speech_start": utt.t_speech_start, "speech_end": utt.t_speech_end,
                   "utterance_closed": max(time.monotonic(), utt.t_closed)}
-        try:
-            segments = self.transcriber.transcribe(utt.audio)
-        except Exception as e:
-            self._fail(f"speech-to-text failed on utterance #{utt.index} ({utt.start_s:.2f}-{utt.end_s:.2f} s): "
-                       f"{e.__class__.__name__}: {e}")
-            return
-        stamps["transcript_ready"] = time.monotonic()
+        spec, self._spec = self._spec, None
+        if spec is not None and spec[0] == utt.key:  # same audio: the transcript is already there
+            segments = spec[1]
+            stamps["transcript_ready"] = max(spec[2], stamps["utterance_closed"])
+            self.stats.speculative_hits += 1
+        else:
+            if spec is not None:
+                self.stats.speculative_misses += 1
+            try:
+                segments = self.transcriber.transcribe(utt.audio)
+            except Exception as e:
+                self._fail(f"speech-to-text failed on utterance #{utt.index} ({utt.start_s:.2f}-{utt.end_s:.2f} s): "
+                           f"{e.__class__.__name__}: {e}")
+                return
+            stamps["transcript_ready"] = time.monotonic()
         text = " ".join(s.text.strip() for s in segments if s.text.strip()).strip()
         if not text:
             self.stats.empty += 1

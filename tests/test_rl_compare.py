@@ -1,0 +1,87 @@
+"""The smoke comparison end to end: runs, resumability, the paper-shaped table, the notebook."""
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("highway_env")
+
+from rl_eval.experiment import ExperimentConfig, RunSpec, load_config, preset, run_experiment  # noqa: E402
+from rl_eval.report import write_report  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def smoke_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rl_smoke")
+    run_experiment(preset("smoke"), root, workers=1, progress=False)
+    return root
+
+
+def test_smoke_comparison_writes_every_run_with_config_and_seed(smoke_dir):
+    cfg = preset("smoke")
+    for task in cfg.tasks:
+        for m in cfg.methods:
+            for s in cfg.seeds:
+                d = RunSpec(m, task, s).dir(smoke_dir)
+                res = json.loads((d / "result.json").read_text())
+                conf = json.loads((d / "config.json").read_text())
+                assert conf["seed"] == s and conf["method"] == m and res["env_steps"] == cfg.total_timesteps
+                assert 0 <= res["lap_completion_pct"] <= 100
+                assert len(json.loads((d / "curve.json").read_text())) >= 1
+    coached = RunSpec("dyna_ppo_nli_oracle", "full_lap", 1).dir(smoke_dir)
+    assert (coached / "override_log.parquet").is_file()
+
+
+def test_smoke_report_has_the_paper_table(smoke_dir):
+    md = write_report(smoke_dir).read_text()
+    assert "| | Success rate | Lap complete % | Cum. Rw | Avg Dev. (m)" in md
+    assert "| DynaPPO |" in md and "| DynaPPO+NLI (oracle) |" in md
+    assert (smoke_dir / "curve_full_lap.png").stat().st_size > 1000
+
+
+def test_rerun_skips_finished_runs(smoke_dir):
+    d = RunSpec("dyna_ppo", "full_lap", 1).dir(smoke_dir)
+    before = (d / "result.json").stat().st_mtime_ns
+    run_experiment(preset("smoke"), smoke_dir, workers=1, progress=False)
+    assert (d / "result.json").stat().st_mtime_ns == before
+
+
+def test_notebook_executes_on_the_smoke_comparison(smoke_dir):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    nb = nbformat.read(Path(__file__).parents[1] / "notebooks" / "03_rl_comparison.ipynb", as_version=4)
+    os.environ["NLI_RL_RUN_DIR"] = str(smoke_dir)
+    try:
+        nbclient.NotebookClient(nb, timeout=120, kernel_name="python3").execute()
+    finally:
+        os.environ.pop("NLI_RL_RUN_DIR", None)
+    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+    assert "curve points:" in text
+
+
+def test_config_file_errors_name_the_key(tmp_path):
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps({"methods": ["dyna_ppo"], "learning_rate": 1}))
+    with pytest.raises(ValueError, match="unknown key.*learning_rate"):
+        load_config(str(p))
+    with pytest.raises(ValueError, match="unknown method"):
+        ExperimentConfig(methods=["dqn"])
+
+
+def test_cli_compare_and_eval(tmp_path):
+    from typer.testing import CliRunner
+
+    from nli_taxonomy.cli import app
+
+    r = CliRunner().invoke(app, ["rl", "compare", "--config", "smoke", "--out", str(tmp_path), "--seed", "3",
+                                 "--workers", "1", "--no-videos"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "REPORT.md").is_file()
+    run = RunSpec("dyna_ppo", "lane_following", 3).dir(tmp_path)
+    r = CliRunner().invoke(app, ["rl", "eval", str(run), "--episodes", "2"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["episodes"] == 2
+    r = CliRunner().invoke(app, ["rl", "eval", str(tmp_path / "nope")])
+    assert r.exit_code != 0 and "not a run folder" in r.output
