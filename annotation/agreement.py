@@ -339,7 +339,7 @@ def _plot_per_subtype(rep: dict[str, Any], path: Path) -> None:
     ax.set_ylim(0, 1)
     ax.set_ylabel("positive agreement")
     ax.set_title("Per-subtype agreement between annotators")
-    ax.tick_params(axis="x", rotation=60)
+    plt.setp(ax.get_xticklabels(), rotation=45, ha="right", rotation_mode="anchor")
     fig.tight_layout()
     tmp = path.with_name(path.stem + ".tmp.png")
     fig.savefig(tmp, dpi=110)

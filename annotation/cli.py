@@ -119,6 +119,8 @@ def serve(
         except RemoteBindError as e:
             raise _fail(str(e)) from None
     utts, store, tax = _open(dataset, db, taxonomy)
+    if no_model and order is OrderChoice.least_confident:
+        typer.secho("note: --order least-confident needs the model's confidences; without --model it is dataset order", fg=typer.colors.YELLOW, err=True)
     sugg = _suggestion_service(store, utts, model, no_model)
     session = AnnotationSession(utts, store, tax, sugg, media_roots=media_root, default_order=Order(order.value))
     if tui:
@@ -289,11 +291,12 @@ def demo(
     out: Path = typer.Option(Path("reports/annotation-demo"), "--out", help="Report folder."),
     seed: int = typer.Option(0, help="Seed for the fixture and the simulated annotators."),
     no_model: bool = typer.Option(False, "--no-model", help="Skip the classifier's suggestions."),
+    model: Optional[Path] = typer.Option(None, "--model", help="Classifier folder for suggestions (default: the shipped model)."),
 ) -> None:
-    """End to end on embedded data: fixture dataset, two simulated annotators, agreement, gold export, corpus stats."""
+    """End to end on embedded data: fixture dataset, three simulated annotators, agreement, gold export, corpus stats."""
     from annotation.demo import run_demo
 
-    summary = run_demo(out, seed=seed, use_model=not no_model)
+    summary = run_demo(out, seed=seed, use_model=not no_model, model_dir=model)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"report: {out / 'README.md'}")
 

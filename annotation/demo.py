@@ -32,7 +32,7 @@ from annotation.synthetic import make_fixture_dataset
 _ANNOTATORS = (("ana", 0.08, 1.0), ("ben", 0.18, 1.0), ("cho", 0.12, 0.5))
 
 
-def run_demo(out_dir: str | Path, *, seed: int = 0, use_model: bool = True) -> dict[str, Any]:
+def run_demo(out_dir: str | Path, *, seed: int = 0, use_model: bool = True, model_dir: str | Path | None = None) -> dict[str, Any]:
     t0 = time.perf_counter()
     out = Path(out_dir)
     if (out / "dataset").exists():
@@ -42,7 +42,9 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, use_model: bool = True) -> d
     ds_dir = make_fixture_dataset(out / "dataset", n_sessions=4, per_session=10, seed=seed)
     utts = load_utterances(ds_dir)
     store = AnnotationStore(utts.default_db_path(), dataset=str(utts.source))
-    sugg = SuggestionService(store, [(it.item_id, it.text) for it in utts.items], InterpreterSuggester, enabled=use_model)
+    sugg = SuggestionService(
+        store, [(it.item_id, it.text) for it in utts.items], lambda: InterpreterSuggester(str(model_dir) if model_dir else None), enabled=use_model
+    )
     sugg.start(background=False)
     session = AnnotationSession(utts, store, tax, sugg)
 

@@ -87,6 +87,8 @@ class SuggestionService:
         cached = self._store.get_suggestions(self.model.name)
         todo = [(i, t) for i, t in items if (i, t) not in cached]
         if todo:
+            if len(todo) > 1:
+                log.info("computing %s suggestions for %d utterances (cached for next time)", self.model.name, len(todo))
             new = self.model.suggest([t for _, t in todo])
             if len(new) != len(todo):
                 raise RuntimeError(f"model returned {len(new)} suggestions for {len(todo)} texts")

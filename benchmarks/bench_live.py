@@ -9,7 +9,8 @@
    time: (a) ``drive`` - the agent acts at the env's control rate (10 Hz, as the paper's car);
    (b) ``train`` - PPO trains while listening. Latency is measured from the VAD's speech end (what
    the system can know) and from the true end of the TTS audio (what the coach did).
-3. Training throughput: PPO env steps/s with the listener off and on (the coach track looping).
+3. Training throughput: Dyna-PPO+NLI env steps/s with the listener off, on (the coach track
+   looping, commands applied), and off again (the machine is shared; two baselines bound drift).
 
     .venv/bin/python benchmarks/bench_live.py --out reports/bench_live
 """
@@ -103,15 +104,15 @@ def bench_e2e(audio, spans, mode: str, interpreter, threads: int, min_silence_ms
 
 
 def bench_throughput(audio, interpreter, steps: int, threads: int, seed: int) -> dict:
-    from rl_eval.algos.ppo import PPOConfig, train
+    from rl_eval.algos.dyna_ppo import train_dyna_ppo as train  # Dyna-PPO+NLI: relabels with voice rewards
     from rl_eval.commands import CommandChannel
     from rl_eval.envs import make_env
     from rl_eval.live.loop import LiveListener
-    from rl_eval.live.session import make_transcriber
+    from rl_eval.live.session import make_transcriber, train_config
     from rl_eval.live.sources import ArraySource
     from rl_eval.live.wrapper import VoiceCommandWrapper
 
-    cfg = PPOConfig(total_timesteps=steps, num_steps=512, seed=seed, torch_threads=1)
+    cfg = train_config(steps, seed)
 
     def run(listen: bool) -> float:
         ch = CommandChannel()

@@ -33,7 +33,7 @@ from corpus.export import atomic_write_text, to_srt, to_vtt, write_dataset
 from corpus.session import Manifest, Session
 from corpus.stt import Segment, Transcriber, Word, load_transcriber
 from corpus.sync import SyncResult, detect_sync_tone
-from corpus.vad import SileroVad, SpeechRegion, VadOptions, split_at_word_pauses
+from corpus.vad import SileroVad, SpeechRegion, VadOptions, refine_to_energy, split_at_word_pauses
 
 log = logging.getLogger("corpus")
 
@@ -151,6 +151,16 @@ def transcribe_regions(audio: np.ndarray, regions: list[SpeechRegion], stt: Tran
             s = a + min(max(w.start_s, c0), c1) - c0
             e = a + min(max(w.end_s, c0), c1) - c0
             per_region[k].append(Word(w.word, s, max(e, s), w.probability))
+    # Whisper sometimes drops a short exclamation ("Awesome!") inside a packed window: give each region
+    # that came back empty one more, solo, pass (rare, so the extra encoder passes cost little)
+    for k, r in enumerate(regions):
+        if not per_region[k] and r.duration_s >= 0.25:
+            a = max(r.start_s - pad_s, 0.0)
+            seg = audio[int(a * SAMPLE_RATE):int(min(r.end_s + pad_s, total_s) * SAMPLE_RATE)]
+            c1 = len(seg) / SAMPLE_RATE
+            for w in (w for s in stt.transcribe(seg) for w in s.words):
+                st = a + min(max(w.start_s, 0.0), c1)
+                per_region[k].append(Word(w.word, st, max(a + min(max(w.end_s, 0.0), c1), st), w.probability))
     for ws in per_region:
         ws.sort(key=lambda w: w.start_s)
     return per_region
@@ -234,6 +244,8 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
         raise NoSpeechError(f"{session.audio_path}: the recording is silent (peak < -60 dBFS)")
     t_vad = time.perf_counter()
     regions = vad.regions(speech, config.vad)
+    # the recogniser gets the VAD's (generous) regions; the utterance boundaries the tightened ones
+    bounds = refine_to_energy(speech, regions, config.vad)
     t_stt = time.perf_counter()
     if not regions:
         raise NoSpeechError(f"{session.audio_path}: no speech found by the VAD ({audio_s:.1f} s of audio; "
@@ -244,7 +256,7 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
     rows: list[dict] = []
     thumbs: list[tuple[int, Path]] = []
     rel = Path("sessions") / session.session_id
-    for region, ws in zip(regions, words):
+    for region, ws in zip(bounds, words):
         for start_a, end_a, uws in region_utterances(region, ws, config.vad):
             uid = f"{session.session_id}-{len(rows):04d}"
             start_v, end_v = start_a - sync.offset_s, end_a - sync.offset_s

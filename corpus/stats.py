@@ -39,6 +39,7 @@ class CorpusRow:
     participant_id: str = ""
     training_level: str = ""
     source: str = ""
+    duration_s: float | None = None
 
     @property
     def n_words(self) -> int:
@@ -135,6 +136,7 @@ def _from_utterance_dataset(path: Path, db: Optional[Path]) -> tuple[list[Corpus
             session_id=it.session_id,
             participant_id=it.participant_id,
             training_level=it.training_level,
+            duration_s=(it.end_s - it.start_s) if it.start_s is not None and it.end_s is not None else None,
         )
         for it in utts.items
     ]
@@ -160,6 +162,16 @@ def load_corpus_rows(source: str | Path = "shipped", db: Optional[Path] = None) 
 # --- analysis ------------------------------------------------------------------------------------
 
 
+def _training_levels() -> tuple[str, ...]:
+    """The paper's four levels in its order (the pipeline's own constant), for tables and plots."""
+    try:
+        from corpus.session import TRAINING_LEVELS
+
+        return tuple(TRAINING_LEVELS)
+    except ImportError:
+        return ()
+
+
 def _length_summary(lengths: list[int]) -> dict[str, Any]:
     if not lengths:
         return {"n": 0, "mean": None, "median": None, "p90": None, "max": None}
@@ -171,6 +183,13 @@ def _length_summary(lengths: list[int]) -> dict[str, Any]:
         "p90": s[min(len(s) - 1, int(0.9 * len(s)))],
         "max": s[-1],
     }
+
+
+def _duration_summary(xs: list[float]) -> dict[str, Any] | None:
+    if not xs:
+        return None
+    s = sorted(xs)
+    return {"n": len(s), "mean": round(statistics.fmean(s), 2), "median": round(float(statistics.median(s)), 2), "p90": round(s[min(len(s) - 1, int(0.9 * len(s)))], 2), "max": round(s[-1], 2)}
 
 
 def corpus_stats(rows: list[CorpusRow], taxonomy: Taxonomy) -> dict[str, Any]:
@@ -192,11 +211,12 @@ def corpus_stats(rows: list[CorpusRow], taxonomy: Taxonomy) -> dict[str, Any]:
     multi = sum(1 for r, _ in labeled if len({x for x in r.labels if x in known}) > 1)
     action_ids, reward_ids = set(taxonomy.action_ids()), set(taxonomy.reward_ids())
 
-    def cross(key) -> dict[str, dict[str, int]]:
+    def cross(key, order: tuple[str, ...] = ()) -> dict[str, dict[str, int]]:
         t: dict[str, Counter] = defaultdict(Counter)
         for r, p in prim:
             t[key(r) or UNKNOWN][type_of[p] if p else UNLABELED] += 1
-        return {k: dict(v) for k, v in sorted(t.items())}
+        rank = {k: i for i, k in enumerate(order)}
+        return {k: dict(t[k]) for k in sorted(t, key=lambda k: (rank.get(k, len(rank)), k))}
 
     lengths_by_type: dict[str, list[int]] = defaultdict(list)
     for r, p in prim:
@@ -215,13 +235,14 @@ def corpus_stats(rows: list[CorpusRow], taxonomy: Taxonomy) -> dict[str, Any]:
         "by_type": {t: by_type.get(t, 0) for t in taxonomy.type_names},
         "by_subtype": {s: by_subtype.get(s, 0) for s in taxonomy.label_names},
         "label_occurrences": {s: occurrences.get(s, 0) for s in taxonomy.label_names},
-        "by_training_level": cross(lambda r: r.training_level),
+        "by_training_level": cross(lambda r: r.training_level, _training_levels()),
         "by_participant": cross(lambda r: r.participant_id),
         "n_sessions": len({r.session_id for r in rows if r.session_id}),
         "length_words": {
             "all": _length_summary([r.n_words for r in rows]),
             **{t: _length_summary(lengths_by_type[t]) for t in taxonomy.type_names + [UNLABELED] if lengths_by_type.get(t)},
         },
+        "duration_s": _duration_summary([r.duration_s for r in rows if r.duration_s is not None]),
         "share_action": share(action_ids),
         "share_reward": share(reward_ids),
         "share_action_or_reward": share(action_ids | reward_ids),
@@ -292,6 +313,9 @@ def report_markdown(st: dict[str, Any], taxonomy: Taxonomy, described: str, plot
     L += ["", "## Utterance length (words)", "", "| | n | mean | median | p90 | max |", "|---|---:|---:|---:|---:|---:|"]
     for k, v in st["length_words"].items():
         L.append(f"| {tnames.get(k, k)} | {v['n']} | {v['mean']} | {v['median']} | {v['p90']} | {v['max']} |")
+    d = st.get("duration_s")
+    if d:
+        L += ["", f"Duration (seconds, from the audio alignment): mean {d['mean']}, median {d['median']}, p90 {d['p90']}, max {d['max']} over {d['n']} utterances."]
     if "length" in plots:
         L += ["", f"![utterance length]({plots['length']})"]
     if len(st["by_split"]) > 1 or UNKNOWN not in st["by_split"]:
@@ -336,7 +360,7 @@ def write_plots(st: dict[str, Any], taxonomy: Taxonomy, out: Path) -> dict[str, 
     ax.bar([taxonomy.subtype(s).name for s in ss], [st["by_subtype"][s] for s in ss], color=[tcolor[taxonomy.type_of(s)] for s in ss])
     ax.set_ylabel("utterances")
     ax.set_title("Utterances by subtype (primary label), coloured by type")
-    ax.tick_params(axis="x", rotation=60)
+    plt.setp(ax.get_xticklabels(), rotation=45, ha="right", rotation_mode="anchor")
     _save(fig, out / "by_subtype.png")
     plots["by_subtype"] = "by_subtype.png"
 
@@ -344,7 +368,7 @@ def write_plots(st: dict[str, Any], taxonomy: Taxonomy, out: Path) -> dict[str, 
         cross = st[key]
         if not any(k != UNKNOWN for k in cross):
             continue
-        fig, ax = plt.subplots(figsize=(max(5, 0.7 * len(cross) + 3), 3.4))
+        fig, ax = plt.subplots(figsize=(max(6, 0.7 * len(cross) + 4), 3.4))
         rows = list(cross)
         bottom = [0] * len(rows)
         for t in taxonomy.type_names + [UNLABELED]:
@@ -354,7 +378,7 @@ def write_plots(st: dict[str, Any], taxonomy: Taxonomy, out: Path) -> dict[str, 
                 bottom = [b + v for b, v in zip(bottom, vals)]
         ax.set_ylabel("utterances")
         ax.set_title(f"Instruction types by {title}")
-        ax.legend(fontsize=8, ncol=3)
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
         ax.tick_params(axis="x", rotation=30)
         _save(fig, out / f"{key}.png")
         plots[key] = f"{key}.png"

@@ -42,6 +42,16 @@ def sync_tone(sample_rate: int = SAMPLE_RATE, freq_hz: float = SYNC_TONE_HZ, dur
     return x.astype(np.float32)
 
 
+def _band_envelope(x: np.ndarray, sample_rate: int, lo_hz: float, hi_hz: float) -> np.ndarray:
+    """Zero-phase band-pass + Hilbert envelope in one FFT: keep the positive frequencies in the band
+    (doubled) and take |ifft| (numpy only: scipy.signal costs seconds to import in each worker)."""
+    n = x.size
+    spec = np.fft.fft(x)
+    f = np.fft.fftfreq(n, 1.0 / sample_rate)
+    spec[(f < lo_hz) | (f > hi_hz)] = 0.0
+    return 2.0 * np.abs(np.fft.ifft(spec))
+
+
 def detect_sync_tone(audio: np.ndarray, sample_rate: int = SAMPLE_RATE, *, freq_hz: float = SYNC_TONE_HZ,
                      duration_s: float = SYNC_TONE_S, search_s: float = 15.0,
                      min_band_ratio: float = 0.6) -> SyncResult | None:
@@ -51,8 +61,6 @@ def detect_sync_tone(audio: np.ndarray, sample_rate: int = SAMPLE_RATE, *, freq_
     least 60 % of the tone's length. Fine: the onset where the zero-phase band-passed envelope first
     reaches half its plateau. ``confidence`` is the mean in-band power share over the tone.
     """
-    from scipy.signal import butter, hilbert, sosfiltfilt
-
     x = np.asarray(audio, dtype=np.float32)[: int(search_s * sample_rate)]
     win, hop = 512, 160
     if x.size < win:
@@ -78,9 +86,7 @@ def detect_sync_tone(audio: np.ndarray, sample_rate: int = SAMPLE_RATE, *, freq_
     # fine onset, around the coarse one
     lo = max(first * hop - int(0.05 * sample_rate), 0)
     hi = min(first * hop + win + int(duration_s * sample_rate) + int(0.05 * sample_rate), x.size)
-    sos = butter(4, [freq_hz - 80, freq_hz + 80], btype="bandpass", fs=sample_rate, output="sos")
-    seg = sosfiltfilt(sos, x[lo:hi].astype(np.float64))
-    env = np.abs(hilbert(seg))
+    env = _band_envelope(x[lo:hi].astype(np.float64), sample_rate, freq_hz - 80, freq_hz + 80)
     plateau = float(np.median(env[np.argmax(env > 0.5 * env.max()):][: int(0.5 * duration_s * sample_rate)]))
     onset = lo + int(np.argmax(env >= 0.5 * plateau))
     offset_s = onset / sample_rate - _RAMP_S / 2  # the half-amplitude point is half a ramp in

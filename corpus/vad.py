@@ -186,3 +186,41 @@ def split_at_word_pauses(words: Sequence, max_utterance_s: float, min_word_pause
         return [words]
     return (split_at_word_pauses(words[:i + 1], max_utterance_s, min_word_pause_ms)
             + split_at_word_pauses(words[i + 1:], max_utterance_s, min_word_pause_ms))
+
+
+def refine_to_energy(audio: np.ndarray, regions: list[SpeechRegion], options: VadOptions,
+                     max_shift_ms: int = 200, sample_rate: int = SAMPLE_RATE) -> list[SpeechRegion]:
+    """Tighten each region to where its signal energy really starts and ends.
+
+    Silero's recurrent state keeps the speech probability high for ~60-120 ms after a word ends, so raw
+    VAD ends run late. Within ``max_shift_ms`` of each end, move inward to the first/last 10 ms frame
+    whose level is within 35 dB of the region's loud frames and 6 dB above the recording's noise floor;
+    then re-apply ``speech_pad_ms``. Regions only shrink (never past their own loud core).
+    """
+    hop = sample_rate // 100
+    n = len(audio) // hop
+    if n == 0 or not regions:
+        return regions
+    rms = np.sqrt(np.mean(audio[: n * hop].reshape(n, hop).astype(np.float64) ** 2, axis=1) + 1e-12)
+    db = 20 * np.log10(rms)
+    floor = float(np.percentile(db, 10))
+    pad = options.speech_pad_ms / 1000.0
+    max_shift = max_shift_ms / 1000.0
+    out = []
+    for r in regions:
+        i0, i1 = int(r.start_s * 100), min(int(np.ceil(r.end_s * 100)), n)
+        seg = db[i0:i1]
+        if seg.size < 3:
+            out.append(r)
+            continue
+        thr = max(floor + 6.0, float(np.percentile(seg, 90)) - 35.0)
+        loud = np.flatnonzero(seg >= thr)
+        if loud.size == 0:
+            out.append(r)
+            continue
+        s = max((i0 + loud[0]) / 100.0 - pad, r.start_s)
+        e = min((i0 + loud[-1] + 1) / 100.0 + pad, r.end_s)
+        s = min(s, r.start_s + max_shift)
+        e = max(e, r.end_s - max_shift)
+        out.append(SpeechRegion(s, e) if e > s else r)
+    return out

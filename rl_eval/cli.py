@@ -145,6 +145,40 @@ def report_cmd(
     typer.echo(f"report: {p}")
 
 
+@rl_app.command("robustness")
+def robustness_cmd(
+    config: str = typer.Option("demo", help="Preset or JSON config (its first NLI method is swept)."),
+    out: Path = typer.Option(..., help="Output folder; one sub-folder per variant (resumable)."),
+    drop: str = typer.Option("0.25,0.5", help="Dropped-utterance probabilities."),
+    delay: str = typer.Option("0.5,1.0", help="Extra delays in seconds."),
+    mislabel: str = typer.Option("0.1,0.3", help="Mislabel probabilities."),
+    workers: int = typer.Option(2),
+    seeds: str = typer.Option(None, help="Override the seeds, e.g. 1,2,3."),
+) -> None:
+    """Inject instruction errors (dropped, delayed, mislabeled) and report the sensitivity."""
+    from dataclasses import replace
+
+    from rl_eval.experiment import load_config
+    from rl_eval.robustness import robustness_table, run_robustness, variants
+
+    def floats(x: str) -> tuple[float, ...]:
+        return tuple(float(v) for v in x.split(",") if v.strip())
+
+    try:
+        cfg = load_config(config)
+        if seeds:
+            cfg = replace(cfg, seeds=[int(s) for s in seeds.split(",")])
+        sweep = variants(floats(drop), floats(delay), floats(mislabel))
+    except ValueError as e:
+        _fail(str(e))
+    summary = run_robustness(cfg, out, sweep=sweep, workers=workers)
+    md = "# Robustness to instruction errors\n\n" + robustness_table(summary) + "\n"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "ROBUSTNESS.md").write_text(md)
+    (out / "robustness.json").write_text(json.dumps(summary, indent=2))
+    typer.echo(md)
+
+
 @rl_app.command("check-envs")
 def check_envs() -> None:
     """Run gymnasium's check_env on every registered task."""

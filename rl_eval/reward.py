@@ -1,8 +1,16 @@
 """The paper's reward (Sec. 4, "NL Instructions for Model Learning"), scaled to highway-env's racetrack.
 
-Non-terminal states get ``r = sum_i beta_i * r_i`` over the speed, deviation and orientation factors
-(the paper writes ``log exp sum beta_i r_i``, which is the same number); terminal states get a
-penalty ``r_T``: off the road -50, a collision -100, stopped too long 0.
+Non-terminal states combine the speed, deviation and orientation factors r_i with weights beta;
+terminal states get a penalty ``r_T``: off the road -50, a collision -100, stopped too long 0.
+
+How the factors combine. The paper's text says the reward "is defined as the multiplication of all
+three factors" (following Carla-PPO, whose reward is the product r_s * r_d * r_o), while its
+equation prints ``log exp sum beta_i r_i``. We read the two together as the weighted product
+``r = exp(sum_i beta_i log r_i) = prod_i r_i ** beta_i``: with beta = (1, 1, 1) it is exactly the
+product the text describes, and beta are still "the weights to each reward component" (as
+exponents). It also matters in practice: with a weighted *sum*, standing still on the lane centre
+earns 2/3 of a perfect step forever, and agents learn to stop before the first bend rather than
+risk the -50 off-road penalty (we saw it); with the product a stopped car earns 0.
 
 Speed scaling. The paper's ``s_min, s_target, s_max = 10, 15, 20 km/h`` (2.8, 4.2, 5.6 m/s) suit
 CARLA's Town02 streets. highway-env's racetrack has 5 m lanes, bends of 15-25 m radius and a posted
@@ -33,8 +41,8 @@ class RewardParams:
     """deviation from the lane centre at which the deviation factor reaches 0 (paper: 2.5 m)"""
     a_max_deg: float = 20.0
     """heading error at which the orientation factor reaches 0 (paper: 20 degrees)"""
-    beta: tuple[float, float, float] = (1 / 3, 1 / 3, 1 / 3)
-    """weights of (speed, deviation, orientation); the reward model (Dyna) learns them"""
+    beta: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """exponent weights of (speed, deviation, orientation); the reward model (Dyna) learns them"""
     offroad_penalty: float = -50.0
     """r_T when the car leaves the road"""
     collision_penalty: float = -100.0
@@ -96,8 +104,13 @@ def reward_features(speed_mps: float, deviation_m: float, angle_rad: float, p: R
 
 
 def combine(features: np.ndarray, beta: np.ndarray | tuple[float, ...]) -> float:
-    """Non-terminal reward ``log exp sum_i beta_i r_i`` (= the weighted sum)."""
-    return float(np.dot(np.asarray(features, dtype=np.float64), np.asarray(beta, dtype=np.float64)))
+    """Non-terminal reward ``exp(sum_i beta_i log r_i) = prod_i r_i ** beta_i`` (0 when a factor is 0).
+
+    >>> combine(np.array([1.0, 0.5, 0.5]), (1.0, 1.0, 1.0))
+    0.25
+    """
+    f = np.clip(np.asarray(features, dtype=np.float64), 0.0, None)
+    return float(np.prod(np.power(f, np.asarray(beta, dtype=np.float64))))
 
 
 TERMINAL_REASONS = ("offroad", "collision", "stopped")

@@ -134,6 +134,20 @@ def test_label_play_reload_second_annotator(server, driver, tmp_path):
     _wait(lambda: (session.store.current().get(first, {}).get("ana") or None) and
           session.store.current()[first]["ana"].labels == ("stop", "causal"), what="label stored")
 
+    # fix the transcript (t, type, Enter): saved as a new version, the original is kept and shown
+    original = session.utterances.items[0].text
+    _press(d, "t")
+    box = d.find_element(By.ID, "transcript")
+    box.clear()
+    box.send_keys("Stop at the sign, there is a sign.\n")
+    _wait(lambda: first in session.store.transcripts(), what="transcript saved")
+    assert session.store.transcripts()[first][0] == "Stop at the sign, there is a sign."
+    _wait(lambda: original in d.find_element(By.ID, "original").text, what="original shown")
+    # undo (z) takes back the last action (the edit), not the labels
+    _press(d, "z")
+    _wait(lambda: first not in session.store.transcripts(), what="edit undone")
+    assert session.store.current()[first]["ana"].labels == ("stop", "causal")
+
     # reload: the same item comes back with the label on
     d.refresh()
     _wait(lambda: d.execute_script("return document.body.dataset.ready === '1'"), what="app ready after reload")

@@ -34,7 +34,7 @@ def test_tui_labels_with_taxonomy_keys_and_resumes(dataset):
     answers = f"{keys['stop']} {keys['causal']}\ns\ngood\nq\n"
     r = _nli("annotate", dataset, "--tui", "--no-model", "--annotator", "ana", input=answers)
     assert r.exit_code == 0, r.output
-    assert "[1] Go Straight" in r.output.replace(tax.subtype("go_straight").name, "Go Straight")
+    assert all(f"[{keys[s.id]}] {s.name}" in r.output for s in tax.subtypes)  # the legend is the taxonomy
     cur = AnnotationStore(dataset / "annotations" / "annotations.sqlite").current()
     ids = [it.item_id for it in load_utterances(dataset).items]
     assert cur[ids[0]]["ana"].labels == ("stop", "causal")

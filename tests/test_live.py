@@ -433,3 +433,58 @@ def test_speculative_transcript_is_used_only_when_the_speech_did_not_resume():
     assert stt.calls == 3
     assert [i.instruction.text for i in items] == ["turn left", "slow down"]
     assert lst.stats.speculative_hits == 1 and lst.stats.speculative_misses == 1 and lst.stats.utterances == 2
+
+
+@pytest.mark.parametrize("text,loop", [
+    ("last year in last year in last year in last", True),
+    ("brake brake brake brake brake", True),
+    ("take left take left left", False),
+    ("stop stop stop", False),
+    ("you need to slow down you need to", False),
+])
+def test_decoding_loop_detector(text, loop):
+    from rl_eval.live.fast_stt import looks_like_a_loop
+
+    assert looks_like_a_loop(text.split()) is loop
+
+
+def test_listener_reopens_a_lost_source_and_keeps_listening():
+    class Flaky(AudioSource):
+        name = "usb-mic"
+        realtime = False
+
+        def __init__(self):
+            super().__init__()
+            self.opens, self.reads = 0, 0
+
+        def open(self):
+            self.opens += 1
+            if self.opens == 2:
+                raise SourceError("still unplugged")
+
+        def read(self, timeout_s=0.5):
+            self.reads += 1
+            if self.reads == 3:
+                raise SourceError("device unplugged")
+            if self.reads > 6:
+                raise SourceEnded("done")
+            return type("C", (), {"samples": np.zeros(512, np.float32), "t_end": time.monotonic(), "start_s": 0.0})()
+
+    src = Flaky()
+    lst = LiveListener(src, NeverCalledTranscriber([]), KeywordInterpreter(), CommandChannel(), reconnect_s=0.01).start()
+    assert lst.wait(10)
+    assert src.opens == 3 and lst.reconnects == 1  # one failed reopen, then it came back
+    assert lst.state == "ended" and len(lst.failures) == 1 and "device unplugged" in lst.failures[0]
+
+
+@needs_espeak
+def test_train_mode_trains_while_commands_land():
+    from rl_eval.live.session import LiveConfig, run_live
+
+    audio, spans = _tts_track(["turn left", "great job"], gap_s=0.6)
+    src = ArraySource(audio, realtime=False)
+    res = run_live(LiveConfig(source="t", env="lane_following", mode="train", steps=256), source=src,
+                   transcriber=ScriptedTranscriber(["turn left", "great job"]), interpreter=KeywordInterpreter(),
+                   log_stream=None)
+    assert res.steps == 256 and res.failures == []
+    assert [r["subtype"] for r in res.rows if r.get("applied_step") is not None] == ["turn_left", "great"]

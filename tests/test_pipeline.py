@@ -106,7 +106,7 @@ def test_transcribe_batch_end_to_end(batch, tmp_path):
         last_end = r["end_s"]
         assert abs(r["start_s"] - g["start_s"]) < 0.15 and abs(r["end_s"] - g["end_s"]) < 0.25
         ws = r["words"]
-        assert all(r["start_s"] - 0.2 <= w["start_s"] <= w["end_s"] <= r["end_s"] + 0.2 for w in ws)
+        assert all(r["start_s"] - 0.2 <= w["start_s"] <= w["end_s"] <= r["end_s"] + 0.2 for w in ws), (r, ws)
         assert all(a["start_s"] <= b["start_s"] for a, b in zip(ws, ws[1:]))
         assert 0 <= r["start_frame"] <= r["end_frame"] < 90 and r["reaction_frame"] <= r["start_frame"]
         assert abs(r["start_frame"] - g["start_frame"]) <= 1

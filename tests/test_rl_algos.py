@@ -44,17 +44,17 @@ def test_ppo_config_rejects_bad_minibatching():
 def test_reward_model_recovers_beta_and_voice_tilts_it():
     rng = np.random.default_rng(0)
     m = LinearRewardModel(RewardModelConfig(ridge=1e-6))
-    true = np.array([0.5, 0.3, 0.2])
+    true = np.array([1.5, 1.0, 0.5])
     for _ in range(500):
-        f = rng.uniform(0, 1, 3)
-        m.observe(f, float(f @ true), False)
+        f = rng.uniform(0.05, 1, 3)
+        m.observe(f, float(np.prod(f**true)), False)
     m.observe(np.ones(3), -50.0, True)  # terminal: not modelled
     np.testing.assert_allclose(m.fit(), true, atol=1e-4)
     feats = np.array([[0.9, 0.1, 0.9], [0.9, 0.2, 0.9], [0.9, 0.3, 0.9]])
     new = m.voice(feats[0], -30.0, feats, np.zeros(3, bool))
     assert new[0] == pytest.approx(-1.0)  # r_h scaled, at t-g
-    assert m.beta[1] > true[1] or m.beta[0] < true[0]  # a low-deviation-factor state scolded -> beta moves
-    np.testing.assert_allclose(new[1:], feats[1:] @ m.beta)
+    assert m.beta[1] > true[1]  # scolded where the car was off-centre: deviation weighs more
+    np.testing.assert_allclose(new[1:], [np.prod(f**m.beta) for f in feats[1:]])
 
 
 def _ins(cmd, sub="turn_left"):

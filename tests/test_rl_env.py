@@ -69,6 +69,9 @@ def test_reward_factors_at_the_papers_points():
     assert terminal_reward("stopped", p) == 0
     r, f = RewardFunction(p)(p.s_target_mps, 0.0, 0.0)
     assert r == pytest.approx(1.0) and list(f) == [1.0, 1.0, 1.0]
+    r, _ = RewardFunction(p)(p.s_target_mps, p.d_max_m / 2, math.radians(10))
+    assert r == pytest.approx(0.25)  # the product of the factors (beta = 1, 1, 1)
+    assert RewardFunction(p)(0.0, 0.0, 0.0)[0] == 0.0  # standing still earns nothing
     r, _ = RewardFunction(p)(p.s_target_mps, 0.0, 0.0, terminal="collision")
     assert r == -100
 

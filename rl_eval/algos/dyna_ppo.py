@@ -2,15 +2,17 @@
 
 The paper's model-based agent learns the reward part of the environment model (the simulator gives
 the transitions: "it is not in the interest of this paper"). Our reward model is the paper's
-``r = sum_i beta_i r_i`` over the speed, deviation and orientation factors, with beta learned by
-(ridge) regression on the replay buffer B of observed (factors, reward) pairs. Policy learning
-uses the model's rewards; terminal penalties pass through unchanged.
+reward with learned weights, ``r_hat = prod_i r_i ** beta_i`` (see :mod:`rl_eval.reward`), i.e.
+``log r_hat = beta . log r_i``: beta is fitted by (ridge) least squares in log space on the replay
+buffer B of observed (factors, reward) pairs. Policy learning uses the model's rewards; terminal
+penalties pass through unchanged.
 
 Voice rewards (Dyna-PPO+NLI, Algorithm 1 lines 12-16): a voice reward r_h heard at step t refers to
 the state g = lat * fps steps earlier. It joins the regression as a target for that state's
-factors, ``beta* = argmin_beta sum ||r^{t-g} - r_h||`` (plus the buffer and a ridge prior, so one
-remark tilts beta rather than replaces it); the reward at t-g becomes the (scaled) r_h itself and
-the rewards from t-g+1 to t are relabeled with beta*, which then holds "until updated by another
+factors, ``beta* = argmin_beta sum ||r^{t-g} - r_h||`` (with the buffer and a ridge prior, so one
+remark tilts beta rather than replaces it; a product of factors cannot go below 0, so negative
+targets are floored at ``voice_floor``). The reward at t-g becomes the (scaled) r_h itself, the
+rewards from t-g+1 to t are relabeled with beta*, and beta* then holds "until updated by another
 human input".
 """
 
@@ -27,8 +29,8 @@ from rl_eval.algos.ppo import PPOConfig, train
 class RewardModelConfig:
     """The learned reward model."""
 
-    beta_init: tuple[float, float, float] = (1 / 3, 1 / 3, 1 / 3)
-    """prior / initial weights of (speed, deviation, orientation)"""
+    beta_init: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """prior / initial exponent weights of (speed, deviation, orientation)"""
     ridge: float = 0.05
     """strength of the pull towards beta_init"""
     buffer_size: int = 20_000
@@ -37,6 +39,8 @@ class RewardModelConfig:
     """total weight of the voice targets relative to the whole env buffer in the regression"""
     voice_scale: float = 1.0 / 30.0
     """r_h -> reward units: the taxonomy's r_h = +-30 becomes +-1, a perfect step's reward"""
+    voice_floor: float = 0.01
+    """negative / tiny voice targets become this before the log (the model's reward is >= 0)"""
     voice_direct: bool = True
     """set the reward at t-g to the scaled r_h itself (the regression's target for that state)"""
 
@@ -47,7 +51,9 @@ class RewardModelConfig:
 
 
 class LinearRewardModel:
-    """r_hat(s) = beta . (r_s, r_d, r_o), beta by weighted ridge regression."""
+    """r_hat(s) = prod_i r_i ** beta_i, beta by weighted ridge regression of log r on log r_i."""
+
+    EPS = 1e-3  # factors below this carry no information about beta (log -> -inf): skip the sample
 
     def __init__(self, cfg: RewardModelConfig | None = None) -> None:
         self.cfg = cfg or RewardModelConfig()
@@ -63,18 +69,24 @@ class LinearRewardModel:
 
     def observe(self, features: np.ndarray, reward: float, terminal: bool) -> None:
         """Add an env transition's (factors, reward) to B (terminal rewards are r_T, not modelled)."""
-        if terminal:
+        f = np.asarray(features, dtype=np.float64)
+        if terminal or f.min() < self.EPS or reward < self.EPS:
             return
-        self._X[self._i] = features
-        self._y[self._i] = reward
+        self._X[self._i] = np.log(f)
+        self._y[self._i] = np.log(reward)
         self._i = (self._i + 1) % self.cfg.buffer_size
         self._n = min(self._n + 1, self.cfg.buffer_size)
 
     def predict(self, features: np.ndarray) -> np.ndarray | float:
-        return np.asarray(features, dtype=np.float64) @ self.beta
+        from rl_eval.reward import combine
+
+        f = np.asarray(features, dtype=np.float64)
+        if f.ndim == 1:
+            return combine(f, self.beta)
+        return np.array([combine(x, self.beta) for x in f])
 
     def fit(self) -> np.ndarray:
-        """beta = argmin mean_B (beta.x - r)^2 + w_v mean_voice (beta.x - r_h)^2 + ridge |beta - beta0|^2."""
+        """beta = argmin mean_B (beta.log x - log r)^2 + w_v mean_voice (...)^2 + ridge |beta - beta0|^2."""
         A = self.cfg.ridge * np.eye(3)
         b = self.cfg.ridge * self.beta0
         if self._n:
@@ -86,7 +98,7 @@ class LinearRewardModel:
             w = self.cfg.voice_weight / len(vy)
             A = A + w * V.T @ V
             b = b + w * V.T @ vy
-        # the factors are all "more is better": a weight below zero would reward leaving the lane
+        # a negative exponent would reward leaving the lane: keep beta >= 0
         self.beta = np.maximum(np.linalg.solve(A, b), 0.0)
         self.beta_history.append(self.beta.tolist())
         return self.beta
@@ -94,10 +106,11 @@ class LinearRewardModel:
     def voice(self, features_prev: np.ndarray, r_h: float, window_features: np.ndarray, window_terminal: np.ndarray) -> np.ndarray:
         """Apply a voice reward to the state t-g: refit beta, return relabeled rewards for t-g..t."""
         target = float(r_h) * self.cfg.voice_scale
-        self._vX.append(np.asarray(features_prev, dtype=np.float64))
-        self._vy.append(target)
+        f = np.clip(np.asarray(features_prev, dtype=np.float64), self.EPS, None)
+        self._vX.append(np.log(f))
+        self._vy.append(float(np.log(max(target, self.cfg.voice_floor))))
         self.fit()
-        new = np.asarray(window_features, dtype=np.float64) @ self.beta
+        new = np.asarray(self.predict(np.asarray(window_features, dtype=np.float64)), dtype=np.float64)
         if self.cfg.voice_direct:
             new[0] = target
         return new

@@ -51,7 +51,7 @@ class OverlayVideo:
         self._last_pts = -1
         self._heard: tuple[float, str] | None = None
         self._applied: tuple[float, str] | None = None
-        self._font = _font(16)
+        self._font = _font(14)
         self._small = _font(13)
         self.frames = 0
 
@@ -145,8 +145,26 @@ class OverlayVideo:
         os.replace(self._tmp, self.path)
 
 
+def keyword_interpreter():
+    """The taxonomy's keyword-rule baseline as an interpreter: for a demo run before any classifier
+    is trained (``--interpreter keyword``); the report says so."""
+    from nli_taxonomy import load_taxonomy
+    from nli_taxonomy.baselines import KeywordMatcher
+    from nli_taxonomy.instruction import Instruction, command_for
+
+    tax = load_taxonomy()
+    km = KeywordMatcher.from_file(tax)
+
+    class KeywordInterpreter:
+        def interpret(self, text: str) -> Instruction:
+            s = km.predict_one(text)
+            return Instruction(text, tax.type_of(s), s, 1.0, command_for(tax, s), (s,))
+
+    return KeywordInterpreter()
+
+
 def run_demo(out: str | Path, *, n_commands: int = 10, gap_s: float = 1.6, seed: int = 0,
-             stt: str = "whisper-short") -> dict:
+             stt: str = "whisper-short", model: str | None = None, interpreter=None) -> dict:
     """Speak ``n_commands`` test-split commands, drive with them live, write video + report."""
     from corpus.audio import write_wav
     from rl_eval.live.coach_audio import synthesize_track, test_split_commands
@@ -161,8 +179,8 @@ def run_demo(out: str | Path, *, n_commands: int = 10, gap_s: float = 1.6, seed:
     audio = audio[:int((spans[-1].end_s + gap_s) * SAMPLE_RATE)]
     write_wav(out / "coach.wav", audio)
     cfg = LiveConfig(source=str(out / "coach.wav"), env="full_lap", mode="drive", stt=stt, seed=seed,
-                     out=str(out), video=str(out / "demo.mp4"))
-    res = run_live(cfg, source=ArraySource(audio, realtime=True, name="coach.wav"))
+                     out=str(out), video=str(out / "demo.mp4"), model=model)
+    res = run_live(cfg, source=ArraySource(audio, realtime=True, name="coach.wav"), interpreter=interpreter)
     return {"result": res, "spoken": spans}
 
 
@@ -173,9 +191,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--commands", type=int, default=10, help="spoken commands (test split)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--model", default=None, help="interpreter model folder (default: the shipped one)")
+    p.add_argument("--interpreter", choices=("model", "keyword"), default="model",
+                   help="'keyword': the keyword-rule baseline, for a run before any classifier is trained")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    r = run_demo(a.out, n_commands=a.commands, seed=a.seed)
+    interp = keyword_interpreter() if a.interpreter == "keyword" else None
+    r = run_demo(a.out, n_commands=a.commands, seed=a.seed, model=a.model, interpreter=interp)
     res = r["result"]
     tot = res.summary.get("total")
     print(f"wrote {a.out}: {len(res.rows)} instructions heard, "

@@ -85,6 +85,26 @@ def _norm_words(text: str) -> tuple[str, ...]:
     return tuple(re.findall(r"[a-z0-9']+", text.lower()))
 
 
+def looks_like_a_loop(words: tuple[str, ...] | list[str]) -> bool:
+    """A decoding loop: some 2-6 word phrase three times in a row, or one word five times.
+
+    Coaches repeat themselves ("take left, take left, left"), twice, rarely more; the short-window
+    decoder, when it loops, repeats until ``max_length``.
+
+    >>> looks_like_a_loop("last year in last year in last year in last".split())
+    True
+    >>> looks_like_a_loop("take left take left left".split())
+    False
+    """
+    w = list(words)
+    n = len(w)
+    for p, reps in [(1, 5)] + [(p, 3) for p in range(2, 7)]:
+        for i in range(0, n - p * reps + 1):
+            if all(w[i + k * p:i + (k + 1) * p] == w[i:i + p] for k in range(1, reps)):
+                return True
+    return False
+
+
 class ShortWindowWhisperTranscriber:
     """A :class:`corpus.stt.Transcriber` that encodes only the utterance, not a 30 s window.
 
@@ -129,22 +149,24 @@ class ShortWindowWhisperTranscriber:
         # (measured on espeak-ng utterances) and CTranslate2 crashed on one of them.
         self._prompt = list(self._tok.sot_sequence)
         self._last_no_speech_prob = 0.0
+        self.fallbacks = 0
+        """utterances re-decoded with the full window because the short one looped"""
 
     # ------------------------------------------------------------------ features
-    def window(self, n_samples: int) -> tuple[np.ndarray, float, int]:
-        """(padded audio index map) -> returns (zeros-padded buffer, speech offset s, n mel frames)."""
+    def window(self, n_samples: int, min_window_s: float | None = None) -> tuple[np.ndarray, float, int]:
+        """A zero buffer for ``n_samples`` of speech plus padding, the speech offset (s), and the mel frames."""
         o = self.options
         pre = int(round(o.pre_pad_s * SAMPLE_RATE))
         total = pre + n_samples + int(round(o.post_pad_s * SAMPLE_RATE))
-        total = max(total, int(round(o.min_window_s * SAMPLE_RATE)))
+        total = max(total, int(round((min_window_s or o.min_window_s) * SAMPLE_RATE)))
         frames = min(int(math.ceil(total / _HOP)), _FULL_FRAMES)
         frames += frames % 2  # the encoder's stride-2 convolution wants an even count
         buf = np.zeros(frames * _HOP, np.float32)
         return buf, pre / SAMPLE_RATE, frames
 
-    def features(self, audio: np.ndarray) -> tuple[np.ndarray, float, float]:
-        """Log-mel features ``(80, frames)`` of the padded utterance, the speech offset and its end (s)."""
-        buf, offset_s, frames = self.window(audio.size)
+    def features(self, audio: np.ndarray, min_window_s: float | None = None) -> tuple[np.ndarray, float, float]:
+        """Log-mel features ``(1, 80, frames)`` of the padded utterance, the speech offset and its end (s)."""
+        buf, offset_s, frames = self.window(audio.size, min_window_s)
         pre = int(round(offset_s * SAMPLE_RATE))
         n = min(audio.size, buf.size - pre)
         buf[pre:pre + n] = audio[:n]
@@ -156,12 +178,21 @@ class ShortWindowWhisperTranscriber:
     # ------------------------------------------------------------------ decoding
     def transcribe(self, audio: np.ndarray) -> list[Segment]:
         """Transcribe one utterance (16 kHz mono float32); times relative to its first sample."""
-        import ctranslate2
-
         audio = np.ascontiguousarray(audio, dtype=np.float32).reshape(-1)
         if audio.size < SAMPLE_RATE // 20:  # < 50 ms: nothing to say
             return []
-        feats, offset_s, speech_end_s = self.features(audio)
+        segments = self._decode(audio, self.options.min_window_s)
+        if segments and looks_like_a_loop(_norm_words(" ".join(s.text for s in segments))):
+            # the short window looped: decode once more with Whisper's own 30 s window (rare, slower)
+            log.debug("short-window decoding looped (%r); retrying with the full window", segments[0].text)
+            self.fallbacks += 1
+            segments = self._decode(audio, 30.0)
+        return segments
+
+    def _decode(self, audio: np.ndarray, min_window_s: float) -> list[Segment]:
+        import ctranslate2
+
+        feats, offset_s, speech_end_s = self.features(audio, min_window_s)
         n_frames = feats.shape[2]
         o = self.options
         encoded = self._wm.model.encode(ctranslate2.StorageView.from_array(feats), to_cpu=False)

@@ -21,6 +21,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Protocol, TextIO
 
+import numpy as np
+
 from nli_taxonomy.instruction import Instruction, command_for
 from rl_eval.commands import CommandChannel, TimedInstruction
 from rl_eval.live.endpointing import EndpointerOptions, StreamingEndpointer, Utterance
@@ -88,6 +90,8 @@ class LiveLog:
         self.stream = stream
         self.t0 = time.monotonic() if t0 is None else t0
         self.rows: list[dict] = []
+        self.on_not_applied: Callable[[dict], None] | None = None
+        """called with each heard-but-not-applied row (the demo's overlay shows those too)"""
         self._lock = threading.Lock()
 
     def _emit(self, line: str) -> None:
@@ -109,6 +113,8 @@ class LiveLog:
         row["not_applied"] = why
         with self._lock:
             self.rows.append(row)
+        if self.on_not_applied is not None:
+            self.on_not_applied(row)
         self._emit(f"[{time.monotonic() - self.t0:7.2f}s] {'':11s} {item.source:8s} {item.instruction.text!r} -> "
                    f"{why}")
 
@@ -144,10 +150,15 @@ class LiveListener:
         channel: where instructions go.
         endpointer: a :class:`StreamingEndpointer` (default options: 250 ms trailing silence).
         live_log: where lines go (``None``: nowhere).
+        reconnect_s: when the source fails mid-run (a microphone unplugged), try to reopen it every
+            this many seconds (``None``: stop listening; the training goes on either way).
     """
 
     def __init__(self, source: AudioSource, transcriber, interpreter: Interprets, channel: CommandChannel, *,
-                 endpointer: StreamingEndpointer | None = None, live_log: LiveLog | None = None) -> None:
+                 endpointer: StreamingEndpointer | None = None, live_log: LiveLog | None = None,
+                 reconnect_s: float | None = None) -> None:
+        self.reconnect_s = reconnect_s
+        self.reconnects = 0
         self.source = source
         self.transcriber = transcriber
         self.interpreter = interpreter
@@ -158,6 +169,11 @@ class LiveListener:
         self.state = "idle"
         self.sent: list[TimedInstruction] = []
         self._spec: tuple | None = None  # (key, segments, t_ready) of the last tentative utterance
+        # a streaming engine (reset/accept/final, e.g. Vosk) decodes while the coach talks
+        self._streaming_engine = all(hasattr(transcriber, m) for m in ("reset", "accept", "final"))
+        self._streaming = False
+        self._ring: list[np.ndarray] = []  # the last ~0.3 s, fed to a streaming engine at speech start
+        self.partials: list[str] = []
         self._stop = threading.Event()
         self._done = threading.Event()
         self._thread: threading.Thread | None = None
@@ -211,7 +227,9 @@ class LiveListener:
                 except SourceError as e:
                     self.state = "failed"
                     self._fail(f"audio source lost mid-run: {e}; speech input stopped, training continues")
-                    return
+                    if self.reconnect_s is None or not self._reconnect():
+                        return
+                    continue
                 except Exception as e:  # a buggy source must not take the training down with it
                     self.state = "failed"
                     self._fail(f"audio source raised {e.__class__.__name__}: {e}; speech input stopped")
@@ -219,8 +237,12 @@ class LiveListener:
                 if chunk is None:
                     continue
                 self.stats.audio_s += chunk.samples.size / 16000.0
+                if self._streaming_engine:
+                    self._stream_feed(chunk.samples)
                 for utt in self.endpointer.feed(chunk.samples, chunk.t_end):
                     self._handle(utt)
+                if self._streaming_engine and not self._streaming and self.endpointer.in_speech:
+                    self._stream_start()
             self.state = "stopped"
         finally:
             try:
@@ -229,7 +251,55 @@ class LiveListener:
                 self._fail(f"closing the audio source: {e}")
             self._done.set()
 
+    def _reconnect(self) -> bool:
+        """Reopen the source until it works or the listener is stopped; drops the half-heard utterance."""
+        self.state = "reconnecting"
+        while not self._stop.wait(self.reconnect_s):
+            try:
+                self.source.close()
+                self.source.open()
+            except SourceError as e:
+                log.debug("reconnect failed: %s", e)
+                continue
+            self.endpointer.reset()
+            self._streaming = False
+            self._spec = None
+            self.reconnects += 1
+            self.state = "listening"
+            if self.live_log:
+                self.live_log.note(f"audio source {self.source.name} reopened; listening again")
+            return True
+        return False
+
+    # ------------------------------------------------------------------ streaming engines
+    def _stream_feed(self, samples: np.ndarray) -> None:
+        self._ring.append(samples)
+        while sum(x.size for x in self._ring) > int(0.3 * 16000) + samples.size:
+            self._ring.pop(0)
+        if self._streaming:
+            self._partial(self.transcriber.accept(samples))
+
+    def _stream_start(self) -> None:
+        self.transcriber.reset()
+        self._streaming = True
+        for x in self._ring:  # the pre-roll, this chunk included
+            self._partial(self.transcriber.accept(x))
+
+    def _partial(self, text: str | None) -> None:
+        if text:
+            self.partials.append(text)
+            if self.live_log:
+                self.live_log.note(f"... {text}")
+
+    def _transcribe(self, utt: Utterance):
+        if self._streaming_engine and self._streaming:
+            self._streaming = False
+            return self.transcriber.final()
+        return self.transcriber.transcribe(utt.audio)
+
     def _handle(self, utt: Utterance) -> None:
+        if not utt.final and self._streaming_engine:
+            return  # a streaming engine is already decoding; its final pass is cheap
         if not utt.final:  # speculative pass while the endpointer waits for the rest of the silence
             if self._spec is not None:
                 self.stats.speculative_misses += 1
@@ -250,7 +320,7 @@ class LiveListener:
             if spec is not None:
                 self.stats.speculative_misses += 1
             try:
-                segments = self.transcriber.transcribe(utt.audio)
+                segments = self._transcribe(utt)
             except Exception as e:
                 self._fail(f"speech-to-text failed on utterance #{utt.index} ({utt.start_s:.2f}-{utt.end_s:.2f} s): "
                            f"{e.__class__.__name__}: {e}")

@@ -28,6 +28,7 @@ from rl_eval.live.wrapper import VoiceCommandWrapper
 log = logging.getLogger("rl_eval.live")
 
 STT_ENGINES = ("whisper-short", "faster-whisper", "vosk")
+"""``vosk`` runs streaming in the live loop (partial results while the coach talks)."""
 MODES = ("drive", "train")
 
 
@@ -100,6 +101,10 @@ def make_transcriber(engine: str = "whisper-short", model: str | None = None, *,
         from rl_eval.live.fast_stt import ShortWindowWhisperTranscriber
 
         return ShortWindowWhisperTranscriber(model, cpu_threads=threads)
+    if engine == "vosk":
+        from rl_eval.live.vosk_stream import VoskStreamingTranscriber
+
+        return VoskStreamingTranscriber(model)
     from corpus.stt import load_transcriber
 
     return load_transcriber(engine, model, cpu_threads=threads)
@@ -148,7 +153,10 @@ def run_live(cfg: LiveConfig, *, source: AudioSource | None = None, transcriber=
     env = VoiceCommandWrapper(base_env, channel, reward_mode=cfg.reward_mode, on_applied=live_log.applied)
     endpointer = StreamingEndpointer(EndpointerOptions(threshold=cfg.vad_threshold, min_silence_ms=cfg.min_silence_ms,
                                                        max_utterance_s=cfg.max_utterance_s))
-    listener = LiveListener(src, stt, interp, channel, endpointer=endpointer, live_log=live_log)
+    from rl_eval.live.sources import MicrophoneSource
+
+    listener = LiveListener(src, stt, interp, channel, endpointer=endpointer, live_log=live_log,
+                            reconnect_s=2.0 if isinstance(src, MicrophoneSource) else None)
     keys = None
     if cfg.keyboard:
         from nli_taxonomy import load_taxonomy
@@ -160,6 +168,7 @@ def run_live(cfg: LiveConfig, *, source: AudioSource | None = None, transcriber=
         from rl_eval.live.demo import OverlayVideo
 
         recorder = OverlayVideo(cfg.video, fps=env.fps, audio=getattr(src, "audio", None))
+        live_log.on_not_applied = lambda row: recorder.caption(heard=row["text"], applied=f"none ({row['not_applied']})")
     live_log.note(f"setup {time.monotonic() - t_setup:.1f} s; listening on {src.name} "
                   f"(stt={stt.engine}, env={cfg.env}, mode={cfg.mode})")
     pace = cfg.pace if cfg.pace is not None else (cfg.mode == "drive" and src.realtime)
@@ -206,7 +215,9 @@ def run_live(cfg: LiveConfig, *, source: AudioSource | None = None, transcriber=
 
 
 def _finished(listener: LiveListener, since: list[float], tail_s: float) -> bool:
-    if not listener.finished:
+    """The source has ended (a file played out) and ``tail_s`` has passed. A *failed* source does
+    not end the run: the agent keeps driving/training, the failure is in the report."""
+    if not listener.finished or listener.state != "ended":
         return False
     if not since:
         since.append(time.monotonic())
@@ -243,15 +254,39 @@ def _drive(env: VoiceCommandWrapper, cfg: LiveConfig, listener, recorder, on_fra
 
 
 def _train(env: VoiceCommandWrapper, cfg: LiveConfig, listener, recorder, on_frame) -> int:
-    """PPO (rl_eval.algos.ppo) trains on the wrapped env: voice overrides change the executed action
-    (the ratio change), voice rewards reach the relabeling with their measured steps_back."""
-    from rl_eval.algos.ppo import PPOConfig, train
+    """Dyna-PPO+NLI (rl_eval.algos) trains on the wrapped env: voice overrides change the executed
+    action (the PPO ratio change), voice rewards reach the reward model's relabeling with their
+    measured steps_back (g = lat * fps)."""
+    from rl_eval.algos.dyna_ppo import train_dyna_ppo
 
-    total = cfg.steps or 4096
-    num_steps = 512 if total >= 512 else max(8, total - total % 8)
-    ppo_cfg = PPOConfig(total_timesteps=total, num_steps=num_steps, seed=cfg.seed, torch_threads=1)
-    train(env, ppo_cfg)
+    if recorder or on_frame:
+        _hook_frames(env, recorder, on_frame)
+    train_dyna_ppo(env, train_config(cfg.steps or 4096, cfg.seed))
     return env.total_steps
+
+
+def train_config(total_steps: int, seed: int):
+    """The PPO settings ``nli live --mode train`` uses (512-step rollouts, one torch thread)."""
+    from rl_eval.algos.ppo import PPOConfig
+
+    num_steps = 512 if total_steps >= 512 else max(8, total_steps - total_steps % 8)
+    return PPOConfig(total_timesteps=total_steps, num_steps=num_steps, num_minibatches=8 if num_steps >= 64 else 1,
+                     seed=seed, torch_threads=1)
+
+
+def _hook_frames(env: VoiceCommandWrapper, recorder, on_frame) -> None:
+    step = env.step
+
+    def step_and_render(action):
+        out = step(action)
+        frame = env.render()
+        if recorder:
+            recorder.add(frame, env, out[4])
+        if on_frame:
+            on_frame(frame, env, out[4])
+        return out
+
+    env.step = step_and_render
 
 
 def write_outputs(cfg: LiveConfig, result: LiveResult, *, stt_engine: str) -> dict[str, Path]:

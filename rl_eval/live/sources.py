@@ -251,6 +251,9 @@ class MicrophoneSource(AudioSource):
 
     def open(self) -> None:
         sd = _sounddevice()
+        self._failed = None
+        while not self._q.empty():  # audio from before a reconnect belongs to no utterance
+            self._q.get_nowait()
         try:
             info = sd.query_devices(self.device, kind="input")
         except (sd.PortAudioError, ValueError) as e:

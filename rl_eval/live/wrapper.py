@@ -1,8 +1,11 @@
 """The consumer end of the live path: a gymnasium wrapper that drains a
 :class:`~rl_eval.commands.CommandChannel` once per step and applies what it finds.
 
-The RL harness may ship its own voice wrapper; this one is the minimal consumer ``nli live`` needs
-and is kept to the paper's semantics so the two agree:
+The RL harness has its own ``rl_eval.wrappers.VoiceInstructionWrapper`` (with the simulated coach);
+it relabels with a preset latency ``lat_s``. ``nli live`` needs the *measured* latency of each
+instruction, and exactly-once delivery checks, so it uses this wrapper, which keeps the same
+``info`` contract (``overridden``, ``executed_action``, ``voice_rewards``) and the harness's
+``override_action``:
 
 * an :class:`ActionOverride` replaces the agent's action for ``duration_s * fps`` steps (t_d);
   a newer override replaces an older one still running;
@@ -34,6 +37,16 @@ from rl_eval.commands import CommandChannel, TimedInstruction
 from rl_eval.live.latency import latency_s
 
 log = logging.getLogger("rl_eval.live")
+
+
+def _executed_action(cmd: ActionOverride, action, space) -> np.ndarray:
+    """a_h: the RL harness's ``override_action`` (keeps the agent's raw sample in the components the
+    coach did not command, which PPO needs), else ``ActionOverride.apply``."""
+    try:
+        from rl_eval.wrappers import override_action
+    except ImportError:
+        return cmd.apply(np.asarray(action, dtype=np.float64)).astype(np.float32)
+    return override_action(cmd, np.asarray(action, dtype=np.float64), space.low, space.high)
 
 
 def env_fps(env: gym.Env) -> float:
@@ -108,7 +121,7 @@ class VoiceCommandWrapper(gym.Wrapper):
         rewards = [e for e in (self._land(it) for it in self.channel.drain()) if e is not None]
         overridden = self._active is not None
         if overridden:
-            action = self._active.command.apply(np.asarray(action, dtype=np.float64)).astype(np.float32)
+            action = _executed_action(self._active.command, action, self.action_space)
             self._active.steps_left -= 1
             self.overridden_steps += 1
             via = self._active.item.instruction.subtype
