@@ -103,7 +103,7 @@ def bench_e2e(audio, spans, mode: str, interpreter, threads: int, min_silence_ms
     return out
 
 
-def bench_throughput(audio, interpreter, steps: int, threads: int, seed: int) -> dict:
+def bench_throughput(audio, interpreter, steps: int, threads: int, seed: int, repeats: int = 3) -> dict:
     from rl_eval.algos.dyna_ppo import train_dyna_ppo as train  # Dyna-PPO+NLI: relabels with voice rewards
     from rl_eval.commands import CommandChannel
     from rl_eval.envs import make_env
@@ -132,12 +132,13 @@ def bench_throughput(audio, interpreter, steps: int, threads: int, seed: int) ->
               + (f" ({heard} utterances heard, {len(env.applied)} applied)" if listen else ""), flush=True)
         return steps / dt
 
-    off1 = run(False)
-    on = run(True)
-    off2 = run(False)
-    off = (off1 + off2) / 2
-    return {"steps": steps, "off_steps_per_s": [off1, off2], "on_steps_per_s": on,
-            "drop_pct": 100.0 * (1 - on / off)}
+    off, on = [], []
+    for _ in range(repeats):  # alternate, so drift in the machine's load hits both sides alike
+        off.append(run(False))
+        on.append(run(True))
+    off_m, on_m = float(np.median(off)), float(np.median(on))
+    return {"steps": steps, "repeats": repeats, "off_steps_per_s": off, "on_steps_per_s": on,
+            "off_median": off_m, "on_median": on_m, "drop_pct": 100.0 * (1 - on_m / off_m)}
 
 
 def main(argv=None) -> int:
@@ -147,7 +148,8 @@ def main(argv=None) -> int:
     p.add_argument("--gap-s", type=float, default=1.2)
     p.add_argument("--threads", type=int, default=2, help="STT threads")
     p.add_argument("--min-silence-ms", type=int, default=250)
-    p.add_argument("--train-steps", type=int, default=6144)
+    p.add_argument("--train-steps", type=int, default=4096, help="Dyna-PPO steps per throughput run")
+    p.add_argument("--repeats", type=int, default=3, help="alternating off/on throughput runs")
     p.add_argument("--interpreter", default="default", help="'default' (the shipped model), a model folder, "
                    "or 'keyword' (the keyword baseline: only when no model is trained yet)")
     p.add_argument("--skip", default="", help="comma list of sections to skip: stt,drive,train,throughput")
@@ -201,11 +203,10 @@ def main(argv=None) -> int:
         res["e2e_drive"] = bench_e2e(audio, spans, "drive", interp, a.threads, a.min_silence_ms)
     if "train" not in skip:
         print("End to end, PPO training while listening (train):")
-        res["e2e_train"] = bench_e2e(audio, spans, "train", interp, a.threads, a.min_silence_ms,
-                                     steps=a.train_steps * 3)
+        res["e2e_train"] = bench_e2e(audio, spans, "train", interp, a.threads, a.min_silence_ms)
     if "throughput" not in skip:
         print("Training throughput:")
-        res["throughput"] = bench_throughput(audio, interp, a.train_steps, a.threads, a.seed)
+        res["throughput"] = bench_throughput(audio, interp, a.train_steps, a.threads, a.seed, a.repeats)
         print(f"  drop while listening: {res['throughput']['drop_pct']:.1f}%")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -239,8 +240,10 @@ def _markdown(res: dict) -> str:
             L.append("")
     if "throughput" in res:
         t = res["throughput"]
-        L += ["## Training throughput (PPO)", "", f"off: {t['off_steps_per_s'][0]:.0f} / {t['off_steps_per_s'][1]:.0f} "
-              f"steps/s; listening: {t['on_steps_per_s']:.0f} steps/s; drop {t['drop_pct']:.1f}%", ""]
+        L += ["## Training throughput (Dyna-PPO+NLI)", "",
+              f"median of {t['repeats']} alternating runs of {t['steps']} steps: off {t['off_median']:.0f} steps/s, "
+              f"listening {t['on_median']:.0f} steps/s: drop {t['drop_pct']:.1f}% "
+              f"(off {[round(x) for x in t['off_steps_per_s']]}, on {[round(x) for x in t['on_steps_per_s']]})", ""]
     return "\n".join(L) + "\n"
 
 

@@ -13,6 +13,17 @@ import typer
 
 log = logging.getLogger("corpus")
 
+def _default(cls_path: str, field: str):
+    """A config dataclass field's default (the CLI restates no numbers)."""
+    import importlib
+
+    mod, cls = cls_path.rsplit(".", 1)
+    return getattr(importlib.import_module(mod), cls).__dataclass_fields__[field].default
+
+
+_VAD = "corpus.vad.VadOptions"
+_CFG = "corpus.pipeline.TranscribeConfig"
+
 app = typer.Typer(name="corpus", help="Corpus pipeline: synthetic sessions, quality report, statistics.",
                   no_args_is_help=True, add_completion=False)
 
@@ -31,42 +42,59 @@ def transcribe(
     bias: bool = typer.Option(False, "--bias/--no-bias", help="Bias recognition towards the taxonomy vocabulary "
                               "(Whisper initial prompt; off by default: it raised tiny.en's WER here)."),
     vosk_grammar: bool = typer.Option(False, "--vosk-grammar", help="Vosk: restrict to the taxonomy's words."),
-    beam_size: int = typer.Option(1, help="Whisper beam width (1 = greedy, fastest)."),
-    workers: int = typer.Option(2, "--workers", "-j", help="Parallel worker processes."),
-    cpu_threads: int = typer.Option(1, help="STT threads per worker."),
+    beam_size: int = typer.Option(_default(_CFG, "beam_size"), help="Whisper beam width (1 = greedy, fastest)."),
+    workers: int = typer.Option(_default(_CFG, "workers"), "--workers", "-j", help="Parallel worker processes."),
+    cpu_threads: int = typer.Option(_default(_CFG, "cpu_threads"), help="STT threads per worker."),
     offset: Optional[float] = typer.Option(None, "--offset", help="Audio/video offset for every session, seconds "
                                            "(audio time of video t=0); overrides manifest and sync tone."),
-    reaction_lag: float = typer.Option(0.6, "--reaction-lag", help="Reaction frame = frame shown this long "
-                                       "before the utterance starts (s)."),
-    vad_threshold: float = typer.Option(0.5, help="Silero speech probability threshold."),
-    min_silence_ms: int = typer.Option(300, help="A pause this long ends a speech region."),
-    min_speech_ms: int = typer.Option(200, help="Shorter speech regions are dropped."),
-    speech_pad_ms: int = typer.Option(30, help="Padding added to each region's ends."),
-    max_utterance_s: float = typer.Option(8.0, help="Longer regions are split at word pauses."),
+    reaction_lag: float = typer.Option(_default(_CFG, "reaction_lag_s"), "--reaction-lag",
+                                       help="Reaction frame = frame shown this long before the utterance starts (s)."),
+    vad_threshold: float = typer.Option(_default(_VAD, "threshold"), help="Silero speech probability threshold."),
+    min_silence_ms: int = typer.Option(_default(_VAD, "min_silence_ms"),
+                                       help="A pause this long ends a speech region (ms)."),
+    min_speech_ms: int = typer.Option(_default(_VAD, "min_speech_ms"), help="Shorter speech regions are dropped."),
+    speech_pad_ms: int = typer.Option(_default(_VAD, "speech_pad_ms"), help="Padding added to each region's ends."),
+    max_utterance_s: float = typer.Option(_default(_VAD, "max_utterance_s"),
+                                          help="Longer regions are split at word pauses (s)."),
     thumbnails: bool = typer.Option(True, "--thumbnails/--no-thumbnails", help="Save reaction-frame JPEGs."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo sessions already finished in OUT."),
 ) -> None:
     """Turn coaching sessions into an aligned, transcribed utterance dataset (HF dataset + Parquet + SRT/VTT)."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from corpus.pipeline import TranscribeConfig, run_pipeline
-    from corpus.session import Manifest, SessionError
+    from corpus.pipeline import TranscribeConfig
     from corpus.vad import VadOptions
 
     console = Console(stderr=True)
     try:
-        manifest, invalid = Manifest.load_lenient(source)
         config = TranscribeConfig(
             stt_engine=stt.value, stt_model=stt_model, bias=bias, vosk_grammar=vosk_grammar, beam_size=beam_size,
             cpu_threads=cpu_threads, workers=workers, reaction_lag_s=reaction_lag, offset_s=offset,
             thumbnails=thumbnails,
             vad=VadOptions(threshold=vad_threshold, min_silence_ms=min_silence_ms, min_speech_ms=min_speech_ms,
                            speech_pad_ms=speech_pad_ms, max_utterance_s=max_utterance_s))
-    except (SessionError, ValueError) as e:
+    except ValueError as e:
         console.print(f"[red]error:[/red] {e}")
         raise typer.Exit(2)
-    if stt == SttEngine.vosk:  # fail fast, before any worker starts, when the model folder is missing
+    run_transcribe(source, out, config, overwrite=overwrite)
+
+
+def run_transcribe(source: Path, out: Path, config, overwrite: bool = False) -> None:
+    """The body of ``nli transcribe`` for a built :class:`~corpus.pipeline.TranscribeConfig` (exits like it)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from corpus.pipeline import run_pipeline
+    from corpus.session import Manifest, SessionError
+
+    console = Console(stderr=True)
+    try:
+        manifest, invalid = Manifest.load_lenient(source)
+    except SessionError as e:
+        console.print(f"[red]error:[/red] {e}")
+        raise typer.Exit(2)
+    stt_model = config.stt_model
+    if config.stt_engine == "vosk":  # fail fast, before any worker starts, when the model folder is missing
         from corpus.stt import SttError, resolve_vosk_model
 
         try:
@@ -74,6 +102,9 @@ def transcribe(
         except SttError as e:
             console.print(f"[red]error:[/red] {e}")
             raise typer.Exit(2)
+    elif stt_model and ("/" in stt_model or stt_model.startswith(".")) and not Path(stt_model).expanduser().is_dir():
+        console.print(f"[red]error:[/red] --stt-model {stt_model}: folder not found")
+        raise typer.Exit(2)
     n = len(manifest.sessions) + len(invalid)
     with Progress(TextColumn("[bold]transcribe"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.description}"), console=console) as prog:
@@ -161,6 +192,27 @@ def report(
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
     typer.echo(f"report -> {path}")
+
+
+@app.command("demo")
+def demo(
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for sessions/, dataset/ and report/."),
+    sessions: int = typer.Option(2, help="Synthetic sessions."),
+    duration: float = typer.Option(40.0, help="Seconds per session."),
+    seed: int = typer.Option(0, help="Random seed."),
+    workers: int = typer.Option(2, "--workers", "-j", help="Transcription worker processes."),
+) -> None:
+    """The corpus part end to end: synth -> transcribe -> report (report in OUT/report/report.md)."""
+    synth(out=out / "sessions", sessions=sessions, duration=duration, seed=seed, snr_db=20.0, offset=None,
+          voice=None, levels=None)
+    from corpus.pipeline import TranscribeConfig
+
+    try:
+        run_transcribe(out / "sessions" / "manifest.json", out / "dataset", TranscribeConfig(workers=workers),
+                       overwrite=True)
+    finally:
+        if (out / "dataset" / "summary.json").exists():
+            report(dataset=out / "dataset", gold=out / "sessions", out=out / "report", classify=True)
 
 
 def register(parent: typer.Typer) -> None:

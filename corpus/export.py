@@ -93,8 +93,10 @@ def write_dataset(out_dir: str | os.PathLike, rows: list[dict] | None = None) ->
     Returns the number of rows. The Arrow files are written into a temporary folder and moved in
     (``state.json`` last), so a crash leaves the previous dataset loadable.
     """
+    import datasets
     from datasets import Dataset
 
+    datasets.disable_progress_bars()  # our own progress bar is the one that matters
     out = Path(out_dir)
     rows = read_session_rows(out) if rows is None else rows
     feats = utterance_features()

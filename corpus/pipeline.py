@@ -180,7 +180,10 @@ def region_utterances(region: SpeechRegion, words: list[Word], vad: VadOptions) 
     for i, ws in enumerate(pieces):
         s = region.start_s if i == 0 else max(ws[0].start_s - pad, out[-1][1])
         e = region.end_s if i == len(pieces) - 1 else min(ws[-1].end_s + pad, region.end_s)
-        out.append((s, max(e, s), ws))
+        e = max(e, s)
+        # Whisper's word times are +-100 ms; keep them inside their utterance so every consumer can rely on it
+        ws = [Word(w.word, min(max(w.start_s, s), e), min(max(w.end_s, s), e), w.probability) for w in ws]
+        out.append((s, e, ws))
     return out
 
 

@@ -116,6 +116,7 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
     pairs_text: list[tuple[str, str, str]] = []  # (gold text, asr text, gold label)
     missed_gold: list[tuple[str, str]] = []
     by_voice: dict[str, list[tuple[str, str]]] = {}
+    examples: list[dict] = []
     refs, hyps = [], []
     timeline = None
     for sid, g in docs.items():
@@ -144,6 +145,10 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
                              abs(frame_at(e_known, frame_times) - q["end_frame"])]
                 fr_react.append(abs(p["reaction_frame"] - q["event_frame"]))
             pairs_text.append((q["text"], p["text"], q["label"]))
+            if len(examples) < 4 and p.get("thumbnail_path") and len(examples) <= len(sessions) * 2:
+                examples.append({"utterance_id": p["utterance_id"], "thumbnail": p["thumbnail_path"],
+                                 "asr": p["text"], "gold": q["text"], "label": q["label"], "event": q.get("event", ""),
+                                 "start_s": p["start_s"], "reaction_frame": p["reaction_frame"]})
             by_voice.setdefault(q.get("voice", "?"), []).append((q["text"], p["text"]))
         matched_g = {j for _, j in pairs}
         missed_gold += [(q["text"], q["label"]) for j, q in enumerate(gu) if j not in matched_g]
@@ -185,7 +190,7 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
                                                      [normalize_text(b) for _, b in ps])), "n": len(ps)}
                          for v, ps in sorted(by_voice.items())},
         "sessions": [s.__dict__ for s in sessions],
-        "_boundary_ms": bound, "_timeline": timeline,
+        "_boundary_ms": bound, "_timeline": timeline, "_examples": examples,
     }
     metrics["classification"] = _classification(pairs_text, missed_gold) if classify else {"skipped": "--no-classify"}
     return metrics
@@ -236,7 +241,7 @@ def write_report(dataset: str | os.PathLike, gold: str | os.PathLike, out: str |
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     m = evaluate(dataset, gold, classify=classify)
-    bound, tl = m.pop("_boundary_ms"), m.pop("_timeline")
+    bound, tl, examples = m.pop("_boundary_ms"), m.pop("_timeline"), m.pop("_examples")
     atomic_write_text(out / "metrics.json", json.dumps(m, indent=2))
 
     fig, ax = plt.subplots(figsize=(6, 3.2))
@@ -317,6 +322,19 @@ def write_report(dataset: str | os.PathLike, gold: str | os.PathLike, out: str |
     lines += ["", "![boundary error](boundary_error.png)", "", "![WER by session](wer_by_session.png)", ""]
     if tl:
         lines += ["![timeline](timeline.png)", ""]
+    if examples:
+        import shutil
+
+        (out / "examples").mkdir(exist_ok=True)
+        lines += ["## Examples: the frame the coach reacted to, and what was heard", "",
+                  "| reaction frame | utterance | ASR | gold (label, event) |", "|---|---|---|---|"]
+        for e in examples:
+            src = Path(dataset) / e["thumbnail"]
+            if src.exists():
+                shutil.copy(src, out / "examples" / src.name)
+            lines.append(f"| ![](examples/{src.name}) #{e['reaction_frame']} | {e['utterance_id']} @ {e['start_s']:.2f} s | "
+                         f"{e['asr']} | {e['gold']} ({e['label']}, {e['event']}) |")
+        lines.append("")
     lines += ["Definitions: see `corpus/quality.py`. Frame error 'offset known' re-places each predicted utterance "
               "with the gold audio/video offset; 'detected' uses the sync tone the pipeline found."]
     return atomic_write_text(out / "report.md", "\n".join(lines) + "\n")

@@ -53,8 +53,8 @@ class Word:
         return Word(self.word, self.start_s + dt_s, self.end_s + dt_s, self.probability)
 
     def as_dict(self) -> dict:
-        return {"word": self.word, "start_s": float(self.start_s), "end_s": float(self.end_s),
-                "probability": float(self.probability)}
+        return {"word": self.word, "start_s": round(float(self.start_s), 4), "end_s": round(float(self.end_s), 4),
+                "probability": round(float(self.probability), 4)}
 
 
 @dataclass(frozen=True)

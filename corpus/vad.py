@@ -40,8 +40,9 @@ class VadOptions:
     """Speech starts when Silero's probability reaches this."""
     neg_threshold: float | None = None
     """Speech ends below this (default ``threshold - 0.15``): hysteresis against flicker."""
-    min_silence_ms: int = 300
-    """A pause at least this long ends a region (faster-whisper's default of 2000 merges a session)."""
+    min_silence_ms: int = 500
+    """A pause at least this long ends a region. faster-whisper's 2000 merges a coaching session into one
+    chunk; 300 cut "See? That's how it's done!" in two on the synthetic sessions; 500 split none."""
     min_speech_ms: int = 200
     """Regions shorter than this are dropped (clicks, breaths)."""
     speech_pad_ms: int = 30

@@ -80,24 +80,32 @@ def save_frames(path: str | os.PathLike, indices: Iterable[int], out_paths: Iter
     last = max(wanted)
     written: list[Path] = []
     container = _open(path)
+    final_frame = None
     with container:
         stream = container.streams.video[0]
-        frames = []
-        for frame in container.decode(stream):
-            frames.append((frame.pts or 0, frame))
-            if len(frames) > last + 8:  # small reorder window, then stop decoding
+        # decoders emit frames in presentation order, the order read_frame_times numbers them; keep
+        # only the wanted ones (a long video must not be held in memory)
+        for i, frame in enumerate(container.decode(stream)):
+            final_frame = frame
+            if i in wanted:
+                written += _save(frame, wanted.pop(i), max_width)
+            if i >= last:
                 break
-        frames.sort(key=lambda x: x[0])
-        for idx, targets in wanted.items():
-            if idx >= len(frames):
-                idx = len(frames) - 1
-            img = frames[idx][1].to_image()
-            if img.width > max_width:
-                img = img.resize((max_width, round(img.height * max_width / img.width)))
-            for t in targets:
-                t.parent.mkdir(parents=True, exist_ok=True)
-                tmp = t.with_name(t.name + ".tmp")
-                img.save(tmp, format="JPEG" if t.suffix.lower() in (".jpg", ".jpeg") else "PNG", quality=85)
-                os.replace(tmp, t)
-                written.append(t)
+        if wanted and final_frame is not None:  # indices past the end: the last frame
+            for targets in wanted.values():
+                written += _save(final_frame, targets, max_width)
     return written
+
+
+def _save(frame, targets: list[Path], max_width: int) -> list[Path]:
+    img = frame.to_image()
+    if img.width > max_width:
+        img = img.resize((max_width, round(img.height * max_width / img.width)))
+    out = []
+    for t in targets:
+        t.parent.mkdir(parents=True, exist_ok=True)
+        tmp = t.with_name(t.name + ".tmp")
+        img.save(tmp, format="JPEG" if t.suffix.lower() in (".jpg", ".jpeg") else "PNG", quality=85)
+        os.replace(tmp, t)
+        out.append(t)
+    return out

@@ -98,7 +98,12 @@ class TrainResult:
 
 
 class EmbeddingCache:
-    """Sentence vectors of a frozen encoder, computed once per distinct text (PyTorch, fp32)."""
+    """Sentence vectors of a frozen encoder, computed once per distinct text (PyTorch, fp32).
+
+    With ``persist=True`` the vectors are also kept on disk under ``$NLI_COACH_CACHE/embeddings``
+    (an ``.npz`` of texts and float32 vectors, keyed by the encoder's weights, pooling and
+    max_length), so ``nli train`` followed by ``nli evaluate --folds`` encodes each utterance once.
+    """
 
     def __init__(
         self,
@@ -106,6 +111,7 @@ class EmbeddingCache:
         max_length: int = DEFAULT_MAX_LENGTH,
         batch_size: int = 64,
         pool_layers: Sequence[int] = (-1,),
+        persist: bool = True,
     ):
         self.encoder_dir = resolve_encoder(encoder)
         self.max_length = max_length
@@ -115,6 +121,40 @@ class EmbeddingCache:
         self._module = None
         self._tokenizer = None
         self.seconds = 0.0
+        self.path: Path | None = None
+        if persist:
+            from nli_taxonomy.onnx_runtime import cache_root, encoder_fingerprint
+
+            key = encoder_fingerprint(self.encoder_dir, self.pool_layers)
+            self.path = cache_root() / "embeddings" / f"{key}-len{max_length}.npz"
+            self._load()
+
+    def _load(self) -> None:
+        if self.path is None or not self.path.is_file():
+            return
+        try:
+            with np.load(self.path, allow_pickle=False) as z:
+                self._vectors = dict(zip(z["texts"].tolist(), z["vectors"].astype(np.float32)))
+        except (OSError, ValueError, KeyError) as e:  # a broken cache is rebuilt, never trusted
+            log.warning("%s: unreadable embedding cache (%s); recomputing", self.path, e)
+            self._vectors = {}
+
+    def _save(self) -> None:
+        if self.path is None or not self._vectors:
+            return
+        import os
+        import tempfile
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=self.path.parent)
+        os.close(fd)
+        try:
+            texts = list(self._vectors)
+            np.savez(tmp, texts=np.array(texts, dtype=str), vectors=np.stack([self._vectors[t] for t in texts]))
+            os.replace(tmp, self.path)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
 
     def __call__(self, texts: Sequence[str]) -> np.ndarray:
         missing = list(dict.fromkeys(t for t in texts if t not in self._vectors))
@@ -128,6 +168,7 @@ class EmbeddingCache:
             vecs = embed_torch(self._module, self._tokenizer, missing, self.batch_size)
             self._vectors.update(zip(missing, vecs))
             self.seconds += time.perf_counter() - t0
+            self._save()
         if not texts:
             return np.zeros((0, encoder_hidden_size(self.encoder_dir) * len(self.pool_layers)), np.float32)
         return np.stack([self._vectors[t] for t in texts])

@@ -41,7 +41,12 @@ def compare(
     seed: int = typer.Option(None, help="Run a single seed (same as --seeds N)."),
     steps: int = typer.Option(None, help="Override the env-step budget per run."),
     channel: Channel = typer.Option(None, help="Replace every NLI method's channel by this one."),
+    methods: str = typer.Option(None, help="Override the methods, e.g. dyna_ppo,dyna_ppo_nli_text."),
+    tasks: str = typer.Option(None, help="Override the tasks, e.g. full_lap,avoidance."),
+    eval_episodes: int = typer.Option(None, help="Override the test episodes per run."),
     videos: bool = typer.Option(True, help="Render a test-episode mp4 per method."),
+    if_no_classifier: str = typer.Option("fail", help="When the text/voice channels' classifier is missing: fail, or "
+                                         "oracle (run those methods on the oracle channel, said loudly in the report)."),
 ) -> None:
     """Run methods x tasks x seeds and write REPORT.md with the tables and learning curves."""
     from dataclasses import replace
@@ -57,11 +62,36 @@ def compare(
             cfg = replace(cfg, seeds=[int(s) for s in seeds.split(",")])
         if steps:
             cfg = replace(cfg, total_timesteps=steps)
+        if methods:
+            cfg = replace(cfg, methods=[m.strip() for m in methods.split(",") if m.strip()])
+        if tasks:
+            cfg = replace(cfg, tasks=[t.strip() for t in tasks.split(",") if t.strip()])
+        if eval_episodes:
+            cfg = replace(cfg, eval_episodes=eval_episodes, lap_eval_episodes=eval_episodes)
+        cfg.__post_init__()
         if channel is not None:
             ms = [m if not m.startswith("dyna_ppo_nli") else f"dyna_ppo_nli_{channel.value}" for m in cfg.methods]
             cfg = replace(cfg, methods=list(dict.fromkeys(ms)))
     except ValueError as e:
         _fail(str(e))
+    if if_no_classifier not in ("fail", "oracle"):
+        _fail(f"--if-no-classifier: expected fail or oracle, got {if_no_classifier!r}")
+    needs = [m for m in cfg.methods if m.endswith(("_text", "_voice")) or m in ("deep_coach", "dyna_ppo_nli")]
+    if needs:
+        try:
+            from rl_eval.coach import load_interpreter
+
+            load_interpreter()
+        except Exception as e:  # noqa: BLE001 - any load failure means no text channel
+            if if_no_classifier == "fail":
+                _fail(f"{e}\n(rerun with --if-no-classifier oracle to use the oracle channel instead)")
+            import re
+
+            ms = [re.sub(r"_(text|voice)$", "_oracle", m) if m in needs else m for m in cfg.methods]
+            ms = [m + "_oracle" if m in ("deep_coach", "dyna_ppo_nli") else m for m in ms]
+            typer.secho(f"WARNING: the classifier is not available ({e}); running {needs} on the ORACLE channel",
+                        fg=typer.colors.YELLOW, err=True)
+            cfg = replace(cfg, methods=list(dict.fromkeys(ms)), name=f"{cfg.name} (ORACLE fallback: classifier missing)")
     out.mkdir(parents=True, exist_ok=True)
     results = run_experiment(cfg, out, workers=workers, ray_address=ray)
     failed = [r for r in results if "error" in r]
@@ -88,7 +118,7 @@ def train(
 
     try:
         cfg = replace(load_config(config), methods=[method], tasks=[task.value], seeds=[seed], total_timesteps=steps,
-                      eval_episodes=eval_episodes)
+                      eval_episodes=eval_episodes, lap_eval_episodes=eval_episodes)
     except ValueError as e:
         _fail(str(e))
     spec = RunSpec(method, task.value, seed)

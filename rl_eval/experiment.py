@@ -33,7 +33,10 @@ METHOD_LABELS = {
     "dyna_ppo_nli_oracle": "DynaPPO+NLI (oracle)",
     "dyna_ppo_nli_text": "DynaPPO+NLI (text)",
     "dyna_ppo_nli_voice": "DynaPPO+NLI (voice)",
-    "deep_coach": "Deep COACH",
+    "deep_coach": "Deep COACH (text)",
+    "deep_coach_text": "Deep COACH (text)",
+    "deep_coach_oracle": "Deep COACH (oracle)",
+    "deep_coach_voice": "Deep COACH (voice)",
     "sb3_ppo": "SB3 PPO",
     "sb3_sac": "SB3 SAC",
 }
@@ -46,8 +49,11 @@ def parse_method(name: str) -> tuple[str, str | None]:
         if ch not in ("oracle", "text", "voice"):
             raise ValueError(f"method {name!r}: unknown coach channel {ch!r}; expected oracle, text or voice")
         return "dyna_ppo_nli", ch
-    if name == "deep_coach":
-        return name, "text"
+    if name.startswith("deep_coach"):
+        ch = name[len("deep_coach") :].lstrip("_") or "text"
+        if ch not in ("oracle", "text", "voice"):
+            raise ValueError(f"method {name!r}: unknown coach channel {ch!r}; expected oracle, text or voice")
+        return "deep_coach", ch
     if name not in BASE_METHODS:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(METHOD_LABELS)}")
     return name, None
@@ -66,7 +72,9 @@ class ExperimentConfig:
     total_timesteps: int = 12_288
     """env-step budget per run (the same for every method)"""
     eval_episodes: int = 100
-    """test episodes per run (the paper: 100)"""
+    """test episodes per run for lane following (the paper: 100 for the success rate)"""
+    lap_eval_episodes: int | None = 30
+    """test episodes for the lap tasks (full_lap, avoidance: up to 813 steps each); None = eval_episodes"""
     curve_every_epochs: int = 1
     """evaluate for the learning curve every this many epochs"""
     curve_episodes: int = 3
@@ -126,20 +134,20 @@ def preset(name: str) -> ExperimentConfig:
     if name == "smoke":
         return ExperimentConfig(
             name="smoke", methods=["dyna_ppo", "dyna_ppo_nli_oracle"], tasks=["lane_following", "full_lap"], seeds=[1, 2],
-            total_timesteps=512, eval_episodes=2, curve_episodes=1, save_video=False,
+            total_timesteps=512, eval_episodes=2, lap_eval_episodes=2, curve_episodes=1, save_video=False,
             ppo=PPOConfig(num_steps=256, num_minibatches=4, update_epochs=2),
             coach=CoachConfig(channel="oracle", start_epoch=1),
         )
     if name == "demo":
         return ExperimentConfig(
             name="demo", methods=["dyna_ppo", "dyna_ppo_nli_text"], tasks=["full_lap"], seeds=[1, 2, 3],
-            total_timesteps=6144, eval_episodes=10, curve_episodes=2,
+            total_timesteps=6144, eval_episodes=10, lap_eval_episodes=10, curve_episodes=2,
             coach=CoachConfig(start_epoch=1),
         )
     if name == "full":
         return ExperimentConfig(
             name="full",
-            methods=["ppo", "dyna_ppo", "dyna_ppo_nli_oracle", "dyna_ppo_nli_text", "dyna_ppo_nli_voice", "deep_coach"],
+            methods=["ppo", "dyna_ppo", "dyna_ppo_nli_oracle", "dyna_ppo_nli_text", "dyna_ppo_nli_voice", "deep_coach_text"],
             tasks=["lane_following", "full_lap", "avoidance"], seeds=[1, 2, 3, 4, 5],
             total_timesteps=12_288, eval_episodes=100, curve_episodes=3,
             coach=CoachConfig(start_epoch=1),
@@ -235,7 +243,8 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
     if channel is not None:
         from rl_eval.coach import SimulatedCoach
 
-        ccfg = replace(cfg.coach, channel=channel, seed=spec.seed)
+        ccfg = replace(cfg.coach, channel=channel, seed=spec.seed,
+                       cache_dir=cfg.coach.cache_dir or str(Path(root) / "voice_cache"))
         if base == "deep_coach":  # evaluative feedback only, and more of it
             ccfg = replace(ccfg, kinds="rewards", praise_every_s=1.0)
         coach = SimulatedCoach(ccfg, chan, interpreter=interpreter)
@@ -288,7 +297,8 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
         policy = lambda o: model.predict(o, deterministic=True)[0]  # noqa: E731
         extra = {}
     train_s = time.time() - t0
-    test = evaluate(eval_env, policy, cfg.eval_episodes, seed0=10_000)
+    n_test = cfg.eval_episodes if spec.task == "lane_following" or cfg.lap_eval_episodes is None else cfg.lap_eval_episodes
+    test = evaluate(eval_env, policy, n_test, seed0=10_000)
     if coach is not None:
         save_override_log(wenv.override_log, out / "override_log.parquet")
     result = {
@@ -332,6 +342,8 @@ def run_experiment(cfg: ExperimentConfig, root: str | Path, workers: int = 2, ra
     specs = [RunSpec(m, t, s) for t in cfg.tasks for m in cfg.methods for s in cfg.seeds]
     todo = [s for s in specs if not (s.dir(root) / "result.json").is_file()]
     log.info("%d runs (%d already finished) -> %s", len(specs), len(specs) - len(todo), root)
+    if any(parse_method(s.method)[1] == "voice" for s in todo):
+        prepare_voice_cache(cfg, root)
     cfg_dict = cfg.to_dict()
     args = [(s, cfg_dict, str(root)) for s in todo]
     results = []
@@ -355,12 +367,26 @@ def run_experiment(cfg: ExperimentConfig, root: str | Path, workers: int = 2, ra
     return collect_results(root)
 
 
+def prepare_voice_cache(cfg: ExperimentConfig, root: Path) -> int:
+    """TTS -> STT every held-out utterance once, before the workers start (they only read the cache)."""
+    from nli_taxonomy.taxonomy import load_taxonomy
+    from rl_eval.coach import heldout_utterances
+    from rl_eval.voice_cache import VoiceTranscriptCache
+
+    cache = VoiceTranscriptCache(cfg.coach.voice, cfg.coach.stt_engine, cfg.coach.cache_dir or Path(root) / "voice_cache")
+    items = [(uid, text) for its in heldout_utterances(load_taxonomy()).values() for uid, text in its]
+    return cache.ensure(items)
+
+
 def _run_ray(args, address: str) -> list[dict[str, Any]]:
     try:
         import ray
     except ModuleNotFoundError:
         raise RuntimeError("--ray needs Ray: pip install 'ray[default]'") from None
-    ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+    if address == "local":  # start a private instance on this machine (what the tests use)
+        ray.init(num_cpus=max(os.cpu_count() or 1, 1), ignore_reinit_error=True, log_to_driver=False, include_dashboard=False)
+    else:
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
     remote = ray.remote(num_cpus=1)(_worker)
     return ray.get([remote.remote(a) for a in args])
 

@@ -187,7 +187,7 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
     md = [f"# RL comparison: {exp.get('name', root.name)}", ""]
     if exp:
         md += [f"Budget {exp['total_timesteps']} env steps per run, {len(exp['seeds'])} seeds, "
-               f"{exp['eval_episodes']} test episodes per run; coach from epoch {exp['coach']['start_epoch']}"
+               f"{exp['eval_episodes']} test episodes per lane-following run, {exp.get('lap_eval_episodes') or exp['eval_episodes']} per lap run; coach from epoch {exp['coach']['start_epoch']}"
                f" (stop after {exp['coach']['stop_after_epochs']} epochs), rollout {exp['ppo']['num_steps']} steps/epoch.", ""]
     if "lane_following" in agg or "full_lap" in agg:
         md += [results_table(agg, "lane_following", "full_lap", "Table 2 — tasks without other vehicles"), ""]

@@ -104,7 +104,7 @@ def test_missing_empty_corrupt_truncated_and_videoonly_files_name_the_problem(tm
     (tmp_path / "hdr.wav").write_bytes(hdr_only)
     with pytest.raises(AudioError, match="hdr.wav"):
         load_audio(tmp_path / "hdr.wav")
-    from tests.corpus_helpers import write_video
+    from corpus_helpers import write_video
 
     v = write_video(tmp_path / "silent_video.mp4", 5)
     with pytest.raises(AudioError, match="no audio stream"):

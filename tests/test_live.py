@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import threading
 import time
 
 import numpy as np
@@ -18,7 +17,7 @@ import pytest
 from corpus.audio import SAMPLE_RATE
 from corpus.stt import Segment
 from nli_taxonomy import load_taxonomy
-from nli_taxonomy.instruction import ActionOverride, Instruction, NoOp, VoiceReward, command_for
+from nli_taxonomy.instruction import Instruction, command_for
 from rl_eval.commands import CommandChannel, TimedInstruction
 from rl_eval.live.endpointing import FRAME_S, EndpointerOptions, StreamingEndpointer
 from rl_eval.live.latency import STAGE_NAMES, stage_ms, summarize, write_report
@@ -272,7 +271,8 @@ def test_stt_error_on_one_utterance_is_reported_and_listening_continues():
     assert len(lst.failures) == 1 and "decoder exploded" in lst.failures[0]
     [item] = channel.drain()
     assert item.instruction.subtype == "turn_left"
-    assert list(item.stamps) == ["speech_start", "speech_end", "utterance_closed", "transcript_ready", "classified"]
+    assert list(item.stamps) == ["speech_start", "speech_end", "utterance_closed", "stt_start", "transcript_ready",
+                                 "stt_end", "classified"]
 
 
 # --------------------------------------------------------------------------- the wrapper
@@ -481,10 +481,18 @@ def test_listener_reopens_a_lost_source_and_keeps_listening():
 def test_train_mode_trains_while_commands_land():
     from rl_eval.live.session import LiveConfig, run_live
 
-    audio, spans = _tts_track(["turn left", "great job"], gap_s=0.6)
+    texts = ["turn left", "that was great, a really great job, well done"]
+    audio, spans = _tts_track(texts, gap_s=0.6)
+
+    class ByLength(ScriptedTranscriber):  # the text whose spoken length is closest to the audio's
+        def transcribe(self, a):
+            self.calls += 1
+            d = a.size / SAMPLE_RATE
+            i = int(np.argmin([abs((e - s) - d) for s, e in spans]))
+            return [Segment(0.0, d, texts[i])]
+
     src = ArraySource(audio, realtime=False)
     res = run_live(LiveConfig(source="t", env="lane_following", mode="train", steps=256), source=src,
-                   transcriber=ScriptedTranscriber(["turn left", "great job"]), interpreter=KeywordInterpreter(),
-                   log_stream=None)
+                   transcriber=ByLength([]), interpreter=KeywordInterpreter(), log_stream=None)
     assert res.steps == 256 and res.failures == []
     assert [r["subtype"] for r in res.rows if r.get("applied_step") is not None] == ["turn_left", "great"]

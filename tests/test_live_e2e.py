@@ -68,7 +68,10 @@ def test_short_window_whisper_is_as_accurate_as_the_standard_engine(fast_stt):
 def test_short_window_segments_and_words_lie_inside_the_clip():
     from rl_eval.live.fast_stt import ShortWindowWhisperTranscriber
 
+    from corpus.stt import Transcriber
+
     stt = ShortWindowWhisperTranscriber(cpu_threads=1, word_timestamps=True)
+    assert isinstance(stt, Transcriber)  # the pipeline can use it in place of corpus.stt's engines
     a = _speak("take a right and then slow down")
     segs = stt.transcribe(a)
     assert segs and _words(" ".join(s.text for s in segs)).endswith("slow down")
@@ -156,3 +159,24 @@ def test_vosk_without_a_model_says_how_to_get_one(monkeypatch):
     monkeypatch.delenv("NLI_VOSK_MODEL", raising=False)
     with pytest.raises(SttError, match="Vosk needs a model folder"):
         VoskStreamingTranscriber(None)
+
+
+def test_nli_live_cli_on_a_wav_writes_the_report(interpreter, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from corpus.audio import write_wav
+    from nli_taxonomy.cli import app
+
+    gap = np.zeros(SAMPLE_RATE, np.float32)
+    wav = write_wav(tmp_path / "coach.wav", np.concatenate([gap, _speak("turn right"), gap, _speak("slow down"), gap]))
+    out = tmp_path / "report"
+    r = CliRunner().invoke(app, ["live", "--source", str(wav), "--no-realtime", "--env", "lane_following",
+                                 "--seed", "3", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "instruction(s) applied" in r.output
+    doc = json.loads((out / "latency.json").read_text())
+    assert [i["subtype"] for i in doc["instructions"] if i["applied_step"] is not None] == ["turn_right", "slow_down"]
+    assert json.loads((out / "config.json").read_text())["seed"] == 3
+    assert (out / "latency.md").exists() and (out / "live_log.jsonl").exists()

@@ -17,7 +17,7 @@ from corpus.schema import UTTERANCE_COLUMNS
 from corpus.session import write_manifest
 from corpus.stt import Word
 from corpus.vad import SpeechRegion, VadOptions
-from tests.corpus_helpers import TEXTS, make_session, write_video
+from corpus_helpers import TEXTS, make_session, write_video
 
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -106,7 +106,7 @@ def test_transcribe_batch_end_to_end(batch, tmp_path):
         last_end = r["end_s"]
         assert abs(r["start_s"] - g["start_s"]) < 0.15 and abs(r["end_s"] - g["end_s"]) < 0.25
         ws = r["words"]
-        assert all(r["start_s"] - 0.2 <= w["start_s"] <= w["end_s"] <= r["end_s"] + 0.2 for w in ws), (r, ws)
+        assert all(r["start_s"] <= w["start_s"] <= w["end_s"] <= r["end_s"] for w in ws), (r, ws)
         assert all(a["start_s"] <= b["start_s"] for a, b in zip(ws, ws[1:]))
         assert 0 <= r["start_frame"] <= r["end_frame"] < 90 and r["reaction_frame"] <= r["start_frame"]
         assert abs(r["start_frame"] - g["start_frame"]) <= 1
@@ -163,3 +163,55 @@ def test_unreadable_video_is_a_named_error(tmp_path):
     v = write_video(tmp_path / "ok.mp4", 12, fps=10)
     t = read_frame_times(v)
     assert len(t) == 12 and np.allclose(np.diff(t), 0.1)
+
+
+def test_variable_frame_rate_timestamps_and_thumbnails(tmp_path):
+    import fractions
+
+    import av
+    from PIL import Image
+
+    from corpus.video import read_frame_times, save_frames
+
+    pts_ms = [0, 100, 200, 1200, 1300, 1350]  # a 1 s freeze, then a burst
+    p = tmp_path / "vfr.mkv"
+    with av.open(str(p), "w") as out:
+        st = out.add_stream("mpeg4", rate=10)
+        st.width, st.height, st.pix_fmt = 32, 32, "yuv420p"
+        st.time_base = fractions.Fraction(1, 1000)
+        st.codec_context.time_base = fractions.Fraction(1, 1000)
+        for k, t in enumerate(pts_ms):
+            f = av.VideoFrame.from_ndarray(np.full((32, 32, 3), 40 * k, np.uint8), format="rgb24")
+            f.pts = t
+            f.time_base = fractions.Fraction(1, 1000)
+            for pk in st.encode(f):
+                out.mux(pk)
+        for pk in st.encode():
+            out.mux(pk)
+    t = read_frame_times(p)
+    assert np.allclose(t, np.array(pts_ms) / 1000.0, atol=0.002)
+    paths = save_frames(p, [3, 0, 99], [tmp_path / "a.jpg", tmp_path / "b.png", tmp_path / "c.jpg"])
+    assert len(paths) == 3
+    lum = [np.asarray(Image.open(tmp_path / n).convert("L")).mean() for n in ("a.jpg", "b.png", "c.jpg")]
+    assert abs(lum[0] - 120) < 15 and lum[1] < 15 and abs(lum[2] - 200) < 15  # 99 -> clamped to the last frame
+
+
+def test_offset_precedence_cli_then_manifest_then_sync_tone(tmp_path):
+    from pathlib import Path
+
+    from corpus.pipeline import TranscribeConfig, resolve_offset
+    from corpus.session import Session
+    from corpus.sync import sync_tone
+
+    audio = np.zeros(SAMPLE_RATE * 3, np.float32)
+    t = sync_tone()
+    audio[SAMPLE_RATE:SAMPLE_RATE + t.size] = t
+    s = Session("s", Path("a.wav"), Path("v.mp4"))
+    assert resolve_offset(s, audio, True, TranscribeConfig()).method == "sync_tone"
+    r = resolve_offset(Session("s", Path("a.wav"), Path("v.mp4"), offset_s=0.2), audio, True, TranscribeConfig())
+    assert (r.method, r.offset_s) == ("manifest", 0.2) and r.tone_end_s is not None  # the beep is still muted
+    r = resolve_offset(s, audio, True, TranscribeConfig(offset_s=-0.5))
+    assert (r.method, r.offset_s) == ("cli", -0.5)
+    r = resolve_offset(s, np.zeros(SAMPLE_RATE, np.float32), True, TranscribeConfig())
+    assert (r.method, r.offset_s) == ("assumed", 0.0)
+    assert resolve_offset(Session("s", Path("a.wav")), np.zeros(100, np.float32), False, TranscribeConfig()).method == "audio_only"

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from tests.corpus_helpers import write_video
+from corpus_helpers import write_video
 
 
 def _fake_sd(devices, block=800):

@@ -94,3 +94,22 @@ def test_coach_config_errors_name_the_field():
         CoachConfig(channel="telepathy")
     with pytest.raises(ValueError, match="CoachConfig.drop_prob"):
         CoachConfig(drop_prob=2.0)
+
+
+@pytest.mark.integration
+def test_voice_cache_runs_tts_then_stt_once_per_utterance(tmp_path):
+    import shutil
+
+    if shutil.which("espeak-ng") is None:
+        pytest.skip("espeak-ng (Debian package) not installed")
+    from rl_eval.voice_cache import VoiceTranscriptCache
+
+    c = VoiceTranscriptCache(cache_dir=tmp_path)
+    items = [("u1", "You need to slow down."), ("u2", "Turn left here.")]
+    assert c.ensure(items) == 2
+    assert "slow down" in c.get("u1", items[0][1]).lower()
+    assert c.ensure(items) == 0  # cached: nothing recomputed
+    again = VoiceTranscriptCache(cache_dir=tmp_path)  # and persisted
+    assert again.get("u2", items[1][1]) == c.get("u2", items[1][1])
+    with pytest.raises(KeyError, match="ensure"):
+        again.get("u3", "Stop!")

@@ -85,3 +85,39 @@ def test_cli_compare_and_eval(tmp_path):
     assert json.loads(r.output)["episodes"] == 2
     r = CliRunner().invoke(app, ["rl", "eval", str(tmp_path / "nope")])
     assert r.exit_code != 0 and "not a run folder" in r.output
+
+
+def test_missing_classifier_fails_clearly_or_falls_back_loudly(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    import rl_eval.coach
+    from nli_taxonomy.cli import app
+
+    def no_model(taxonomy=None):
+        raise RuntimeError("model directory not found")
+
+    monkeypatch.setattr(rl_eval.coach, "load_interpreter", no_model)
+    args = ["rl", "compare", "--config", "smoke", "--methods", "dyna_ppo_nli_text", "--tasks", "lane_following",
+            "--seed", "1", "--steps", "256", "--workers", "1", "--no-videos"]
+    r = CliRunner().invoke(app, args + ["--out", str(tmp_path / "a")])
+    assert r.exit_code == 2 and "model directory not found" in r.output and "--if-no-classifier oracle" in r.output
+    r = CliRunner().invoke(app, args + ["--out", str(tmp_path / "b"), "--if-no-classifier", "oracle"])
+    assert r.exit_code == 0, r.output
+    assert "ORACLE fallback" in (tmp_path / "b" / "REPORT.md").read_text()
+    assert RunSpec("dyna_ppo_nli_oracle", "lane_following", 1).dir(tmp_path / "b").joinpath("result.json").is_file()
+
+
+def test_robustness_sweep_runs_each_variant(tmp_path):
+    from dataclasses import replace
+
+    from rl_eval.coach import CoachConfig
+    from rl_eval.robustness import robustness_table, run_robustness
+
+    cfg = replace(preset("smoke"), methods=["dyna_ppo_nli_oracle"], tasks=["lane_following"], seeds=[1],
+                  coach=CoachConfig(channel="oracle", start_epoch=0))
+    summary = run_robustness(cfg, tmp_path, task="lane_following", sweep={"clean": {}, "drop1": {"drop_prob": 1.0}}, workers=1)
+    assert set(summary) == {"no coach (DynaPPO)", "clean", "drop1"}
+    dropped = json.loads(RunSpec("dyna_ppo_nli_oracle", "lane_following", 1).dir(tmp_path / "drop1").joinpath("result.json").read_text())
+    clean = json.loads(RunSpec("dyna_ppo_nli_oracle", "lane_following", 1).dir(tmp_path / "clean").joinpath("result.json").read_text())
+    assert dropped["instructions_spoken"] == 0 and clean["instructions_spoken"] > 0
+    assert "| drop1 |" in robustness_table(summary)

@@ -104,3 +104,17 @@ def test_vosk_kaldi_recognizer_path_with_the_korean_model(monkeypatch):
     assert all(0 <= w.start_s <= w.end_s <= dur + 0.05 and 0 <= w.probability <= 1 for w in words)
     assert all(a.start_s <= b.start_s for a, b in zip(words, words[1:]))
     assert stt.transcribe(np.zeros(0, np.float32)) == []
+    # the grammar route (this model has a dynamic graph): words outside the grammar become [unk] and are
+    # dropped, so English speech against the taxonomy grammar on a Korean model yields only grammar words
+    stt.grammar = vosk_grammar()
+    words = [w.word for s in stt.transcribe(audio) for w in s.words]
+    assert set(words) <= set(stt.grammar)
+
+
+def test_hibari_bundled_voice_and_speed():
+    if "hibari:heart" not in list_voices():
+        pytest.skip("hibari-tts not installed")
+    slow = synthesize("Take a right.", voice="hibari:heart", rate_wpm=130, seed=0)
+    fast = synthesize("Take a right.", voice="hibari:heart", rate_wpm=200, seed=0)
+    assert slow.dtype == np.float32 and np.abs(slow).max() > 0.05
+    assert np.diff(voiced_extent(fast))[0] < np.diff(voiced_extent(slow))[0]

@@ -108,3 +108,29 @@ def test_match_utterances_is_one_to_one_by_overlap():
     gold = [{"start_s": 1.0, "end_s": 2.0}, {"start_s": 3.0, "end_s": 4.0}]
     pred = [{"start_s": 1.1, "end_s": 2.1}, {"start_s": 1.9, "end_s": 3.2}, {"start_s": 3.0, "end_s": 3.9}]
     assert match_utterances(pred, gold) == [(0, 0), (2, 1)]
+
+
+def test_classification_section_compares_gold_and_asr_text(monkeypatch):
+    """The end-to-end accuracy arithmetic, with a stand-in interpreter (the real one is tested by its owner)."""
+    import types
+
+    import nli_taxonomy.interpreter as interp_mod
+
+    from corpus.quality import _classification
+
+    class Fake:
+        @classmethod
+        def from_pretrained(cls):
+            return cls()
+
+        def interpret_batch(self, texts):
+            return [types.SimpleNamespace(subtype="turn_left" if "left" in t else "stop") for t in texts]
+
+    monkeypatch.setattr(interp_mod, "Interpreter", Fake)
+    pairs = [("turn left", "turn left", "turn_left"), ("go left", "go lift", "turn_left"), ("stop", "stop", "stop")]
+    missed = [("left now", "turn_left")]
+    c = _classification(pairs, missed)
+    assert c["accuracy_gold_text"] == 1.0 and c["accuracy_gold_text_matched"] == 1.0
+    assert abs(c["accuracy_asr_text_matched"] - 2 / 3) < 1e-9
+    assert abs(c["accuracy_end_to_end"] - 2 / 4) < 1e-9  # the missed utterance counts as wrong
+    assert abs(c["stt_cost_points"] - 100 / 3) < 1e-6

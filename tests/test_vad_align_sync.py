@@ -66,7 +66,7 @@ def test_long_region_is_split_at_the_longest_word_pauses():
 
 
 def test_silero_finds_tts_speech_and_nothing_in_noise():
-    from tests.corpus_helpers import speech
+    from corpus_helpers import speech
 
     vad = SileroVad()
     rng = np.random.default_rng(0)
@@ -99,7 +99,7 @@ def test_align_to_frames_constant_and_variable_frame_rate():
 
 @pytest.mark.parametrize("seed", range(6))
 def test_sync_tone_onset_is_found_to_a_few_ms_among_speech_and_noise(seed):
-    from tests.corpus_helpers import speech
+    from corpus_helpers import speech
 
     rng = np.random.default_rng(seed)
     offset = float(rng.uniform(1.0, 4.0))
@@ -117,7 +117,7 @@ def test_sync_tone_onset_is_found_to_a_few_ms_among_speech_and_noise(seed):
 
 
 def test_no_sync_tone_in_speech_and_noise():
-    from tests.corpus_helpers import speech
+    from corpus_helpers import speech
 
     rng = np.random.default_rng(1)
     a = (0.01 * rng.normal(size=SAMPLE_RATE * 5)).astype(np.float32)

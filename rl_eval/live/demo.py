@@ -180,8 +180,36 @@ def run_demo(out: str | Path, *, n_commands: int = 10, gap_s: float = 1.6, seed:
     write_wav(out / "coach.wav", audio)
     cfg = LiveConfig(source=str(out / "coach.wav"), env="full_lap", mode="drive", stt=stt, seed=seed,
                      out=str(out), video=str(out / "demo.mp4"), model=model)
-    res = run_live(cfg, source=ArraySource(audio, realtime=True, name="coach.wav"), interpreter=interpreter)
+    src = ArraySource(audio, realtime=True, name="coach.wav")
+    res = run_live(cfg, source=src, interpreter=interpreter)
+    _write_index(out, spans, res, src.started_at or 0.0, keyword=interpreter is not None)
     return {"result": res, "spoken": spans}
+
+
+def _write_index(out: Path, spans, res, t0: float, keyword: bool) -> None:
+    """demo.md: what the coach said (the TTS text) next to what was heard and what the agent got."""
+    from rl_eval.live.latency import _atomic_write
+
+    tot = res.summary.get("total")
+    lines = ["# Live coaching demo", "",
+             "The agent drives `full_lap` while `coach.wav` (held-out test-split utterances, espeak-ng) plays in "
+             "real time; [demo.mp4](demo.mp4) shows the words heard and the command applied. "
+             "Latency report: [latency.md](latency.md).", ""]
+    if keyword:
+        lines += ["**Interpreter: the keyword-rule baseline** (no trained classifier was given).", ""]
+    if tot:
+        lines += [f"End of speech to command applied: p50 **{tot.p50_ms:.0f} ms**, p95 **{tot.p95_ms:.0f} ms** "
+                  f"over {tot.n} applied instructions.", ""]
+    lines += ["| said | label | heard | subtype | applied at step | ms after speech end |", "|---|---|---|---|---:|---:|"]
+    for sp in spans:
+        mine = [r for r in res.rows if t0 + sp.start_s - 0.2 <= r["stamps"].get("speech_end", -1) <= t0 + sp.end_s + 0.35]
+        r = mine[0] if mine else {}
+        total = r.get("stages_ms", {}).get("total")
+        lines.append(f"| {sp.text} | {sp.label} | {r.get('text', '(not heard)')} | {r.get('subtype') or ''} | "
+                     f"{'' if r.get('applied_step') is None else r['applied_step']} | "
+                     f"{'' if total is None else f'{total:.0f}'} |")
+    lines += ["", "![latency](latency.png)", ""]
+    _atomic_write(out / "demo.md", ("\n".join(lines) + "\n").encode())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,7 +12,12 @@ stage                 from -> to                   what takes the time
 ``classify``          transcript_ready -> classified  the interpreter (BERT + MLP, ONNX)
 ``apply``             classified -> applied          waiting for the env's next step
 ``total``             speech_end -> applied          what the issue's target (p95 <= 500 ms) bounds
+``stt_compute``       stt_start -> stt_end           the engine's own time (not in the chain)
 ====================  ===========================  =========================================
+
+``stt`` is the time the instruction *waited* for its transcript after the endpointer closed it.
+Speech-to-text starts speculatively 100 ms into the trailing silence, so most of its compute
+(``stt_compute``) overlaps the ``endpoint`` wait and ``stt`` is often 0.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("classify", "transcript_ready", "classified"),
     ("apply", "classified", "applied"),
     ("total", "speech_end", "applied"),
+    ("stt_compute", "stt_start", "stt_end"),
 )
 STAGE_NAMES = tuple(s[0] for s in STAGES)
 TARGET_P95_MS = 500.0
@@ -101,7 +107,7 @@ def plot_latency(rows: Sequence[dict], path: Path, title: str = "Live latency pe
 
     rows = [r for r in rows if "total" in r.get("stages_ms", {})]
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [3, 1]})
-    colors = {"endpoint": "#8da0cb", "stt": "#fc8d62", "classify": "#66c2a5", "apply": "#e78ac3"}
+    colors = {"endpoint": "#8da0cb", "stt": "#fc8d62", "classify": "#66c2a5", "apply": "#e78ac3"}  # the chain
     x = np.arange(len(rows))
     bottom = np.zeros(len(rows))
     for st, c in colors.items():
@@ -162,7 +168,9 @@ def write_report(out_dir: str | os.PathLike, rows: Sequence[dict], *, meta: dict
     lines += ["| stage | n | p50 ms | p95 ms | mean ms | max ms |", "|---|---:|---:|---:|---:|---:|"]
     for k, v in summary.items():
         lines.append(f"| {k} | {v.n} | {v.p50_ms:.1f} | {v.p95_ms:.1f} | {v.mean_ms:.1f} | {v.max_ms:.1f} |")
-    lines += ["", f"![latency]({paths['png'].name})", ""]
+    lines += ["", "`stt` is the wait for the transcript after the endpoint; speech-to-text starts 100 ms into the "
+                  "trailing silence (speculatively), so its compute (`stt_compute`) mostly hides in `endpoint`.",
+              "", f"![latency]({paths['png'].name})", ""]
     if failures:
         lines += ["## Failures reported", ""] + [f"- {f}" for f in failures] + [""]
     lines += ["## Instructions", "", "| # | heard | subtype | command | step | total ms |", "|---:|---|---|---|---:|---:|"]

@@ -102,6 +102,8 @@ class LiveLog:
         row = instruction_row(item)
         st = row["stages_ms"]
         timing = " ".join(f"{k} {st[k]:.0f}" for k in ("endpoint", "stt", "classify", "apply") if k in st)
+        if "stt_compute" in st:
+            timing += f" (stt compute {st['stt_compute']:.0f})"
         with self._lock:
             self.rows.append(row)
         self._emit(f"[{item.stamps.get('applied', time.monotonic()) - self.t0:7.2f}s] step {item.applied_step:>6} "
@@ -303,8 +305,9 @@ class LiveListener:
         if not utt.final:  # speculative pass while the endpointer waits for the rest of the silence
             if self._spec is not None:
                 self.stats.speculative_misses += 1
+            t_start = time.monotonic()
             try:
-                self._spec = (utt.key, self.transcriber.transcribe(utt.audio), time.monotonic())
+                self._spec = (utt.key, self.transcriber.transcribe(utt.audio), time.monotonic(), t_start)
             except Exception:  # the final pass will try again and report
                 self._spec = None
             return
@@ -314,18 +317,20 @@ class LiveListener:
         spec, self._spec = self._spec, None
         if spec is not None and spec[0] == utt.key:  # same audio: the transcript is already there
             segments = spec[1]
+            stamps["stt_start"], stamps["stt_end"] = spec[3], spec[2]
             stamps["transcript_ready"] = max(spec[2], stamps["utterance_closed"])
             self.stats.speculative_hits += 1
         else:
             if spec is not None:
                 self.stats.speculative_misses += 1
+            stamps["stt_start"] = time.monotonic()
             try:
                 segments = self._transcribe(utt)
             except Exception as e:
                 self._fail(f"speech-to-text failed on utterance #{utt.index} ({utt.start_s:.2f}-{utt.end_s:.2f} s): "
                            f"{e.__class__.__name__}: {e}")
                 return
-            stamps["transcript_ready"] = time.monotonic()
+            stamps["transcript_ready"] = stamps["stt_end"] = time.monotonic()
         text = " ".join(s.text.strip() for s in segments if s.text.strip()).strip()
         if not text:
             self.stats.empty += 1

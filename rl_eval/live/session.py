@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -22,7 +21,7 @@ from rl_eval.commands import CommandChannel
 from rl_eval.live.endpointing import EndpointerOptions, StreamingEndpointer
 from rl_eval.live.latency import StageSummary, summarize, write_report
 from rl_eval.live.loop import KeyboardShortcuts, LiveListener, LiveLog, instruction_row, load_interpreter
-from rl_eval.live.sources import AudioSource, open_source
+from rl_eval.live.sources import AudioSource, MicrophoneSource, open_source
 from rl_eval.live.wrapper import VoiceCommandWrapper
 
 log = logging.getLogger("rl_eval.live")
@@ -153,8 +152,6 @@ def run_live(cfg: LiveConfig, *, source: AudioSource | None = None, transcriber=
     env = VoiceCommandWrapper(base_env, channel, reward_mode=cfg.reward_mode, on_applied=live_log.applied)
     endpointer = StreamingEndpointer(EndpointerOptions(threshold=cfg.vad_threshold, min_silence_ms=cfg.min_silence_ms,
                                                        max_utterance_s=cfg.max_utterance_s))
-    from rl_eval.live.sources import MicrophoneSource
-
     listener = LiveListener(src, stt, interp, channel, endpointer=endpointer, live_log=live_log,
                             reconnect_s=2.0 if isinstance(src, MicrophoneSource) else None)
     keys = None
@@ -200,7 +197,7 @@ def run_live(cfg: LiveConfig, *, source: AudioSource | None = None, transcriber=
         live_log.rows.append(row)
     rows = sorted(live_log.rows, key=lambda r: r["stamps"].get("speech_end", 0.0))
     failures = list(listener.failures)
-    if getattr(src, "overrun_s", 0.0) > 0:
+    if getattr(src, "overrun_events", 0) > 0:
         failures.append(f"audio overrun: {src.overrun_s:.2f} s of audio dropped in {src.overrun_events} event(s)")
     if env.duplicates:
         failures.append(f"{env.duplicates} duplicate deliveries refused")
@@ -261,8 +258,21 @@ def _train(env: VoiceCommandWrapper, cfg: LiveConfig, listener, recorder, on_fra
 
     if recorder or on_frame:
         _hook_frames(env, recorder, on_frame)
-    train_dyna_ppo(env, train_config(cfg.steps or 4096, cfg.seed))
+    ended: list[float] = []
+
+    def until_the_source_ends(epoch, agent) -> None:  # checked before each rollout
+        if cfg.steps is None and _finished(listener, ended, cfg.tail_s):
+            raise _StopTraining
+
+    try:
+        train_dyna_ppo(env, train_config(cfg.steps or 10_000_000, cfg.seed), on_epoch=until_the_source_ends)
+    except _StopTraining:
+        pass
     return env.total_steps
+
+
+class _StopTraining(Exception):
+    """Raised from the rollout hook when the audio file has played out (``--steps`` not given)."""
 
 
 def train_config(total_steps: int, seed: int):

@@ -26,7 +26,6 @@ wrapper also refuses an object it has already applied (counted in ``duplicates``
 from __future__ import annotations
 
 import logging
-import time
 from dataclasses import dataclass
 
 import gymnasium as gym

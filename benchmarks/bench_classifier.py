@@ -1,0 +1,153 @@
+"""Benchmark the instruction classifier: accuracy, latency, throughput, training time.
+
+    .venv/bin/python benchmarks/bench_classifier.py                 # shipped model, 2 threads
+    .venv/bin/python benchmarks/bench_classifier.py --no-train --out /tmp/bench.json
+
+Measures (issue 2, "What to measure"):
+  * test-split accuracy / macro-F1 / command accuracy of the model under each runtime (PyTorch fp32,
+    ONNX Runtime fp32, ONNX Runtime int8) and of the baselines (TF-IDF + LR, keyword rules);
+  * ``Interpreter.interpret`` latency for one utterance (median, p95) per runtime;
+  * batched throughput (``interpret_batch``, batches of 64) per runtime;
+  * training time of the default model (frozen encoder): sentence vectors + MLP epochs.
+Writes a JSON file and prints a table. The 1-minute load average is recorded next to the numbers:
+on a shared machine, re-run on a quiet one before quoting them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def percentile(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    k = min(len(xs) - 1, max(0, round(q / 100 * (len(xs) - 1))))
+    return xs[k]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", default=None, help="model directory (default: the shipped one)")
+    ap.add_argument("--threads", type=int, default=2, help="inference threads (the target machine has 2 cores)")
+    ap.add_argument("--n-single", type=int, default=300, help="utterances timed one at a time")
+    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--no-train", action="store_true", help="skip the training-time measurement")
+    ap.add_argument("--runtimes", default="onnx-int8,onnx-fp32,torch", help="comma-separated runtimes to time")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "classifier.json"))
+    a = ap.parse_args()
+
+    import numpy as np
+    import torch
+
+    from nli_taxonomy import load_taxonomy
+    from nli_taxonomy.baselines import KeywordMatcher, TfidfLogReg
+    from nli_taxonomy.data import load_labeled_splits
+    from nli_taxonomy.evaluation import Predictions, evaluate_predictions
+    from nli_taxonomy.interpreter import Interpreter
+
+    torch.set_num_threads(a.threads)
+    tax = load_taxonomy()
+    splits = load_labeled_splits(None, tax)
+    test = splits["test"]
+    texts = test.texts
+    result: dict = {
+        "machine": {"cpus": os.cpu_count(), "threads": a.threads, "python": platform.python_version(),
+                    "load_avg_1m_start": os.getloadavg()[0]},
+        "data": {"train": len(splits["train"]), "validation": len(splits["validation"]), "test": len(test)},
+        "runtimes": {},
+    }
+
+    def metrics(name: str, probs, multi=None) -> dict:
+        r = evaluate_predictions(Predictions(name, probs, multi), test, tax, n_boot=500, seed=a.seed)
+        return {k: r[k] for k in ("accuracy", "accuracy_ci95", "macro_f1", "command_accuracy", "type_accuracy", "ece")}
+
+    ref_pred = None
+    for rt in [x.strip() for x in a.runtimes.split(",") if x.strip()]:
+        backend = "torch" if rt == "torch" else "onnx"
+        it = Interpreter.from_pretrained(a.model, backend=backend, quantize=rt.endswith("int8"), num_threads=a.threads)
+        clf = it.classifier
+        scores = clf.predict_scores(texts, a.batch_size)
+        pred = scores.probs.argmax(1)
+        row = metrics(rt, scores.probs, scores.multi)
+        if ref_pred is None:
+            ref_pred = pred
+        row["agreement_with_first"] = float((pred == ref_pred).mean())
+        for t in texts[:20]:  # warm-up
+            it.interpret(t)
+        lat = []
+        for i in range(a.n_single):
+            t = texts[i % len(texts)]
+            t0 = time.perf_counter()
+            it.interpret(t)
+            lat.append((time.perf_counter() - t0) * 1000)
+        row["latency_ms_p50"] = statistics.median(lat)
+        row["latency_ms_p95"] = percentile(lat, 95)
+        reps = max(1, 2000 // len(texts))
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            for s in range(0, len(texts), a.batch_size):
+                it.interpret_batch(texts[s : s + a.batch_size], batch_size=a.batch_size)
+        row["throughput_utt_per_s"] = reps * len(texts) / (time.perf_counter() - t0)
+        result["runtimes"][rt] = row
+        print(f"{rt}: acc {row['accuracy']:.4f}  p50 {row['latency_ms_p50']:.2f} ms  p95 {row['latency_ms_p95']:.2f} ms  "
+              f"{row['throughput_utt_per_s']:.0f} utt/s", file=sys.stderr)
+
+    tfidf = TfidfLogReg(tax.label_names, seed=a.seed).fit(splits["train"], tax)
+    result["baselines"] = {
+        "tfidf_logreg": metrics("tfidf_logreg", tfidf.predict_proba(texts)),
+        "keyword_rules": metrics("keyword_rules", KeywordMatcher.from_file(tax).predict_proba(texts)),
+    }
+
+    if not a.no_train:
+        from nli_taxonomy.model import InstructionClassifier
+        from nli_taxonomy.training import TrainingArguments, train_classifier
+
+        shipped = InstructionClassifier.from_pretrained(a.model)
+        known = set(TrainingArguments.__dataclass_fields__)
+        args = TrainingArguments(**{k: v for k, v in shipped.config.training.items() if k in known})
+        t0 = time.perf_counter()
+        clf, res = train_classifier(splits["train"], splits["validation"], tax, args, on_epoch=lambda e: None, progress=False)
+        wall = time.perf_counter() - t0
+        result["training"] = {
+            "mode": args.mode, "pool_layers": args.pool_layers, "wall_s": wall, "embed_s": res.embed_seconds,
+            "mlp_epochs_s": res.train_seconds, "epochs_run": res.epochs_run, "best_epoch": res.best_epoch,
+            "val_accuracy": res.val_accuracy,
+        }
+        print(f"training ({args.mode}): {wall:.1f} s wall ({res.embed_seconds:.1f} s sentence vectors, "
+              f"{res.train_seconds:.1f} s for {res.epochs_run} MLP epochs)", file=sys.stderr)
+
+    result["machine"]["load_avg_1m_end"] = os.getloadavg()[0]
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+
+    print(f"\nclassifier benchmark ({a.threads} threads, load avg {result['machine']['load_avg_1m_start']:.1f}"
+          f" -> {result['machine']['load_avg_1m_end']:.1f}; test n={len(test)})")
+    print(f"{'runtime':<14}{'accuracy':>10}{'macro-F1':>10}{'command':>10}{'p50 ms':>9}{'p95 ms':>9}{'utt/s':>9}")
+    for rt, r in result["runtimes"].items():
+        print(f"{rt:<14}{r['accuracy']:>10.4f}{r['macro_f1']:>10.4f}{r['command_accuracy']:>10.4f}"
+              f"{r['latency_ms_p50']:>9.2f}{r['latency_ms_p95']:>9.2f}{r['throughput_utt_per_s']:>9.0f}")
+    for name, r in result["baselines"].items():
+        print(f"{name:<14}{r['accuracy']:>10.4f}{r['macro_f1']:>10.4f}{r['command_accuracy']:>10.4f}")
+    if "training" in result:
+        t = result["training"]
+        print(f"training: {t['wall_s']:.1f} s ({t['embed_s']:.1f} s vectors + {t['mlp_epochs_s']:.1f} s MLP, {t['epochs_run']} epochs)")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
