@@ -71,26 +71,36 @@ def bench_env(n: int = 3000) -> dict:
     return out
 
 
-def bench_training(steps: int = 8192) -> dict:
+def bench_training(steps: int = 8192, reps: int = 3) -> dict:
+    """Our PPO vs SB3 PPO, same env and budget; warm-up first, then alternating repetitions (median)."""
     import torch
+    from stable_baselines3 import PPO
 
     from rl_eval.algos.ppo import PPOConfig, train
     from rl_eval.envs import make_env
 
     torch.set_num_threads(1)
-    env = make_env("full_lap")
-    t0 = time.perf_counter()
-    train(env, PPOConfig(total_timesteps=steps, num_steps=1024, num_minibatches=8, update_epochs=8, seed=1))
-    ours = steps / (time.perf_counter() - t0)
-    from stable_baselines3 import PPO
 
-    env = make_env("full_lap")
-    model = PPO("MlpPolicy", env, n_steps=1024, batch_size=128, n_epochs=8, seed=1, device="cpu", verbose=0)
-    t0 = time.perf_counter()
-    model.learn(total_timesteps=steps)
-    sb3 = steps / (time.perf_counter() - t0)
-    return {"ours_ppo_steps_per_s": ours, "sb3_ppo_steps_per_s": sb3, "ratio": ours / sb3, "steps": steps,
-            "note": "same env (nli/FullLap-v0), rollout 1024, 8 epochs x 8 minibatches of 128, 1 torch thread"}
+    def ours(n):
+        env = make_env("full_lap")
+        t0 = time.perf_counter()
+        train(env, PPOConfig(total_timesteps=n, num_steps=1024, num_minibatches=8, update_epochs=8, seed=1))
+        return n / (time.perf_counter() - t0)
+
+    def sb3(n):
+        model = PPO("MlpPolicy", make_env("full_lap"), n_steps=1024, batch_size=128, n_epochs=8, seed=1, device="cpu", verbose=0)
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=n)
+        return n / (time.perf_counter() - t0)
+
+    ours(1024), sb3(1024)  # warm-up: imports, first allocations
+    a, b = [], []
+    for _ in range(reps):
+        a.append(ours(steps))
+        b.append(sb3(steps))
+    return {"ours_ppo_steps_per_s": float(np.median(a)), "sb3_ppo_steps_per_s": float(np.median(b)),
+            "ratio": float(np.median(a) / np.median(b)), "ours_all": a, "sb3_all": b, "steps": steps,
+            "note": "same env (nli/FullLap-v0), rollout 1024, 8 epochs x 8 minibatches of 128, 1 torch thread, median of alternating reps"}
 
 
 def main() -> None:

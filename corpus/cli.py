@@ -65,7 +65,7 @@ def transcribe(
     from corpus.pipeline import TranscribeConfig
     from corpus.vad import VadOptions
 
-    console = Console(stderr=True)
+    console = Console(stderr=True, soft_wrap=True)
     try:
         config = TranscribeConfig(
             stt_engine=stt.value, stt_model=stt_model, bias=bias, vosk_grammar=vosk_grammar, beam_size=beam_size,
@@ -87,7 +87,7 @@ def run_transcribe(source: Path, out: Path, config, overwrite: bool = False) -> 
     from corpus.pipeline import run_pipeline
     from corpus.session import Manifest, SessionError
 
-    console = Console(stderr=True)
+    console = Console(stderr=True, soft_wrap=True)
     try:
         manifest, invalid = Manifest.load_lenient(source)
     except SessionError as e:

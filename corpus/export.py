@@ -105,7 +105,7 @@ def write_dataset(out_dir: str | os.PathLike, rows: list[dict] | None = None) ->
     tmp = out / f".hf-{os.getpid()}.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
-    ds.save_to_disk(str(tmp))
+    ds.save_to_disk(str(tmp), num_shards=1 if len(ds) < 100_000 else None)  # 1 shard: an empty dataset loads too
     ds.to_parquet(str(tmp / "utterances.parquet"))
     state = json.loads((tmp / "state.json").read_text())
     for old in out.glob("data-*.arrow"):

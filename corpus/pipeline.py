@@ -226,8 +226,6 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
     """Transcribe and align one session into ``OUT/sessions/<id>`` (atomically). Raises on bad input."""
     from corpus.video import read_frame_times, save_frames
 
-    t_load = time.perf_counter()
-    vad, stt = _models(config)  # once per worker process; timed apart from the session's own work
     t0 = time.perf_counter()
     out = Path(out_dir)
     final = out / "sessions" / session.session_id
@@ -245,6 +243,10 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
         speech[a:int((sync.tone_end_s + 0.05) * SAMPLE_RATE)] = 0.0
     if float(np.max(np.abs(speech))) < SILENCE_PEAK:
         raise NoSpeechError(f"{session.audio_path}: the recording is silent (peak < -60 dBFS)")
+    t_load = time.perf_counter()
+    vad, stt = _models(config)  # once per worker process (bad input fails before it); timed apart
+    load_s = time.perf_counter() - t_load
+    t0 += load_s  # the session's own time excludes the one-off model load
     t_vad = time.perf_counter()
     regions = vad.regions(speech, config.vad)
     # the recogniser gets the VAD's (generous) regions; the utterance boundaries the tightened ones
@@ -255,6 +257,9 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
                             f"threshold {config.vad.threshold})")
     words = transcribe_regions(speech, regions, stt, pad_s=config.stt_pad_ms / 1000.0, window_s=config.window_s)
     t_align = time.perf_counter()
+    if not any(words):
+        raise NoSpeechError(f"{session.audio_path}: the VAD found {len(regions)} speech region(s) but "
+                            f"{stt.engine} recognised no words in them (noise only?)")
     tmp.mkdir(parents=True)
     rows: list[dict] = []
     thumbs: list[tuple[int, Path]] = []
@@ -292,7 +297,7 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
         "session": session.as_json(), "audio_s": audio_s, "n_utterances": len(rows), "n_regions": len(regions),
         "sync": asdict(sync), "n_frames": int(len(frame_times)) if frame_times is not None else 0,
         "stt_engine": stt.engine, "stt_model": stt.model_name,
-        "timings_s": {"model_load": t0 - t_load, "load_sync": t_vad - t0, "vad": t_stt - t_vad, "stt": t_align - t_stt,
+        "timings_s": {"model_load": load_s, "load_sync": t_load - (t0 - load_s), "vad": t_stt - t_vad, "stt": t_align - t_stt,
                       "align_write": t_end - t_align, "total": t_end - t0},
     }
     (tmp / "session.json").write_text(json.dumps(info, indent=2), encoding="utf-8")

@@ -295,49 +295,17 @@ def train_classifier(
                 correct += int((logits.argmax(1) == yb).sum())
         return losses / len(validation), correct / len(validation)
 
-    history: list[EpochLog] = []
-    best = (-1.0, math.inf)
-    best_state: dict[str, Any] | None = None
-    best_epoch, bad_epochs = 0, 0
-    t_start = time.perf_counter()
-    from tqdm import tqdm
-
-    bar = tqdm(range(1, args.epochs + 1), desc=f"train ({args.mode})", unit="epoch", disable=not progress, file=sys.stderr, leave=False)
-    for epoch in bar:
-        t_ep = time.perf_counter()
-        head.train()
-        if encoder_module is not None:
-            encoder_module.train()
-        perm = torch.randperm(len(train), generator=gen)
-        total = 0.0
-        for s in range(0, len(train), args.batch_size):
-            idx = perm[s : s + args.batch_size]
-            logits, multi = head(batch_inputs(idx, "train", True))
-            yb, mb = torch.from_numpy(y_tr[idx.numpy()]), torch.from_numpy(m_tr[idx.numpy()])
-            loss = ce(logits, yb) + args.multilabel_weight * bce(multi, mb)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += loss.item() * len(idx)
-        val_loss, val_acc = evaluate()
-        improved = (val_acc, -val_loss) > (best[0], -best[1])
-        if improved:
-            best = (val_acc, val_loss)
-            best_epoch, bad_epochs = epoch, 0
-            best_state = {k: v.detach().clone() for k, v in head.state_dict().items()}
-            if encoder_module is not None:
-                best_state.update({"encoder." + k: v.detach().clone() for k, v in encoder_module.state_dict().items()})
-        else:
-            bad_epochs += 1
-        e = EpochLog(epoch, total / len(train), val_loss, val_acc, improved, time.perf_counter() - t_ep)
-        history.append(e)
-        bar.set_postfix(val_acc=f"{val_acc:.3f}", best=f"{best[0]:.3f}@{best_epoch}")
-        log_fn(e)
-        if bad_epochs >= args.patience:
-            break
-    bar.close()
-    train_seconds = time.perf_counter() - t_start
-    assert best_state is not None  # at least one epoch ran (epochs >= 1 is validated)
+    # The frozen-mode MLP multiplies small matrices: extra threads only add synchronisation cost
+    # (badly so on a shared 2-core machine), so train it on one thread and restore afterwards.
+    prev_threads = torch.get_num_threads()
+    if args.mode == "frozen":
+        torch.set_num_threads(1)
+    try:
+        history, best, best_state, best_epoch, train_seconds = _fit(
+            args, head, encoder_module, opt, ce, bce, gen, train, validation, y_tr, m_tr, batch_inputs, evaluate, log_fn, progress
+        )
+    finally:
+        torch.set_num_threads(prev_threads)
     head.load_state_dict({k: v for k, v in best_state.items() if not k.startswith("encoder.")})
     if encoder_module is not None:
         encoder_module.load_state_dict({k[len("encoder.") :]: v for k, v in best_state.items() if k.startswith("encoder.")})
@@ -374,3 +342,52 @@ def train_classifier(
         "n_validation": len(validation),
     }
     return clf, result
+
+
+def _fit(args, head, encoder_module, opt, ce, bce, gen, train, validation, y_tr, m_tr, batch_inputs, evaluate, log_fn, progress):
+    """The epoch loop with early stopping; returns the history and the best state."""
+    import torch
+    from tqdm import tqdm
+
+    history: list[EpochLog] = []
+    best = (-1.0, math.inf)
+    best_state: dict[str, Any] | None = None
+    best_epoch, bad_epochs = 0, 0
+    t_start = time.perf_counter()
+    bar = tqdm(range(1, args.epochs + 1), desc=f"train ({args.mode})", unit="epoch", disable=not progress, file=sys.stderr, leave=False)
+    for epoch in bar:
+        t_ep = time.perf_counter()
+        head.train()
+        if encoder_module is not None:
+            encoder_module.train()
+        perm = torch.randperm(len(train), generator=gen)
+        total = 0.0
+        for s in range(0, len(train), args.batch_size):
+            idx = perm[s : s + args.batch_size]
+            logits, multi = head(batch_inputs(idx, "train", True))
+            yb, mb = torch.from_numpy(y_tr[idx.numpy()]), torch.from_numpy(m_tr[idx.numpy()])
+            loss = ce(logits, yb) + args.multilabel_weight * bce(multi, mb)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(idx)
+        val_loss, val_acc = evaluate()
+        improved = (val_acc, -val_loss) > (best[0], -best[1])
+        if improved:
+            best = (val_acc, val_loss)
+            best_epoch, bad_epochs = epoch, 0
+            best_state = {k: v.detach().clone() for k, v in head.state_dict().items()}
+            if encoder_module is not None:
+                best_state.update({"encoder." + k: v.detach().clone() for k, v in encoder_module.state_dict().items()})
+        else:
+            bad_epochs += 1
+        e = EpochLog(epoch, total / len(train), val_loss, val_acc, improved, time.perf_counter() - t_ep)
+        history.append(e)
+        bar.set_postfix(val_acc=f"{val_acc:.3f}", best=f"{best[0]:.3f}@{best_epoch}")
+        log_fn(e)
+        if bad_epochs >= args.patience:
+            break
+    bar.close()
+    train_seconds = time.perf_counter() - t_start
+    assert best_state is not None  # at least one epoch ran (epochs >= 1 is validated)
+    return history, best, best_state, best_epoch, train_seconds

@@ -208,7 +208,7 @@ def load_interpreter(taxonomy: Taxonomy | None = None):
             "the text/voice coach channels need nli_taxonomy.interpreter.Interpreter (the plug-in classifier), "
             f"which could not be imported ({e}); use --channel oracle meanwhile"
         ) from None
-    return Interpreter.from_pretrained(taxonomy=taxonomy)
+    return Interpreter.from_pretrained(taxonomy=taxonomy, num_threads=1)
 
 
 def make_channel(cfg: CoachConfig, taxonomy: Taxonomy, rng: np.random.Generator, interpreter=None) -> CoachChannel:

@@ -71,7 +71,8 @@ def results_table(agg, success_task: str, lap_task: str, title: str) -> str:
     return "\n".join(lines)
 
 
-def plot_curves(results, out_png: Path, key: str = "lap_completion_pct", ylabel: str = "lap completion (%)") -> list[Path]:
+def plot_curves(results, out_png: Path, key: str = "lap_completion_pct", ylabel: str = "lap completion (%)",
+                coach_start_step: int | None = None) -> list[Path]:
     """One PNG per task: mean and 95% band across seeds of ``key`` vs env steps."""
     import matplotlib
 
@@ -95,7 +96,13 @@ def plot_curves(results, out_png: Path, key: str = "lap_completion_pct", ylabel:
             ax.plot(x, mu, label=_label(m))
             if len(curves) > 1:
                 cis = [mean_ci(Y[:, i]) for i in range(n)]
-                ax.fill_between(x, [c.lo for c in cis], [c.hi for c in cis], alpha=0.2)
+                lo, hi = np.array([c.lo for c in cis]), np.array([c.hi for c in cis])
+                if key.endswith("_pct"):
+                    lo, hi = np.clip(lo, 0, 100), np.clip(hi, 0, 100)
+                ax.fill_between(x, lo, hi, alpha=0.2)
+        if coach_start_step:
+            ax.axvline(coach_start_step, color="grey", ls="--", lw=1)
+            ax.text(coach_start_step, ax.get_ylim()[1], " coaching starts", va="top", fontsize=7, color="grey")
         ax.set_xlabel("env steps")
         ax.set_ylabel(ylabel)
         ax.set_title(task.replace("_", " "))
@@ -187,15 +194,18 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
     md = [f"# RL comparison: {exp.get('name', root.name)}", ""]
     if exp:
         md += [f"Budget {exp['total_timesteps']} env steps per run, {len(exp['seeds'])} seeds, "
-               f"{exp['eval_episodes']} test episodes per lane-following run, {exp.get('lap_eval_episodes') or exp['eval_episodes']} per lap run; coach from epoch {exp['coach']['start_epoch']}"
-               f" (stop after {exp['coach']['stop_after_epochs']} epochs), rollout {exp['ppo']['num_steps']} steps/epoch.", ""]
+               f"{exp['eval_episodes']} test episodes per lane-following run, {exp.get('lap_eval_episodes') or exp['eval_episodes']} per lap run; "
+               f"coach ({exp['coach']['channel']} channel unless the method says otherwise) from epoch {exp['coach']['start_epoch']}"
+               + (f" for {exp['coach']['stop_after_epochs']} epochs" if exp['coach']['stop_after_epochs'] else " to the end")
+               + f"; rollout {exp['ppo']['num_steps']} steps/epoch. Test episodes run the deterministic policy without the coach.", ""]
     if "lane_following" in agg or "full_lap" in agg:
         md += [results_table(agg, "lane_following", "full_lap", "Table 2 — tasks without other vehicles"), ""]
     if "avoidance" in agg:
         md += [results_table(agg, "avoidance", "avoidance", "Table 3 — tasks with other vehicles"), ""]
     md += ["## Targets", ""] + gain_summary(agg) + [""]
     md += ["## Learning curves", ""]
-    for p in plot_curves(results, out / "curve_{task}.png"):
+    start = exp["coach"]["start_epoch"] * exp["ppo"]["num_steps"] if exp else None
+    for p in plot_curves(results, out / "curve_{task}.png", coach_start_step=start):
         md.append(f"![{p.stem}]({p.name})")
     md.append("")
     # speed and coaching detail
@@ -211,6 +221,8 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
             md += ["## Test-episode videos", ""] + [f"- [{v.name}]({v.name})" for v in vids] + [""]
         except Exception as e:  # rendering needs pygame/libx264; the tables stand without it
             md += [f"(videos skipped: {type(e).__name__}: {e})", ""]
+    elif sorted(out.glob("*.mp4")):
+        md += ["## Test-episode videos", ""] + [f"- [{v.name}]({v.name})" for v in sorted(out.glob("*.mp4"))] + [""]
     errors = [r for r in results if "error" in r]
     if errors:
         md += ["## Failed runs", ""] + [f"- {e['task']}/{e['method']}/seed{e['seed']}: {e['error']}" for e in errors]

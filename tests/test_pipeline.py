@@ -215,3 +215,13 @@ def test_offset_precedence_cli_then_manifest_then_sync_tone(tmp_path):
     r = resolve_offset(s, np.zeros(SAMPLE_RATE, np.float32), True, TranscribeConfig())
     assert (r.method, r.offset_s) == ("assumed", 0.0)
     assert resolve_offset(Session("s", Path("a.wav")), np.zeros(100, np.float32), False, TranscribeConfig()).method == "audio_only"
+
+
+def test_all_sessions_bad_still_leaves_a_loadable_empty_dataset(tmp_path):
+    from datasets import load_from_disk
+
+    (tmp_path / "x.wav").write_bytes(b"junk")
+    res = _run(["transcribe", str(tmp_path / "x.wav"), "-o", str(tmp_path / "o")])
+    assert res.exit_code == 1 and "FAILED x" in res.output
+    assert "x.wav: not a readable" in json.loads((tmp_path / "o" / "failures.json").read_text())[0]["error"]
+    assert load_from_disk(str(tmp_path / "o")).num_rows == 0

@@ -138,6 +138,9 @@ def ppo_ratio(newlogprob, oldlogprob, overridden, old_prob_floor: float = 0.05):
 # ------------------------------------------------------------------------------------------------
 # The agent
 # ------------------------------------------------------------------------------------------------
+LOG_SQRT_2PI = 0.5 * float(np.log(2 * np.pi))
+
+
 def make_agent(obs_dim: int, act_dim: int, hidden: int, init_logstd: float):
     import torch
     import torch.nn as nn
@@ -169,6 +172,19 @@ def make_agent(obs_dim: int, act_dim: int, hidden: int, init_logstd: float):
             mean = self.actor_mean(x)
             std = torch.exp(self.actor_logstd.expand_as(mean))
             return torch.distributions.Normal(mean, std)
+
+        def act(self, x):
+            """Rollout fast path: (sampled action, its log-prob, value) without building a distribution."""
+            mean = self.actor_mean(x)
+            std = torch.exp(self.actor_logstd)
+            a = mean + std * torch.randn_like(mean)
+            logp = (-((a - mean) ** 2) / (2 * std**2) - self.actor_logstd - LOG_SQRT_2PI).sum(1)
+            return a, logp, self.critic(x)
+
+        def log_prob(self, x, action):
+            mean = self.actor_mean(x)
+            std = torch.exp(self.actor_logstd)
+            return (-((action - mean) ** 2) / (2 * std**2) - self.actor_logstd - LOG_SQRT_2PI).sum(1)
 
         def get_action_and_value(self, x, action=None):
             d = self.dist(x)
@@ -221,7 +237,6 @@ def train(
     torch.set_num_threads(cfg.torch_threads)
     np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
-    torch.use_deterministic_algorithms(True)
 
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
@@ -261,14 +276,14 @@ def train(
             done_buf[step] = next_done
             with torch.no_grad():
                 x = torch.as_tensor(next_obs, dtype=torch.float32).unsqueeze(0)
-                action, logprob, _, value = agent.get_action_and_value(x)
+                action, logprob, value = agent.act(x)
             a = action[0].numpy()
             next_obs, reward, terminated, truncated, info = env.step(a)
             # Algorithm 1 lines 8-10: a voice action replaced the sampled one -> learn from a_h
             if info.get("overridden", False):
                 a_h = np.asarray(info["executed_action"], dtype=np.float32)
                 with torch.no_grad():
-                    _, logprob, _, _ = agent.get_action_and_value(x, torch.as_tensor(a_h).unsqueeze(0))
+                    logprob = agent.log_prob(x, torch.as_tensor(a_h).unsqueeze(0))
                 a = a_h
                 over_buf[step] = 1.0
             else:
@@ -398,11 +413,12 @@ def policy_fn(agent, deterministic: bool = True, seed: int = 0) -> Callable[[np.
     gen = torch.Generator().manual_seed(seed)
 
     def act(obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
+        with torch.inference_mode():
             x = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-            d = agent.dist(x)
+            mean = agent.actor_mean(x)
             if deterministic:
-                return d.mean[0].numpy()
-            return (d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen))[0].numpy()
+                return mean[0].numpy()
+            std = torch.exp(agent.actor_logstd)
+            return (mean + std * torch.randn(mean.shape, generator=gen))[0].numpy()
 
     return act

@@ -30,6 +30,48 @@ from rl_eval.reward import RewardFunction, RewardParams
 TASKS = ("lane_following", "full_lap", "avoidance")
 
 
+def _lane_candidates(network) -> dict[tuple[str, str], list[tuple[str, str, int]]]:
+    """For each edge of a closed track: the lanes of the previous, this and the next edge (graph order)."""
+    order = [(a, b) for a, tos in network.graph.items() for b in tos]
+    succ = {a: b for a, b in order}
+    pred = {b: a for a, b in order}
+    out = {}
+    for a, b in order:
+        edges = {(pred.get(a, a), a), (a, b), (b, succ.get(b, b))}
+        out[(a, b)] = [(x, y, i) for x, y in order if (x, y) in edges for i in range(len(network.graph[x][y]))]
+    return out
+
+
+class _NeighbourLaneLookup:
+    """highway-env finds a vehicle's lane by measuring every lane of the network at every physics
+    step (a third of a racetrack step). On a closed track the lane can only be on this, the previous
+    or the next edge, so look there: the same answer for a fraction of the cost."""
+
+    def on_state_update(self) -> None:
+        road = self.road
+        if not road:
+            return
+        cands = getattr(road, "_nli_candidates", None)
+        if cands is None:
+            cands = road._nli_candidates = _lane_candidates(road.network)
+        idx = cands.get(self.lane_index[:2]) if self.lane_index is not None else None
+        if not idx:
+            super().on_state_update()
+            return
+        net = road.network
+        d = [net.graph[a][b][i].distance_with_heading(self.position, self.heading) for a, b, i in idx]
+        self.lane_index = idx[int(np.argmin(d))]
+        self.lane = net.get_lane(self.lane_index)
+
+
+class TrackVehicle(_NeighbourLaneLookup, Vehicle):
+    """The ego car (highway-env's kinematic bicycle) with the cheap lane lookup."""
+
+
+class TrackIDMVehicle(_NeighbourLaneLookup, IDMVehicle):
+    """Other traffic (highway-env's IDM + MOBIL driver) with the cheap lane lookup."""
+
+
 @dataclass(frozen=True)
 class TaskConfig:
     """Everything that defines a task; recorded with every run."""
@@ -142,7 +184,7 @@ class RacetrackTaskEnv(RacetrackEnv):
     def _make_vehicles(self) -> None:
         rng = self.np_random
         lane_index = ("a", "b", int(rng.integers(2)))
-        ego = Vehicle.make_on_lane(self.road, lane_index, longitudinal=float(rng.uniform(20, 50)), speed=self.task.start_speed_mps)
+        ego = TrackVehicle.make_on_lane(self.road, lane_index, longitudinal=float(rng.uniform(20, 50)), speed=self.task.start_speed_mps)
         ego.MAX_SPEED = 15.0
         self.controlled_vehicles = [ego]
         self.road.vehicles.append(ego)
@@ -152,7 +194,7 @@ class RacetrackTaskEnv(RacetrackEnv):
             tries += 1
             idx = self.road.network.random_lane_index(rng)
             lane = self.road.network.get_lane(idx)
-            v = IDMVehicle.make_on_lane(
+            v = TrackIDMVehicle.make_on_lane(
                 self.road, idx, longitudinal=float(rng.uniform(0, lane.length)), speed=3.0 + float(rng.uniform(0, 2.0))
             )
             v.target_speed = 3.0 + float(rng.uniform(0, 2.0))  # slower than the ego's target: it must be passed or followed
