@@ -114,31 +114,35 @@ def bench_throughput(audio, interpreter, steps: int, threads: int, seed: int, re
 
     cfg = train_config(steps, seed)
 
-    def run(listen: bool) -> float:
+    def run(kind: str) -> float:
+        """off: no listener; listen: the listener runs, its commands go to a channel nobody drains
+        (the training does the same work: the cost of listening itself); apply: commands land
+        (overrides and Dyna relabeling with r_h change the training's own work too)."""
         ch = CommandChannel()
         env = VoiceCommandWrapper(make_env("full_lap"), ch)
         lst = None
-        if listen:
+        if kind != "off":
             loops = np.tile(audio, 20)  # keep speaking for the whole run
             lst = LiveListener(ArraySource(loops, realtime=True), make_transcriber("whisper-short", threads=threads),
-                               interpreter, ch).start()
+                               interpreter, ch if kind == "apply" else CommandChannel()).start()
         t0 = time.perf_counter()
         train(env, cfg)
         dt = time.perf_counter() - t0
         heard = lst.stats.utterances if lst else 0
         if lst:
             lst.stop()
-        print(f"    PPO {steps} steps, listening={listen}: {steps / dt:.0f} steps/s"
-              + (f" ({heard} utterances heard, {len(env.applied)} applied)" if listen else ""), flush=True)
+        print(f"    Dyna-PPO {steps} steps, {kind:6s}: {steps / dt:.0f} steps/s"
+              + (f" ({heard} utterances heard, {len(env.applied)} applied)" if lst else ""), flush=True)
         return steps / dt
 
-    off, on = [], []
-    for _ in range(repeats):  # alternate, so drift in the machine's load hits both sides alike
-        off.append(run(False))
-        on.append(run(True))
-    off_m, on_m = float(np.median(off)), float(np.median(on))
-    return {"steps": steps, "repeats": repeats, "off_steps_per_s": off, "on_steps_per_s": on,
-            "off_median": off_m, "on_median": on_m, "drop_pct": 100.0 * (1 - on_m / off_m)}
+    runs: dict[str, list[float]] = {"off": [], "listen": [], "apply": []}
+    for _ in range(repeats):  # interleaved, so drift in the machine's load hits all alike
+        for kind in runs:
+            runs[kind].append(run(kind))
+    med = {k: float(np.median(v)) for k, v in runs.items()}
+    return {"steps": steps, "repeats": repeats, "stt_threads": threads, "steps_per_s": runs, "median": med,
+            "drop_listen_pct": 100.0 * (1 - med["listen"] / med["off"]),
+            "drop_apply_pct": 100.0 * (1 - med["apply"] / med["off"])}
 
 
 def main(argv=None) -> int:
@@ -146,7 +150,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="reports/bench_live")
     p.add_argument("--utterances", type=int, default=24)
     p.add_argument("--gap-s", type=float, default=1.2)
-    p.add_argument("--threads", type=int, default=2, help="STT threads")
+    p.add_argument("--threads", type=int, default=2, help="STT threads (STT section and drive mode)")
+    p.add_argument("--train-threads", type=int, default=1, help="STT threads while training (nli live's default)")
     p.add_argument("--min-silence-ms", type=int, default=250)
     p.add_argument("--train-steps", type=int, default=4096, help="Dyna-PPO steps per throughput run")
     p.add_argument("--repeats", type=int, default=3, help="alternating off/on throughput runs")
@@ -203,11 +208,12 @@ def main(argv=None) -> int:
         res["e2e_drive"] = bench_e2e(audio, spans, "drive", interp, a.threads, a.min_silence_ms)
     if "train" not in skip:
         print("End to end, PPO training while listening (train):")
-        res["e2e_train"] = bench_e2e(audio, spans, "train", interp, a.threads, a.min_silence_ms)
+        res["e2e_train"] = bench_e2e(audio, spans, "train", interp, a.train_threads, a.min_silence_ms)
     if "throughput" not in skip:
         print("Training throughput:")
-        res["throughput"] = bench_throughput(audio, interp, a.train_steps, a.threads, a.seed, a.repeats)
-        print(f"  drop while listening: {res['throughput']['drop_pct']:.1f}%")
+        res["throughput"] = bench_throughput(audio, interp, a.train_steps, a.train_threads, a.seed, a.repeats)
+        print(f"  drop while listening: {res['throughput']['drop_listen_pct']:.1f}%; "
+              f"listening and applying: {res['throughput']['drop_apply_pct']:.1f}%")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "bench_live.json.tmp"
@@ -240,10 +246,12 @@ def _markdown(res: dict) -> str:
             L.append("")
     if "throughput" in res:
         t = res["throughput"]
+        m = t["median"]
         L += ["## Training throughput (Dyna-PPO+NLI)", "",
-              f"median of {t['repeats']} alternating runs of {t['steps']} steps: off {t['off_median']:.0f} steps/s, "
-              f"listening {t['on_median']:.0f} steps/s: drop {t['drop_pct']:.1f}% "
-              f"(off {[round(x) for x in t['off_steps_per_s']]}, on {[round(x) for x in t['on_steps_per_s']]})", ""]
+              f"median of {t['repeats']} interleaved runs of {t['steps']} steps (STT threads {t['stt_threads']}): "
+              f"off {m['off']:.0f} steps/s; listening {m['listen']:.0f} (drop {t['drop_listen_pct']:.1f}%); "
+              f"listening and applying {m['apply']:.0f} (drop {t['drop_apply_pct']:.1f}%)", "",
+              "runs: " + "; ".join(f"{k} {[round(x) for x in v]}" for k, v in t["steps_per_s"].items()), ""]
     return "\n".join(L) + "\n"
 
 

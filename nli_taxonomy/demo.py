@@ -40,6 +40,18 @@ STEPS: tuple[Step, ...] = (
             f"{NLI} predict --model {{out}}/model 'take left take left left'",
         ),
     ),
+    Step(
+        "corpus",
+        "2. Corpus pipeline: synthetic coaching sessions -> VAD -> Whisper -> frame alignment",
+        (f"{NLI} corpus demo --out {{out}}",),
+        report="report/report.md",
+    ),
+    Step(
+        "annotation",
+        "3. Annotation: simulated annotators, agreement, adjudicated gold, export",
+        (f"{NLI} annotate demo --out {{out}}/report --seed 0",),
+        report="report/README.md",
+    ),
 )
 
 

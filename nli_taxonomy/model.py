@@ -273,6 +273,7 @@ class InstructionClassifier:
         fd, tmp = tempfile.mkstemp(suffix=".safetensors", dir=d)
         os.close(fd)
         save_file(self.head_weights, tmp, metadata={"format": "nli-coach-mlp-head", "version": str(FORMAT_VERSION)})
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; model files are package data others must read
         os.replace(tmp, d / HEAD_NAME)
         _atomic_write_text(d / CONFIG_NAME, json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
         return d
@@ -366,6 +367,7 @@ def _atomic_write_text(path: Path, text: str) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -89,6 +89,7 @@ def export_encoder(
                     },
                     opset_version=OPSET,
                 )
+            os.chmod(tmp, 0o644)
             os.replace(tmp, fp32)
         finally:
             if os.path.exists(tmp):
@@ -103,6 +104,7 @@ def export_encoder(
         root.setLevel(logging.ERROR)  # quantize_dynamic logs a pre-processing hint on the root logger
         try:
             quantize_dynamic(str(fp32), tmp, weight_type=QuantType.QInt8)
+            os.chmod(tmp, 0o644)
             os.replace(tmp, target)
         finally:
             root.setLevel(level)

@@ -51,8 +51,11 @@ class TrainingArguments:
     """Stop after this many epochs without a better validation score (default: 30 frozen, 2 finetune)."""
     seed: int = 0
     max_length: int = DEFAULT_MAX_LENGTH
-    pool_layers: list[int] = field(default_factory=lambda: [-1])
-    """Encoder layers whose mean pools are concatenated as the sentence vector (-1 = last layer)."""
+    pool_layers: list[int] = field(default_factory=lambda: [4, 6])
+    """Encoder layers whose mean pools are concatenated as the sentence vector (0 = embeddings,
+    -1 = last). A middle layer next to the last keeps lexical cues (left/right, faster/slower) that
+    the last layer of a sentence-similarity model blurs (+3 points on the validation split; [4, 6] was
+    the best of [-1], [1|2|3|4, 6], [3, 5, 6], [0, 3, 6] there)."""
     min_coverage: float = 0.95
     """Abstention thresholds are the strictest that still act on this share of the validation split."""
     log_every: int | None = None
@@ -66,6 +69,8 @@ class TrainingArguments:
         self.lr = self.lr if self.lr is not None else 1e-3
         self.patience = self.patience if self.patience is not None else (30 if frozen else 2)
         self.log_every = self.log_every if self.log_every is not None else (10 if frozen else 1)
+        if not self.pool_layers:
+            raise ValueError("pool_layers must name at least one encoder layer")
         for name in ("epochs", "batch_size", "patience", "log_every", "max_length"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -151,6 +156,7 @@ class EmbeddingCache:
         try:
             texts = list(self._vectors)
             np.savez(tmp, texts=np.array(texts, dtype=str), vectors=np.stack([self._vectors[t] for t in texts]))
+            os.chmod(tmp, 0o644)
             os.replace(tmp, self.path)
         finally:
             if os.path.exists(tmp):
@@ -354,7 +360,7 @@ def _fit(args, head, encoder_module, opt, ce, bce, gen, train, validation, y_tr,
     best_state: dict[str, Any] | None = None
     best_epoch, bad_epochs = 0, 0
     t_start = time.perf_counter()
-    bar = tqdm(range(1, args.epochs + 1), desc=f"train ({args.mode})", unit="epoch", disable=not progress, file=sys.stderr, leave=False)
+    bar = tqdm(range(1, args.epochs + 1), desc=f"train ({args.mode})", unit="epoch", disable=None if progress else True, file=sys.stderr, leave=False)  # None: off when not a TTY
     for epoch in bar:
         t_ep = time.perf_counter()
         head.train()

@@ -57,9 +57,9 @@ class CoachConfig:
     praise_every_s: float = 3.0
     """how often a good stretch of driving earns a reward utterance"""
     lateral_tol_m: float = 1.0
-    """lane offset beyond which a steering correction is warranted"""
-    steer_margin: float = 0.12
-    """how far (in steer units) the agent's steer must be from a good driver's before the coach says so"""
+    """predicted lane offset beyond which a steering correction is warranted"""
+    lookahead_s: float = 1.5
+    """the coach predicts the car's lane offset this far ahead (at its current yaw rate) and corrects early"""
     kinds: str = "all"
     """which intents the coach voices: all | actions | rewards"""
     taxonomy_profile: str | None = "racetrack"
@@ -264,6 +264,8 @@ class SimulatedCoach:
         self._last_spoken = -10**9
         self._last_praise = 0
         self._steer_hist: list[float] = []
+        self._heading_hist: list[float] = []
+        self._omega_hist: list[float] = []
         self._collided = False
 
     def reset(self) -> None:
@@ -271,13 +273,13 @@ class SimulatedCoach:
         self._last_spoken = -10**9
         self._last_praise = 0
         self._steer_hist = []
+        self._heading_hist = []
+        self._omega_hist = []
         self._collided = False
 
     # ---- what would a coach say here? -----------------------------------------------------------
     def intent(self, env, info: dict, agent_action: np.ndarray) -> str | None:
         """The subtype a coach would say now, or None."""
-        from rl_eval.envs.track import pure_pursuit_steer
-
         p = env.task.reward
         if info.get("crashed") and not self._collided:
             self._collided = True
@@ -290,19 +292,28 @@ class SimulatedCoach:
         gap = env.lead_vehicle_gap_m()
         if gap < 6.0 and speed > 1.0:
             return "stop"
-        ref = pure_pursuit_steer(env.track, env._pose, env.vehicle.position, env.vehicle.heading) / env.task.actions.steer_max_rad
+        # Where will the car be in lookahead_s if it keeps turning as it does now? A coach judges the
+        # car's motion (heading error, yaw rate vs. the bend), not the policy's noisy sampled action,
+        # and speaks before the car leaves its lane, not after.
+        hz = env.task.policy_hz
+        hh = self._heading_hist
+        omega = float(np.angle(np.exp(1j * (hh[-1] - hh[-3])))) * hz / 2 if len(hh) >= 3 else 0.0
+        kappa = float(env.road_ahead((10.0,))[0]) / 10.0  # rad per metre of the road ahead
+        T = self.cfg.lookahead_s
+        pred_lat = lat + speed * T * (np.sin(he) + (omega - speed * kappa) * T / 2)
+        L = env.vehicle.LENGTH
+        smax = env.task.actions.steer_max_rad
         left = self.taxonomy.subtype("turn_left").implementation.steer
         right = self.taxonomy.subtype("turn_right").implementation.steer
-        bend = abs(float(env.road_ahead((10.0,))[0])) > 0.15
-        off = abs(lat) > self.cfg.lateral_tol_m or abs(np.degrees(he)) > 10.0
-        if off or (bend and abs(ref - steer) > 2 * self.cfg.steer_margin):
-            if ref < steer - self.cfg.steer_margin and abs(left - ref) < abs(steer - ref):
-                return "turn_left"
-            if ref > steer + self.cfg.steer_margin and abs(right - ref) < abs(steer - ref):
-                return "turn_right"
-        elif abs(ref) < 0.08 and len(self._steer_hist) >= 6:
-            h = np.asarray(self._steer_hist)
-            if np.mean(np.abs(h)) > 0.15 or np.sum(np.diff(np.sign(h)) != 0) >= 3:
+        yaw_left = speed * np.tan(left * smax) / L
+        yaw_right = speed * np.tan(right * smax) / L
+        if pred_lat > self.cfg.lateral_tol_m and yaw_left < omega:
+            return "turn_left"
+        if pred_lat < -self.cfg.lateral_tol_m and yaw_right > omega:
+            return "turn_right"
+        bend = abs(kappa) > 0.015
+        if abs(kappa) < 0.005 and abs(pred_lat) < 0.5 and len(self._omega_hist) >= hz:
+            if float(np.std(self._omega_hist[-hz:])) > 0.15:
                 return "go_straight"
         if gap < 12.0 and speed > p.s_min_mps:
             return "slow_down"
@@ -326,6 +337,10 @@ class SimulatedCoach:
     def tick(self, env, info: dict, agent_action: np.ndarray, step: int) -> None:
         """Observe the state after env step ``step``; deliver due utterances to the channel."""
         hz = env.task.policy_hz
+        self._heading_hist = (self._heading_hist + [float(env.vehicle.heading)])[-4:]
+        if len(self._heading_hist) >= 2:
+            w = float(np.angle(np.exp(1j * (self._heading_hist[-1] - self._heading_hist[-2])))) * hz
+            self._omega_hist = (self._omega_hist + [w])[-2 * hz:]
         if self.active and not self._pending and step - self._last_spoken >= self.cfg.min_gap_s * hz:
             intent = self.intent(env, info, agent_action)
             if intent is not None and self.cfg.kinds != "all":

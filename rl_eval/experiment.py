@@ -86,6 +86,8 @@ class ExperimentConfig:
     coach: CoachConfig = field(default_factory=CoachConfig)
     lat_s: float = 0.5
     """the agent's preset latency: a voice reward applies g = lat * fps steps back"""
+    observation: str = "kinematic"
+    """kinematic (numpy features, fast) or front_view (image + speed; needs ppo.encoder = cnn)"""
     save_video: bool = True
     """render one test episode per method (first seed, full-lap-type task) in the report"""
 
@@ -99,6 +101,9 @@ class ExperimentConfig:
                 raise ValueError(f"ExperimentConfig.tasks: unknown task {t!r}; expected one of {TASKS}")
         if not self.seeds:
             raise ValueError("ExperimentConfig.seeds: need at least one seed")
+        if (self.observation == "front_view") != (self.ppo.encoder == "cnn"):
+            raise ValueError(f"ExperimentConfig: observation {self.observation!r} needs ppo.encoder "
+                             f"{'cnn' if self.observation == 'front_view' else 'mlp'}, got {self.ppo.encoder!r}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -130,7 +135,7 @@ class ExperimentConfig:
 # Named configurations
 # ------------------------------------------------------------------------------------------------
 def preset(name: str) -> ExperimentConfig:
-    """``smoke`` (tests, < 1 min), ``demo`` (<= 5 min), ``full`` (the README comparison)."""
+    """``smoke`` (tests, < 1 min), ``demo`` (<= 5 min), ``full`` (the README comparison), ``reference`` (SB3)."""
     if name == "smoke":
         return ExperimentConfig(
             name="smoke", methods=["dyna_ppo", "dyna_ppo_nli_oracle"], tasks=["lane_following", "full_lap"], seeds=[1, 2],
@@ -152,7 +157,12 @@ def preset(name: str) -> ExperimentConfig:
             total_timesteps=12_288, eval_episodes=100, curve_episodes=3,
             coach=CoachConfig(start_epoch=1),
         )
-    raise ValueError(f"unknown preset {name!r}; known: smoke, demo, full (or a path to a JSON config)")
+    if name == "reference":
+        return ExperimentConfig(
+            name="reference", methods=["ppo", "sb3_ppo", "sb3_sac"], tasks=["full_lap"], seeds=[1, 2, 3],
+            total_timesteps=12_288, eval_episodes=100, curve_episodes=2, save_video=False,
+        )
+    raise ValueError(f"unknown preset {name!r}; known: smoke, demo, full, reference (or a path to a JSON config)")
 
 
 def load_config(name_or_path: str) -> ExperimentConfig:
@@ -212,7 +222,7 @@ def load_agent(path: Path, obs_dim: int, act_dim: int, cfg: PPOConfig):
 
     from rl_eval.algos.ppo import make_agent
 
-    agent = make_agent(obs_dim, act_dim, cfg.hidden_size, cfg.init_logstd)
+    agent = make_agent(obs_dim, act_dim, cfg.hidden_size, cfg.init_logstd, cfg.encoder)
     agent.load_state_dict(load_file(str(path)))
     return agent
 
@@ -234,10 +244,10 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
     base, channel = parse_method(spec.method)
     ppo_cfg = replace(cfg.ppo, seed=spec.seed, total_timesteps=cfg.total_timesteps)
     run_cfg = {"method": spec.method, "task": spec.task, "seed": spec.seed, "experiment": cfg.to_dict()}
-    env = make_env(spec.task)
-    run_cfg["task_config"] = env.task.to_dict()
+    env = make_env(spec.task, observation=cfg.observation)
+    run_cfg["task_config"] = env.unwrapped.task.to_dict()
     atomic_write_json(out / "config.json", run_cfg)
-    eval_env = make_env(spec.task)
+    eval_env = make_env(spec.task, observation=cfg.observation)
     coach = None
     chan = CommandChannel()
     if channel is not None:
@@ -325,8 +335,8 @@ def _worker(args) -> dict[str, Any]:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
-    cfg = ExperimentConfig.from_dict(cfg_dict)
     try:
+        cfg = ExperimentConfig.from_dict(cfg_dict)
         return run_one(spec, cfg, root)
     except Exception as e:  # one bad run must not take the comparison down
         log.exception("run %s failed", spec)

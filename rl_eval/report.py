@@ -181,6 +181,35 @@ def gain_summary(agg) -> list[str]:
     return lines
 
 
+def budget_table(results, task: str = "full_lap", base: str = "dyna_ppo", key: str = "lap_completion_pct") -> str:
+    """Learning-curve points as 'the same env-step budget' comparisons: each NLI method vs ``base``."""
+    curves = defaultdict(dict)
+    for r in results:
+        if r.get("task") == task and r.get("curve"):
+            curves[r["method"]][r["seed"]] = {p["global_step"]: p[key] for p in r["curve"]}
+    if base not in curves:
+        return ""
+    others = [m for m in curves if m != base and m.startswith("dyna_ppo_nli")]
+    if not others:
+        return ""
+    steps = sorted(set.intersection(*[set(c) for m in [base] + others for c in curves[m].values()]))
+    head = "| env steps | " + " | ".join([_label(base)] + [_label(m) for m in others]) + " | " + " | ".join(f"{_label(m)} / {_label(base)}" for m in others) + " |"
+    lines = [f"Lap completion % of the evaluation policy at each budget ({task}; mean [95% CI] across seeds; "
+             "**bold** ratio = the intervals do not overlap):", "", head, "|" + "---|" * (1 + 2 * len(others) + 1)]
+    for st in steps:
+        b = mean_ci([c[st] for c in curves[base].values()])
+        cells = [_fmt(b.to_dict())]
+        ratios = []
+        for m in others:
+            x = mean_ci([c[st] for c in curves[m].values()])
+            cells.append(_fmt(x.to_dict()))
+            sep = not (np.isnan(x.lo) or np.isnan(b.hi)) and x.lo > b.hi
+            r = x.mean / b.mean if b.mean else float("inf")
+            ratios.append(f"**{r:.2f}x**" if sep else f"{r:.2f}x")
+        lines.append(f"| {st} | " + " | ".join(cells + ratios) + " |")
+    return "\n".join(lines)
+
+
 def write_report(root: str | Path, out: str | Path | None = None, videos: bool = False) -> Path:
     """REPORT.md (+ PNG curves, mp4 videos, summary.json) for the comparison under ``root``."""
     root = Path(root)
@@ -203,6 +232,9 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
     if "avoidance" in agg:
         md += [results_table(agg, "avoidance", "avoidance", "Table 3 — tasks with other vehicles"), ""]
     md += ["## Targets", ""] + gain_summary(agg) + [""]
+    bt = budget_table(results)
+    if bt:
+        md += ["## The same env-step budget", "", bt, ""]
     md += ["## Learning curves", ""]
     start = exp["coach"]["start_epoch"] * exp["ppo"]["num_steps"] if exp else None
     for p in plot_curves(results, out / "curve_{task}.png", coach_start_step=start):

@@ -98,6 +98,7 @@ class VoiceInstructionWrapper(gym.Wrapper):
                     {
                         "episode": self.episode, "step": self.t, "obs": np.asarray(self._last_obs, dtype=np.float32).tolist(),
                         "agent_action": agent_action.astype(np.float32).tolist(), "action": executed.tolist(),
+                        "env_action": np.clip(executed, self.action_space.low, self.action_space.high).tolist(),
                         "reward": float(reward), "next_obs": np.asarray(obs, dtype=np.float32).tolist(),
                         "terminated": bool(terminated), "subtype": ins.subtype or "", "text": ins.text,
                         "confidence": float(ins.confidence),
@@ -136,7 +137,13 @@ def override_action(cmd: ActionOverride, agent_action: np.ndarray, low: np.ndarr
 
 
 def save_override_log(rows: list[dict[str, Any]], path) -> None:
-    """Write voice-overridden transitions as a Parquet file (a demonstrations dataset)."""
+    """Write voice-overridden transitions as a Parquet file (a demonstrations dataset).
+
+    Columns: ``obs``, ``agent_action`` (what the policy sampled), ``action`` (a_h as learned: commanded
+    components replaced, the rest the raw sample), ``env_action`` (a_h clipped: what the car did),
+    ``reward``, ``next_obs``, ``terminated``, and the instruction's ``subtype``/``text``/``confidence``.
+    Load with ``datasets.load_dataset("parquet", data_files=path)``.
+    """
     import os
     from pathlib import Path
 
@@ -145,7 +152,7 @@ def save_override_log(rows: list[dict[str, Any]], path) -> None:
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    cols = ["episode", "step", "obs", "agent_action", "action", "reward", "next_obs", "terminated", "subtype", "text", "confidence"]
+    cols = ["episode", "step", "obs", "agent_action", "action", "env_action", "reward", "next_obs", "terminated", "subtype", "text", "confidence"]
     table = pa.table({c: [r[c] for r in rows] for c in cols}) if rows else pa.table({c: [] for c in cols})
     tmp = path.with_suffix(path.suffix + ".tmp")
     pq.write_table(table, tmp)

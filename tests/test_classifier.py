@@ -44,7 +44,7 @@ def tiny_bert(tmp_path_factory):
 
 def tiny_args(encoder, **kw) -> TrainingArguments:
     base = dict(encoder=str(encoder), epochs=200, lr=1e-2, patience=200, dropout=0.0, batch_size=8,
-                hidden_sizes=[64, 32], min_coverage=1.0, seed=0)
+                hidden_sizes=[64, 32], min_coverage=1.0, pool_layers=[-1], seed=0)
     base.update(kw)
     return TrainingArguments(**base)
 

@@ -35,7 +35,7 @@ def env(tmp_path_factory):
     res = runner.invoke(
         app,
         ["train", "--data", str(data), "--encoder", str(enc), "--out", str(root / "model"), "--epochs", "200",
-         "--lr", "0.01", "--patience", "200", "--batch-size", "8", "--seed", "0", "--min-coverage", "1.0"],
+         "--lr", "0.01", "--patience", "200", "--batch-size", "8", "--seed", "0", "--min-coverage", "1.0", "--pool-layers", "1,2"],
     )
     assert res.exit_code == 0, res.output
     yield {"root": root, "model": root / "model", "data": data, "train_output": res.output}

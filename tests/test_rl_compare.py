@@ -30,8 +30,15 @@ def test_smoke_comparison_writes_every_run_with_config_and_seed(smoke_dir):
                 assert conf["seed"] == s and conf["method"] == m and res["env_steps"] == cfg.total_timesteps
                 assert 0 <= res["lap_completion_pct"] <= 100
                 assert len(json.loads((d / "curve.json").read_text())) >= 1
-    coached = RunSpec("dyna_ppo_nli_oracle", "full_lap", 1).dir(smoke_dir)
-    assert (coached / "override_log.parquet").is_file()
+    import pyarrow.parquet as pq
+
+    res = json.loads((RunSpec("dyna_ppo_nli_oracle", "full_lap", 1).dir(smoke_dir) / "result.json").read_text())
+    rows = pq.read_table(RunSpec("dyna_ppo_nli_oracle", "full_lap", 1).dir(smoke_dir) / "override_log.parquet").to_pylist()
+    assert len(rows) == round(res["overridden_share"] * res["env_steps"]) > 0  # every overridden transition is logged
+    steer = {"turn_left": -0.3, "turn_right": 0.3, "go_straight": 0.0}
+    for r in rows:
+        if r["subtype"] in steer:
+            assert r["action"][0] == pytest.approx(steer[r["subtype"]]) and r["env_action"][0] == pytest.approx(steer[r["subtype"]])
 
 
 def test_smoke_report_has_the_paper_table(smoke_dir):

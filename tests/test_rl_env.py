@@ -121,3 +121,20 @@ def test_same_seed_same_episode():
     for _ in range(20):
         act = np.array([0.05, 0.6, 0.0])
         np.testing.assert_array_equal(a.step(act)[0], b.step(act)[0])
+
+
+def test_front_view_image_and_the_residual_cnn_agent_train():
+    from rl_eval.algos.ppo import PPOConfig, make_agent, train
+
+    env = make_env("lane_following", observation="front_view")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (3 * 80 * 160 + 1,) and env.observation_space.contains(obs)
+    img = obs[:-1].reshape(3, 80, 160)
+    assert img.std() > 0.01  # lane markings and road, not a blank frame
+    assert obs[-1] == pytest.approx(env.unwrapped.task.start_speed_mps / env.unwrapped.task.reward.s_max_mps)
+    agent = make_agent(obs.shape[0], 3, 16, -0.5, encoder="cnn")
+    import torch
+
+    a, logp, v = agent.act(torch.as_tensor(obs).unsqueeze(0))
+    assert a.shape == (1, 3) and v.shape == (1, 1)
+    train(env, PPOConfig(total_timesteps=64, num_steps=64, num_minibatches=2, update_epochs=1, encoder="cnn", hidden_size=16))

@@ -60,6 +60,8 @@ class PPOConfig:
     """early-stop an update when the approx KL exceeds this"""
     hidden_size: int = 64
     """width of the two hidden layers of actor and critic"""
+    encoder: str = "mlp"
+    """mlp (kinematic observation) or cnn (front-view image + speed: the paper's 5-layer residual CNN)"""
     init_logstd: float = -0.5
     """initial log standard deviation of the Gaussian policy"""
     old_prob_floor: float = 0.05
@@ -76,6 +78,8 @@ class PPOConfig:
             raise ValueError(
                 f"PPOConfig: num_steps ({self.num_steps}) must be divisible by num_minibatches ({self.num_minibatches})"
             )
+        if self.encoder not in ("mlp", "cnn"):
+            raise ValueError(f"PPOConfig.encoder: expected mlp or cnn, got {self.encoder!r}")
         if not 0 < self.old_prob_floor < 1:
             raise ValueError(f"PPOConfig.old_prob_floor must be in (0, 1), got {self.old_prob_floor}")
 
@@ -141,9 +145,19 @@ def ppo_ratio(newlogprob, oldlogprob, overridden, old_prob_floor: float = 0.05):
 LOG_SQRT_2PI = 0.5 * float(np.log(2 * np.pi))
 
 
-def make_agent(obs_dim: int, act_dim: int, hidden: int, init_logstd: float):
+def make_agent(obs_dim: int, act_dim: int, hidden: int, init_logstd: float, encoder: str = "mlp"):
     import torch
     import torch.nn as nn
+
+    def encoders() -> list:
+        """[] for the kinematic MLP; [the paper's residual CNN] for images (one per head, not shared)."""
+        if encoder == "cnn":
+            from rl_eval.algos.cnn import make_residual_cnn
+
+            return [make_residual_cnn(out_dim=hidden)]
+        return []
+
+    enc_dim = hidden if encoder == "cnn" else obs_dim
 
     def layer(i, o, std=np.sqrt(2), bias=0.0):
         lin = nn.Linear(i, o)
@@ -156,9 +170,9 @@ def make_agent(obs_dim: int, act_dim: int, hidden: int, init_logstd: float):
 
         def __init__(self) -> None:
             super().__init__()
-            self.critic = nn.Sequential(layer(obs_dim, hidden), nn.Tanh(), layer(hidden, hidden), nn.Tanh(), layer(hidden, 1, 1.0))
+            self.critic = nn.Sequential(*encoders(), layer(enc_dim, hidden), nn.Tanh(), layer(hidden, hidden), nn.Tanh(), layer(hidden, 1, 1.0))
             self.actor_mean = nn.Sequential(
-                layer(obs_dim, hidden), nn.Tanh(), layer(hidden, hidden), nn.Tanh(), layer(hidden, act_dim, 0.01)
+                *encoders(), layer(enc_dim, hidden), nn.Tanh(), layer(hidden, hidden), nn.Tanh(), layer(hidden, act_dim, 0.01)
             )
             # start near "drive gently forward": throttle 0.5, no brake
             with torch.no_grad():
@@ -240,7 +254,7 @@ def train(
 
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
-    agent = make_agent(obs_dim, act_dim, cfg.hidden_size, cfg.init_logstd)
+    agent = make_agent(obs_dim, act_dim, cfg.hidden_size, cfg.init_logstd, cfg.encoder)
     optimizer = optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
 
     # ---- storage ------------------------------------------------------------------------------

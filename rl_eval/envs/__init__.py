@@ -21,13 +21,25 @@ def register_envs() -> None:
             gym.register(id=env_id, entry_point="rl_eval.envs.racetrack:RacetrackTaskEnv", kwargs={"task": task})
 
 
-def make_env(task: str = "full_lap", render_mode: str | None = None, **overrides):
-    """The unwrapped task environment (no gymnasium wrappers: the fast path for our own agents)."""
+def make_env(task: str = "full_lap", render_mode: str | None = None, observation: str = "kinematic", **overrides):
+    """The task environment (no gymnasium wrappers: the fast path for our own agents).
+
+    ``observation="front_view"`` wraps it in :class:`~rl_eval.envs.front_view.FrontViewObservation`
+    (a 160x80 RGB view ahead of the car + speed, for the paper's residual CNN; ~10x slower).
+    """
     from rl_eval.envs.racetrack import RacetrackTaskEnv, TaskConfig
 
-    if isinstance(task, TaskConfig):
-        return RacetrackTaskEnv(task, render_mode=render_mode, **overrides)
-    return RacetrackTaskEnv(TaskConfig(task=task), render_mode=render_mode, **overrides)
+    if observation not in ("kinematic", "front_view"):
+        raise ValueError(f"make_env: observation must be kinematic or front_view, got {observation!r}")
+    if observation == "front_view":
+        render_mode = "rgb_array"
+    cfg = task if isinstance(task, TaskConfig) else TaskConfig(task=task)
+    env = RacetrackTaskEnv(cfg, render_mode=render_mode, **overrides)
+    if observation == "front_view":
+        from rl_eval.envs.front_view import FrontViewObservation
+
+        return FrontViewObservation(env)
+    return env
 
 
 register_envs()

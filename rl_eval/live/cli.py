@@ -34,7 +34,7 @@ def live(
     model: Optional[Path] = typer.Option(None, "--model", help="Interpreter model folder (default: the shipped one)."),
     stt: SttEngine = typer.Option(SttEngine.whisper_short, "--stt", help="Speech-to-text engine."),
     stt_model: Optional[Path] = typer.Option(None, "--stt-model", help="STT model folder (required for vosk)."),
-    stt_threads: int = typer.Option(2, "--stt-threads", min=1, help="Speech-to-text CPU threads."),
+    stt_threads: Optional[int] = typer.Option(None, "--stt-threads", min=1, help="Speech-to-text CPU threads (default: 2 driving, 1 training)."),
     min_silence_ms: int = typer.Option(250, "--min-silence-ms", help="Trailing silence that ends an utterance."),
     vad_threshold: float = typer.Option(0.5, "--vad-threshold", help="Silero probability that opens speech."),
     steps: Optional[int] = typer.Option(None, "--steps", help="Env steps to run (default: until the file ends; mic: Ctrl-C)."),

@@ -61,6 +61,11 @@ class ShortWindowOptions:
     """Output is dropped when Whisper's no-speech probability is above this AND the mean log
     probability is below ``log_prob_threshold`` (faster-whisper's rule): noise gives no words."""
     log_prob_threshold: float = -1.0
+    loop_fix: str = "trim"
+    """What to do when the decoder looped (:func:`looks_like_a_loop`, ~3% of espeak-ng commands):
+    ``trim`` cuts the repeats (instant; the interpreter reads "go go go" and "go go go go go" alike),
+    ``full_window`` decodes again with Whisper's own 30 s window (right words, ~6x slower: a
+    latency spike the live path avoids; better for offline transcription)."""
     no_speech_only_threshold: float = 0.8
     """Output is dropped whenever the no-speech probability is above this, whatever the log
     probability: on silence the short window says "you" with p(no speech) = 0.99; espeak-ng
@@ -74,6 +79,8 @@ class ShortWindowOptions:
                 raise ValueError(f"ShortWindowOptions.{name} must be in [0, 5] s, got {getattr(self, name)}")
         if self.beam_size < 1:
             raise ValueError(f"ShortWindowOptions.beam_size must be >= 1, got {self.beam_size}")
+        if self.loop_fix not in ("trim", "full_window"):
+            raise ValueError(f"ShortWindowOptions.loop_fix must be 'trim' or 'full_window', got {self.loop_fix!r}")
         if self.max_tokens_per_s <= 0:
             raise ValueError(f"ShortWindowOptions.max_tokens_per_s must be > 0, got {self.max_tokens_per_s}")
 
@@ -96,13 +103,35 @@ def looks_like_a_loop(words: tuple[str, ...] | list[str]) -> bool:
     >>> looks_like_a_loop("take left take left left".split())
     False
     """
+    return trim_loops(words) != list(words)
+
+
+_LOOP_RULES = [(1, 5, 3)] + [(p, 3, 2) for p in range(2, 7)]
+"""(phrase length, repeats that make a loop, repeats kept when trimming)"""
+
+
+def trim_loops(words) -> list[str]:
+    """Collapse decoding loops: a 2-6 word phrase repeated 3+ times in a row is kept twice, one word
+    repeated 5+ times is kept three times.
+
+    >>> trim_loops("power power power power power power".split())
+    ['power', 'power', 'power']
+    """
     w = list(words)
-    n = len(w)
-    for p, reps in [(1, 5)] + [(p, 3) for p in range(2, 7)]:
-        for i in range(0, n - p * reps + 1):
-            if all(w[i + k * p:i + (k + 1) * p] == w[i:i + p] for k in range(1, reps)):
-                return True
-    return False
+    changed = True
+    while changed:
+        changed = False
+        for p, reps, keep in _LOOP_RULES:
+            i = 0
+            while i + p * reps <= len(w):
+                k = 1
+                while w[i + k * p:i + (k + 1) * p] == w[i:i + p]:
+                    k += 1
+                if k >= reps:
+                    w = w[:i + keep * p] + w[i + k * p:]
+                    changed = True
+                i += 1
+    return w
 
 
 class ShortWindowWhisperTranscriber:
@@ -150,7 +179,7 @@ class ShortWindowWhisperTranscriber:
         self._prompt = list(self._tok.sot_sequence)
         self._last_no_speech_prob = 0.0
         self.fallbacks = 0
-        """utterances re-decoded with the full window because the short one looped"""
+        """utterances whose short-window decoding looped (trimmed or re-decoded, see ``loop_fix``)"""
 
     # ------------------------------------------------------------------ features
     def window(self, n_samples: int, min_window_s: float | None = None) -> tuple[np.ndarray, float, int]:
@@ -182,11 +211,15 @@ class ShortWindowWhisperTranscriber:
         if audio.size < SAMPLE_RATE // 20:  # < 50 ms: nothing to say
             return []
         segments = self._decode(audio, self.options.min_window_s)
-        if segments and looks_like_a_loop(_norm_words(" ".join(s.text for s in segments))):
-            # the short window looped: decode once more with Whisper's own 30 s window (rare, slower)
-            log.debug("short-window decoding looped (%r); retrying with the full window", segments[0].text)
+        words = _norm_words(" ".join(s.text for s in segments))
+        if segments and looks_like_a_loop(words):
             self.fallbacks += 1
-            segments = self._decode(audio, 30.0)
+            if self.options.loop_fix == "full_window":  # Whisper's own 30 s window (rare, slower)
+                log.debug("short-window decoding looped (%r); decoding with the full window", segments[0].text)
+                return self._decode(audio, 30.0)
+            log.debug("short-window decoding looped (%r); trimmed the repeats", segments[0].text)
+            # word times belong to the looped words, not the trimmed text: none rather than wrong ones
+            segments = [Segment(segments[0].start_s, segments[-1].end_s, " ".join(trim_loops(words)), ())]
         return segments
 
     def _decode(self, audio: np.ndarray, min_window_s: float) -> list[Segment]:
@@ -198,9 +231,13 @@ class ShortWindowWhisperTranscriber:
         encoded = self._wm.model.encode(ctranslate2.StorageView.from_array(feats), to_cpu=False)
         duration_s = speech_end_s - offset_s
         max_len = min(int(o.max_tokens_per_s * duration_s) + 12, 440 - len(self._prompt))
+        # timestamps past the speech are impossible; outside its 30 s window Whisper emits them
+        # anyway (a jump to the window's end mid-sentence), so they are suppressed
+        first_bad = self._tok.timestamp_begin + int(math.ceil((speech_end_s + 0.2) / 0.02))
+        suppress = [-1] + list(range(first_bad, self._tok.timestamp_begin + 1501))
         res = self._wm.model.generate(
             encoded, [self._prompt], beam_size=o.beam_size, max_length=max_len,
-            return_scores=True, return_no_speech_prob=True, suppress_blank=True,
+            return_scores=True, return_no_speech_prob=True, suppress_blank=True, suppress_tokens=suppress,
             max_initial_timestamp_index=50)[0]
         self._last_no_speech_prob = float(res.no_speech_prob)
         tokens = [t for t in res.sequences_ids[0] if t != self._tok.eot]

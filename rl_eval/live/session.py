@@ -51,8 +51,9 @@ class LiveConfig:
     """whisper-short (fast, default) | faster-whisper (standard 30 s window) | vosk (needs --stt-model)"""
     stt_model: str | None = None
     """STT model folder (default: the bundled tiny.en; required for vosk)"""
-    stt_threads: int = 2
-    """CTranslate2 threads for speech-to-text"""
+    stt_threads: int | None = None
+    """CTranslate2 threads for speech-to-text (default: 2 when driving, 1 when training: training
+    holds one core, so one STT thread keeps off it; speculation hides the slower decode)"""
     min_silence_ms: int = 250
     """trailing silence that ends an utterance"""
     vad_threshold: float = 0.5
@@ -87,6 +88,10 @@ class LiveConfig:
             raise ValueError("--mode train with --source mic needs --steps (training has a fixed budget)")
         if self.reward_mode not in ("info", "immediate"):
             raise ValueError(f"--reward-mode must be info or immediate, got {self.reward_mode!r}")
+        if self.stt_threads is None:
+            self.stt_threads = 1 if self.mode == "train" else 2
+        if self.stt_threads < 1:
+            raise ValueError(f"--stt-threads must be >= 1, got {self.stt_threads}")
         EndpointerOptions(threshold=self.vad_threshold, min_silence_ms=self.min_silence_ms,
                           max_utterance_s=self.max_utterance_s)  # validates
 
