@@ -45,7 +45,7 @@ def main() -> None:
     ap.add_argument("--n-single", type=int, default=300, help="utterances timed one at a time")
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--no-train", action="store_true", help="skip the training-time measurement")
-    ap.add_argument("--runtimes", default="onnx-int8,onnx-fp32,torch", help="comma-separated runtimes to time")
+    ap.add_argument("--runtimes", default="onnx-fp32,onnx-int8,torch", help="comma-separated runtimes to time")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "classifier.json"))
     a = ap.parse_args()

@@ -121,6 +121,8 @@ def evaluate(
     except (ModelLoadError, DataError, ValueError) as e:
         _fail(str(e))
     report["command"] = " ".join(["nli", *sys.argv[1:]]) if sys.argv and Path(sys.argv[0]).name == "nli" else None
+    report["config"] = {"model": str(model) if model else None, "data": data, "split": split, "folds": folds,
+                        "baselines": baselines, "n_boot": n_boot, "seed": seed, "backend": backend.value}
     md = write_report(report, out)
     for name, r in report["results"].items():
         typer.echo(
@@ -144,6 +146,7 @@ def predict(
     threshold: Optional[float] = typer.Option(None, "--threshold", help="Abstention threshold (default: the model's)."),
     margin: Optional[float] = typer.Option(None, "--margin", help="Abstention margin (default: the model's)."),
     backend: Backend = typer.Option(Backend.auto, "--backend"),
+    int8: bool = typer.Option(False, "--int8", help="ONNX encoder with int8 weights: ~2x faster, ~0.5 point less accurate."),
 ) -> None:
     """Interpret utterances: type, subtype, confidence and the command for the agent."""
     from nli_taxonomy.interpreter import Interpreter
@@ -151,7 +154,9 @@ def predict(
     from nli_taxonomy.taxonomy import TaxonomyError
 
     try:
-        it = Interpreter.from_pretrained(model, profile=profile, threshold=threshold, margin=margin, backend=backend.value)
+        it = Interpreter.from_pretrained(
+            model, profile=profile, threshold=threshold, margin=margin, backend=backend.value, quantize=int8
+        )
     except (ModelLoadError, TaxonomyError, ValueError) as e:
         _fail(str(e))
     stream = texts == ["-"]

@@ -52,6 +52,12 @@ STEPS: tuple[Step, ...] = (
         (f"{NLI} annotate demo --out {{out}}/report --seed 0",),
         report="report/README.md",
     ),
+    Step(
+        "live",
+        "5. Live coaching: a WAV of coach speech -> endpointing -> short-window Whisper -> classifier -> agent",
+        (f"{shlex.quote(sys.executable)} -m rl_eval.live.demo --out {{out}}/report",),
+        report="report/demo.md",
+    ),
 )
 
 

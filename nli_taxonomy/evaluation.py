@@ -109,7 +109,8 @@ def expected_calibration_error(conf: np.ndarray, correct: np.ndarray, n_bins: in
 
 def coverage_curve(probs: np.ndarray, y: np.ndarray, thresholds: Sequence[float] | None = None) -> list[dict]:
     """Coverage and accuracy-on-covered as the confidence threshold rises (margin 0)."""
-    thresholds = thresholds if thresholds is not None else [round(x, 2) for x in np.arange(0.0, 1.0, 0.05)]
+    if thresholds is None:  # an MLP is often very confident: resolve the top end too
+        thresholds = [round(x, 2) for x in np.arange(0.0, 1.0, 0.05)] + [0.97, 0.99, 0.999]
     conf = probs.max(1)
     pred = probs.argmax(1)
     rows = []

@@ -132,7 +132,7 @@ class Interpreter:
         threshold: float | None = None,
         margin: float | None = None,
         backend: str = "auto",
-        quantize: bool = True,
+        quantize: bool = False,
         num_threads: int = 0,
         max_chars: int = DEFAULT_MAX_CHARS,
     ) -> "Interpreter":
@@ -145,7 +145,7 @@ class Interpreter:
             threshold: abstain below this top-1 probability (default: the model's, chosen on validation).
             margin: abstain when top-1 minus top-2 is below this (default: the model's).
             backend: ``auto`` (ONNX Runtime when available), ``onnx`` or ``torch``.
-            quantize: with ONNX, use the int8 encoder (about 2x faster).
+            quantize: with ONNX, use the int8 encoder (about 2x faster, ~0.5 point less accurate).
             num_threads: inference threads (0 = one per core).
             max_chars: longer input is refused with a no-op.
 

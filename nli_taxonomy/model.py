@@ -172,7 +172,7 @@ class InstructionClassifier:
         head_weights: MLP weights (``fc1.weight`` ... ``out_multi.bias``) as float32 arrays.
         encoder_dir: local BERT folder (resolved from ``config.encoder``).
         backend: ``onnx`` (fast; the default when onnxruntime is there), ``torch``, or ``auto``.
-        quantize: with ONNX, use int8 dynamic quantisation of the encoder's weights.
+        quantize: with ONNX, use int8 dynamic quantisation of the encoder's weights (faster, slightly less accurate).
         num_threads: inference threads (0 = library default).
 
     >>> clf = InstructionClassifier.from_pretrained()          # the shipped default  # doctest: +SKIP
@@ -186,7 +186,7 @@ class InstructionClassifier:
         head_weights: dict[str, np.ndarray],
         encoder_dir: Path,
         backend: str = "auto",
-        quantize: bool = True,
+        quantize: bool = False,
         num_threads: int = 0,
         encoder_module: "torch.nn.Module | None" = None,
     ) -> None:
@@ -218,6 +218,7 @@ class InstructionClassifier:
             self._ort = OrtSentenceEncoder(
                 self.encoder_dir, self.quantize, self.num_threads, self.config.max_length, self.config.pool_layers
             )
+            self.backend = "onnx"
             return True
         except (ImportError, RuntimeError) as e:
             if self.backend == "onnx":
@@ -294,7 +295,7 @@ class InstructionClassifier:
 
     @classmethod
     def from_pretrained(
-        cls, directory: str | Path | None = None, *, backend: str = "auto", quantize: bool = True, num_threads: int = 0
+        cls, directory: str | Path | None = None, *, backend: str = "auto", quantize: bool = False, num_threads: int = 0
     ) -> "InstructionClassifier":
         """Load a model directory (default: the one shipped in ``nli_taxonomy/models/default``).
 

@@ -1,8 +1,8 @@
 """Fast inference: the sentence encoder (BERT + mean pooling) exported once to ONNX, run by ONNX Runtime.
 
 Why: a PyTorch forward of MiniLM-L6 + MLP takes ~16 ms on two cores; the issue asks for <= 10 ms
-per utterance. ONNX Runtime with dynamic int8 weight quantisation and no padding for a single
-utterance runs in ~1.5 ms. The export is made lazily, the first time a model is used, from the
+per utterance. ONNX Runtime with no padding for a single utterance runs in ~3.5 ms in fp32 (the default) and ~1.5 ms with int8 weights (``quantize=True``,
+per-channel dynamic quantisation; it cost about half a point of test accuracy, so it is opt-in). The export is made lazily, the first time a model is used, from the
 local encoder folder (never downloaded), and cached under ``$NLI_COACH_CACHE`` (default
 ``~/.cache/nli-coach``) keyed by the encoder's weights, so every model sharing an encoder shares it.
 The small MLP head runs in numpy (:mod:`nli_taxonomy.model`), so retraining a head never re-exports.
@@ -40,12 +40,12 @@ def encoder_fingerprint(encoder_dir: Path, pool_layers: Sequence[int] = (-1,)) -
 
 
 def onnx_path(encoder_dir: Path, quantize: bool, pool_layers: Sequence[int] = (-1,)) -> Path:
-    name = "encoder.int8.onnx" if quantize else "encoder.onnx"
-    return cache_root() / "onnx" / encoder_fingerprint(encoder_dir, pool_layers) / name
+    name = "encoder.int8-per-channel.onnx" if quantize else "encoder.onnx"
+    return cache_root() / "onnx" / encoder_fingerprint(encoder_dir, pool_layers) / name  # int8: per-channel
 
 
 def export_encoder(
-    encoder_dir: Path, quantize: bool = True, out: Path | None = None, pool_layers: Sequence[int] = (-1,)
+    encoder_dir: Path, quantize: bool = False, out: Path | None = None, pool_layers: Sequence[int] = (-1,)
 ) -> Path:
     """Export ``encoder_dir`` (BERT + mean pooling) to ONNX with dynamic batch and sequence axes.
 
@@ -103,7 +103,7 @@ def export_encoder(
         level = root.level
         root.setLevel(logging.ERROR)  # quantize_dynamic logs a pre-processing hint on the root logger
         try:
-            quantize_dynamic(str(fp32), tmp, weight_type=QuantType.QInt8)
+            quantize_dynamic(str(fp32), tmp, weight_type=QuantType.QInt8, per_channel=True)
             os.chmod(tmp, 0o644)
             os.replace(tmp, target)
         finally:
@@ -118,7 +118,7 @@ class OrtSentenceEncoder:
 
     Args:
         encoder_dir: the local BERT folder the ONNX file was exported from (for its tokenizer).
-        quantize: use the int8 dynamically quantised export (faster, ~same accuracy).
+        quantize: use the int8 dynamically quantised export (about 2x faster, ~0.5 point less accurate).
         num_threads: ONNX Runtime intra-op threads (0 = one per physical core).
         max_length: truncation length in tokens.
     """
@@ -126,7 +126,7 @@ class OrtSentenceEncoder:
     def __init__(
         self,
         encoder_dir: Path,
-        quantize: bool = True,
+        quantize: bool = False,
         num_threads: int = 0,
         max_length: int = 128,
         pool_layers: Sequence[int] = (-1,),

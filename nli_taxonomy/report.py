@@ -176,7 +176,7 @@ def render_markdown(report: dict[str, Any]) -> str:
           f"(command accuracy {_pct(ab['selective_command_accuracy'])}); the rest become no-ops.", "",
           "![coverage](coverage_accuracy.png)", "",
           "| threshold | coverage | accuracy on covered |", "|---|---|---|"]
-    for r in main["coverage_curve"][::2]:
+    for r in [r for r in main["coverage_curve"] if round(r["threshold"] * 100) % 10 == 0 or r["threshold"] > 0.95]:
         L.append(f"| {r['threshold']:.2f} | {_pct(r['coverage'])} | {_pct(r['accuracy'])} |")
     L += ["", "## Calibration", "", f"Expected calibration error (10 bins): **{main['ece']:.3f}**.", "",
           "![reliability](reliability.png) ![confidence](confidence_hist.png)", ""]

@@ -62,6 +62,8 @@ class CoachConfig:
     """the coach predicts the car's lane offset this far ahead (at its current yaw rate) and corrects early"""
     kinds: str = "all"
     """which intents the coach voices: all | actions | rewards"""
+    steer_duration_s: float | None = None
+    """t_d for the steering commands (turn left/right, go straight); None = the taxonomy's duration_s"""
     taxonomy_profile: str | None = "racetrack"
     """taxonomy environment profile for the commands (racetrack: firmer steering)"""
     voice: str = "default"
@@ -256,6 +258,9 @@ class SimulatedCoach:
         self.rng = np.random.default_rng(cfg.seed)
         base = taxonomy or load_taxonomy()
         self.taxonomy = base.for_environment(cfg.taxonomy_profile) if cfg.taxonomy_profile else base
+        if cfg.steer_duration_s is not None:
+            steering = [s for s in self.taxonomy.action_ids() if self.taxonomy.subtype(s).implementation.steer is not None]
+            self.taxonomy = self.taxonomy.with_overrides({s: {"duration_s": cfg.steer_duration_s} for s in steering})
         self.speaker = speaker or make_channel(cfg, self.taxonomy, self.rng, interpreter=interpreter)
         self.channel = channel
         self.active = True

@@ -20,11 +20,18 @@ def _label(m: str) -> str:
     return METHOD_LABELS.get(m, m)
 
 
-def aggregate(results: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+def aggregate(results: list[dict[str, Any]], target: float = 90.0) -> dict[str, dict[str, dict[str, Any]]]:
     """{task: {method: {metric: MeanCI dict}}} across seeds."""
+    from rl_eval.metrics import steps_to_target
+
     by = defaultdict(lambda: defaultdict(list))
     for r in results:
         if "error" not in r:
+            r = dict(r)
+            # env steps until the evaluation policy reaches the target: 90% success (lane following) or
+            # 90% lap completion (lap tasks), from the learning curve
+            key = "success_rate" if r["task"] == "lane_following" else "lap_completion_pct"
+            r["steps_to_target"] = steps_to_target(r.get("curve") or [], key, target)
             by[r["task"]][r["method"]].append(r)
     keys = ("success_rate", "lap_completion_pct", "cumulative_reward", "avg_deviation_m", "instructions_spoken",
             "overridden_share", "env_steps_per_s", "steps_to_target", "channel_accuracy")
@@ -241,7 +248,9 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
         md.append(f"![{p.stem}]({p.name})")
     md.append("")
     # speed and coaching detail
-    md += ["## Per method detail", "", "| task | method | env steps/s (train) | steps to target | channel accuracy | runs |", "|---|---|---|---|---|---|"]
+    md += ["## Per method detail", "", "Steps to target: env steps until the evaluation policy first reaches 90% success "
+           "(lane following) or 90% lap completion (lap tasks), mean over the seeds that reached it.", "",
+           "| task | method | env steps/s (train) | steps to target | channel accuracy | runs |", "|---|---|---|---|---|---|"]
     for task, ms in agg.items():
         for m, a in ms.items():
             md.append(f"| {task} | {_label(m)} | {_fmt(a['env_steps_per_s'], 0)} | {_fmt(a['steps_to_target'], 0)} "

@@ -92,6 +92,12 @@ def _norm_words(text: str) -> tuple[str, ...]:
     return tuple(re.findall(r"[a-z0-9']+", text.lower()))
 
 
+def _restarts(words: tuple[str, ...], said: list[str]) -> bool:
+    """Does ``words`` start like something already said (its first two words, or its only word)?"""
+    head = list(words[:2])
+    return any(said[i:i + len(head)] == head for i in range(len(said) - len(head) + 1))
+
+
 def looks_like_a_loop(words: tuple[str, ...] | list[str]) -> bool:
     """A decoding loop: some 2-6 word phrase three times in a row, or one word five times.
 
@@ -231,13 +237,9 @@ class ShortWindowWhisperTranscriber:
         encoded = self._wm.model.encode(ctranslate2.StorageView.from_array(feats), to_cpu=False)
         duration_s = speech_end_s - offset_s
         max_len = min(int(o.max_tokens_per_s * duration_s) + 12, 440 - len(self._prompt))
-        # timestamps past the speech are impossible; outside its 30 s window Whisper emits them
-        # anyway (a jump to the window's end mid-sentence), so they are suppressed
-        first_bad = self._tok.timestamp_begin + int(math.ceil((speech_end_s + 0.2) / 0.02))
-        suppress = [-1] + list(range(first_bad, self._tok.timestamp_begin + 1501))
         res = self._wm.model.generate(
             encoded, [self._prompt], beam_size=o.beam_size, max_length=max_len,
-            return_scores=True, return_no_speech_prob=True, suppress_blank=True, suppress_tokens=suppress,
+            return_scores=True, return_no_speech_prob=True, suppress_blank=True,
             max_initial_timestamp_index=50)[0]
         self._last_no_speech_prob = float(res.no_speech_prob)
         tokens = [t for t in res.sequences_ids[0] if t != self._tok.eot]
@@ -247,15 +249,22 @@ class ShortWindowWhisperTranscriber:
                 or (res.no_speech_prob > o.no_speech_threshold and avg_logprob < o.log_prob_threshold)):
             log.debug("no speech (p=%.2f, avg_logprob=%.2f): dropped", res.no_speech_prob, avg_logprob)
             return []
-        pieces = self._split_segments(tokens, speech_end_s)
+        pieces = self._split_segments(tokens)
         out: list[Segment] = []
         prev: tuple[str, ...] | None = None
+        said: list[str] = []
         for start_s, end_s, toks in pieces:
             text = self._tok.decode(toks).strip()
             key = _norm_words(text)
             if not key or key == prev:  # an immediate repeat is the short-window decoding loop
                 continue
+            if start_s >= speech_end_s - 0.1 and _restarts(key, said):
+                # after the speech has ended the decoder starts over ("you need to slow down. You
+                # need"): the short-window loop. New words there are kept: sometimes it jumps to
+                # the window's end mid-sentence and goes on with the rest of the sentence.
+                continue
             prev = key
+            said.extend(key)
             words: tuple[Word, ...] = ()
             if self.word_timestamps:
                 words = self._align(toks, encoded, n_frames, offset_s, speech_end_s - offset_s)
@@ -263,9 +272,8 @@ class ShortWindowWhisperTranscriber:
                                text, words))
         return out
 
-    def _split_segments(self, tokens: list[int], speech_end_s: float) -> list[tuple[float, float, list[int]]]:
-        """Timestamp-mode tokens -> (start_s, end_s, text tokens) on the window clock; segments that
-        start after the speech has ended (the decoder's loop into the padding) are dropped."""
+    def _split_segments(self, tokens: list[int]) -> list[tuple[float, float, list[int]]]:
+        """Timestamp-mode tokens -> (start_s, end_s, text tokens) on the window clock."""
         ts0 = self._tok.timestamp_begin
         segs: list[tuple[float, float, list[int]]] = []
         start: float | None = None
@@ -284,9 +292,9 @@ class ShortWindowWhisperTranscriber:
                 if start is None:
                     start = segs[-1][1] if segs else 0.0
                 cur.append(t)
-        if cur:  # truncated by max_length: keep it, it ends with the speech
-            segs.append((start if start is not None else 0.0, speech_end_s, cur))
-        return [s for s in segs if s[0] < speech_end_s - 0.1]
+        if cur:  # truncated by max_length
+            segs.append((start if start is not None else 0.0, (start or 0.0) + 0.02 * len(cur), cur))
+        return segs
 
     def _align(self, toks: list[int], encoded, n_frames: int, offset_s: float, dur_s: float) -> tuple[Word, ...]:
         try:
