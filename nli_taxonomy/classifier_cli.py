@@ -162,8 +162,10 @@ def predict(
     stream = texts == ["-"]
     if stream:
         # Stream: one line in, one JSON object out, flushed, so a live pipe gets answers as it speaks.
-        for line in sys.stdin:
-            utterance = line.rstrip("\r\n")
+        # Bytes, not text: a line that is not UTF-8 becomes a "binary input" no-op, not a crash.
+        stdin = getattr(sys.stdin, "buffer", None)
+        for line in stdin if stdin is not None else sys.stdin:
+            utterance = line.rstrip(b"\r\n") if isinstance(line, bytes) else line.rstrip("\r\n")
             d = it.interpret(utterance).to_dict()
             if not scores:
                 d.pop("scores", None)

@@ -291,6 +291,8 @@ class InstructionClassifier:
             src = self.encoder_dir / name
             if src.is_file():
                 shutil.copyfile(src, target / name)
+        for f in target.iterdir():
+            f.chmod(0o644)
         self.encoder_dir = target
 
     @classmethod

@@ -142,6 +142,9 @@ class OrtSentenceEncoder:
         so.inter_op_num_threads = 1
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
+        # No busy-waiting between ops: on a shared 2-core machine spinning threads fight the other
+        # processes (measured under load: 10.8 -> 5.0 ms per utterance with 2 threads).
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
         except Exception as e:  # a truncated cache file: rebuild it once

@@ -147,7 +147,7 @@ def preset(name: str) -> ExperimentConfig:
         return ExperimentConfig(
             name="demo", methods=["dyna_ppo", "dyna_ppo_nli_text"], tasks=["full_lap"], seeds=[1, 2, 3],
             total_timesteps=6144, eval_episodes=10, lap_eval_episodes=10, curve_episodes=2,
-            coach=CoachConfig(start_epoch=1),
+            coach=CoachConfig(start_epoch=1, steer_duration_s=0.5),
         )
     if name == "full":
         return ExperimentConfig(
@@ -155,7 +155,7 @@ def preset(name: str) -> ExperimentConfig:
             methods=["ppo", "dyna_ppo", "dyna_ppo_nli_oracle", "dyna_ppo_nli_text", "dyna_ppo_nli_voice", "deep_coach_text"],
             tasks=["lane_following", "full_lap", "avoidance"], seeds=[1, 2, 3, 4, 5],
             total_timesteps=12_288, eval_episodes=100, curve_episodes=3,
-            coach=CoachConfig(start_epoch=1),
+            coach=CoachConfig(start_epoch=1, steer_duration_s=0.5),
         )
     if name == "reference":
         return ExperimentConfig(

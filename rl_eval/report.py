@@ -46,12 +46,14 @@ def aggregate(results: list[dict[str, Any]], target: float = 90.0) -> dict[str, 
     return out
 
 
-def _fmt(d: dict, digits: int = 1) -> str:
+def _fmt(d: dict, digits: int = 1, pct: bool = False) -> str:
+    """``mean [lo, hi]``; ``pct`` clips the interval to [0, 100] (a t-interval knows no bounds)."""
     if d["n"] == 0 or d["mean"] is None or np.isnan(d["mean"]):
         return "–"
     if d["n"] < 2 or np.isnan(d["lo"]):
         return f"{d['mean']:.{digits}f}"
-    return f"{d['mean']:.{digits}f} [{d['lo']:.{digits}f}, {d['hi']:.{digits}f}]"
+    lo, hi = (max(d["lo"], 0.0), min(d["hi"], 100.0)) if pct else (d["lo"], d["hi"])
+    return f"{d['mean']:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
 def results_table(agg, success_task: str, lap_task: str, title: str) -> str:
@@ -65,13 +67,13 @@ def results_table(agg, success_task: str, lap_task: str, title: str) -> str:
     for m in methods:
         s = agg.get(success_task, {}).get(m)
         l = agg.get(lap_task, {}).get(m)
-        row = [_label(m), _fmt(s["success_rate"], 0) if s else "–"]
+        row = [_label(m), _fmt(s["success_rate"], 0, pct=True) if s else "–"]
         if l:
             ov = dict(l["overridden_share"])
             for k in ("mean", "lo", "hi"):
                 ov[k] = ov[k] * 100 if ov[k] is not None else None
-            row += [_fmt(l["lap_completion_pct"]), _fmt(l["cumulative_reward"]), _fmt(l["avg_deviation_m"], 2),
-                    _fmt(l["instructions_spoken"], 0), _fmt(ov, 1), str(len(l["seeds"]))]
+            row += [_fmt(l["lap_completion_pct"], pct=True), _fmt(l["cumulative_reward"]), _fmt(l["avg_deviation_m"], 2),
+                    _fmt(l["instructions_spoken"], 0), _fmt(ov, 1, pct=True), str(len(l["seeds"]))]
         else:
             row += ["–"] * 6
         lines.append("| " + " | ".join(row) + " |")
@@ -205,11 +207,11 @@ def budget_table(results, task: str = "full_lap", base: str = "dyna_ppo", key: s
              "**bold** ratio = the intervals do not overlap):", "", head, "|" + "---|" * (1 + 2 * len(others) + 1)]
     for st in steps:
         b = mean_ci([c[st] for c in curves[base].values()])
-        cells = [_fmt(b.to_dict())]
+        cells = [_fmt(b.to_dict(), pct=True)]
         ratios = []
         for m in others:
             x = mean_ci([c[st] for c in curves[m].values()])
-            cells.append(_fmt(x.to_dict()))
+            cells.append(_fmt(x.to_dict(), pct=True))
             sep = not (np.isnan(x.lo) or np.isnan(b.hi)) and x.lo > b.hi
             r = x.mean / b.mean if b.mean else float("inf")
             ratios.append(f"**{r:.2f}x**" if sep else f"{r:.2f}x")

@@ -50,11 +50,13 @@ def test_train_writes_model_and_config_with_seed(env):
 
 
 def test_predict_stdin_writes_one_json_object_per_line(env):
-    lines = ["take a left", "", "great job", "stop stop stop"]
-    res = runner.invoke(app, ["predict", "-", "--model", str(env["model"]), "--threshold", "0"], input="\n".join(lines) + "\n")
+    lines = [b"take a left", b"", b"great job", b"stop stop stop", b"\xff\xfe not utf-8"]
+    res = runner.invoke(app, ["predict", "-", "--model", str(env["model"]), "--threshold", "0"], input=b"\n".join(lines) + b"\n")
     assert res.exit_code == 0, res.output
     out = [json.loads(x) for x in res.stdout.strip().splitlines()]
-    assert len(out) == 4
+    assert len(out) == 5
+    assert out[4]["subtype"] is None and "binary input" in out[4]["command"]["reason"]
+    out = out[:4]
     for d in out:
         assert {"type", "subtype", "confidence", "command", "labels", "text"} <= set(d)
     assert [d["subtype"] for d in out] == ["turn_left", None, "great", "stop"]
@@ -70,6 +72,9 @@ def test_predict_pretty_and_json(env):
     res = runner.invoke(app, ["predict", "take a right", "--json", "--scores", "--model", str(env["model"])])
     d = json.loads(res.stdout)
     assert d["subtype"] == "turn_right" and set(d["scores"]) == set(TAX.label_names)
+    res = runner.invoke(app, ["predict", "take a right", "--json", "--int8", "--model", str(env["model"]), "--threshold", "0"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["subtype"] == "turn_right"
 
 
 def test_evaluate_writes_report(env):

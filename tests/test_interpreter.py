@@ -141,11 +141,12 @@ def test_shipped_default_model_maps_clear_utterances_to_commands():
     left = it.interpret("take a left")
     assert isinstance(left.command, ActionOverride) and left.command.steer == TAX.subtype("turn_left").implementation.steer
     assert it.interpret("great job, you're doing really well").command == command_for(TAX, "great")
-    es = it.interpret("gira a la izquierda por favor ahora mismo")
-    assert isinstance(es.command, NoOp) and "non-English" in es.command.reason
+    for foreign in ("gira a la izquierda por favor", "bitte langsamer fahren jetzt", "tourne à gauche s'il te plaît"):
+        ins = it.interpret(foreign)
+        assert isinstance(ins.command, NoOp) and "non-English" in ins.command.reason, foreign
     # the English corpus never trips the non-English screen
     from nli_taxonomy.data import load_labeled_splits
 
     test = load_labeled_splits(None, TAX)["test"]
     flagged = [t for t in test.texts if screen_input(t, vocab=it._vocab).reason]
-    assert len(flagged) <= max(1, len(test.texts) // 100), flagged[:10]
+    assert not flagged, flagged[:10]

@@ -113,3 +113,11 @@ def test_voice_cache_runs_tts_then_stt_once_per_utterance(tmp_path):
     assert again.get("u2", items[1][1]) == c.get("u2", items[1][1])
     with pytest.raises(KeyError, match="ensure"):
         again.get("u3", "Stop!")
+
+
+def test_steer_duration_overrides_t_d_for_steering_commands_only():
+    coach = SimulatedCoach(CoachConfig(channel="oracle", steer_duration_s=0.5), CommandChannel())
+    assert coach.speaker.say("turn_left").command.duration_s == 0.5
+    assert coach.speaker.say("go_straight").command.duration_s == 0.5
+    assert coach.speaker.say("speed_up").command.duration_s == load_taxonomy().default_duration_s
+    assert coach.speaker.say("turn_left").command.steer == load_taxonomy(profile="racetrack").subtype("turn_left").implementation.steer
