@@ -114,13 +114,16 @@ def main() -> None:
 
     if not a.no_train:
         from nli_taxonomy.model import InstructionClassifier
-        from nli_taxonomy.training import TrainingArguments, train_classifier
+        from nli_taxonomy.training import EmbeddingCache, TrainingArguments, train_classifier
 
         shipped = InstructionClassifier.from_pretrained(a.model)
         known = set(TrainingArguments.__dataclass_fields__)
         args = TrainingArguments(**{k: v for k, v in shipped.config.training.items() if k in known})
         t0 = time.perf_counter()
-        clf, res = train_classifier(splits["train"], splits["validation"], tax, args, on_epoch=lambda e: None, progress=False)
+        cold = EmbeddingCache(args.encoder, args.max_length, pool_layers=args.pool_layers, persist=False)  # time it cold
+        clf, res = train_classifier(
+            splits["train"], splits["validation"], tax, args, embeddings=cold, on_epoch=lambda e: None, progress=False
+        )
         wall = time.perf_counter() - t0
         result["training"] = {
             "mode": args.mode, "pool_layers": args.pool_layers, "wall_s": wall, "embed_s": res.embed_seconds,

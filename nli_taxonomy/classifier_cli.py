@@ -120,7 +120,8 @@ def evaluate(
         report = run_evaluation(model, data, split, folds=folds, baselines=baselines, n_boot=n_boot, seed=seed, backend=backend.value)
     except (ModelLoadError, DataError, ValueError) as e:
         _fail(str(e))
-    report["command"] = " ".join(["nli", *sys.argv[1:]]) if sys.argv and Path(sys.argv[0]).name == "nli" else None
+    invoked_as_cli = bool(sys.argv) and Path(sys.argv[0]).name in ("nli", "cli.py", "__main__.py")
+    report["command"] = " ".join(["nli", *sys.argv[1:]]) if invoked_as_cli else None
     report["config"] = {"model": str(model) if model else None, "data": data, "split": split, "folds": folds,
                         "baselines": baselines, "n_boot": n_boot, "seed": seed, "backend": backend.value}
     md = write_report(report, out)

@@ -184,7 +184,11 @@ def gain_summary(agg) -> list[str]:
     if base and "dyna_ppo_nli_text" in fl and "dyna_ppo_nli_voice" in fl:
         g_t = fl["dyna_ppo_nli_text"]["lap_completion_pct"]["mean"] - base["lap_completion_pct"]["mean"]
         g_v = fl["dyna_ppo_nli_voice"]["lap_completion_pct"]["mean"] - base["lap_completion_pct"]["mean"]
-        lines.append(f"- voice keeps {100 * g_v / g_t:.0f}% of the text channel's gain" if g_t else "- text channel gain is 0")
+        if g_t > 0:
+            lines.append(f"- voice keeps {100 * g_v / g_t:.0f}% of the text channel's gain ({g_v:+.1f} vs {g_t:+.1f} points)")
+        else:
+            lines.append(f"- no text-channel gain at the final budget ({g_t:+.1f} points; voice {g_v:+.1f}): "
+                         "the voice/text share is undefined; see the budget table")
     for m, a in agg.get("lane_following", {}).items():
         lines.append(f"- lane following success, {_label(m)}: {a['success_rate']['mean']:.0f}%")
     return lines
