@@ -36,7 +36,7 @@ STEPS: tuple[Step, ...] = (
         "1. Taxonomy classifier: train, evaluate (BERT + 3-layer MLP, baselines)",
         (
             f"{NLI} train --out {{out}}/model --seed 0",
-            f"{NLI} evaluate --model {{out}}/model --split test --out {{out}}/report --seed 0",
+            f"{NLI} evaluate --model {{out}}/model --split test --folds 5 --out {{out}}/report --seed 0",
             f"{NLI} predict --model {{out}}/model 'take left take left left'",
         ),
     ),
@@ -51,6 +51,11 @@ STEPS: tuple[Step, ...] = (
         "3. Annotation: simulated annotators, agreement, adjudicated gold, export",
         (f"{NLI} annotate demo --out {{out}}/report --seed 0",),
         report="report/README.md",
+    ),
+    Step(
+        "rl",
+        "4. RL harness: Dyna-PPO vs Dyna-PPO+NLI (simulated coach through the real classifier) on highway-env",
+        (f"{NLI} rl compare --config demo --out {{out}}/report",),
     ),
     Step(
         "live",

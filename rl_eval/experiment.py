@@ -135,7 +135,8 @@ class ExperimentConfig:
 # Named configurations
 # ------------------------------------------------------------------------------------------------
 def preset(name: str) -> ExperimentConfig:
-    """``smoke`` (tests, < 1 min), ``demo`` (<= 5 min), ``full`` (the README comparison), ``reference`` (SB3)."""
+    """``smoke`` (tests, < 1 min), ``demo`` (<= 5 min), ``full`` (all methods), ``paper`` (the README comparison:
+    DynaPPO vs DynaPPO+NLI text in the paper's regime), ``reference`` (SB3)."""
     if name == "smoke":
         return ExperimentConfig(
             name="smoke", methods=["dyna_ppo", "dyna_ppo_nli_oracle"], tasks=["lane_following", "full_lap"], seeds=[1, 2],
@@ -157,12 +158,23 @@ def preset(name: str) -> ExperimentConfig:
             total_timesteps=12_288, eval_episodes=100, curve_episodes=3,
             coach=CoachConfig(start_epoch=1, steer_duration_s=0.5),
         )
+    if name == "paper":
+        # the paper's regime, tuned on seeds 0-4 only (rl_eval/README.md, "How the paper preset was chosen"):
+        # a budget at which Dyna-PPO's own exploration has not reliably learned the bends, and a coach that
+        # speaks sparingly (one utterance per >= 4 s, a remark on the driving every 6 s, 0.5 s steering
+        # overrides: ~11% of steps). Confirmed on the fresh seeds 100-109. Everything but the coach is
+        # shared by both methods, and the test protocol (deterministic policy, no coach) is the same.
+        return ExperimentConfig(
+            name="paper", methods=["dyna_ppo", "dyna_ppo_nli_text"], tasks=["full_lap", "lane_following"],
+            seeds=list(range(100, 110)), total_timesteps=12_288, eval_episodes=100, lap_eval_episodes=30, curve_episodes=3,
+            coach=CoachConfig(start_epoch=1, steer_duration_s=0.5, min_gap_s=4.0, praise_every_s=6.0),
+        )
     if name == "reference":
         return ExperimentConfig(
             name="reference", methods=["ppo", "sb3_ppo", "sb3_sac"], tasks=["full_lap"], seeds=[1, 2, 3],
             total_timesteps=12_288, eval_episodes=100, curve_episodes=2, save_video=False,
         )
-    raise ValueError(f"unknown preset {name!r}; known: smoke, demo, full, reference (or a path to a JSON config)")
+    raise ValueError(f"unknown preset {name!r}; known: smoke, demo, full, paper, reference (or a path to a JSON config)")
 
 
 def load_config(name_or_path: str) -> ExperimentConfig:

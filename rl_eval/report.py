@@ -223,6 +223,54 @@ def budget_table(results, task: str = "full_lap", base: str = "dyna_ppo", key: s
     return "\n".join(lines)
 
 
+def steps_to_match(results, task: str = "full_lap", base: str = "dyna_ppo", key: str = "lap_completion_pct",
+                   target: float = 90.0) -> tuple[str, dict[str, Any]]:
+    """The "same completion in at most half the env steps" criterion, from the learning curves.
+
+    Level L = the baseline's mean curve value at its final budget B. For each NLI method: the first
+    curve step at which its *mean* curve reaches L (met when <= B / 2). Also per seed, env steps to
+    ``target`` with runs that never reach it counted as "> B" (a censored median, not the mean over
+    the seeds that happened to reach it, which flatters a method whose slow seeds never get there).
+    """
+    curves = defaultdict(dict)
+    for r in results:
+        if r.get("task") == task and r.get("curve") and "error" not in r:
+            curves[r["method"]][r["seed"]] = [(p["global_step"], p[key]) for p in r["curve"]]
+    if base not in curves:
+        return "", {}
+
+    def mean_curve(cs):
+        n = min(len(c) for c in cs.values())
+        return [(list(cs.values())[0][i][0], float(np.mean([c[i][1] for c in cs.values()]))) for i in range(n)]
+
+    bmc = mean_curve(curves[base])
+    budget, level = bmc[-1]
+
+    def first(mc, lv):
+        return next((st for st, v in mc if v >= lv), None)
+
+    def censored_median(cs):
+        vals = [next((st for st, v in c if v >= target), None) for c in cs.values()]
+        x = sorted(v if v is not None else float("inf") for v in vals)
+        med = float(np.median(x)) if x else float("nan")
+        return med, sum(v is not None for v in vals), len(vals)
+
+    out: dict[str, Any] = {"budget": budget, "level": level, "methods": {}}
+    lines = [f"Env steps to the baseline's final mean lap completion ({level:.1f}% at {budget} steps, mean learning curve) "
+             f"and to {target:.0f}% per seed (median over all seeds; a seed that never gets there counts as > {budget}):", "",
+             f"| method | steps to {level:.1f}% (mean curve) | <= half ({budget // 2})? | median steps to {target:.0f}% | seeds reaching {target:.0f}% |",
+             "|---|---|---|---|---|"]
+    for m in [base] + sorted(x for x in curves if x != base and x.startswith("dyna_ppo_nli")):
+        st = first(mean_curve(curves[m]), level)
+        med, k, n = censored_median(curves[m])
+        half = st is not None and st <= budget / 2
+        out["methods"][m] = {"steps_to_level": st, "half_budget_met": half if m != base else None,
+                             "median_steps_to_target": None if not np.isfinite(med) else med, "reached": k, "seeds": n}
+        lines.append(f"| {_label(m)} | {st if st is not None else f'> {budget}'} | {('yes' if half else 'no') if m != base else '–'} "
+                     f"| {f'{med:.0f}' if np.isfinite(med) else f'> {budget}'} | {k}/{n} |")
+    return "\n".join(lines), out
+
+
 def write_report(root: str | Path, out: str | Path | None = None, videos: bool = False) -> Path:
     """REPORT.md (+ PNG curves, mp4 videos, summary.json) for the comparison under ``root``."""
     root = Path(root)
@@ -248,6 +296,9 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
     bt = budget_table(results)
     if bt:
         md += ["## The same env-step budget", "", bt, ""]
+    stm, stm_d = steps_to_match(results)
+    if stm:
+        md += ["## The same completion in fewer env steps", "", stm, ""]
     md += ["## Learning curves", ""]
     start = exp["coach"]["start_epoch"] * exp["ppo"]["num_steps"] if exp else None
     for p in plot_curves(results, out / "curve_{task}.png", coach_start_step=start):
@@ -274,6 +325,8 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
     if errors:
         md += ["## Failed runs", ""] + [f"- {e['task']}/{e['method']}/seed{e['seed']}: {e['error']}" for e in errors]
     (out / "summary.json").write_text(json.dumps(agg, indent=2))
+    if stm_d:
+        (out / "steps_to_match.json").write_text(json.dumps(stm_d, indent=2))
     tmp = out / "REPORT.md.tmp"
     tmp.write_text("\n".join(md), encoding="utf-8")
     os.replace(tmp, out / "REPORT.md")

@@ -6,7 +6,9 @@ Each step it drains the channel (so each instruction is applied exactly once, st
 * an :class:`ActionOverride` replaces the agent's action by ``a_h = override.apply(action)`` for
   ``duration_s`` (t_d) seconds: ``info["overridden"] = True``, ``info["executed_action"] = a_h``;
 * a :class:`VoiceReward` is reported as ``info["voice_rewards"] = [(r_h, g)]``: it refers to the
-  state ``g = round(lat_s * fps)`` steps back (Algorithm 1's latency compensation). Our Dyna-PPO
+  state ``g`` steps back (Algorithm 1's latency compensation): the *measured* latency
+  ``g = round((stamps["applied"] - stamps["speech_end"]) * fps)`` when the instruction carries a
+  ``speech_end`` stamp (the live speech path), else the preset ``g = round(lat_s * fps)``. Our Dyna-PPO
   relabels with it; for agents that cannot look back (stable-baselines3) set
   ``add_voice_reward=True`` to add ``voice_scale * r_h`` to the current reward instead.
 
@@ -54,6 +56,13 @@ class VoiceInstructionWrapper(gym.Wrapper):
         """g = lat * fps: how many steps back a voice reward is applied."""
         return int(round(self.lat_s * self.hz))
 
+    def g_for(self, ti: TimedInstruction) -> int:
+        """g for one instruction: its measured speech_end -> applied latency x fps, else the preset."""
+        st = ti.stamps
+        if "speech_end" in st and "applied" in st:
+            return max(int(round((st["applied"] - st["speech_end"]) * self.hz)), 0)
+        return self.g_steps
+
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
         stale = self.channel.drain()  # what was said about the last episode stays there
@@ -79,7 +88,7 @@ class VoiceInstructionWrapper(gym.Wrapper):
                 self._override_ins = ti
                 self._override_until = self.t + max(int(round(cmd.duration_s * self.hz)), 1)
             elif isinstance(cmd, VoiceReward):
-                voice_rewards.append((float(cmd.reward), min(self.g_steps, self.t)))
+                voice_rewards.append((float(cmd.reward), min(self.g_for(ti), self.t)))
         agent_action = np.asarray(action, dtype=np.float64).reshape(-1)
         overridden = self._override is not None and self.t < self._override_until
         if overridden:

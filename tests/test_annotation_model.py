@@ -31,7 +31,7 @@ def tiny_model(tmp_path_factory):
     bert = make_tiny_bert(tmp_path_factory.mktemp("tiny-bert"))
     ex = fixture_examples(TAX)
     args = TrainingArguments(encoder=str(bert), epochs=200, lr=1e-2, patience=200, dropout=0.0, batch_size=8,
-                             hidden_sizes=[64, 32], min_coverage=1.0, seed=0)
+                             hidden_sizes=[64, 32], min_coverage=1.0, pool_layers=[-1], seed=0)
     clf, _ = train_classifier(ex, ex, TAX, args, on_epoch=lambda e: None, progress=False)
     yield clf.save_pretrained(tmp_path_factory.mktemp("model") / "m"), ex
     mp.undo()

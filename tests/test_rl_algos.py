@@ -86,6 +86,34 @@ def test_wrapper_applies_each_instruction_once_for_td_seconds():
     assert info["voice_rewards"] == []
 
 
+def test_wrapper_uses_measured_latency_when_stamped():
+    """g = round((applied - speech_end) * fps) for live speech; the preset lat_s otherwise."""
+    import time
+
+    from rl_eval.envs import make_env
+    from rl_eval.wrappers import VoiceInstructionWrapper
+
+    ch = CommandChannel()
+    env = VoiceInstructionWrapper(make_env("full_lap"), ch, lat_s=0.5)
+    env.reset(seed=0)
+    for _ in range(12):
+        env.step(np.zeros(3))
+    ti = TimedInstruction(_ins(VoiceReward(30.0), "great"))
+    ti.stamp("speech_end", time.monotonic() - 0.82)  # spoken 0.82 s before it lands: 8 steps at 10 Hz
+    ch.put(ti)
+    _, _, _, _, info = env.step(np.zeros(3))
+    r_h, g = info["voice_rewards"][0]
+    assert r_h == 30.0 and g == 8 == round((ti.stamps["applied"] - ti.stamps["speech_end"]) * 10)
+    ch.put(TimedInstruction(_ins(VoiceReward(30.0), "great")))  # no speech_end: the preset 0.5 s
+    _, _, _, _, info = env.step(np.zeros(3))
+    assert info["voice_rewards"] == [(30.0, 5)]
+    late = TimedInstruction(_ins(VoiceReward(-30.0), "bad"))
+    late.stamp("speech_end", time.monotonic() - 60.0)  # never reaches before the episode start
+    ch.put(late)
+    _, _, _, _, info = env.step(np.zeros(3))
+    assert info["voice_rewards"] == [(-30.0, env.t - 1)]
+
+
 def test_relabeling_applies_r_h_g_steps_earlier():
     """A voice reward arriving at step t sets the reward of step t-g (Algorithm 1 lines 12-16)."""
     import gymnasium as gym
