@@ -451,6 +451,10 @@ def build(
     records = to_records(assign_splits(items, groups, tax, cfg), tax)
     stats = compute_stats(records, dedup, groups, len(cands), tax)
     out_dir = Path(out_dir)
+    # "file:line" relative to the sources folder, so the output is the same in every checkout
+    prefix = str(Path(sources_dir).resolve()) + "/"
+    removed = [{k: (v.replace(prefix, "").replace(str(sources_dir) + "/", "") if k.endswith("where") else v)
+                for k, v in r.items()} for r in removed]
     for s in SPLITS:
         _atomic_write(out_dir / f"{s}.jsonl", "".join(json.dumps(r.to_json(), ensure_ascii=False) + "\n" for r in records[s]))
     _atomic_write(out_dir / "stats.json", json.dumps(stats, indent=2) + "\n")

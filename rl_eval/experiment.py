@@ -148,7 +148,7 @@ def preset(name: str) -> ExperimentConfig:
         return ExperimentConfig(
             name="demo", methods=["dyna_ppo", "dyna_ppo_nli_text"], tasks=["full_lap"], seeds=[1, 2, 3],
             total_timesteps=6144, eval_episodes=10, lap_eval_episodes=10, curve_episodes=2,
-            coach=CoachConfig(start_epoch=1, steer_duration_s=0.5),
+            coach=CoachConfig(start_epoch=1, steer_duration_s=0.5, min_gap_s=4.0, praise_every_s=6.0),  # the paper preset's coach
         )
     if name == "full":
         return ExperimentConfig(

@@ -128,3 +128,29 @@ def test_robustness_sweep_runs_each_variant(tmp_path):
     clean = json.loads(RunSpec("dyna_ppo_nli_oracle", "lane_following", 1).dir(tmp_path / "clean").joinpath("result.json").read_text())
     assert dropped["instructions_spoken"] == 0 and clean["instructions_spoken"] > 0
     assert "| drop1 |" in robustness_table(summary)
+
+
+def test_steps_to_match_counts_seeds_that_never_reach_the_target():
+    """Half-the-steps criterion from mean curves; never-reaching seeds count as > budget, not dropped."""
+    from rl_eval.report import steps_to_match
+
+    def run(m, seed, ys):
+        return {"task": "full_lap", "method": m, "seed": seed,
+                "curve": [{"global_step": 1024 * (i + 1), "lap_completion_pct": y} for i, y in enumerate(ys)]}
+
+    results = [run("dyna_ppo", 1, [10, 10, 20, 60]), run("dyna_ppo", 2, [10, 10, 10, 20]),  # level = 40 at 4096
+               run("dyna_ppo_nli_text", 1, [10, 100, 100, 100]), run("dyna_ppo_nli_text", 2, [10, 10, 10, 10])]
+    md, d = steps_to_match(results)
+    assert d["budget"] == 4096 and d["level"] == pytest.approx(40.0)
+    t = d["methods"]["dyna_ppo_nli_text"]
+    assert t["steps_to_level"] == 2048 and t["half_budget_met"] is True  # mean curve 55 >= 40 at 2048 <= 4096 / 2
+    assert t["reached"] == 1 and t["median_steps_to_target"] is None  # median of {2048, never} is "never"
+    assert d["methods"]["dyna_ppo"]["reached"] == 0 and "| DynaPPO+NLI (text) | 2048 | yes |" in md
+    assert steps_to_match([run("dyna_ppo_nli_text", 1, [10])]) == ("", {})
+
+
+def test_paper_preset_shares_everything_but_the_coach():
+    cfg = preset("paper")
+    assert cfg.methods == ["dyna_ppo", "dyna_ppo_nli_text"] and set(cfg.tasks) == {"full_lap", "lane_following"}
+    assert len(cfg.seeds) >= 5 and not set(cfg.seeds) & set(range(5))  # confirmed on seeds not used for tuning
+    assert cfg.coach.min_gap_s >= 4.0 and cfg.coach.start_epoch == 1
