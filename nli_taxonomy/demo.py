@@ -105,7 +105,7 @@ def _write_index(root: Path, results: list[dict]) -> Path:
             import re
 
             body = re.sub(r"\]\((?!https?:|/)([^)]+\.(?:png|jpg|svg|gif|mp4))\)", lambda m: f"]({base / m.group(1)})", body)
-            body = re.sub(r"^(#+) ", lambda m: "#" + m.group(1) + " ", body, flags=re.M)
+            body = re.sub(r"^(#+) ", lambda m: "##" + m.group(1) + " ", body, flags=re.M)
             lines += [body, ""]
         else:
             lines += [f"(no report: {r['report']} was not written)", ""]
