@@ -22,6 +22,7 @@ from nli_taxonomy.taxonomy import Taxonomy
 from annotation.dataset import UtteranceSet
 from annotation.gold import disagreements, gold_labels, labeled_only
 from annotation.store import AnnotationStore
+from nli_taxonomy.atomic import atomic_write_text as _atomic_write
 
 # --- coefficients --------------------------------------------------------------------------------
 
@@ -301,12 +302,6 @@ def report_markdown(rep: dict[str, Any]) -> str:
     if rep["n_disagreements"] > rep["options"]["max_disagreements"]:
         lines.append(f"\n({rep['n_disagreements'] - rep['options']['max_disagreements']} more in agreement.json)")
     return "\n".join(lines) + "\n"
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
 
 
 def write_agreement_report(rep: dict[str, Any], out_dir: str | Path) -> dict[str, Path]:

@@ -21,6 +21,7 @@ from annotation.dataset import UtteranceSet
 from annotation.gold import gold_labels, labeled_only
 from annotation.shortcuts import label_shortcuts, validate_labels
 from annotation.store import AnnotationStore, StoreError, Suggestion
+from nli_taxonomy.atomic import atomic_write_text as _atomic_text
 
 LS_FROM_NAME = "labels"
 LS_TO_NAME = "text"
@@ -34,13 +35,6 @@ class ImportResult:
 
     def summary(self) -> str:
         return f"{self.imported} label(s) imported, {self.unchanged} already present, {len(self.errors)} error(s)"
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
 
 
 def _latest_suggestions(store: AnnotationStore, model: str | None) -> dict[str, Suggestion]:

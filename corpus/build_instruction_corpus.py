@@ -31,7 +31,6 @@ import hashlib
 import itertools
 import json
 import math
-import os
 import re
 import sys
 import tempfile
@@ -43,6 +42,7 @@ from pathlib import Path
 
 from corpus.instructions import DEFAULT_DATA_DIR, SOURCES, SPLITS, CorpusError, InstructionRecord
 from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
+from nli_taxonomy.atomic import atomic_write_text as _atomic_write
 
 DEFAULT_SOURCES_DIR = DEFAULT_DATA_DIR / "sources"
 DEFAULT_CARD = Path(__file__).with_name("DATA_CARD.md")
@@ -406,18 +406,6 @@ def card_section(stats: dict, cfg: BuildConfig) -> str:
         CARD_END,
     ]
     return "\n".join(lines)
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def update_card(card: Path, stats: dict, cfg: BuildConfig) -> None:

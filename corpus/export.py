@@ -19,15 +19,7 @@ from pathlib import Path
 from typing import Iterable
 
 from corpus.schema import UTTERANCE_COLUMNS
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, p)
-    return p
+from nli_taxonomy.atomic import atomic_write_text  # noqa: F401  (re-exported)
 
 
 def _ts(t: float, sep: str) -> str:

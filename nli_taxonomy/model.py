@@ -29,6 +29,7 @@ import numpy as np
 
 from nli_taxonomy.encoder import BUNDLED_MINILM, DEFAULT_MAX_LENGTH, EncoderError, resolve_encoder
 from nli_taxonomy.taxonomy import Taxonomy
+from nli_taxonomy.atomic import atomic_write_text as _atomic_write_text
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
@@ -365,13 +366,3 @@ def default_model_dir() -> Path:
     return Path(__file__).with_name("models") / "default"
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)

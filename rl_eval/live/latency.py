@@ -25,12 +25,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
+from nli_taxonomy.atomic import atomic_write_bytes as _atomic_write
 
 STAGES: tuple[tuple[str, str, str], ...] = (
     ("endpoint", "speech_end", "utterance_closed"),
@@ -83,19 +83,6 @@ def summarize(records: Iterable[dict[str, float]]) -> dict[str, StageSummary]:
             out[name] = StageSummary(int(vals.size), float(np.percentile(vals, 50)), float(np.percentile(vals, 95)),
                                      float(vals.mean()), float(vals.max()))
     return out
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def plot_latency(rows: Sequence[dict], path: Path, title: str = "Live latency per instruction") -> Path:
