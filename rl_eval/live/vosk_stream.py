@@ -15,11 +15,10 @@ import os
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE
-from corpus.stt import Segment, SttError, Word, resolve_vosk_model, vosk_grammar
+from corpus.stt import Segment, VoskTranscriber, Word
 
 
-class VoskStreamingTranscriber:
+class VoskStreamingTranscriber(VoskTranscriber):
     """Kaldi's online decoder through ``vosk.KaldiRecognizer`` (words with times and confidences).
 
     Args:
@@ -31,29 +30,10 @@ class VoskStreamingTranscriber:
     engine = "vosk-stream"
 
     def __init__(self, model: str | os.PathLike | None = None, *, grammar=None, taxonomy=None) -> None:
-        import vosk
-
-        path = resolve_vosk_model(model)
-        vosk.SetLogLevel(-1)
-        try:
-            self._model = vosk.Model(str(path))
-        except Exception as e:
-            raise SttError(f"{path}: Vosk could not load this model ({e})") from e
-        self.model_name = str(path)
-        if grammar is True:
-            grammar = vosk_grammar(taxonomy)
-        self.grammar = list(grammar) if grammar else None
+        super().__init__(model, grammar=grammar, taxonomy=taxonomy)  # model loading + grammar: corpus.stt
         self._rec = None
         self._offset_s = 0.0
         self._last_partial = ""
-
-    def _recognizer(self):
-        import vosk
-
-        rec = (vosk.KaldiRecognizer(self._model, SAMPLE_RATE, json.dumps(self.grammar)) if self.grammar
-               else vosk.KaldiRecognizer(self._model, SAMPLE_RATE))
-        rec.SetWords(True)
-        return rec
 
     # ---------------------------------------------------------------- streaming
     def reset(self) -> None:
