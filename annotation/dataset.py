@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+from nli_taxonomy.jsonl import iter_jsonl
+
 _ID_KEYS = ("utterance_id", "id")
 _MEDIA_SUFFIXES = {".wav", ".flac", ".mp3", ".ogg", ".m4a", ".png", ".jpg", ".jpeg", ".webp", ".gif", ".mp4", ".webm", ".mkv", ".mov"}
 
@@ -161,17 +163,7 @@ def item_from_row(row: dict[str, Any], where: str, fallback_id: str) -> Item:
 
 
 def _rows_jsonl(path: Path) -> Iterable[tuple[str, dict[str, Any]]]:
-    with path.open(encoding="utf-8") as f:
-        for n, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise DatasetError(f"{path}:{n}: not valid JSON: {e}") from None
-            if not isinstance(row, dict):
-                raise DatasetError(f"{path}:{n}: expected a JSON object, got {type(row).__name__}")
-            yield f"{path}:{n}", row
+    return iter_jsonl(path, DatasetError)
 
 
 def _rows_csv(path: Path) -> Iterable[tuple[str, dict[str, Any]]]:

@@ -22,6 +22,7 @@ from typing import Any, Optional
 
 import typer
 
+from nli_taxonomy.jsonl import iter_jsonl
 from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
 
 UNLABELED = "(unlabeled)"
@@ -50,17 +51,7 @@ class CorpusRow:
 
 
 def _read_jsonl(path: Path, split: str) -> list[CorpusRow]:
-    rows = []
-    with path.open(encoding="utf-8") as f:
-        for n, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{path}:{n}: not valid JSON: {e}") from None
-            rows.append(_row(r, f"{path}:{n}", split))
-    return rows
+    return [_row(r, where, split) for where, r in iter_jsonl(path)]
 
 
 def _row(r: dict[str, Any], where: str, split: str) -> CorpusRow:

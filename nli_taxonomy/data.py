@@ -24,6 +24,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from nli_taxonomy.jsonl import iter_jsonl
 from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
 
 SPLITS = ("train", "validation", "test")
@@ -142,20 +143,7 @@ def read_jsonl(path: str | Path, taxonomy: Taxonomy | None = None) -> LabeledExa
     tax = taxonomy or load_taxonomy()
     p = Path(path)
 
-    def rows():
-        with p.open(encoding="utf-8") as f:
-            for n, line in enumerate(f, start=1):
-                if not line.strip():
-                    continue
-                try:
-                    obj = json.loads(line)
-                except json.JSONDecodeError as e:
-                    raise DataError(f"{p}:{n}: bad JSON ({e.msg} at column {e.colno})") from None
-                if not isinstance(obj, dict):
-                    raise DataError(f"{p}:{n}: expected a JSON object")
-                yield f"{p}:{n}", obj
-
-    return _from_rows(rows(), str(p), tax)
+    return _from_rows(iter_jsonl(p, DataError), str(p), tax)
 
 
 def read_csv(path: str | Path, taxonomy: Taxonomy | None = None) -> LabeledExamples:
