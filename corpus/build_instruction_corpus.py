@@ -76,6 +76,8 @@ class Candidate:
     labels: tuple[str, ...]
     source: str
     where: str  # "file:line"
+    splits: tuple[str, ...] = SPLITS
+    """Where the item may go: an ``@splits`` line restricts extension data to train/validation."""
     key: str = ""
     tokens: frozenset[str] = field(default_factory=frozenset)
     grams: frozenset[str] = field(default_factory=frozenset)
@@ -154,6 +156,7 @@ def read_source_file(path: Path, tax: Taxonomy) -> list[Candidate]:
     """Parse one ``sources/*.txt`` file (format in ``sources/README.md``)."""
     labels: list[str] | None = [path.stem] if path.stem in tax.label_names else None
     source = "handwritten"
+    splits = SPLITS
     out = []
     for n, raw in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
         where = f"{path}:{n}"
@@ -170,8 +173,13 @@ def read_source_file(path: Path, tax: Taxonomy) -> list[Candidate]:
                 if value not in SOURCES:
                     raise CorpusError(f"{where}: unknown source {value!r}; allowed: {', '.join(SOURCES)}")
                 source = value
+            elif directive == "splits":
+                wanted = tuple(value.split())
+                if not wanted or set(wanted) - set(SPLITS) or "test" in wanted:
+                    raise CorpusError(f"{where}: @splits takes some of 'train validation' (the test split is fixed), got {value!r}")
+                splits = tuple(sp for sp in SPLITS if sp in wanted)
             else:
-                raise CorpusError(f"{where}: unknown directive @{directive}; allowed: @labels, @source")
+                raise CorpusError(f"{where}: unknown directive @{directive}; allowed: @labels, @source, @splits")
             continue
         text, sep, lab_part = line.partition("|")
         line_labels = lab_part.split() if sep else labels
@@ -180,7 +188,7 @@ def read_source_file(path: Path, tax: Taxonomy) -> list[Candidate]:
         text = clean_text(text)
         if not text:
             raise CorpusError(f"{where}: empty text")
-        out.append(Candidate(text, _order_labels(line_labels, tax, where), source, where))
+        out.append(Candidate(text, _order_labels(line_labels, tax, where), source, where, splits))
     return out
 
 
@@ -242,14 +250,16 @@ def read_sources(sources_dir: Path, tax: Taxonomy, seed: int) -> list[Candidate]
 def deduplicate(cands: list[Candidate]) -> tuple[list[Candidate], dict, list[dict]]:
     """Drop exact duplicates (identical text) and near-duplicates (same :func:`dedup_key`).
 
-    The earliest item by source rank (paper, handwritten, handwritten-asr, template) and file
+    Items of the fixed splits win over extension data (``@splits``); then the earliest by source rank
+    (paper, handwritten, handwritten-asr, template) and file
     order is kept. Returns the kept items, the counts, and one entry per removed item.
     """
     for c in cands:
         c.key = dedup_key(c.text)
         c.tokens = frozenset(c.key.split())
         c.grams = _trigrams(c.key)
-    ranked = sorted(range(len(cands)), key=lambda i: (_SOURCE_RANK[cands[i].source], i))
+    # unrestricted items first: extension data (``@splits``) never displaces an item of the fixed splits
+    ranked = sorted(range(len(cands)), key=lambda i: (cands[i].splits != SPLITS, _SOURCE_RANK[cands[i].source], i))
     by_key: dict[str, Candidate] = {}
     kept: list[Candidate] = []
     removed: list[dict] = []
@@ -299,10 +309,12 @@ def group_items(items: list[Candidate], cfg: BuildConfig) -> list[list[int]]:
 
 
 def assign_splits(
-    items: list[Candidate], groups: list[list[int]], tax: Taxonomy, cfg: BuildConfig
+    items: list[Candidate], groups: list[list[int]], tax: Taxonomy, cfg: BuildConfig,
+    fractions: dict[str, float] | None = None,
 ) -> dict[str, list[Candidate]]:
     """Stratified by primary label: each group goes to the split furthest below its target share."""
-    fractions = dict(zip(SPLITS, cfg.split_fractions))
+    fractions = fractions or dict(zip(SPLITS, cfg.split_fractions))
+    names = [s for s in SPLITS if s in fractions]
     by_label: dict[str, list[list[int]]] = defaultdict(list)
     for g in groups:
         prim = Counter(tax.primary_label(list(items[i].labels)) for i in g)
@@ -314,13 +326,58 @@ def assign_splits(
             by_label.get(label, []),
             key=lambda g: hashlib.sha1(f"{cfg.seed}:{items[g[0]].key}".encode()).hexdigest(),
         )
-        counts = {s: 0 for s in SPLITS}
+        counts = {s: 0 for s in names}
         for g in gs:
             total = sum(counts.values()) + len(g)
-            split = max(SPLITS, key=lambda s: (fractions[s] * total - counts[s], -SPLITS.index(s)))
+            split = max(names, key=lambda s: (fractions[s] * total - counts[s], -SPLITS.index(s)))
             counts[split] += len(g)
             out[split].extend(items[i] for i in g)
     return out
+
+
+def assign_with_extensions(
+    items: list[Candidate], tax: Taxonomy, cfg: BuildConfig
+) -> tuple[dict[str, list[Candidate]], list[list[int]], list[dict]]:
+    """Split the corpus so that extension data (``@splits train validation``) never moves the fixed splits.
+
+    The unrestricted items are grouped and assigned exactly as if the extension did not exist, so the
+    test split stays byte-identical when data is added. An extension item similar to fixed items
+    follows them; it is dropped (and listed) when they sit in a split it may not enter, or in two
+    splits. The rest of the extension is grouped and assigned, stratified, over its allowed splits.
+    Returns the splits, the groups over all items, and the dropped extension items.
+    """
+    base = [c for c in items if c.splits == SPLITS]
+    out = assign_splits(base, group_items(base, cfg), tax, cfg)
+    groups = group_items(items, cfg)
+    if len(base) == len(items):
+        return out, groups, []
+    split_of = {id(c): sp for sp, cs in out.items() for c in cs}
+    dropped: list[dict] = []
+    free: dict[tuple[str, ...], list[list[int]]] = defaultdict(list)
+    for g in groups:
+        ext = [i for i in g if items[i].splits != SPLITS]
+        if not ext:
+            continue
+        fixed = {split_of[id(items[i])] for i in g if items[i].splits == SPLITS}
+        allowed = set(SPLITS).intersection(*(items[i].splits for i in ext))
+        if not fixed and allowed:
+            free[tuple(sp for sp in SPLITS if sp in allowed)].append(ext)
+            continue
+        if len(fixed) == 1 and fixed <= allowed:
+            out[fixed.pop()].extend(items[i] for i in ext)
+            continue
+        why = f"similar to items in {'/'.join(sorted(fixed))}" if fixed else "conflicting @splits in one group"
+        for i in ext:
+            near = next((items[j] for j in g if items[j].splits == SPLITS), None)
+            dropped.append({"kind": "extension", "text": items[i].text, "where": items[i].where, "why": why,
+                            "kept": near.text if near else "", "kept_where": near.where if near else ""})
+    share = dict(zip(SPLITS, cfg.split_fractions))
+    for allowed, gs in free.items():
+        total = sum(share[sp] for sp in allowed) or 1.0
+        part = assign_splits(items, gs, tax, cfg, {sp: share[sp] / total for sp in allowed})
+        for sp, cs in part.items():
+            out[sp].extend(cs)
+    return out, groups, dropped
 
 
 def record_id(c: Candidate) -> str:
@@ -398,6 +455,8 @@ def card_section(stats: dict, cfg: BuildConfig) -> str:
         f"- similar items kept but grouped into one split (token-set Jaccard >= {cfg.token_jaccard} or "
         f"char-trigram Jaccard >= {cfg.trigram_jaccard}): {stats['near_duplicate_groups']} groups, "
         f"{stats['items_in_near_duplicate_groups']} items (largest: {stats['largest_group']})",
+        f"- extension data (`@splits train validation`: train/validation only, the test split fixed): "
+        f"{stats.get('extension_items', 0)} items kept, {stats.get('extension_items_dropped', 0)} dropped as similar to a fixed item",
         f"- multi-label utterances: {stats['multi_label']} "
         f"({', '.join(f'{k}: {v}' for k, v in stats['multi_label_combinations'].items())})",
         f"- ASR-style (lowercase, no punctuation): {stats['asr_style_share']:.1%}",
@@ -434,9 +493,12 @@ def build(
     tax = taxonomy or load_taxonomy()
     cands = read_sources(Path(sources_dir), tax, cfg.seed)
     items, dedup, removed = deduplicate(cands)
-    groups = group_items(items, cfg)
+    splits, groups, dropped = assign_with_extensions(items, tax, cfg)
+    removed += dropped
+    dedup["extension_items"] = sum(c.splits != SPLITS for c in items) - len(dropped)
+    dedup["extension_items_dropped"] = len(dropped)
     group_list = [[items[i].text for i in g] for g in groups if len(g) > 1]
-    records = to_records(assign_splits(items, groups, tax, cfg), tax)
+    records = to_records(splits, tax)
     stats = compute_stats(records, dedup, groups, len(cands), tax)
     out_dir = Path(out_dir)
     # "file:line" relative to the sources folder, so the output is the same in every checkout
@@ -554,6 +616,46 @@ def write_report(data_dir: Path, report_dir: Path, cfg: BuildConfig, up_to_date:
     return path
 
 
+def check_file(path: Path, sources_dir: Path, cfg: BuildConfig, tax: Taxonomy | None = None) -> tuple[Counter, list[str]]:
+    """Lint one source file against the others before a build: its labels per subtype, and its problems.
+
+    A problem names the line: a duplicate of an earlier line of the file or of an existing utterance,
+    a labelling conflict with one, or (for ``@splits`` data) an item so similar to a fixed-split item
+    that the build would drop it. Existing utterances are not quoted: writers of extension data stay
+    blind to the held-out splits.
+    """
+    tax = tax or load_taxonomy()
+    path = Path(path)
+    own = read_source_file(path, tax)
+    others = [c for c in read_sources(Path(sources_dir), tax, cfg.seed) if not c.where.startswith(str(path) + ":")
+              and Path(c.where.split(":", 1)[0]).resolve() != path.resolve()]
+    for c in own + others:
+        c.key = dedup_key(c.text)
+    first_own: dict[str, Candidate] = {}
+    other_by_key = {c.key: c for c in others}
+    problems: list[str] = []
+    for c in own:
+        line = c.where.rsplit(":", 1)[1]
+        if c.key in first_own:
+            problems.append(f"line {line}: {c.text!r} duplicates line {first_own[c.key].where.rsplit(':', 1)[1]}")
+            continue
+        first_own[c.key] = c
+        hit = other_by_key.get(c.key)
+        if hit is not None and hit.labels != c.labels:
+            problems.append(f"line {line}: {c.text!r} conflicts with an existing utterance labelled {list(hit.labels)}")
+        elif hit is not None:
+            problems.append(f"line {line}: {c.text!r} duplicates an existing utterance")
+    if not problems:
+        items, _, _ = deduplicate(others + own)
+        _, _, dropped = assign_with_extensions(items, tax, cfg)
+        for d in dropped:
+            if d["where"].startswith(str(path) + ":"):
+                problems.append(f"line {d['where'].rsplit(':', 1)[1]}: {d['text']!r} is too similar to an existing "
+                                f"utterance ({d['why'].split(' in ')[0].replace('similar to items', 'in a split it may not enter')}): the build drops it")
+    per_label = Counter(tax.primary_label(list(c.labels)) for c in own)
+    return per_label, problems
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m corpus.build_instruction_corpus", description=__doc__.split("\n\n")[0])
     p.add_argument("--sources", type=Path, default=DEFAULT_SOURCES_DIR, help="folder with *.txt and templates.toml")
@@ -564,8 +666,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--card", type=Path, default=None, help="data card to refresh (default: corpus/DATA_CARD.md when --out is the default)")
     p.add_argument("--check", action="store_true", help="write nothing to --out; exit 1 if its files differ from a fresh build")
     p.add_argument("--report", type=Path, default=None, metavar="DIR", help="also write a Markdown + PNG report of the corpus into DIR")
+    p.add_argument("--check-file", type=Path, default=None, metavar="FILE",
+                   help="lint one source file against the others (duplicates, conflicts, drops); writes nothing")
     a = p.parse_args(argv)
     cfg = BuildConfig(seed=a.seed, token_jaccard=a.token_jaccard, trigram_jaccard=a.trigram_jaccard)
+    if a.check_file is not None:
+        try:
+            per_label, problems = check_file(a.check_file, a.sources, cfg)
+        except (CorpusError, ValueError, OSError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"{a.check_file}: {sum(per_label.values())} utterances ({', '.join(f'{k} {v}' for k, v in sorted(per_label.items()))})")
+        for msg in problems:
+            print(f"{a.check_file}: {msg}")
+        print(f"{len(problems)} problem(s)")
+        return 1 if problems else 0
     card = a.card if a.card is not None else (DEFAULT_CARD if a.out.resolve() == DEFAULT_DATA_DIR.resolve() else None)
     try:
         if a.check:

@@ -48,7 +48,8 @@ def train(
     seed: int = typer.Option(0, "--seed"),
     log_every: Optional[int] = typer.Option(None, "--log-every", help="Validation line every N epochs (default 10 frozen, 1 finetune)."),
     min_coverage: float = typer.Option(0.95, "--min-coverage", help="Abstention thresholds keep at least this share of validation utterances."),
-    pool_layers: Optional[str] = typer.Option(None, "--pool-layers", help="Comma-separated encoder layers whose mean pools are concatenated (default 4,6; -1 = last)."),
+    pool_layers: Optional[str] = typer.Option(None, "--pool-layers", help="Comma-separated encoder layers whose mean pools are concatenated (default 1,2,3,4,5,6; -1 = last)."),
+    dropout: float = typer.Option(0.3, "--dropout", help="MLP dropout."),
 ) -> None:
     """Train the BERT + MLP instruction classifier (early stopping on the validation split)."""
     from nli_taxonomy.data import DataError, load_labeled_splits
@@ -66,7 +67,7 @@ def train(
         args = TrainingArguments(
             encoder=encoder, mode=mode.value, epochs=epochs, lr=lr, encoder_lr=encoder_lr, batch_size=batch_size,
             patience=patience, class_weights=class_weights, seed=seed, log_every=log_every, min_coverage=min_coverage,
-            **extra,
+            dropout=dropout, **extra,
         )
         tax = load_taxonomy()
         splits = load_labeled_splits(data, tax)

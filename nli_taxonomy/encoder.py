@@ -83,6 +83,11 @@ def load_tokenizer(path: Path, max_length: int = DEFAULT_MAX_LENGTH) -> "Tokeniz
 def tokenize(tokenizer: "Tokenizer", texts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """``(input_ids, attention_mask)`` int64 arrays padded to the longest text of the batch only."""
     encs = tokenizer.encode_batch(list(texts)) if len(texts) > 1 else [tokenizer.encode(texts[0])]
+    return pad_encodings(encs)
+
+
+def pad_encodings(encs: Sequence) -> tuple[np.ndarray, np.ndarray]:
+    """Tokenizer encodings -> ``(input_ids, attention_mask)``, padded to the longest of them."""
     width = max(len(e.ids) for e in encs)
     ids = np.zeros((len(encs), width), dtype=np.int64)
     mask = np.zeros((len(encs), width), dtype=np.int64)
@@ -97,6 +102,23 @@ def length_sorted_batches(tokenizer: "Tokenizer", texts: Sequence[str], batch_si
     lengths = np.array([len(e.ids) for e in tokenizer.encode_batch(list(texts))]) if texts else np.array([])
     order = np.argsort(lengths, kind="stable")
     return [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
+
+
+def token_budget_batches(lengths: Sequence[int], max_tokens: int, max_batch: int) -> list[np.ndarray]:
+    """Index batches in length order, each padding to at most ``max_tokens`` tokens (and ``max_batch`` rows).
+
+    Short utterances travel many to a call, long ones few: on CPU the cost of a call grows with
+    rows x padded length, so this keeps padding low without paying the per-call overhead per row.
+    """
+    lengths = np.asarray(lengths)
+    order = np.argsort(lengths, kind="stable")
+    batches, start = [], 0
+    for end in range(1, len(order) + 1):
+        nxt = end < len(order) and (end - start + 1) * lengths[order[end]] <= max_tokens and end - start < max_batch
+        if not nxt:
+            batches.append(order[start:end])
+            start = end
+    return batches
 
 
 def _mean_pool(hidden: "torch.Tensor", mask: "torch.Tensor") -> "torch.Tensor":

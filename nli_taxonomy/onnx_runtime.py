@@ -21,11 +21,11 @@ from typing import Sequence
 
 import numpy as np
 
-from nli_taxonomy.encoder import length_sorted_batches, load_tokenizer, tokenize
+from nli_taxonomy.encoder import load_tokenizer, pad_encodings, token_budget_batches, tokenize
 
 log = logging.getLogger("nli_taxonomy")
 OPSET = 17
-MICRO_BATCH = 16
+TOKEN_BUDGET = 160  # padded tokens per ONNX call (rows x longest); see OrtSentenceEncoder.embed
 
 
 def cache_root() -> Path:
@@ -160,11 +160,13 @@ class OrtSentenceEncoder:
         if len(texts) == 1:  # no padding at all for the live, one-utterance case
             ids, mask = tokenize(self.tokenizer, texts)
             return self.session.run(None, {"input_ids": ids, "attention_mask": mask})[0].astype(np.float32)
+        # Tokenise once; calls of <= TOKEN_BUDGET padded tokens in length order. Measured on the test
+        # split in chunks of 64, 2 threads: fixed micro-batches of 16 gave ~450-495 utt/s, a budget of
+        # 128-160 tokens ~530-590 (64 tokens: 446, 512: 495, 1024: 392).
+        encs = self.tokenizer.encode_batch(list(texts))
         out: list[np.ndarray | None] = [None] * len(texts)
-        # Length-sorted micro-batches of <= 16: padding costs more than the per-call overhead
-        # (measured on the test split: 64 -> 169 utt/s, 16 -> 398 utt/s on one thread).
-        for idx in length_sorted_batches(self.tokenizer, texts, min(batch_size, MICRO_BATCH)):
-            ids, mask = tokenize(self.tokenizer, [texts[i] for i in idx])
+        for idx in token_budget_batches([len(e.ids) for e in encs], TOKEN_BUDGET, batch_size):
+            ids, mask = pad_encodings([encs[i] for i in idx])
             vec = self.session.run(None, {"input_ids": ids, "attention_mask": mask})[0]
             for j, i in enumerate(idx):
                 out[int(i)] = vec[j]

@@ -41,7 +41,8 @@ class TrainingArguments:
     encoder_lr: float = 3e-5
     batch_size: int = 32
     weight_decay: float = 1e-4
-    dropout: float = 0.1
+    dropout: float = 0.3
+    """MLP dropout (0.3: +0.6 points over 0.1 on the 1,404-item validation split of corpus v2)."""
     hidden_sizes: list[int] = field(default_factory=lambda: [256, 128])
     class_weights: bool = True
     """Weight the softmax loss by inverse class frequency (balanced)."""
@@ -51,11 +52,12 @@ class TrainingArguments:
     """Stop after this many epochs without a better validation score (default: 30 frozen, 2 finetune)."""
     seed: int = 0
     max_length: int = DEFAULT_MAX_LENGTH
-    pool_layers: list[int] = field(default_factory=lambda: [4, 6])
+    pool_layers: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5, 6])
     """Encoder layers whose mean pools are concatenated as the sentence vector (0 = embeddings,
-    -1 = last). A middle layer next to the last keeps lexical cues (left/right, faster/slower) that
-    the last layer of a sentence-similarity model blurs (+3 points on the validation split; [4, 6] was
-    the best of [-1], [1|2|3|4, 6], [3, 5, 6], [0, 3, 6] there)."""
+    -1 = last). Lower layers keep lexical cues (left/right, faster/slower, not bad / not good) that
+    the last layer of a sentence-similarity model blurs. Corpus v1: [4, 6] was the best of [-1],
+    [1|2|3|4, 6], [3, 5, 6], [0, 3, 6] (+3 points over [-1]); corpus v2 (validation, 2 seeds, dropout 0.3):
+    [4, 6] 88.7%, [2, 4, 6] 89.7%, [1..6] 90.4%, [0..6] 90.1%."""
     min_coverage: float = 0.95
     """Abstention thresholds are the strictest that still act on this share of the validation split."""
     log_every: int | None = None

@@ -33,7 +33,7 @@ def _fail(msg: str) -> None:
 
 @rl_app.command("compare")
 def compare(
-    config: str = typer.Option("demo", help="smoke | demo | full | reference, or a JSON ExperimentConfig file."),
+    config: str = typer.Option("demo", help="smoke | demo | paper | full | reference, or a JSON ExperimentConfig file."),
     out: Path = typer.Option(..., help="Output folder (runs + REPORT.md); rerunning skips finished runs."),
     workers: int = typer.Option(2, help="Parallel worker processes."),
     ray: str = typer.Option(None, "--ray", help="Ray cluster address (e.g. auto or 127.0.0.1:6379) instead of local workers."),

@@ -184,8 +184,12 @@ def gain_summary(agg) -> list[str]:
     if base and "dyna_ppo_nli_text" in fl and "dyna_ppo_nli_voice" in fl:
         g_t = fl["dyna_ppo_nli_text"]["lap_completion_pct"]["mean"] - base["lap_completion_pct"]["mean"]
         g_v = fl["dyna_ppo_nli_voice"]["lap_completion_pct"]["mean"] - base["lap_completion_pct"]["mean"]
-        if g_t > 0:
+        text_sep = fl["dyna_ppo_nli_text"]["lap_completion_pct"]["lo"] > base["lap_completion_pct"]["hi"]
+        if g_t > 0 and text_sep:
             lines.append(f"- voice keeps {100 * g_v / g_t:.0f}% of the text channel's gain ({g_v:+.1f} vs {g_t:+.1f} points)")
+        elif g_t > 0:  # a share of a gain that is within the noise is a ratio of noise
+            lines.append(f"- the text channel's gain ({g_t:+.1f} points; voice {g_v:+.1f}) is within the seeds' noise "
+                         "(95% CIs overlap), so the voice/text share is not meaningful")
         else:
             lines.append(f"- no text-channel gain at the final budget ({g_t:+.1f} points; voice {g_v:+.1f}): "
                          "the voice/text share is undefined; see the budget table")

@@ -110,6 +110,19 @@ def test_onnx_matches_torch(trained):
     assert (int8.predict_scores(texts).probs.argmax(1) == ref.argmax(1)).mean() >= 0.9
 
 
+def test_token_budget_batches_cover_every_row_once_within_the_budget():
+    from nli_taxonomy.encoder import token_budget_batches
+
+    lengths = [5, 40, 7, 7, 200, 3, 12, 9, 9, 9, 30]
+    batches = token_budget_batches(lengths, max_tokens=32, max_batch=3)
+    flat = np.concatenate(batches)
+    assert sorted(flat.tolist()) == list(range(len(lengths)))
+    assert [lengths[i] for i in flat] == sorted(lengths)  # length order: padding stays small
+    for b in batches:
+        assert len(b) <= 3
+        assert len(b) == 1 or len(b) * max(lengths[i] for i in b) <= 32  # a lone long row still gets a call
+
+
 def test_finetune_mode_trains_and_saves_its_encoder(tiny_bert, tmp_path):
     ex = fixture_examples(TAX)
     args = tiny_args(tiny_bert, mode="finetune", epochs=25, encoder_lr=1e-3)

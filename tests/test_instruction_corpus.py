@@ -126,6 +126,52 @@ def test_builder_keeps_similar_items_in_one_split(tmp_path):
     assert split_of["your on the grass"] == split_of["you're on the grass"]
 
 
+def test_extension_data_never_moves_the_fixed_test_split(tmp_path):
+    """`@splits train validation` data is added without changing a byte of the test split; an extension
+    item that duplicates or resembles a held-out item is dropped, never put in training."""
+    src = tmp_path / "src"
+    src.mkdir()
+    base = [f"go left number {i}" for i in range(40)] + ["bear left at the fork please"]
+    (src / "turn_left.txt").write_text("\n".join(base) + "\n")
+    build(sources_dir=src, out_dir=tmp_path / "before", cfg=BuildConfig(seed=1))
+    before = load_instruction_records(tmp_path / "before")
+    held_out = before["test"][0].text
+    ext = ["@splits train validation", "@labels turn_left", held_out.upper() + "!", held_out + " now"]
+    ext += [f"swing it left thing {i} quickly" for i in range(20)]
+    (src / "v2.txt").write_text("\n".join(ext) + "\n")
+    stats = build(sources_dir=src, out_dir=tmp_path / "after", cfg=BuildConfig(seed=1))
+    after = load_instruction_records(tmp_path / "after")
+    assert (tmp_path / "after" / "test.jsonl").read_bytes() == (tmp_path / "before" / "test.jsonl").read_bytes()
+    assert all(r.text in {b.text for s in SPLITS for b in before[s]} for r in after["test"])
+    new_texts = {r.text for s in ("train", "validation") for r in after[s]} - {r.text for s in SPLITS for r in before[s]}
+    assert {f"swing it left thing {i} quickly" for i in range(20)} <= new_texts
+    assert held_out + " now" not in new_texts  # similar to a test item: dropped
+    assert stats["extension_items"] == 20 and stats["extension_items_dropped"] == 1
+    assert stats["near_duplicates_removed"] == 1  # the upper-cased copy of the held-out item
+
+
+def test_extension_directive_rejects_the_test_split(tmp_path, tax):
+    p = tmp_path / "v2.txt"
+    p.write_text("@splits train test\n@labels stop\nbrake\n")
+    with pytest.raises(CorpusError, match=r"v2\.txt:1: @splits .*test split is fixed"):
+        read_source_file(p, tax)
+
+
+def test_check_file_lints_without_quoting_existing_utterances(tmp_path, capsys):
+    from corpus.build_instruction_corpus import main
+
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "turn_left.txt").write_text("\n".join(f"go left number {i}" for i in range(30)) + "\nsecret held out words\n")
+    (src / "v2.txt").write_text("@splits train validation\n@labels turn_left\nnew wording here\nnew wording here\n"
+                                "secret held out words | stop\n")
+    assert main(["--sources", str(src), "--check-file", str(src / "v2.txt")]) == 1
+    out = capsys.readouterr().out
+    assert "line 4: 'new wording here' duplicates line 3" in out
+    assert "line 5: 'secret held out words' conflicts with an existing utterance labelled ['turn_left']" in out
+    assert out.count("secret held out words") == 1  # only the file's own line is quoted
+
+
 def test_builder_rejects_a_labelling_conflict(tmp_path):
     src = tmp_path / "src"
     src.mkdir()
