@@ -67,10 +67,13 @@ def test_size_and_every_subtype_covered(records, tax):
 
 
 def test_split_shares_are_about_70_15_15(records):
+    """The fixed corpus splits 70/15/15; extension data (train/validation only) splits 70:15 between those two."""
+    stats = json.loads((DEFAULT_DATA_DIR / "stats.json").read_text())
     n = sum(len(records[s]) for s in SPLITS)
-    assert abs(len(records["train"]) / n - 0.70) < 0.03
-    assert abs(len(records["validation"]) / n - 0.15) < 0.03
-    assert abs(len(records["test"]) / n - 0.15) < 0.03
+    n_fixed = n - stats["extension_items"]
+    assert abs(len(records["test"]) / n_fixed - 0.15) < 0.03
+    tv = len(records["train"]) + len(records["validation"])
+    assert abs(len(records["train"]) / tv - 0.70 / 0.85) < 0.03
 
 
 def test_no_normalised_text_in_two_splits(records):
