@@ -100,12 +100,14 @@ def _pressed(d, label):
     return d.execute_script(f"return document.querySelector('.label-btn[data-label={label}]').getAttribute('aria-pressed')") == "true"
 
 
-def _agreement(d):
+def _agreement(d, expect):
+    """The agreement tab's pair table once it shows ``expect`` (it re-renders after each fetch: read it in JS,
+    so a replaced element is never a stale reference)."""
     from selenium.webdriver.common.by import By
 
     d.find_element(By.ID, "tab-agreement").click()
-    _wait(lambda: d.find_elements(By.CSS_SELECTOR, "#pairs"), what="agreement table")
-    text = d.find_element(By.ID, "pairs").text
+    read = "const e = document.getElementById('pairs'); return e ? e.innerText : '';"
+    text = _wait(lambda: (lambda t: t if expect in t else "")(d.execute_script(read)), what=f"agreement table with {expect!r}")
     d.find_element(By.ID, "tab-annotate").click()
     return text
 
@@ -153,7 +155,7 @@ def test_label_play_reload_second_annotator(server, driver, tmp_path):
     _wait(lambda: d.execute_script("return document.body.dataset.ready === '1'"), what="app ready after reload")
     assert d.find_element(By.ID, "item-id").text == first
     assert _pressed(d, "stop") and _pressed(d, "causal") and "1/4 labeled" in d.find_element(By.ID, "progress-text").text
-    assert "needs two annotators" in _agreement(d)
+    assert "needs two annotators" in _agreement(d, "needs two annotators")
 
     # a second annotator on the same item: first disagrees, then agrees; the agreement follows
     d.find_element(By.ID, "change-name").click()
@@ -162,13 +164,13 @@ def test_label_play_reload_second_annotator(server, driver, tmp_path):
     _wait(lambda: d.find_element(By.ID, "item-id").text == first and not _pressed(d, "stop"), what="ben's view of the item")
     _press(d, keys["good"])
     _wait(lambda: session.store.current()[first].get("ben") is not None, what="ben's label stored")
-    row = _agreement(d)
+    row = _agreement(d, "0.000")
     assert "ana / ben" in row and "0.000" in row  # 1 item, they disagree
     _press(d, keys["good"])  # toggle off
     _wait(lambda: "ben" not in session.store.current()[first], what="ben's label cleared")
     _press(d, keys["stop"])
     _wait(lambda: session.store.current()[first].get("ben") is not None, what="ben agrees")
-    row = _agreement(d)
+    row = _agreement(d, "1.000")
     assert "ana / ben" in row and "1.000" in row
 
     # same primary label but ana also said Causal: the item is listed in the disagreements view
