@@ -627,8 +627,8 @@ def check_file(path: Path, sources_dir: Path, cfg: BuildConfig, tax: Taxonomy | 
     tax = tax or load_taxonomy()
     path = Path(path)
     own = read_source_file(path, tax)
-    others = [c for c in read_sources(Path(sources_dir), tax, cfg.seed) if not c.where.startswith(str(path) + ":")
-              and Path(c.where.split(":", 1)[0]).resolve() != path.resolve()]
+    others = [c for c in read_sources(Path(sources_dir), tax, cfg.seed)
+              if Path(c.where.split(":", 1)[0]).resolve() != path.resolve()]
     for c in own + others:
         c.key = dedup_key(c.text)
     first_own: dict[str, Candidate] = {}
@@ -651,7 +651,7 @@ def check_file(path: Path, sources_dir: Path, cfg: BuildConfig, tax: Taxonomy | 
         for d in dropped:
             if d["where"].startswith(str(path) + ":"):
                 problems.append(f"line {d['where'].rsplit(':', 1)[1]}: {d['text']!r} is too similar to an existing "
-                                f"utterance ({d['why'].split(' in ')[0].replace('similar to items', 'in a split it may not enter')}): the build drops it")
+                                "utterance in a split it may not enter: the build drops it")
     per_label = Counter(tax.primary_label(list(c.labels)) for c in own)
     return per_label, problems
 
