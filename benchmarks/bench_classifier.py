@@ -128,10 +128,14 @@ def main() -> None:
         result["training"] = {
             "mode": args.mode, "pool_layers": args.pool_layers, "wall_s": wall, "embed_s": res.embed_seconds,
             "mlp_epochs_s": res.train_seconds, "epochs_run": res.epochs_run, "best_epoch": res.best_epoch,
-            "val_accuracy": res.val_accuracy,
+            "val_accuracy": res.val_accuracy, "heads": args.ensemble, "head_val_accuracy": res.member_val_accuracy,
+            "same_as_shipped": bool(all(
+                (clf.head_weights[k] == shipped.head_weights[k]).all() for k in shipped.head_weights
+            )),
         }
-        print(f"training ({args.mode}): {wall:.1f} s wall ({res.embed_seconds:.1f} s sentence vectors, "
-              f"{res.train_seconds:.1f} s for {res.epochs_run} MLP epochs)", file=sys.stderr)
+        print(f"training ({args.mode}, {args.ensemble} heads): {wall:.1f} s wall ({res.embed_seconds:.1f} s sentence vectors, "
+              f"{res.train_seconds:.1f} s for the heads, <= {res.epochs_run} epochs each); "
+              f"identical to the shipped model: {result['training']['same_as_shipped']}", file=sys.stderr)
 
     result["machine"]["load_avg_1m_end"] = os.getloadavg()[0]
     out = Path(a.out)

@@ -50,6 +50,7 @@ def train(
     min_coverage: float = typer.Option(0.95, "--min-coverage", help="Abstention thresholds keep at least this share of validation utterances."),
     pool_layers: Optional[str] = typer.Option(None, "--pool-layers", help="Comma-separated encoder layers whose mean pools are concatenated (default 1,2,3,4,5,6; -1 = last)."),
     dropout: float = typer.Option(0.3, "--dropout", help="MLP dropout."),
+    ensemble: Optional[int] = typer.Option(None, "--ensemble", help="MLP heads averaged on the same BERT vectors (default 4 frozen, 1 finetune)."),
 ) -> None:
     """Train the BERT + MLP instruction classifier (early stopping on the validation split)."""
     from nli_taxonomy.data import DataError, load_labeled_splits
@@ -67,7 +68,7 @@ def train(
         args = TrainingArguments(
             encoder=encoder, mode=mode.value, epochs=epochs, lr=lr, encoder_lr=encoder_lr, batch_size=batch_size,
             patience=patience, class_weights=class_weights, seed=seed, log_every=log_every, min_coverage=min_coverage,
-            dropout=dropout, **extra,
+            dropout=dropout, ensemble=ensemble, **extra,
         )
         tax = load_taxonomy()
         splits = load_labeled_splits(data, tax)
@@ -90,8 +91,9 @@ def train(
     history = [vars(e) for e in res.history]
     (out / "history.json").write_text(json.dumps(history, indent=1) + "\n", encoding="utf-8")
     typer.echo(
-        f"best epoch {res.best_epoch}/{res.epochs_run}: val_accuracy {res.val_accuracy:.4f}; "
-        f"abstain below {clf.config.threshold:.2f} (margin {clf.config.margin:.2f}); "
+        f"best epoch {res.best_epoch}/{res.epochs_run}: val_accuracy {res.val_accuracy:.4f}"
+        + (f" (heads {', '.join(f'{a:.4f}' for a in res.member_val_accuracy)})" if len(res.member_val_accuracy) > 1 else "")
+        + f"; abstain below {clf.config.threshold:.2f} (margin {clf.config.margin:.2f}); "
         f"embed {res.embed_seconds:.1f}s + train {res.train_seconds:.1f}s",
         err=True,
     )
@@ -103,6 +105,7 @@ def evaluate(
     data: Optional[str] = typer.Option(None, "--data", help="Labelled data (default: the shipped corpus)."),
     split: str = typer.Option("test", "--split", help="Split to score (a single file is scored whole)."),
     folds: int = typer.Option(0, "--folds", help="K >= 2: add K-fold cross-validation on train+validation (retrains per fold)."),
+    fold_heads: Optional[int] = typer.Option(None, "--fold-heads", help="MLP heads per CV fold model (default: as many as the model has; fewer = faster CV)."),
     out: Path = typer.Option(Path("reports/classifier"), "--out", "-o", help="Report folder (REPORT.md, report.json, PNGs)."),
     baselines: bool = typer.Option(True, "--baselines/--no-baselines", help="Also score TF-IDF+LR and keyword rules."),
     n_boot: int = typer.Option(1000, "--n-boot", help="Bootstrap resamples for the 95% intervals."),
@@ -117,14 +120,16 @@ def evaluate(
 
     if folds == 1 or folds < 0:
         _fail(f"--folds must be 0 (off) or >= 2, got {folds}")
+    if fold_heads is not None and fold_heads < 1:
+        _fail(f"--fold-heads must be >= 1, got {fold_heads}")
     try:
-        report = run_evaluation(model, data, split, folds=folds, baselines=baselines, n_boot=n_boot, seed=seed, backend=backend.value)
+        report = run_evaluation(model, data, split, folds=folds, fold_heads=fold_heads, baselines=baselines, n_boot=n_boot, seed=seed, backend=backend.value)
     except (ModelLoadError, DataError, ValueError) as e:
         _fail(str(e))
     invoked_as_cli = bool(sys.argv) and Path(sys.argv[0]).name in ("nli", "cli.py", "__main__.py")
     report["command"] = " ".join(["nli", *sys.argv[1:]]) if invoked_as_cli else None
     report["config"] = {"model": str(model) if model else None, "data": data, "split": split, "folds": folds,
-                        "baselines": baselines, "n_boot": n_boot, "seed": seed, "backend": backend.value}
+                        "fold_heads": fold_heads, "baselines": baselines, "n_boot": n_boot, "seed": seed, "backend": backend.value}
     md = write_report(report, out)
     for name, r in report["results"].items():
         typer.echo(

@@ -37,6 +37,7 @@ def run_evaluation(
     *,
     taxonomy: Taxonomy | None = None,
     folds: int = 0,
+    fold_heads: int | None = None,
     baselines: bool = True,
     baseline_train: Any = None,
     n_boot: int = 1000,
@@ -50,6 +51,8 @@ def run_evaluation(
         split: the split to score (a single-file source is scored whole).
         folds: ``K >= 2`` adds K-fold cross-validation on train + validation of ``data``, retraining
             the classifier (with its saved training arguments) and the baselines per fold.
+        fold_heads: MLP heads per fold model (default: the model's own ensemble size); fewer make
+            CV faster but score a smaller ensemble than the one evaluated on ``split``.
         baselines: also score TF-IDF + logistic regression and the keyword rules.
         baseline_train: where the TF-IDF baseline learns from (default: ``data``'s train split, else
             the shipped corpus's).
@@ -90,6 +93,7 @@ def run_evaluation(
             "path": str(getattr(model, "name", None) or model or "default (shipped)"),
             "encoder": cfg.encoder,
             "mode": cfg.mode,
+            "ensemble_size": cfg.ensemble_size,
             "taxonomy": f"{cfg.taxonomy_name} {cfg.taxonomy_version}",
             "seed": cfg.seed,
             "threshold": cfg.threshold,
@@ -105,9 +109,12 @@ def run_evaluation(
     if folds:
         if "train" not in splits or "validation" not in splits:
             raise ValueError(f"--folds needs data with train and validation splits; {data or 'corpus'} has {list(splits)}")
+        fold_args = _training_args_of(clf)
+        if fold_heads is not None:
+            fold_args = dataclasses.replace(fold_args, ensemble=fold_heads)
         report["cv"] = run_cross_validation(
             LabeledExamples.concat([splits["train"], splits["validation"]], "train+validation"),
-            tax, _training_args_of(clf), folds, seed=seed, baselines=baselines,
+            tax, fold_args, folds, seed=seed, baselines=baselines,
         )
     return report
 
@@ -138,4 +145,4 @@ def run_cross_validation(
     models = {MODEL_NAME: cross_validate(examples, taxonomy, fit_mlp, k, seed)}
     if baselines:
         models["tfidf_logreg"] = cross_validate(examples, taxonomy, fit_tfidf, k, seed)
-    return {"k": k, "n": len(examples), "models": models}
+    return {"k": k, "n": len(examples), "heads": args.ensemble, "models": models}

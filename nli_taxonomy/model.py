@@ -62,6 +62,8 @@ class ClassifierConfig:
     embedding_dim: int = 384
     hidden_sizes: list[int] = field(default_factory=lambda: [256, 128])
     dropout: float = 0.1
+    ensemble_size: int = 1
+    """Independent MLP heads on the same sentence vectors; their probabilities are averaged."""
     pool_layers: list[int] = field(default_factory=lambda: [-1])
     """Encoder layers whose mean-pooled token vectors are concatenated (-1 = last; 0 = embeddings)."""
     normalize: bool = True
@@ -83,6 +85,8 @@ class ClassifierConfig:
             raise ValueError(f"mode must be 'frozen' or 'finetune', got {self.mode!r}")
         if len(self.hidden_sizes) != 2:
             raise ValueError(f"the paper's MLP has three layers (two hidden sizes), got hidden_sizes={self.hidden_sizes}")
+        if self.ensemble_size < 1:
+            raise ValueError(f"ensemble_size must be >= 1, got {self.ensemble_size}")
         if len(set(self.label_names)) != len(self.label_names) or len(self.label_names) < 2:
             raise ValueError(f"label_names must be >= 2 distinct ids, got {self.label_names}")
 
@@ -107,8 +111,15 @@ class ClassifierConfig:
         return cls(label_names=taxonomy.label_names, taxonomy_name=taxonomy.name, taxonomy_version=taxonomy.version, **kw)
 
 
-def build_head(config: ClassifierConfig) -> "torch.nn.Module":
-    """The three-layer MLP (two hidden layers + output) with a parallel multi-label output layer."""
+def build_head(config: ClassifierConfig, generator: "torch.Generator | None" = None) -> "torch.nn.Module":
+    """One three-layer MLP (two hidden layers + output) with a parallel multi-label output layer.
+
+    ``generator`` drives its initialisation and dropout masks (default: torch's global RNG), so
+    ensemble members trained side by side in threads stay deterministic. An ensemble is K of these,
+    trained independently; their weights are stacked on a leading axis only when saved.
+    """
+    import math
+
     import torch
     from torch import nn
 
@@ -122,9 +133,20 @@ def build_head(config: ClassifierConfig) -> "torch.nn.Module":
             self.fc2 = nn.Linear(h1, h2)
             self.out = nn.Linear(h2, n)  # softmax: the primary label
             self.out_multi = nn.Linear(h2, n)  # sigmoid: every label
-            self.drop = nn.Dropout(config.dropout)
+            self.p = config.dropout
             self.normalize = config.normalize
             self.blocks = len(config.pool_layers)
+            with torch.no_grad():  # nn.Linear's default init, drawn from ``generator``
+                for layer in (self.fc1, self.fc2, self.out, self.out_multi):
+                    bound = 1.0 / math.sqrt(layer.in_features)
+                    layer.weight.uniform_(-bound, bound, generator=generator)
+                    layer.bias.uniform_(-bound, bound, generator=generator)
+
+        def drop(self, h: torch.Tensor) -> torch.Tensor:
+            if not self.training or self.p == 0:
+                return h
+            keep = torch.empty_like(h).bernoulli_(1.0 - self.p, generator=generator)
+            return h * keep / (1.0 - self.p)
 
         def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             if self.normalize:  # per pooled layer
@@ -136,6 +158,13 @@ def build_head(config: ClassifierConfig) -> "torch.nn.Module":
     return MLPHead()
 
 
+def stack_heads(members: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The saved layout of an ensemble: each tensor of the K members stacked on a new axis 0."""
+    if len(members) == 1:
+        return dict(members[0])
+    return {k: np.stack([m[k] for m in members]) for k in members[0]}
+
+
 def _softmax(z: np.ndarray) -> np.ndarray:
     z = z - z.max(axis=-1, keepdims=True)
     e = np.exp(z)
@@ -145,16 +174,25 @@ def _softmax(z: np.ndarray) -> np.ndarray:
 def head_forward_numpy(
     w: dict[str, np.ndarray], x: np.ndarray, normalize: bool, blocks: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The head in numpy (eval mode): ``(softmax probabilities, sigmoid probabilities)``."""
+    """The head in numpy (eval mode): ``(softmax probabilities, sigmoid probabilities)``.
+
+    Stacked ensemble weights (a leading member axis) give the mean of the members' probabilities.
+    """
     x = x.astype(np.float32, copy=False)
     if normalize:
         xb = x.reshape(x.shape[0], blocks, -1)
         x = (xb / np.maximum(np.linalg.norm(xb, axis=-1, keepdims=True), 1e-12)).reshape(x.shape[0], -1)
-    h = np.maximum(x @ w["fc1.weight"].T + w["fc1.bias"], 0.0)
-    h = np.maximum(h @ w["fc2.weight"].T + w["fc2.bias"], 0.0)
-    logits = h @ w["out.weight"].T + w["out.bias"]
-    multi = h @ w["out_multi.weight"].T + w["out_multi.bias"]
-    return _softmax(logits), 0.5 * (1.0 + np.tanh(0.5 * multi))  # sigmoid without exp overflow
+    if w["fc1.weight"].ndim == 2:
+        h = np.maximum(x @ w["fc1.weight"].T + w["fc1.bias"], 0.0)
+        h = np.maximum(h @ w["fc2.weight"].T + w["fc2.bias"], 0.0)
+        logits = h @ w["out.weight"].T + w["out.bias"]
+        multi = h @ w["out_multi.weight"].T + w["out_multi.bias"]
+        return _softmax(logits), 0.5 * (1.0 + np.tanh(0.5 * multi))  # sigmoid without exp overflow
+    h = np.maximum(np.einsum("nd,khd->knh", x, w["fc1.weight"]) + w["fc1.bias"][:, None], 0.0)
+    h = np.maximum(np.einsum("knd,khd->knh", h, w["fc2.weight"]) + w["fc2.bias"][:, None], 0.0)
+    logits = np.einsum("knd,khd->knh", h, w["out.weight"]) + w["out.bias"][:, None]
+    multi = np.einsum("knd,khd->knh", h, w["out_multi.weight"]) + w["out_multi.bias"][:, None]
+    return _softmax(logits).mean(0), (0.5 * (1.0 + np.tanh(0.5 * multi))).mean(0)
 
 
 @dataclass
@@ -354,6 +392,8 @@ def load_head_weights(path: Path, config: ClassifierConfig) -> dict[str, np.ndar
         "out_multi.weight": (n, h2),
         "out_multi.bias": (n,),
     }
+    if config.ensemble_size > 1:
+        want = {k: (config.ensemble_size, *shape) for k, shape in want.items()}
     for k, shape in want.items():
         if k not in w:
             raise ModelLoadError(f"{path}: tensor {k!r} missing")

@@ -32,12 +32,32 @@ def cache_root() -> Path:
     return Path(os.environ.get("NLI_COACH_CACHE", Path.home() / ".cache" / "nli-coach")).expanduser()
 
 
-def encoder_fingerprint(encoder_dir: Path, pool_layers: Sequence[int] = (-1,)) -> str:
-    """A key that changes when the encoder's weights change (path, size and mtime of the safetensors)."""
+_WEIGHT_DIGESTS: dict[tuple[str, int, int], str] = {}
+
+
+def weights_digest(encoder_dir: Path) -> str:
+    """SHA-256 of the encoder's ``model.safetensors`` (memoised per path, size and mtime)."""
     w = (encoder_dir / "model.safetensors").resolve()
     st = w.stat()
+    key = (str(w), st.st_size, st.st_mtime_ns)
+    if key not in _WEIGHT_DIGESTS:
+        h = hashlib.sha256()
+        with open(w, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        _WEIGHT_DIGESTS[key] = h.hexdigest()
+    return _WEIGHT_DIGESTS[key]
+
+
+def encoder_fingerprint(encoder_dir: Path, pool_layers: Sequence[int] = (-1,)) -> str:
+    """A key that changes when the encoder's weights or pooling change, and only then.
+
+    It hashes the weights' content, not their path: every checkout and virtual environment with the
+    same encoder shares one ONNX export and one sentence-vector cache (a path key made each fresh
+    clone recompute its vectors, and, before vectors were batch-invariant, train a different model).
+    """
     layers = ",".join(str(int(i)) for i in pool_layers)
-    return hashlib.sha1(f"{w}|{st.st_size}|{st.st_mtime_ns}|opset{OPSET}|pool{layers}".encode()).hexdigest()[:16]
+    return hashlib.sha1(f"{weights_digest(encoder_dir)}|opset{OPSET}|pool{layers}".encode()).hexdigest()[:16]
 
 
 def onnx_path(encoder_dir: Path, quantize: bool, pool_layers: Sequence[int] = (-1,)) -> Path:

@@ -143,7 +143,8 @@ def render_markdown(report: dict[str, Any]) -> str:
     m, d = report.get("model", {}), report.get("data", {})
     L = [f"# Instruction classifier report: `{name}`", ""]
     L.append(f"- model: `{m.get('path', '?')}` (encoder `{m.get('encoder', '?')}`, mode `{m.get('mode', '?')}`, "
-             f"taxonomy {m.get('taxonomy', '?')}, seed {m.get('seed', '?')})")
+             + (f"{m['ensemble_size']} MLP heads averaged, " if m.get("ensemble_size", 1) > 1 else "")
+             + f"taxonomy {m.get('taxonomy', '?')}, seed {m.get('seed', '?')})")
     L.append(f"- data: `{d.get('source', '?')}`, split `{d.get('split', '?')}`, {main['n']} utterances")
     if m.get("backend"):
         L.append(f"- inference backend: {m['backend']}")
@@ -182,7 +183,10 @@ def render_markdown(report: dict[str, Any]) -> str:
     L += ["", "## Confusion matrix", "", "![confusion](confusion_matrix.png)", ""]
     cv = report.get("cv")
     if cv:
+        heads, own = cv.get("heads", 1), report.get("model", {}).get("ensemble_size", 1)
         L += [f"## {cv['k']}-fold cross-validation (train + validation, {cv['n']} utterances; retrained per fold)", "",
+              f"Each fold model averages {heads} MLP head{'s' if heads != 1 else ''}"
+              + (f"; the model scored above has {own}." if own != heads else "."), "",
               "| model | accuracy | macro-F1 | command accuracy |", "|---|---|---|---|"]
         for n, c in cv["models"].items():
             s = c["summary"]

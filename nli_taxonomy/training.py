@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -20,7 +21,7 @@ import numpy as np
 
 from nli_taxonomy.data import LabeledExamples
 from nli_taxonomy.encoder import BUNDLED_MINILM, DEFAULT_MAX_LENGTH, encoder_hidden_size, resolve_encoder
-from nli_taxonomy.model import ClassifierConfig, InstructionClassifier, build_head
+from nli_taxonomy.model import ClassifierConfig, InstructionClassifier, build_head, stack_heads
 from nli_taxonomy.taxonomy import Taxonomy
 
 log = logging.getLogger("nli_taxonomy")
@@ -44,6 +45,11 @@ class TrainingArguments:
     dropout: float = 0.3
     """MLP dropout (0.3: +0.6 points over 0.1 on the 1,404-item validation split of corpus v2)."""
     hidden_sizes: list[int] = field(default_factory=lambda: [256, 128])
+    ensemble: int | None = None
+    """Independent MLP heads (own init, shuffling, dropout and early stopping) trained side by side
+    on the same frozen vectors, one per core; the model averages their probabilities. Default 4
+    frozen, 1 finetune. Corpus v2 validation, 7 seeds: one head 90.3% on average, 2 heads 90.8%,
+    3 91.2%, 4 91.5%, 5 91.5%; on 2 cores 4 heads train in ~3 min, 5 need a third round (~5 min)."""
     class_weights: bool = True
     """Weight the softmax loss by inverse class frequency (balanced)."""
     multilabel_weight: float = 0.5
@@ -71,6 +77,11 @@ class TrainingArguments:
         self.lr = self.lr if self.lr is not None else 1e-3
         self.patience = self.patience if self.patience is not None else (30 if frozen else 2)
         self.log_every = self.log_every if self.log_every is not None else (10 if frozen else 1)
+        self.ensemble = self.ensemble if self.ensemble is not None else (4 if frozen else 1)
+        if self.ensemble < 1:
+            raise ValueError(f"ensemble must be >= 1, got {self.ensemble}")
+        if not frozen and self.ensemble != 1:
+            raise ValueError("an ensemble of heads needs the frozen encoder (mode='frozen'); fine-tuning trains one head")
         if not self.pool_layers:
             raise ValueError("pool_layers must name at least one encoder layer")
         for name in ("epochs", "batch_size", "patience", "log_every", "max_length"):
@@ -86,29 +97,43 @@ class TrainingArguments:
 
 @dataclass
 class EpochLog:
+    """One epoch of one head (``member``: its index in the ensemble)."""
+
     epoch: int
     train_loss: float
     val_loss: float
     val_accuracy: float
     best: bool
     seconds: float
+    member: int = 0
 
 
 @dataclass
 class TrainResult:
     best_epoch: int
+    """The best epoch of a single head; of an ensemble, the latest of its heads' best epochs."""
     epochs_run: int
     train_seconds: float
     embed_seconds: float
     history: list[EpochLog]
+    """Every epoch of every head (see ``EpochLog.member``)."""
     val_accuracy: float
+    """Validation accuracy of the saved model (an ensemble: of its averaged probabilities)."""
+    member_val_accuracy: list[float] = field(default_factory=list)
+    member_best_epochs: list[int] = field(default_factory=list)
 
 
 class EmbeddingCache:
-    """Sentence vectors of a frozen encoder, computed once per distinct text (PyTorch, fp32).
+    """Sentence vectors of a frozen encoder, computed once per distinct text.
+
+    Each text is encoded on its own, with no padding: its vector then depends on the text alone,
+    not on which other texts it was batched with (padding shapes move float results by ~1e-6, which
+    MLP training amplified into +-1 point of test accuracy between checkouts), and it is exactly the
+    vector the plug-in computes when it interprets that one utterance. ONNX Runtime does this at
+    ~4 ms a text (PyTorch, the fallback without onnx/onnxruntime, at ~30 ms).
 
     With ``persist=True`` the vectors are also kept on disk under ``$NLI_COACH_CACHE/embeddings``
-    (an ``.npz`` of texts and float32 vectors, keyed by the encoder's weights, pooling and
+    (an ``.npz`` of texts and float32 vectors, keyed by the encoder's weight content, pooling and
     max_length), so ``nli train`` followed by ``nli evaluate --folds`` encodes each utterance once.
     """
 
@@ -116,24 +141,23 @@ class EmbeddingCache:
         self,
         encoder: str | Path = BUNDLED_MINILM,
         max_length: int = DEFAULT_MAX_LENGTH,
-        batch_size: int = 64,
         pool_layers: Sequence[int] = (-1,),
         persist: bool = True,
+        progress: bool = True,
     ):
         self.encoder_dir = resolve_encoder(encoder)
         self.max_length = max_length
         self.pool_layers = tuple(pool_layers)
-        self.batch_size = batch_size
+        self.progress = progress
         self._vectors: dict[str, np.ndarray] = {}
-        self._module = None
-        self._tokenizer = None
+        self._encode_one: Callable[[str], np.ndarray] | None = None
         self.seconds = 0.0
         self.path: Path | None = None
         if persist:
             from nli_taxonomy.onnx_runtime import cache_root, encoder_fingerprint
 
             key = encoder_fingerprint(self.encoder_dir, self.pool_layers)
-            self.path = cache_root() / "embeddings" / f"{key}-len{max_length}.npz"
+            self.path = cache_root() / "embeddings" / f"{key}-len{max_length}-single.npz"
             self._load()
 
     def _load(self) -> None:
@@ -164,29 +188,53 @@ class EmbeddingCache:
             if os.path.exists(tmp):
                 os.remove(tmp)
 
+    def _encoder(self) -> Callable[[str], np.ndarray]:
+        if self._encode_one is None:
+            try:
+                from nli_taxonomy.onnx_runtime import OrtSentenceEncoder
+
+                ort = OrtSentenceEncoder(self.encoder_dir, max_length=self.max_length, pool_layers=self.pool_layers)
+                self._encode_one = lambda t: ort.embed([t])[0]
+            except (ImportError, RuntimeError) as e:
+                log.warning("ONNX Runtime unavailable (%s); encoding with PyTorch (slower)", e)
+                import torch
+
+                from nli_taxonomy.encoder import build_sentence_encoder, load_tokenizer, tokenize
+
+                module = build_sentence_encoder(self.encoder_dir, self.pool_layers)
+                tok = load_tokenizer(self.encoder_dir, self.max_length)
+
+                def one(t: str) -> np.ndarray:
+                    with torch.inference_mode():
+                        ids, mask = tokenize(tok, [t])
+                        return module(torch.from_numpy(ids), torch.from_numpy(mask))[0].float().numpy()
+
+                self._encode_one = one
+        return self._encode_one
+
     def __call__(self, texts: Sequence[str]) -> np.ndarray:
         missing = list(dict.fromkeys(t for t in texts if t not in self._vectors))
         if missing:
-            from nli_taxonomy.encoder import build_sentence_encoder, embed_torch, load_tokenizer
+            from tqdm import tqdm
 
             t0 = time.perf_counter()
-            if self._module is None:
-                self._module = build_sentence_encoder(self.encoder_dir, self.pool_layers)
-                self._tokenizer = load_tokenizer(self.encoder_dir, self.max_length)
-            vecs = embed_torch(self._module, self._tokenizer, missing, self.batch_size)
-            self._vectors.update(zip(missing, vecs))
-            self.seconds += time.perf_counter() - t0
-            self._save()
+            encode = self._encoder()
+            try:
+                for t in tqdm(missing, desc="sentence vectors", unit="utt", disable=None if self.progress else True, file=sys.stderr, leave=False):
+                    self._vectors[t] = encode(t).astype(np.float32)
+            finally:  # an interrupted run keeps what it computed
+                self.seconds += time.perf_counter() - t0
+                self._save()
         if not texts:
             return np.zeros((0, encoder_hidden_size(self.encoder_dir) * len(self.pool_layers)), np.float32)
         return np.stack([self._vectors[t] for t in texts])
 
 
-def _print_epoch(e: EpochLog, total: int) -> None:
+def _print_epoch(e: EpochLog, total: int, members: int = 1) -> None:
     from tqdm import tqdm
 
     tqdm.write(
-        f"epoch {e.epoch:>3}/{total}  train_loss {e.train_loss:.4f}  val_loss {e.val_loss:.4f}  "
+        (f"head {e.member}  " if members > 1 else "") + f"epoch {e.epoch:>3}/{total}  train_loss {e.train_loss:.4f}  val_loss {e.val_loss:.4f}  "
         f"val_acc {e.val_accuracy:.4f}{'  *best' if e.best else ''}",
         file=sys.stderr,
     )
@@ -219,7 +267,7 @@ def train_classifier(
         args: hyperparameters (default :class:`TrainingArguments`).
         embeddings: a shared :class:`EmbeddingCache` (frozen mode), so repeated runs encode once.
         on_epoch: called with each :class:`EpochLog` (default: a line every ``args.log_every`` epochs).
-        progress: show a tqdm progress bar.
+        progress: show tqdm progress bars.
     """
     import torch
 
@@ -237,6 +285,7 @@ def train_classifier(
         pool_layers=list(args.pool_layers),
         hidden_sizes=list(args.hidden_sizes),
         dropout=args.dropout,
+        ensemble_size=args.ensemble,
         max_length=args.max_length,
         seed=args.seed,
         training=dataclasses.asdict(args),
@@ -245,48 +294,149 @@ def train_classifier(
     y_tr, y_va = train.label_indices(taxonomy), validation.label_indices(taxonomy)
     m_tr, m_va = train.multi_hot(taxonomy), validation.multi_hot(taxonomy)
     weights = torch.from_numpy(class_weight_vector(y_tr, n_labels)) if args.class_weights else None
-    ce = torch.nn.CrossEntropyLoss(weight=weights)
-    bce = torch.nn.BCEWithLogitsLoss()
-    head = build_head(config)
-    gen = torch.Generator().manual_seed(args.seed)
-    log_fn = on_epoch or (lambda e: (e.best or e.epoch % args.log_every == 0 or e.epoch == 1) and _print_epoch(e, args.epochs))
+    log_fn = on_epoch or (
+        lambda e: (e.best or e.epoch % args.log_every == 0 or e.epoch == 1) and _print_epoch(e, args.epochs, args.ensemble)
+    )
+    data = _Data(encoder_dir, train, validation, y_tr, y_va, m_tr, m_va)
 
     t_embed = 0.0
     if args.mode == "frozen":
-        cache = embeddings if embeddings is not None else EmbeddingCache(encoder_dir, args.max_length, pool_layers=args.pool_layers)
+        cache = embeddings if embeddings is not None else EmbeddingCache(encoder_dir, args.max_length, pool_layers=args.pool_layers, progress=progress)
         if cache.pool_layers != tuple(args.pool_layers) or cache.max_length != args.max_length:
             raise ValueError(
                 f"the embedding cache pools layers {cache.pool_layers} at max_length {cache.max_length}, "
                 f"the arguments ask for {tuple(args.pool_layers)} at {args.max_length}"
             )
         t0 = time.perf_counter()
-        x_tr = torch.from_numpy(cache(train.texts))
-        x_va = torch.from_numpy(cache(validation.texts))
+        data.x_tr = torch.from_numpy(cache(train.texts))
+        data.x_va = torch.from_numpy(cache(validation.texts))
         t_embed = time.perf_counter() - t0
-        params = [{"params": head.parameters(), "lr": args.lr}]
-        encoder_module = None
+
+    # Each head gets its own seed (init, shuffling, dropout) from one SeedSequence, so the ensemble
+    # is a function of ``args.seed`` alone, whatever order the threads run in.
+    member_seeds = [int(ss.generate_state(1)[0]) for ss in np.random.SeedSequence(args.seed).spawn(args.ensemble)]
+    t_start = time.perf_counter()
+    # The frozen-mode MLP multiplies small matrices: extra intra-op threads only add synchronisation
+    # cost (badly so on a shared 2-core machine), so each head trains on one thread, and the heads
+    # train side by side, one per core (torch releases the GIL inside its kernels).
+    prev_threads = torch.get_num_threads()
+    if args.mode == "frozen":
+        torch.set_num_threads(1)
+    try:
+        if args.mode == "frozen":
+            from concurrent.futures import ThreadPoolExecutor
+
+            workers = min(args.ensemble, max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)))
+            with ThreadPoolExecutor(workers, thread_name_prefix="nli-head") as pool:
+                fits = list(pool.map(
+                    lambda i: _fit_head(i, member_seeds[i], args, config, data, weights, None, log_fn, progress),
+                    range(args.ensemble),
+                ))
+        else:
+            from nli_taxonomy.encoder import build_sentence_encoder
+
+            encoder_module = build_sentence_encoder(encoder_dir, args.pool_layers)
+            fits = [_fit_head(0, member_seeds[0], args, config, data, weights, encoder_module, log_fn, progress)]
+    finally:
+        torch.set_num_threads(prev_threads)
+    train_seconds = time.perf_counter() - t_start
+
+    clf = InstructionClassifier(
+        config,
+        stack_heads([f.weights for f in fits]),
+        encoder_dir,
+        backend="torch" if args.mode == "finetune" else "auto",
+        encoder_module=fits[0].encoder_module,
+    )
+
+    # Abstention thresholds, chosen on validation (issue: "below a confidence threshold, or when the
+    # top two are too close, the plug-in returns no-op").
+    from nli_taxonomy.evaluation import choose_thresholds
+
+    if args.mode == "frozen":
+        val_scores = clf.scores_from_embeddings(data.x_va.numpy())
     else:
-        from nli_taxonomy.encoder import build_sentence_encoder, load_tokenizer, tokenize
-
-        encoder_module = build_sentence_encoder(encoder_dir, args.pool_layers)
-        tokenizer = load_tokenizer(encoder_dir, args.max_length)
-        params = [
-            {"params": head.parameters(), "lr": args.lr},
-            {"params": encoder_module.parameters(), "lr": args.encoder_lr},
+        val_scores = clf.predict_scores(validation.texts)
+    thr, margin = choose_thresholds(val_scores.probs, y_va, args.min_coverage)
+    config.threshold, config.margin = thr, margin
+    val_acc = float((val_scores.probs.argmax(1) == y_va).mean())
+    history = sorted((e for f in fits for e in f.history), key=lambda e: (e.member, e.epoch))
+    result = TrainResult(
+        max(f.best_epoch for f in fits), max(len(f.history) for f in fits), train_seconds, t_embed, history, val_acc,
+        [round(f.best_accuracy, 6) for f in fits], [f.best_epoch for f in fits],
+    )
+    config.metrics = {
+        "val_accuracy": round(val_acc, 6),
+        "best_epoch": result.best_epoch,
+        "epochs_run": result.epochs_run,
+        "train_seconds": round(train_seconds, 3),
+        "embed_seconds": round(t_embed, 3),
+        "n_train": len(train),
+        "n_validation": len(validation),
+    }
+    if args.ensemble > 1:
+        config.metrics["heads"] = [
+            {"val_accuracy": round(f.best_accuracy, 6), "val_loss": round(f.best_loss, 6), "best_epoch": f.best_epoch,
+             "epochs_run": len(f.history)}
+            for f in fits
         ]
+    else:
+        config.metrics["val_loss"] = round(fits[0].best_loss, 6)
+    return clf, result
 
-        def encode(texts: list[str], grad: bool) -> torch.Tensor:
-            ids, mask = tokenize(tokenizer, texts)
-            with torch.set_grad_enabled(grad):
-                return encoder_module(torch.from_numpy(ids), torch.from_numpy(mask))
 
+@dataclass
+class _Data:
+    """The labelled splits as arrays (and, frozen, their sentence vectors), shared by the heads."""
+
+    encoder_dir: Path
+    train: LabeledExamples
+    validation: LabeledExamples
+    y_tr: np.ndarray
+    y_va: np.ndarray
+    m_tr: np.ndarray
+    m_va: np.ndarray
+    x_tr: Any = None
+    x_va: Any = None
+
+
+@dataclass
+class _HeadFit:
+    weights: dict[str, np.ndarray]
+    best_accuracy: float
+    best_loss: float
+    best_epoch: int
+    history: list[EpochLog]
+    encoder_module: Any = None
+
+
+def _fit_head(member, seed, args, config, data, class_weights, encoder_module, log_fn, progress) -> _HeadFit:
+    """Train one MLP head (and, fine-tuning, the encoder) with early stopping on validation."""
+    import torch
+    from tqdm import tqdm
+
+    if encoder_module is None:
+        torch.set_num_threads(1)  # per thread: a worker thread does not inherit the caller's setting
+    gen = torch.Generator().manual_seed(seed)
+    head = build_head(config, gen)
+    ce = torch.nn.CrossEntropyLoss(weight=class_weights)
+    bce = torch.nn.BCEWithLogitsLoss()
+    params = [{"params": head.parameters(), "lr": args.lr}]
+    if encoder_module is not None:
+        from nli_taxonomy.encoder import load_tokenizer, tokenize
+
+        tokenizer = load_tokenizer(data.encoder_dir, args.max_length)
+        params.append({"params": encoder_module.parameters(), "lr": args.encoder_lr})
     opt = torch.optim.AdamW(params, weight_decay=args.weight_decay)
+    train, validation = data.train, data.validation
 
     def batch_inputs(idx: torch.Tensor, split: str, grad: bool) -> torch.Tensor:
-        if args.mode == "frozen":
-            return (x_tr if split == "train" else x_va)[idx]
+        if encoder_module is None:
+            return (data.x_tr if split == "train" else data.x_va)[idx]
         texts = train.texts if split == "train" else validation.texts
-        return encode([texts[int(i)] for i in idx], grad)
+        ids, mask = tokenize(tokenizer, [texts[int(i)] for i in idx])
+        with torch.set_grad_enabled(grad):
+            return encoder_module(torch.from_numpy(ids), torch.from_numpy(mask))
 
     def evaluate() -> tuple[float, float]:
         head.eval()
@@ -297,72 +447,25 @@ def train_classifier(
             for s in range(0, len(validation), 128):
                 idx = torch.arange(s, min(s + 128, len(validation)))
                 logits, multi = head(batch_inputs(idx, "validation", False))
-                yb, mb = torch.from_numpy(y_va[idx.numpy()]), torch.from_numpy(m_va[idx.numpy()])
+                yb, mb = torch.from_numpy(data.y_va[idx.numpy()]), torch.from_numpy(data.m_va[idx.numpy()])
                 loss = ce(logits, yb) + args.multilabel_weight * bce(multi, mb)
                 losses += float(loss) * len(idx)
                 correct += int((logits.argmax(1) == yb).sum())
         return losses / len(validation), correct / len(validation)
 
-    # The frozen-mode MLP multiplies small matrices: extra threads only add synchronisation cost
-    # (badly so on a shared 2-core machine), so train it on one thread and restore afterwards.
-    prev_threads = torch.get_num_threads()
-    if args.mode == "frozen":
-        torch.set_num_threads(1)
-    try:
-        history, best, best_state, best_epoch, train_seconds = _fit(
-            args, head, encoder_module, opt, ce, bce, gen, train, validation, y_tr, m_tr, batch_inputs, evaluate, log_fn, progress
-        )
-    finally:
-        torch.set_num_threads(prev_threads)
-    head.load_state_dict({k: v for k, v in best_state.items() if not k.startswith("encoder.")})
-    if encoder_module is not None:
-        encoder_module.load_state_dict({k[len("encoder.") :]: v for k, v in best_state.items() if k.startswith("encoder.")})
-        encoder_module.eval()
-    head.eval()
-    weights_np = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in head.state_dict().items()}
-    clf = InstructionClassifier(
-        config,
-        weights_np,
-        encoder_dir,
-        backend="torch" if args.mode == "finetune" else "auto",
-        encoder_module=encoder_module,
-    )
-
-    # Abstention thresholds, chosen on validation (issue: "below a confidence threshold, or when the
-    # top two are too close, the plug-in returns no-op").
-    from nli_taxonomy.evaluation import choose_thresholds
-
-    if args.mode == "frozen":
-        val_scores = clf.scores_from_embeddings(x_va.numpy())
-    else:
-        val_scores = clf.predict_scores(validation.texts)
-    thr, margin = choose_thresholds(val_scores.probs, y_va, args.min_coverage)
-    config.threshold, config.margin = thr, margin
-    result = TrainResult(best_epoch, len(history), train_seconds, t_embed, history, best[0])
-    config.metrics = {
-        "val_accuracy": round(best[0], 6),
-        "val_loss": round(best[1], 6),
-        "best_epoch": best_epoch,
-        "epochs_run": len(history),
-        "train_seconds": round(train_seconds, 3),
-        "embed_seconds": round(t_embed, 3),
-        "n_train": len(train),
-        "n_validation": len(validation),
-    }
-    return clf, result
-
-
-def _fit(args, head, encoder_module, opt, ce, bce, gen, train, validation, y_tr, m_tr, batch_inputs, evaluate, log_fn, progress):
-    """The epoch loop with early stopping; returns the history and the best state."""
-    import torch
-    from tqdm import tqdm
+    def snapshot() -> dict[str, torch.Tensor]:
+        state = {k: v.detach().clone() for k, v in head.state_dict().items()}
+        if encoder_module is not None:
+            state.update({"encoder." + k: v.detach().clone() for k, v in encoder_module.state_dict().items()})
+        return state
 
     history: list[EpochLog] = []
     best = (-1.0, math.inf)
-    best_state: dict[str, Any] | None = None
+    best_state: dict[str, torch.Tensor] = {}
     best_epoch, bad_epochs = 0, 0
-    t_start = time.perf_counter()
-    bar = tqdm(range(1, args.epochs + 1), desc=f"train ({args.mode})", unit="epoch", disable=None if progress else True, file=sys.stderr, leave=False)  # None: off when not a TTY
+    desc = f"train ({args.mode})" + (f" head {member}" if args.ensemble > 1 else "")
+    bar = tqdm(range(1, args.epochs + 1), desc=desc, unit="epoch", position=member if args.ensemble > 1 else None,
+               disable=None if progress else True, file=sys.stderr, leave=False)  # None: off when not a TTY
     for epoch in bar:
         t_ep = time.perf_counter()
         head.train()
@@ -373,7 +476,7 @@ def _fit(args, head, encoder_module, opt, ce, bce, gen, train, validation, y_tr,
         for s in range(0, len(train), args.batch_size):
             idx = perm[s : s + args.batch_size]
             logits, multi = head(batch_inputs(idx, "train", True))
-            yb, mb = torch.from_numpy(y_tr[idx.numpy()]), torch.from_numpy(m_tr[idx.numpy()])
+            yb, mb = torch.from_numpy(data.y_tr[idx.numpy()]), torch.from_numpy(data.m_tr[idx.numpy()])
             loss = ce(logits, yb) + args.multilabel_weight * bce(multi, mb)
             opt.zero_grad()
             loss.backward()
@@ -382,20 +485,21 @@ def _fit(args, head, encoder_module, opt, ce, bce, gen, train, validation, y_tr,
         val_loss, val_acc = evaluate()
         improved = (val_acc, -val_loss) > (best[0], -best[1])
         if improved:
-            best = (val_acc, val_loss)
-            best_epoch, bad_epochs = epoch, 0
-            best_state = {k: v.detach().clone() for k, v in head.state_dict().items()}
-            if encoder_module is not None:
-                best_state.update({"encoder." + k: v.detach().clone() for k, v in encoder_module.state_dict().items()})
+            best, best_epoch, bad_epochs = (val_acc, val_loss), epoch, 0
+            best_state = snapshot()
         else:
             bad_epochs += 1
-        e = EpochLog(epoch, total / len(train), val_loss, val_acc, improved, time.perf_counter() - t_ep)
+        e = EpochLog(epoch, total / len(train), val_loss, val_acc, improved, time.perf_counter() - t_ep, member)
         history.append(e)
         bar.set_postfix(val_acc=f"{val_acc:.3f}", best=f"{best[0]:.3f}@{best_epoch}")
         log_fn(e)
         if bad_epochs >= args.patience:
             break
     bar.close()
-    train_seconds = time.perf_counter() - t_start
-    assert best_state is not None  # at least one epoch ran (epochs >= 1 is validated)
-    return history, best, best_state, best_epoch, train_seconds
+    head.load_state_dict({k: v for k, v in best_state.items() if not k.startswith("encoder.")})
+    if encoder_module is not None:
+        encoder_module.load_state_dict({k[len("encoder.") :]: v for k, v in best_state.items() if k.startswith("encoder.")})
+        encoder_module.eval()
+    head.eval()
+    weights = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in head.state_dict().items()}
+    return _HeadFit(weights, best[0], best[1], best_epoch, history, encoder_module)

@@ -300,3 +300,80 @@ def test_report_has_every_section_and_plot(trained, tmp_path):
     js = json.loads((tmp_path / "report" / "report.json").read_text())
     assert js["results"]["bert_mlp"]["accuracy"] == 1.0
     assert len(js["cv"]["models"]["bert_mlp"]["folds"]) == 2
+
+
+# --- ensembles of heads, batch-invariant sentence vectors -------------------------------------
+
+
+def test_ensemble_saves_stacked_heads_and_averages_their_probabilities(tiny_bert, tmp_path):
+    from nli_taxonomy.model import head_forward_numpy
+
+    ex = fixture_examples(TAX)
+    clf, res = train_classifier(ex, ex, TAX, tiny_args(tiny_bert, epochs=20, ensemble=3), on_epoch=lambda e: None, progress=False)
+    assert clf.config.ensemble_size == 3 and len(res.member_val_accuracy) == 3
+    assert {e.member for e in res.history} == {0, 1, 2}
+    w = clf.head_weights
+    assert w["fc1.weight"].shape == (3, 64, 32) and w["out.bias"].shape == (3, len(TAX.label_names))
+    assert not np.array_equal(w["fc1.weight"][0], w["fc1.weight"][1])  # members are initialised apart
+    x = clf.embed(ex.texts)
+    members = [head_forward_numpy({k: v[i] for k, v in w.items()}, x, True)[0] for i in range(3)]
+    np.testing.assert_allclose(clf.scores_from_embeddings(x).probs, np.mean(members, axis=0), rtol=1e-5, atol=1e-7)
+    d = clf.save_pretrained(tmp_path / "ens")
+    back = InstructionClassifier.from_pretrained(d)
+    assert back.config.ensemble_size == 3
+    np.testing.assert_array_equal(back.predict_scores(ex.texts).probs, clf.predict_scores(ex.texts).probs)
+    cfg = json.loads((d / "config.json").read_text())
+    assert [h["val_accuracy"] for h in cfg["metrics"]["heads"]] == res.member_val_accuracy
+
+
+def test_ensemble_training_is_deterministic_whatever_the_thread_order(tiny_bert):
+    ex = fixture_examples(TAX)
+    a, b = (train_classifier(ex, ex, TAX, tiny_args(tiny_bert, epochs=5, ensemble=3), on_epoch=lambda e: None, progress=False)[0]
+            for _ in range(2))
+    for k in a.head_weights:
+        np.testing.assert_array_equal(a.head_weights[k], b.head_weights[k])
+
+
+def test_stacked_head_file_with_the_wrong_member_count_is_refused(trained, tmp_path):
+    import shutil
+
+    _, _, d = trained
+    bad = tmp_path / "bad"
+    shutil.copytree(d, bad)
+    cfg = json.loads((bad / "config.json").read_text())
+    cfg["ensemble_size"] = 2  # the file holds one head
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ModelLoadError, match="head.safetensors.*shape"):
+        InstructionClassifier.from_pretrained(bad)
+
+
+def test_finetuning_refuses_an_ensemble(tiny_bert):
+    with pytest.raises(ValueError, match="frozen"):
+        tiny_args(tiny_bert, mode="finetune", ensemble=2)
+
+
+def test_sentence_vectors_do_not_depend_on_their_batch_and_match_the_plug_in(tiny_bert, trained):
+    from nli_taxonomy.training import EmbeddingCache
+
+    texts = fixture_examples(TAX).texts
+    together = EmbeddingCache(tiny_bert, pool_layers=[-1], persist=False, progress=False)(texts)
+    alone = EmbeddingCache(tiny_bert, pool_layers=[-1], persist=False, progress=False)(texts[5:6])[0]
+    reversed_ = EmbeddingCache(tiny_bert, pool_layers=[-1], persist=False, progress=False)(texts[::-1])[::-1]
+    np.testing.assert_array_equal(together[5], alone)
+    np.testing.assert_array_equal(together, reversed_)
+    clf = trained[0]
+    onnx = InstructionClassifier(clf.config, clf.head_weights, clf.encoder_dir, backend="onnx")
+    np.testing.assert_array_equal(onnx.embed(texts[5:6])[0], alone)  # what interpret() computes for one utterance
+
+
+def test_encoder_fingerprint_follows_weight_content_not_path(tiny_bert, tmp_path):
+    import shutil
+
+    from nli_taxonomy.onnx_runtime import encoder_fingerprint
+
+    copy = tmp_path / "elsewhere"
+    shutil.copytree(tiny_bert, copy)
+    assert encoder_fingerprint(copy) == encoder_fingerprint(tiny_bert)
+    assert encoder_fingerprint(copy, [1, 2]) != encoder_fingerprint(copy)
+    other = make_tiny_bert(tmp_path / "other", seed=1)
+    assert encoder_fingerprint(other) != encoder_fingerprint(tiny_bert)

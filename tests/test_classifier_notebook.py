@@ -23,7 +23,7 @@ def test_classifier_notebook_executes(tmp_path, monkeypatch):
                                      resources={"metadata": {"path": str(NOTEBOOK.parents[1])}})
     client.execute()
     outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
-    assert "best epoch" in outputs and "validation accuracy" in outputs
+    assert "heads: validation accuracy" in outputs and "the averaged model" in outputs
     assert "most frequent confusions" in outputs
     assert "ActionOverride(steer=" in outputs and "NoOp(reason=" in outputs
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"]
