@@ -27,6 +27,7 @@ def _training_args_of(clf: InstructionClassifier) -> TrainingArguments:
     known = {f.name for f in dataclasses.fields(TrainingArguments)}
     saved = {k: v for k, v in (clf.config.training or {}).items() if k in known}
     saved.setdefault("encoder", clf.config.encoder)
+    saved.setdefault("ensemble", clf.config.ensemble_size)  # a model saved before ensembles: one head
     return TrainingArguments(**saved)
 
 

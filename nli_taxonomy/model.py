@@ -188,10 +188,12 @@ def head_forward_numpy(
         logits = h @ w["out.weight"].T + w["out.bias"]
         multi = h @ w["out_multi.weight"].T + w["out_multi.bias"]
         return _softmax(logits), 0.5 * (1.0 + np.tanh(0.5 * multi))  # sigmoid without exp overflow
-    h = np.maximum(np.einsum("nd,khd->knh", x, w["fc1.weight"]) + w["fc1.bias"][:, None], 0.0)
-    h = np.maximum(np.einsum("knd,khd->knh", h, w["fc2.weight"]) + w["fc2.bias"][:, None], 0.0)
-    logits = np.einsum("knd,khd->knh", h, w["out.weight"]) + w["out.bias"][:, None]
-    multi = np.einsum("knd,khd->knh", h, w["out_multi.weight"]) + w["out_multi.bias"][:, None]
+    def layer(h: np.ndarray, name: str) -> np.ndarray:  # (k, n, in) -> (k, n, out); matmul uses BLAS, einsum does not
+        return np.matmul(h, w[f"{name}.weight"].transpose(0, 2, 1)) + w[f"{name}.bias"][:, None]
+
+    h = np.maximum(layer(x[None], "fc1"), 0.0)
+    h = np.maximum(layer(h, "fc2"), 0.0)
+    logits, multi = layer(h, "out"), layer(h, "out_multi")
     return _softmax(logits).mean(0), (0.5 * (1.0 + np.tanh(0.5 * multi))).mean(0)
 
 
