@@ -171,30 +171,31 @@ def _softmax(z: np.ndarray) -> np.ndarray:
     return e / e.sum(axis=-1, keepdims=True)
 
 
+def _one_head(w: dict[str, np.ndarray], x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    h = np.maximum(x @ w["fc1.weight"].T + w["fc1.bias"], 0.0)
+    h = np.maximum(h @ w["fc2.weight"].T + w["fc2.bias"], 0.0)
+    logits = h @ w["out.weight"].T + w["out.bias"]
+    multi = h @ w["out_multi.weight"].T + w["out_multi.bias"]
+    return _softmax(logits), 0.5 * (1.0 + np.tanh(0.5 * multi))  # sigmoid without exp overflow
+
+
 def head_forward_numpy(
     w: dict[str, np.ndarray], x: np.ndarray, normalize: bool, blocks: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
     """The head in numpy (eval mode): ``(softmax probabilities, sigmoid probabilities)``.
 
     Stacked ensemble weights (a leading member axis) give the mean of the members' probabilities.
+    Members run one after another as 2-D products: BLAS takes those directly (a batched 3-D
+    matmul over transposed views was ~4x slower at batch 1).
     """
     x = x.astype(np.float32, copy=False)
     if normalize:
         xb = x.reshape(x.shape[0], blocks, -1)
         x = (xb / np.maximum(np.linalg.norm(xb, axis=-1, keepdims=True), 1e-12)).reshape(x.shape[0], -1)
     if w["fc1.weight"].ndim == 2:
-        h = np.maximum(x @ w["fc1.weight"].T + w["fc1.bias"], 0.0)
-        h = np.maximum(h @ w["fc2.weight"].T + w["fc2.bias"], 0.0)
-        logits = h @ w["out.weight"].T + w["out.bias"]
-        multi = h @ w["out_multi.weight"].T + w["out_multi.bias"]
-        return _softmax(logits), 0.5 * (1.0 + np.tanh(0.5 * multi))  # sigmoid without exp overflow
-    def layer(h: np.ndarray, name: str) -> np.ndarray:  # (k, n, in) -> (k, n, out); matmul uses BLAS, einsum does not
-        return np.matmul(h, w[f"{name}.weight"].transpose(0, 2, 1)) + w[f"{name}.bias"][:, None]
-
-    h = np.maximum(layer(x[None], "fc1"), 0.0)
-    h = np.maximum(layer(h, "fc2"), 0.0)
-    logits, multi = layer(h, "out"), layer(h, "out_multi")
-    return _softmax(logits).mean(0), (0.5 * (1.0 + np.tanh(0.5 * multi))).mean(0)
+        return _one_head(w, x)
+    outs = [_one_head({k: v[i] for k, v in w.items()}, x) for i in range(w["fc1.weight"].shape[0])]
+    return np.mean([o[0] for o in outs], axis=0), np.mean([o[1] for o in outs], axis=0)
 
 
 @dataclass
