@@ -70,13 +70,16 @@ def compare(
             cfg = replace(cfg, eval_episodes=eval_episodes, lap_eval_episodes=eval_episodes)
         cfg.__post_init__()
         if channel is not None:
-            ms = [m if not m.startswith("dyna_ppo_nli") else f"dyna_ppo_nli_{channel.value}" for m in cfg.methods]
+            from rl_eval.experiment import parse_method
+
+            bases = [parse_method(m)[0] for m in cfg.methods]
+            ms = [f"{b}_{channel.value}" if b.startswith("dyna_ppo_nli") else m for m, b in zip(cfg.methods, bases)]
             cfg = replace(cfg, methods=list(dict.fromkeys(ms)))
     except ValueError as e:
         _fail(str(e))
     if if_no_classifier not in ("fail", "oracle"):
         _fail(f"--if-no-classifier: expected fail or oracle, got {if_no_classifier!r}")
-    needs = [m for m in cfg.methods if m.endswith(("_text", "_voice")) or m in ("deep_coach", "dyna_ppo_nli")]
+    needs = [m for m in cfg.methods if m.endswith(("_text", "_voice")) or m in ("deep_coach", "dyna_ppo_nli", "dyna_ppo_nli_bc")]
     if needs:
         try:
             from rl_eval.coach import load_interpreter
@@ -88,7 +91,7 @@ def compare(
             import re
 
             ms = [re.sub(r"_(text|voice)$", "_oracle", m) if m in needs else m for m in cfg.methods]
-            ms = [m + "_oracle" if m in ("deep_coach", "dyna_ppo_nli") else m for m in ms]
+            ms = [m + "_oracle" if m in ("deep_coach", "dyna_ppo_nli", "dyna_ppo_nli_bc") else m for m in ms]
             typer.secho(f"WARNING: the classifier is not available ({e}); running {needs} on the ORACLE channel",
                         fg=typer.colors.YELLOW, err=True)
             cfg = replace(cfg, methods=list(dict.fromkeys(ms)), name=f"{cfg.name} (ORACLE fallback: classifier missing)")

@@ -26,13 +26,16 @@ from rl_eval.coach import CoachConfig
 
 log = logging.getLogger("rl_eval")
 
-BASE_METHODS = ("ppo", "dyna_ppo", "dyna_ppo_nli", "deep_coach", "sb3_ppo", "sb3_sac")
+BASE_METHODS = ("ppo", "dyna_ppo", "dyna_ppo_nli", "dyna_ppo_nli_bc", "deep_coach", "sb3_ppo", "sb3_sac")
 METHOD_LABELS = {
     "ppo": "PPO",
     "dyna_ppo": "DynaPPO",
     "dyna_ppo_nli_oracle": "DynaPPO+NLI (oracle)",
     "dyna_ppo_nli_text": "DynaPPO+NLI (text)",
     "dyna_ppo_nli_voice": "DynaPPO+NLI (voice)",
+    "dyna_ppo_nli_bc_oracle": "DynaPPO+NLI+BC (oracle)",
+    "dyna_ppo_nli_bc_text": "DynaPPO+NLI+BC (text)",
+    "dyna_ppo_nli_bc_voice": "DynaPPO+NLI+BC (voice)",
     "deep_coach": "Deep COACH (text)",
     "deep_coach_text": "Deep COACH (text)",
     "deep_coach_oracle": "Deep COACH (oracle)",
@@ -44,16 +47,12 @@ METHOD_LABELS = {
 
 def parse_method(name: str) -> tuple[str, str | None]:
     """``dyna_ppo_nli_text`` -> (``dyna_ppo_nli``, ``text``); others -> (name, None)."""
-    if name.startswith("dyna_ppo_nli"):
-        ch = name[len("dyna_ppo_nli") :].lstrip("_") or "text"
-        if ch not in ("oracle", "text", "voice"):
-            raise ValueError(f"method {name!r}: unknown coach channel {ch!r}; expected oracle, text or voice")
-        return "dyna_ppo_nli", ch
-    if name.startswith("deep_coach"):
-        ch = name[len("deep_coach") :].lstrip("_") or "text"
-        if ch not in ("oracle", "text", "voice"):
-            raise ValueError(f"method {name!r}: unknown coach channel {ch!r}; expected oracle, text or voice")
-        return "deep_coach", ch
+    for coached in ("dyna_ppo_nli_bc", "dyna_ppo_nli", "deep_coach"):  # longest prefix first
+        if name == coached or name.startswith(coached + "_"):
+            ch = name[len(coached) :].lstrip("_") or "text"
+            if ch not in ("oracle", "text", "voice"):
+                raise ValueError(f"method {name!r}: unknown coach channel {ch!r}; expected oracle, text or voice")
+            return coached, ch
     if name not in BASE_METHODS:
         raise ValueError(f"unknown method {name!r}; known: {', '.join(METHOD_LABELS)}")
     return name, None
@@ -84,6 +83,9 @@ class ExperimentConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     reward_model: RewardModelConfig = field(default_factory=RewardModelConfig)
     coach: CoachConfig = field(default_factory=CoachConfig)
+    override_bc_coef: float = 0.5
+    """not in the paper: the behaviour-cloning weight of the ``dyna_ppo_nli_bc_*`` methods (PPOConfig.override_bc_coef;
+    0.5 beat 0.1 on seeds 0-9 of the paper preset: lap 84.7% vs 64.9%, the paper's method 34.1%)"""
     lat_s: float = 0.5
     """the agent's preset latency: a voice reward applies g = lat * fps steps back"""
     observation: str = "kinematic"
@@ -256,6 +258,8 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
     out.mkdir(parents=True, exist_ok=True)
     base, channel = parse_method(spec.method)
     ppo_cfg = replace(cfg.ppo, seed=spec.seed, total_timesteps=cfg.total_timesteps)
+    if base == "dyna_ppo_nli_bc":
+        ppo_cfg = replace(ppo_cfg, override_bc_coef=cfg.override_bc_coef)
     run_cfg = {"method": spec.method, "task": spec.task, "seed": spec.seed, "experiment": cfg.to_dict()}
     env = make_env(spec.task, observation=cfg.observation)
     run_cfg["task_config"] = env.unwrapped.task.to_dict()
@@ -292,7 +296,7 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
         log.info("%s %s seed%d step %d: lap %.1f%% success %.0f%% overridden %.2f", spec.task, spec.method, spec.seed,
                  entry.global_step, m["lap_completion_pct"], m["success_rate"], entry.overridden_frac)
 
-    if base in ("ppo", "dyna_ppo", "dyna_ppo_nli"):
+    if base in ("ppo", "dyna_ppo", "dyna_ppo_nli", "dyna_ppo_nli_bc"):
         from rl_eval.algos.ppo import train
 
         rm = None

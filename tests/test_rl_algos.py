@@ -175,3 +175,32 @@ def test_same_seed_gives_identical_actions():
         obs, _ = make_env("lane_following").reset(seed=1)
         acts.append(np.stack([pol(obs) for _ in range(5)]))
     np.testing.assert_array_equal(acts[0], acts[1])
+
+
+def test_override_bc_term_pulls_the_policy_to_the_coach_and_is_off_by_default():
+    """PPOConfig.override_bc_coef (beyond the paper) imitates a_h; at 0 the paper's update is unchanged."""
+    import gymnasium as gym
+
+    from rl_eval.algos.ppo import policy_fn, train
+
+    class AlwaysCoached(gym.Env):  # every step overridden with a hard left; no reward signal at all
+        observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+        action_space = gym.spaces.Box(np.array([-1, 0, 0], np.float32), np.ones(3, np.float32))
+
+        def reset(self, seed=None, options=None):
+            self.t = 0
+            return np.zeros(2, np.float32), {}
+
+        def step(self, a):
+            self.t += 1
+            info = {"overridden": True, "executed_action": np.array([-0.8, 0.5, 0.0], np.float32)}
+            return np.zeros(2, np.float32), 0.0, False, self.t >= 64, info
+
+    steer = {}
+    for coef in (0.0, 1.0):
+        cfg = PPOConfig(total_timesteps=1920, num_steps=64, num_minibatches=2, update_epochs=4, seed=0, override_bc_coef=coef)
+        steer[coef] = float(policy_fn(train(AlwaysCoached(), cfg), deterministic=True)(np.zeros(2, np.float32))[0])
+    assert steer[1.0] < -0.4  # cloned towards -0.8
+    assert abs(steer[0.0]) < 0.2  # zero advantage: the paper's update has nothing to learn from
+    with pytest.raises(ValueError, match="override_bc_coef"):
+        PPOConfig(override_bc_coef=-1.0)

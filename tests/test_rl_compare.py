@@ -154,3 +154,30 @@ def test_paper_preset_shares_everything_but_the_coach():
     assert cfg.methods == ["dyna_ppo", "dyna_ppo_nli_text"] and set(cfg.tasks) == {"full_lap", "lane_following"}
     assert len(cfg.seeds) >= 5 and not set(cfg.seeds) & set(range(5))  # confirmed on seeds not used for tuning
     assert cfg.coach.min_gap_s >= 4.0 and cfg.coach.start_epoch == 1
+
+
+def test_bc_method_keeps_its_name_through_channel_mapping_and_gets_the_bc_weight(tmp_path, monkeypatch):
+    """``dyna_ppo_nli_bc_*`` (beyond the paper) trains with ExperimentConfig.override_bc_coef; the paper's method with 0."""
+    from typer.testing import CliRunner
+
+    import rl_eval.algos.ppo as ppo
+    from nli_taxonomy.cli import app
+    from rl_eval.experiment import parse_method
+
+    assert parse_method("dyna_ppo_nli_bc_voice") == ("dyna_ppo_nli_bc", "voice")
+    assert parse_method("dyna_ppo_nli_text") == ("dyna_ppo_nli", "text")
+    seen, orig = {}, ppo.train
+
+    def spy(env, cfg, **kw):
+        seen[cfg.override_bc_coef] = True
+        return orig(env, cfg, **kw)
+
+    monkeypatch.setattr(ppo, "train", spy)
+    r = CliRunner().invoke(app, ["rl", "compare", "--config", "smoke", "--methods", "dyna_ppo_nli_bc_text,dyna_ppo_nli_text",
+                                 "--channel", "oracle", "--tasks", "lane_following", "--seed", "1", "--steps", "256",
+                                 "--workers", "1", "--no-videos", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    run = RunSpec("dyna_ppo_nli_bc_oracle", "lane_following", 1).dir(tmp_path)
+    assert json.loads((run / "config.json").read_text())["experiment"]["override_bc_coef"] == 0.5
+    assert seen == {0.5: True, 0.0: True}
+    assert "DynaPPO+NLI+BC (oracle)" in (tmp_path / "REPORT.md").read_text()

@@ -4,6 +4,8 @@ One change makes it the paper's policy learner for voice instructions (Sec. 4, "
 for Policy Learning"): on a step where a voice action a_h replaced the sampled action
 (``overridden``), the probability ratio is ``pi_theta(a_h|s) / max(pi_old(a_h|s), old_prob_floor)``
 (the paper's floor: 0.05) instead of ``pi_theta(a|s) / pi_old(a|s)``. Ordinary steps are unchanged.
+Beyond the paper, ``override_bc_coef > 0`` also adds a behaviour-cloning term on those steps; the
+paper's method is ``0``, the default (``rl_eval/README.md``, "Beyond the paper").
 
 The rollout loop reads two optional collaborators, so PPO, Dyna-PPO and Dyna-PPO+NLI share it:
 * the env's ``info`` may carry ``overridden`` / ``executed_action`` (from
@@ -66,6 +68,9 @@ class PPOConfig:
     """initial log standard deviation of the Gaussian policy"""
     old_prob_floor: float = 0.05
     """the paper's floor on pi_old(a_h|s) for voice-overridden steps"""
+    override_bc_coef: float = 0.0
+    """beyond the paper (0 = the paper): weight of a behaviour-cloning term, the mean -log pi_theta(a_h|s)
+    over the voice-overridden steps of a minibatch, added to the loss"""
     reward_scale: float = 1.0
     """multiply rewards by this before GAE (terminal penalties are -50/-100)"""
     torch_threads: int = 1
@@ -82,6 +87,8 @@ class PPOConfig:
             raise ValueError(f"PPOConfig.encoder: expected mlp or cnn, got {self.encoder!r}")
         if not 0 < self.old_prob_floor < 1:
             raise ValueError(f"PPOConfig.old_prob_floor must be in (0, 1), got {self.old_prob_floor}")
+        if self.override_bc_coef < 0:
+            raise ValueError(f"PPOConfig.override_bc_coef must be >= 0, got {self.override_bc_coef}")
 
     @property
     def minibatch_size(self) -> int:
@@ -389,6 +396,9 @@ def train(
                     v_loss = 0.5 * ((newvalue - b_ret[mb]) ** 2).mean()
                 entropy_loss = entropy.mean()
                 loss = pg_loss - cfg.ent_coef * entropy_loss + v_loss * cfg.vf_coef
+                n_over = b_over[mb].sum()
+                if cfg.override_bc_coef > 0 and n_over > 0:  # not in the paper: imitate the coach's a_h
+                    loss = loss - cfg.override_bc_coef * (newlogprob * b_over[mb]).sum() / n_over
                 optimizer.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
