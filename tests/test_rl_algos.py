@@ -114,11 +114,9 @@ def test_wrapper_uses_measured_latency_when_stamped():
     assert info["voice_rewards"] == [(-30.0, env.t - 1)]
 
 
-def test_relabeling_applies_r_h_g_steps_earlier():
-    """A voice reward arriving at step t sets the reward of step t-g (Algorithm 1 lines 12-16)."""
+def toy_env(info_at, reward: float, horizon: int):
+    """A constant-observation env whose ``info`` at step t is ``info_at(t)`` (what a wrapper would add)."""
     import gymnasium as gym
-
-    from rl_eval.algos.ppo import train
 
     class Toy(gym.Env):
         observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
@@ -130,8 +128,17 @@ def test_relabeling_applies_r_h_g_steps_earlier():
 
         def step(self, a):
             self.t += 1
-            info = {"reward_features": np.array([1.0, 1.0, 1.0]), "voice_rewards": [(-30.0, 3)] if self.t == 10 else []}
-            return np.zeros(2, np.float32), 1.0, False, self.t >= 16, info
+            return np.zeros(2, np.float32), reward, False, self.t >= horizon, info_at(self.t)
+
+    return Toy()
+
+
+def test_relabeling_applies_r_h_g_steps_earlier():
+    """A voice reward arriving at step t sets the reward of step t-g (Algorithm 1 lines 12-16)."""
+    from rl_eval.algos.ppo import train
+
+    env = toy_env(lambda t: {"reward_features": np.array([1.0, 1.0, 1.0]), "voice_rewards": [(-30.0, 3)] if t == 10 else []},
+                  reward=1.0, horizon=16)
 
     seen = {}
 
@@ -154,7 +161,7 @@ def test_relabeling_applies_r_h_g_steps_earlier():
 
     ppo.compute_gae = spy_gae
     try:
-        train(Toy(), PPOConfig(total_timesteps=16, num_steps=16, num_minibatches=2, update_epochs=1), reward_model=rm)
+        train(env, PPOConfig(total_timesteps=16, num_steps=16, num_minibatches=2, update_epochs=1), reward_model=rm)
     finally:
         ppo.compute_gae = orig
     # the voice reward arrived on the 10th step (index 9): it targets index 6, relabels 6..9
@@ -179,27 +186,16 @@ def test_same_seed_gives_identical_actions():
 
 def test_override_bc_term_pulls_the_policy_to_the_coach_and_is_off_by_default():
     """PPOConfig.override_bc_coef (beyond the paper) imitates a_h; at 0 the paper's update is unchanged."""
-    import gymnasium as gym
-
     from rl_eval.algos.ppo import policy_fn, train
 
-    class AlwaysCoached(gym.Env):  # every step overridden with a hard left; no reward signal at all
-        observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
-        action_space = gym.spaces.Box(np.array([-1, 0, 0], np.float32), np.ones(3, np.float32))
-
-        def reset(self, seed=None, options=None):
-            self.t = 0
-            return np.zeros(2, np.float32), {}
-
-        def step(self, a):
-            self.t += 1
-            info = {"overridden": True, "executed_action": np.array([-0.8, 0.5, 0.0], np.float32)}
-            return np.zeros(2, np.float32), 0.0, False, self.t >= 64, info
+    def always_coached():  # every step overridden with a hard left; no reward signal at all
+        return toy_env(lambda t: {"overridden": True, "executed_action": np.array([-0.8, 0.5, 0.0], np.float32)},
+                       reward=0.0, horizon=64)
 
     steer = {}
     for coef in (0.0, 1.0):
         cfg = PPOConfig(total_timesteps=1920, num_steps=64, num_minibatches=2, update_epochs=4, seed=0, override_bc_coef=coef)
-        steer[coef] = float(policy_fn(train(AlwaysCoached(), cfg), deterministic=True)(np.zeros(2, np.float32))[0])
+        steer[coef] = float(policy_fn(train(always_coached(), cfg), deterministic=True)(np.zeros(2, np.float32))[0])
     assert steer[1.0] < -0.4  # cloned towards -0.8
     assert abs(steer[0.0]) < 0.2  # zero advantage: the paper's update has nothing to learn from
     with pytest.raises(ValueError, match="override_bc_coef"):
