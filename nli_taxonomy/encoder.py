@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
@@ -97,13 +97,6 @@ def pad_encodings(encs: Sequence) -> tuple[np.ndarray, np.ndarray]:
     return ids, mask
 
 
-def length_sorted_batches(tokenizer: "Tokenizer", texts: Sequence[str], batch_size: int) -> list[np.ndarray]:
-    """Index batches grouped by token length, so a batch pads to similar lengths (throughput)."""
-    lengths = np.array([len(e.ids) for e in tokenizer.encode_batch(list(texts))]) if texts else np.array([])
-    order = np.argsort(lengths, kind="stable")
-    return [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
-
-
 def token_budget_batches(lengths: Sequence[int], max_tokens: int, max_batch: int) -> list[np.ndarray]:
     """Index batches in length order, each padding to at most ``max_tokens`` tokens (and ``max_batch`` rows).
 
@@ -119,6 +112,24 @@ def token_budget_batches(lengths: Sequence[int], max_tokens: int, max_batch: int
             batches.append(order[start:end])
             start = end
     return batches
+
+
+def embed_batched(
+    tokenizer: "Tokenizer",
+    texts: Sequence[str],
+    run: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    max_tokens: int,
+    max_batch: int,
+) -> np.ndarray:
+    """Sentence vectors in input order: tokenise once, then ``run(input_ids, attention_mask)`` on
+    :func:`token_budget_batches` (length order, so a batch pads little; one text runs unpadded)."""
+    encs = tokenizer.encode_batch(list(texts))
+    out: list[np.ndarray | None] = [None] * len(texts)
+    for idx in token_budget_batches([len(e.ids) for e in encs], max_tokens, max_batch):
+        vec = run(*pad_encodings([encs[i] for i in idx]))
+        for j, i in enumerate(idx):
+            out[int(i)] = vec[j]
+    return np.stack(out).astype(np.float32)  # type: ignore[arg-type]
 
 
 def _mean_pool(hidden: "torch.Tensor", mask: "torch.Tensor") -> "torch.Tensor":
@@ -171,17 +182,14 @@ def build_sentence_encoder(path: Path, pool_layers: Sequence[int] = (-1,)) -> "t
 def embed_torch(
     encoder: "torch.nn.Module", tokenizer: "Tokenizer", texts: Sequence[str], batch_size: int = 64
 ) -> np.ndarray:
-    """Sentence vectors ``(n, hidden)`` float32 with the torch encoder (no gradients)."""
+    """Sentence vectors ``(n, hidden)`` float32 with the torch encoder (no gradients), ``batch_size`` rows a call."""
     import torch
 
-    out = np.zeros((len(texts), 0), dtype=np.float32)
-    chunks: dict[int, np.ndarray] = {}
-    with torch.inference_mode():
-        for idx in length_sorted_batches(tokenizer, texts, batch_size):
-            ids, mask = tokenize(tokenizer, [texts[i] for i in idx])
-            vec = encoder(torch.from_numpy(ids), torch.from_numpy(mask)).float().numpy()
-            for j, i in enumerate(idx):
-                chunks[int(i)] = vec[j]
-    if chunks:
-        out = np.stack([chunks[i] for i in range(len(texts))]).astype(np.float32)
-    return out
+    if len(texts) == 0:
+        return np.zeros((0, 0), dtype=np.float32)
+
+    def run(ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        return encoder(torch.from_numpy(ids), torch.from_numpy(mask)).float().numpy()
+
+    with torch.inference_mode():  # no token budget: PyTorch's per-call overhead favours full batches
+        return embed_batched(tokenizer, texts, run, max_tokens=1 << 62, max_batch=batch_size)

@@ -21,7 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
-from nli_taxonomy.encoder import load_tokenizer, pad_encodings, token_budget_batches, tokenize
+from nli_taxonomy.encoder import embed_batched, load_tokenizer
 
 log = logging.getLogger("nli_taxonomy")
 OPSET = 17
@@ -177,17 +177,10 @@ class OrtSentenceEncoder:
     def embed(self, texts: Sequence[str], batch_size: int = 64) -> np.ndarray:
         if len(texts) == 0:
             return np.zeros((0, 0), dtype=np.float32)
-        if len(texts) == 1:  # no padding at all for the live, one-utterance case
-            ids, mask = tokenize(self.tokenizer, texts)
-            return self.session.run(None, {"input_ids": ids, "attention_mask": mask})[0].astype(np.float32)
-        # Tokenise once; calls of <= TOKEN_BUDGET padded tokens in length order. Measured on the test
-        # split in chunks of 64, 2 threads: fixed micro-batches of 16 gave ~450-495 utt/s, a budget of
-        # 128-160 tokens ~530-590 (64 tokens: 446, 512: 495, 1024: 392).
-        encs = self.tokenizer.encode_batch(list(texts))
-        out: list[np.ndarray | None] = [None] * len(texts)
-        for idx in token_budget_batches([len(e.ids) for e in encs], TOKEN_BUDGET, batch_size):
-            ids, mask = pad_encodings([encs[i] for i in idx])
-            vec = self.session.run(None, {"input_ids": ids, "attention_mask": mask})[0]
-            for j, i in enumerate(idx):
-                out[int(i)] = vec[j]
-        return np.stack(out).astype(np.float32)  # type: ignore[arg-type]
+        # Tokenise once; calls of <= TOKEN_BUDGET padded tokens in length order (one text: no padding).
+        # Measured on the test split in chunks of 64, 2 threads: fixed micro-batches of 16 gave
+        # ~450-495 utt/s, a budget of 128-160 tokens ~530-590 (64 tokens: 446, 512: 495, 1024: 392).
+        def run(ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
+            return self.session.run(None, {"input_ids": ids, "attention_mask": mask})[0]
+
+        return embed_batched(self.tokenizer, texts, run, TOKEN_BUDGET, batch_size)

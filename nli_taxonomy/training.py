@@ -197,19 +197,11 @@ class EmbeddingCache:
                 self._encode_one = lambda t: ort.embed([t])[0]
             except (ImportError, RuntimeError) as e:
                 log.warning("ONNX Runtime unavailable (%s); encoding with PyTorch (slower)", e)
-                import torch
-
-                from nli_taxonomy.encoder import build_sentence_encoder, load_tokenizer, tokenize
+                from nli_taxonomy.encoder import build_sentence_encoder, embed_torch, load_tokenizer
 
                 module = build_sentence_encoder(self.encoder_dir, self.pool_layers)
                 tok = load_tokenizer(self.encoder_dir, self.max_length)
-
-                def one(t: str) -> np.ndarray:
-                    with torch.inference_mode():
-                        ids, mask = tokenize(tok, [t])
-                        return module(torch.from_numpy(ids), torch.from_numpy(mask))[0].float().numpy()
-
-                self._encode_one = one
+                self._encode_one = lambda t: embed_torch(module, tok, [t])[0]
         return self._encode_one
 
     def __call__(self, texts: Sequence[str]) -> np.ndarray:
