@@ -32,9 +32,14 @@ def aggregate(results: list[dict[str, Any]], target: float = 90.0) -> dict[str, 
             # 90% lap completion (lap tasks), from the learning curve
             key = "success_rate" if r["task"] == "lane_following" else "lap_completion_pct"
             r["steps_to_target"] = steps_to_target(r.get("curve") or [], key, target)
+            # how PPO treated the coach's actions, averaged over the coached epochs (rl_eval.algos.ppo.EpochLog)
+            for k in ("override_advantage", "override_logp_gain"):
+                vals = [e[k] for e in r.get("curve") or [] if e.get(k) is not None]
+                r[k] = float(np.mean(vals)) if vals else None
             by[r["task"]][r["method"]].append(r)
     keys = ("success_rate", "lap_completion_pct", "cumulative_reward", "avg_deviation_m", "instructions_spoken",
-            "overridden_share", "env_steps_per_s", "steps_to_target", "channel_accuracy")
+            "overridden_share", "env_steps_per_s", "steps_to_target", "channel_accuracy",
+            "override_advantage", "override_logp_gain")
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for task, methods in by.items():
         out[task] = {}
@@ -310,12 +315,17 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
     md.append("")
     # speed and coaching detail
     md += ["## Per method detail", "", "Steps to target: env steps until the evaluation policy first reaches 90% success "
-           "(lane following) or 90% lap completion (lap tasks), mean over the seeds that reached it.", "",
-           "| task | method | env steps/s (train) | steps to target | channel accuracy | runs |", "|---|---|---|---|---|---|"]
+           "(lane following) or 90% lap completion (lap tasks), mean over the seeds that reached it. "
+           "Override advantage: the mean GAE advantage of the voice-overridden steps, in rollout standard deviations "
+           "(PPO reinforces the coach's actions only where it is > 0). log pi(a_h) gain: how far one update moved "
+           "log pi(a_h|s) on those steps (> 0: towards the coach). Both averaged over the coached epochs.", "",
+           "| task | method | env steps/s (train) | steps to target | channel accuracy | override advantage (sd) "
+           "| log pi(a_h) gain per update | runs |", "|---|---|---|---|---|---|---|---|"]
     for task, ms in agg.items():
         for m, a in ms.items():
             md.append(f"| {task} | {_label(m)} | {_fmt(a['env_steps_per_s'], 0)} | {_fmt(a['steps_to_target'], 0)} "
-                      f"({a['steps_to_target_reached']}/{len(a['seeds'])} reached) | {_fmt(a['channel_accuracy'], 2)} | {len(a['seeds'])} |")
+                      f"({a['steps_to_target_reached']}/{len(a['seeds'])} reached) | {_fmt(a['channel_accuracy'], 2)} "
+                      f"| {_fmt(a['override_advantage'], 3)} | {_fmt(a['override_logp_gain'], 3)} | {len(a['seeds'])} |")
     md.append("")
     if videos:
         try:

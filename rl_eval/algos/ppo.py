@@ -71,6 +71,9 @@ class PPOConfig:
     override_bc_coef: float = 0.0
     """beyond the paper (0 = the paper): weight of a behaviour-cloning term, the mean -log pi_theta(a_h|s)
     over the voice-overridden steps of a minibatch, added to the loss"""
+    override_bc_memory: int = 0
+    """beyond the paper (with override_bc_coef > 0): keep the last this many overridden (s, a_h) pairs across
+    rollouts (Algorithm 1's buffer B, as demonstrations) and draw the BC term from them; 0 = this rollout's only"""
     reward_scale: float = 1.0
     """multiply rewards by this before GAE (terminal penalties are -50/-100)"""
     torch_threads: int = 1
@@ -89,6 +92,8 @@ class PPOConfig:
             raise ValueError(f"PPOConfig.old_prob_floor must be in (0, 1), got {self.old_prob_floor}")
         if self.override_bc_coef < 0:
             raise ValueError(f"PPOConfig.override_bc_coef must be >= 0, got {self.override_bc_coef}")
+        if self.override_bc_memory < 0:
+            raise ValueError(f"PPOConfig.override_bc_memory must be >= 0, got {self.override_bc_memory}")
 
     @property
     def minibatch_size(self) -> int:
@@ -236,6 +241,14 @@ class EpochLog:
     explained_variance: float
     overridden_frac: float
     voice_rewards: int
+    override_advantage: float | None = None
+    """mean advantage of the voice-overridden steps, in units of the rollout's advantage std (> 0: the
+    coach's actions did better than the policy expected; PPO reinforces them only then)"""
+    override_logp_gain: float | None = None
+    """mean log pi_new(a_h|s) - log pi_old(a_h|s) over the overridden steps after the update (> 0: the
+    policy moved towards the coach's actions)"""
+    override_floor_frac: float | None = None
+    """share of the overridden steps whose pi_old(a_h|s) was below the paper's floor (old_prob_floor)"""
 
 
 def train(
@@ -276,6 +289,8 @@ def train(
     feat_buf = np.zeros((N, 3), dtype=np.float64)  # reward factors (r_s, r_d, r_o) for the reward model
     term_buf = np.zeros(N, dtype=bool)  # terminal transition: reward is r_T, never relabeled
     boot_buf = np.zeros(N, dtype=np.float64)  # gamma * V(final obs) for truncated episodes
+    demo_obs = torch.zeros((0, obs_dim))  # overridden (s, a_h) kept across rollouts (override_bc_memory)
+    demo_act = torch.zeros((0, act_dim))
 
     global_step = 0
     start = time.time()
@@ -368,6 +383,10 @@ def train(
         b_ret = torch.as_tensor(returns, dtype=torch.float32)
         b_val = torch.as_tensor(val_buf)
         b_over = torch.as_tensor(over_buf)
+        if cfg.override_bc_memory > 0 and over_buf.any():
+            keep = cfg.override_bc_memory
+            demo_obs = torch.cat([demo_obs, b_obs[b_over > 0]])[-keep:]
+            demo_act = torch.cat([demo_act, b_act[b_over > 0]])[-keep:]
         rng = np.random.default_rng(cfg.seed * 100_003 + epoch)
         clipfracs = []
         approx_kl = torch.tensor(0.0)
@@ -397,7 +416,11 @@ def train(
                 entropy_loss = entropy.mean()
                 loss = pg_loss - cfg.ent_coef * entropy_loss + v_loss * cfg.vf_coef
                 n_over = b_over[mb].sum()
-                if cfg.override_bc_coef > 0 and n_over > 0:  # not in the paper: imitate the coach's a_h
+                if cfg.override_bc_coef > 0 and cfg.override_bc_memory > 0 and len(demo_obs):
+                    # not in the paper: imitate the coach's a_h, drawn from every override kept so far
+                    d = torch.as_tensor(rng.integers(len(demo_obs), size=min(len(demo_obs), cfg.minibatch_size)))
+                    loss = loss - cfg.override_bc_coef * agent.log_prob(demo_obs[d], demo_act[d]).mean()
+                elif cfg.override_bc_coef > 0 and n_over > 0:  # not in the paper: imitate the coach's a_h
                     loss = loss - cfg.override_bc_coef * (newlogprob * b_over[mb]).sum() / n_over
                 optimizer.zero_grad()
                 loss.backward()
@@ -406,6 +429,16 @@ def train(
             if cfg.target_kl is not None and approx_kl > cfg.target_kl:
                 break
 
+        over = over_buf > 0
+        over_stats: dict[str, float | None] = {}
+        if over.any():  # is PPO reinforcing the coach's actions or pushing away from them?
+            with torch.no_grad():
+                gain = agent.log_prob(b_obs[over], b_act[over]) - b_logp[over]
+            over_stats = {
+                "override_advantage": float((advantages[over].mean() - advantages.mean()) / (advantages.std() + 1e-8)),
+                "override_logp_gain": float(gain.mean()),
+                "override_floor_frac": float((logp_buf[over] < np.log(cfg.old_prob_floor)).mean()),
+            }
         y_pred, y_true = val_buf.astype(np.float64), returns
         var_y = np.var(y_true)
         explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
@@ -425,6 +458,7 @@ def train(
                     explained_variance=float(explained_var),
                     overridden_frac=float(over_buf.mean()),
                     voice_rewards=n_voice,
+                    **over_stats,
                 )
             )
     return agent
