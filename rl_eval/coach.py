@@ -70,6 +70,10 @@ class CoachConfig:
     """TTS voice id for the voice channel"""
     stt_engine: str = "whisper"
     """STT engine for the voice channel"""
+    stt_pad_s: float = 0.5
+    """voice channel: silence before and after each synthesized utterance, as a microphone recording has"""
+    stt_prompt: bool = True
+    """voice channel: give the STT the taxonomy prompt (corpus.stt.whisper_prompt)"""
     cache_dir: str | None = None
     """where voice transcripts are cached (None = ~/.cache/nli-coach/voice)"""
     # robustness injections (rl_eval.report's sensitivity sweep)
@@ -186,10 +190,11 @@ class VoiceChannel(TextChannel):
 
     name = "voice"
 
-    def __init__(self, taxonomy, rng, interpreter=None, utterances=None, voice="default", stt_engine="whisper", cache_dir=None):
+    def __init__(self, taxonomy, rng, interpreter=None, utterances=None, voice="default", stt_engine="whisper", cache_dir=None,
+                 pad_s: float = 0.5, bias: bool = True):
         from rl_eval.voice_cache import VoiceTranscriptCache
 
-        self.cache = VoiceTranscriptCache(voice=voice, stt_engine=stt_engine, cache_dir=cache_dir)
+        self.cache = VoiceTranscriptCache(voice=voice, stt_engine=stt_engine, cache_dir=cache_dir, pad_s=pad_s, bias=bias)
         super().__init__(taxonomy, rng, interpreter=interpreter, utterances=utterances)
 
     def _prepare(self) -> None:
@@ -218,7 +223,8 @@ def make_channel(cfg: CoachConfig, taxonomy: Taxonomy, rng: np.random.Generator,
         return OracleChannel(taxonomy, rng)
     if cfg.channel == "text":
         return TextChannel(taxonomy, rng, interpreter=interpreter)
-    return VoiceChannel(taxonomy, rng, interpreter=interpreter, voice=cfg.voice, stt_engine=cfg.stt_engine, cache_dir=cfg.cache_dir)
+    return VoiceChannel(taxonomy, rng, interpreter=interpreter, voice=cfg.voice, stt_engine=cfg.stt_engine, cache_dir=cfg.cache_dir,
+                        pad_s=cfg.stt_pad_s, bias=cfg.stt_prompt)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -85,7 +85,8 @@ class ExperimentConfig:
     coach: CoachConfig = field(default_factory=CoachConfig)
     override_bc_coef: float = 0.5
     """not in the paper: the behaviour-cloning weight of the ``dyna_ppo_nli_bc_*`` methods (PPOConfig.override_bc_coef;
-    0.5 beat 0.1 on seeds 0-9 of the paper preset: lap 84.7% vs 64.9%, the paper's method 34.1%)"""
+    on seeds 0-9 of the paper preset, coach from rollout 0: lap 100.0% at 0.5, 98.0% at 1.0, the paper's method 32.6%;
+    benchmarks/results/rl_compare/TUNING.md, fourth pass)"""
     lat_s: float = 0.5
     """the agent's preset latency: a voice reward applies g = lat * fps steps back"""
     observation: str = "kinematic"
@@ -148,9 +149,9 @@ def preset(name: str) -> ExperimentConfig:
         )
     if name == "demo":
         return ExperimentConfig(
-            name="demo", methods=["dyna_ppo", "dyna_ppo_nli_text"], tasks=["full_lap"], seeds=[1, 2, 3],
+            name="demo", methods=["dyna_ppo", "dyna_ppo_nli_text", "dyna_ppo_nli_bc_text"], tasks=["full_lap"], seeds=[1, 2, 3],
             total_timesteps=6144, eval_episodes=10, lap_eval_episodes=10, curve_episodes=2,
-            coach=CoachConfig(start_epoch=1, steer_duration_s=0.5, min_gap_s=4.0, praise_every_s=6.0),  # the paper preset's coach
+            coach=CoachConfig(start_epoch=0, steer_duration_s=0.5, min_gap_s=4.0, praise_every_s=6.0),  # the paper preset's coach
         )
     if name == "full":
         return ExperimentConfig(
@@ -163,14 +164,16 @@ def preset(name: str) -> ExperimentConfig:
     if name == "paper":
         # the paper's regime (rl_eval/README.md, "How the paper preset was chosen"): a coach that speaks
         # sparingly (one utterance per >= 4 s, a remark on the driving every 6 s, 0.5 s steering overrides:
-        # ~11% of steps; tuned on seeds 0-4), and the budget where the coached agent's lead was largest on
-        # the 20 seeds seen so far (0-9, 100-109): 8,192 steps. Fixed before the fresh seeds 200-219 were run.
-        # Everything but the coach is shared by both methods, and the test protocol (deterministic policy,
+        # ~12% of steps; tuned on seeds 0-4) from the first rollout on (tuning pass 4, seeds 0-9), and the
+        # budget where the coached agent's lead was largest on the seeds seen before (0-9, 100-109): 8,192
+        # steps. The paper's method and the BC extension (not in the paper) share that coach. Fixed before the
+        # fresh seeds 300-319 were run (200-219 were the fresh seeds of the coach that started at epoch 1).
+        # Everything but the coach is shared by all methods, and the test protocol (deterministic policy,
         # no coach) is the same.
         return ExperimentConfig(
-            name="paper", methods=["dyna_ppo", "dyna_ppo_nli_text"], tasks=["full_lap", "lane_following"],
-            seeds=list(range(200, 220)), total_timesteps=8_192, eval_episodes=100, lap_eval_episodes=30, curve_episodes=3,
-            coach=CoachConfig(start_epoch=1, steer_duration_s=0.5, min_gap_s=4.0, praise_every_s=6.0),
+            name="paper", methods=["dyna_ppo", "dyna_ppo_nli_text", "dyna_ppo_nli_bc_text"], tasks=["full_lap", "lane_following"],
+            seeds=list(range(300, 320)), total_timesteps=8_192, eval_episodes=100, lap_eval_episodes=30, curve_episodes=3,
+            coach=CoachConfig(start_epoch=0, steer_duration_s=0.5, min_gap_s=4.0, praise_every_s=6.0),
         )
     if name == "reference":
         return ExperimentConfig(
@@ -400,7 +403,8 @@ def prepare_voice_cache(cfg: ExperimentConfig, root: Path) -> int:
     from rl_eval.coach import heldout_utterances
     from rl_eval.voice_cache import VoiceTranscriptCache
 
-    cache = VoiceTranscriptCache(cfg.coach.voice, cfg.coach.stt_engine, cfg.coach.cache_dir or Path(root) / "voice_cache")
+    cache = VoiceTranscriptCache(cfg.coach.voice, cfg.coach.stt_engine, cfg.coach.cache_dir or Path(root) / "voice_cache",
+                                 pad_s=cfg.coach.stt_pad_s, bias=cfg.coach.stt_prompt)
     items = [(uid, text) for its in heldout_utterances(load_taxonomy()).values() for uid, text in its]
     return cache.ensure(items)
 

@@ -175,29 +175,37 @@ def render_videos(root: Path, out_dir: Path, task: str = "full_lap", max_steps: 
 
 
 def gain_summary(agg) -> list[str]:
-    """The issue's targets: NLI vs Dyna-PPO lap completion, voice vs text gain, lane-following success."""
+    """The issue's targets: NLI vs Dyna-PPO lap completion, voice vs text gain, lane-following success.
+
+    Reported for each coached family present: the paper's method (``dyna_ppo_nli_*``) and the BC extension
+    (``dyna_ppo_nli_bc_*``, not in the paper).
+    """
     lines = []
     fl = agg.get("full_lap", {})
     base = fl.get("dyna_ppo")
-    for m in ("dyna_ppo_nli_text", "dyna_ppo_nli_voice", "dyna_ppo_nli_oracle"):
-        if base and m in fl:
-            b, x = base["lap_completion_pct"], fl[m]["lap_completion_pct"]
-            ratio = x["mean"] / b["mean"] if b["mean"] else float("inf")
-            sep = x["lo"] > b["hi"] if not (np.isnan(x["lo"]) or np.isnan(b["hi"])) else False
-            lines.append(f"- full lap: {_label(m)} / DynaPPO lap completion = {ratio:.2f}x "
-                         f"({x['mean']:.1f}% vs {b['mean']:.1f}%); 95% CIs {'do not overlap' if sep else 'overlap'}")
-    if base and "dyna_ppo_nli_text" in fl and "dyna_ppo_nli_voice" in fl:
-        g_t = fl["dyna_ppo_nli_text"]["lap_completion_pct"]["mean"] - base["lap_completion_pct"]["mean"]
-        g_v = fl["dyna_ppo_nli_voice"]["lap_completion_pct"]["mean"] - base["lap_completion_pct"]["mean"]
-        text_sep = fl["dyna_ppo_nli_text"]["lap_completion_pct"]["lo"] > base["lap_completion_pct"]["hi"]
-        if g_t > 0 and text_sep:
-            lines.append(f"- voice keeps {100 * g_v / g_t:.0f}% of the text channel's gain ({g_v:+.1f} vs {g_t:+.1f} points)")
-        elif g_t > 0:  # a share of a gain that is within the noise is a ratio of noise
-            lines.append(f"- the text channel's gain ({g_t:+.1f} points; voice {g_v:+.1f}) is within the seeds' noise "
-                         "(95% CIs overlap), so the voice/text share is not meaningful")
-        else:
-            lines.append(f"- no text-channel gain at the final budget ({g_t:+.1f} points; voice {g_v:+.1f}): "
-                         "the voice/text share is undefined; see the budget table")
+    for fam in ("dyna_ppo_nli", "dyna_ppo_nli_bc"):
+        text, voice = f"{fam}_text", f"{fam}_voice"
+        for m in (text, voice, f"{fam}_oracle"):
+            if base and m in fl:
+                b, x = base["lap_completion_pct"], fl[m]["lap_completion_pct"]
+                ratio = x["mean"] / b["mean"] if b["mean"] else float("inf")
+                sep = x["lo"] > b["hi"] if not (np.isnan(x["lo"]) or np.isnan(b["hi"])) else False
+                lines.append(f"- full lap: {_label(m)} / DynaPPO lap completion = {ratio:.2f}x "
+                             f"({x['mean']:.1f}% vs {b['mean']:.1f}%); 95% CIs {'do not overlap' if sep else 'overlap'}")
+        if base and text in fl and voice in fl:
+            g_t = fl[text]["lap_completion_pct"]["mean"] - base["lap_completion_pct"]["mean"]
+            g_v = fl[voice]["lap_completion_pct"]["mean"] - base["lap_completion_pct"]["mean"]
+            text_sep = fl[text]["lap_completion_pct"]["lo"] > base["lap_completion_pct"]["hi"]
+            who = _label(text).replace(" (text)", "")
+            if g_t > 0 and text_sep:
+                lines.append(f"- {who}: voice keeps {100 * g_v / g_t:.0f}% of the text channel's gain "
+                             f"({g_v:+.1f} vs {g_t:+.1f} points)")
+            elif g_t > 0:  # a share of a gain that is within the noise is a ratio of noise
+                lines.append(f"- {who}: the text channel's gain ({g_t:+.1f} points; voice {g_v:+.1f}) is within the "
+                             "seeds' noise (95% CIs overlap), so the voice/text share is not meaningful")
+            else:
+                lines.append(f"- {who}: no text-channel gain at the final budget ({g_t:+.1f} points; voice {g_v:+.1f}): "
+                             "the voice/text share is undefined; see the budget table")
     for m, a in agg.get("lane_following", {}).items():
         lines.append(f"- lane following success, {_label(m)}: {a['success_rate']['mean']:.0f}%")
     return lines

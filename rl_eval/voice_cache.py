@@ -4,7 +4,12 @@ The voice channel is TTS -> STT -> classifier. Synthesising and transcribing at 
 remark would make RL runs crawl, and the result depends only on the utterance, the voice and the
 engine, so :class:`VoiceTranscriptCache` computes each transcript once (``corpus.tts.synthesize`` ->
 ``corpus.stt.load_transcriber(...).transcribe``) and keeps it in
-``<cache_dir>/<voice>__<engine>.json``.
+``<cache_dir>/<voice>__<engine>__<front end>.json``.
+
+The front end is what a microphone recording has and a bare TTS clip lacks: ``pad_s`` of silence
+before and after the words (Whisper drops the first consonant of a clip that starts at its first
+sample: "Stop" -> "Top", "slow" -> "so"), and optionally the STT's taxonomy prompt (``bias``, Whisper's
+``initial_prompt`` in the coaching register, :func:`corpus.stt.whisper_prompt`).
 """
 
 from __future__ import annotations
@@ -27,11 +32,17 @@ def _default_voice() -> str:
 
 
 class VoiceTranscriptCache:
-    def __init__(self, voice: str = "default", stt_engine: str = "whisper", cache_dir: str | os.PathLike | None = None) -> None:
+    def __init__(self, voice: str = "default", stt_engine: str = "whisper", cache_dir: str | os.PathLike | None = None,
+                 pad_s: float = 0.5, bias: bool = True) -> None:
+        if pad_s < 0:
+            raise ValueError(f"VoiceTranscriptCache: pad_s must be >= 0, got {pad_s}")
         self.voice = _default_voice() if voice in ("default", "", None) else voice
         self.engine = "faster-whisper" if stt_engine in ("whisper", "faster-whisper") else stt_engine
+        self.pad_s = float(pad_s)
+        self.bias = bool(bias)
         self.dir = Path(cache_dir) if cache_dir else DEFAULT_CACHE
-        safe = re.sub(r"[^A-Za-z0-9_.+-]", "_", f"{self.voice}__{self.engine}")
+        front = f"pad{self.pad_s:g}" + ("+prompt" if self.bias else "")
+        safe = re.sub(r"[^A-Za-z0-9_.+-]", "_", f"{self.voice}__{self.engine}__{front}")
         self.path = self.dir / f"{safe}.json"
         self._data: dict[str, dict[str, str]] = {}
         if self.path.is_file():
@@ -45,14 +56,19 @@ class VoiceTranscriptCache:
         todo = [(u, t) for u, t in items if self._data.get(u, {}).get("text") != t]
         if not todo:
             return 0
+        import numpy as np
+
         from corpus.stt import load_transcriber
+        from corpus.audio import SAMPLE_RATE
         from corpus.tts import synthesize
 
-        stt = load_transcriber(self.engine)
-        log.info("voice channel: synthesising and transcribing %d utterances (%s, %s)", len(todo), self.voice, self.engine)
+        stt = load_transcriber(self.engine, bias=self.bias)
+        silence = np.zeros(int(round(self.pad_s * SAMPLE_RATE)), np.float32)
+        log.info("voice channel: synthesising and transcribing %d utterances (%s, %s, %s)", len(todo), self.voice,
+                 self.engine, self.path.stem.rsplit("__", 1)[-1])
         for uid, text in todo:
             try:
-                audio = synthesize(text, voice=self.voice)
+                audio = np.concatenate([silence, synthesize(text, voice=self.voice), silence])
                 hyp = " ".join(s.text.strip() for s in stt.transcribe(audio)).strip()
             except Exception as e:  # one bad utterance: record it as heard-nothing, keep going
                 log.warning("voice channel: %s (%r) failed: %s", uid, text, e)

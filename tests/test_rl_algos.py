@@ -202,32 +202,6 @@ def test_override_bc_term_pulls_the_policy_to_the_coach_and_is_off_by_default():
         PPOConfig(override_bc_coef=-1.0)
 
 
-def test_bc_memory_keeps_imitating_overrides_from_earlier_rollouts():
-    """override_bc_memory (beyond the paper) draws the BC term from every override kept, not just this rollout's."""
-    from rl_eval.algos.ppo import policy_fn, train
-
-    def coached_first_rollout_only():  # the coach speaks during the first 64 env steps, then never again
-        n = {"t": 0}
-
-        def info(t):
-            n["t"] += 1
-            if n["t"] <= 64:
-                return {"overridden": True, "executed_action": np.array([-0.8, 0.5, 0.0], np.float32)}
-            return {}
-
-        return toy_env(info, reward=0.0, horizon=64)
-
-    steer = {}
-    for mem in (0, 1000):
-        cfg = PPOConfig(total_timesteps=1920, num_steps=64, num_minibatches=2, update_epochs=4, seed=0,
-                        override_bc_coef=1.0, override_bc_memory=mem)
-        steer[mem] = float(policy_fn(train(coached_first_rollout_only(), cfg), deterministic=True)(np.zeros(2, np.float32))[0])
-    assert steer[1000] < -0.4  # still cloned towards -0.8 from the first rollout's demonstrations
-    assert steer[0] > -0.2  # one rollout's worth of BC steps moves it little
-    with pytest.raises(ValueError, match="override_bc_memory"):
-        PPOConfig(override_bc_memory=-1)
-
-
 def test_epoch_log_reports_how_ppo_treats_the_overrides():
     """EpochLog.override_* say whether an update moved pi(a_h|s) towards the coach; None without overrides."""
     from rl_eval.algos.ppo import train

@@ -105,14 +105,27 @@ def test_voice_cache_runs_tts_then_stt_once_per_utterance(tmp_path):
     from rl_eval.voice_cache import VoiceTranscriptCache
 
     c = VoiceTranscriptCache(cache_dir=tmp_path)
-    items = [("u1", "You need to slow down."), ("u2", "Turn left here.")]
-    assert c.ensure(items) == 2
+    items = [("u1", "You need to slow down."), ("u2", "Turn left here."), ("u3", "Stop on the shoulder.")]
+    assert c.ensure(items) == 3
     assert "slow down" in c.get("u1", items[0][1]).lower()
+    assert c.get("u3", items[2][1]).lower().startswith("stop")  # the leading silence keeps the first consonant
     assert c.ensure(items) == 0  # cached: nothing recomputed
     again = VoiceTranscriptCache(cache_dir=tmp_path)  # and persisted
     assert again.get("u2", items[1][1]) == c.get("u2", items[1][1])
     with pytest.raises(KeyError, match="ensure"):
         again.get("u3", "Stop!")
+
+
+def test_voice_cache_is_keyed_by_its_front_end(tmp_path):
+    """Transcripts made with another padding or prompt setting are never reused."""
+    from rl_eval.voice_cache import VoiceTranscriptCache
+
+    default = VoiceTranscriptCache(voice="espeak:en-us", cache_dir=tmp_path)
+    bare = VoiceTranscriptCache(voice="espeak:en-us", cache_dir=tmp_path, pad_s=0.0, bias=False)
+    assert default.path.name == "espeak_en-us__faster-whisper__pad0.5+prompt.json"
+    assert bare.path.name == "espeak_en-us__faster-whisper__pad0.json"
+    with pytest.raises(ValueError, match="pad_s"):
+        VoiceTranscriptCache(cache_dir=tmp_path, pad_s=-1.0)
 
 
 def test_steer_duration_overrides_t_d_for_steering_commands_only():

@@ -151,9 +151,11 @@ def test_steps_to_match_counts_seeds_that_never_reach_the_target():
 
 def test_paper_preset_shares_everything_but_the_coach():
     cfg = preset("paper")
-    assert cfg.methods == ["dyna_ppo", "dyna_ppo_nli_text"] and set(cfg.tasks) == {"full_lap", "lane_following"}
-    assert len(cfg.seeds) >= 5 and not set(cfg.seeds) & set(range(5))  # confirmed on seeds not used for tuning
-    assert cfg.coach.min_gap_s >= 4.0 and cfg.coach.start_epoch == 1
+    assert cfg.methods == ["dyna_ppo", "dyna_ppo_nli_text", "dyna_ppo_nli_bc_text"]
+    assert set(cfg.tasks) == {"full_lap", "lane_following"}
+    # confirmed on seeds used neither for tuning (0-9) nor by the earlier preset (100-109, 200-219)
+    assert len(cfg.seeds) >= 5 and not set(cfg.seeds) & (set(range(10)) | set(range(100, 110)) | set(range(200, 220)))
+    assert cfg.coach.min_gap_s >= 4.0 and cfg.coach.start_epoch == 0
 
 
 def test_bc_method_keeps_its_name_through_channel_mapping_and_gets_the_bc_weight(tmp_path, monkeypatch):
@@ -181,3 +183,18 @@ def test_bc_method_keeps_its_name_through_channel_mapping_and_gets_the_bc_weight
     assert json.loads((run / "config.json").read_text())["experiment"]["override_bc_coef"] == 0.5
     assert seen == {0.5: True, 0.0: True}
     assert "DynaPPO+NLI+BC (oracle)" in (tmp_path / "REPORT.md").read_text()
+
+
+def test_gain_summary_reports_the_targets_for_the_paper_method_and_the_bc_extension():
+    from rl_eval.report import gain_summary
+
+    def lap(mean, half):
+        return {"lap_completion_pct": {"mean": mean, "lo": mean - half, "hi": mean + half, "n": 20}}
+
+    agg = {"full_lap": {"dyna_ppo": lap(40.0, 15.0), "dyna_ppo_nli_text": lap(44.0, 15.0), "dyna_ppo_nli_voice": lap(41.0, 15.0),
+                        "dyna_ppo_nli_bc_text": lap(90.0, 8.0), "dyna_ppo_nli_bc_voice": lap(85.0, 9.0)}}
+    lines = "\n".join(gain_summary(agg))
+    assert "DynaPPO+NLI+BC (text) / DynaPPO lap completion = 2.25x (90.0% vs 40.0%); 95% CIs do not overlap" in lines
+    assert "DynaPPO+NLI (text) / DynaPPO lap completion = 1.10x" in lines and "CIs overlap" in lines
+    assert "DynaPPO+NLI+BC: voice keeps 90% of the text channel's gain (+45.0 vs +50.0 points)" in lines
+    assert "DynaPPO+NLI: the text channel's gain (+4.0 points; voice +1.0) is within the seeds' noise" in lines

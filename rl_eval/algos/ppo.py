@@ -71,9 +71,6 @@ class PPOConfig:
     override_bc_coef: float = 0.0
     """beyond the paper (0 = the paper): weight of a behaviour-cloning term, the mean -log pi_theta(a_h|s)
     over the voice-overridden steps of a minibatch, added to the loss"""
-    override_bc_memory: int = 0
-    """beyond the paper (with override_bc_coef > 0): keep the last this many overridden (s, a_h) pairs across
-    rollouts (Algorithm 1's buffer B, as demonstrations) and draw the BC term from them; 0 = this rollout's only"""
     reward_scale: float = 1.0
     """multiply rewards by this before GAE (terminal penalties are -50/-100)"""
     torch_threads: int = 1
@@ -92,8 +89,6 @@ class PPOConfig:
             raise ValueError(f"PPOConfig.old_prob_floor must be in (0, 1), got {self.old_prob_floor}")
         if self.override_bc_coef < 0:
             raise ValueError(f"PPOConfig.override_bc_coef must be >= 0, got {self.override_bc_coef}")
-        if self.override_bc_memory < 0:
-            raise ValueError(f"PPOConfig.override_bc_memory must be >= 0, got {self.override_bc_memory}")
 
     @property
     def minibatch_size(self) -> int:
@@ -289,8 +284,6 @@ def train(
     feat_buf = np.zeros((N, 3), dtype=np.float64)  # reward factors (r_s, r_d, r_o) for the reward model
     term_buf = np.zeros(N, dtype=bool)  # terminal transition: reward is r_T, never relabeled
     boot_buf = np.zeros(N, dtype=np.float64)  # gamma * V(final obs) for truncated episodes
-    demo_obs = torch.zeros((0, obs_dim))  # overridden (s, a_h) kept across rollouts (override_bc_memory)
-    demo_act = torch.zeros((0, act_dim))
 
     global_step = 0
     start = time.time()
@@ -383,10 +376,6 @@ def train(
         b_ret = torch.as_tensor(returns, dtype=torch.float32)
         b_val = torch.as_tensor(val_buf)
         b_over = torch.as_tensor(over_buf)
-        if cfg.override_bc_memory > 0 and over_buf.any():
-            keep = cfg.override_bc_memory
-            demo_obs = torch.cat([demo_obs, b_obs[b_over > 0]])[-keep:]
-            demo_act = torch.cat([demo_act, b_act[b_over > 0]])[-keep:]
         rng = np.random.default_rng(cfg.seed * 100_003 + epoch)
         clipfracs = []
         approx_kl = torch.tensor(0.0)
@@ -416,11 +405,7 @@ def train(
                 entropy_loss = entropy.mean()
                 loss = pg_loss - cfg.ent_coef * entropy_loss + v_loss * cfg.vf_coef
                 n_over = b_over[mb].sum()
-                if cfg.override_bc_coef > 0 and cfg.override_bc_memory > 0 and len(demo_obs):
-                    # not in the paper: imitate the coach's a_h, drawn from every override kept so far
-                    d = torch.as_tensor(rng.integers(len(demo_obs), size=min(len(demo_obs), cfg.minibatch_size)))
-                    loss = loss - cfg.override_bc_coef * agent.log_prob(demo_obs[d], demo_act[d]).mean()
-                elif cfg.override_bc_coef > 0 and n_over > 0:  # not in the paper: imitate the coach's a_h
+                if cfg.override_bc_coef > 0 and n_over > 0:  # not in the paper: imitate the coach's a_h
                     loss = loss - cfg.override_bc_coef * (newlogprob * b_over[mb]).sum() / n_over
                 optimizer.zero_grad()
                 loss.backward()

@@ -1,4 +1,5 @@
 # Fourth tuning pass (beyond the paper) on seeds 0-9; see TUNING.md.
+# The *_mem variants need PPOConfig.override_bc_memory, removed after this pass: run them at commit b0c69f9.
 # Run from an empty folder: python tune_bc_pass4_seeds0-9.py bc0.5 bc1.0 bc0.5_mem bc0.5_start0 ...
 import logging, sys, time
 from dataclasses import replace

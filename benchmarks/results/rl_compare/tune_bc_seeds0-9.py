@@ -5,6 +5,7 @@ from dataclasses import replace
 from rl_eval.experiment import preset, run_experiment
 logging.basicConfig(level=logging.WARNING)
 base = replace(preset("paper"), tasks=["full_lap"], seeds=list(range(10)), lap_eval_episodes=10, save_video=False)
+base = replace(base, coach=replace(base.coach, start_epoch=1))  # the preset then: the coach from the second rollout
 variants = {
     "baseline": (["dyna_ppo"], 0.0),
     "paper_nli": (["dyna_ppo_nli_text"], 0.0),
