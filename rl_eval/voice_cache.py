@@ -39,7 +39,7 @@ class VoiceTranscriptCache:
         self.voice = _default_voice() if voice in ("default", "", None) else voice
         self.engine = "faster-whisper" if stt_engine in ("whisper", "faster-whisper") else stt_engine
         self.pad_s = float(pad_s)
-        self.bias = bool(bias)
+        self.bias = bool(bias) and self.engine == "faster-whisper"  # the prompt is Whisper's; Vosk has none
         self.dir = Path(cache_dir) if cache_dir else DEFAULT_CACHE
         front = f"pad{self.pad_s:g}" + ("+prompt" if self.bias else "")
         safe = re.sub(r"[^A-Za-z0-9_.+-]", "_", f"{self.voice}__{self.engine}__{front}")
@@ -58,8 +58,8 @@ class VoiceTranscriptCache:
             return 0
         import numpy as np
 
-        from corpus.stt import load_transcriber
         from corpus.audio import SAMPLE_RATE
+        from corpus.stt import load_transcriber
         from corpus.tts import synthesize
 
         stt = load_transcriber(self.engine, bias=self.bias)
