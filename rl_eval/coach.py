@@ -190,11 +190,8 @@ class VoiceChannel(TextChannel):
 
     name = "voice"
 
-    def __init__(self, taxonomy, rng, interpreter=None, utterances=None, voice="default", stt_engine="whisper", cache_dir=None,
-                 pad_s: float = 0.5, bias: bool = True):
-        from rl_eval.voice_cache import VoiceTranscriptCache
-
-        self.cache = VoiceTranscriptCache(voice=voice, stt_engine=stt_engine, cache_dir=cache_dir, pad_s=pad_s, bias=bias)
+    def __init__(self, taxonomy, rng, cache, interpreter=None, utterances=None):
+        self.cache = cache  # a rl_eval.voice_cache.VoiceTranscriptCache
         super().__init__(taxonomy, rng, interpreter=interpreter, utterances=utterances)
 
     def _prepare(self) -> None:
@@ -223,8 +220,9 @@ def make_channel(cfg: CoachConfig, taxonomy: Taxonomy, rng: np.random.Generator,
         return OracleChannel(taxonomy, rng)
     if cfg.channel == "text":
         return TextChannel(taxonomy, rng, interpreter=interpreter)
-    return VoiceChannel(taxonomy, rng, interpreter=interpreter, voice=cfg.voice, stt_engine=cfg.stt_engine, cache_dir=cfg.cache_dir,
-                        pad_s=cfg.stt_pad_s, bias=cfg.stt_prompt)
+    from rl_eval.voice_cache import VoiceTranscriptCache
+
+    return VoiceChannel(taxonomy, rng, VoiceTranscriptCache.for_coach(cfg), interpreter=interpreter)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -403,8 +403,7 @@ def prepare_voice_cache(cfg: ExperimentConfig, root: Path) -> int:
     from rl_eval.coach import heldout_utterances
     from rl_eval.voice_cache import VoiceTranscriptCache
 
-    cache = VoiceTranscriptCache(cfg.coach.voice, cfg.coach.stt_engine, cfg.coach.cache_dir or Path(root) / "voice_cache",
-                                 pad_s=cfg.coach.stt_pad_s, bias=cfg.coach.stt_prompt)
+    cache = VoiceTranscriptCache.for_coach(cfg.coach, Path(root) / "voice_cache")
     items = [(uid, text) for its in heldout_utterances(load_taxonomy()).values() for uid, text in its]
     return cache.ensure(items)
 

@@ -51,6 +51,11 @@ class VoiceTranscriptCache:
             except json.JSONDecodeError:
                 log.warning("%s: corrupt voice cache, recomputing", self.path)
 
+    @classmethod
+    def for_coach(cls, cfg, cache_dir: str | os.PathLike | None = None) -> "VoiceTranscriptCache":
+        """The cache a :class:`~rl_eval.coach.CoachConfig` describes (``cache_dir`` when it names none)."""
+        return cls(cfg.voice, cfg.stt_engine, cfg.cache_dir or cache_dir, pad_s=cfg.stt_pad_s, bias=cfg.stt_prompt)
+
     def ensure(self, items: list[tuple[str, str]]) -> int:
         """Compute transcripts for the (id, text) pairs not cached yet; returns how many were computed."""
         todo = [(u, t) for u, t in items if self._data.get(u, {}).get("text") != t]
