@@ -1,6 +1,7 @@
 # nli-coach: everything a fresh machine needs is installed by these targets.
 #   make demo   - the main job end to end on the embedded defaults; report in reports/demo/
 #   make test   - the whole test suite (unit + integration)
+#   make bench  - every benchmark in benchmarks/ in turn (benchmarks/run_all.py; --list, --only NAME)
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -12,13 +13,25 @@ export TOKENIZERS_PARALLELISM := false
 
 .PHONY: install sysdeps demo test test-fast bench clean
 
-# Debian packages: espeak-ng (TTS for synthetic coach audio), sox, PortAudio (sounddevice),
-# Chromium + driver (the annotation app's browser test). Skipped when already present.
+# Debian packages the tests need: espeak-ng (TTS for synthetic coach audio), sox, PortAudio (sounddevice),
+# Chromium + driver (the annotation app's browser test). Skipped when already present; when some are
+# missing and cannot be installed (no root, no network), this fails and says what to install: the tests
+# would otherwise fail on a half-installed machine.
 sysdeps:
-	@if ! command -v espeak-ng >/dev/null || ! command -v chromium >/dev/null || ! ldconfig -p | grep -q libportaudio; then \
-	  echo "installing Debian packages (espeak-ng sox libportaudio2 chromium chromium-driver)"; \
-	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq espeak-ng sox libportaudio2 chromium chromium-driver >/dev/null) \
-	    || echo "WARNING: could not install Debian packages; TTS/browser tests will be skipped"; \
+	@missing=""; \
+	command -v espeak-ng >/dev/null || missing="$$missing espeak-ng"; \
+	command -v sox >/dev/null || missing="$$missing sox"; \
+	{ ldconfig -p 2>/dev/null || /sbin/ldconfig -p 2>/dev/null; } | grep -q libportaudio || missing="$$missing libportaudio2"; \
+	command -v chromium >/dev/null || missing="$$missing chromium"; \
+	command -v chromedriver >/dev/null || missing="$$missing chromium-driver"; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  if ! { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; }; then \
+	    echo "ERROR: Debian packages missing:$$missing (apt-get could not install them: it needs root and a network)." >&2; \
+	    echo "The tests need them. Install them, then run make again:" >&2; \
+	    echo "    sudo apt-get update && sudo apt-get install -y$$missing" >&2; \
+	    exit 1; \
+	  fi; \
 	fi
 
 $(STAMP): pyproject.toml
@@ -26,14 +39,15 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# torch first and explicitly: an unpinned resolve pulls a multi-GB CUDA build
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev]'
+	# every part's extra + the test tools (pyproject.toml: core = the classifier; corpus, annotate, rl, ray)
+	$(BIN)/pip install -q -e '.[all,dev]'
 	rm -f $(VENV)/.installed-*
 	touch $(STAMP)
 
 install: sysdeps $(STAMP)
 
 demo: install
-	$(BIN)/python -m nli_taxonomy.demo --out reports/demo
+	$(BIN)/python -m nli_coach.demo --out reports/demo
 
 test: install
 	$(BIN)/python -m pytest -q tests

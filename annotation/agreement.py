@@ -9,20 +9,18 @@ yes/no decision, which covers the multi-label part (an action plus Causal).
 from __future__ import annotations
 
 import itertools
-import json
 import math
-import os
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Hashable, Sequence
 
+from nli_taxonomy.atomic import atomic_path, atomic_write_json, atomic_write_text
 from nli_taxonomy.taxonomy import Taxonomy
 
 from annotation.dataset import UtteranceSet
 from annotation.gold import disagreements, gold_labels, labeled_only
 from annotation.store import AnnotationStore
-from nli_taxonomy.atomic import atomic_write_text as _atomic_write
 
 # --- coefficients --------------------------------------------------------------------------------
 
@@ -309,14 +307,14 @@ def write_agreement_report(rep: dict[str, Any], out_dir: str | Path) -> dict[str
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out / "agreement.md", "json": out / "agreement.json", "plot": out / "agreement_per_subtype.png"}
-    _atomic_write(paths["json"], json.dumps(rep, indent=2, ensure_ascii=False))
+    atomic_write_json(paths["json"], rep)
     md = report_markdown(rep)
     try:
         _plot_per_subtype(rep, paths["plot"])
         md += "\n![per-subtype agreement](agreement_per_subtype.png)\n"
     except ImportError:  # matplotlib is a dependency, but a report must not die over a plot
         paths.pop("plot")
-    _atomic_write(paths["markdown"], md)
+    atomic_write_text(paths["markdown"], md)
     return paths
 
 
@@ -336,7 +334,6 @@ def _plot_per_subtype(rep: dict[str, Any], path: Path) -> None:
     ax.set_title("Per-subtype agreement between annotators")
     plt.setp(ax.get_xticklabels(), rotation=45, ha="right", rotation_mode="anchor")
     fig.tight_layout()
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)

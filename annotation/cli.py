@@ -1,14 +1,16 @@
 """``nli annotate``: label utterances in the browser or the terminal, measure agreement, adjudicate, export.
 
 ``nli annotate DATASET`` serves the web app (the same as ``nli annotate serve DATASET``); the other
-words are subcommands: ``agreement``, ``adjudicate``, ``export``, ``import``, ``demo``. Heavy
-imports (FastAPI, the classifier) happen inside the commands, so ``nli --help`` stays instant.
+words are subcommands: ``agreement``, ``adjudicate``, ``export``, ``import``, ``demo``, and ``users``
+(team mode's annotator tokens: ``users add``, ``users list``, ``users remove``). This part also
+adds ``nli corpus stats`` to the corpus sub-app: on an utterance dataset it counts the gold labels of the
+annotation log, which the corpus part (a floor below) cannot read. Heavy imports (FastAPI, the
+classifier) happen inside the commands, so ``nli --help`` stays instant.
 """
 
 from __future__ import annotations
 
 import json
-import logging
 from enum import Enum
 from pathlib import Path
 from typing import Optional
@@ -16,7 +18,7 @@ from typing import Optional
 import typer
 from typer.core import TyperGroup
 
-log = logging.getLogger("annotation")
+from corpus import cli as corpus_cli
 
 
 class _ServeByDefault(TyperGroup):
@@ -76,12 +78,30 @@ def _open(dataset: Path, db: Optional[Path], taxonomy: Optional[Path] = None):
     try:
         tax = load_taxonomy(taxonomy)
         utts = load_utterances(dataset)
-        store = AnnotationStore(db or utts.default_db_path(), dataset=str(utts.source))
-    except (DatasetError, TaxonomyError, StoreError) as e:
+    except (DatasetError, TaxonomyError) as e:
         raise _fail(str(e)) from None
-    except Exception as e:  # sqlite3 / IO errors: say which file
+    except Exception as e:  # IO errors: say which file
         raise _fail(f"{dataset}: {type(e).__name__}: {e}") from None
+    db_path = db or utts.default_db_path()
+    try:
+        store = AnnotationStore(db_path, dataset=str(utts.source))
+    except StoreError as e:  # names the database file and the problem
+        raise _fail(str(e)) from None
+    except Exception as e:
+        raise _fail(f"annotation database {db_path}: {type(e).__name__}: {e}") from None
     return utts, store, tax
+
+
+def _db_path(dataset: Path, db: Optional[Path]) -> Path:
+    """The annotation database of DATASET (or --db), without opening or creating anything."""
+    if db is not None:
+        return db
+    from annotation.dataset import DatasetError, load_utterances
+
+    try:
+        return load_utterances(dataset).default_db_path()
+    except DatasetError as e:
+        raise _fail(str(e)) from None
 
 
 def _suggestion_service(store, utts, model: Optional[Path], no_model: bool, transcripts=None):
@@ -97,9 +117,14 @@ def _suggestion_service(store, utts, model: Optional[Path], no_model: bool, tran
 @annotate_app.command("serve")
 def serve(
     dataset: Path = typer.Argument(..., help=DATASET_HELP),
-    host: str = typer.Option("127.0.0.1", help="Address to bind. Non-loopback needs --allow-remote."),
+    host: str = typer.Option("127.0.0.1", help="Address to bind. A non-loopback address (e.g. 0.0.0.0) serves in team mode: annotator tokens."),
     port: int = typer.Option(8765, min=1, max=65535, help="TCP port."),
-    allow_remote: bool = typer.Option(False, "--allow-remote", help="Allow binding to a non-loopback address (no passwords!)."),
+    team: bool = typer.Option(False, "--team", help="Team mode on any address: each annotator logs in with their token "
+                              "(`nli annotate users add DATASET NAME`) and every label is recorded under the token's name."),
+    allow_remote: bool = typer.Option(False, "--allow-remote", help="Same as --team (a non-loopback address is never served without tokens)."),
+    allowed_host: list[str] = typer.Option([], "--allowed-host", help="Team mode: another name the server is reached by "
+                                           "(reverse proxy, DNS name). Any other Host gets 421 (DNS-rebinding protection)."),
+    max_body_kb: int = typer.Option(1000, "--max-body-kb", min=1, help="Largest request body accepted, in kB (1 kB = 1000 bytes); larger: 413."),
     db: Optional[Path] = typer.Option(None, help=DB_HELP),
     model: Optional[Path] = typer.Option(None, "--model", help="Classifier folder for suggestions (default: the shipped model)."),
     no_model: bool = typer.Option(False, "--no-model", help="Don't load a classifier; no suggestions."),
@@ -110,20 +135,39 @@ def serve(
     taxonomy: Optional[Path] = typer.Option(None, help="Taxonomy TOML (default: the shipped one)."),
 ) -> None:
     """Serve the annotation web app on DATASET (or label in the terminal with --tui)."""
-    from annotation.server import RemoteBindError, check_host, serve as run_server
+    from annotation.server import BindError, RemoteBindError, ServerSecurity, bind_socket, check_host, display_url, is_loopback
+    from annotation.server import serve as run_server
     from annotation.session import AnnotationSession, Order
 
+    team_mode = False
     if not tui:
         try:
-            check_host(host, allow_remote)
+            host = check_host(host, allow_remote=True)  # normalised ([::1] -> ::1) or refused as malformed
+            team_mode = team or allow_remote or not is_loopback(host)
         except RemoteBindError as e:
             raise _fail(str(e)) from None
+        if allowed_host and not team_mode:
+            raise _fail("--allowed-host makes the app reachable under other names: it needs team mode (--team, with annotator "
+                        "tokens from `nli annotate users add DATASET NAME`)")
+        if team_mode:  # refuse before creating anything when nobody could log in
+            from annotation.users import UserStore
+
+            db_path = _db_path(dataset, db)
+            if UserStore.count_in(db_path) == 0:
+                how = f"`nli annotate users add {dataset} NAME`" + (f" --db {db}" if db else "")
+                if is_loopback(host):
+                    raise _fail(f"team mode (--team / --allow-remote) needs annotator tokens and {db_path} has none: create one per "
+                                f"annotator with {how} (it prints the token once)")
+                try:
+                    check_host(host)
+                except RemoteBindError as e:
+                    raise _fail(str(e).replace("`nli annotate users add DATASET NAME`", how)) from None
     utts, store, tax = _open(dataset, db, taxonomy)
     if no_model and order is OrderChoice.least_confident:
         typer.secho("note: --order least-confident needs the model's confidences; without --model it is dataset order", fg=typer.colors.YELLOW, err=True)
-    sugg = _suggestion_service(store, utts, model, no_model)
-    session = AnnotationSession(utts, store, tax, sugg, media_roots=media_root, default_order=Order(order.value))
     if tui:
+        sugg = _suggestion_service(store, utts, model, no_model)
+        session = AnnotationSession(utts, store, tax, sugg, media_roots=media_root, default_order=Order(order.value))
         from annotation.store import StoreError, check_annotator
         from annotation.tui import run_tui
 
@@ -135,10 +179,109 @@ def serve(
         sugg.start(background=False)
         run_tui(session, name, Order(order.value))
         return
+    from annotation.users import UserError, UserStore
+
+    try:
+        users = UserStore(store.path) if team_mode else None
+        security = ServerSecurity(bind_host=host, port=port, users=users, allowed_hosts=tuple(allowed_host), max_body_bytes=max_body_kb * 1000)
+    except (UserError, ValueError) as e:
+        raise _fail(str(e)) from None
+    try:
+        sock = bind_socket(host, port)  # before anything is printed: a port in use is the only message
+    except BindError as e:
+        raise _fail(e.strerror) from None
+    sugg = _suggestion_service(store, utts, model, no_model)
+    session = AnnotationSession(utts, store, tax, sugg, media_roots=media_root, default_order=Order(order.value))
     sugg.start(background=True)
-    typer.echo(f"annotating {utts.name}: {len(utts)} utterances; open http://{host}:{port}/  (Ctrl+C to stop; every click is saved)")
-    typer.echo(f"annotations: {store.path}")
-    run_server(session, host, port, allow_remote=allow_remote)
+    url = display_url(host, port)
+
+    def ready() -> None:
+        typer.echo(f"annotating {utts.name}: {len(utts)} utterances; open {url}  (Ctrl+C to stop; every click is saved)")
+        if users is not None:
+            typer.echo(f"team mode: {len(users)} annotator token(s); each annotator logs in with their own "
+                       f"(`nli annotate users add {dataset} NAME` makes one)")
+        else:
+            n = UserStore.count_in(store.path)
+            if n:
+                typer.secho(f"note: {n} annotator token(s) exist but this server is single-user (loopback, no login); "
+                            "pass --team to require them", fg=typer.colors.YELLOW, err=True)
+        typer.echo(f"annotations: {store.path}")
+
+    run_server(session, host, port, security=security, sock=sock, on_ready=ready)
+
+
+users_app = typer.Typer(
+    name="users",
+    help="Team mode's annotators: one login token each, stored hashed in the annotation database.\n\n"
+    "nli annotate users add DATASET NAME prints NAME's token once; a non-loopback --host (or --team) then requires it.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+annotate_app.add_typer(users_app, name="users")
+
+
+def _users(dataset: Path, db: Optional[Path]):
+    from annotation.store import AnnotationStore, StoreError
+    from annotation.users import UserError, UserStore
+
+    path = _db_path(dataset, db)
+    try:
+        AnnotationStore(path).close()  # a garbage --db is named here, not as a users problem
+        return UserStore(path)
+    except (StoreError, UserError) as e:
+        raise _fail(str(e)) from None
+
+
+@users_app.command("add")
+def users_add(
+    dataset: Path = typer.Argument(..., help=DATASET_HELP),
+    name: str = typer.Argument(..., help="The annotator's name (recorded with each of their labels)."),
+    replace: bool = typer.Option(False, "--replace", help="NAME already has a token: make a new one (the old one stops working)."),
+    db: Optional[Path] = typer.Option(None, help=DB_HELP),
+) -> None:
+    """Create an annotator's token and print it once (only a salted hash is stored)."""
+    from annotation.users import UserError
+
+    users = _users(dataset, db)
+    try:
+        token = users.add(name, replace=replace)
+    except UserError as e:
+        raise _fail(str(e)) from None
+    name = name.strip()
+    typer.echo(f"annotator {name!r}: token {'replaced' if replace else 'created'} in {users.path}")
+    typer.echo(f"token (shown once: give it to {name} privately): {token}")
+    typer.echo(f"{name} opens the app and pastes it in the login box, or opens http://HOST:PORT/#token=<the token> once; "
+               "scripts send the header 'Authorization: Bearer <the token>'.")
+    typer.echo(f"serve in team mode: nli annotate {dataset} --host 0.0.0.0   (or --team on 127.0.0.1 behind a proxy / SSH tunnel)")
+
+
+@users_app.command("list")
+def users_list(
+    dataset: Path = typer.Argument(..., help=DATASET_HELP),
+    db: Optional[Path] = typer.Option(None, help=DB_HELP),
+) -> None:
+    """The annotators that have a token (the tokens themselves are not stored)."""
+    users = _users(dataset, db)
+    rows = users.list()
+    if not rows:
+        typer.echo(f"no annotator tokens in {users.path}; add one with `nli annotate users add {dataset} NAME`")
+        return
+    typer.echo(f"{len(rows)} annotator(s) in {users.path}:")
+    for r in rows:
+        typer.echo(f"  {r['name']}  (key id {r['key_id']}, created {r['created_at']})")
+
+
+@users_app.command("remove")
+def users_remove(
+    dataset: Path = typer.Argument(..., help=DATASET_HELP),
+    name: str = typer.Argument(..., help="The annotator whose token stops working (their labels stay)."),
+    db: Optional[Path] = typer.Option(None, help=DB_HELP),
+) -> None:
+    """Remove an annotator's token: a running server refuses it from the next request. Their labels stay in the log."""
+    users = _users(dataset, db)
+    if not users.remove(name):
+        raise _fail(f"no annotator {name.strip()!r} in {users.path}; `nli annotate users list {dataset}` shows who has a token")
+    typer.echo(f"removed {name.strip()!r}: their token no longer works (their labels stay in the log)")
 
 
 @annotate_app.command("agreement")
@@ -301,13 +444,25 @@ def demo(
     typer.echo(f"report: {out / 'README.md'}")
 
 
-def register(app: typer.Typer) -> None:
-    """Add ``nli annotate ...`` and ``nli corpus stats`` to the ``nli`` app."""
-    app.add_typer(annotate_app, name="annotate")
-    try:
-        from corpus import cli as corpus_cli
-        from corpus.stats import stats_command
+def corpus_stats(
+    source: str = typer.Argument("shipped", help="An utterance dataset folder, an instruction-corpus folder or .jsonl, or 'shipped'."),
+    out: Path = typer.Option(Path("reports/corpus-stats"), "--out", help="Report folder (stats.md, stats.json, PNG plots)."),
+    db: Optional[Path] = typer.Option(None, help="Annotation database with gold labels (default: the dataset's own)."),
+) -> None:
+    """The paper's data analysis: utterances by type, subtype, training level, participant; length; action/reward share."""
+    from annotation.stats import write_stats_report
+    from corpus.stats import summary_line
 
-        corpus_cli.app.command("stats")(stats_command)
-    except (ImportError, AttributeError) as e:  # corpus.cli not written yet: `nli annotate` still works
-        log.debug("nli corpus stats not registered: %s", e)
+    try:
+        st = write_stats_report(source, out, db=db)
+    except ValueError as e:
+        raise _fail(str(e)) from None
+    typer.echo(summary_line(st))
+    typer.echo(f"report: {st['report']}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``nli annotate ...``, and ``nli corpus stats`` to the corpus sub-app: on an utterance dataset it
+    reads gold labels from the annotation log, which the corpus part cannot import."""
+    app.add_typer(annotate_app, name="annotate")
+    corpus_cli.app.command("stats")(corpus_stats)

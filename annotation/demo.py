@@ -70,7 +70,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, use_model: bool = True, mode
     exp = export_splits(store, utts, tax, out / "export", ExportConfig(seed=seed))
     ls = export_label_studio(store, utts, tax, out / "label_studio" / "label_studio_tasks.json", model=getattr(sugg.model, "name", None))
 
-    from corpus.stats import write_stats_report
+    from annotation.stats import write_stats_report
 
     ds_stats = write_stats_report(ds_dir, out / "dataset-stats")
     try:
@@ -79,7 +79,7 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, use_model: bool = True, mode
             f"- [shipped instruction corpus statistics](corpus-stats/stats.md): {corpus_stats['n_utterances']} utterances, "
             f"action or reward {100 * (corpus_stats['share_action_or_reward'] or 0):.1f}%"
         )
-    except (ValueError, OSError, ImportError) as e:
+    except (ValueError, OSError) as e:
         corpus_stats = None
         corpus_line = f"- shipped instruction corpus statistics: not available ({e})"
 

@@ -8,14 +8,13 @@ Splits are stratified by primary label with a fixed seed, and the config is writ
 
 from __future__ import annotations
 
-import json
-import os
 import random
 from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from nli_taxonomy.atomic import atomic_write_json, atomic_write_jsonl
 from nli_taxonomy.taxonomy import Taxonomy
 
 from annotation.dataset import UtteranceSet
@@ -103,14 +102,6 @@ def split_records(records: list[dict[str, Any]], config: ExportConfig) -> dict[s
     return out
 
 
-def _write_jsonl(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", encoding="utf-8") as f:
-        for r in rows:
-            f.write(json.dumps(r, ensure_ascii=False) + "\n")
-    os.replace(tmp, path)
-
-
 def export_splits(
     store: AnnotationStore, utterances: UtteranceSet, taxonomy: Taxonomy, out_dir: str | Path, config: ExportConfig | None = None
 ) -> dict[str, Any]:
@@ -125,7 +116,7 @@ def export_splits(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for s in SPLITS:
-        _write_jsonl(out / f"{s}.jsonl", splits[s])
+        atomic_write_jsonl(out / f"{s}.jsonl", splits[s])
     summary = {
         "dataset": str(utterances.source),
         "taxonomy": {"name": taxonomy.name, "version": taxonomy.version},
@@ -136,7 +127,5 @@ def export_splits(
         "labels": dict(Counter(r["label"] for r in records)),
         "how": dict(Counter(r["source"] for r in records)),
     }
-    tmp = out / "export_config.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2), encoding="utf-8")
-    os.replace(tmp, out / "export_config.json")
+    atomic_write_json(out / "export_config.json", summary)
     return summary

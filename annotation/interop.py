@@ -9,19 +9,19 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 from xml.sax.saxutils import quoteattr
 
+from nli_taxonomy.atomic import atomic_path, atomic_write_json, atomic_write_jsonl, atomic_write_text
+from nli_taxonomy.jsonl import iter_jsonl
 from nli_taxonomy.taxonomy import Taxonomy
 
 from annotation.dataset import UtteranceSet
 from annotation.gold import gold_labels, labeled_only
 from annotation.shortcuts import label_shortcuts, validate_labels
 from annotation.store import AnnotationStore, StoreError, Suggestion
-from nli_taxonomy.atomic import atomic_write_text as _atomic_text
 
 LS_FROM_NAME = "labels"
 LS_TO_NAME = "text"
@@ -101,9 +101,9 @@ def export_label_studio(
             ]
         tasks.append(task)
     out = Path(out_path)
-    _atomic_text(out, json.dumps(tasks, indent=1, ensure_ascii=False))
+    atomic_write_json(out, tasks, indent=1)
     cfg = out.with_name("label_config.xml")
-    _atomic_text(cfg, label_studio_config(taxonomy, with_audio=any(t.audio_path for t in utterances.items), with_image=any(t.thumbnail_path for t in utterances.items)))
+    atomic_write_text(cfg, label_studio_config(taxonomy, with_audio=any(t.audio_path for t in utterances.items), with_image=any(t.thumbnail_path for t in utterances.items)))
     return {"tasks": str(out), "label_config": str(cfg), "n_tasks": len(tasks), "n_predictions": sum("predictions" in t for t in tasks)}
 
 
@@ -222,14 +222,12 @@ def export_plain(store: AnnotationStore, utterances: UtteranceSet, out_path: str
     rows = plain_rows(store, utterances, model=model)
     suffix = out.suffix.lower()
     if suffix == ".jsonl":
-        _atomic_text(out, "".join(json.dumps(r, ensure_ascii=False) + "\n" for r in rows))
+        atomic_write_jsonl(out, rows)
     elif suffix == ".csv":
         annotators = sorted({a for r in rows for a in r["annotations"]})
         cols = ["id", "text", "original_text", "session_id", "participant_id", "training_level", "audio_path", "thumbnail_path",
                 "suggestion", "suggestion_confidence", "gold"] + [f"labels:{a}" for a in annotators]
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(out.name + ".tmp")
-        with tmp.open("w", encoding="utf-8", newline="") as f:
+        with atomic_path(out) as tmp, tmp.open("w", encoding="utf-8", newline="") as f:
             w = csv.DictWriter(f, fieldnames=cols)
             w.writeheader()
             for r in rows:
@@ -239,7 +237,6 @@ def export_plain(store: AnnotationStore, utterances: UtteranceSet, out_path: str
                 for a in annotators:
                     flat[f"labels:{a}"] = "|".join(r["annotations"].get(a, []))
                 w.writerow(flat)
-        os.replace(tmp, out)
     else:
         raise ValueError(f"{out}: use a .jsonl or .csv file name for the plain export")
     return {"path": str(out), "n_rows": len(rows)}
@@ -270,13 +267,11 @@ def import_plain(
     rows: list[tuple[str, dict[str, Any]]] = []
     try:
         if suffix == ".jsonl":
-            with p.open(encoding="utf-8") as f:
-                for n, line in enumerate(f, 1):
-                    if line.strip():
-                        try:
-                            rows.append((f"{p}:{n}", json.loads(line)))
-                        except json.JSONDecodeError as e:
-                            rows.append((f"{p}:{n}", {"__error__": f"not valid JSON: {e}"}))
+            def bad_line(where: str, problem: str) -> None:  # reported with the other bad rows, not fatal
+                rows.append((where, {"__error__": problem}))
+
+            for where, obj in iter_jsonl(p, on_bad_line=bad_line):
+                rows.append((where, obj))
         elif suffix == ".csv":
             with p.open(encoding="utf-8", newline="") as f:
                 rows = [(f"{p}:{n}", r) for n, r in enumerate(csv.DictReader(f), 2)]
@@ -287,8 +282,6 @@ def import_plain(
     res = ImportResult()
     for where, row in rows:
         try:
-            if not isinstance(row, dict):
-                raise ValueError("expected an object per line")
             if "__error__" in row:
                 raise ValueError(row["__error__"])
             item_id = str(row.get("id") or row.get("utterance_id") or "")

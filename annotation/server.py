@@ -1,95 +1,168 @@
 """The annotation web app: a FastAPI JSON API plus plain HTML/JS/CSS shipped in ``static/`` (no CDN).
 
-Security on a shared machine: it binds to 127.0.0.1 unless ``--allow-remote`` is given, serves
-media only from inside the dataset folder(s) (anything else, ``..`` included, is a 404), and
-answers a malformed request with a 4xx and a message saying what was wrong.
+Two modes. **Single user** (the default): bound to loopback, no login, the annotator types a name. **Team mode**
+(``--team``, and always for a non-loopback ``--host``): each annotator logs in with their own token
+(:mod:`annotation.users`) and every write is recorded under the token's name. In both modes every request goes
+through :class:`annotation.security.SecurityMiddleware` (Host / DNS rebinding, request size, Origin and JSON
+content type on writes, tokens and CSRF in team mode); media are served only from inside the dataset folder(s)
+(anything else, ``..`` included, is a 404), and a malformed request gets a 4xx with a message saying what was wrong.
 """
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import logging
 import socket
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
-from pydantic import BaseModel, Field
+from nli_taxonomy.extras import require_extra
+
+require_extra("annotate", what="annotation.server (the web app)", modules=("fastapi", "uvicorn"))
+
+from fastapi import Request, Response  # noqa: E402  module level: the routes' annotations are resolved here (see the bodies below)
+from pydantic import BaseModel, Field  # noqa: E402
 
 from annotation.agreement import agreement_report
 from annotation.dataset import resolve_media
+from annotation.security import DEFAULT_MAX_BODY_BYTES, SecurityMiddleware, ServerSecurity, normalise_host
 from annotation.session import AnnotationSession, ConflictError, Order
-from annotation.store import StoreError
+from annotation.store import EventConflictError, StoreError
+from annotation.users import csrf_for
+
+__all__ = ["DEFAULT_MAX_BODY_BYTES", "BindError", "RemoteBindError", "ServerSecurity", "bind_socket", "check_host", "create_app",
+           "display_url", "is_loopback", "serve"]
 
 log = logging.getLogger("annotation")
 STATIC_DIR = Path(__file__).with_name("static")
 
 
 # Request bodies (module level: pydantic resolves their annotations here).
+# ``annotator``: required in single-user mode; in team mode it may be left out (the token says who), and any other
+# name than the token's is refused.
 class LabelBody(BaseModel):
-    annotator: str = Field(min_length=1, max_length=64)
+    annotator: str | None = Field(default=None, min_length=1, max_length=64)
     labels: list[str]
     note: str | None = Field(default=None, max_length=4000)
     event_id: str | None = Field(default=None, max_length=64)
 
 
 class SkipBody(BaseModel):
-    annotator: str = Field(min_length=1, max_length=64)
+    annotator: str | None = Field(default=None, min_length=1, max_length=64)
     note: str | None = Field(default=None, max_length=4000)
     event_id: str | None = Field(default=None, max_length=64)
 
 
 class TranscriptBody(BaseModel):
-    annotator: str = Field(min_length=1, max_length=64)
+    annotator: str | None = Field(default=None, min_length=1, max_length=64)
     text: str = Field(min_length=1, max_length=4000)
     base_version: int | None = None
     event_id: str | None = Field(default=None, max_length=64)
 
 
 class UndoBody(BaseModel):
-    annotator: str = Field(min_length=1, max_length=64)
+    annotator: str | None = Field(default=None, min_length=1, max_length=64)
     scope: str = "annotate"
     event_id: str | None = Field(default=None, max_length=64)
 
 
 class AdjudicateBody(BaseModel):
-    annotator: str = Field(min_length=1, max_length=64)
+    annotator: str | None = Field(default=None, min_length=1, max_length=64)
     labels: list[str] = Field(min_length=1)
     event_id: str | None = Field(default=None, max_length=64)
 
 
+class LoginBody(BaseModel):
+    token: str = Field(min_length=1, max_length=200)
+
+
 class RemoteBindError(ValueError):
-    """Binding to a non-loopback address without ``--allow-remote``."""
+    """A ``--host`` that is malformed, or not loopback while nothing enforces authentication."""
 
 
-def check_host(host: str, allow_remote: bool = False) -> str:
-    """Refuse any address other than loopback unless ``allow_remote``: the app has no passwords."""
-    if allow_remote:
-        return host
-    if host == "localhost":
-        return host
+class BindError(OSError):
+    """The port cannot be listened on (in use, privileged, not an address of this machine); says which and what to do."""
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (normalised, see :func:`check_host`) is only reachable from this machine."""
+    if host.lower() == "localhost":
+        return True
     try:
-        ip = ipaddress.ip_address(host.strip("[]"))
+        ip = ipaddress.ip_address(host)
     except ValueError:
         try:
             ip = ipaddress.ip_address(socket.gethostbyname(host))
         except (OSError, ValueError):
             raise RemoteBindError(f"cannot resolve host {host!r}; use 127.0.0.1") from None
-    if not ip.is_loopback:
+    return ip.is_loopback
+
+
+def check_host(host: str, allow_remote: bool = False) -> str:
+    """The normalised ``host`` (``[::1]`` -> ``::1``); refuse a malformed one, and any address other than loopback
+    unless ``allow_remote`` (the caller serves in team mode, with annotator tokens)."""
+    try:
+        host = normalise_host(host)
+    except ValueError as e:
+        raise RemoteBindError(str(e)) from None
+    if allow_remote:
+        return host
+    if not is_loopback(host):
         raise RemoteBindError(
-            f"refusing to serve annotations on {host}: it is reachable from other machines and the app has no "
-            "passwords. Use 127.0.0.1 (and an SSH tunnel), or pass --allow-remote if you really mean it."
+            f"refusing to serve annotations on {host} without authentication: that address is reachable from other machines. "
+            "Give each annotator a token first: `nli annotate users add DATASET NAME` (it prints the token once; the annotator "
+            "pastes it on the page); a non-loopback --host then serves in team mode, and every label is recorded under the "
+            "token's annotator. --allow-remote no longer serves without tokens. Or keep 127.0.0.1 and use an SSH tunnel."
         )
     return host
 
 
-def create_app(session: AnnotationSession):
-    """Build the FastAPI app over one :class:`AnnotationSession`."""
-    from fastapi import Body, FastAPI, HTTPException, Query, Request
+def display_url(host: str, port: int) -> str:
+    """The address to open: a wildcard bind is shown as this machine's name, an IPv6 address in brackets."""
+    shown = socket.gethostname() if host in ("0.0.0.0", "::") else host
+    if ":" in shown:
+        shown = f"[{shown}]"
+    return f"http://{shown}:{port}/"
+
+
+def bind_socket(host: str, port: int) -> socket.socket:
+    """Listen on ``host:port`` now (before printing any address), or raise :class:`BindError` saying why not."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    # proto=IPPROTO_TCP: asyncio sets TCP_NODELAY only on such sockets; without it every keep-alive request
+    # after the first waits ~40 ms (Nagle + delayed ACK on the response's two writes)
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.bind((host, port))
+        sock.listen(2048)
+    except OSError as e:
+        sock.close()
+        if e.errno == errno.EADDRINUSE:
+            msg = f"port {port} on {host} is already in use (another `nli annotate`?): stop it, or pick another with --port"
+        elif e.errno == errno.EACCES:
+            msg = f"port {port} on {host}: permission denied (ports below 1024 need root): pick another with --port"
+        elif e.errno == errno.EADDRNOTAVAIL:
+            msg = f"cannot listen on {host}: not an address of this machine ({e.strerror}); check --host"
+        else:
+            msg = f"cannot listen on {host} port {port}: {e.strerror or e}; check --host and --port"
+        raise BindError(e.errno, msg) from None
+    sock.set_inheritable(True)
+    return sock
+
+
+def create_app(session: AnnotationSession, security: ServerSecurity | None = None):
+    """Build the FastAPI app over one :class:`AnnotationSession`; ``security`` defaults to the single-user
+    loopback server (no login; Host, size and Origin checks as for every server)."""
+    from fastapi import Body, FastAPI, HTTPException, Query
     from fastapi.exceptions import RequestValidationError
     from fastapi.responses import FileResponse, JSONResponse
     from fastapi.staticfiles import StaticFiles
 
+    sec = security or ServerSecurity()
     app = FastAPI(title=f"nli-coach annotation: {session.utterances.name}", docs_url=None, redoc_url=None, openapi_url=None)
+    app.add_middleware(SecurityMiddleware, security=sec)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError):
@@ -113,7 +186,7 @@ def create_app(session: AnnotationSession):
     def guard(fn, *args, **kwargs) -> Any:
         try:
             return fn(*args, **kwargs)
-        except ConflictError as e:
+        except (ConflictError, EventConflictError) as e:
             raise HTTPException(409, str(e)) from None
         except (StoreError, ValueError) as e:
             raise HTTPException(400, str(e)) from None
@@ -127,6 +200,44 @@ def create_app(session: AnnotationSession):
             return Order(order)
         except ValueError:
             raise HTTPException(400, f"unknown order {order!r}; use one of {[o.value for o in Order]}") from None
+
+    def who(request: Request, claimed: str | None) -> str:
+        """The annotator a request acts for: in team mode the token's (another name is refused), else the one given."""
+        if sec.team:
+            user = getattr(request.state, "annotator", None)
+            if user is None:  # the middleware lets no such request through; belt and braces
+                raise HTTPException(401, "team mode: log in with your annotator token")
+            if claimed is not None and claimed.strip() != user:
+                raise HTTPException(403, f"you are logged in as {user!r} (team mode): you cannot act as {claimed.strip()!r}; "
+                                         "each annotator uses their own token")
+            return user
+        if claimed is None:
+            raise HTTPException(422, "malformed request: annotator: Field required (the annotator's name)")
+        return claimed
+
+    @app.get("/api/session")
+    def auth_session(request: Request):
+        """What the page needs before anything else: the mode, and in team mode who is logged in (and the csrf value)."""
+        if not sec.team:
+            return {"team": False}
+        token = getattr(request.state, "token", None)
+        return {"team": True, "annotator": getattr(request.state, "annotator", None), "csrf": csrf_for(token) if token else None}
+
+    if sec.team:
+        @app.post("/api/login")
+        def login(request: Request, response: Response, body: LoginBody = Body(...)):
+            user = sec.users.verify(body.token.strip())
+            if user is None:
+                raise HTTPException(401, "the token is not valid (mistyped, replaced, or its annotator was removed); "
+                                         "ask whoever runs the server for yours (`nli annotate users add DATASET NAME`)")
+            response.set_cookie(sec.cookie_name, body.token.strip(), httponly=True, samesite="strict", path="/",
+                                secure=request.url.scheme == "https")
+            return {"annotator": user, "csrf": csrf_for(body.token.strip())}
+
+        @app.post("/api/logout")
+        def logout(response: Response):
+            response.delete_cookie(sec.cookie_name, path="/", httponly=True, samesite="strict")
+            return {"ok": True}
 
     @app.get("/", include_in_schema=False)
     def index():
@@ -146,41 +257,41 @@ def create_app(session: AnnotationSession):
         return session.config()
 
     @app.get("/api/queue")
-    def queue(annotator: str = Query(min_length=1, max_length=64), order: str | None = None):
-        return guard(session.queue, annotator, order_of(order))
+    def queue(request: Request, annotator: str | None = Query(default=None, min_length=1, max_length=64), order: str | None = None):
+        return guard(session.queue, who(request, annotator), order_of(order))
 
     @app.get("/api/items/{item_id}")
-    def item(item_id: str, annotator: str = Query(min_length=1, max_length=64)):
+    def item(request: Request, item_id: str, annotator: str | None = Query(default=None, min_length=1, max_length=64)):
+        annotator = who(request, annotator)
         item_or_404(item_id)
         return guard(session.item_view, item_id, annotator)
 
-    def _done(ev, item_id: str, annotator: str) -> dict[str, Any]:
+    def record(action: Callable[..., Any], item_id: str, annotator: str, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        """One annotator event on one item: the event, the item as it is now, and the annotator's progress."""
+        item_or_404(item_id)
+        ev = guard(action, item_id, annotator, *args, **kwargs)
         return {"event": ev.to_json(), "item": session.item_view(item_id, annotator), "progress": session.progress(annotator)}
 
     @app.post("/api/items/{item_id}/label")
-    def label(item_id: str, body: LabelBody = Body(...)):
-        item_or_404(item_id)
-        ev = guard(session.label, item_id, body.annotator, body.labels, note=body.note, event_id=body.event_id)
-        return _done(ev, item_id, body.annotator)
+    def label(request: Request, item_id: str, body: LabelBody = Body(...)):
+        return record(session.label, item_id, who(request, body.annotator), body.labels, note=body.note, event_id=body.event_id)
 
     @app.post("/api/items/{item_id}/skip")
-    def skip(item_id: str, body: SkipBody = Body(...)):
-        item_or_404(item_id)
-        ev = guard(session.skip, item_id, body.annotator, note=body.note, event_id=body.event_id)
-        return _done(ev, item_id, body.annotator)
+    def skip(request: Request, item_id: str, body: SkipBody = Body(...)):
+        return record(session.skip, item_id, who(request, body.annotator), note=body.note, event_id=body.event_id)
 
     @app.post("/api/items/{item_id}/transcript")
-    def transcript(item_id: str, body: TranscriptBody = Body(...)):
-        item_or_404(item_id)
-        ev = guard(session.edit_transcript, item_id, body.annotator, body.text, base_version=body.base_version, event_id=body.event_id)
-        return _done(ev, item_id, body.annotator)
+    def transcript(request: Request, item_id: str, body: TranscriptBody = Body(...)):
+        return record(session.edit_transcript, item_id, who(request, body.annotator), body.text, base_version=body.base_version,
+                      event_id=body.event_id)
 
     @app.post("/api/undo")
-    def undo(body: UndoBody = Body(...)):
-        ev = guard(session.undo, body.annotator, scope=body.scope, event_id=body.event_id)
+    def undo(request: Request, body: UndoBody = Body(...)):
+        annotator = who(request, body.annotator)
+        ev = guard(session.undo, annotator, scope=body.scope, event_id=body.event_id)
         if ev is None:
-            return {"undone": None, "item_id": None, "progress": guard(session.progress, body.annotator)}
-        return {"undone": ev.undoes, "item_id": ev.item_id, "progress": session.progress(body.annotator)}
+            return {"undone": None, "item_id": None, "progress": guard(session.progress, annotator)}
+        return {"undone": ev.undoes, "item_id": ev.item_id, "progress": session.progress(annotator)}
 
     @app.get("/api/agreement")
     def agreement():
@@ -193,19 +304,45 @@ def create_app(session: AnnotationSession):
         return {"items": session.disagreement_views()}
 
     @app.post("/api/items/{item_id}/adjudicate")
-    def adjudicate(item_id: str, body: AdjudicateBody = Body(...)):
+    def adjudicate(request: Request, item_id: str, body: AdjudicateBody = Body(...)):
+        annotator = who(request, body.annotator)
         item_or_404(item_id)
-        ev = guard(session.adjudicate, item_id, body.annotator, body.labels, event_id=body.event_id)
+        ev = guard(session.adjudicate, item_id, annotator, body.labels, event_id=body.event_id)
         return {"event": ev.to_json()}
 
     return app
 
 
-def serve(session: AnnotationSession, host: str = "127.0.0.1", port: int = 8765, *, allow_remote: bool = False) -> None:
-    """Run the app with uvicorn until interrupted (every click is already committed)."""
-    check_host(host, allow_remote)
+def serve(
+    session: AnnotationSession,
+    host: str = "127.0.0.1",
+    port: int = 8765,
+    *,
+    allow_remote: bool = False,
+    security: ServerSecurity | None = None,
+    sock: socket.socket | None = None,
+    on_ready: Callable[[], None] | None = None,
+) -> None:
+    """Run the app with uvicorn until interrupted (every click is already committed).
+
+    A non-loopback ``host`` needs team mode (``security.users``); ``allow_remote`` alone no longer serves
+    without tokens. The port is bound first (:class:`BindError` when it cannot be), and ``on_ready`` is called
+    once the server accepts connections, so an address is printed only when it works.
+    """
+    del allow_remote  # kept for callers of the old signature: authentication, not a flag, decides now
+    host = normalise_host(host)
+    security = security or ServerSecurity(bind_host=host, port=port)
+    check_host(host, allow_remote=security.team)
+    sock = sock or bind_socket(host, port)
     import uvicorn
 
-    app = create_app(session)
-    log.info("annotating %s (%d utterances) at http://%s:%d/  (db: %s)", session.utterances.name, len(session.utterances), host, port, session.store.path)
-    uvicorn.run(app, host=host, port=port, log_level="warning")
+    class _Server(uvicorn.Server):
+        async def startup(self, sockets=None):
+            await super().startup(sockets=sockets)
+            if self.started and on_ready is not None:
+                on_ready()
+
+    app = create_app(session, security)
+    log.info("annotating %s (%d utterances) at %s  (db: %s)", session.utterances.name, len(session.utterances), display_url(host, port),
+             session.store.path)
+    _Server(uvicorn.Config(app, log_level="warning", server_header=False)).run(sockets=[sock])

@@ -65,6 +65,15 @@ class StoreError(ValueError):
     """A request the store refuses (bad annotator name, unknown action, ...); the message says why."""
 
 
+class EventConflictError(StoreError):
+    """An ``event_id`` already stored for a different event: a retry must repeat the same request."""
+
+
+# What a client chose (a retry repeats them); the rest (suggestion shown, transcript version, time) is the
+# server's record of the moment and may differ between a request and its retry.
+_CLIENT_FIELDS = ("item_id", "annotator", "action", "labels", "transcript", "note")
+
+
 @dataclass(frozen=True)
 class Event:
     seq: int
@@ -148,7 +157,10 @@ class AnnotationStore:
     def __init__(self, path: str | Path, *, dataset: str | None = None) -> None:
         self.path = str(path)
         if self.path != ":memory:":
-            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+            try:
+                Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise StoreError(f"annotation database {self.path}: cannot create its folder ({e})") from None
         self._lock = threading.RLock()  # one connection shared by server threads; SQLite serialises writers across processes
         self._seen_seq = 0
         self._item_events: dict[str, list[Event]] = {}
@@ -156,6 +168,19 @@ class AnnotationStore:
         self._cur: dict[str, dict[str, ItemLabel]] = {}
         self._tr: dict[str, tuple[str, int]] = {}
         self._adj: dict[str, tuple[tuple[str, ...], str]] = {}
+        try:
+            self._open(dataset)
+        except (sqlite3.DatabaseError, StoreError) as e:  # garbage, a folder, no permission: name the file and the problem
+            conn = getattr(self, "_conn", None)
+            if conn is not None:
+                conn.close()
+            if isinstance(e, StoreError):
+                raise
+            what = "is not an SQLite database" if "not a database" in str(e) else "cannot open it as an SQLite database"
+            raise StoreError(f"annotation database {self.path}: {what} ({e}); pass --db a file written by `nli annotate`, "
+                             "or a new path") from None
+
+    def _open(self, dataset: str | None) -> None:
         self._conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
         self._conn.row_factory = sqlite3.Row
         with self._lock:
@@ -203,7 +228,8 @@ class AnnotationStore:
         event_id: str | None = None,
         created_at: str | None = None,
     ) -> Event:
-        """Append one event and commit it before returning. Same ``event_id`` twice = stored once."""
+        """Append one event and commit it before returning. The same ``event_id`` twice with the same request is
+        stored once (a retry); with a different request it is an :class:`EventConflictError`."""
         annotator = check_annotator(annotator)
         if action not in ACTIONS or action == "undo":
             raise StoreError(f"unknown action {action!r}; use one of label, skip, edit_transcript, adjudicate (undo: .undo())")
@@ -238,6 +264,8 @@ class AnnotationStore:
             if event_id:
                 existing = self._by_event_id(event_id)
                 if existing is not None:
+                    if existing.action != "undo" or existing.annotator != annotator or self._undone_action(existing) not in actions:
+                        raise self._conflict(existing, f"an undo by {annotator} (scope {scope})")
                     return existing
             self._conn.execute("BEGIN IMMEDIATE")  # find-and-cancel is atomic across processes
             try:
@@ -259,13 +287,34 @@ class AnnotationStore:
                 raise
             return self._by_seq(cur.lastrowid)
 
+    def _undone_action(self, undo: Event) -> str | None:
+        row = self._conn.execute("SELECT action FROM events WHERE seq=?", (undo.undoes,)).fetchone()
+        return None if row is None else row[0]
+
+    @staticmethod
+    def _conflict(existing: Event, wanted: str) -> EventConflictError:
+        return EventConflictError(
+            f"event_id {existing.event_id!r} is already stored for another event ({existing.action} of item {existing.item_id} "
+            f"by {existing.annotator}), not {wanted}: a retry must repeat the same request; a new action needs a new event_id"
+        )
+
     def _insert(self, **cols: Any) -> Event:
         with self._lock:
             existing = self._by_event_id(cols["event_id"])
             if existing is not None:
+                mine = {k: cols[k] for k in _CLIENT_FIELDS}
+                stored = {k: getattr(existing, k) for k in _CLIENT_FIELDS}
+                stored["labels"] = None if existing.labels is None else json.dumps(list(existing.labels))
+                if mine != stored:
+                    raise self._conflict(existing, f"this {cols['action']} of item {cols['item_id']} by {cols['annotator']}")
                 return existing
             names = ",".join(cols)
-            cur = self._conn.execute(f"INSERT INTO events ({names}) VALUES ({','.join('?' * len(cols))})", tuple(cols.values()))
+            try:
+                cur = self._conn.execute(f"INSERT INTO events ({names}) VALUES ({','.join('?' * len(cols))})", tuple(cols.values()))
+            except sqlite3.IntegrityError:  # another process stored this event_id in between: compare with that one
+                if self._by_event_id(cols["event_id"]) is None:
+                    raise
+                return self._insert(**cols)
             return self._by_seq(cur.lastrowid)
 
     # --- reading -------------------------------------------------------------------------------

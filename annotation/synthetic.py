@@ -9,13 +9,13 @@ restates the labels. The ``labels`` column holds the example's subtype as the kn
 from __future__ import annotations
 
 import json
-import os
 import random
 import wave
 from pathlib import Path
 
 import numpy as np
 
+from nli_taxonomy.atomic import atomic_path
 from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
 
 SAMPLE_RATE = 16_000
@@ -32,13 +32,11 @@ def _write_wav(path: Path, seconds: float, seed: int) -> None:
     env = 0.5 * (1 + np.sin(2 * np.pi * 4.0 * t + rng.uniform(0, 6))) * np.minimum(1, np.minimum(t, seconds - t) / 0.05)
     x = 0.25 * x * env + 0.01 * rng.standard_normal(t.size)
     pcm = (np.clip(x, -1, 1) * 32767).astype("<i2")
-    tmp = path.with_name(path.name + ".tmp")
-    with wave.open(str(tmp), "wb") as w:
+    with atomic_path(path) as tmp, wave.open(str(tmp), "wb") as w:
         w.setnchannels(1)
         w.setsampwidth(2)
         w.setframerate(SAMPLE_RATE)
         w.writeframes(pcm.tobytes())
-    os.replace(tmp, path)
 
 
 def _write_png(path: Path, level: int, frame: int, seed: int) -> None:
@@ -55,9 +53,8 @@ def _write_png(path: Path, level: int, frame: int, seed: int) -> None:
     cx = 160 + rng.randint(-50, 50) * (3 - level) // 3
     d.rectangle([cx - 12, 130, cx + 12, 170], fill=(200, 40, 40))
     d.text((6, 6), f"{_LEVELS[level]}  frame {frame}", fill=(255, 255, 255))
-    tmp = path.with_name(path.stem + ".tmp.png")
-    img.save(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        img.save(tmp)
 
 
 def make_fixture_dataset(
@@ -135,9 +132,8 @@ def make_fixture_dataset(
             )
             t = end_s + 1.0 + rng.random() * 2
     table = pa.Table.from_pylist(rows)
-    tmp = out / "utterances.parquet.tmp"
-    pq.write_table(table, tmp)
-    os.replace(tmp, out / "utterances.parquet")
+    with atomic_path(out / "utterances.parquet") as tmp:
+        pq.write_table(table, tmp)
     (out / "fixture.json").write_text(json.dumps({"seed": seed, "n_sessions": n_sessions, "per_session": per_session}), encoding="utf-8")
     if save_hf:
         import datasets

@@ -47,11 +47,13 @@ def main() -> None:
     ap.add_argument("--no-train", action="store_true", help="skip the training-time measurement")
     ap.add_argument("--runtimes", default="onnx-fp32,onnx-int8,torch", help="comma-separated runtimes to time")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--data", default=None, help="labelled data (default: the shipped instruction corpus)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "classifier.json"))
     a = ap.parse_args()
 
-    import numpy as np
     import torch
+
+    from corpus.instructions import DEFAULT_DATA_DIR
 
     from nli_taxonomy import load_taxonomy
     from nli_taxonomy.baselines import KeywordMatcher, TfidfLogReg
@@ -61,7 +63,7 @@ def main() -> None:
 
     torch.set_num_threads(a.threads)
     tax = load_taxonomy()
-    splits = load_labeled_splits(None, tax)
+    splits = load_labeled_splits(a.data or DEFAULT_DATA_DIR, tax)
     test = splits["test"]
     texts = test.texts
     result: dict = {

@@ -38,8 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     from corpus.instructions import load_instruction_corpus
     from nli_taxonomy.atomic import atomic_write_text
     from nli_taxonomy.interpreter import Interpreter
+    from nli_taxonomy.jsonl import iter_jsonl
 
-    rows = [json.loads(x) for x in DATA.read_text(encoding="utf-8").splitlines() if x.strip()]
+    rows = [obj for _, obj in iter_jsonl(DATA)]
     it = Interpreter.from_pretrained(args.model)
     tax = it.taxonomy
     train = {normalise(t) for split in ("train", "validation") for t in load_instruction_corpus()[split]["text"]}

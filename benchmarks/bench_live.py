@@ -18,7 +18,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import sys
@@ -113,26 +112,26 @@ def bench_e2e(audio, spans, mode: str, interpreter, threads: int, min_silence_ms
 
 def bench_throughput(audio, interpreter, steps: int, threads: int, seed: int, repeats: int = 3) -> dict:
     from rl_eval.algos.dyna_ppo import train_dyna_ppo as train  # Dyna-PPO+NLI: relabels with voice rewards
-    from rl_eval.commands import CommandChannel
+    from rl_eval.commands import InstructionQueue
     from rl_eval.envs import make_env
     from rl_eval.live.loop import LiveListener
     from rl_eval.live.session import make_transcriber, train_config
     from rl_eval.live.sources import ArraySource
-    from rl_eval.live.wrapper import VoiceCommandWrapper
+    from rl_eval.wrappers import InstructionWrapper
 
     cfg = train_config(steps, seed)
 
     def run(kind: str) -> float:
-        """off: no listener; listen: the listener runs, its commands go to a channel nobody drains
+        """off: no listener; listen: the listener runs, its commands go to a queue nobody drains
         (the training does the same work: the cost of listening itself); apply: commands land
         (overrides and Dyna relabeling with r_h change the training's own work too)."""
-        ch = CommandChannel()
-        env = VoiceCommandWrapper(make_env("full_lap"), ch)
+        ch = InstructionQueue()
+        env = InstructionWrapper(make_env("full_lap"), ch)
         lst = None
         if kind != "off":
             loops = np.tile(audio, 20)  # keep speaking for the whole run
             lst = LiveListener(ArraySource(loops, realtime=True), make_transcriber("whisper-short", threads=threads),
-                               interpreter, ch if kind == "apply" else CommandChannel()).start()
+                               interpreter, ch if kind == "apply" else InstructionQueue()).start()
         t0 = time.perf_counter()
         train(env, cfg)
         dt = time.perf_counter() - t0
@@ -195,9 +194,9 @@ def main(argv=None) -> int:
 
         interp = _Kw()
     else:
-        from rl_eval.live.loop import load_interpreter
+        from rl_eval.commands import load_interpreter
 
-        interp = load_interpreter(None if a.interpreter == "default" else a.interpreter)
+        interp = load_interpreter(None if a.interpreter == "default" else a.interpreter, profile="racetrack")
     res = {"config": vars(a), "load_average_1min": os.getloadavg()[0], "cpu_count": os.cpu_count(),
            "utterances": [[s.text, s.label, round(s.end_s - s.start_s, 2)] for s in spans]}
     if "stt" not in skip:
@@ -224,10 +223,10 @@ def main(argv=None) -> int:
               f"listening and applying: {res['throughput']['drop_apply_pct']:.1f}%")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "bench_live.json.tmp"
-    tmp.write_text(json.dumps(res, indent=2, default=float))
-    os.replace(tmp, out / "bench_live.json")
-    (out / "bench_live.md").write_text(_markdown(res))
+    from nli_taxonomy.atomic import atomic_write_json, atomic_write_text
+
+    atomic_write_json(out / "bench_live.json", res, default=float)
+    atomic_write_text(out / "bench_live.md", _markdown(res))
     print(f"wrote {out / 'bench_live.md'}")
     return 0
 

@@ -69,7 +69,7 @@ class Clip:
 
 def synthetic_clips(clips: list[Clip], voices: list[str]) -> list[Clip]:
     """The same words spoken by TTS voices (volume, not the figure that counts), 0.3 s of silence around."""
-    from corpus.audio import SAMPLE_RATE, write_wav
+    from corpus.audio import SAMPLE_RATE
     from corpus.tts import synthesize, voiced_extent
 
     out = []
@@ -177,7 +177,7 @@ def transcribe_path(clips: list[Clip], interpreter, workdir: Path) -> list[Outco
 # --------------------------------------------------------------------------- path 2: nli live
 def live_path(clips: list[Clip], interpreter) -> tuple[list[Outcome], list[dict]]:
     from corpus.audio import SAMPLE_RATE
-    from rl_eval.commands import CommandChannel
+    from rl_eval.commands import InstructionQueue
     from rl_eval.live.loop import LiveListener
     from rl_eval.live.session import make_transcriber
     from rl_eval.live.sources import ArraySource
@@ -212,7 +212,7 @@ def live_path(clips: list[Clip], interpreter) -> tuple[list[Outcome], list[dict]
             super()._handle(utt)
 
     listener = NotingListener(ArraySource(np.concatenate(parts), realtime=False), make_transcriber(threads=2),
-                              Recording(interpreter), CommandChannel(), live_log=None)
+                              Recording(interpreter), InstructionQueue(), live_log=None)
     listener.start()
     listener.wait(timeout_s=3600)
     listener.stop()
@@ -250,7 +250,7 @@ def summarise(clips: list[Clip], outcomes: list[Outcome]) -> dict:
 
 
 def markdown(res: dict) -> str:
-    lines = [f"# Real speech through both paths (issue 12)", "",
+    lines = ["# Real speech through both paths (issue 12)", "",
              f"Clips: {res['clips_dir']} ({res['n_clips']} clips). Source: {ATTRIBUTION}.", "",
              f"Model: `{res['model']}`; front end: {res['front_end']}; run {res['date']} on {res['machine']}.", "",
              "| path | command accuracy | false triggers (non-command words) | bare particles (up/down/on/off) "

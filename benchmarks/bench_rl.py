@@ -6,7 +6,11 @@
 3. Training env steps/s: our PPO vs stable-baselines3 PPO on the same env and budget (target: ours >= SB3).
 4. Optionally (``--compare CONFIG``): wall time of a full ``nli rl compare`` and its targets.
 
-    .venv/bin/python benchmarks/bench_rl.py --out reports/bench_rl
+Writes ``bench_rl.json`` (every figure, the machine's load before and after, the commit) to ``--out``;
+the committed results are ``benchmarks/results/rl_bench/bench_rl.json``, the figures the README quotes:
+
+    .venv/bin/python benchmarks/bench_rl.py                # -> benchmarks/results/rl_bench/bench_rl.json
+    .venv/bin/python benchmarks/bench_rl.py --quick --out reports/bench_rl   # a reduced run (fewer steps / reps)
 """
 
 from __future__ import annotations
@@ -103,24 +107,46 @@ def bench_training(steps: int = 8192, reps: int = 3) -> dict:
             "note": "same env (nli/FullLap-v0), rollout 1024, 8 epochs x 8 minibatches of 128, 1 torch thread, median of alternating reps"}
 
 
+def _commit() -> str | None:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return os.environ.get("GIT_COMMIT")  # a source snapshot without .git (git archive)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="reports/bench_rl")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "rl_bench"))
     ap.add_argument("--steps", type=int, default=8192, help="training steps for the PPO vs SB3 comparison")
+    ap.add_argument("--reps", type=int, default=3, help="alternating repetitions of the training comparison (median)")
+    ap.add_argument("--quick", action="store_true", help="a reduced run: 2048 training steps, 1 repetition, fewer env steps")
     ap.add_argument("--compare", default=None, help="also time `nli rl compare --config CONFIG`")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
+    if args.quick:
+        args.steps, args.reps = 2048, 1
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    res = {"load_average": os.getloadavg(), "cpus": os.cpu_count()}
-    res["observation"] = bench_observation()
+    import platform
+    import time as _t
+
+    import torch
+
+    res = {"date": _t.strftime("%Y-%m-%d %H:%M:%S %z"), "commit": _commit(), "quick": args.quick,
+           "python": platform.python_version(), "torch": torch.__version__, "machine": platform.machine(),
+           "load_average": os.getloadavg(), "cpus": os.cpu_count()}
+    res["observation"] = bench_observation(500 if args.quick else 2000)
     print("observation", res["observation"], flush=True)
-    res["env"] = bench_env()
+    res["env"] = bench_env(1000 if args.quick else 3000)
     print("env", res["env"], flush=True)
-    res["training"] = bench_training(args.steps)
+    res["training"] = bench_training(args.steps, args.reps)
     print("training", res["training"], flush=True)
     if args.compare:
-        from rl_eval.experiment import load_config, run_experiment
+        from rl_eval.config import load_config
+        from rl_eval.experiment import run_experiment
         from rl_eval.report import aggregate, gain_summary, write_report
 
         t0 = time.perf_counter()
@@ -129,8 +155,11 @@ def main() -> None:
         write_report(out / "compare")
         print("compare", res["compare"], flush=True)
     res["load_average_end"] = os.getloadavg()
-    (out / "bench_rl.json").write_text(json.dumps(res, indent=2))
+    from rl_eval.experiment import write_json
+
+    write_json(out / "bench_rl.json", res)
     print(json.dumps(res, indent=2))
+    print(f"written: {out / 'bench_rl.json'}")
 
 
 if __name__ == "__main__":

@@ -7,11 +7,12 @@ numpy array at :data:`SAMPLE_RATE` in [-1, 1]. Errors name the file and the prob
 from __future__ import annotations
 
 import os
-import tempfile
 import wave
 from pathlib import Path
 
 import numpy as np
+
+from nli_taxonomy.atomic import atomic_path
 
 SAMPLE_RATE = 16000
 """The pipeline's sample rate (Hz): what Silero VAD and Whisper expect."""
@@ -48,16 +49,7 @@ def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, *,
     import av  # PyAV: imported here so that `import corpus` stays light
 
     p = Path(path)
-    if not p.exists():
-        raise AudioError(f"{p}: audio file not found")
-    if p.is_dir():
-        raise AudioError(f"{p}: is a directory, expected an audio or video file")
-    if p.stat().st_size == 0:
-        raise AudioError(f"{p}: file is empty (0 bytes)")
-    try:
-        container = av.open(str(p))
-    except (av.error.FFmpegError, OSError, UnicodeDecodeError) as e:
-        raise AudioError(f"{p}: not a readable audio/video file ({e.__class__.__name__}: {e})") from e
+    container = open_media(p, AudioError, "audio")
     with container:
         if not container.streams.audio:
             raise AudioError(f"{p}: the file has no audio stream (streams: "
@@ -144,23 +136,37 @@ def as_mono_16k(audio: np.ndarray, sample_rate: int) -> np.ndarray:
     return resample_poly(a, SAMPLE_RATE // g, int(sample_rate) // g).astype(np.float32)
 
 
-def write_wav(path: str | os.PathLike, audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> Path:
-    """Write mono float audio as 16-bit PCM WAV, atomically (temp file in the same folder, then rename)."""
+def open_media(path: str | os.PathLike, error: type[Exception], kind: str = "audio"):
+    """Open ``path`` with PyAV, or raise ``error`` saying why not (missing, a folder, empty, unreadable).
+
+    Shared by the audio and the video readers so both name a bad input the same way; ``kind`` is
+    ``"audio"`` (any file with an audio track, videos included) or ``"video"``.
+    """
+    import av
+
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    pcm = (np.clip(np.asarray(audio, dtype=np.float32), -1.0, 1.0) * 32767.0).astype("<i2")
-    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
+    readable = "audio/video" if kind == "audio" else kind
+    if not p.exists():
+        raise error(f"{p}: {kind} file not found")
+    if p.is_dir():
+        raise error(f"{p}: is a directory, expected {'an audio or video' if kind == 'audio' else 'a ' + kind} file")
+    if p.stat().st_size == 0:
+        raise error(f"{p}: file is empty (0 bytes)")
     try:
-        with os.fdopen(fd, "wb") as f, wave.open(f, "wb") as w:
-            w.setnchannels(1)
-            w.setsampwidth(2)
-            w.setframerate(int(sample_rate))
-            w.writeframes(pcm.tobytes())
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        return av.open(str(p))
+    except (av.error.FFmpegError, OSError, UnicodeDecodeError) as e:
+        raise error(f"{p}: not a readable {readable} file ({e.__class__.__name__}: {e})") from e
+
+
+def write_wav(path: str | os.PathLike, audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> Path:
+    """Write mono float audio as 16-bit PCM WAV, atomically (a reader never sees half a recording)."""
+    p = Path(path)
+    pcm = (np.clip(np.asarray(audio, dtype=np.float32), -1.0, 1.0) * 32767.0).astype("<i2")
+    with atomic_path(p) as tmp, wave.open(str(tmp), "wb") as w:
+        w.setnchannels(1)
+        w.setsampwidth(2)
+        w.setframerate(int(sample_rate))
+        w.writeframes(pcm.tobytes())
     return p
 
 

@@ -42,7 +42,7 @@ from pathlib import Path
 
 from corpus.instructions import DEFAULT_DATA_DIR, SOURCES, SPLITS, CorpusError, InstructionRecord
 from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
-from nli_taxonomy.atomic import atomic_write_text as _atomic_write
+from nli_taxonomy.atomic import atomic_write_json, atomic_write_jsonl, atomic_write_text
 
 DEFAULT_SOURCES_DIR = DEFAULT_DATA_DIR / "sources"
 DEFAULT_CARD = Path(__file__).with_name("DATA_CARD.md")
@@ -476,7 +476,7 @@ def update_card(card: Path, stats: dict, cfg: BuildConfig) -> None:
         text = head + section + tail
     else:
         text = text.rstrip("\n") + "\n\n" + section + "\n"
-    _atomic_write(card, text)
+    atomic_write_text(card, text)
 
 
 def build(
@@ -506,13 +506,10 @@ def build(
     removed = [{k: (v.replace(prefix, "").replace(str(sources_dir) + "/", "") if k.endswith("where") else v)
                 for k, v in r.items()} for r in removed]
     for s in SPLITS:
-        _atomic_write(out_dir / f"{s}.jsonl", "".join(json.dumps(r.to_json(), ensure_ascii=False) + "\n" for r in records[s]))
-    _atomic_write(out_dir / "stats.json", json.dumps(stats, indent=2) + "\n")
-    _atomic_write(
-        out_dir / "duplicates.json",
-        json.dumps({"removed": removed, "near_duplicate_groups": group_list}, indent=1, ensure_ascii=False) + "\n",
-    )
-    _atomic_write(out_dir / "build_config.json", json.dumps(asdict(cfg), indent=2) + "\n")
+        atomic_write_jsonl(out_dir / f"{s}.jsonl", (r.to_json() for r in records[s]))
+    atomic_write_text(out_dir / "stats.json", json.dumps(stats, indent=2) + "\n")
+    atomic_write_json(out_dir / "duplicates.json", {"removed": removed, "near_duplicate_groups": group_list}, indent=1)
+    atomic_write_text(out_dir / "build_config.json", json.dumps(asdict(cfg), indent=2) + "\n")
     if card is not None:
         update_card(Path(card), stats, cfg)
     return stats
@@ -612,7 +609,7 @@ def write_report(data_dir: Path, report_dir: Path, cfg: BuildConfig, up_to_date:
         cells = " / ".join(f"`{r.text}`" + (f" ({'+'.join(r.labels)})" if len(r.labels) > 1 else "") for r in ex)
         lines.append(f"| {lab} | {cells.replace('|', '/')} |")
     path = report_dir / "instruction_corpus.md"
-    _atomic_write(path, "\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
     return path
 
 

@@ -1,17 +1,33 @@
-"""``nli transcribe``, ``nli record`` and the ``nli corpus`` sub-app (``synth``, ``report``; annotation adds
-``stats``). Heavy modules are imported inside the commands so that ``nli --help`` stays instant."""
+"""``nli transcribe``, ``nli record`` and the ``nli corpus`` sub-app (``synth``, ``report``, ``demo``; the
+annotation part adds ``stats``, which reads its gold labels). Heavy modules are imported inside the
+commands so that ``nli --help`` stays instant."""
 
 from __future__ import annotations
 
 import json
-import logging
+import math
+from contextlib import contextmanager
 from enum import Enum
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import typer
 
-log = logging.getLogger("corpus")
+
+def _fail(msg: str, code: int = 2) -> typer.Exit:
+    """Say what went wrong on stderr; the caller raises the returned exit (``code``)."""
+    typer.secho(f"error: {msg}", err=True, fg=typer.colors.RED)
+    return typer.Exit(code)
+
+
+@contextmanager
+def _exit_on(code: int, *errors: type[Exception]) -> Iterator[None]:
+    """A part's own errors (bad input, missing files) end the command with one line and ``code``, not a traceback."""
+    try:
+        yield
+    except errors as e:
+        raise _fail(str(e), code) from None
+
 
 def _default(cls_path: str, field: str):
     """A config dataclass field's default (the CLI restates no numbers)."""
@@ -19,6 +35,20 @@ def _default(cls_path: str, field: str):
 
     mod, cls = cls_path.rsplit(".", 1)
     return getattr(importlib.import_module(mod), cls).__dataclass_fields__[field].default
+
+
+def _finite(value: Optional[float]) -> Optional[float]:
+    """Option callback: a float option takes finite numbers only (``inf``/``nan`` parse, but mean nothing here
+    and cannot be written as JSON); click names the option in the error and exits 2."""
+    if value is not None and not math.isfinite(value):
+        raise typer.BadParameter(f"must be a finite number, got {value}")
+    return value
+
+
+def _finite_non_negative(value: float) -> float:
+    if not math.isfinite(value) or value < 0:
+        raise typer.BadParameter(f"must be a finite number >= 0, got {value}")
+    return value
 
 
 _VAD = "corpus.vad.VadOptions"
@@ -42,73 +72,97 @@ def transcribe(
     bias: bool = typer.Option(False, "--bias/--no-bias", help="Bias recognition towards the taxonomy vocabulary "
                               "(Whisper initial prompt; off by default: it raised tiny.en's WER here)."),
     vosk_grammar: bool = typer.Option(False, "--vosk-grammar", help="Vosk: restrict to the taxonomy's words."),
-    beam_size: int = typer.Option(_default(_CFG, "beam_size"), help="Whisper beam width (1 = greedy, fastest)."),
-    workers: int = typer.Option(_default(_CFG, "workers"), "--workers", "-j", help="Parallel worker processes."),
-    cpu_threads: int = typer.Option(_default(_CFG, "cpu_threads"), help="STT threads per worker."),
-    offset: Optional[float] = typer.Option(None, "--offset", help="Audio/video offset for every session, seconds "
+    beam_size: int = typer.Option(_default(_CFG, "beam_size"), min=1, help="Whisper beam width (1 = greedy, fastest)."),
+    workers: int = typer.Option(_default(_CFG, "workers"), "--workers", "-j", min=1,
+                                help="Parallel worker processes (ignored with --ray)."),
+    cpu_threads: int = typer.Option(_default(_CFG, "cpu_threads"), min=0, help="STT threads per worker."),
+    offset: Optional[float] = typer.Option(None, "--offset", callback=_finite,
+                                           help="Audio/video offset for every session, seconds "
                                            "(audio time of video t=0); overrides manifest and sync tone."),
-    reaction_lag: float = typer.Option(_default(_CFG, "reaction_lag_s"), "--reaction-lag",
+    reaction_lag: float = typer.Option(_default(_CFG, "reaction_lag_s"), "--reaction-lag", callback=_finite_non_negative,
                                        help="Reaction frame = frame shown this long before the utterance starts (s)."),
-    vad_threshold: float = typer.Option(_default(_VAD, "threshold"), help="Silero speech probability threshold."),
-    min_silence_ms: int = typer.Option(_default(_VAD, "min_silence_ms"),
+    vad_threshold: float = typer.Option(_default(_VAD, "threshold"), callback=_finite,
+                                        help="Silero speech probability threshold, in (0, 1)."),
+    min_silence_ms: int = typer.Option(_default(_VAD, "min_silence_ms"), min=0,
                                        help="A pause this long ends a speech region (ms)."),
-    min_speech_ms: int = typer.Option(_default(_VAD, "min_speech_ms"), help="Shorter speech regions are dropped."),
-    speech_pad_ms: int = typer.Option(_default(_VAD, "speech_pad_ms"), help="Padding added to each region's ends."),
-    max_utterance_s: float = typer.Option(_default(_VAD, "max_utterance_s"),
+    min_speech_ms: int = typer.Option(_default(_VAD, "min_speech_ms"), min=0, help="Shorter speech regions are dropped."),
+    speech_pad_ms: int = typer.Option(_default(_VAD, "speech_pad_ms"), min=0, help="Padding added to each region's ends."),
+    max_utterance_s: float = typer.Option(_default(_VAD, "max_utterance_s"), callback=_finite,
                                           help="Longer regions are split at word pauses (s)."),
     thumbnails: bool = typer.Option(True, "--thumbnails/--no-thumbnails", help="Save reaction-frame JPEGs."),
     command_front_end: bool = typer.Option(_default(_CFG, "command_front_end"), "--command-front-end/--no-command-front-end",
                                            help="Re-hear utterances up to 4 s with the command front end that "
                                                 "nli live uses (n-best readings in the 'hypotheses' column)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Redo sessions already finished in OUT."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo this run's sessions already finished in OUT "
+                                   "(needed after changing a setting or a recording)."),
+    ray: Optional[str] = typer.Option(None, "--ray", metavar="ADDRESS",
+                                      help="Run the sessions as tasks on a Ray cluster (HOST:6379, auto), or "
+                                      "'local' for a private instance on this machine."),
 ) -> None:
-    """Turn coaching sessions into an aligned, transcribed utterance dataset (HF dataset + Parquet + SRT/VTT)."""
-    from rich.console import Console
+    """Turn coaching sessions into an aligned, transcribed utterance dataset (HF dataset + Parquet + SRT/VTT).
 
+    Resumable: re-running the same command skips the sessions already finished from the same recordings
+    with the same settings; other settings or recordings are refused (--overwrite redoes them). Ctrl-C
+    keeps what is finished (exit 130); run the same command again to go on."""
     from corpus.pipeline import TranscribeConfig
     from corpus.vad import VadOptions
 
-    console = Console(stderr=True, soft_wrap=True)
-    try:
+    with _exit_on(2, ValueError):
         config = TranscribeConfig(
             stt_engine=stt.value, stt_model=stt_model, bias=bias, vosk_grammar=vosk_grammar, beam_size=beam_size,
             cpu_threads=cpu_threads, workers=workers, reaction_lag_s=reaction_lag, offset_s=offset,
             thumbnails=thumbnails, command_front_end=command_front_end,
             vad=VadOptions(threshold=vad_threshold, min_silence_ms=min_silence_ms, min_speech_ms=min_speech_ms,
                            speech_pad_ms=speech_pad_ms, max_utterance_s=max_utterance_s))
-    except ValueError as e:
-        console.print(f"[red]error:[/red] {e}")
-        raise typer.Exit(2)
-    run_transcribe(source, out, config, overwrite=overwrite)
+    run_transcribe(source, out, config, overwrite=overwrite, ray_address=ray)
 
 
-def run_transcribe(source: Path, out: Path, config, overwrite: bool = False) -> None:
-    """The body of ``nli transcribe`` for a built :class:`~corpus.pipeline.TranscribeConfig` (exits like it)."""
+def run_transcribe(source: Path, out: Path, config, overwrite: bool = False, ray_address: Optional[str] = None) -> None:
+    """The body of ``nli transcribe`` for a built :class:`~corpus.pipeline.TranscribeConfig` (exits like it:
+    0 all done, 1 some session failed, 2 a usage error (nothing written), 130 interrupted)."""
+    try:
+        _transcribe(source, out, config, overwrite, ray_address)
+    except KeyboardInterrupt as e:
+        from corpus.pipeline import PipelineInterrupted
+
+        if not isinstance(e, PipelineInterrupted):  # before the batch started, or while its results were written
+            typer.secho(f"interrupted; {out} holds the sessions finished so far: run the same command again to "
+                        "resume", err=True, fg=typer.colors.YELLOW)
+            raise typer.Exit(130) from None
+        s = json.loads((out / "summary.json").read_text())
+        typer.secho(f"interrupted: {s['done']} done, {s['skipped']} skipped, {s['failed']} failed, {s['not_run']} not "
+                    f"run; {s['n_utterances_in_dataset']} utterances in {out} (partial). To resume, run the same command "
+                    "again: finished sessions are kept and skipped.", err=True, fg=typer.colors.YELLOW)
+        raise typer.Exit(128 + e.signum) from None
+
+
+def _transcribe(source: Path, out: Path, config, overwrite: bool, ray_address: Optional[str]) -> None:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from corpus.pipeline import run_pipeline
+    from corpus.pipeline import OutputFolderError, PipelineError, preflight, run_pipeline
     from corpus.session import Manifest, SessionError
 
     console = Console(stderr=True, soft_wrap=True)
-    try:
+    if out.exists() and not out.is_dir():  # before the manifest: the cheapest mistake to report
+        raise _fail(f"--out {out}: is a file, not a folder")
+    with _exit_on(2, SessionError):
         manifest, invalid = Manifest.load_lenient(source)
-    except SessionError as e:
-        console.print(f"[red]error:[/red] {e}")
-        raise typer.Exit(2)
     stt_model = config.stt_model
     if config.stt_engine == "vosk":  # fail fast, before any worker starts, when the model folder is missing
         from corpus.stt import SttError, resolve_vosk_model
 
-        try:
+        with _exit_on(2, SttError):
             resolve_vosk_model(stt_model)
-        except SttError as e:
-            console.print(f"[red]error:[/red] {e}")
-            raise typer.Exit(2)
     elif stt_model and ("/" in stt_model or stt_model.startswith(".")) and not Path(stt_model).expanduser().is_dir():
-        console.print(f"[red]error:[/red] --stt-model {stt_model}: folder not found")
-        raise typer.Exit(2)
+        raise _fail(f"--stt-model {stt_model}: folder not found")
     n = len(manifest.sessions) + len(invalid)
+    try:
+        preflight(manifest, out, config, overwrite=overwrite)  # run_pipeline checks again, under its lock
+    except OutputFolderError as e:
+        raise _fail(f"--out {e}") from None
+    except PipelineError as e:
+        raise _fail(str(e)) from None
     with Progress(TextColumn("[bold]transcribe"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.description}"), console=console) as prog:
         task = prog.add_task("", total=n)
@@ -120,7 +174,13 @@ def run_transcribe(source: Path, out: Path, config, overwrite: bool = False) -> 
             else:
                 prog.update(task, description=f"{r.session_id}: {r.status} ({r.n_utterances} utt)")
 
-        results = run_pipeline(manifest, out, config, overwrite=overwrite, invalid=invalid, on_result=on_result)
+        try:
+            results = run_pipeline(manifest, out, config, overwrite=overwrite, invalid=invalid, on_result=on_result,
+                                   ray_address=ray_address)
+        except OutputFolderError as e:
+            raise _fail(f"--out {e}") from None
+        except PipelineError as e:
+            raise _fail(str(e)) from None
     failed = [r for r in results if r.status == "failed"]
     done = [r for r in results if r.status == "done"]
     summary = json.loads((out / "summary.json").read_text())
@@ -145,12 +205,9 @@ def record(
     """Play VIDEO and record the coach's voice at the same time: a session with an exactly known offset."""
     from corpus.record import RecordError, record_session
 
-    try:
+    with _exit_on(1, RecordError):
         path = record_session(video, out, session_id=session_id, participant_id=participant, training_level=level,
                               device=device, show=not no_window)
-    except RecordError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1)
     typer.echo(f"recorded session -> {path}")
 
 
@@ -169,13 +226,10 @@ def synth(
     from corpus.synth import SynthConfig, synth_sessions
     from corpus.tts import TtsError
 
-    try:
+    with _exit_on(2, ValueError, TtsError):
         cfg = SynthConfig(sessions=sessions, duration_s=duration, seed=seed, snr_db=snr_db, offset_s=offset,
                           voices=tuple(voice or ()), **({"levels": tuple(levels)} if levels else {}))
         path = synth_sessions(cfg, out, progress=lambda sid: typer.echo(f"  rendered {sid}", err=True))
-    except (ValueError, TtsError) as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2)
     typer.echo(f"{sessions} session(s) -> {path}")
 
 
@@ -189,11 +243,8 @@ def report(
     """Pipeline quality vs gold: WER, boundary error, segmentation P/R, frame and sync error, accuracy."""
     from corpus.quality import QualityError, write_report
 
-    try:
+    with _exit_on(2, QualityError):
         path = write_report(dataset, gold, out, classify=classify)
-    except QualityError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2)
     typer.echo(f"report -> {path}")
 
 

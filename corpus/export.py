@@ -7,7 +7,8 @@ Layout of a dataset folder ``OUT`` (all paths in rows are relative to ``OUT``)::
     OUT/utterances.parquet                            # the same rows, for pandas/duckdb users
     OUT/sessions/<session_id>/                        # per session: utterances.jsonl, session.json,
                                                       #   audio/*.wav, thumbs/*.jpg, <id>.srt, <id>.vtt
-    OUT/transcribe_config.json, OUT/summary.json
+    OUT/transcribe_config.json, OUT/summary.json      # what made the data; the last run (``partial``)
+    OUT/failures.json, OUT/.transcribe.lock           # failed sessions; held while a run writes OUT
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pathlib import Path
 from typing import Iterable
 
 from corpus.schema import UTTERANCE_COLUMNS
-from nli_taxonomy.atomic import atomic_write_text  # noqa: F401  (re-exported)
+from nli_taxonomy.jsonl import iter_jsonl
 
 
 def _ts(t: float, sep: str) -> str:
@@ -77,7 +78,7 @@ def read_session_rows(out_dir: str | os.PathLike) -> list[dict]:
     for d in sorted(p for p in sessions.iterdir() if p.is_dir() and not p.name.startswith(".")):
         f = d / "utterances.jsonl"
         if (d / "session.json").exists() and f.exists():
-            rows.extend(json.loads(line) for line in f.read_text(encoding="utf-8").splitlines() if line.strip())
+            rows.extend(obj for _, obj in iter_jsonl(f))
     return rows
 
 

@@ -14,11 +14,11 @@ Importing this module is cheap; ``datasets`` is imported inside :func:`load_inst
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from nli_taxonomy.jsonl import iter_jsonl
 from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -94,18 +94,7 @@ def read_split_file(path: str | Path, taxonomy: Taxonomy | None = None) -> list[
     p = Path(path)
     if not p.is_file():
         raise CorpusError(f"{p}: split file not found (build it with `python -m corpus.build_instruction_corpus`)")
-    records = []
-    with p.open(encoding="utf-8") as f:
-        for n, line in enumerate(f, start=1):
-            if not line.strip():
-                continue
-            where = f"{p}:{n}"
-            try:
-                obj = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise CorpusError(f"{where}: bad JSON ({e.msg} at column {e.colno})") from None
-            records.append(parse_record(obj, where, tax))
-    return records
+    return [parse_record(obj, where, tax) for where, obj in iter_jsonl(p, CorpusError, bad_json="bad JSON")]
 
 
 def load_instruction_records(

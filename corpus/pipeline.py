@@ -8,32 +8,63 @@ the recording -> long regions split at word pauses -> frames (real timestamps, r
 audio slices, thumbnails, SRT/WebVTT, ``utterances.jsonl``.
 
 Each session is built in a temporary folder and renamed into ``OUT/sessions/<id>`` when complete, so a
-finished session is skipped on the next run and a crash never leaves half a session. A failing
-session is reported in ``OUT/failures.json`` and the others go on.
+crash never leaves half a session. A failing session is reported in ``OUT/failures.json`` and the
+others go on.
+
+**Resume.** A finished session records what made it in its ``session.json`` (``fingerprint``): the
+sha256 of every input file's bytes (streamed; with the file's path, size and mtime, so a re-run hashes
+a file again only when its path, size or mtime changed), the manifest metadata that reaches the rows
+(participant, training level, offset) and :meth:`TranscribeConfig.output_settings` (every setting that
+changes the output; ``workers``/``cpu_threads`` only change the speed). A re-run skips a session only
+when all of it matches. Other settings than those of the finished sessions refuse the run up front
+(:class:`SettingsConflict`: nothing is touched); a session whose input or metadata changed -- or a
+*different* recording with the same session id, e.g. ``other/good.wav`` after ``good.wav`` -- fails
+by name and is not transcribed. ``--overwrite`` redoes the run's sessions. ``OUT/transcribe_config.json``
+is rewritten after every finished session from these records, so it never claims settings that did
+not produce the data (``sessions_with_other_settings`` lists any that differ, ``partial`` says whether
+the run is complete).
+
+**Stopping.** Ctrl-C or SIGTERM cancels the queued sessions, stops the workers, removes their
+half-built folders and writes the dataset, ``failures.json`` and ``summary.json`` (``partial: true``)
+for what is finished; :class:`PipelineInterrupted` is raised (the CLI exits 130 and says how to resume:
+run the same command again). Workers die with the main process even on ``kill -9`` (Linux
+``PR_SET_PDEATHSIG``, and a parent-pid watchdog thread everywhere), and one ``OUT`` has one writer at a
+time (a lock file), so nothing races a re-run.
+
+Nothing non-finite reaches a JSON file: options are validated, and every JSON/JSONL the job writes is
+written with ``allow_nan=False`` (a NaN is an error naming the session and field).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import math
 import os
 import shutil
+import signal
+import sys
+import tempfile
+import threading
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
 from corpus.align import DEFAULT_REACTION_LAG_S, NO_VIDEO, align_to_frames
 from corpus.audio import SAMPLE_RATE, AudioError, load_audio, write_wav
-from corpus.export import atomic_write_text, to_srt, to_vtt, write_dataset
+from corpus.export import to_srt, to_vtt, write_dataset
 from corpus.session import Manifest, Session
 from corpus.stt import Segment, Transcriber, Word, load_transcriber
 from corpus.sync import SyncResult, detect_sync_tone
 from corpus.vad import SileroVad, SpeechRegion, VadOptions, refine_to_energy, split_at_word_pauses
+from nli_taxonomy.atomic import atomic_write_text
 
 log = logging.getLogger("corpus")
 
@@ -43,6 +74,27 @@ SILENCE_PEAK = 1e-3
 
 class NoSpeechError(ValueError):
     """A session's recording is silent or the VAD found no speech in it."""
+
+
+class PipelineError(ValueError):
+    """The run cannot start; nothing was written."""
+
+
+class OutputFolderError(PipelineError):
+    """``OUT`` is a file, cannot be created or written, or another run is writing it."""
+
+
+class SettingsConflict(PipelineError):
+    """``OUT`` holds finished sessions made with other settings than this run's."""
+
+
+class PipelineInterrupted(KeyboardInterrupt):
+    """The run was stopped (Ctrl-C, SIGTERM) after writing the finished part; re-run to resume."""
+
+    def __init__(self, results: list["SessionResult"], signum: int = signal.SIGINT) -> None:
+        super().__init__(f"interrupted by signal {signum}")
+        self.results = results
+        self.signum = int(signum)
 
 
 @dataclass(frozen=True)
@@ -85,21 +137,50 @@ class TranscribeConfig:
     pass's words and times."""
 
     def __post_init__(self) -> None:
+        for name in ("reaction_lag_s", "offset_s", "sync_search_s", "window_s"):  # NaN passes every comparison
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number, got {v!r}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.beam_size < 1:
+            raise ValueError(f"beam_size must be >= 1, got {self.beam_size}")
+        if self.cpu_threads < 0:
+            raise ValueError(f"cpu_threads must be >= 0, got {self.cpu_threads}")
+        if self.stt_pad_ms < 0:
+            raise ValueError(f"stt_pad_ms must be >= 0, got {self.stt_pad_ms}")
         if self.reaction_lag_s < 0:
             raise ValueError(f"reaction_lag_s must be >= 0, got {self.reaction_lag_s}")
+        if self.sync_search_s <= 0:
+            raise ValueError(f"sync_search_s must be > 0, got {self.sync_search_s}")
         if not 1.0 <= self.window_s <= 30.0:
             raise ValueError(f"window_s must be in [1, 30] (Whisper's window), got {self.window_s}")
 
     def to_json(self) -> dict:
         return asdict(self)
 
+    def output_settings(self) -> dict:
+        """The settings that change what a session's output holds (the resume key, with the input's content):
+        all fields but :data:`SPEED_ONLY`, plus the command front end's decoding options when it is on."""
+        d = {k: v for k, v in self.to_json().items() if k not in SPEED_ONLY}
+        d["front_end"] = _front_end_key() if self.command_front_end else None
+        return d
+
+
+SPEED_ONLY = ("workers", "cpu_threads")
+""":class:`TranscribeConfig` fields that change how fast a session is done, not what it gives."""
+
+
+def _front_end_key() -> str:
+    from corpus.frontend import COMMAND_MAX_S, COMMAND_OPTIONS, CONTEXT_AFTER_S, CONTEXT_BEFORE_S
+
+    return f"{COMMAND_OPTIONS.key()}:max{COMMAND_MAX_S:g}:ctx{CONTEXT_BEFORE_S:g}/{CONTEXT_AFTER_S:g}"
+
 
 @dataclass
 class SessionResult:
     session_id: str
-    status: str  # done | skipped | failed
+    status: str  # done | skipped | failed | not_run (the run was interrupted first)
     n_utterances: int = 0
     audio_s: float = 0.0
     seconds: float = 0.0
@@ -242,19 +323,305 @@ def resolve_offset(session: Session, audio: np.ndarray, has_video: bool, config:
     return SyncResult(0.0, "assumed" if has_video else "audio_only", 0.0)
 
 
-def process_session(session: Session, out_dir: str | os.PathLike, config: TranscribeConfig) -> SessionResult:
-    """Transcribe and align one session into ``OUT/sessions/<id>`` (atomically). Raises on bad input."""
+# --------------------------------------------------------------------------- strict JSON
+def _first_non_finite(obj: Any, path: str = "") -> str | None:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return f"{path or 'value'} is {obj}"
+    if isinstance(obj, dict):
+        items = ((f"{path}.{k}" if path else str(k), v) for k, v in obj.items())
+    elif isinstance(obj, (list, tuple)):
+        items = ((f"{path}[{i}]", v) for i, v in enumerate(obj))
+    else:
+        return None
+    for p, v in items:
+        found = _first_non_finite(v, p)
+        if found:
+            return found
+    return None
+
+
+def dumps_strict(obj: Any, where: str, **kw) -> str:
+    """``json.dumps`` that refuses NaN/Infinity (which strict JSON readers reject), naming ``where`` and the field."""
+    try:
+        return json.dumps(obj, allow_nan=False, **kw)
+    except ValueError:
+        bad = _first_non_finite(obj)
+        if bad is None:
+            raise
+        raise ValueError(f"{where}: {bad}, not a finite number (JSON cannot hold it)") from None
+
+
+# --------------------------------------------------------------------------- what made a session
+HASH_CHUNK = 1 << 20
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """sha256 of a file's bytes, streamed in 1 MiB chunks (about 1 GB/s: a small share of transcribing it)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(HASH_CHUNK), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_record(path: str | os.PathLike, known: dict | None = None) -> dict:
+    """``{path, size, mtime_ns, sha256}`` of an input file. The hash of ``known`` (an earlier record) is reused
+    when path, size and mtime are unchanged, so resuming a large batch does not re-read every recording."""
+    p = Path(path)
+    st = p.stat()
+    rec: dict = {"path": str(p), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    if known and known.get("sha256") and all(known.get(k) == rec[k] for k in ("path", "size", "mtime_ns")):
+        rec["sha256"] = known["sha256"]
+    else:
+        rec["sha256"] = sha256_file(p)
+    return rec
+
+
+def session_entry(session: Session) -> dict:
+    """The manifest metadata that reaches a session's rows."""
+    return {"participant_id": session.participant_id, "training_level": session.training_level,
+            "offset_s": session.offset_s}
+
+
+def input_records(session: Session, known: dict | None = None) -> dict:
+    """``{"audio": file_record, "video": file_record}`` (no ``video`` for an audio-only session)."""
+    known = known or {}
+    inputs = {"audio": file_record(session.audio_path, known.get("audio"))}
+    if session.video_path is not None:
+        inputs["video"] = (inputs["audio"] if session.video_path == session.audio_path
+                           else file_record(session.video_path, known.get("video")))
+    return inputs
+
+
+def session_fingerprint(session: Session, config: TranscribeConfig, inputs: dict | None = None) -> dict:
+    """What a session's output is made from: its inputs' content, its metadata, the output settings."""
+    return {"inputs": inputs if inputs is not None else input_records(session), "entry": session_entry(session),
+            "settings": config.output_settings()}
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def settings_diff(old: Any, new: dict) -> list[str]:
+    """``["beam_size: 1 there, 3 now", ...]``: how a finished session's settings differ from ``new``."""
+    if not isinstance(old, dict):
+        return ["settings: not recorded (the session was written by an older nli transcribe)"]
+    fo, fn = _flat(old), _flat(new)
+    missing = object()
+    return [f"{k}: {json.dumps(fo[k]) if k in fo else '(not recorded)'} there, "
+            f"{json.dumps(fn[k]) if k in fn else '(none)'} now"
+            for k in sorted(set(fo) | set(fn)) if fo.get(k, missing) != fn.get(k, missing)]
+
+
+def _describe(rec: dict | None) -> str:
+    if not rec:
+        return "none"
+    return f"{rec.get('path')} (sha256 {str(rec.get('sha256'))[:12]}..., {rec.get('size')} bytes)"
+
+
+def input_conflict(out: Path, info: dict, session: Session) -> str | None:
+    """Why the finished ``OUT/sessions/<id>`` was not made from ``session``'s input and metadata (``None``: it was)."""
+    fp = info.get("fingerprint") or {}
+    old_inputs = fp.get("inputs") or {}
+    inputs = input_records(session, known=old_inputs)
+    problems = []
+    for role in ("audio", "video"):
+        a, b = old_inputs.get(role), inputs.get(role)
+        if (a or {}).get("sha256") != (b or {}).get("sha256"):
+            problems.append(f"its {role} is a different recording: {_describe(a)} when it was transcribed, "
+                            f"{_describe(b)} now")
+    old_entry = fp.get("entry") or {}
+    for k, v in session_entry(session).items():
+        if k not in old_entry or old_entry[k] != v:
+            problems.append(f"{k} {json.dumps(old_entry.get(k))} when it was transcribed, {json.dumps(v)} now")
+    if not problems:
+        return None
+    return (f"{out / 'sessions' / session.session_id} was transcribed from other input than session "
+            f"{session.session_id!r} of this run: {'; '.join(problems)}. Not transcribed: use --overwrite to redo "
+            f"it, give this input another session id (its session_id in a manifest; a bare file's name), or use a "
+            f"new output folder (-o)")
+
+
+def scan_finished(out: Path) -> dict[str, dict]:
+    """``{session_id: session.json}`` of every finished session under ``OUT/sessions``."""
+    found: dict[str, dict] = {}
+    d = out / "sessions"
+    if not d.is_dir():
+        return found
+    for p in sorted(d.iterdir()):
+        f = p / "session.json"
+        if p.name.startswith(".") or not f.is_file():
+            continue
+        try:
+            found[p.name] = json.loads(f.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            found[p.name] = {}  # unreadable: its settings are unknown, so it is never taken as matching
+    return found
+
+
+def _names(ids: list[str], n: int = 6) -> str:
+    return ", ".join(ids[:n]) + (f" and {len(ids) - n} more" if len(ids) > n else "")
+
+
+def check_settings(out: Path, finished: dict[str, dict], manifest: Manifest, config: TranscribeConfig,
+                   overwrite: bool) -> None:
+    """Refuse (:class:`SettingsConflict`) a run whose output settings differ from finished sessions it would keep."""
+    current = config.output_settings()
+    redo = {s.session_id for s in manifest.sessions} if overwrite else set()
+    groups: dict[tuple[str, ...], list[str]] = {}
+    for sid, info in finished.items():
+        if sid in redo:
+            continue
+        diff = settings_diff((info.get("fingerprint") or {}).get("settings"), current)
+        if diff:
+            groups.setdefault(tuple(diff), []).append(sid)
+    if not groups:
+        return
+    ids = sorted(sid for g in groups.values() for sid in g)
+    lines = [f"{out} holds {len(ids)} finished session(s) transcribed with other settings than this run's; "
+             "nothing was changed:"]
+    for diff, sids in groups.items():
+        lines.append(f"  session(s) {_names(sorted(sids))}:")
+        lines += [f"    {d}" for d in diff]
+    if overwrite:
+        lines.append(f"These sessions are not in this run, so --overwrite cannot redo them: use a new output folder "
+                     f"(-o), or remove {out / 'sessions'}/<id> for each.")
+    else:
+        lines.append("Use --overwrite to redo the run's sessions with the new settings, or a new output folder (-o) "
+                     "to keep both.")
+    raise SettingsConflict("\n".join(lines))
+
+
+class ConfigRecord:
+    """``OUT/transcribe_config.json``: the run's config and the settings that made the finished sessions.
+
+    Rewritten after every finished session, from the per-session records, so it never claims settings
+    that did not produce the data: finished sessions made with other settings (only possible while an
+    ``--overwrite`` run with new settings is redoing them, or after one was stopped) are listed under
+    ``sessions_with_other_settings``; ``partial`` is true until a run ends without being interrupted.
+    """
+
+    def __init__(self, out: Path, manifest: Manifest, config: TranscribeConfig, finished: dict[str, dict]) -> None:
+        self.path = out / "transcribe_config.json"
+        self.config = config
+        self.current = config.output_settings()
+        self.manifest = str(manifest.path) if manifest.path else None
+        self.settings_of = {sid: (info.get("fingerprint") or {}).get("settings") for sid, info in finished.items()}
+
+    def finished(self, session_id: str) -> None:
+        self.settings_of[session_id] = self.current
+        self.write(partial=True)
+
+    def write(self, partial: bool) -> None:
+        doc: dict = {"config": self.config.to_json(), "output_settings": self.current, "manifest": self.manifest,
+                     "partial": partial, "n_finished_sessions": len(self.settings_of)}
+        other = {sid: settings_diff(s, self.current) for sid, s in sorted(self.settings_of.items())}
+        other = {sid: d for sid, d in other.items() if d}
+        if other:
+            doc["sessions_with_other_settings"] = other
+        atomic_write_text(self.path, dumps_strict(doc, str(self.path), indent=2))
+
+
+# --------------------------------------------------------------------------- the output folder
+def prepare_output(out: Path) -> None:
+    """Create ``OUT`` (and ``OUT/sessions``) and check it is writable, or raise :class:`OutputFolderError`."""
+    if out.exists() and not out.is_dir():
+        raise OutputFolderError(f"{out}: is a file, not a folder")
+    try:
+        (out / "sessions").mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=out, prefix=".write-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        where = f" ({e.filename})" if e.filename and str(e.filename) != str(out) else ""
+        raise OutputFolderError(f"{out}: cannot create or write the output folder: {e.strerror or e}{where}") from None
+
+
+@contextmanager
+def output_lock(out: Path) -> Iterator[None]:
+    """One writer per ``OUT`` at a time (``OUT/.transcribe.lock``, released by the OS even on kill -9)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        yield
+        return
+    f = open(out / ".transcribe.lock", "a+", encoding="utf-8")
+    try:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            pid = f.read().strip()
+            raise OutputFolderError(f"{out}: another nli transcribe{f' (pid {pid})' if pid else ''} is writing this "
+                                    "folder; wait for it to end, or use another output folder") from None
+        f.seek(0)
+        f.truncate()
+        f.write(str(os.getpid()))
+        f.flush()
+        yield
+    finally:
+        f.close()
+
+
+def clean_stale(out: Path) -> None:
+    """Remove what a stopped or killed run left half-written (under the lock, so none of it is live)."""
+    for p in (out / "sessions").glob(".*"):
+        if p.is_dir() and (p.name.endswith(".tmp") or ".old." in p.name):
+            shutil.rmtree(p, ignore_errors=True)
+    for p in out.glob(".hf-*.tmp"):
+        shutil.rmtree(p, ignore_errors=True)
+    for p in list(out.glob(".*.tmp.*")) + list((out / "sessions").glob(".*.tmp.*")):
+        if p.is_file():
+            p.unlink(missing_ok=True)
+
+
+def install_session(tmp: Path, final: Path) -> None:
+    """Move a complete session folder into place; an old one (``--overwrite``) is swapped out only now."""
+    if final.exists():
+        trash = final.with_name(f".{final.name}.old.{os.getpid()}")
+        os.replace(final, trash)
+        os.replace(tmp, final)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+
+
+def _tmp_dir(out: Path, session_id: str) -> Path:
+    return out / "sessions" / f".{session_id}.{os.getpid()}.tmp"
+
+
+# --------------------------------------------------------------------------- one session
+def process_session(session: Session, out_dir: str | os.PathLike, config: TranscribeConfig, *,
+                    fingerprint: dict | None = None, audio_file: str | os.PathLike | None = None,
+                    video_file: str | os.PathLike | None = None) -> SessionResult:
+    """Transcribe and align one session into ``OUT/sessions/<id>`` (atomically). Raises on bad input.
+
+    ``audio_file``/``video_file`` read the media from elsewhere (a Ray worker's local copy) while the rows and
+    records name the session's own paths; ``fingerprint`` is then the record of those bytes.
+    """
     from corpus.video import read_frame_times, save_frames
 
     t0 = time.perf_counter()
     out = Path(out_dir)
     final = out / "sessions" / session.session_id
-    tmp = out / "sessions" / f".{session.session_id}.{os.getpid()}.tmp"
+    tmp = _tmp_dir(out, session.session_id)
     if tmp.exists():
         shutil.rmtree(tmp)
-    audio = load_audio(session.audio_path)
+    fp = fingerprint or session_fingerprint(session, config)  # the bytes about to be read
+    audio_src = Path(audio_file) if audio_file is not None else session.audio_path
+    video_src = None
+    if session.video_path is not None:
+        video_src = Path(video_file) if video_file is not None else session.video_path
+    audio = load_audio(audio_src)
     audio_s = len(audio) / SAMPLE_RATE
-    frame_times = read_frame_times(session.video_path) if session.video_path else None
+    frame_times = read_frame_times(video_src) if video_src is not None else None
     sync = resolve_offset(session, audio, frame_times is not None, config)
     speech = audio
     if sync.tone_end_s is not None:  # the beep is not speech: mute it before VAD/STT
@@ -310,8 +677,10 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
                 "labels": [], "label": "",
             })
     if thumbs:
-        save_frames(session.video_path, [i for i, _ in thumbs], [p for _, p in thumbs])
-    (tmp / "utterances.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows), encoding="utf-8")
+        save_frames(video_src, [i for i, _ in thumbs], [p for _, p in thumbs])
+    (tmp / "utterances.jsonl").write_text(
+        "".join(dumps_strict(r, f"session {session.session_id!r}: utterance {r['utterance_id']}") + "\n" for r in rows),
+        encoding="utf-8")
     (tmp / f"{session.session_id}.srt").write_text(to_srt(rows), encoding="utf-8")
     (tmp / f"{session.session_id}.vtt").write_text(to_vtt(rows), encoding="utf-8")
     t_end = time.perf_counter()
@@ -321,82 +690,265 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
         "stt_engine": stt.engine, "stt_model": stt.model_name,
         "timings_s": {"model_load": load_s, "load_sync": t_load - (t0 - load_s), "vad": t_stt - t_vad, "stt": t_align - t_stt,
                       "align_write": t_end - t_align, "total": t_end - t0},
+        "fingerprint": fp,
     }
-    (tmp / "session.json").write_text(json.dumps(info, indent=2), encoding="utf-8")
-    if final.exists():  # --overwrite: swap the old folder out only once the new one is complete
-        trash = final.with_name(f".{final.name}.old.{os.getpid()}")
-        os.replace(final, trash)
-        os.replace(tmp, final)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(tmp, final)
+    (tmp / "session.json").write_text(dumps_strict(info, f"session {session.session_id!r}: session.json", indent=2),
+                                      encoding="utf-8")
+    install_session(tmp, final)
     return SessionResult(session.session_id, "done", len(rows), audio_s, t_end - t0)
 
 
-def _run_one(session: Session, out_dir: str, config: TranscribeConfig) -> SessionResult:
-    """Worker entry point: never raises, so one bad session cannot stop the pool."""
+def _run_one(session: Session, out_dir: str, config: TranscribeConfig, **read) -> SessionResult:
+    """Worker entry point: never raises for a bad session, so one cannot stop the pool."""
     t0 = time.perf_counter()
+    tmp = _tmp_dir(Path(out_dir), session.session_id)
     try:
-        return process_session(session, out_dir, config)
+        return process_session(session, out_dir, config, **read)
     except Exception as e:  # noqa: BLE001 - reported per session, the batch goes on
-        tmp = Path(out_dir) / "sessions" / f".{session.session_id}.{os.getpid()}.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         known = isinstance(e, (AudioError, NoSpeechError, ValueError, RuntimeError, OSError))
         msg = f"{e.__class__.__name__}: {e}" if known else "".join(traceback.format_exception_only(e)).strip()
+        for local, own in ((read.get("audio_file"), session.audio_path), (read.get("video_file"), session.video_path)):
+            if local is not None and own is not None:  # name the recording, not a worker's copy of it
+                msg = msg.replace(str(local), str(own))
         return SessionResult(session.session_id, "failed", seconds=time.perf_counter() - t0, error=msg)
+    except BaseException:  # Ctrl-C in the one-process path: leave no half-built folder behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def is_done(out_dir: str | os.PathLike, session_id: str) -> bool:
     return (Path(out_dir) / "sessions" / session_id / "session.json").exists()
 
 
+# --------------------------------------------------------------------------- workers
+PARENT_POLL_S = 0.5
+"""How often a worker's watchdog checks that its parent is still alive."""
+
+
+def _worker_init(parent_pid: int) -> None:
+    """Pool worker start: Ctrl-C is the parent's to handle, and the worker dies with the parent."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    die_with_parent(parent_pid)
+    try:  # tqdm's default lock is a multiprocessing lock: a worker stopped by SIGTERM would "leak" it (a warning)
+        from tqdm.std import TqdmDefaultWriteLock
+
+        TqdmDefaultWriteLock.mp_lock = None
+    except ImportError:
+        pass
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """End this process when ``parent_pid`` (its parent) ends, even by kill -9.
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` (the kernel kills us with the parent). Everywhere, too: a
+    daemon thread that exits when the parent pid changes (we were re-parented), every :data:`PARENT_POLL_S`.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            pr_set_pdeathsig = 1
+            libc.prctl(ctypes.c_int(pr_set_pdeathsig), ctypes.c_ulong(signal.SIGKILL), ctypes.c_ulong(0),
+                       ctypes.c_ulong(0), ctypes.c_ulong(0))
+        except (OSError, AttributeError):  # no libc prctl: the watchdog still works
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the request took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(PARENT_POLL_S)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
+
+
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """Child processes started inside inherit an ignored SIGINT (a terminal's Ctrl-C reaches the whole group)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+class _StopSignals:
+    """While a batch runs, the first SIGINT or SIGTERM raises ``KeyboardInterrupt`` in the main thread (and is
+    remembered); later ones are ignored while the finished part is written. Off the main thread: nothing."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is None:
+            self.signum = signum
+            raise KeyboardInterrupt
+        log.warning("stopping already: writing the finished sessions' dataset")
+
+    def __enter__(self) -> "_StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old = signal.getsignal(sig)
+                if old is signal.SIG_IGN or (sig == signal.SIGTERM and old not in (signal.SIG_DFL, None)):
+                    continue  # ignored on purpose (nohup, &), or someone else's handler
+                self._old[sig] = old
+                signal.signal(sig, self._handle)
+        return self
+
+    def reinstall(self) -> None:
+        """Take the signals back from a library that set its own (``ray.init`` sets a SIGTERM handler)."""
+        for sig in self._old:
+            signal.signal(sig, self._handle)
+
+    def __exit__(self, *exc) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def _stop_pool(ex: ProcessPoolExecutor) -> None:
+    """Cancel the queued sessions and end the workers now (their sessions are redone on the next run)."""
+    procs = list((getattr(ex, "_processes", None) or {}).values())  # CPython keeps its workers here
+    manager = getattr(ex, "_executor_manager_thread", None)
+    ex.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    for p in procs:
+        p.join(5)
+        if p.is_alive():
+            p.kill()
+            p.join(1)
+    if manager is not None:  # it sees the workers gone and closes the queues (no leaked semaphores at exit)
+        manager.join(5)
+
+
+def _run_pool(todo: list[Session], out: Path, config: TranscribeConfig, on_done: Callable[[SessionResult], None]) -> None:
+    import multiprocessing as mp
+
+    ex = ProcessPoolExecutor(max_workers=min(config.workers, len(todo)), mp_context=mp.get_context("spawn"),
+                             initializer=_worker_init, initargs=(os.getpid(),))
+    try:
+        with _sigint_ignored():
+            futs = {ex.submit(_run_one, s, str(out), config): s for s in todo}
+        for f in as_completed(futs):
+            try:
+                r = f.result()
+            except Exception as e:  # a worker died (OOM, segfault in a codec)
+                r = SessionResult(futs[f].session_id, "failed", error=f"worker crashed: {e!r}")
+            on_done(r)
+    except BaseException:
+        _stop_pool(ex)
+        raise
+    ex.shutdown(wait=True)
+
+
+# --------------------------------------------------------------------------- the batch
+def preflight(manifest: Manifest, out_dir: str | os.PathLike, config: TranscribeConfig, *,
+              overwrite: bool = False) -> None:
+    """The checks :func:`run_pipeline` starts with (``OUT`` usable, no settings conflict), for a caller that
+    wants them before it shows progress; raises :class:`OutputFolderError` / :class:`SettingsConflict`."""
+    out = Path(out_dir)
+    prepare_output(out)
+    check_settings(out, scan_finished(out), manifest, config, overwrite)
+
+
 def run_pipeline(manifest: Manifest, out_dir: str | os.PathLike, config: TranscribeConfig, *,
                  overwrite: bool = False, invalid: list[tuple[str, str]] | None = None,
-                 on_result: Callable[[SessionResult], None] | None = None) -> list[SessionResult]:
+                 on_result: Callable[[SessionResult], None] | None = None,
+                 ray_address: str | None = None) -> list[SessionResult]:
     """Process every session of ``manifest`` into ``out_dir``; returns one result per session.
 
-    Finished sessions are skipped unless ``overwrite``; sessions run in ``config.workers`` processes;
-    afterwards the dataset (HF + Parquet) is rebuilt from all finished sessions, including earlier runs'.
+    Finished sessions made from the same input and settings are skipped unless ``overwrite`` (see the module
+    docstring for what is refused); sessions run in ``config.workers`` processes, or as Ray tasks with
+    ``ray_address`` (``"local"``, ``"auto"``, ``HOST:PORT``; :mod:`corpus.cluster`); afterwards the dataset
+    (HF + Parquet) is rebuilt from all finished sessions, including earlier runs'.
+
+    Raises :class:`OutputFolderError` / :class:`SettingsConflict` before anything is written, and
+    :class:`PipelineInterrupted` (after writing the finished part) when stopped by SIGINT/SIGTERM.
     """
     out = Path(out_dir)
-    (out / "sessions").mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "transcribe_config.json", json.dumps(
-        {"config": config.to_json(), "manifest": str(manifest.path) if manifest.path else None}, indent=2))
-    results: list[SessionResult] = [SessionResult(sid, "failed", error=msg) for sid, msg in (invalid or [])]
-    for r in results:
-        on_result and on_result(r)
-    todo = []
-    for s in manifest.sessions:
-        if not overwrite and is_done(out, s.session_id):
-            r = SessionResult(s.session_id, "skipped")
-            results.append(r)
-            on_result and on_result(r)
-        else:
-            todo.append(s)
-    if todo and (config.workers == 1 or len(todo) == 1):
-        for s in todo:
-            r = _run_one(s, str(out), config)
-            results.append(r)
-            on_result and on_result(r)
-    elif todo:
-        import multiprocessing as mp
+    prepare_output(out)
+    with output_lock(out):
+        clean_stale(out)
+        finished = scan_finished(out)
+        check_settings(out, finished, manifest, config, overwrite)
+        record = ConfigRecord(out, manifest, config, finished)
+        results: list[SessionResult] = []
 
-        with ProcessPoolExecutor(max_workers=min(config.workers, len(todo)), mp_context=mp.get_context("spawn")) as ex:
-            futs = {ex.submit(_run_one, s, str(out), config): s for s in todo}
-            for f in as_completed(futs):
+        def on_done(r: SessionResult) -> None:
+            results.append(r)
+            if r.status == "done":
+                record.finished(r.session_id)
+            on_result and on_result(r)
+
+        with _StopSignals() as stop:
+            try:
+                todo: list[Session] = []
+                for sid, msg in invalid or []:
+                    on_done(SessionResult(sid, "failed", error=msg))
+                for s in manifest.sessions:
+                    info = finished.get(s.session_id)
+                    if info is None or overwrite:
+                        todo.append(s)
+                        continue
+                    try:
+                        problem = input_conflict(out, info, s)
+                    except OSError as e:
+                        problem = f"cannot read the input to check it against the finished session: {e}"
+                    on_done(SessionResult(s.session_id, "failed", error=problem) if problem
+                            else SessionResult(s.session_id, "skipped"))
+                ray_started = False
+                if todo and ray_address:
+                    from corpus.cluster import connect
+
+                    ray_started = connect(ray_address)  # a bad address fails here, before anything is written
+                    stop.reinstall()
                 try:
-                    r = f.result()
-                except Exception as e:  # a worker died (OOM, segfault in a codec)
-                    r = SessionResult(futs[f].session_id, "failed", error=f"worker crashed: {e!r}")
-                results.append(r)
-                on_result and on_result(r)
+                    record.write(partial=True)
+                    if todo and ray_address:
+                        from corpus.cluster import run_on_ray
+
+                        run_on_ray(todo, out, config, on_done)
+                    elif todo and (config.workers == 1 or len(todo) == 1):
+                        for s in todo:
+                            on_done(_run_one(s, str(out), config))
+                    elif todo:
+                        _run_pool(todo, out, config, on_done)
+                finally:
+                    if ray_started:
+                        from corpus.cluster import disconnect
+
+                        disconnect()
+            except KeyboardInterrupt:
+                stop.signum = stop.signum or signal.SIGINT
+            if stop.signum is not None:
+                clean_stale(out)  # the stopped workers' half-built folders
+            seen = {r.session_id for r in results}
+            results += [SessionResult(s.session_id, "not_run") for s in manifest.sessions if s.session_id not in seen]
+            partial = stop.signum is not None
+            _write_summary(out, results, partial)
+            record.write(partial=partial)
+    if partial:
+        raise PipelineInterrupted(results, stop.signum)
+    return results
+
+
+def _write_summary(out: Path, results: list[SessionResult], partial: bool) -> None:
     n_rows = write_dataset(out)
     failures = [asdict(r) for r in results if r.status == "failed"]
-    atomic_write_text(out / "failures.json", json.dumps(failures, indent=2))
+    atomic_write_text(out / "failures.json", dumps_strict(failures, "failures.json", indent=2))
     done = [r for r in results if r.status == "done"]
-    atomic_write_text(out / "summary.json", json.dumps({
+    atomic_write_text(out / "summary.json", dumps_strict({
         "n_sessions": len(results), "done": len(done), "skipped": sum(r.status == "skipped" for r in results),
-        "failed": len(failures), "n_utterances_in_dataset": n_rows,
+        "failed": len(failures), "not_run": sum(r.status == "not_run" for r in results), "partial": partial,
+        "n_utterances_in_dataset": n_rows,
         "audio_s_this_run": sum(r.audio_s for r in done), "seconds_this_run": sum(r.seconds for r in done),
-        "results": [asdict(r) for r in results]}, indent=2))
-    return results
+        "results": [asdict(r) for r in results]}, "summary.json", indent=2))

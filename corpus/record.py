@@ -9,7 +9,6 @@ is a single-session manifest that ``nli transcribe`` accepts directly.
 
 from __future__ import annotations
 
-import json
 import os
 import threading
 import time
@@ -19,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from corpus.audio import SAMPLE_RATE, write_wav
+from nli_taxonomy.atomic import atomic_write_json
 
 
 class RecordError(RuntimeError):
@@ -107,10 +107,7 @@ def record_session(video: str | os.PathLike, out_dir: str | os.PathLike, *, sess
     doc = {"session_id": sid, "audio": "audio.wav", "video": str(Path(video).resolve()),
            "participant_id": participant_id, "training_level": training_level, "offset_s": round(offset, 4),
            "notes": f"recorded with nli record on {dev['name']!r} at {rate} Hz, input latency {latency:.3f} s"}
-    tmp = sdir / "session.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=2))
-    os.replace(tmp, sdir / "session.json")
-    return sdir / "session.json"
+    return atomic_write_json(sdir / "session.json", doc)
 
 
 class _Window:

@@ -12,14 +12,23 @@ metadata. A manifest is a JSON file listing sessions; relative paths are relativ
 ``audio`` may be omitted when the video carries the coach's audio track. ``offset_s`` is the audio-clock
 time at which the video starts (``null``: detect the sync tone). A bare audio/video file, or a JSON
 file holding one session object, is a session too. Errors name the manifest, the session and the field.
+
+A manifest's top level holds ``version`` (:data:`MANIFEST_VERSION`; optional), ``sessions`` and an optional
+``notes`` string; any other key, or another version, is refused (a typo such as ``"sesions"`` must not
+pass silently). :meth:`Manifest.load_lenient` (what ``nli transcribe`` uses) isolates a session with a bad
+field -- a missing file, an unknown ``training_level``, a non-finite ``offset_s`` -- as an error for that
+session alone; structural errors (bad JSON, top-level keys, version, duplicated ids) fail the manifest.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from nli_taxonomy.atomic import atomic_write_json
 
 TRAINING_LEVELS = ("non_trained", "mid_trained", "trained", "autopilot")
 """The paper's four agent levels the coach watched (Section 3: non-trained, mid-trained, trained, autopilot)."""
@@ -27,6 +36,9 @@ TRAINING_LEVELS = ("non_trained", "mid_trained", "trained", "autopilot")
 AUDIO_SUFFIXES = {".wav", ".flac", ".mp3", ".ogg", ".oga", ".opus", ".m4a", ".aac", ".wma", ".webm"}
 VIDEO_SUFFIXES = {".mp4", ".mkv", ".mov", ".avi", ".webm", ".m4v"}
 _SESSION_KEYS = {"session_id", "audio", "video", "participant_id", "training_level", "offset_s", "gold", "notes"}
+MANIFEST_VERSION = 1
+"""The manifest format this code reads and writes."""
+_MANIFEST_KEYS = ("notes", "sessions", "version")
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 
 
@@ -91,8 +103,8 @@ def session_from_dict(d: dict, base: Path, where: str, index: int = 0, check_fil
     if level not in ("",) + TRAINING_LEVELS:
         raise _field_error(where, sid, "training_level", f"{level!r} is not one of {', '.join(TRAINING_LEVELS)}")
     off = d.get("offset_s")
-    if off is not None and (isinstance(off, bool) or not isinstance(off, (int, float))):
-        raise _field_error(where, sid, "offset_s", f"expected seconds (number) or null, got {off!r}")
+    if off is not None and (isinstance(off, bool) or not isinstance(off, (int, float)) or not math.isfinite(off)):
+        raise _field_error(where, sid, "offset_s", f"expected seconds (a finite number) or null, got {off!r}")
     pid = d.get("participant_id", "") or ""
     if not isinstance(pid, str):
         raise _field_error(where, sid, "participant_id", f"expected a string, got {pid!r}")
@@ -119,53 +131,67 @@ class Manifest:
             sid = re.sub(r"[^A-Za-z0-9_.-]", "_", p.stem) or "session"
             is_video = suffix in VIDEO_SUFFIXES and suffix != ".webm"
             return cls((Session(sid, p.resolve(), p.resolve() if is_video else None),), p)
-        try:
-            data = json.loads(p.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise SessionError(f"{p}: not valid JSON ({e})") from e
-        base = p.parent
-        if isinstance(data, dict) and "sessions" in data:
-            items = data["sessions"]
-            if not isinstance(items, list) or not items:
-                raise SessionError(f"{p}: field 'sessions' must be a non-empty list")
-        elif isinstance(data, dict) and ("audio" in data or "video" in data):
-            items = [data]
-        else:
-            raise SessionError(f"{p}: expected {{'sessions': [...]}} or one session object with 'audio'/'video'")
-        sessions = [session_from_dict(d, base, str(p), i, check_files) for i, d in enumerate(items)]
-        seen: set[str] = set()
-        for s in sessions:
-            if s.session_id in seen:
-                raise _field_error(str(p), s.session_id, "session_id", "duplicated in the manifest")
-            seen.add(s.session_id)
+        items = _read_items(p)
+        sessions = [session_from_dict(d, p.parent, str(p), i, check_files) for i, d in enumerate(items)]
+        _check_unique(p, [s.session_id for s in sessions])
         return cls(tuple(sessions), p)
 
     @classmethod
     def load_lenient(cls, path: str | Path) -> tuple["Manifest", list[tuple[str, str]]]:
-        """Like :meth:`load`, but a session with a bad field is returned as an error instead of failing the
-        batch: ``(manifest of the good sessions, [(session_id, message), ...])``."""
+        """Like :meth:`load`, but a session with a bad field (a missing file, an unknown training level, a
+        bad offset...) is returned as an error instead of failing the batch:
+        ``(manifest of the good sessions, [(session_id, message), ...])``. Structural errors (bad JSON,
+        unknown top-level keys, an unsupported version, duplicated session ids) still fail up front."""
         p = Path(path).expanduser()
         if p.suffix.lower() != ".json":
             return cls.load(p), []
-        cls.load(p, check_files=False)  # structure errors (bad JSON, duplicates) still fail up front
-        data = json.loads(p.read_text(encoding="utf-8"))
-        items = data["sessions"] if "sessions" in data else [data]
+        if not p.exists():
+            raise SessionError(f"{p}: not found")
+        items = _read_items(p)
+        _check_unique(p, [d.get("session_id") for d in items if isinstance(d, dict) and isinstance(d.get("session_id"), str)])
         good, bad = [], []
         for i, d in enumerate(items):
             try:
                 good.append(session_from_dict(d, p.parent, str(p), i, check_files=True))
             except SessionError as e:
-                bad.append((str(d.get("session_id", f"#{i}")) if isinstance(d, dict) else f"#{i}", str(e)))
+                sid = d.get("session_id") if isinstance(d, dict) else None
+                bad.append((sid if isinstance(sid, str) and sid else f"#{i}", str(e)))
         return cls(tuple(good), p), bad
+
+
+def _read_items(p: Path) -> list:
+    """The session objects of manifest ``p`` (a manifest or a single-session object), structure checked."""
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SessionError(f"{p}: not valid JSON ({e})") from e
+    if isinstance(data, dict) and ("sessions" in data or "version" in data):
+        unknown = sorted(set(data) - set(_MANIFEST_KEYS))
+        if unknown:
+            raise SessionError(f"{p}: unknown top-level key {unknown[0]!r} (supported keys: "
+                               f"{', '.join(_MANIFEST_KEYS)}; manifest version {MANIFEST_VERSION})")
+        v = data.get("version", MANIFEST_VERSION)
+        if type(v) is not int or v != MANIFEST_VERSION:
+            raise SessionError(f"{p}: 'version' {v!r} is not supported (supported: {MANIFEST_VERSION})")
+        if not isinstance(data.get("notes", ""), str):
+            raise SessionError(f"{p}: 'notes' must be a string")
+        items = data.get("sessions")
+        if not isinstance(items, list) or not items:
+            raise SessionError(f"{p}: field 'sessions' must be a non-empty list")
+        return items
+    if isinstance(data, dict) and ("audio" in data or "video" in data):
+        return [data]
+    raise SessionError(f"{p}: expected {{'sessions': [...]}} or one session object with 'audio'/'video'")
+
+
+def _check_unique(p: Path, ids: list[str]) -> None:
+    seen: set[str] = set()
+    for sid in ids:
+        if sid in seen:
+            raise _field_error(str(p), sid, "session_id", "duplicated in the manifest")
+        seen.add(sid)
 
 
 def write_manifest(path: str | Path, sessions: list[dict]) -> Path:
     """Write a manifest atomically (paths in ``sessions`` should be relative to ``path``'s folder)."""
-    import os
-
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps({"version": 1, "sessions": sessions}, indent=2), encoding="utf-8")
-    os.replace(tmp, p)
-    return p
+    return atomic_write_json(path, {"version": MANIFEST_VERSION, "sessions": sessions})

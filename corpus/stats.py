@@ -1,27 +1,27 @@
-"""``nli corpus stats``: the paper's data analysis of an utterance corpus, as Markdown + PNG plots.
+"""The paper's data analysis of an utterance corpus, as Markdown + PNG plots (``nli corpus stats``).
 
 Section 3 of the paper reports what coaches say: instructions by type and subtype, across the four
 training levels of the videos and across participants, and that "most NL instructions are indeed
 about actions and rewards". This computes those figures (plus utterance length) for
 
-- an annotated utterance dataset (the folder ``nli transcribe`` writes; gold labels come from its
-  annotation database when there is one, else from its ``labels`` column), or
 - the shipped instruction corpus (``shipped``, the default) or any folder of
-  ``{train,validation,test}.jsonl`` / a single ``.jsonl`` / ``.csv`` in that format.
+  ``{train,validation,test}.jsonl`` / a single ``.jsonl`` in that format, read here; or
+- an utterance dataset (the folder ``nli transcribe`` writes), read by the ``dataset_rows`` reader the
+  caller passes: its gold labels live in the annotation database, a floor above this one, so
+  :mod:`annotation.stats` supplies that reader and the ``nli corpus stats`` command.
 """
 
 from __future__ import annotations
 
-import json
-import os
 import statistics
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Callable
 
-import typer
-
+from corpus.instructions import DEFAULT_DATA_DIR, load_instruction_records
+from corpus.session import TRAINING_LEVELS
+from nli_taxonomy.atomic import atomic_path, atomic_write_json, atomic_write_text
 from nli_taxonomy.jsonl import iter_jsonl
 from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
 
@@ -75,26 +75,9 @@ def _row(r: dict[str, Any], where: str, split: str) -> CorpusRow:
 
 
 def _from_instruction_corpus() -> tuple[list[CorpusRow], str]:
-    try:
-        from corpus.instructions import load_instruction_corpus
-    except ImportError:
-        load_instruction_corpus = None
-    if load_instruction_corpus is not None:
-        dd = load_instruction_corpus()
-        rows = []
-        for split in dd:
-            ds = dd[split]
-            lab_feat = ds.features["labels"].feature if "labels" in ds.features else None
-            one_feat = ds.features["label"] if "label" in ds.features else None
-            for r in ds:
-                labels = r.get("labels") or ([r["label"]] if r.get("label") is not None else [])
-                if labels and isinstance(labels[0], int):
-                    feat = lab_feat if "labels" in r and r["labels"] else one_feat
-                    labels = [feat.int2str(x) for x in labels]
-                rows.append(_row({**r, "labels": labels, "label": None}, f"{split}:{r.get('id')}", split))
-        return rows, "shipped instruction corpus (corpus.instructions.load_instruction_corpus)"
-    folder = Path(__file__).with_name("data") / "instructions"
-    return _from_split_folder(folder), f"shipped instruction corpus ({folder})"
+    records = load_instruction_records()  # validated records, without loading `datasets`
+    rows = [CorpusRow(r.id, r.text, r.labels, split=split, source=r.source) for split, rs in records.items() for r in rs]
+    return rows, f"shipped instruction corpus ({DEFAULT_DATA_DIR})"
 
 
 def _from_split_folder(folder: Path) -> list[CorpusRow]:
@@ -104,63 +87,34 @@ def _from_split_folder(folder: Path) -> list[CorpusRow]:
     return [r for f in files for r in _read_jsonl(f, f.stem)]
 
 
-def _from_utterance_dataset(path: Path, db: Optional[Path]) -> tuple[list[CorpusRow], str]:
-    from annotation.dataset import load_utterances
-    from annotation.gold import gold_labels
-    from annotation.store import AnnotationStore
-
-    utts = load_utterances(path)
-    db_path = db or utts.default_db_path()
-    gold: dict[str, tuple[str, ...]] = {}
-    transcripts: dict[str, tuple[str, int]] = {}
-    how = "labels column"
-    if Path(db_path).is_file():
-        with AnnotationStore(db_path) as store:
-            gold = {i: g.labels for i, g in gold_labels(store).items()}
-            transcripts = store.transcripts()
-        how = f"gold labels from {db_path} ({len(gold)} items), else the labels column"
-    rows = [
-        CorpusRow(
-            id=it.item_id,
-            text=transcripts.get(it.item_id, (it.text, 0))[0],
-            labels=gold.get(it.item_id, it.labels),
-            session_id=it.session_id,
-            participant_id=it.participant_id,
-            training_level=it.training_level,
-            duration_s=(it.end_s - it.start_s) if it.start_s is not None and it.end_s is not None else None,
-        )
-        for it in utts.items
-    ]
-    return rows, f"utterance dataset {utts.source} ({how})"
+DatasetRows = Callable[[Path], tuple[list[CorpusRow], str]]
+"""Reads an utterance dataset as rows plus a description of where their labels came from."""
 
 
-def load_corpus_rows(source: str | Path = "shipped", db: Optional[Path] = None) -> tuple[list[CorpusRow], str]:
-    """Rows and a description of where they came from; see the module docstring for ``source``."""
+def load_corpus_rows(source: str | Path = "shipped", *, dataset_rows: DatasetRows | None = None) -> tuple[list[CorpusRow], str]:
+    """Rows and a description of where they came from; see the module docstring for ``source``.
+
+    ``dataset_rows`` reads anything that is not an instruction corpus (an utterance dataset); without
+    it such a source is an error that says where the reader lives.
+    """
     if str(source) in ("shipped", "", "default"):
         return _from_instruction_corpus()
     p = Path(source)
     if not p.exists():
-        raise ValueError(f"{p}: no such file or folder (an utterance dataset, an instruction-corpus folder, a .jsonl/.csv, or 'shipped')")
+        raise ValueError(f"{p}: no such file or folder (an utterance dataset, an instruction-corpus folder, a .jsonl, or 'shipped')")
     if p.is_dir() and any((p / f"{s}.jsonl").is_file() for s in _SPLITS):
         return _from_split_folder(p), f"instruction corpus {p}"
     if p.is_file() and p.suffix.lower() == ".jsonl":
-        first = next((json.loads(x) for x in p.open(encoding="utf-8") if x.strip()), {})
+        first = next((obj for _, obj in iter_jsonl(p)), {})
         if "utterance_id" not in first and "audio_path" not in first:
             return _read_jsonl(p, ""), f"instruction file {p}"
-    return _from_utterance_dataset(p, db)
+    if dataset_rows is None:
+        raise ValueError(f"{p}: an utterance dataset, not an instruction corpus; its labels are read by "
+                         "annotation.stats (`nli corpus stats`)")
+    return dataset_rows(p)
 
 
 # --- analysis ------------------------------------------------------------------------------------
-
-
-def _training_levels() -> tuple[str, ...]:
-    """The paper's four levels in its order (the pipeline's own constant), for tables and plots."""
-    try:
-        from corpus.session import TRAINING_LEVELS
-
-        return tuple(TRAINING_LEVELS)
-    except ImportError:
-        return ()
 
 
 def _length_summary(lengths: list[int]) -> dict[str, Any]:
@@ -226,7 +180,7 @@ def corpus_stats(rows: list[CorpusRow], taxonomy: Taxonomy) -> dict[str, Any]:
         "by_type": {t: by_type.get(t, 0) for t in taxonomy.type_names},
         "by_subtype": {s: by_subtype.get(s, 0) for s in taxonomy.label_names},
         "label_occurrences": {s: occurrences.get(s, 0) for s in taxonomy.label_names},
-        "by_training_level": cross(lambda r: r.training_level, _training_levels()),
+        "by_training_level": cross(lambda r: r.training_level, TRAINING_LEVELS),
         "by_participant": cross(lambda r: r.participant_id),
         "n_sessions": len({r.session_id for r in rows if r.session_id}),
         "length_words": {
@@ -249,6 +203,12 @@ def corpus_stats(rows: list[CorpusRow], taxonomy: Taxonomy) -> dict[str, Any]:
 
 def _pct(x: float | None) -> str:
     return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
+def summary_line(st: dict[str, Any]) -> str:
+    """One line for a terminal: how many utterances, and the action / reward shares."""
+    return (f"{st['n_utterances']} utterances ({st['n_labeled']} labeled): action {_pct(st['share_action'])}, "
+            f"reward {_pct(st['share_reward'])}, action or reward {_pct(st['share_action_or_reward'])}")
 
 
 def _table(cross: dict[str, dict[str, int]], cols: list[str]) -> list[str]:
@@ -319,11 +279,10 @@ def report_markdown(st: dict[str, Any], taxonomy: Taxonomy, described: str, plot
 def _save(fig, path: Path) -> None:
     import matplotlib.pyplot as plt
 
-    tmp = path.with_name(path.stem + ".tmp.png")
     fig.tight_layout()
-    fig.savefig(tmp, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def write_plots(st: dict[str, Any], taxonomy: Taxonomy, out: Path) -> dict[str, str]:
@@ -391,41 +350,20 @@ def write_plots(st: dict[str, Any], taxonomy: Taxonomy, out: Path) -> dict[str, 
     return plots
 
 
-def write_stats_report(source: str | Path, out_dir: str | Path, *, db: Optional[Path] = None, taxonomy: Taxonomy | None = None) -> dict[str, Any]:
-    """Compute the statistics of ``source`` and write ``stats.md``, ``stats.json`` and the plots into ``out_dir``."""
+def write_stats_report(source: str | Path, out_dir: str | Path, *, taxonomy: Taxonomy | None = None,
+                       dataset_rows: DatasetRows | None = None) -> dict[str, Any]:
+    """Compute the statistics of ``source`` and write ``stats.md``, ``stats.json`` and the plots into ``out_dir``.
+
+    ``dataset_rows`` reads an utterance dataset (see :func:`load_corpus_rows`).
+    """
     tax = taxonomy or load_taxonomy()
-    rows, described = load_corpus_rows(source, db)
+    rows, described = load_corpus_rows(source, dataset_rows=dataset_rows)
     if not rows:
         raise ValueError(f"{source}: no utterances")
     st = corpus_stats(rows, tax)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     plots = write_plots(st, tax, out)
-    md = report_markdown(st, tax, described, plots)
-    for name, text in (("stats.md", md), ("stats.json", json.dumps({k: v for k, v in st.items() if k not in ("lengths", "length_type")} | {"source": described}, indent=2))):
-        tmp = out / (name + ".tmp")
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, out / name)
+    atomic_write_text(out / "stats.md", report_markdown(st, tax, described, plots))
+    atomic_write_json(out / "stats.json", {k: v for k, v in st.items() if k not in ("lengths", "length_type")} | {"source": described})
     return st | {"source": described, "report": str(out / "stats.md")}
-
-
-def stats_command(
-    source: str = typer.Argument("shipped", help="An utterance dataset folder, an instruction-corpus folder or .jsonl/.csv, or 'shipped'."),
-    out: Path = typer.Option(Path("reports/corpus-stats"), "--out", help="Report folder (stats.md, stats.json, PNG plots)."),
-    db: Optional[Path] = typer.Option(None, help="Annotation database with gold labels (default: the dataset's own)."),
-) -> None:
-    """The paper's data analysis: utterances by type, subtype, training level, participant; length; action/reward share."""
-    try:
-        st = write_stats_report(source, out, db=db)
-    except ValueError as e:
-        typer.secho(f"error: {e}", err=True, fg=typer.colors.RED)
-        raise typer.Exit(2) from None
-    typer.echo(
-        f"{st['n_utterances']} utterances ({st['n_labeled']} labeled): action {_pct(st['share_action'])}, "
-        f"reward {_pct(st['share_reward'])}, action or reward {_pct(st['share_action_or_reward'])}"
-    )
-    typer.echo(f"report: {st['report']}")
-
-
-if __name__ == "__main__":
-    typer.run(stats_command)

@@ -9,8 +9,9 @@ array's first sample. Two engines:
 * :class:`VoskTranscriber`: Kaldi via Vosk's real ``KaldiRecognizer`` (``SetWords(True)``) with a model
   folder the user supplies (argument or ``NLI_VOSK_MODEL``).
 
-Both can be biased towards the coaching vocabulary (:func:`taxonomy_vocabulary`): Whisper through
-``initial_prompt``/``hotwords``, Vosk through a grammar.
+Both can be biased towards the coaching vocabulary (:func:`taxonomy_vocabulary`): Whisper through its
+``initial_prompt`` (the prompt carries the vocabulary; faster-whisper ignores ``hotwords`` once a prompt is
+given, so none are passed), Vosk through a grammar.
 
 >>> stt = load_transcriber("faster-whisper")          # doctest: +SKIP
 >>> [w.word for s in stt.transcribe(audio) for w in s.words]  # doctest: +SKIP
@@ -138,7 +139,7 @@ class FasterWhisperTranscriber:
         cpu_threads: CTranslate2 intra-op threads.
         compute_type: CTranslate2 compute type (``int8`` is fastest on CPU).
         beam_size: beam width (1 = greedy, the fastest).
-        bias: bias decoding towards the taxonomy vocabulary (``initial_prompt`` + ``hotwords``).
+        bias: bias decoding towards the taxonomy vocabulary (an ``initial_prompt`` that lists it).
         language: language code; ``None`` for multilingual models to detect it.
     """
 
@@ -168,7 +169,6 @@ class FasterWhisperTranscriber:
         self.beam_size = beam_size
         self.language = language
         self.initial_prompt = whisper_prompt(taxonomy) if bias else None
-        self.hotwords = None  # faster-whisper ignores hotwords when a prompt is given; the prompt carries them
 
     def transcribe(self, audio: np.ndarray) -> list[Segment]:
         audio = np.ascontiguousarray(audio, dtype=np.float32)
@@ -177,8 +177,7 @@ class FasterWhisperTranscriber:
         segments, _info = self._model.transcribe(
             audio, language=self.language, beam_size=self.beam_size, word_timestamps=True,
             vad_filter=False,  # we segment with our own Silero pass (see corpus.vad)
-            condition_on_previous_text=False, initial_prompt=self.initial_prompt,
-            hotwords=self.hotwords, temperature=0.0)
+            condition_on_previous_text=False, initial_prompt=self.initial_prompt, temperature=0.0)
         out: list[Segment] = []
         for s in segments:
             words = tuple(Word(w.word.strip(), float(w.start), float(w.end), float(w.probability))
@@ -234,7 +233,7 @@ class VoskTranscriber:
         import vosk
 
         if self.grammar:
-            rec = vosk.KaldiRecognizer(self._model, SAMPLE_RATE, json.dumps(self.grammar))
+            rec = vosk.KaldiRecognizer(self._model, SAMPLE_RATE, json.dumps(self.grammar, ensure_ascii=False))
         else:
             rec = vosk.KaldiRecognizer(self._model, SAMPLE_RATE)
         rec.SetWords(True)

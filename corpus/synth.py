@@ -24,8 +24,9 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,7 @@ import numpy as np
 from corpus.audio import SAMPLE_RATE, write_wav
 from corpus.session import TRAINING_LEVELS, write_manifest
 from corpus.sync import sync_tone
+from nli_taxonomy.atomic import atomic_path, atomic_write_json
 
 log = logging.getLogger("corpus")
 
@@ -91,6 +93,10 @@ class SynthConfig:
     height: int = 192
 
     def __post_init__(self) -> None:
+        for name in ("duration_s", "snr_db", "offset_s"):  # NaN passes comparisons, and JSON cannot hold it
+            v = getattr(self, name)
+            if v is not None and not math.isfinite(v):
+                raise ValueError(f"{name} must be a finite number, got {v}")
         if self.sessions < 1:
             raise ValueError(f"sessions must be >= 1, got {self.sessions}")
         if not 5.0 <= self.duration_s <= 3600.0:
@@ -283,8 +289,7 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
 
     import av
 
-    tmp = path.with_name(path.name + ".tmp.mp4")
-    with av.open(str(tmp), mode="w") as out:
+    with atomic_path(path) as tmp, av.open(str(tmp), mode="w") as out:
         codec = "libx264" if "libx264" in av.codecs_available else "mpeg4"
         st = out.add_stream(codec, rate=fps)
         st.width, st.height, st.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
@@ -298,7 +303,6 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
                 out.mux(pkt)
         for pkt in st.encode():
             out.mux(pkt)
-    os.replace(tmp, path)
 
 
 def synth_session(cfg: SynthConfig, index: int, out_dir: Path, by_label: dict[str, list[dict]],
@@ -372,9 +376,7 @@ def synth_session(cfg: SynthConfig, index: int, out_dir: Path, by_label: dict[st
     gold_doc = {"session_id": sid, "training_level": level, "offset_s": offset, "fps": cfg.fps,
                 "n_frames": n_frames, "duration_s": cfg.duration_s, "snr_db": cfg.snr_db,
                 "utterances": [asdict(g) for g in gold], "events": events}
-    tmp = sdir / "gold.json.tmp"
-    tmp.write_text(json.dumps(gold_doc, indent=2), encoding="utf-8")
-    os.replace(tmp, sdir / "gold.json")
+    atomic_write_json(sdir / "gold.json", gold_doc)
     return {"session_id": sid, "audio": f"{sid}/audio.wav", "video": f"{sid}/video.mp4",
             "participant_id": f"tts-coach-{index % 3}", "training_level": level, "offset_s": None,
             "gold": f"{sid}/gold.json"}

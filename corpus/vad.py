@@ -18,6 +18,7 @@ export: one ONNX call per ~16 s block instead of one Python step per 32 ms frame
 from __future__ import annotations
 
 import importlib.util
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -53,6 +54,10 @@ class VadOptions:
     """Only word gaps at least this long are split candidates."""
 
     def __post_init__(self) -> None:
+        for name in ("threshold", "neg_threshold", "max_utterance_s"):  # NaN passes every comparison below
+            v = getattr(self, name)
+            if v is not None and not math.isfinite(v):
+                raise ValueError(f"VadOptions.{name} must be a finite number, got {v}")
         if not 0.0 < self.threshold < 1.0:
             raise ValueError(f"VadOptions.threshold must be in (0, 1), got {self.threshold}")
         if self.neg_threshold is not None and not 0.0 <= self.neg_threshold <= self.threshold:

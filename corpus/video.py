@@ -12,23 +12,17 @@ from typing import Iterable
 
 import numpy as np
 
+from corpus.audio import open_media
+from nli_taxonomy.atomic import atomic_path
+
 
 class VideoError(ValueError):
     """A video could not be read or has no frames; the message names the file and the problem."""
 
 
 def _open(path: str | os.PathLike):
-    import av
-
     p = Path(path)
-    if not p.exists():
-        raise VideoError(f"{p}: video file not found")
-    if p.stat().st_size == 0:
-        raise VideoError(f"{p}: video file is empty (0 bytes)")
-    try:
-        container = av.open(str(p))
-    except (av.error.FFmpegError, OSError, UnicodeDecodeError) as e:
-        raise VideoError(f"{p}: not a readable video file ({e.__class__.__name__}: {e})") from e
+    container = open_media(p, VideoError, "video")
     if not container.streams.video:
         container.close()
         raise VideoError(f"{p}: the file has no video stream")
@@ -103,9 +97,7 @@ def _save(frame, targets: list[Path], max_width: int) -> list[Path]:
         img = img.resize((max_width, round(img.height * max_width / img.width)))
     out = []
     for t in targets:
-        t.parent.mkdir(parents=True, exist_ok=True)
-        tmp = t.with_name(t.name + ".tmp")
-        img.save(tmp, format="JPEG" if t.suffix.lower() in (".jpg", ".jpeg") else "PNG", quality=85)
-        os.replace(tmp, t)
+        with atomic_path(t) as tmp:
+            img.save(tmp, format="JPEG" if t.suffix.lower() in (".jpg", ".jpeg") else "PNG", quality=85)
         out.append(t)
     return out

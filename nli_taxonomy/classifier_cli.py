@@ -5,17 +5,27 @@
 >>> # nli predict "take a left"            |  echo "stop stop" | nli predict -
 
 Heavy libraries (torch, transformers, onnxruntime) load inside the commands, so ``nli --help`` is instant.
+
+This library has no dataset of its own: the app that mounts the commands says what ``--data`` means
+when it is not given (:func:`register`'s ``default_data``; ``nli`` passes the shipped instruction corpus).
 """
 
 from __future__ import annotations
 
 import json
+import queue
 import sys
+import threading
+from collections.abc import Iterator
 from enum import Enum
 from pathlib import Path
 from typing import List, Optional
 
 import typer
+
+from nli_taxonomy.cli_options import field_option
+
+from nli_taxonomy.atomic import atomic_write_json
 
 
 class Mode(str, Enum):
@@ -29,6 +39,11 @@ class Backend(str, Enum):
     torch = "torch"
 
 
+TRAIN_ARGS = "nli_taxonomy.training:TrainingArguments"
+"""where ``nli train``'s option defaults and help texts come from"""
+_DATA_DEFAULT = "(default: the app's dataset; in `nli`, the shipped instruction corpus)"
+
+
 def _fail(msg: str, code: int = 2) -> None:
     typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
     raise typer.Exit(code)
@@ -36,21 +51,24 @@ def _fail(msg: str, code: int = 2) -> None:
 
 def train(
     out: Path = typer.Option(Path("runs/classifier"), "--out", "-o", help="Model directory to write (config.json + head.safetensors)."),
-    data: Optional[str] = typer.Option(None, "--data", help="Labelled data: corpus folder, .jsonl, .csv or HF dataset folder (default: the shipped corpus)."),
-    encoder: str = typer.Option("bundled:all-MiniLM-L6-v2", "--encoder", help="Local Hugging Face BERT folder, or bundled:all-MiniLM-L6-v2."),
-    mode: Mode = typer.Option(Mode.frozen, "--mode", help="frozen: train the MLP on fixed BERT vectors (the paper); finetune: train BERT too."),
-    epochs: Optional[int] = typer.Option(None, "--epochs", help="Maximum epochs (default 300 frozen, 4 finetune)."),
-    lr: Optional[float] = typer.Option(None, "--lr", help="MLP learning rate (default 1e-3)."),
-    encoder_lr: float = typer.Option(3e-5, "--encoder-lr", help="Encoder learning rate (finetune)."),
-    batch_size: int = typer.Option(32, "--batch-size"),
-    patience: Optional[int] = typer.Option(None, "--patience", help="Early-stopping patience in epochs (default 30 frozen, 2 finetune)."),
-    class_weights: bool = typer.Option(True, "--class-weights/--no-class-weights", help="Balance the loss by inverse class frequency."),
-    seed: int = typer.Option(0, "--seed"),
-    log_every: Optional[int] = typer.Option(None, "--log-every", help="Validation line every N epochs (default 10 frozen, 1 finetune)."),
-    min_coverage: float = typer.Option(0.95, "--min-coverage", help="Abstention thresholds keep at least this share of validation utterances."),
-    pool_layers: Optional[str] = typer.Option(None, "--pool-layers", help="Comma-separated encoder layers whose mean pools are concatenated (default 1,2,3,4,5,6; -1 = last)."),
-    dropout: float = typer.Option(0.3, "--dropout", help="MLP dropout."),
-    ensemble: Optional[int] = typer.Option(None, "--ensemble", help="MLP heads averaged on the same BERT vectors (default 4 frozen, 1 finetune)."),
+    data: Optional[str] = typer.Option(None, "--data", help=f"Labelled data: corpus folder, .jsonl, .csv or HF dataset folder {_DATA_DEFAULT}."),
+    encoder: str = field_option(TRAIN_ARGS, "encoder", "--encoder"),
+    mode: Mode = field_option(TRAIN_ARGS, "mode", "--mode", enum=Mode),
+    epochs: Optional[int] = field_option(TRAIN_ARGS, "epochs", "--epochs"),
+    lr: Optional[float] = field_option(TRAIN_ARGS, "lr", "--lr"),
+    encoder_lr: float = field_option(TRAIN_ARGS, "encoder_lr", "--encoder-lr", help="Encoder learning rate (finetune)."),
+    batch_size: int = field_option(TRAIN_ARGS, "batch_size", "--batch-size", help="Utterances per MLP update."),
+    patience: Optional[int] = field_option(TRAIN_ARGS, "patience", "--patience"),
+    class_weights: bool = field_option(TRAIN_ARGS, "class_weights", "--class-weights/--no-class-weights"),
+    seed: int = field_option(TRAIN_ARGS, "seed", "--seed", help="Seeds initialisation, shuffling and dropout."),
+    log_every: Optional[int] = field_option(TRAIN_ARGS, "log_every", "--log-every"),
+    min_coverage: float = field_option(TRAIN_ARGS, "min_coverage", "--min-coverage"),
+    pool_layers: Optional[str] = field_option(
+        TRAIN_ARGS, "pool_layers", "--pool-layers", default=None,
+        help="Comma-separated encoder layers whose mean pools are concatenated (default 1,2,3,4,5,6; 0 = embeddings, "
+             "-1 = last)."),
+    dropout: float = field_option(TRAIN_ARGS, "dropout", "--dropout"),
+    ensemble: Optional[int] = field_option(TRAIN_ARGS, "ensemble", "--ensemble"),
 ) -> None:
     """Train the BERT + MLP instruction classifier (early stopping on the validation split)."""
     from nli_taxonomy.data import DataError, load_labeled_splits
@@ -86,10 +104,9 @@ def train(
         clf, res = train_classifier(splits["train"], splits["validation"], tax, args)
     except EncoderError as e:
         _fail(str(e))
-    clf.config.metrics["data"] = str(data or "shipped corpus")
+    clf.config.metrics["data"] = str(data)
     clf.save_pretrained(out)
-    history = [vars(e) for e in res.history]
-    (out / "history.json").write_text(json.dumps(history, indent=1) + "\n", encoding="utf-8")
+    atomic_write_json(out / "history.json", [vars(e) for e in res.history], indent=1)
     typer.echo(
         f"best epoch {res.best_epoch}/{res.epochs_run}: val_accuracy {res.val_accuracy:.4f}"
         + (f" (heads {', '.join(f'{a:.4f}' for a in res.member_val_accuracy)})" if len(res.member_val_accuracy) > 1 else "")
@@ -102,7 +119,9 @@ def train(
 
 def evaluate(
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model directory (default: the shipped model)."),
-    data: Optional[str] = typer.Option(None, "--data", help="Labelled data (default: the shipped corpus)."),
+    data: Optional[str] = typer.Option(None, "--data", help=f"Labelled data {_DATA_DEFAULT}."),
+    baseline_train: Optional[str] = typer.Option(None, "--baseline-train", help="Where the TF-IDF baseline learns "
+                                                 f"when --data has no train split {_DATA_DEFAULT}."),
     split: str = typer.Option("test", "--split", help="Split to score (a single file is scored whole)."),
     folds: int = typer.Option(0, "--folds", help="K >= 2: add K-fold cross-validation on train+validation (retrains per fold)."),
     fold_heads: Optional[int] = typer.Option(None, "--fold-heads", help="MLP heads per CV fold model (default: as many as the model has; fewer = faster CV)."),
@@ -123,12 +142,13 @@ def evaluate(
     if fold_heads is not None and fold_heads < 1:
         _fail(f"--fold-heads must be >= 1, got {fold_heads}")
     try:
-        report = run_evaluation(model, data, split, folds=folds, fold_heads=fold_heads, baselines=baselines, n_boot=n_boot, seed=seed, backend=backend.value)
+        report = run_evaluation(model, data, split, folds=folds, fold_heads=fold_heads, baselines=baselines,
+                                baseline_train=baseline_train, n_boot=n_boot, seed=seed, backend=backend.value)
     except (ModelLoadError, DataError, ValueError) as e:
         _fail(str(e))
     invoked_as_cli = bool(sys.argv) and Path(sys.argv[0]).name in ("nli", "cli.py", "__main__.py")
     report["command"] = " ".join(["nli", *sys.argv[1:]]) if invoked_as_cli else None
-    report["config"] = {"model": str(model) if model else None, "data": data, "split": split, "folds": folds,
+    report["config"] = {"model": str(model) if model else None, "data": data, "baseline_train": baseline_train, "split": split, "folds": folds,
                         "fold_heads": fold_heads, "baselines": baselines, "n_boot": n_boot, "seed": seed, "backend": backend.value}
     md = write_report(report, out)
     for name, r in report["results"].items():
@@ -168,25 +188,34 @@ def predict(
         _fail(str(e))
     stream = texts == ["-"]
     if stream:
-        # Stream: one line in, one JSON object out, flushed, so a live pipe gets answers as it speaks.
-        # Bytes, not text: a line that is not UTF-8 becomes a "binary input" no-op, not a crash.
+        # Stream: one line in, one JSON object out, in input order, so a live pipe gets answers as it
+        # speaks. Lines are classified in batches of what has arrived (stdin_batches: one interpret_batch
+        # call per batch, not per line, so a file piped in runs as fast as the same lines given as
+        # arguments), and each batch is written and flushed as soon as it is done: a person typing one
+        # line gets its answer at once. Bytes, not text: a line that is not UTF-8 becomes a
+        # "binary input" no-op, not a crash.
         stdin = getattr(sys.stdin, "buffer", None)
-        for line in stdin if stdin is not None else sys.stdin:
-            utterance = line.rstrip(b"\r\n") if isinstance(line, bytes) else line.rstrip("\r\n")
-            d = it.interpret(utterance).to_dict()
-            if not scores:
-                d.pop("scores", None)
-            sys.stdout.write(json.dumps(d) + "\n")
+        for batch in stdin_batches(stdin if stdin is not None else sys.stdin, PREDICT_CHUNK):
+            out = []
+            for ins in it.interpret_batch(batch):
+                d = ins.to_dict()
+                if not scores:
+                    d.pop("scores", None)
+                out.append(json.dumps(d) + "\n")
+            sys.stdout.write("".join(out))
             sys.stdout.flush()
         return
-    results = it.interpret_batch(texts)
     if as_json:
-        for ins in results:
-            d = ins.to_dict()
-            if not scores:
-                d.pop("scores", None)
-            typer.echo(json.dumps(d))
+        for chunk in chunks(texts, PREDICT_CHUNK):  # the chunks stdin uses: the same encoder batches, the same bytes out
+            out = []
+            for ins in it.interpret_batch(chunk):
+                d = ins.to_dict()
+                if not scores:
+                    d.pop("scores", None)
+                out.append(json.dumps(d) + "\n")
+            typer.echo("".join(out), nl=False)
         return
+    results = [ins for chunk in chunks(texts, PREDICT_CHUNK) for ins in it.interpret_batch(chunk)]
     from rich.console import Console
     from rich.table import Table
 
@@ -199,6 +228,91 @@ def predict(
             ins.type or "-", ins.subtype or "-", f"{ins.confidence:.2f}", ", ".join(ins.labels) or "-", _describe(it, ins),
         )
     Console().print(table)
+
+
+PREDICT_CHUNK = 512  # utterances per Interpreter.interpret_batch call, from stdin and from arguments alike
+_EOF = object()
+
+
+def stdin_batches(f, max_batch: int = PREDICT_CHUNK, poll_s: float = 0.001) -> Iterator[list]:
+    """The lines of ``f`` (end of line stripped), in order, in batches of what has arrived.
+
+    A reader thread reads ``f`` as data comes (``read1``: whatever the pipe holds) and queues its lines.
+    A batch takes the queued lines up to the next multiple of ``max_batch`` lines, and ends early
+    only when the reader is waiting for more input: a line typed alone is a batch of one, answered at
+    once (not at EOF), while a file or a fast pipe gives the same full, aligned chunks as the argument
+    form (:func:`chunks`), hence the same encoder batches and byte-identical output.
+    """
+    q: queue.Queue = queue.Queue(maxsize=max(2 * max_batch, 1))  # bounded: an endless pipe is read as it is used
+    idle = threading.Event()  # the reader is blocked waiting for input: nothing more is ready
+
+    def read() -> None:
+        try:
+            read1 = getattr(f, "read1", None)
+            if read1 is None:  # a text stream (or any iterable of lines)
+                it = iter(f)
+                while True:
+                    idle.set()
+                    line = next(it, None)
+                    idle.clear()
+                    if line is None:
+                        break
+                    q.put(line.rstrip(b"\r\n") if isinstance(line, bytes) else line.rstrip("\r\n"))
+            else:
+                rest = b""
+                while True:
+                    idle.set()
+                    data = read1(1 << 16)
+                    idle.clear()
+                    if not data:
+                        break
+                    *lines, rest = (rest + data).split(b"\n")
+                    for line in lines:
+                        q.put(line.rstrip(b"\r\n"))
+                if rest:  # the last line, without a newline
+                    q.put(rest.rstrip(b"\r\n"))
+        except BaseException as e:  # noqa: BLE001  (handed to the consumer, which re-raises it)
+            q.put(_ReadError(e))
+        q.put(_EOF)
+
+    threading.Thread(target=read, name="nli-predict-stdin", daemon=True).start()
+    done = 0
+    while True:
+        item = q.get()  # the first line of a batch: wait for it as long as it takes
+        batch: list = []
+        limit = max_batch - done % max_batch
+        while item is not _EOF and not isinstance(item, _ReadError):
+            batch.append(item)
+            if len(batch) >= limit:
+                break
+            item = None
+            while item is None:
+                try:
+                    item = q.get(timeout=poll_s)
+                except queue.Empty:
+                    if idle.is_set() and q.empty():  # no more input ready: answer what there is
+                        break
+            if item is None:
+                break
+        else:  # end of input (or a read error, raised once the lines before it are answered)
+            if batch:
+                yield batch
+            if isinstance(item, _ReadError):
+                raise item.error
+            return
+        done += len(batch)
+        yield batch
+
+
+def chunks(items: list, size: int = PREDICT_CHUNK) -> Iterator[list]:
+    """``items`` in consecutive chunks of ``size`` (the last one shorter)."""
+    for i in range(0, len(items), size):
+        yield items[i:i + size]
+
+
+class _ReadError:
+    def __init__(self, error: BaseException) -> None:
+        self.error = error
 
 
 def _describe(it, ins) -> str:
@@ -217,7 +331,14 @@ def _describe_override(c) -> str:
                           duration_s=c.duration_s).describe()
 
 
-def register(app: typer.Typer) -> None:
-    app.command("train")(train)
-    app.command("evaluate")(evaluate)
+def register(app: typer.Typer, *, default_data: str | Path | None = None) -> None:
+    """Add ``train``, ``evaluate`` and ``predict`` to ``app``.
+
+    ``default_data`` is the dataset ``--data`` (and ``--baseline-train``) mean when not given, supplied
+    by the application (``nli``: the shipped instruction corpus); without it ``--data`` is required.
+    """
+    data_defaults = {} if default_data is None else {
+        "context_settings": {"default_map": {"data": str(default_data), "baseline_train": str(default_data)}}}
+    app.command("train", **data_defaults)(train)
+    app.command("evaluate", **data_defaults)(evaluate)
     app.command("predict")(predict)

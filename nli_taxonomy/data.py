@@ -2,7 +2,6 @@
 
 Accepted sources (``load_labeled_splits``):
 
-* ``None`` - the instruction corpus shipped in ``corpus/`` (``corpus.instructions``);
 * a folder holding ``train.jsonl`` / ``validation.jsonl`` / ``test.jsonl`` (the corpus layout);
 * a ``.jsonl`` file, one ``{"text": ..., "label": ..., "labels": [...]}`` object a line;
 * a ``.csv`` file with a ``text`` column and a ``label`` column (``labels`` optional, ``;``-separated);
@@ -12,6 +11,10 @@ Accepted sources (``load_labeled_splits``):
 A single file is one split, named after its stem (``test.jsonl`` -> ``test``) unless the caller
 asks for a split name. Every label is checked against the taxonomy; errors name the file, the row
 and the problem.
+
+There is no default dataset here: the shipped instruction corpus belongs to ``corpus`` (a floor
+above this library), so the application passes it in (``nli`` gives ``--data`` the corpus folder,
+``corpus.instructions.DEFAULT_DATA_DIR``, as its default).
 """
 
 from __future__ import annotations
@@ -191,15 +194,18 @@ def from_hf_dataset(ds: Any, taxonomy: Taxonomy | None = None, origin: str = "<d
     return _from_rows(rows(), origin, tax)
 
 
-def load_labeled_splits(
-    data: str | Path | Any | None = None, taxonomy: Taxonomy | None = None
-) -> dict[str, LabeledExamples]:
-    """Load labelled data as ``{split_name: LabeledExamples}`` (see the module docstring)."""
+NO_DATA = ("no labelled data given: pass a corpus folder, a .jsonl/.csv file or a Hugging Face dataset "
+           "(the shipped instruction corpus is the folder corpus.instructions.DEFAULT_DATA_DIR)")
+
+
+def load_labeled_splits(data: str | Path | Any, taxonomy: Taxonomy | None = None) -> dict[str, LabeledExamples]:
+    """Load labelled data as ``{split_name: LabeledExamples}`` (see the module docstring).
+
+    ``data`` is required: ``None`` raises :class:`DataError` saying what to pass.
+    """
     tax = taxonomy or load_taxonomy()
     if data is None:
-        from corpus.instructions import DEFAULT_DATA_DIR
-
-        data = DEFAULT_DATA_DIR
+        raise DataError(NO_DATA)
     if not isinstance(data, (str, Path)):  # an in-memory Dataset / DatasetDict
         if hasattr(data, "keys") and hasattr(data, "values"):
             return {k: from_hf_dataset(v, tax, f"<dataset>[{k}]") for k, v in data.items()}

@@ -32,8 +32,8 @@ def _training_args_of(clf: InstructionClassifier) -> TrainingArguments:
 
 
 def run_evaluation(
-    model: str | Path | InstructionClassifier | None = None,
-    data: Any = None,
+    model: str | Path | InstructionClassifier | None,
+    data: Any,
     split: str = "test",
     *,
     taxonomy: Taxonomy | None = None,
@@ -48,20 +48,22 @@ def run_evaluation(
     """Score ``model`` (a directory, a loaded classifier, or ``None`` for the shipped default).
 
     Args:
-        data: labelled data (see :func:`nli_taxonomy.data.load_labeled_splits`; ``None`` = shipped corpus).
+        data: labelled data (see :func:`nli_taxonomy.data.load_labeled_splits`; required: the caller
+            names it, e.g. ``corpus.instructions.DEFAULT_DATA_DIR`` for the shipped corpus).
         split: the split to score (a single-file source is scored whole).
         folds: ``K >= 2`` adds K-fold cross-validation on train + validation of ``data``, retraining
             the classifier (with its saved training arguments) and the baselines per fold.
         fold_heads: MLP heads per fold model (default: the model's own ensemble size); fewer make
             CV faster but score a smaller ensemble than the one evaluated on ``split``.
         baselines: also score TF-IDF + logistic regression and the keyword rules.
-        baseline_train: where the TF-IDF baseline learns from (default: ``data``'s train split, else
-            the shipped corpus's).
+        baseline_train: where the TF-IDF baseline learns from when ``data`` has no train split (a
+            single file); without either it is skipped.
     """
     tax = taxonomy or load_taxonomy()
     clf = model if isinstance(model, InstructionClassifier) else InstructionClassifier.from_pretrained(model, backend=backend)
     splits = load_labeled_splits(data, tax)
-    examples = pick_split(splits, split, str(data or "shipped corpus"))
+    origin = str(data) if isinstance(data, (str, Path)) else "<in-memory dataset>"
+    examples = pick_split(splits, split, origin)
     t0 = time.perf_counter()
     scores = clf.predict_scores(examples.texts)
     predict_s = time.perf_counter() - t0
@@ -75,8 +77,10 @@ def run_evaluation(
     }
     train_split = None
     if baselines or folds:
-        train_splits = splits if "train" in splits else load_labeled_splits(baseline_train, tax)
-        train_split = train_splits.get("train")
+        if "train" in splits:
+            train_split = splits["train"]
+        elif baseline_train is not None:
+            train_split = load_labeled_splits(baseline_train, tax).get("train")
     if baselines:
         if train_split is not None:
             tfidf = TfidfLogReg(tax.label_names, seed=seed).fit(train_split, tax)
@@ -103,13 +107,13 @@ def run_evaluation(
             "backend": f"{clf.backend}{' int8' if clf.backend != 'torch' and clf.quantize else ''}",
             "predict_seconds": round(predict_s, 3),
         },
-        "data": {"source": str(data or "shipped corpus"), "split": split, "n": len(examples)},
+        "data": {"source": origin, "split": split, "n": len(examples)},
         "types": {s: tax.type_of(s) for s in tax.label_names},
         "results": results,
     }
     if folds:
         if "train" not in splits or "validation" not in splits:
-            raise ValueError(f"--folds needs data with train and validation splits; {data or 'corpus'} has {list(splits)}")
+            raise ValueError(f"--folds needs data with train and validation splits; {origin} has {list(splits)}")
         fold_args = _training_args_of(clf)
         if fold_heads is not None:
             fold_args = dataclasses.replace(fold_args, ensemble=fold_heads)

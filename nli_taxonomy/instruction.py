@@ -14,12 +14,20 @@ import numpy as np
 from nli_taxonomy.taxonomy import Taxonomy
 
 
+ACTION_LOW = np.array([-1.0, 0.0, 0.0])
+"""The paper's action box ``[steer, throttle, brake]``: steer in [-1, 1], throttle and brake in [0, 1]."""
+ACTION_HIGH = np.array([1.0, 1.0, 1.0])
+
+
 @dataclass(frozen=True)
 class ActionOverride:
     """Replace the agent's action ``[steer, throttle, brake]`` for ``duration_s`` seconds.
 
     ``steer`` and ``brake`` are absolute; ``throttle_delta`` is added to the agent's own throttle
     (Table 1: ``throttle += 0.15``). Fields left ``None`` keep the agent's value.
+
+    This is the one override rule of the toolkit: :meth:`human_action` gives a_h as an agent learns
+    from it, :meth:`apply` the action the car executes; ``apply(clip(a)) == clip(human_action(a))``.
     """
 
     steer: float | None
@@ -28,26 +36,37 @@ class ActionOverride:
     duration_s: float
     kind: str = field(default="action", init=False)
 
+    def human_action(self, action: np.ndarray) -> np.ndarray:
+        """a_h: the agent's action with the commanded components replaced (Algorithm 1, line 8).
+
+        Uncommanded components keep the agent's raw, unclipped sample: replacing them by their
+        clipped values would teach a Gaussian policy to put its mean on the box edge (brake = 0
+        exactly), which slowly makes it brake. Commanded components are inside the box.
+
+        >>> ActionOverride(steer=-0.2, throttle_delta=None, brake=None, duration_s=1.0).human_action(np.array([0.5, 0.3, -0.1]))
+        array([-0.2,  0.3, -0.1])
+        """
+        raw = np.asarray(action, dtype=np.float64).reshape(-1)
+        if raw.shape != (3,):
+            raise ValueError(f"expected an action [steer, throttle, brake] of shape (3,), got {np.shape(action)}")
+        a = raw.copy()
+        if self.steer is not None:
+            a[0] = np.clip(self.steer, ACTION_LOW[0], ACTION_HIGH[0])
+        if self.throttle_delta is not None:
+            a[1] = np.clip(np.clip(raw[1], ACTION_LOW[1], ACTION_HIGH[1]) + self.throttle_delta, ACTION_LOW[1], ACTION_HIGH[1])
+        if self.brake is not None:
+            a[2] = np.clip(self.brake, ACTION_LOW[2], ACTION_HIGH[2])
+            if self.brake > 0:
+                a[1] = min(raw[1], 0.0)  # braking with the throttle open is never what a coach means by "stop"
+        return a
+
     def apply(self, action: np.ndarray) -> np.ndarray:
-        """Return the overridden copy of an action vector ``[steer, throttle, brake]``.
+        """The action the car executes: :meth:`human_action`, clipped to the action box.
 
         >>> ActionOverride(steer=-0.2, throttle_delta=None, brake=None, duration_s=1.0).apply(np.array([0.5, 0.3, 0.0]))
         array([-0.2,  0.3,  0. ])
         """
-        a = np.asarray(action, dtype=np.float64).copy()
-        if a.shape != (3,):
-            raise ValueError(f"expected an action [steer, throttle, brake] of shape (3,), got {a.shape}")
-        if self.steer is not None:
-            a[0] = self.steer
-        if self.throttle_delta is not None:
-            a[1] = a[1] + self.throttle_delta
-        if self.brake is not None:
-            a[2] = self.brake
-            if self.brake > 0:
-                a[1] = 0.0  # braking with the throttle open is never what a coach means by "stop"
-        a[0] = np.clip(a[0], -1.0, 1.0)
-        a[1:] = np.clip(a[1:], 0.0, 1.0)
-        return a
+        return np.clip(self.human_action(action), ACTION_LOW, ACTION_HIGH)
 
 
 @dataclass(frozen=True)

@@ -18,9 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
@@ -29,7 +27,7 @@ import numpy as np
 
 from nli_taxonomy.encoder import BUNDLED_MINILM, DEFAULT_MAX_LENGTH, EncoderError, resolve_encoder
 from nli_taxonomy.taxonomy import Taxonomy
-from nli_taxonomy.atomic import atomic_write_text as _atomic_write_text
+from nli_taxonomy.atomic import atomic_path, atomic_write_json
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
@@ -81,6 +79,7 @@ class ClassifierConfig:
     format_version: int = FORMAT_VERSION
 
     def __post_init__(self) -> None:
+        self._check_types()
         if self.mode not in ("frozen", "finetune"):
             raise ValueError(f"mode must be 'frozen' or 'finetune', got {self.mode!r}")
         if len(self.hidden_sizes) != 2:
@@ -89,6 +88,41 @@ class ClassifierConfig:
             raise ValueError(f"ensemble_size must be >= 1, got {self.ensemble_size}")
         if len(set(self.label_names)) != len(self.label_names) or len(self.label_names) < 2:
             raise ValueError(f"label_names must be >= 2 distinct ids, got {self.label_names}")
+
+    def _check_types(self) -> None:
+        """Each field holds what its annotation says, so a hand-edited config.json fails here, named."""
+
+        def number(name: str, lo: float, hi: float, integer: bool = False) -> None:
+            v = getattr(self, name)
+            ok = isinstance(v, int) if integer else isinstance(v, (int, float))
+            if isinstance(v, bool) or not ok or not lo <= v <= hi:
+                kind = "an integer" if integer else "a number"
+                raise ValueError(f"{name} must be {kind} in [{lo:g}, {hi:g}], got {v!r}")
+
+        def int_list(name: str, lo: int) -> None:
+            v = getattr(self, name)
+            if not isinstance(v, list) or not v or any(isinstance(x, bool) or not isinstance(x, int) or x < lo for x in v):
+                raise ValueError(f"{name} must be a non-empty list of integers >= {lo}, got {v!r}")
+
+        for name in ("threshold", "margin", "multilabel_threshold"):
+            number(name, 0.0, 1.0)
+        number("dropout", 0.0, 0.99)
+        number("embedding_dim", 1, 1 << 20, integer=True)
+        number("max_length", 1, 1 << 16, integer=True)
+        number("ensemble_size", 1, 1024, integer=True)
+        number("seed", -(1 << 63), 1 << 63, integer=True)
+        int_list("hidden_sizes", 1)
+        int_list("pool_layers", -(1 << 10))
+        if not isinstance(self.normalize, bool):
+            raise ValueError(f"normalize must be true or false, got {self.normalize!r}")
+        for name in ("taxonomy_name", "taxonomy_version", "encoder", "mode"):
+            if not isinstance(getattr(self, name), str):
+                raise ValueError(f"{name} must be a string, got {getattr(self, name)!r}")
+        if not isinstance(self.label_names, list) or not all(isinstance(x, str) for x in self.label_names):
+            raise ValueError(f"label_names must be a list of subtype ids, got {self.label_names!r}")
+        for name in ("training", "metrics"):
+            if not isinstance(getattr(self, name), dict):
+                raise ValueError(f"{name} must be a JSON object, got {getattr(self, name)!r}")
 
     @classmethod
     def from_json(cls, d: dict[str, Any], where: str) -> "ClassifierConfig":
@@ -313,12 +347,9 @@ class InstructionClassifier:
         if cfg.mode == "finetune":
             self._save_encoder(d / ENCODER_SUBDIR)
             cfg = dataclasses.replace(cfg, encoder=ENCODER_SUBDIR)
-        fd, tmp = tempfile.mkstemp(suffix=".safetensors", dir=d)
-        os.close(fd)
-        save_file(self.head_weights, tmp, metadata={"format": "nli-coach-mlp-head", "version": str(FORMAT_VERSION)})
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; model files are package data others must read
-        os.replace(tmp, d / HEAD_NAME)
-        _atomic_write_text(d / CONFIG_NAME, json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+        with atomic_path(d / HEAD_NAME) as tmp:
+            save_file(self.head_weights, str(tmp), metadata={"format": "nli-coach-mlp-head", "version": str(FORMAT_VERSION)})
+        atomic_write_json(d / CONFIG_NAME, dataclasses.asdict(cfg))
         return d
 
     def _save_encoder(self, target: Path) -> None:
@@ -369,7 +400,20 @@ class InstructionClassifier:
                 encoder_dir = resolve_encoder(enc_ref)
         except EncoderError as e:
             raise ModelLoadError(f"{cfg_path}: encoder {enc_ref!r}: {e}") from None
+        _check_pool_layers(config, encoder_dir, cfg_path)
         return cls(config, head, encoder_dir, backend=backend, quantize=quantize, num_threads=num_threads)
+
+
+def _check_pool_layers(config: ClassifierConfig, encoder_dir: Path, where: Path) -> None:
+    """``pool_layers`` must name layers the encoder has (0 = embeddings, -1 = last)."""
+    try:
+        depth = int(json.loads((encoder_dir / "config.json").read_text(encoding="utf-8"))["num_hidden_layers"])
+    except (OSError, KeyError, ValueError, TypeError):
+        return  # the encoder loader reports an unreadable encoder config itself
+    bad = [i for i in config.pool_layers if not -(depth + 1) <= i <= depth]
+    if bad:
+        raise ModelLoadError(f"{where}: pool_layers {bad} out of range for the {depth}-layer encoder in {encoder_dir} "
+                             f"(valid: {-(depth + 1)}..{depth}; 0 = embeddings, -1 = last layer)")
 
 
 def load_head_weights(path: Path, config: ClassifierConfig) -> dict[str, np.ndarray]:

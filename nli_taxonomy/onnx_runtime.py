@@ -15,11 +15,12 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from nli_taxonomy.atomic import atomic_path
 
 from nli_taxonomy.encoder import embed_batched, load_tokenizer
 
@@ -70,7 +71,7 @@ def export_encoder(
 ) -> Path:
     """Export ``encoder_dir`` (BERT + mean pooling) to ONNX with dynamic batch and sequence axes.
 
-    Returns the cached file (made only if missing). Writes are atomic (tmp file + ``os.replace``).
+    Returns the cached file (made only if missing). Writes are atomic (:func:`nli_taxonomy.atomic.atomic_path`).
     """
     target = out or onnx_path(encoder_dir, quantize, pool_layers)
     if target.is_file():
@@ -89,48 +90,35 @@ def export_encoder(
         enc = build_sentence_encoder(encoder_dir, pool_layers)
         ids = torch.ones(2, 8, dtype=torch.long)
         log.info("exporting %s to ONNX (once) -> %s", encoder_dir, fp32)
-        fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=fp32.parent)
-        os.close(fd)
-        try:
-            import warnings
+        import warnings
 
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                torch.onnx.export(
-                    enc,
-                    (ids, torch.ones_like(ids)),
-                    tmp,
-                    dynamo=False,
-                    input_names=["input_ids", "attention_mask"],
-                    output_names=["sentence_embedding"],
-                    dynamic_axes={
-                        "input_ids": {0: "batch", 1: "sequence"},
-                        "attention_mask": {0: "batch", 1: "sequence"},
-                        "sentence_embedding": {0: "batch"},
-                    },
-                    opset_version=OPSET,
-                )
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, fp32)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+        with atomic_path(fp32) as tmp, warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                enc,
+                (ids, torch.ones_like(ids)),
+                str(tmp),
+                dynamo=False,
+                input_names=["input_ids", "attention_mask"],
+                output_names=["sentence_embedding"],
+                dynamic_axes={
+                    "input_ids": {0: "batch", 1: "sequence"},
+                    "attention_mask": {0: "batch", 1: "sequence"},
+                    "sentence_embedding": {0: "batch"},
+                },
+                opset_version=OPSET,
+            )
     if quantize:
         from onnxruntime.quantization import QuantType, quantize_dynamic
 
-        fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=target.parent)
-        os.close(fd)
         root = logging.getLogger()
         level = root.level
         root.setLevel(logging.ERROR)  # quantize_dynamic logs a pre-processing hint on the root logger
         try:
-            quantize_dynamic(str(fp32), tmp, weight_type=QuantType.QInt8, per_channel=True)
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, target)
+            with atomic_path(target) as tmp:
+                quantize_dynamic(str(fp32), str(tmp), weight_type=QuantType.QInt8, per_channel=True)
         finally:
             root.setLevel(level)
-            if os.path.exists(tmp):
-                os.remove(tmp)
     return target
 
 

@@ -11,8 +11,17 @@ import json
 from pathlib import Path
 from typing import Any
 
+from nli_taxonomy.atomic import atomic_path, atomic_write_text
 
-from nli_taxonomy.atomic import atomic_write_text as _atomic_write
+def _save(fig, path: Path) -> None:
+    """Lay out, write atomically (a reader never sees half a PNG), and free the figure."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+
 
 def _plt():
     import matplotlib
@@ -42,9 +51,7 @@ def plot_confusion(res: dict[str, Any], path: Path) -> None:
     ax.set_ylabel("gold")
     ax.set_title(f"Confusion matrix ({res['model']}, n={res['n']}; colour = row share)")
     fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_confidence(res: dict[str, Any], path: Path) -> None:
@@ -61,9 +68,7 @@ def plot_confidence(res: dict[str, Any], path: Path) -> None:
     ax.set_yscale("log")
     ax.set_title("Confidence: right vs wrong")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_reliability(res: dict[str, Any], path: Path) -> None:
@@ -80,9 +85,7 @@ def plot_reliability(res: dict[str, Any], path: Path) -> None:
     ax.set_ylabel("accuracy in bin")
     ax.set_title(f"Reliability (ECE = {res['ece']:.3f})")
     ax.legend(loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_coverage(results: dict[str, dict[str, Any]], path: Path) -> None:
@@ -103,9 +106,7 @@ def plot_coverage(results: dict[str, dict[str, Any]], path: Path) -> None:
     ax.invert_xaxis()
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_per_subtype(results: dict[str, dict[str, Any]], path: Path) -> None:
@@ -123,9 +124,7 @@ def plot_per_subtype(results: dict[str, dict[str, Any]], path: Path) -> None:
     ax.set_ylim(0, 1.05)
     ax.set_title("Per-subtype F1")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def _pct(x: float | None) -> str:
@@ -218,7 +217,7 @@ def write_report(report: dict[str, Any], out_dir: str | Path) -> Path:
     plot_reliability(main, out / "reliability.png")
     plot_coverage(results, out / "coverage_accuracy.png")
     plot_per_subtype(results, out / "per_subtype_f1.png")
-    _atomic_write(out / "report.json", json.dumps(report, indent=1) + "\n")
+    atomic_write_text(out / "report.json", json.dumps(report, indent=1) + "\n")
     md = out / "REPORT.md"
-    _atomic_write(md, render_markdown(report))
+    atomic_write_text(md, render_markdown(report))
     return md

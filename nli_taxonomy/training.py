@@ -173,20 +173,11 @@ class EmbeddingCache:
     def _save(self) -> None:
         if self.path is None or not self._vectors:
             return
-        import os
-        import tempfile
+        from nli_taxonomy.atomic import atomic_path
 
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=self.path.parent)
-        os.close(fd)
-        try:
-            texts = list(self._vectors)
+        texts = list(self._vectors)
+        with atomic_path(self.path) as tmp:
             np.savez(tmp, texts=np.array(texts, dtype=str), vectors=np.stack([self._vectors[t] for t in texts]))
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, self.path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
 
     def _encoder(self) -> Callable[[str], np.ndarray]:
         if self._encode_one is None:

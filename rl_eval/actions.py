@@ -15,8 +15,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-ACTION_LOW = np.array([-1.0, 0.0, 0.0], dtype=np.float32)
-ACTION_HIGH = np.array([1.0, 1.0, 1.0], dtype=np.float32)
+from nli_taxonomy import instruction
+
+ACTION_LOW = instruction.ACTION_LOW.astype(np.float32)
+"""the taxonomy's action box as the env's float32 ``Box`` bounds"""
+ACTION_HIGH = instruction.ACTION_HIGH.astype(np.float32)
 
 
 @dataclass(frozen=True)

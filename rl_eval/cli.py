@@ -1,4 +1,9 @@
-"""``nli rl``: train, evaluate and compare agents on the highway-env tasks (light imports only)."""
+"""``nli rl``: train, evaluate and compare agents on the highway-env tasks (light imports only).
+
+Option defaults and help texts come from the dataclasses (:mod:`nli_taxonomy.cli_options`): an option that
+overrides a config file (``--steps``, ``--seeds``, ...) defaults to "the config's value", and its help
+names the :class:`~rl_eval.experiment.ExperimentConfig` field and its built-in default.
+"""
 
 from __future__ import annotations
 
@@ -6,24 +11,30 @@ import json
 import logging
 from enum import Enum
 from pathlib import Path
+from typing import List, Optional
 
 import typer
+
+from nli_taxonomy.cli_options import field_doc, field_help, field_option, module_constant, parameter_default, parameter_option, str_enum
 
 rl_app = typer.Typer(help="RL harness: PPO / Dyna-PPO / Dyna-PPO+NLI with a simulated voice coach on highway-env.",
                      no_args_is_help=True)
 log = logging.getLogger("rl_eval")
 
+EXP = "rl_eval.config:ExperimentConfig"
+RUN_EXPERIMENT = "rl_eval.experiment:run_experiment"
 
-class Task(str, Enum):
-    lane_following = "lane_following"
-    full_lap = "full_lap"
-    avoidance = "avoidance"
+Task = str_enum("Task", module_constant("rl_eval.envs.racetrack", "TASKS"))
+Channel = str_enum("Channel", module_constant("rl_eval.coach", "CHANNELS"))
 
 
-class Channel(str, Enum):
+class IfNoClassifier(str, Enum):
+    fail = "fail"
     oracle = "oracle"
-    text = "text"
-    voice = "voice"
+
+
+CONFIG_HELP = ("A packaged config (smoke | demo | paper | full | reference | tuning/...: `nli rl configs` lists them) "
+               "or a TOML/JSON ExperimentConfig file.")
 
 
 def _fail(msg: str) -> None:
@@ -31,184 +42,294 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
+def parse_seeds(text: str, option: str = "--seeds") -> list[int]:
+    """``1,2,3`` or ``300-319`` (inclusive) or a mix -> a list of ints (duplicates refused)."""
+    out: list[int] = []
+    try:
+        for part in (p.strip() for p in text.split(",")):
+            if not part:
+                continue
+            lo, sep, hi = part.partition("-")
+            if sep and lo:  # a range a-b, inclusive
+                if int(hi) < int(lo):
+                    raise ValueError
+                out += list(range(int(lo), int(hi) + 1))
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise ValueError(f"{option}: expected comma-separated integers or ranges (1,2,3 or 300-319), got {text!r}") from None
+    if not out:
+        raise ValueError(f"{option}: no seed given")
+    dup = sorted({s for s in out if out.count(s) > 1})
+    if dup:
+        raise ValueError(f"{option}: seed(s) {', '.join(map(str, dup))} given twice")
+    return out
+
+
+def _names(text: str) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def _write_report(root: Path, out: Path | None = None, videos: bool = False) -> Path:
+    """rl_eval.report.write_report, then its JSON made strict (no NaN / Infinity: null)."""
+    from rl_eval.experiment import rewrite_json_strict
+    from rl_eval.report import write_report
+
+    p = write_report(root, out, videos=videos)
+    for name in ("summary.json", "steps_to_match.json"):
+        rewrite_json_strict(p.parent / name)
+    return p
+
+
 @rl_app.command("compare")
 def compare(
-    config: str = typer.Option("demo", help="smoke | demo | paper | full | reference, or a JSON ExperimentConfig file."),
-    out: Path = typer.Option(..., help="Output folder (runs + REPORT.md); rerunning skips finished runs."),
-    workers: int = typer.Option(2, help="Parallel worker processes."),
+    config: str = typer.Option("demo", help=CONFIG_HELP),
+    out: Path = typer.Option(..., help="Output folder (runs + REPORT.md). Rerunning reuses the finished runs made with "
+                                       "the same config and refuses runs made with another one (see --overwrite)."),
+    workers: int = parameter_option(RUN_EXPERIMENT, "workers", help="Parallel worker processes.", min=1),
     ray: str = typer.Option(None, "--ray", help="Ray cluster address (e.g. auto or 127.0.0.1:6379) instead of local workers."),
-    seeds: str = typer.Option(None, help="Override the seeds, e.g. 1,2,3."),
-    seed: int = typer.Option(None, help="Run a single seed (same as --seeds N)."),
-    steps: int = typer.Option(None, help="Override the env-step budget per run."),
-    channel: Channel = typer.Option(None, help="Replace every NLI method's channel by this one."),
-    methods: str = typer.Option(None, help="Override the methods, e.g. dyna_ppo,dyna_ppo_nli_text."),
-    tasks: str = typer.Option(None, help="Override the tasks, e.g. full_lap,avoidance."),
-    eval_episodes: int = typer.Option(None, help="Override the test episodes per run."),
-    videos: bool = typer.Option(True, help="Render a test-episode mp4 per method."),
-    if_no_classifier: str = typer.Option("fail", help="When the text/voice channels' classifier is missing: fail, or "
-                                         "oracle (run those methods on the oracle channel, said loudly in the report)."),
+    seeds: str = field_option(EXP, "seeds", override=True,
+                              help=field_help(EXP, "seeds") + ", e.g. 1,2,3 or 300-319."),
+    seed: Optional[int] = typer.Option(None, help="Run a single seed (same as --seeds N).", min=0),
+    steps: Optional[int] = field_option(EXP, "total_timesteps", "--steps", override=True, min=1),
+    channel: Optional[Channel] = typer.Option(None, help="Replace every NLI method's channel by this one."),
+    methods: str = field_option(EXP, "methods", override=True,
+                                help=field_help(EXP, "methods") + "; comma-separated."),
+    tasks: str = field_option(EXP, "tasks", override=True, help="Tasks, comma-separated: " + field_doc(EXP, "tasks").help + "."),
+    eval_episodes: Optional[int] = field_option(EXP, "eval_episodes", override=True, min=1,
+                                                help="Test episodes per run, every task (sets eval_episodes and "
+                                                     "lap_eval_episodes)."),
+    videos: Optional[bool] = field_option(EXP, "save_video", "--videos/--no-videos", override=True),
+    overwrite: bool = typer.Option(False, help="Delete the runs in --out made with another config (and redo those in "
+                                               "this comparison) instead of refusing."),
+    if_no_classifier: IfNoClassifier = typer.Option(
+        IfNoClassifier.fail, help="When the text/voice channels' classifier is missing: fail, or oracle (run those "
+                                  "methods on the oracle channel, said loudly in the report)."),
 ) -> None:
     """Run methods x tasks x seeds and write REPORT.md with the tables and learning curves."""
     from dataclasses import replace
 
-    from rl_eval.experiment import load_config, run_experiment
-    from rl_eval.report import write_report
+    from rl_eval.config import load_config
+    from rl_eval.experiment import ConfigMismatch, run_experiment
+    from rl_eval.methods import get_method
 
     try:
         cfg = load_config(config)
+        over: dict = {}
+        if seed is not None and seeds:
+            raise ValueError("give --seed or --seeds, not both")
         if seed is not None:
-            cfg = replace(cfg, seeds=[seed])
+            over["seeds"] = [seed]
         if seeds:
-            cfg = replace(cfg, seeds=[int(s) for s in seeds.split(",")])
-        if steps:
-            cfg = replace(cfg, total_timesteps=steps)
+            over["seeds"] = parse_seeds(seeds)
+        if steps is not None:
+            over["total_timesteps"] = steps
         if methods:
-            cfg = replace(cfg, methods=[m.strip() for m in methods.split(",") if m.strip()])
+            over["methods"] = _names(methods)
         if tasks:
-            cfg = replace(cfg, tasks=[t.strip() for t in tasks.split(",") if t.strip()])
-        if eval_episodes:
-            cfg = replace(cfg, eval_episodes=eval_episodes, lap_eval_episodes=eval_episodes)
-        cfg.__post_init__()
+            over["tasks"] = _names(tasks)
+        if eval_episodes is not None:
+            over["eval_episodes"] = over["lap_eval_episodes"] = eval_episodes
+        if videos is not None:
+            over["save_video"] = videos
+        cfg = replace(cfg, **over)  # validates (ExperimentConfig.__post_init__)
         if channel is not None:
-            from rl_eval.experiment import parse_method
-
-            bases = [parse_method(m)[0] for m in cfg.methods]
-            ms = [f"{b}_{channel.value}" if b.startswith("dyna_ppo_nli") else m for m, b in zip(cfg.methods, bases)]
+            ms = [get_method(m).with_channel(channel.value).id if get_method(m).nli else m for m in cfg.methods]
             cfg = replace(cfg, methods=list(dict.fromkeys(ms)))
     except ValueError as e:
-        _fail(str(e))
-    if if_no_classifier not in ("fail", "oracle"):
-        _fail(f"--if-no-classifier: expected fail or oracle, got {if_no_classifier!r}")
-    needs = [m for m in cfg.methods if m.endswith(("_text", "_voice")) or m in ("deep_coach", "dyna_ppo_nli", "dyna_ppo_nli_bc")]
+        _fail(_name_options(str(e)))
+    needs = [m for m in cfg.methods if get_method(m).needs_classifier]
     if needs:
         try:
-            from rl_eval.coach import load_interpreter
+            from rl_eval import commands
 
-            load_interpreter()
+            commands.load_interpreter()
         except Exception as e:  # noqa: BLE001 - any load failure means no text channel
-            if if_no_classifier == "fail":
+            if if_no_classifier == IfNoClassifier.fail:
                 _fail(f"{e}\n(rerun with --if-no-classifier oracle to use the oracle channel instead)")
-            import re
-
-            ms = [re.sub(r"_(text|voice)$", "_oracle", m) if m in needs else m for m in cfg.methods]
-            ms = [m + "_oracle" if m in ("deep_coach", "dyna_ppo_nli", "dyna_ppo_nli_bc") else m for m in ms]
+            ms = [get_method(m).with_channel("oracle").id if m in needs else m for m in cfg.methods]
             typer.secho(f"WARNING: the classifier is not available ({e}); running {needs} on the ORACLE channel",
                         fg=typer.colors.YELLOW, err=True)
             cfg = replace(cfg, methods=list(dict.fromkeys(ms)), name=f"{cfg.name} (ORACLE fallback: classifier missing)")
     out.mkdir(parents=True, exist_ok=True)
-    results = run_experiment(cfg, out, workers=workers, ray_address=ray)
+    try:
+        results = run_experiment(cfg, out, workers=workers, ray_address=ray, overwrite=overwrite)
+    except ConfigMismatch as e:
+        _fail(str(e))
     failed = [r for r in results if "error" in r]
-    report = write_report(out, videos=videos and cfg.save_video)
-    typer.echo(f"{len(results)} runs finished; report: {report}")
+    report = _write_report(out, videos=cfg.save_video)
+    typer.echo(f"{len(results) - len(failed)} runs finished; report: {report}")
     if failed:
+        typer.secho(f"{len(failed)} run(s) failed: " + ", ".join(f"{r['task']}/{r['method']}/seed{r['seed']}" for r in failed),
+                    fg=typer.colors.RED, err=True)
         raise typer.Exit(1)
+
+
+_OPTION_OF = {"total_timesteps": "--steps", "seeds": "--seeds", "methods": "--methods", "tasks": "--tasks",
+              "eval_episodes": "--eval-episodes", "lap_eval_episodes": "--eval-episodes"}
+
+
+def _name_options(msg: str) -> str:
+    """``ExperimentConfig.total_timesteps ...`` -> ``ExperimentConfig.total_timesteps (--steps) ...``."""
+    for key, opt in _OPTION_OF.items():
+        tag = f"ExperimentConfig.{key}"
+        if tag in msg and f"{tag} (" not in msg:
+            msg = msg.replace(tag, f"{tag} ({opt})", 1)
+    return msg
+
+
+@rl_app.command("configs")
+def configs_cmd() -> None:
+    """List the packaged configs (`--config NAME`) with their first comment line."""
+    from rl_eval.config import config_description, config_names
+
+    for n in config_names():
+        typer.echo(f"{n:40s} {config_description(n)}")
 
 
 @rl_app.command("train")
 def train(
-    method: str = typer.Option("dyna_ppo_nli_text", help="ppo, dyna_ppo, dyna_ppo_nli_{oracle,text,voice}, deep_coach, sb3_ppo, sb3_sac"),
-    task: Task = typer.Option(Task.full_lap),
-    steps: int = typer.Option(12_288, help="Env-step budget."),
-    seed: int = typer.Option(1),
-    out: Path = typer.Option(..., help="Run folder (config.json, curve.json, result.json, agent.safetensors)."),
-    config: str = typer.Option("full", help="Preset or JSON config for the hyperparameters."),
-    eval_episodes: int = typer.Option(20, help="Test episodes after training."),
+    method: str = typer.Option("dyna_ppo_nli_text", help="A method id: ppo, dyna_ppo, dyna_ppo_nli_{oracle,text,voice}, "
+                                                         "dyna_ppo_nli_bc_{oracle,text,voice}, deep_coach, sb3_ppo, sb3_sac."),
+    task: Task = typer.Option(Task("full_lap"), help="The task to train on."),
+    steps: Optional[int] = field_option(EXP, "total_timesteps", "--steps", override=True, min=1),
+    seed: Optional[int] = typer.Option(None, help="Training seed. Default: the config's first seed.", min=0),
+    out: Path = typer.Option(..., help="Run folder (config.json, curve.json, result.json, agent/)."),
+    config: str = typer.Option("full", help="The hyperparameters: " + CONFIG_HELP),
+    eval_episodes: Optional[int] = field_option(EXP, "eval_episodes", override=True, min=1,
+                                                help="Test episodes after training (sets eval_episodes and "
+                                                     "lap_eval_episodes)."),
+    overwrite: bool = typer.Option(False, help="Redo the run if --out holds one made with another config."),
 ) -> None:
     """Train one agent and evaluate it."""
     from dataclasses import replace
 
-    from rl_eval.experiment import RunSpec, load_config, run_one
+    from rl_eval.config import load_config
+    from rl_eval.experiment import ConfigMismatch, RunSpec, run_one
 
     try:
-        cfg = replace(load_config(config), methods=[method], tasks=[task.value], seeds=[seed], total_timesteps=steps,
-                      eval_episodes=eval_episodes, lap_eval_episodes=eval_episodes)
+        cfg = load_config(config)
+        over: dict = {"methods": [method], "tasks": [task.value], "seeds": [cfg.seeds[0] if seed is None else seed]}
+        if steps is not None:
+            over["total_timesteps"] = steps
+        if eval_episodes is not None:
+            over["eval_episodes"] = over["lap_eval_episodes"] = eval_episodes
+        cfg = replace(cfg, **over)
     except ValueError as e:
+        _fail(_name_options(str(e)))
+    spec = RunSpec(method, task.value, cfg.seeds[0])
+    try:
+        res = run_one(spec, cfg, out, overwrite=overwrite)
+    except ConfigMismatch as e:
         _fail(str(e))
-    spec = RunSpec(method, task.value, seed)
-    res = run_one(spec, cfg, out)
     typer.echo(json.dumps({k: v for k, v in res.items() if k != "instructions_by_intent"}, indent=2))
 
 
 @rl_app.command("eval")
 def evaluate_cmd(
-    run: Path = typer.Argument(..., help="A run folder written by `nli rl train`/`compare` (has agent.safetensors)."),
-    episodes: int = typer.Option(100, help="Test episodes (the paper: 100)."),
-    task: Task = typer.Option(None, help="Evaluate on another task than the one trained on."),
-    seed: int = typer.Option(10_000, help="Seed of the first test episode."),
+    run: Path = typer.Argument(..., help="A run folder written by `nli rl train`/`compare` (has agent/)."),
+    episodes: int = field_option(EXP, "eval_episodes", "--episodes", min=1, help="Test episodes (the paper: 100)."),
+    task: Optional[Task] = typer.Option(None, help="Evaluate on another task than the one trained on."),
+    seed: int = typer.Option(module_constant("rl_eval.experiment", "TEST_SEED0"),
+                             help="Seed of the first test episode (the training runs' tests start here too)."),
     video: Path = typer.Option(None, help="Also render the first test episode to this mp4."),
 ) -> None:
     """Evaluate a trained agent: success rate, lap completion, cumulative reward, lane deviation."""
-    from rl_eval.algos.ppo import PPOConfig, policy_fn
     from rl_eval.envs import make_env
-    from rl_eval.experiment import load_agent
+    from rl_eval.experiment import AGENT_DIR, load_agent
     from rl_eval.metrics import evaluate, run_episode
 
-    cfg_p, agent_p = run / "config.json", run / "agent.safetensors"
-    if not cfg_p.is_file() or not agent_p.is_file():
-        _fail(f"{run}: not a run folder (needs config.json and agent.safetensors)")
+    cfg_p, agent_p = run / "config.json", run / AGENT_DIR
+    if not cfg_p.is_file() or not agent_p.is_dir():
+        _fail(f"{run}: not a run folder (needs config.json and {AGENT_DIR}/)")
     cfgd = json.loads(cfg_p.read_text())
     t = task.value if task else cfgd["task"]
-    env = make_env(t)
-    agent = load_agent(agent_p, env.observation_space.shape[0], env.action_space.shape[0], PPOConfig(**cfgd["experiment"]["ppo"]))
-    m = evaluate(env, policy_fn(agent), episodes, seed0=seed)
+    env = make_env(t, observation=cfgd["experiment"].get("observation", "kinematic"))
+    try:
+        agent = load_agent(run)
+    except (OSError, ValueError) as e:
+        _fail(str(e))
+    m = evaluate(env, agent.policy(), episodes, seed0=seed)
     typer.echo(json.dumps({"task": t, **m}, indent=2))
     if video:
         from rl_eval.report import write_video
 
         venv = make_env(t, render_mode="rgb_array")
         frames: list = []
-        run_episode(venv, policy_fn(agent), seed, frames=frames)
+        run_episode(venv, agent.policy(), seed, frames=frames)
         write_video(frames, video)
         typer.echo(f"video: {video}")
 
 
 @rl_app.command("report")
 def report_cmd(
-    root: Path = typer.Argument(..., help="A comparison folder (from `nli rl compare`)."),
-    out: Path = typer.Option(None, help="Where to write REPORT.md (default: the folder itself)."),
+    roots: List[Path] = typer.Argument(..., help="A comparison folder (from `nli rl compare`); with --pool, two or more."),
+    out: Path = typer.Option(None, help="Where to write REPORT.md (default: the folder itself; required with --pool)."),
+    pool: bool = typer.Option(False, "--pool", help="Pool the folders (the same config on disjoint seeds) into one "
+                                                    "table: summary.json, steps_to_match.json, pooled_from.json, REPORT.md."),
     videos: bool = typer.Option(False, help="Render a test-episode mp4 per method."),
 ) -> None:
-    """(Re)write REPORT.md for a finished or partial comparison."""
-    from rl_eval.report import write_report
+    """(Re)write REPORT.md for a finished or partial comparison, or pool several (--pool)."""
+    if pool:
+        if out is None:
+            _fail("--pool needs --out (the pooled report's folder)")
+        from rl_eval.report import write_pooled_report
 
+        cmd = "nli rl report --pool " + " ".join(str(r) for r in roots) + f" --out {out}"
+        try:
+            p = write_pooled_report(roots, out, command=cmd)
+        except ValueError as e:
+            _fail(str(e))
+        typer.echo(f"report: {p}")
+        return
+    if len(roots) != 1:
+        _fail(f"got {len(roots)} folders: give one, or --pool to pool several")
     try:
-        p = write_report(root, out, videos=videos)
+        p = _write_report(roots[0], out, videos=videos)
     except ValueError as e:
         _fail(str(e))
     typer.echo(f"report: {p}")
 
 
+def _floats_default(name: str) -> str:
+    return ",".join(f"{v:g}" for v in parameter_default("rl_eval.robustness:variants", name))
+
+
 @rl_app.command("robustness")
 def robustness_cmd(
-    config: str = typer.Option("demo", help="Preset or JSON config (its first NLI method is swept)."),
+    config: str = typer.Option("demo", help="Its first NLI method is swept. " + CONFIG_HELP),
     out: Path = typer.Option(..., help="Output folder; one sub-folder per variant (resumable)."),
-    drop: str = typer.Option("0.25,0.5", help="Dropped-utterance probabilities."),
-    delay: str = typer.Option("0.5,1.0", help="Extra delays in seconds."),
-    mislabel: str = typer.Option("0.1,0.3", help="Mislabel probabilities."),
-    workers: int = typer.Option(2),
-    seeds: str = typer.Option(None, help="Override the seeds, e.g. 1,2,3."),
+    drop: str = typer.Option(_floats_default("drops"), help="Dropped-utterance probabilities."),
+    delay: str = typer.Option(_floats_default("delays"), help="Extra delays in seconds."),
+    mislabel: str = typer.Option(_floats_default("mislabels"), help="Mislabel probabilities."),
+    workers: int = parameter_option(RUN_EXPERIMENT, "workers", help="Parallel worker processes.", min=1),
+    seeds: str = field_option(EXP, "seeds", override=True, help=field_help(EXP, "seeds") + ", e.g. 1,2,3."),
 ) -> None:
     """Inject instruction errors (dropped, delayed, mislabeled) and report the sensitivity."""
     from dataclasses import replace
 
-    from rl_eval.experiment import load_config
+    from rl_eval.config import load_config
+    from rl_eval.experiment import ConfigMismatch, write_json
     from rl_eval.robustness import robustness_table, run_robustness, variants
 
-    def floats(x: str) -> tuple[float, ...]:
-        return tuple(float(v) for v in x.split(",") if v.strip())
+    def floats(x: str, option: str) -> tuple[float, ...]:
+        try:
+            return tuple(float(v) for v in x.split(",") if v.strip())
+        except ValueError:
+            raise ValueError(f"{option}: expected comma-separated numbers, got {x!r}") from None
 
     try:
         cfg = load_config(config)
         if seeds:
-            cfg = replace(cfg, seeds=[int(s) for s in seeds.split(",")])
-        sweep = variants(floats(drop), floats(delay), floats(mislabel))
-    except ValueError as e:
+            cfg = replace(cfg, seeds=parse_seeds(seeds))
+        sweep = variants(floats(drop, "--drop"), floats(delay, "--delay"), floats(mislabel, "--mislabel"))
+        summary = run_robustness(cfg, out, sweep=sweep, workers=workers)
+    except (ValueError, ConfigMismatch) as e:
         _fail(str(e))
-    summary = run_robustness(cfg, out, sweep=sweep, workers=workers)
     md = "# Robustness to instruction errors\n\n" + robustness_table(summary) + "\n"
     out.mkdir(parents=True, exist_ok=True)
     (out / "ROBUSTNESS.md").write_text(md)
-    (out / "robustness.json").write_text(json.dumps(summary, indent=2))
+    write_json(out / "robustness.json", summary)
     typer.echo(md)
 
 

@@ -16,7 +16,7 @@ How the intent reaches the agent is the *channel* (:class:`CoachChannel`):
 
 The coach talks only while ``active`` (the experiment switches it on at ``start_epoch``, the
 paper's 15, and off after ``stop_after_epochs``). Everything it says goes to a
-:class:`~rl_eval.commands.CommandChannel` at the simulated moment it would arrive.
+:class:`~rl_eval.commands.InstructionQueue` at the simulated moment it would arrive.
 """
 
 from __future__ import annotations
@@ -27,13 +27,17 @@ from typing import Any
 
 import numpy as np
 
-from nli_taxonomy.instruction import Instruction, NoOp, command_for
+from nli_taxonomy.instruction import Instruction, command_for
 from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
-from rl_eval.commands import CommandChannel, TimedInstruction
+from rl_eval.coach_step import reward_features
+from rl_eval import commands
+from rl_eval.commands import InstructionQueue, TimedInstruction
 
 log = logging.getLogger("rl_eval")
 
 CHANNELS = ("oracle", "text", "voice")
+"""how the coach's words reach the agent: the intent's command exactly, the classifier on the text, or TTS -> STT -> classifier"""
+VOICE_STT_ENGINES = ("whisper-short", "faster-whisper")
 
 
 @dataclass
@@ -68,10 +72,11 @@ class CoachConfig:
     """taxonomy environment profile for the commands (racetrack: firmer steering)"""
     voice: str = "default"
     """TTS voice id for the voice channel"""
-    stt_engine: str = "front-end"
-    """STT for the voice channel: ``front-end`` (the shared command front end of ``nli transcribe`` and
-    ``nli live``: short-window tiny.en, 5-best, weighed by the interpreter) or ``whisper`` (the standard
-    engine, one transcript; the RL voice figures up to corpus v2 were measured with it)"""
+    stt_engine: str = "whisper-short"
+    """STT for the voice channel, named as everywhere in the toolkit: ``whisper-short`` (the command
+    front end of ``nli transcribe`` and ``nli live``: short-window tiny.en, 5-best, weighed by the
+    interpreter) or ``faster-whisper`` (the standard engine, one transcript; the RL voice figures up
+    to corpus v2 were measured with it)"""
     stt_pad_s: float = 0.5
     """voice channel: silence before and after each synthesized utterance, as a microphone recording has"""
     stt_prompt: bool = True
@@ -92,6 +97,8 @@ class CoachConfig:
             raise ValueError(f"CoachConfig.kinds: expected all, actions or rewards, got {self.kinds!r}")
         if self.channel not in CHANNELS:
             raise ValueError(f"CoachConfig.channel: unknown channel {self.channel!r}; expected one of {CHANNELS}")
+        if self.stt_engine not in VOICE_STT_ENGINES:
+            raise ValueError(f"CoachConfig.stt_engine: expected one of {VOICE_STT_ENGINES}, got {self.stt_engine!r}")
         for k in ("drop_prob", "mislabel_prob", "silence_prob"):
             v = getattr(self, k)
             if not 0.0 <= v <= 1.0:
@@ -157,7 +164,7 @@ class TextChannel(CoachChannel):
         if missing:
             log.warning("coach: the test split has no utterance for %s; those intents stay unsaid", missing)
         if interpreter is None:
-            interpreter = load_interpreter(taxonomy)
+            interpreter = commands.load_interpreter(taxonomy=taxonomy)  # looked up here: tests replace it
         self.interpreter = interpreter
         self._read: dict[str, Instruction] = {}
         self._prepare()
@@ -209,18 +216,6 @@ class VoiceChannel(TextChannel):
         return self.cache.get(uid, text)
 
 
-def load_interpreter(taxonomy: Taxonomy | None = None):
-    """The plug-in classifier (``nli_taxonomy.interpreter.Interpreter.from_pretrained()``)."""
-    try:
-        from nli_taxonomy.interpreter import Interpreter
-    except ModuleNotFoundError as e:
-        raise RuntimeError(
-            "the text/voice coach channels need nli_taxonomy.interpreter.Interpreter (the plug-in classifier), "
-            f"which could not be imported ({e}); use --channel oracle meanwhile"
-        ) from None
-    return Interpreter.from_pretrained(taxonomy=taxonomy, num_threads=1)
-
-
 def make_channel(cfg: CoachConfig, taxonomy: Taxonomy, rng: np.random.Generator, interpreter=None) -> CoachChannel:
     if cfg.channel == "oracle":
         return OracleChannel(taxonomy, rng)
@@ -262,7 +257,7 @@ class SimulatedCoach:
     ``seen_step`` (the state the coach reacted to) and ``spoken_step``.
     """
 
-    def __init__(self, cfg: CoachConfig, channel: CommandChannel, taxonomy: Taxonomy | None = None,
+    def __init__(self, cfg: CoachConfig, queue: InstructionQueue, taxonomy: Taxonomy | None = None,
                  speaker: CoachChannel | None = None, interpreter=None) -> None:
         self.cfg = cfg
         self.rng = np.random.default_rng(cfg.seed)
@@ -272,7 +267,7 @@ class SimulatedCoach:
             steering = [s for s in self.taxonomy.action_ids() if self.taxonomy.subtype(s).implementation.steer is not None]
             self.taxonomy = self.taxonomy.with_overrides({s: {"duration_s": cfg.steer_duration_s} for s in steering})
         self.speaker = speaker or make_channel(cfg, self.taxonomy, self.rng, interpreter=interpreter)
-        self.channel = channel
+        self.queue = queue
         self.active = True
         self.stats = CoachStats()
         self._pending: list[_Pending] = []
@@ -339,7 +334,7 @@ class SimulatedCoach:
         # evaluative feedback on the stretch just driven
         if env.t - self._last_praise >= self.cfg.praise_every_s * env.task.policy_hz:
             self._last_praise = env.t
-            f = info["reward_features"]
+            f = reward_features(info)
             if abs(lat) > 1.6 or abs(np.degrees(he)) > 15:
                 return "terrible" if abs(lat) > 2.0 else "bad"
             if f.min() > 0.8:
@@ -393,8 +388,4 @@ class SimulatedCoach:
             self.stats.misread += 1
         ti = TimedInstruction(instruction=ins, source=f"coach:{self.speaker.name}")
         ti.stamps.update({"seen_step": float(p.seen_step), "spoken_step": float(step)})
-        self.channel.put(ti)
-
-
-def noop_instruction(text: str, reason: str) -> Instruction:
-    return Instruction(text=text, type=None, subtype=None, confidence=0.0, command=NoOp(reason))
+        self.queue.put(ti)

@@ -1,8 +1,9 @@
-"""A thread-safe channel that carries interpreted instructions into a running environment/agent.
+"""Instructions on their way to a running agent: the queue between the sources and the env wrapper.
 
-Producers (the simulated coach, ``nli live``'s speech path, keyboard shortcuts) ``put`` a
-:class:`TimedInstruction`; the environment wrapper ``drain``s it once per step, so every
-instruction is applied exactly once, in arrival order, and stamped with the step it landed on.
+Sources (the simulated coach, ``nli live``'s speech path, keyboard shortcuts) ``put`` a
+:class:`TimedInstruction` into an :class:`InstructionQueue`; :class:`rl_eval.wrappers.InstructionWrapper`
+``drain``s it once per step, so every instruction is applied exactly once, in arrival order, and
+stamped with the step it landed on. :func:`load_interpreter` gives every source the same plug-in.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ class TimedInstruction:
     """An instruction plus the timestamps of its path through the system (``time.monotonic`` s).
 
     ``stamps`` keys used by the live path: ``speech_start``, ``speech_end``, ``transcript_ready``,
-    ``classified``, ``applied``. ``applied_step`` is the env step it landed on.
+    ``classified``, ``applied``. ``applied_step`` is the wrapper's env step (counted over all
+    episodes) it landed on.
     """
 
     instruction: Instruction
@@ -31,7 +33,7 @@ class TimedInstruction:
         self.stamps[name] = time.monotonic() if t is None else t
 
 
-class CommandChannel:
+class InstructionQueue:
     """FIFO of :class:`TimedInstruction`; safe to ``put`` from any thread."""
 
     def __init__(self, maxsize: int = 0) -> None:
@@ -48,3 +50,15 @@ class CommandChannel:
                 out.append(self._q.get_nowait())
             except queue.Empty:
                 return out
+
+
+def load_interpreter(model: str | None = None, *, taxonomy=None, profile: str | None = None, num_threads: int = 1):
+    """The plug-in classifier every source uses (:meth:`nli_taxonomy.interpreter.Interpreter.from_pretrained`).
+
+    ``model=None`` is the shipped default; ``profile`` an environment profile of the taxonomy
+    (``"racetrack"``): an unknown one is an error that lists the known profiles, never ignored.
+    One thread: the env, the listener and the learner share the cores.
+    """
+    from nli_taxonomy.interpreter import Interpreter
+
+    return Interpreter.from_pretrained(model, taxonomy=taxonomy, profile=profile, num_threads=num_threads)

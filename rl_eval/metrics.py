@@ -3,6 +3,7 @@
 Per test episode: success (lane following: never left the road; avoidance: never collided; full
 lap: finished the lap), lap completion ``P = Length_c / Length * 100``, cumulative reward (the
 undiscounted sum of the paper's reward) and average lane deviation (m from the lane centre).
+Safety next to them in every table: collisions per 1,000 env steps, in test and during training.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ class EpisodeMetrics:
     avg_deviation_m: float
     steps: int
     terminal: str | None
+    collided: bool = False
 
 
 def run_episode(env, policy: Callable[[np.ndarray], np.ndarray], seed: int, frames: list | None = None) -> EpisodeMetrics:
@@ -55,6 +57,7 @@ def run_episode(env, policy: Callable[[np.ndarray], np.ndarray], seed: int, fram
         avg_deviation_m=float(np.mean(devs)) if devs else 0.0,
         steps=steps,
         terminal=terminal,
+        collided=terminal == "collision" or bool(info.get("crashed", False)),
     )
 
 
@@ -65,8 +68,15 @@ def summarize_episodes(eps: list[EpisodeMetrics]) -> dict[str, float]:
         "lap_completion_pct": float(np.mean([e.lap_completion_pct for e in eps])),
         "cumulative_reward": float(np.mean([e.cumulative_reward for e in eps])),
         "avg_deviation_m": float(np.mean([e.avg_deviation_m for e in eps])),
+        "collisions_per_1k_steps": collisions_per_1k(sum(e.collided for e in eps), sum(e.steps for e in eps)),
+        "collision_free_pct": 100.0 * float(np.mean([not e.collided for e in eps])),
         "episodes": len(eps),
     }
+
+
+def collisions_per_1k(collisions: int, steps: int) -> float:
+    """Collisions per 1,000 env steps (0 when nothing was driven)."""
+    return 1000.0 * collisions / steps if steps else 0.0
 
 
 def evaluate(env, policy, episodes: int, seed0: int = 10_000) -> dict[str, float]:

@@ -5,14 +5,16 @@ a test-episode video per method, and the robustness (instruction error) sensitiv
 from __future__ import annotations
 
 import json
-import os
+import math
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rl_eval.experiment import METHOD_LABELS, collect_results
+from nli_taxonomy.atomic import atomic_path, atomic_write_bytes, atomic_write_text
+from rl_eval.experiment import collect_results, config_diff, union, write_json
+from rl_eval.methods import METHOD_LABELS
 from rl_eval.metrics import mean_ci
 
 
@@ -39,7 +41,8 @@ def aggregate(results: list[dict[str, Any]], target: float = 90.0) -> dict[str, 
             by[r["task"]][r["method"]].append(r)
     keys = ("success_rate", "lap_completion_pct", "cumulative_reward", "avg_deviation_m", "instructions_spoken",
             "overridden_share", "env_steps_per_s", "steps_to_target", "channel_accuracy",
-            "override_advantage", "override_logp_gain")
+            "override_advantage", "override_logp_gain", "collisions_per_1k_steps", "collision_free_pct",
+            "train_collisions_per_1k_steps")
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for task, methods in by.items():
         out[task] = {}
@@ -49,6 +52,10 @@ def aggregate(results: list[dict[str, Any]], target: float = 90.0) -> dict[str, 
             agg["steps_to_target_reached"] = sum(r.get("steps_to_target") is not None for r in runs)
             out[task][m] = agg
     return out
+
+
+_NONE = {"n": 0, "mean": None, "lo": None, "hi": None}
+"""a metric that older result folders (pooled from summary.json) do not have"""
 
 
 def _fmt(d: dict, digits: int = 1, pct: bool = False) -> str:
@@ -65,10 +72,12 @@ def results_table(agg, success_task: str, lap_task: str, title: str) -> str:
     """Markdown table like the paper's Table 2 (lane following | full lap) or 3 (avoidance)."""
     methods = list(dict.fromkeys(list(agg.get(success_task, {})) + list(agg.get(lap_task, {}))))
     succ_name = "Lane following" if success_task == "lane_following" else "Avoidance"
-    lines = [f"**{title}** (mean [95% CI] across seeds; success rate in % of test episodes)", "",
-             f"| | {succ_name} | Full lap | | | | | |",
-             "|---|---|---|---|---|---|---|---|",
-             "| | Success rate | Lap complete % | Cum. Rw | Avg Dev. (m) | Instructions | Overridden % | Seeds |"]
+    lines = [f"**{title}** (mean [95% CI] across seeds; success rate in % of test episodes; collisions per "
+             "1,000 env steps in the full-lap-type task's test episodes and during its training)", "",
+             f"| | {succ_name} | Full lap | | | | | | | |",
+             "|---|---|---|---|---|---|---|---|---|---|",
+             "| | Success rate | Lap complete % | Cum. Rw | Avg Dev. (m) | Collisions /1k (test) | Collisions /1k (training) "
+             "| Instructions | Overridden % | Seeds |"]
     for m in methods:
         s = agg.get(success_task, {}).get(m)
         l = agg.get(lap_task, {}).get(m)
@@ -78,9 +87,10 @@ def results_table(agg, success_task: str, lap_task: str, title: str) -> str:
             for k in ("mean", "lo", "hi"):
                 ov[k] = ov[k] * 100 if ov[k] is not None else None
             row += [_fmt(l["lap_completion_pct"], pct=True), _fmt(l["cumulative_reward"]), _fmt(l["avg_deviation_m"], 2),
+                    _fmt(l.get("collisions_per_1k_steps", _NONE), 2), _fmt(l.get("train_collisions_per_1k_steps", _NONE), 2),
                     _fmt(l["instructions_spoken"], 0), _fmt(ov, 1, pct=True), str(len(l["seeds"]))]
         else:
-            row += ["–"] * 6
+            row += ["–"] * 8
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
@@ -136,10 +146,9 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 10) -> Path:
     import av
 
     path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp.mp4")
     h, w = frames[0].shape[:2]
     h2, w2 = h - h % 2, w - w % 2
-    with av.open(str(tmp), mode="w") as c:
+    with atomic_path(path) as tmp, av.open(str(tmp), mode="w") as c:
         s = c.add_stream("libx264", rate=fps)
         s.width, s.height, s.pix_fmt = w2, h2, "yuv420p"
         for f in frames:
@@ -147,28 +156,24 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 10) -> Path:
                 c.mux(pkt)
         for pkt in s.encode():
             c.mux(pkt)
-    os.replace(tmp, path)
     return path
 
 
 def render_videos(root: Path, out_dir: Path, task: str = "full_lap", max_steps: int = 600) -> list[Path]:
     """One test episode per method (first seed) rendered to mp4."""
-    from rl_eval.algos.ppo import PPOConfig, policy_fn
     from rl_eval.envs import make_env
-    from rl_eval.experiment import load_agent
+    from rl_eval.experiment import AGENT_DIR, load_agent
     from rl_eval.metrics import run_episode
 
     paths = []
     for d in sorted((Path(root) / task).glob("*")):
-        seeds = sorted(d.glob("seed*/agent.safetensors"))
+        seeds = sorted(p.parent for p in d.glob(f"seed*/{AGENT_DIR}/config.json"))
         if not seeds:
             continue
-        cfgd = json.loads((seeds[0].parent / "config.json").read_text())
-        ppo = PPOConfig(**{k: v for k, v in cfgd["experiment"]["ppo"].items()})
         env = make_env(task, render_mode="rgb_array", episode_s=max_steps / 10)
-        agent = load_agent(seeds[0], env.observation_space.shape[0], env.action_space.shape[0], ppo)
+        agent = load_agent(seeds[0])
         frames: list = []
-        run_episode(env, policy_fn(agent), seed=10_000, frames=frames)
+        run_episode(env, agent.policy(), seed=10_000, frames=frames)
         env.close()
         paths.append(write_video(frames, Path(out_dir) / f"{task}_{d.name}.mp4"))
     return paths
@@ -346,10 +351,182 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
     errors = [r for r in results if "error" in r]
     if errors:
         md += ["## Failed runs", ""] + [f"- {e['task']}/{e['method']}/seed{e['seed']}: {e['error']}" for e in errors]
-    (out / "summary.json").write_text(json.dumps(agg, indent=2))
+    write_json(out / "summary.json", agg)
     if stm_d:
-        (out / "steps_to_match.json").write_text(json.dumps(stm_d, indent=2))
-    tmp = out / "REPORT.md.tmp"
-    tmp.write_text("\n".join(md), encoding="utf-8")
-    os.replace(tmp, out / "REPORT.md")
+        write_json(out / "steps_to_match.json", stm_d)
+    return atomic_write_text(out / "REPORT.md", "\n".join(md))
+
+
+# ------------------------------------------------------------------------------------------------
+# Pooling finished comparisons (e.g. two seed sets of the same preset) into one table
+# ------------------------------------------------------------------------------------------------
+def pool_stats(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """Combine ``{mean, std, n}`` summaries of disjoint samples into the summary of their union.
+
+    Exactly what :func:`rl_eval.metrics.mean_ci` gives on the concatenated values (mean, sample standard
+    deviation, two-sided 95% t-interval): the pooled sum of squares is
+    ``sum((n_i - 1) s_i^2 + n_i (m_i - m)^2)``.
+    """
+    from rl_eval.metrics import t975
+
+    nan = float("nan")
+    ps = [p for p in parts if p and (p.get("n") or 0) > 0 and p.get("mean") is not None and math.isfinite(p["mean"])]
+    n = sum(int(p["n"]) for p in ps)
+    if n == 0:
+        return {"mean": nan, "lo": nan, "hi": nan, "n": 0, "std": nan}
+    m = sum(p["n"] * p["mean"] for p in ps) / n
+    if n < 2:
+        return {"mean": m, "lo": nan, "hi": nan, "n": n, "std": nan}
+    ss = 0.0
+    for p in ps:
+        sd = p.get("std")
+        within = (p["n"] - 1) * sd * sd if p["n"] > 1 and sd is not None and math.isfinite(sd) else 0.0
+        ss += within + p["n"] * (p["mean"] - m) ** 2
+    sd = math.sqrt(ss / (n - 1))
+    h = t975(n - 1) * sd / math.sqrt(n)
+    return {"mean": m, "lo": m - h, "hi": m + h, "n": n, "std": sd}
+
+
+def _nan_for_none(o: Any) -> Any:
+    if isinstance(o, dict):
+        return {k: _nan_for_none(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_nan_for_none(v) for v in o]
+    return float("nan") if o is None else o
+
+
+def _folder_summary(root: Path) -> tuple[dict, dict, str]:
+    """(aggregate, steps_to_match, source) of one comparison folder: from its runs, else its summary files."""
+    results = collect_results(root)
+    if results:
+        return aggregate(results), steps_to_match(results)[1], f"{len(results)} runs (result.json)"
+    sp = root / "summary.json"
+    if not sp.is_file():
+        raise ValueError(f"{root}: neither finished runs (*/*/seed*/result.json) nor a summary.json to pool")
+    agg = json.loads(sp.read_text(encoding="utf-8"))
+    mp = root / "steps_to_match.json"
+    stm = json.loads(mp.read_text(encoding="utf-8")) if mp.is_file() else {}
+    for task in agg.values():  # a strict summary.json has null where the report had NaN
+        for m, a in task.items():
+            for k, v in a.items():
+                if isinstance(v, dict):
+                    a[k] = _nan_for_none(v)
+    return agg, stm, "summary.json + steps_to_match.json (per-cell n, mean, std)"
+
+
+def pool_folders(roots: list[str | Path]) -> dict[str, Any]:
+    """Pool comparison folders that ran the same config on disjoint seeds.
+
+    Returns ``{"aggregate": {task: {method: {metric: {mean, lo, hi, n, std}}, "seeds": [...]}},
+    "steps_to_match": {"methods": {m: {"reached", "seeds"}}}, "sources": [...], "experiment": {...}}``.
+    Refuses folders whose settings differ (apart from name, methods, tasks, seeds) or whose seeds overlap.
+    """
+    roots = [Path(r) for r in roots]
+    if len(roots) < 2:
+        raise ValueError("pooling needs at least two folders")
+    exps, summaries, sources = [], [], []
+    for r in roots:
+        ep = r / "experiment.json"
+        if not ep.is_file():
+            raise ValueError(f"{r}: not a comparison folder (no experiment.json)")
+        exps.append(json.loads(ep.read_text(encoding="utf-8")))
+        agg, stm, how = _folder_summary(r)
+        summaries.append((agg, stm))
+        sources.append({"folder": str(r), "from": how, "name": exps[-1].get("name"),
+                        "cells": {t: {m: a["seeds"] for m, a in ms.items()} for t, ms in agg.items()}})
+    keep = ("methods", "tasks", "seeds", "save_video", "name")
+    base = {k: v for k, v in exps[0].items() if k not in keep}
+    for r, e in zip(roots[1:], exps[1:]):
+        diff = config_diff(base, {k: v for k, v in e.items() if k not in keep})
+        if diff:
+            raise ValueError(f"{roots[0]} and {r} ran different configurations, so their runs do not pool: "
+                             + "; ".join(diff[:8]))
+    pooled: dict[str, dict[str, dict[str, Any]]] = {}
+    cells = {(t, m) for agg, _ in summaries for t, ms in agg.items() for m in ms}
+    for t, m in sorted(cells):
+        parts = [(r, agg[t][m]) for r, (agg, _) in zip(roots, summaries) if m in agg.get(t, {})]
+        seen: dict[int, Path] = {}
+        for r, a in parts:
+            for s in a.get("seeds", []):
+                if s in seen:
+                    raise ValueError(f"{t}/{m}: seed {s} is in both {seen[s]} and {r}; pooled seeds must be disjoint")
+                seen[s] = r
+        metrics = sorted({k for _, a in parts for k, v in a.items() if isinstance(v, dict)})
+        cell: dict[str, Any] = {k: pool_stats([a.get(k) for _, a in parts]) for k in metrics}
+        cell["seeds"] = sorted(seen)
+        cell["steps_to_target_reached"] = sum(int(a.get("steps_to_target_reached") or 0) for _, a in parts)
+        pooled.setdefault(t, {})[m] = cell
+    reached: dict[str, dict[str, int]] = {}
+    for _, stm in summaries:
+        for m, v in (stm.get("methods") or {}).items():
+            c = reached.setdefault(m, {"reached": 0, "seeds": 0})
+            c["reached"] += int(v.get("reached") or 0)
+            c["seeds"] += int(v.get("seeds") or 0)
+    return {"aggregate": pooled, "steps_to_match": {"task": "full_lap", "target_pct": 90.0, "methods": reached,
+                                                     "note": "seeds whose learning curve reaches 90% of a lap, summed"},
+            "sources": sources, "experiment": base}
+
+
+def write_pooled_report(roots: list[str | Path], out: str | Path, command: str | None = None) -> Path:
+    """``summary.json`` (the report's shape), ``steps_to_match.json``, ``pooled_from.json`` and ``REPORT.md``."""
+    p = pool_folders(roots)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    agg = p["aggregate"]
+    write_json(out / "summary.json", agg)
+    write_json(out / "steps_to_match.json", p["steps_to_match"])
+    write_json(out / "pooled_from.json", {"command": command, "sources": p["sources"], "experiment": p["experiment"]})
+    seeds = sorted({s for ms in agg.values() for a in ms.values() for s in a["seeds"]})
+    e = p["experiment"]
+    md = [f"# Pooled RL comparison: {len(seeds)} seeds from {len(p['sources'])} folders", ""]
+    if command:
+        md += ["```bash", command, "```", ""]
+    md += ["Same statistics as each folder's REPORT.md (`rl_eval.report`: mean across seeds and a two-sided 95% "
+           "t-interval), computed for the union of the folders' seeds: from the runs' result.json where a folder "
+           "has them, else from each table cell's n, mean and standard deviation in the folder's summary.json, "
+           "which gives the same numbers. The folders ran the same configuration apart from their seeds "
+           "(checked).", "",
+           "| folder | pooled from | cells (task / method: seeds) |", "|---|---|---|"]
+    for s in p["sources"]:
+        cells = "; ".join(f"{t}/{m}: {_seed_ranges(v)}" for t, ms in s["cells"].items() for m, v in ms.items())
+        md.append(f"| `{s['folder']}` | {s['from']} | {cells} |")
+    md += ["", f"Budget {e.get('total_timesteps')} env steps per run, {e.get('eval_episodes')} test episodes per "
+           f"lane-following run, {e.get('lap_eval_episodes') or e.get('eval_episodes')} per lap run; coach from epoch "
+           f"{e.get('coach', {}).get('start_epoch')}; rollout {e.get('ppo', {}).get('num_steps')} steps/epoch.", ""]
+    if "lane_following" in agg or "full_lap" in agg:
+        md += [results_table(agg, "lane_following", "full_lap", "Table 2 — tasks without other vehicles, pooled"), ""]
+    if "avoidance" in agg:
+        md += [results_table(agg, "avoidance", "avoidance", "Table 3 — tasks with other vehicles, pooled"), ""]
+    md += ["## Targets", ""] + gain_summary(agg) + [""]
+    fl, lf, reached = agg.get("full_lap", {}), agg.get("lane_following", {}), p["steps_to_match"]["methods"]
+    base = fl.get("dyna_ppo")
+    md += ["## The README's table", "",
+           "| | Lane following success % | Full lap completion % [95% CI] | vs DynaPPO | seeds whose learning curve "
+           "reaches 90% of a lap |", "|---|---|---|---|---|"]
+    for m in union(list(fl), list(lf)):
+        ratio = ""
+        if base and m != "dyna_ppo" and m in fl:
+            b, x = base["lap_completion_pct"], fl[m]["lap_completion_pct"]
+            sep = math.isfinite(x["lo"]) and math.isfinite(b["hi"]) and x["lo"] > b["hi"]
+            ratio = f"{x['mean'] / b['mean']:.2f}x" if b["mean"] else "–"
+            ratio = f"**{ratio}**" if sep else ratio
+        r = reached.get(m)
+        share = f"{r['reached']}/{r['seeds']}" if r else "–"
+        md.append(f"| {_label(m)} | {_fmt(lf[m]['success_rate'], 0, pct=True) if m in lf else '–'} "
+                  f"| {_fmt(fl[m]['lap_completion_pct'], pct=True) if m in fl else '–'} | {ratio} | {share} |")
+    md += ["", "Bold: the 95% intervals do not overlap the baseline's. Learning curves and the budget tables are "
+           "per folder (each folder's REPORT.md): a summary.json does not hold the curves.", ""]
+    atomic_write_bytes(out / "REPORT.md", "\n".join(md).encode("utf-8"))
     return out / "REPORT.md"
+
+
+def _seed_ranges(seeds: list[int]) -> str:
+    seeds = sorted(seeds)
+    out, i = [], 0
+    while i < len(seeds):
+        j = i
+        while j + 1 < len(seeds) and seeds[j + 1] == seeds[j] + 1:
+            j += 1
+        out.append(str(seeds[i]) if i == j else f"{seeds[i]}-{seeds[j]}")
+        i = j + 1
+    return ", ".join(out)

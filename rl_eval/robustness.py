@@ -11,7 +11,8 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from rl_eval.experiment import ExperimentConfig, run_experiment
+from rl_eval.config import ExperimentConfig
+from rl_eval.experiment import run_experiment
 from rl_eval.metrics import mean_ci
 
 

@@ -32,17 +32,19 @@ def _default_voice() -> str:
 
 
 class VoiceTranscriptCache:
-    def __init__(self, voice: str = "default", stt_engine: str = "whisper", cache_dir: str | os.PathLike | None = None,
+    def __init__(self, voice: str = "default", stt_engine: str = "faster-whisper", cache_dir: str | os.PathLike | None = None,
                  pad_s: float = 0.5, bias: bool = True) -> None:
         if pad_s < 0:
             raise ValueError(f"VoiceTranscriptCache: pad_s must be >= 0, got {pad_s}")
         self.voice = _default_voice() if voice in ("default", "", None) else voice
-        self.engine = "faster-whisper" if stt_engine in ("whisper", "faster-whisper") else stt_engine
+        if stt_engine not in ("whisper-short", "faster-whisper", "vosk"):
+            raise ValueError(f"VoiceTranscriptCache: unknown STT engine {stt_engine!r}; expected whisper-short, faster-whisper or vosk")
+        self.engine = stt_engine
         self.pad_s = float(pad_s)
         self.bias = bool(bias) and self.engine == "faster-whisper"  # the prompt is Whisper's; Vosk has none
         self.dir = Path(cache_dir) if cache_dir else DEFAULT_CACHE
         front = f"pad{self.pad_s:g}" + ("+prompt" if self.bias else "")
-        if self.engine == "front-end":  # keyed by every option that changes what it hears
+        if self.engine == "whisper-short":  # keyed by every option that changes what it hears
             from corpus.frontend import COMMAND_OPTIONS
 
             front += "+" + COMMAND_OPTIONS.key("+")
@@ -71,7 +73,7 @@ class VoiceTranscriptCache:
         from corpus.stt import load_transcriber
         from corpus.tts import synthesize
 
-        if self.engine == "front-end":
+        if self.engine == "whisper-short":
             from corpus.frontend import load_front_end
 
             stt = load_front_end()
@@ -83,14 +85,14 @@ class VoiceTranscriptCache:
         for uid, text in todo:
             try:
                 audio = np.concatenate([silence, synthesize(text, voice=self.voice), silence])
-                if self.engine == "front-end":
+                if self.engine == "whisper-short":
                     heard = stt.hear(audio)
                     hyp, readings = heard.text, [h.to_dict() for h in heard.hypotheses]
                 else:
                     hyp, readings = " ".join(s.text.strip() for s in stt.transcribe(audio)).strip(), None
             except Exception as e:  # one bad utterance: record it as heard-nothing, keep going
                 log.warning("voice channel: %s (%r) failed: %s", uid, text, e)
-                hyp, readings = "", ([] if self.engine == "front-end" else None)
+                hyp, readings = "", ([] if self.engine == "whisper-short" else None)
             self._data[uid] = {"text": text, "transcript": hyp}
             if readings is not None:
                 self._data[uid]["hypotheses"] = readings
@@ -102,7 +104,7 @@ class VoiceTranscriptCache:
     @property
     def has_readings(self) -> bool:
         """Whether the engine keeps n-best readings (the command front end), not one transcript."""
-        return self.engine == "front-end"
+        return self.engine == "whisper-short"
 
     def heard(self, uid: str, text: str):
         """The front end's readings of one utterance, as a :class:`~nli_taxonomy.heard.Heard`."""
@@ -110,7 +112,7 @@ class VoiceTranscriptCache:
 
         self.get(uid, text)  # raises KeyError when not computed
         hyps = tuple(Hypothesis(h["text"], h["logprob"]) for h in self._data[uid].get("hypotheses", []))
-        return Heard(hyps, engine="front-end")
+        return Heard(hyps, engine="whisper-short")
 
     def get(self, uid: str, text: str) -> str:
         rec = self._data.get(uid)

@@ -1,76 +1,164 @@
-"""A gymnasium wrapper that applies voice instructions from a :class:`CommandChannel` to an env.
+"""One gymnasium wrapper that applies instructions from any source to an env.
 
-Each step it drains the channel (so each instruction is applied exactly once, stamped with
-``applied_step``), then:
+The sources (the simulated coach, ``nli live``'s microphone, keyboard shortcuts) put
+:class:`~rl_eval.commands.TimedInstruction` items into an :class:`~rl_eval.commands.InstructionQueue`;
+:class:`InstructionWrapper` drains it once per step, so every instruction is applied exactly once,
+in arrival order, stamped with ``applied`` and its ``applied_step``. Then, by the taxonomy's rule:
 
-* an :class:`ActionOverride` replaces the agent's action by ``a_h = override.apply(action)`` for
-  ``duration_s`` (t_d) seconds: ``info["overridden"] = True``, ``info["executed_action"] = a_h``;
-* a :class:`VoiceReward` is reported as ``info["voice_rewards"] = [(r_h, g)]``: it refers to the
-  state ``g`` steps back (Algorithm 1's latency compensation): the *measured* latency
-  ``g = round((stamps["applied"] - stamps["speech_end"]) * fps)`` when the instruction carries a
-  ``speech_end`` stamp (the live speech path), else the preset ``g = round(lat_s * fps)``. Our Dyna-PPO
-  relabels with it; for agents that cannot look back (stable-baselines3) set
-  ``add_voice_reward=True`` to add ``voice_scale * r_h`` to the current reward instead.
+* an :class:`~nli_taxonomy.instruction.ActionOverride` replaces the agent's action by
+  ``a_h = override.human_action(action)`` for its ``duration_s`` (t_d); a newer override replaces a
+  running one, and a compound's later commands (``Instruction.then``) follow in order;
+* a :class:`~nli_taxonomy.instruction.VoiceReward` r_h is meant for the state the coach reacted to,
+  ``g`` steps back (Algorithm 1's latency compensation): ``g = round(lat * fps)`` with the *measured*
+  ``lat`` (``applied - speech_end``) when the instruction is stamped (speech), else the preset
+  ``lat_s``; never before the episode start.
 
-An optional :class:`~rl_eval.coach.SimulatedCoach` is ticked after every step. Every overridden
-transition is kept in ``override_log`` (see :func:`save_override_log`) as demonstration data.
-Works with stable-baselines3 (it only needs the gymnasium API).
+What happened is reported as one typed :class:`~rl_eval.coach_step.CoachStep` in
+``info[CoachStep.KEY]``; Dyna-PPO relabels from it. Agents that cannot look back (stable-baselines3)
+use ``reward_mode="immediate"``, which also adds ``voice_scale * r_h`` to the step's reward.
+Instructions still queued at a reset were said during the episode that ended: the simulated coach's
+are dropped and counted in ``expired`` (``at_reset="drop"``: they were about that episode); a person's
+are kept for the new one (``at_reset="keep"``, ``nli live``: nothing a user said is lost). Anything queued
+before the first reset is kept either way. An optional :class:`~rl_eval.coach.SimulatedCoach` is ticked after every step;
+with ``log_overrides`` every overridden transition is kept as demonstration data
+(:func:`save_override_log`).
 """
 
 from __future__ import annotations
 
-from typing import Any
+import logging
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Callable
 
 import gymnasium as gym
 import numpy as np
 
+from nli_taxonomy.atomic import atomic_write_bytes
 from nli_taxonomy.instruction import ActionOverride, VoiceReward
-from rl_eval.commands import CommandChannel, TimedInstruction
+from rl_eval.coach_step import CoachStep, VoiceRewardEvent
+from rl_eval.commands import InstructionQueue, TimedInstruction
+
+log = logging.getLogger("rl_eval")
+
+REWARD_MODES = ("info", "immediate")
+AT_RESET = ("drop", "keep")
 
 
-class VoiceInstructionWrapper(gym.Wrapper):
-    def __init__(self, env: gym.Env, channel: CommandChannel | None = None, coach=None, lat_s: float = 0.5,
-                 add_voice_reward: bool = False, voice_scale: float = 1.0 / 30.0, log_overrides: bool = True) -> None:
+def env_fps(env: gym.Env) -> float:
+    """Control steps per second: highway-env's ``policy_frequency``, else the task's, else ``render_fps``."""
+    base = env.unwrapped
+    cfg = getattr(base, "config", None)
+    if isinstance(cfg, dict) and cfg.get("policy_frequency"):
+        return float(cfg["policy_frequency"])
+    task = getattr(base, "task", None)
+    if getattr(task, "policy_hz", None):
+        return float(task.policy_hz)
+    return float(env.metadata.get("render_fps") or 10)
+
+
+@dataclass(frozen=True)
+class OverrideTransition:
+    """One voice-overridden transition: a row of the demonstrations dataset."""
+
+    episode: int
+    step: int
+    obs: list[float]
+    agent_action: list[float]
+    """what the policy sampled"""
+    action: list[float]
+    """a_h as learned: commanded components replaced, the rest the raw sample"""
+    env_action: list[float]
+    """a_h clipped: what the car did"""
+    reward: float
+    next_obs: list[float]
+    terminated: bool
+    subtype: str
+    text: str
+    confidence: float
+
+
+@dataclass
+class _RunningOverride:
+    item: TimedInstruction
+    command: ActionOverride
+    until_step: int
+    """episode step at which it stops"""
+    then: tuple[ActionOverride, ...]
+    """a compound's later commands, each started when the one before it has run out"""
+
+
+class InstructionWrapper(gym.Wrapper):
+    """Apply voice overrides and voice rewards from ``queue`` (see the module docstring).
+
+    Args:
+        env: an environment with the paper's ``[steer, throttle, brake]`` action.
+        queue: where the sources put instructions (a new one when omitted).
+        coach: a :class:`~rl_eval.coach.SimulatedCoach` to tick after every step.
+        lat_s: the preset latency for instructions without a ``speech_end`` stamp.
+        reward_mode: ``"info"`` (report r_h in the record only) or ``"immediate"`` (also add it now).
+        voice_scale: r_h -> reward units for ``"immediate"``.
+        log_overrides: keep every overridden transition in ``override_log``.
+        on_applied: called with each item as it lands (the live log).
+        at_reset: what happens to instructions still queued at a reset: ``"drop"`` or ``"keep"``.
+        on_expired: called with each item dropped at a reset.
+    """
+
+    def __init__(self, env: gym.Env, queue: InstructionQueue | None = None, *, coach=None, lat_s: float = 0.5,
+                 reward_mode: str = "info", voice_scale: float = 1.0, log_overrides: bool = False, at_reset: str = "drop",
+                 on_applied: Callable[[TimedInstruction], None] | None = None,
+                 on_expired: Callable[[TimedInstruction], None] | None = None) -> None:
         super().__init__(env)
-        self.channel = channel if channel is not None else CommandChannel()
+        if reward_mode not in REWARD_MODES:
+            raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
+        if at_reset not in AT_RESET:
+            raise ValueError(f"at_reset must be one of {AT_RESET}, got {at_reset!r}")
+        if not lat_s >= 0:
+            raise ValueError(f"lat_s must be >= 0 seconds, got {lat_s}")
+        self.queue = queue if queue is not None else InstructionQueue()
         self.coach = coach
         self.lat_s = float(lat_s)
-        self.add_voice_reward = add_voice_reward
-        self.voice_scale = voice_scale
+        self.reward_mode = reward_mode
+        self.voice_scale = float(voice_scale)
         self.log_overrides = log_overrides
-        self.hz = int(getattr(env.unwrapped, "task").policy_hz) if hasattr(env.unwrapped, "task") else int(env.metadata.get("render_fps", 10))
+        self.at_reset = at_reset
+        self.on_applied = on_applied
+        self.on_expired = on_expired
+        self.fps = env_fps(env)
         self.t = 0
+        """step within the current episode"""
         self.episode = -1
-        self.global_step = 0
-        self._override: ActionOverride | None = None
-        self._override_ins: TimedInstruction | None = None
-        self._override_then: list[ActionOverride] = []
-        self._override_until = -1
+        self.total_steps = 0
+        self.overridden_steps = 0
         self.applied: list[TimedInstruction] = []
         self.expired = 0
-        self.override_log: list[dict[str, Any]] = []
-        self.overridden_steps = 0
+        self.duplicates = 0
+        self.override_log: list[OverrideTransition] = []
+        self._seen: set[int] = set()
+        self._running: _RunningOverride | None = None
         self._last_obs = None
 
-    @property
-    def g_steps(self) -> int:
-        """g = lat * fps: how many steps back a voice reward is applied."""
-        return int(round(self.lat_s * self.hz))
+    # ---- t_d and g in control steps ------------------------------------------------------------
+    def steps_for(self, cmd: ActionOverride) -> int:
+        """t_d in control steps (at least one)."""
+        return max(int(round(cmd.duration_s * self.fps)), 1)
 
-    def g_for(self, ti: TimedInstruction) -> int:
-        """g for one instruction: its measured speech_end -> applied latency x fps, else the preset."""
-        st = ti.stamps
-        if "speech_end" in st and "applied" in st:
-            return max(int(round((st["applied"] - st["speech_end"]) * self.hz)), 0)
-        return self.g_steps
+    def steps_back(self, item: TimedInstruction) -> tuple[int, float | None]:
+        """g for one instruction and the measured latency behind it (``None``: the preset ``lat_s``)."""
+        st = item.stamps
+        lat = max(st["applied"] - st["speech_end"], 0.0) if "speech_end" in st and "applied" in st else None
+        g = int(round((self.lat_s if lat is None else lat) * self.fps))
+        return min(g, self.t), lat  # the state it refers to is in this episode
 
+    # ---- gymnasium API ---------------------------------------------------------------------
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        stale = self.channel.drain()  # what was said about the last episode stays there
-        self.expired += len(stale)
-        self._override = None
-        self._override_then = []
-        self._override_until = -1
+        if self.at_reset == "drop" and self.episode >= 0:  # what was said about the last episode stays there
+            for item in self.queue.drain():
+                self.expired += 1
+                if self.on_expired is not None:
+                    self.on_expired(item)
+        self._running = None  # an override never carries over into a new episode
         self.t = 0
         self.episode += 1
         if self.coach is not None:
@@ -79,96 +167,110 @@ class VoiceInstructionWrapper(gym.Wrapper):
         return obs, info
 
     def step(self, action):
-        voice_rewards = []
-        for ti in self.channel.drain():
-            ti.applied_step = self.t
-            ti.stamp("applied")
-            self.applied.append(ti)
-            cmd = ti.instruction.command
-            if isinstance(cmd, ActionOverride):
-                self._override = cmd
-                self._override_ins = ti
-                self._override_until = self.t + max(int(round(cmd.duration_s * self.hz)), 1)
-                self._override_then = list(ti.instruction.then)  # a compound's later commands, in order
-            elif isinstance(cmd, VoiceReward):
-                voice_rewards.append((float(cmd.reward), min(self.g_for(ti), self.t)))
+        rewards = [e for e in (self._land(item) for item in self.queue.drain()) if e is not None]
         agent_action = np.asarray(action, dtype=np.float64).reshape(-1)
-        if self._override is not None and self.t >= self._override_until and self._override_then:
-            self._override = self._override_then.pop(0)  # "go straight, then turn right": the turn now
-            self._override_until = self.t + max(int(round(self._override.duration_s * self.hz)), 1)
-        overridden = self._override is not None and self.t < self._override_until
-        if overridden:
-            executed = override_action(self._override, agent_action, self.action_space.low, self.action_space.high)
+        run = self._running
+        if run is not None and self.t >= run.until_step:
+            # "go straight, then turn right": the turn now; otherwise the override has run its t_d
+            self._running = run = (_RunningOverride(run.item, run.then[0], self.t + self.steps_for(run.then[0]), run.then[1:])
+                                   if run.then else None)
+        if run is not None:
+            a_h = run.command.human_action(agent_action).astype(np.float32)
+            executed = a_h
+            self.overridden_steps += 1
         else:
-            executed = action
+            a_h, executed = None, action
         obs, reward, terminated, truncated, info = self.env.step(executed)
         info = dict(info)
-        info["overridden"] = bool(overridden)
-        if overridden:
-            info["executed_action"] = executed
-            self.overridden_steps += 1
-            if self.log_overrides:
-                ins = self._override_ins.instruction
-                self.override_log.append(
-                    {
-                        "episode": self.episode, "step": self.t, "obs": np.asarray(self._last_obs, dtype=np.float32).tolist(),
-                        "agent_action": agent_action.astype(np.float32).tolist(), "action": executed.tolist(),
-                        "env_action": np.clip(executed, self.action_space.low, self.action_space.high).tolist(),
-                        "reward": float(reward), "next_obs": np.asarray(obs, dtype=np.float32).tolist(),
-                        "terminated": bool(terminated), "subtype": ins.subtype or "", "text": ins.text,
-                        "confidence": float(ins.confidence),
-                    }
-                )
-        info["voice_rewards"] = voice_rewards
-        if self.add_voice_reward and voice_rewards:
-            reward = float(reward) + self.voice_scale * sum(r for r, _ in voice_rewards)
+        info[CoachStep.KEY] = CoachStep(
+            overridden=run is not None, human_action=a_h,
+            override_subtype=run.item.instruction.subtype if run is not None else None, voice_rewards=tuple(rewards),
+        )
+        if run is not None and self.log_overrides:
+            self._log(run, agent_action, a_h, float(reward), obs, bool(terminated))
+        if rewards and self.reward_mode == "immediate":
+            reward = float(reward) + self.voice_scale * sum(e.reward for e in rewards)
         if self.coach is not None:
             self.coach.tick(self.env.unwrapped, info, agent_action, self.t)
         self.t += 1
-        self.global_step += 1
+        self.total_steps += 1
         self._last_obs = obs
         return obs, reward, terminated, truncated, info
 
+    # ---- internals -------------------------------------------------------------------------
+    def _land(self, item: TimedInstruction) -> VoiceRewardEvent | None:
+        if id(item) in self._seen or item.applied_step is not None:
+            self.duplicates += 1
+            log.error("instruction %r delivered twice; ignored the second time", item.instruction.text)
+            return None
+        self._seen.add(id(item))
+        item.stamp("applied")
+        item.applied_step = self.total_steps
+        self.applied.append(item)
+        cmd = item.instruction.command
+        event = None
+        if isinstance(cmd, ActionOverride):
+            self._running = _RunningOverride(item, cmd, self.t + self.steps_for(cmd), tuple(item.instruction.then))
+        elif isinstance(cmd, VoiceReward):
+            g, lat = self.steps_back(item)
+            event = VoiceRewardEvent(reward=float(cmd.reward), steps_back=g, latency_s=lat, text=item.instruction.text)
+        if self.on_applied is not None:
+            self.on_applied(item)
+        return event
 
-def override_action(cmd: ActionOverride, agent_action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """a_h: the agent's action with the commanded components replaced (what the agent learns from).
+    def _log(self, run: _RunningOverride, agent_action: np.ndarray, a_h: np.ndarray, reward: float, obs,
+             terminated: bool) -> None:
+        ins = run.item.instruction
+        self.override_log.append(OverrideTransition(
+            episode=self.episode, step=self.t, obs=np.asarray(self._last_obs, dtype=np.float32).ravel().tolist(),
+            agent_action=agent_action.astype(np.float32).tolist(), action=a_h.tolist(),
+            env_action=np.clip(a_h, self.action_space.low, self.action_space.high).tolist(), reward=reward,
+            next_obs=np.asarray(obs, dtype=np.float32).ravel().tolist(), terminated=terminated,
+            subtype=ins.subtype or "", text=ins.text, confidence=float(ins.confidence),
+        ))
 
-    The env clips it to exactly ``cmd.apply(clip(agent_action))``. Uncommanded components keep the
-    agent's raw (unclipped) sample: replacing them by their clipped values would teach the Gaussian
-    policy to put its mean on the box edge (brake = 0 exactly), which slowly makes it brake.
+
+class SafetyMonitor(gym.Wrapper):
+    """Counts collisions and steps while an agent trains, for collisions per 1,000 steps (issue 15).
+
+    A collision is counted once per episode, when the env's ``info["crashed"]`` first turns true.
     """
-    raw = np.asarray(agent_action, dtype=np.float64).reshape(3)
-    clipped = np.clip(raw, low, high)
-    a = raw.copy()
-    if cmd.steer is not None:
-        a[0] = cmd.steer
-    if cmd.throttle_delta is not None:
-        a[1] = np.clip(clipped[1] + cmd.throttle_delta, low[1], high[1])
-    if cmd.brake is not None:
-        a[2] = cmd.brake
-        if cmd.brake > 0:
-            a[1] = min(raw[1], 0.0)
-    return a.astype(np.float32)
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.steps = 0
+        self.collisions = 0
+        self._crashed = False
+
+    def reset(self, **kwargs):
+        self._crashed = False
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.steps += 1
+        if info.get("crashed") and not self._crashed:
+            self.collisions += 1
+        self._crashed = self._crashed or bool(info.get("crashed"))
+        return obs, reward, terminated, truncated, info
+
+    @property
+    def collisions_per_1k_steps(self) -> float:
+        return 1000.0 * self.collisions / self.steps if self.steps else 0.0
 
 
-def save_override_log(rows: list[dict[str, Any]], path) -> None:
+def save_override_log(rows: list[OverrideTransition], path: str | Path) -> Path:
     """Write voice-overridden transitions as a Parquet file (a demonstrations dataset).
 
-    Columns: ``obs``, ``agent_action`` (what the policy sampled), ``action`` (a_h as learned: commanded
-    components replaced, the rest the raw sample), ``env_action`` (a_h clipped: what the car did),
-    ``reward``, ``next_obs``, ``terminated``, and the instruction's ``subtype``/``text``/``confidence``.
-    Load with ``datasets.load_dataset("parquet", data_files=path)``.
+    One column per :class:`OverrideTransition` field. Load with
+    ``datasets.load_dataset("parquet", data_files=path)``.
     """
-    import os
-    from pathlib import Path
-
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cols = ["episode", "step", "obs", "agent_action", "action", "env_action", "reward", "next_obs", "terminated", "subtype", "text", "confidence"]
-    table = pa.table({c: [r[c] for r in rows] for c in cols}) if rows else pa.table({c: [] for c in cols})
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    cols = [f.name for f in fields(OverrideTransition)]
+    dicts = [asdict(r) for r in rows]
+    table = pa.table({c: [d[c] for d in dicts] for c in cols})
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    return atomic_write_bytes(path, sink.getvalue().to_pybytes())

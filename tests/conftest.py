@@ -1,8 +1,110 @@
-"""Fixtures shared by several test files."""
+"""Fixtures shared by several test files, and the CI gate on skipped tests.
+
+Under CI (the environment variable ``CI`` set to a true value: ``CI=true``, as CI services set it), a
+skipped test fails the session: every dependency the suite uses is installed by ``make install`` (the
+Python packages, dev extras included, and the Debian packages), so a skip there means a broken install,
+and a green run that quietly skipped the integration tests would hide it. The skipped tests and their
+reasons are listed at the end of the run. Deselected tests (``-m "not integration"``) and xfails are not
+skips. Outside CI a skip is reported as usual and does not change the exit status.
+"""
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import pytest
+
+
+def ci_enabled(environ=None) -> bool:
+    """``CI`` set to a true value (``true``, ``1``, ``yes``...; not empty, ``0``, ``false``, ``no``, ``off``)."""
+    v = (os.environ if environ is None else environ).get("CI", "")
+    return v.strip().lower() not in ("", "0", "false", "no", "off")
+
+
+class SkipGate:
+    """Collects every skip (of a test, or of a whole module at collection) and fails the session under CI."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.skips: list[tuple[str, str]] = []
+
+    @staticmethod
+    def _reason(report) -> str:
+        lr = report.longrepr
+        if isinstance(lr, tuple) and len(lr) == 3:  # (path, lineno, "Skipped: why")
+            msg = str(lr[2])
+            return msg[len("Skipped: "):] if msg.startswith("Skipped: ") else msg
+        return str(lr)
+
+    def _record(self, report) -> None:
+        if report.skipped and not hasattr(report, "wasxfail"):
+            where = report.nodeid or str(getattr(report, "fspath", "?"))
+            self.skips.append((where, self._reason(report)))
+
+    def pytest_runtest_logreport(self, report) -> None:
+        self._record(report)
+
+    def pytest_collectreport(self, report) -> None:
+        self._record(report)
+
+    @pytest.hookimpl(trylast=True)
+    def pytest_sessionfinish(self, session, exitstatus) -> None:
+        if self.enabled and self.skips and session.exitstatus in (pytest.ExitCode.OK, pytest.ExitCode.NO_TESTS_COLLECTED):
+            session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+    def pytest_terminal_summary(self, terminalreporter) -> None:
+        if not (self.enabled and self.skips):
+            return
+        tr = terminalreporter
+        tr.section(f"CI: {len(self.skips)} skipped test(s) fail this run", sep="=", red=True, bold=True)
+        tr.line("CI is set: every dependency is installed by `make install`, so a skip means a broken install.")
+        for nodeid, reason in self.skips:
+            tr.line(f"SKIPPED {nodeid}: {reason}", red=True)
+
+
+def pytest_configure(config) -> None:
+    config.pluginmanager.register(SkipGate(ci_enabled()), "nli-ci-skip-gate")
+
+
+# --------------------------------------------------------------------------- installed tools and entry points
+@pytest.fixture(scope="session")
+def espeak_ng() -> str:
+    """The Debian espeak-ng binary (the default TTS voice, ``espeak:``). `make sysdeps` installs it, so a
+    machine without it is a broken install: the test fails, it does not skip."""
+    import shutil
+
+    path = shutil.which("espeak-ng")
+    if path is None:
+        pytest.fail("the Debian package espeak-ng is not installed (no espeak-ng on PATH): run `make sysdeps` "
+                    "(apt-get install espeak-ng)", pytrace=False)
+    return path
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def nli_console_script() -> tuple[str, str]:
+    """``(module, function)`` of the ``nli`` console script as pyproject.toml declares it (what `make install`
+    installs): the tests follow the root CLI wherever it lives (``nli_coach.cli`` today)."""
+    import tomllib
+
+    spec = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))["project"]["scripts"]["nli"]
+    module, _, func = spec.partition(":")
+    return module.strip(), func.strip()
+
+
+def nli_cli_app():
+    """The Typer app behind the ``nli`` console script (the ``app`` of the script's module)."""
+    from importlib import import_module
+
+    return import_module(nli_console_script()[0]).app
+
+
+@pytest.fixture(scope="session")
+def nli_app():
+    """The ``nli`` Typer app (see :func:`nli_cli_app`)."""
+    return nli_cli_app()
 
 
 @pytest.fixture(scope="session")

@@ -33,7 +33,7 @@ def _free_port() -> int:
 
 @pytest.fixture()
 def server(tmp_path):
-    uvicorn = pytest.importorskip("uvicorn")
+    import uvicorn
     ds = make_fixture_dataset(tmp_path / "data", n_sessions=1, per_session=4)
     utts = load_utterances(ds)
     store = AnnotationStore(utts.default_db_path())
@@ -53,10 +53,13 @@ def server(tmp_path):
 
 @pytest.fixture()
 def driver(tmp_path):
-    webdriver = pytest.importorskip("selenium.webdriver")
-    if not (os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)):
-        pytest.skip("needs Debian chromium and chromium-driver (apt-get install chromium chromium-driver)")
+    from selenium import webdriver  # dev extra, installed by `make install`
     from selenium.webdriver.chrome.service import Service
+
+    missing = [p for p in (CHROMIUM, CHROMEDRIVER) if not os.path.exists(p)]
+    if missing:  # `make sysdeps` installs both: a machine without them is a broken install, not a skip
+        pytest.fail(f"Debian chromium / chromium-driver missing ({', '.join(missing)}): run `make sysdeps` "
+                    "(apt-get install chromium chromium-driver)", pytrace=False)
 
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
@@ -123,6 +126,20 @@ def test_label_play_reload_second_annotator(server, driver, tmp_path):
     _wait(lambda: d.execute_script("return document.body.dataset.ready === '1'"), what="app ready")
     first = session.utterances.items[0].item_id
     assert d.find_element(By.ID, "item-id").text == first
+
+    # the page offers exactly the taxonomy's subtypes, grouped by type, in file order, each with its key
+    tax = session.taxonomy
+    drawn = d.execute_script(
+        "return [...document.querySelectorAll('#labels .label-group')].map(g => ({"
+        " name: g.querySelector('.group-name').textContent,"
+        " buttons: [...g.querySelectorAll('.label-btn')].map(b => [b.dataset.label, b.querySelector('kbd').textContent,"
+        " b.querySelector('span').textContent])}))")
+    assert [g["name"] for g in drawn] == [t.name for t in tax.types]
+    assert [b for g in drawn for b in g["buttons"]] == [[s.id, keys[s.id], s.name] for t in tax.types for s in t.subtypes]
+    orders = d.execute_script("return [...document.querySelectorAll('#order option')].map(o => o.value)")
+    from annotation.session import Order
+
+    assert orders == [o.value for o in Order]
 
     # play the audio slice: the element really plays (currentTime advances)
     d.find_element(By.ID, "play").click()

@@ -13,7 +13,7 @@ from annotation.shortcuts import label_shortcuts
 from annotation.store import AnnotationStore, Suggestion
 from annotation.synthetic import make_fixture_dataset
 from nli_taxonomy import load_taxonomy
-from nli_taxonomy.cli import app
+from nli_coach.cli import app
 
 runner = CliRunner()
 

@@ -5,17 +5,14 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
+from typer.testing import CliRunner
 
-torch = pytest.importorskip("torch")
-
-from typer.testing import CliRunner  # noqa: E402
-
-from annotation.agreement import agreement_report  # noqa: E402
-from annotation.dataset import load_utterances  # noqa: E402
-from annotation.store import AnnotationStore  # noqa: E402
-from annotation.suggest import InterpreterSuggester, SuggestionService  # noqa: E402
-from nli_taxonomy import load_taxonomy  # noqa: E402
-from nli_taxonomy.cli import app  # noqa: E402
+from annotation.agreement import agreement_report
+from annotation.dataset import load_utterances
+from annotation.store import AnnotationStore
+from annotation.suggest import InterpreterSuggester, SuggestionService
+from nli_taxonomy import load_taxonomy
 
 TAX = load_taxonomy()
 
@@ -45,9 +42,9 @@ def texts_dataset(tmp_path, tiny_model):
     return f
 
 
-def test_tui_accepts_the_models_suggestion_and_records_it(tiny_model, texts_dataset):
+def test_tui_accepts_the_models_suggestion_and_records_it(nli_app, tiny_model, texts_dataset):
     model_dir, ex = tiny_model
-    r = CliRunner().invoke(app, ["annotate", str(texts_dataset), "--tui", "--model", str(model_dir), "--annotator", "ana"],
+    r = CliRunner().invoke(nli_app, ["annotate", str(texts_dataset), "--tui", "--model", str(model_dir), "--annotator", "ana"],
                            input="a\n" * 5 + "q\n")
     assert r.exit_code == 0, r.output
     assert "model: ready" in r.output and "model: " in r.output
@@ -77,16 +74,14 @@ def test_suggestions_are_cached_per_text(tiny_model, texts_dataset):
     assert edited is not None and ("t0", "um okay so") in store.get_suggestions(svc.model.name)
 
 
-def test_missing_model_dir_is_a_clear_cli_error(texts_dataset, tmp_path):
-    r = CliRunner().invoke(app, ["annotate", str(texts_dataset), "--tui", "--model", str(tmp_path / "nope"), "--annotator", "a"])
+def test_missing_model_dir_is_a_clear_cli_error(nli_app, texts_dataset, tmp_path):
+    r = CliRunner().invoke(nli_app, ["annotate", str(texts_dataset), "--tui", "--model", str(tmp_path / "nope"), "--annotator", "a"])
     assert r.exit_code == 2 and "no such folder" in r.output
 
 
 @pytest.mark.integration
 def test_shipped_model_suggests(texts_dataset):
-    try:
-        sug = InterpreterSuggester(None)
-    except Exception as e:  # the shipped model is trained by `nli train`; absent on a fresh tree
-        pytest.skip(f"shipped model not available: {e}")
+    sug = InterpreterSuggester(None)  # the shipped model (nli_taxonomy/models/default) is part of the package
     out = sug.suggest(["take a left", "great job"])
     assert [s.label for s in out] == ["turn_left", "great"]
+    assert all(0.5 < s.confidence <= 1.0 for s in out) and sug.name.startswith("interpreter:")

@@ -24,7 +24,7 @@ def _free_port() -> int:
 
 def _start(dataset, port):
     env = dict(os.environ, HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")
-    p = subprocess.Popen([sys.executable, "-m", "nli_taxonomy.cli", "annotate", str(dataset), "--port", str(port), "--no-model"],
+    p = subprocess.Popen([sys.executable, "-m", "nli_coach", "annotate", str(dataset), "--port", str(port), "--no-model"],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
     deadline = time.time() + 60
     while time.time() < deadline:
@@ -80,7 +80,7 @@ def test_kill_9_and_restart_resumes_each_annotator(tmp_path):
 
 def test_public_bind_is_refused_before_anything_starts(tmp_path):
     ds = make_fixture_dataset(tmp_path / "d", n_sessions=1, per_session=2)
-    r = subprocess.run([sys.executable, "-m", "nli_taxonomy.cli", "annotate", str(ds), "--host", "0.0.0.0", "--no-model"],
+    r = subprocess.run([sys.executable, "-m", "nli_coach", "annotate", str(ds), "--host", "0.0.0.0", "--no-model"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--allow-remote" in r.stderr
     assert not (ds / "annotations").exists()  # refused before opening anything

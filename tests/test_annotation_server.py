@@ -42,7 +42,8 @@ def _client(dataset, tmp_path, factory=None, enabled=False):
     sugg = SuggestionService(store, [(it.item_id, it.text) for it in utts.items], factory, enabled=enabled)
     sugg.start(background=False)
     session = AnnotationSession(utts, store, load_taxonomy(), sugg)
-    return TestClient(create_app(session)), session
+    # the server answers only its own names (DNS-rebinding check): not TestClient's default "testserver"
+    return TestClient(create_app(session), base_url="http://127.0.0.1"), session
 
 
 def test_label_flow_persists_and_resumes(dataset, tmp_path):
@@ -52,7 +53,8 @@ def test_label_flow_persists_and_resumes(dataset, tmp_path):
     r = c.post(f"/api/items/{first}/label", json={"annotator": "ana", "labels": ["stop", "causal"], "note": "sign"})
     assert r.status_code == 200 and r.json()["item"]["mine"]["labels"] == ["stop", "causal"]
     # a new app over the same database (a restart) resumes at the next item and still shows the label
-    c2 = TestClient(create_app(AnnotationSession(session.utterances, AnnotationStore(session.store.path), session.taxonomy)))
+    c2 = TestClient(create_app(AnnotationSession(session.utterances, AnnotationStore(session.store.path), session.taxonomy)),
+                    base_url="http://127.0.0.1")
     q2 = c2.get("/api/queue", params={"annotator": "ana"}).json()
     assert q2["resume"] != first and q2["progress"]["labeled"] == 1
     item = c2.get(f"/api/items/{first}", params={"annotator": "ana"}).json()
@@ -226,5 +228,65 @@ def test_loopback_bind_is_allowed(host):
     assert check_host(host) == host
 
 
-def test_order_enum_values_match_ui():
+def test_order_enum_values_match_ui(dataset, tmp_path):
     assert [o.value for o in Order] == ["dataset", "least-confident", "random"]
+    # the UI's <select id="order"> is filled from /api/config "orders" (read from the served app.js), so what
+    # it offers is what the server serves, and every offered order is one /api/queue accepts
+    c, session = _client(dataset, tmp_path)
+    html = c.get("/").text
+    js = c.get("/static/app.js").text
+    assert '<select id="order">' in html
+    assert "for (const o of S.config.orders)" in js and "S.config.default_order" in js
+    cfg = c.get("/api/config").json()
+    assert cfg["orders"] == [o.value for o in Order] and cfg["default_order"] in cfg["orders"]
+    import re
+
+    assert set(re.findall(r'o === "([a-z-]+)"', js)) <= set(cfg["orders"])  # the labels special-cased in the UI
+    everything = sorted(it.item_id for it in session.utterances.items)
+    for o in cfg["orders"]:
+        q = c.get("/api/queue", params={"annotator": "ana", "order": o})
+        assert q.status_code == 200, (o, q.text)
+        assert sorted(r["item_id"] for r in q.json()["items"]) == everything, o
+
+
+def _served_ui(c):
+    html = c.get("/")
+    js = c.get("/static/app.js")
+    assert html.status_code == 200 and js.status_code == 200
+    assert '<script src="/static/app.js"></script>' in html.text and '<div id="labels"' in html.text
+    return html.text, js.text
+
+
+def test_the_ui_offers_exactly_the_taxonomys_labels_and_shortcuts(dataset, tmp_path):
+    """The buttons come from the taxonomy file through /api/config, nowhere else: the served app.js draws one
+    button per subtype of ``config.taxonomy.types`` with its id and key and hard-codes no label; the config it
+    reads holds exactly the taxonomy's subtypes, names and keys in file order; the keys the page keeps for its
+    own actions are the reserved ones and never shadow a label key."""
+    import re
+
+    from annotation.shortcuts import RESERVED_KEYS
+
+    c, _ = _client(dataset, tmp_path)
+    tax = load_taxonomy()
+    _, js = _served_ui(c)
+    build = js[js.index("function buildLabels()"):js.index("function escapeHtml(")]
+    for code in ("for (const t of S.config.taxonomy.types)", "for (const s of t.subtypes)", "b.dataset.label = s.id",
+                 "<kbd>${s.key}</kbd>", "escapeHtml(s.name)", "S.keyToLabel[s.key] = s.id", "h.textContent = t.name"):
+        assert code in build, f"app.js buildLabels no longer does {code!r}"
+    hard_coded = [l for l in tax.label_names if re.search(rf'(?<![=\w])["\'`]{l}["\'`]', js)]
+    assert hard_coded == [], f"app.js hard-codes taxonomy labels {hard_coded}: they must come from /api/config"
+    # what the page receives: exactly the taxonomy, in file order, with the generated keys
+    cfg = c.get("/api/config").json()["taxonomy"]
+    assert cfg["label_names"] == tax.label_names
+    assert [t["id"] for t in cfg["types"]] == [t.id for t in tax.types]
+    assert [t["name"] for t in cfg["types"]] == [t.name for t in tax.types]
+    served = [(s["id"], s["name"], s["key"]) for t in cfg["types"] for s in t["subtypes"]]
+    keys = label_shortcuts(tax)
+    assert served == [(s.id, s.name, keys[s.id]) for t in tax.types for s in t.subtypes]
+    # the page lower-cases ev.key before looking a label up, and checks labels before its own keys
+    assert all(len(k) == 1 and k == k.lower() and k != " " for k in keys.values())
+    on_key = js[js.index("function onKey("):js.index("// ---------------------------------------------------------------- adjudication")]
+    assert "const k = ev.key.toLowerCase();" in on_key and "S.keyToLabel[k]" in on_key
+    own = set(re.findall(r'case "(.)":', on_key)) - {" "}
+    assert own == set(RESERVED_KEYS) - {"?"}, own  # '?' is the terminal mode's help
+    assert not own & set(keys.values()), "a label key shadows one of the page's own keys"

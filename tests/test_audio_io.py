@@ -42,8 +42,9 @@ def _encode(path, codec, rate, channels, seconds=1.0, fmt=None):
 def test_any_container_any_rate_becomes_16k_mono(tmp_path, name, codec, rate, channels):
     import av
 
-    if codec not in av.codecs_available:
-        pytest.skip(f"{codec} encoder not in this FFmpeg build")
+    # PyAV's wheels (`av` is a core dependency) bundle an FFmpeg built with LAME, Opus and the native AAC/FLAC
+    # encoders, so every codec here is always there: a missing one is a broken install, not an optional extra.
+    assert av.Codec(codec, "w").type == "audio", f"{codec} encoder missing from PyAV's FFmpeg ({av.__version__})"
     p = _encode(tmp_path / name, codec, rate, channels)
     a = load_audio(p)
     assert a.dtype == np.float32 and a.ndim == 1

@@ -6,8 +6,7 @@ import json
 
 import numpy as np
 import pytest
-
-torch = pytest.importorskip("torch")
+import torch  # a core dependency: a broken install fails here, it does not skip
 
 from nli_taxonomy import load_taxonomy  # noqa: E402
 from nli_taxonomy.baselines import KeywordMatcher, TfidfLogReg  # noqa: E402
@@ -222,6 +221,11 @@ def test_thresholds_abstain_on_the_unsure_wrong_ones():
     t, m = choose_thresholds(probs, y, min_coverage=0.9)
     conf = probs.max(1)
     assert conf[0] < t <= conf[1:].min() or m > 0
+    # whichever knob does it (threshold or margin), the chosen pair abstains on exactly the unsure wrong one
+    from nli_taxonomy.evaluation import acted_mask
+
+    acted = acted_mask(probs, t, m)
+    assert not acted[0] and acted[1:].all(), (t, m, acted)
     assert choose_thresholds(probs, y, min_coverage=1.0) == (0.0, 0.0)
 
 

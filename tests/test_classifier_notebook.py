@@ -11,9 +11,10 @@ NOTEBOOK = Path(__file__).resolve().parents[1] / "notebooks" / "01_classifier.ip
 
 @pytest.mark.integration
 def test_classifier_notebook_executes(tmp_path, monkeypatch):
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
-    pytest.importorskip("ipykernel")
+    import ipykernel  # noqa: F401  (the dev extras: installed by `make install`, so a missing one fails)
+    import nbclient
+    import nbformat
+
     monkeypatch.setenv("NLI_NOTEBOOK_SMALL", "1")
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setenv("TRANSFORMERS_OFFLINE", "1")

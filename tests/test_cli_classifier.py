@@ -7,21 +7,18 @@ import subprocess
 import sys
 
 import pytest
+import torch  # noqa: F401  (a core dependency: a broken install fails here, it does not skip)
+from typer.testing import CliRunner
 
-pytest.importorskip("torch")
-
-from typer.testing import CliRunner  # noqa: E402
-
-from nli_taxonomy import load_taxonomy  # noqa: E402
-from nli_taxonomy.cli import app  # noqa: E402
-from nli_taxonomy.tiny import fixture_examples, make_tiny_bert  # noqa: E402
+from nli_taxonomy import load_taxonomy
+from nli_taxonomy.tiny import fixture_examples, make_tiny_bert
 
 TAX = load_taxonomy()
 runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
+def env(tmp_path_factory, nli_app):
     root = tmp_path_factory.mktemp("cli")
     mp = pytest.MonkeyPatch()
     mp.setenv("NLI_COACH_CACHE", str(root / "cache"))
@@ -33,12 +30,12 @@ def env(tmp_path_factory):
     for split in ("train", "validation", "test"):
         (data / f"{split}.jsonl").write_text(rows)
     res = runner.invoke(
-        app,
+        nli_app,
         ["train", "--data", str(data), "--encoder", str(enc), "--out", str(root / "model"), "--epochs", "200",
          "--lr", "0.01", "--patience", "200", "--batch-size", "8", "--seed", "0", "--min-coverage", "1.0", "--pool-layers", "1,2"],
     )
     assert res.exit_code == 0, res.output
-    yield {"root": root, "model": root / "model", "data": data, "train_output": res.output}
+    yield {"root": root, "model": root / "model", "data": data, "train_output": res.output, "app": nli_app}
     mp.undo()
 
 
@@ -51,7 +48,7 @@ def test_train_writes_model_and_config_with_seed(env):
 
 def test_predict_stdin_writes_one_json_object_per_line(env):
     lines = [b"take a left", b"", b"great job", b"stop stop stop", b"\xff\xfe not utf-8"]
-    res = runner.invoke(app, ["predict", "-", "--model", str(env["model"]), "--threshold", "0"], input=b"\n".join(lines) + b"\n")
+    res = runner.invoke(env["app"], ["predict", "-", "--model", str(env["model"]), "--threshold", "0"], input=b"\n".join(lines) + b"\n")
     assert res.exit_code == 0, res.output
     out = [json.loads(x) for x in res.stdout.strip().splitlines()]
     assert len(out) == 5
@@ -66,40 +63,40 @@ def test_predict_stdin_writes_one_json_object_per_line(env):
 
 
 def test_predict_pretty_and_json(env):
-    res = runner.invoke(app, ["predict", "take a right", "--model", str(env["model"]), "--threshold", "0"])
+    res = runner.invoke(env["app"], ["predict", "take a right", "--model", str(env["model"]), "--threshold", "0"])
     assert res.exit_code == 0, res.output
     assert "turn_right" in res.output and "steer = 0.2" in res.output
-    res = runner.invoke(app, ["predict", "take a right", "--json", "--scores", "--model", str(env["model"])])
+    res = runner.invoke(env["app"], ["predict", "take a right", "--json", "--scores", "--model", str(env["model"])])
     d = json.loads(res.stdout)
     assert d["subtype"] == "turn_right" and set(d["scores"]) == set(TAX.label_names)
-    res = runner.invoke(app, ["predict", "take a right", "--json", "--int8", "--model", str(env["model"]), "--threshold", "0"])
+    res = runner.invoke(env["app"], ["predict", "take a right", "--json", "--int8", "--model", str(env["model"]), "--threshold", "0"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["subtype"] == "turn_right"
 
 
 def test_evaluate_writes_report(env):
     out = env["root"] / "report"
-    res = runner.invoke(app, ["evaluate", "--model", str(env["model"]), "--data", str(env["data"]), "--out", str(out),
+    res = runner.invoke(env["app"], ["evaluate", "--model", str(env["model"]), "--data", str(env["data"]), "--out", str(out),
                               "--folds", "2", "--n-boot", "50"])
     assert res.exit_code == 0, res.output
     assert "accuracy 1.0000" in res.output and "2-fold CV" in res.output
     md = (out / "REPORT.md").read_text()
     assert "| bert_mlp | 100.0%" in md and (out / "confusion_matrix.png").is_file()
-    one_file = runner.invoke(app, ["evaluate", "--model", str(env["model"]), "--data", str(env["data"] / "test.jsonl"),
+    one_file = runner.invoke(env["app"], ["evaluate", "--model", str(env["model"]), "--data", str(env["data"] / "test.jsonl"),
                                    "--out", str(out / "file"), "--no-baselines", "--n-boot", "20"])
     assert one_file.exit_code == 0, one_file.output
 
 
 def test_errors_exit_nonzero_with_the_file_named(env, tmp_path):
-    res = runner.invoke(app, ["predict", "hi", "--model", str(tmp_path / "nope")])
+    res = runner.invoke(env["app"], ["predict", "hi", "--model", str(tmp_path / "nope")])
     assert res.exit_code == 2 and "model directory not found" in res.output
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "config.json").write_text("{")
-    res = runner.invoke(app, ["predict", "hi", "--model", str(tmp_path / "broken")])
+    res = runner.invoke(env["app"], ["predict", "hi", "--model", str(tmp_path / "broken")])
     assert res.exit_code == 2 and "config.json: corrupt JSON" in res.output
-    res = runner.invoke(app, ["train", "--data", str(tmp_path / "none.jsonl"), "--out", str(tmp_path / "m")])
+    res = runner.invoke(env["app"], ["train", "--data", str(tmp_path / "none.jsonl"), "--out", str(tmp_path / "m")])
     assert res.exit_code == 2 and "no such file" in res.output
-    res = runner.invoke(app, ["evaluate", "--model", str(env["model"]), "--data", str(env["data"]), "--folds", "1"])
+    res = runner.invoke(env["app"], ["evaluate", "--model", str(env["model"]), "--data", str(env["data"]), "--folds", "1"])
     assert res.exit_code == 2 and "--folds must be" in res.output
 
 

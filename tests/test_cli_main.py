@@ -2,13 +2,11 @@
 
 import subprocess
 import sys
-from pathlib import Path
 
-import pytest
 from typer.testing import CliRunner
 
-from nli_taxonomy import demo
-from nli_taxonomy.cli import app
+from nli_coach import demo
+from nli_coach.cli import app
 
 
 def test_every_part_is_mounted():
@@ -18,7 +16,7 @@ def test_every_part_is_mounted():
 
 
 def test_cli_help_is_light():
-    code = "import sys; from nli_taxonomy.cli import app; print(sorted(m for m in ('torch','transformers','faster_whisper','highway_env','datasets') if m in sys.modules))"
+    code = "import sys; from nli_coach.cli import app; print(sorted(m for m in ('torch','transformers','faster_whisper','highway_env','datasets') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "[]"
 
@@ -42,3 +40,21 @@ def demo_app():
     a = typer.Typer()
     a.command()(demo.main)
     return a
+
+
+def test_demo_reports_whether_its_retrained_head_is_the_shipped_one(tmp_path):
+    """The README claims a fresh clone retrains the shipped head bit for bit; the demo checks it every run."""
+    import shutil
+
+    import numpy as np
+    from safetensors.numpy import load_file, save_file
+
+    from nli_taxonomy.model import HEAD_NAME, default_model_dir
+
+    shutil.copytree(default_model_dir(), tmp_path / "model")
+    assert "is bit-identical to the shipped model's" in demo.same_as_shipped(tmp_path)
+    w = load_file(str(tmp_path / "model" / HEAD_NAME))
+    k = sorted(w)[0]
+    w[k] = w[k] + np.float32(0.25)
+    save_file(w, str(tmp_path / "model" / HEAD_NAME))
+    assert "differs from (largest tensor difference 0.25)" in demo.same_as_shipped(tmp_path)

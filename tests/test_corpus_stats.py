@@ -8,9 +8,10 @@ import pytest
 from typer.testing import CliRunner
 
 from annotation.dataset import load_utterances
+from annotation.stats import write_stats_report
 from annotation.store import AnnotationStore
 from annotation.synthetic import make_fixture_dataset
-from corpus.stats import CorpusRow, corpus_stats, write_stats_report
+from corpus.stats import CorpusRow, corpus_stats
 from nli_taxonomy import load_taxonomy
 
 
@@ -52,8 +53,17 @@ def test_stats_on_annotated_dataset_uses_gold_from_the_log(tmp_path):
         assert (tmp_path / "out" / png).stat().st_size > 2000, png
 
 
+def test_corpus_alone_reads_instruction_corpora_and_names_the_reader_of_datasets(tmp_path):
+    from corpus.stats import load_corpus_rows
+
+    rows, described = load_corpus_rows("shipped")
+    assert len(rows) > 100 and "shipped instruction corpus" in described
+    ds = make_fixture_dataset(tmp_path / "d", n_sessions=1, per_session=2)
+    with pytest.raises(ValueError, match="annotation.stats"):
+        load_corpus_rows(ds)
+
+
 def test_stats_on_the_shipped_corpus(tmp_path):
-    pytest.importorskip("corpus.instructions")
     rep = write_stats_report("shipped", tmp_path / "out")
     assert rep["n_utterances"] > 100 and rep["n_labeled"] == rep["n_utterances"]
     assert rep["share_action_or_reward"] > 0.5  # the paper: most instructions are actions and rewards
@@ -61,12 +71,8 @@ def test_stats_on_the_shipped_corpus(tmp_path):
 
 
 def test_cli_and_bad_input(tmp_path):
-    from nli_taxonomy.cli import app
+    from nli_coach.cli import app
 
-    try:
-        from corpus import cli as _  # noqa: F401
-    except ImportError:
-        pytest.skip("corpus.cli not present: `nli corpus stats` is registered on it")
     r = CliRunner().invoke(app, ["corpus", "stats", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "no such file or folder" in r.output
     f = tmp_path / "instr.jsonl"

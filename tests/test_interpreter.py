@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import pytest
+import torch  # noqa: F401  (a core dependency: a broken install fails, never skips)
 
-torch = pytest.importorskip("torch")
-
-from nli_taxonomy import load_taxonomy  # noqa: E402
-from nli_taxonomy.instruction import ActionOverride, NoOp, VoiceReward, command_for  # noqa: E402
-from nli_taxonomy.interpreter import Interpreter, screen_input  # noqa: E402
-from nli_taxonomy.model import ModelLoadError  # noqa: E402
+from nli_taxonomy import load_taxonomy
+from nli_taxonomy.instruction import ActionOverride, NoOp, VoiceReward, command_for
+from nli_taxonomy.interpreter import Interpreter, screen_input
+from nli_taxonomy.model import ModelLoadError
 
 TAX = load_taxonomy()
 
@@ -124,8 +123,10 @@ def test_shipped_default_model_maps_clear_utterances_to_commands():
         ins = it.interpret(foreign)
         assert isinstance(ins.command, NoOp) and "non-English" in ins.command.reason, foreign
     # the English corpus never trips the non-English screen
+    from corpus.instructions import DEFAULT_DATA_DIR  # the shipped instruction corpus
     from nli_taxonomy.data import load_labeled_splits
 
-    test = load_labeled_splits(None, TAX)["test"]
+    test = load_labeled_splits(DEFAULT_DATA_DIR, TAX)["test"]
+    assert len(test.texts) >= 400  # the fixed 418-item test split, not an empty folder
     flagged = [t for t in test.texts if screen_input(t, vocab=it._vocab).reason]
     assert not flagged, flagged[:10]

@@ -8,7 +8,6 @@ replaced by small doubles here (the real ones run in tests/test_live_e2e.py, mar
 from __future__ import annotations
 
 import json
-import shutil
 import time
 
 import numpy as np
@@ -18,14 +17,29 @@ from corpus.audio import SAMPLE_RATE
 from corpus.stt import Segment
 from nli_taxonomy import load_taxonomy
 from nli_taxonomy.instruction import Instruction, command_for
-from rl_eval.commands import CommandChannel, TimedInstruction
+from rl_eval.coach_step import CoachStep
+from rl_eval.commands import InstructionQueue, TimedInstruction
 from rl_eval.live.endpointing import FRAME_S, EndpointerOptions, StreamingEndpointer
 from rl_eval.live.latency import STAGE_NAMES, stage_ms, summarize, write_report
 from rl_eval.live.loop import KeyboardShortcuts, LiveListener, keymap
 from rl_eval.live.sources import (ArraySource, AudioSource, MicrophoneSource, SourceEnded, SourceError,
                                   silence_source)
 
-needs_espeak = pytest.mark.skipif(shutil.which("espeak-ng") is None, reason="Debian espeak-ng not installed")
+# the default TTS voice (espeak:) is the Debian espeak-ng that `make sysdeps` installs: missing = a failure
+needs_espeak = pytest.mark.usefixtures("espeak_ng")
+
+
+def _missing_input_devices() -> list:
+    """Input devices that do not exist on this machine, through the real PortAudio lookup: an index past the
+    last device always; and the system default too when this machine has no input device at all."""
+    import sounddevice as sd
+
+    missing = [str(len(sd.query_devices()) + 7)]
+    try:
+        sd.query_devices(kind="input")
+    except sd.PortAudioError:
+        missing.append(None)
+    return missing
 
 
 # --------------------------------------------------------------------------- doubles
@@ -178,14 +192,9 @@ def test_array_source_overrun_drops_oldest_audio_and_reports_it():
 
 
 def test_microphone_without_input_device_says_so():
-    sd = pytest.importorskip("sounddevice")
-    try:
-        sd.query_devices(kind="input")
-        pytest.skip("this machine has an input device")
-    except Exception:
-        pass
-    with pytest.raises(SourceError, match="no audio input device.*--source FILE.wav"):
-        MicrophoneSource().open()
+    for device in _missing_input_devices():
+        with pytest.raises(SourceError, match="no audio input device.*--source FILE.wav"):
+            MicrophoneSource(device).open()
 
 
 def test_microphone_lost_mid_run_raises_source_error():
@@ -225,7 +234,7 @@ class _RaisingSource(AudioSource):
 
 def test_hours_of_silence_cost_no_speech_to_text_and_end_cleanly():
     src = silence_source(2 * 3600.0, chunk_s=10.0)  # two hours, delivered as fast as read
-    listener = LiveListener(src, NeverCalledTranscriber([]), KeywordInterpreter(), CommandChannel()).start()
+    listener = LiveListener(src, NeverCalledTranscriber([]), KeywordInterpreter(), InstructionQueue()).start()
     assert listener.wait(60.0), "two hours of silence should be consumed in seconds"
     assert listener.state == "ended" and listener.failures == []
     assert listener.stats.utterances == 0 and listener.stats.audio_s == pytest.approx(7200.0)
@@ -234,7 +243,7 @@ def test_hours_of_silence_cost_no_speech_to_text_and_end_cleanly():
 def test_noise_only_sends_nothing():
     src = silence_source(120.0, noise_rms=0.08, seed=1)
     stt = ScriptedTranscriber([])  # whatever closes as an "utterance" transcribes to no words
-    channel = CommandChannel()
+    channel = InstructionQueue()
     listener = LiveListener(src, stt, KeywordInterpreter(), channel).start()
     assert listener.wait(60.0)
     assert channel.drain() == [] and listener.stats.sent == 0 and listener.failures == []
@@ -261,7 +270,7 @@ def test_stt_error_on_one_utterance_is_reported_and_listening_continues():
 
     ep = StreamingEndpointer()
     stt = FlakyStt([])
-    channel = CommandChannel()
+    channel = InstructionQueue()
     lst = LiveListener(ArraySource(np.zeros(16, np.float32), realtime=False), stt, KeywordInterpreter(), channel,
                        endpointer=ep)
     from rl_eval.live.endpointing import Utterance
@@ -284,10 +293,10 @@ def _timed(subtype: str, lat_s: float = 0.3) -> TimedInstruction:
 
 
 def test_wrapper_applies_each_instruction_once_in_order():
-    from rl_eval.live.wrapper import VoiceCommandWrapper
+    from rl_eval.wrappers import InstructionWrapper  # the one wrapper `nli live` and the RL harness share
 
-    channel = CommandChannel()
-    env = VoiceCommandWrapper(_env(), channel)
+    channel = InstructionQueue()
+    env = InstructionWrapper(_env(), channel)
     env.reset(seed=0)
     a, b = _timed("turn_left"), _timed("great")
     channel.put(a)
@@ -297,39 +306,41 @@ def test_wrapper_applies_each_instruction_once_in_order():
     assert [it.instruction.subtype for it in env.applied] == ["turn_left", "great"]
     assert env.duplicates == 1
     assert a.applied_step == 0 and b.applied_step == 0 and "applied" in a.stamps
-    assert info["overridden"] and info["voice_override"] == "turn_left"
-    np.testing.assert_allclose(info["executed_action"], [-0.2, 0.5, 0.0])
+    coach = CoachStep.of(info)
+    assert coach.overridden and coach.override_subtype == "turn_left"
+    np.testing.assert_allclose(coach.human_action, [-0.2, 0.5, 0.0])  # what the car executed (inside the box)
     for _ in range(5):
         env.step(np.zeros(3))
     assert len(env.applied) == 2  # nothing re-applied on later steps
 
 
 def test_override_lasts_t_d_and_voice_reward_uses_measured_latency():
-    from rl_eval.live.wrapper import VoiceCommandWrapper
+    from rl_eval.wrappers import InstructionWrapper
 
-    channel = CommandChannel()
-    env = VoiceCommandWrapper(_env(), channel)
+    channel = InstructionQueue()
+    env = InstructionWrapper(_env(), channel)
     env.reset(seed=0)
     tax = load_taxonomy()
     t_d = tax.subtype("stop").implementation.duration_s
     channel.put(_timed("stop"))
-    flags = [env.step(np.array([0.0, 0.5, 0.0]))[4]["overridden"] for _ in range(int(t_d * env.fps) + 3)]
+    flags = [CoachStep.of(env.step(np.array([0.0, 0.5, 0.0]))[4]).overridden for _ in range(int(t_d * env.fps) + 3)]
     assert flags == [True] * int(round(t_d * env.fps)) + [False] * 3
     item = _timed("bad", lat_s=0.7)
     channel.put(item)
     _, reward, _, _, info = env.step(np.zeros(3))
-    [(r_h, back)] = info["voice_rewards"]
+    [event] = CoachStep.of(info).voice_rewards
+    r_h, back = event.reward, event.steps_back
     lat = item.stamps["applied"] - item.stamps["speech_end"]
     assert r_h == tax.subtype("bad").implementation.reward
     assert back == round(lat * env.fps) and back >= 7  # 0.7 s at 10 Hz, measured not preset
-    assert info["voice_events"][0]["latency_s"] == pytest.approx(lat)
+    assert event.latency_s == pytest.approx(lat) and event.text == "bad"
 
 
 def test_immediate_reward_mode_adds_r_h_to_the_step_reward():
-    from rl_eval.live.wrapper import VoiceCommandWrapper
+    from rl_eval.wrappers import InstructionWrapper
 
-    ch1, ch2 = CommandChannel(), CommandChannel()
-    e1, e2 = VoiceCommandWrapper(_env(), ch1), VoiceCommandWrapper(_env(), ch2, reward_mode="immediate")
+    ch1, ch2 = InstructionQueue(), InstructionQueue()
+    e1, e2 = InstructionWrapper(_env(), ch1), InstructionWrapper(_env(), ch2, reward_mode="immediate")
     e1.reset(seed=0)
     e2.reset(seed=0)
     ch1.put(_timed("great"))
@@ -352,7 +363,7 @@ def test_keyboard_shortcuts_send_the_taxonomy_command():
     import io
 
     tax = load_taxonomy()
-    channel = CommandChannel()
+    channel = InstructionQueue()
     inv = {v: k for k, v in keymap(tax).items()}
     kb = KeyboardShortcuts(tax, channel, stream=io.StringIO(f"{inv['turn_left']}\nzz{inv['great']}\n"))
     kb._run()
@@ -386,41 +397,36 @@ def test_write_report_writes_json_markdown_and_plot(tmp_path):
 
 
 # --------------------------------------------------------------------------- CLI
-def _nli(*args):
+def _nli(app, *args):
     from typer.testing import CliRunner
-
-    from nli_taxonomy.cli import app
 
     return CliRunner().invoke(app, ["live", *args])
 
 
-def test_cli_missing_file_is_a_clear_error(tmp_path):
-    r = _nli("--source", str(tmp_path / "nope.wav"), "--out", str(tmp_path / "o"))
+def test_cli_missing_file_is_a_clear_error(nli_app, tmp_path):
+    r = _nli(nli_app, "--source", str(tmp_path / "nope.wav"), "--out", str(tmp_path / "o"))
     assert r.exit_code == 1
     assert "nope.wav: no such file" in r.output
 
 
-def test_cli_rejects_unknown_stt_engine():
-    r = _nli("--stt", "bogus")
+def test_cli_rejects_unknown_stt_engine(nli_app):
+    r = _nli(nli_app, "--stt", "bogus")
     assert r.exit_code == 2
+    assert "bogus" in r.output and "whisper-short" in r.output  # names the bad value and the choices
 
 
-def test_cli_mic_without_device_exits_nonzero():
-    sd = pytest.importorskip("sounddevice")
-    try:
-        sd.query_devices(kind="input")
-        pytest.skip("this machine has an input device")
-    except Exception:
-        pass
-    r = _nli("--source", "mic")
-    assert r.exit_code == 1 and "no audio input device" in r.output
+def test_cli_mic_without_device_exits_nonzero(nli_app, tmp_path):
+    for device in _missing_input_devices():
+        r = _nli(nli_app, "--source", "mic", "--out", str(tmp_path / "o"), *(["--device", device] if device else []))
+        assert r.exit_code == 1 and "no audio input device" in r.output, r.output
+        assert not (tmp_path / "o").exists()  # refused before any model was loaded or report written
 
 
 def test_speculative_transcript_is_used_only_when_the_speech_did_not_resume():
     from rl_eval.live.endpointing import Utterance
 
     stt = ScriptedTranscriber(["turn left", "turn left and then right", "slow down"])
-    channel = CommandChannel()
+    channel = InstructionQueue()
     lst = LiveListener(ArraySource(np.zeros(16, np.float32), realtime=False), stt, KeywordInterpreter(), channel)
     a = np.zeros(8000, np.float32)
     # tentative then final with the same key: one STT call, the tentative transcript is used
@@ -471,7 +477,7 @@ def test_listener_reopens_a_lost_source_and_keeps_listening():
             return type("C", (), {"samples": np.zeros(512, np.float32), "t_end": time.monotonic(), "start_s": 0.0})()
 
     src = Flaky()
-    lst = LiveListener(src, NeverCalledTranscriber([]), KeywordInterpreter(), CommandChannel(), reconnect_s=0.01).start()
+    lst = LiveListener(src, NeverCalledTranscriber([]), KeywordInterpreter(), InstructionQueue(), reconnect_s=0.01).start()
     assert lst.wait(10)
     assert src.opens == 3 and lst.reconnects == 1  # one failed reopen, then it came back
     assert lst.state == "ended" and len(lst.failures) == 1 and "device unplugged" in lst.failures[0]

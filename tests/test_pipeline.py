@@ -66,7 +66,7 @@ def batch(tmp_path_factory):
 
 
 def _run(args):
-    from nli_taxonomy.cli import app
+    from nli_coach.cli import app
 
     return CliRunner().invoke(app, args, catch_exceptions=False)
 
@@ -121,6 +121,15 @@ def test_transcribe_batch_end_to_end(batch, tmp_path):
 
     assert len(pd.read_parquet(out / "utterances.parquet")) == len(ds)
     assert json.loads((out / "transcribe_config.json").read_text())["config"]["stt_engine"] == "faster-whisper"
+    # what made each session is recorded: the input's bytes and the settings that change the output
+    import hashlib
+
+    fp = info["fingerprint"]
+    assert fp["inputs"]["audio"]["sha256"] == hashlib.sha256((root / "s1" / "audio.wav").read_bytes()).hexdigest()
+    assert fp["inputs"]["video"]["path"] == str((root / "s1" / "video.mp4").resolve())
+    assert fp["settings"]["beam_size"] == 1 and "workers" not in fp["settings"] and fp["entry"]["training_level"] == "trained"
+    first = json.loads((out / "summary.json").read_text())
+    assert first["partial"] is False and first["not_run"] == 0 and first["done"] == 2
 
     # second run: finished sessions are skipped (untouched), failures reported again
     stamp = (out / "sessions" / "s1" / "session.json").stat().st_mtime_ns

@@ -47,7 +47,7 @@ def test_no_input_device_is_a_clear_error_and_exit_1(tmp_path, monkeypatch):
 
     monkeypatch.setitem(sys.modules, "sounddevice",
                         _fake_sd([{"name": "HDMI out", "max_input_channels": 0, "max_output_channels": 2}]))
-    from nli_taxonomy.cli import app
+    from nli_coach.cli import app
 
     v = write_video(tmp_path / "v.mp4", 5)
     res = CliRunner().invoke(app, ["record", str(v), "-o", str(tmp_path / "rec"), "--no-window"])

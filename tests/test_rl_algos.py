@@ -1,16 +1,16 @@
 """PPO pieces (GAE, the paper's modified ratio), Dyna relabeling, determinism, the wrapper."""
 
-import math
 
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+import torch  # noqa: F401  (a hard dependency: a broken install fails here)
 
 from nli_taxonomy.instruction import ActionOverride, Instruction, VoiceReward  # noqa: E402
-from rl_eval.algos.dyna_ppo import LinearRewardModel, RewardModelConfig  # noqa: E402
+from rl_eval.algos.dyna_ppo import DynaRewards, LinearRewardModel, RewardModelConfig  # noqa: E402
 from rl_eval.algos.ppo import PPOConfig, compute_gae, ppo_ratio  # noqa: E402
-from rl_eval.commands import CommandChannel, TimedInstruction  # noqa: E402
+from rl_eval.coach_step import CoachStep, VoiceRewardEvent  # noqa: E402
+from rl_eval.commands import InstructionQueue, TimedInstruction  # noqa: E402
 
 
 def test_gae_matches_hand_computation():
@@ -57,16 +57,27 @@ def test_reward_model_recovers_beta_and_voice_tilts_it():
     np.testing.assert_allclose(new[1:], [np.prod(f**m.beta) for f in feats[1:]])
 
 
+def _rewards(info) -> list[tuple[float, int]]:
+    """(r_h, g) of the voice rewards in a step's CoachStep record."""
+    return [(e.reward, e.steps_back) for e in CoachStep.of(info).voice_rewards]
+
+
+def _coach(overridden=False, human_action=None, voice=()) -> dict:
+    """The ``info`` an InstructionWrapper would add."""
+    return {CoachStep.KEY: CoachStep(overridden=overridden, human_action=human_action,
+                                     voice_rewards=tuple(VoiceRewardEvent(r, g, None) for r, g in voice))}
+
+
 def _ins(cmd, sub="turn_left"):
     return Instruction(text=sub, type="action", subtype=sub, confidence=1.0, command=cmd, labels=(sub,))
 
 
 def test_wrapper_applies_each_instruction_once_for_td_seconds():
     from rl_eval.envs import make_env
-    from rl_eval.wrappers import VoiceInstructionWrapper
+    from rl_eval.wrappers import InstructionWrapper
 
-    ch = CommandChannel()
-    env = VoiceInstructionWrapper(make_env("full_lap"), ch, lat_s=0.5)
+    ch = InstructionQueue()
+    env = InstructionWrapper(make_env("full_lap"), ch, lat_s=0.5)
     env.reset(seed=0)
     env.step(np.array([0.1, 0.5, 0.0]))
     ti = TimedInstruction(_ins(ActionOverride(steer=-0.3, throttle_delta=None, brake=None, duration_s=0.5)))
@@ -74,16 +85,16 @@ def test_wrapper_applies_each_instruction_once_for_td_seconds():
     flags, execs = [], []
     for _ in range(8):
         _, _, _, _, info = env.step(np.array([0.1, 0.5, -0.4]))
-        flags.append(info["overridden"])
-        execs.append(info.get("executed_action"))
+        flags.append(CoachStep.of(info).overridden)
+        execs.append(CoachStep.of(info).human_action)
     assert ti.applied_step == 1 and len(env.applied) == 1
     assert flags == [True] * 5 + [False] * 3  # 0.5 s at 10 Hz
     np.testing.assert_allclose(execs[0], [-0.3, 0.5, -0.4])  # uncommanded dims keep the raw sample
     ch.put(TimedInstruction(_ins(VoiceReward(30.0), "great")))
     _, _, _, _, info = env.step(np.zeros(3))
-    assert info["voice_rewards"] == [(30.0, 5)]  # g = lat * fps = 0.5 s * 10 Hz
+    assert _rewards(info) == [(30.0, 5)]  # g = lat * fps = 0.5 s * 10 Hz
     _, _, _, _, info = env.step(np.zeros(3))
-    assert info["voice_rewards"] == []
+    assert _rewards(info) == []
 
 
 def test_wrapper_uses_measured_latency_when_stamped():
@@ -91,10 +102,10 @@ def test_wrapper_uses_measured_latency_when_stamped():
     import time
 
     from rl_eval.envs import make_env
-    from rl_eval.wrappers import VoiceInstructionWrapper
+    from rl_eval.wrappers import InstructionWrapper
 
-    ch = CommandChannel()
-    env = VoiceInstructionWrapper(make_env("full_lap"), ch, lat_s=0.5)
+    ch = InstructionQueue()
+    env = InstructionWrapper(make_env("full_lap"), ch, lat_s=0.5)
     env.reset(seed=0)
     for _ in range(12):
         env.step(np.zeros(3))
@@ -102,16 +113,18 @@ def test_wrapper_uses_measured_latency_when_stamped():
     ti.stamp("speech_end", time.monotonic() - 0.82)  # spoken 0.82 s before it lands: 8 steps at 10 Hz
     ch.put(ti)
     _, _, _, _, info = env.step(np.zeros(3))
-    r_h, g = info["voice_rewards"][0]
+    r_h, g = _rewards(info)[0]
     assert r_h == 30.0 and g == 8 == round((ti.stamps["applied"] - ti.stamps["speech_end"]) * 10)
+    [event] = CoachStep.of(info).voice_rewards  # the measured latency travels with it, and the words
+    assert event.latency_s == pytest.approx(ti.stamps["applied"] - ti.stamps["speech_end"]) and event.text == "great"
     ch.put(TimedInstruction(_ins(VoiceReward(30.0), "great")))  # no speech_end: the preset 0.5 s
     _, _, _, _, info = env.step(np.zeros(3))
-    assert info["voice_rewards"] == [(30.0, 5)]
+    assert _rewards(info) == [(30.0, 5)] and CoachStep.of(info).voice_rewards[0].latency_s is None
     late = TimedInstruction(_ins(VoiceReward(-30.0), "bad"))
     late.stamp("speech_end", time.monotonic() - 60.0)  # never reaches before the episode start
     ch.put(late)
     _, _, _, _, info = env.step(np.zeros(3))
-    assert info["voice_rewards"] == [(-30.0, env.t - 1)]
+    assert _rewards(info) == [(-30.0, env.t - 1)]
 
 
 def toy_env(info_at, reward: float, horizon: int):
@@ -137,7 +150,7 @@ def test_relabeling_applies_r_h_g_steps_earlier():
     """A voice reward arriving at step t sets the reward of step t-g (Algorithm 1 lines 12-16)."""
     from rl_eval.algos.ppo import train
 
-    env = toy_env(lambda t: {"reward_features": np.array([1.0, 1.0, 1.0]), "voice_rewards": [(-30.0, 3)] if t == 10 else []},
+    env = toy_env(lambda t: {"reward_features": np.array([1.0, 1.0, 1.0]), **_coach(voice=[(-30.0, 3)] if t == 10 else [])},
                   reward=1.0, horizon=16)
 
     seen = {}
@@ -161,7 +174,7 @@ def test_relabeling_applies_r_h_g_steps_earlier():
 
     ppo.compute_gae = spy_gae
     try:
-        train(env, PPOConfig(total_timesteps=16, num_steps=16, num_minibatches=2, update_epochs=1), reward_model=rm)
+        train(env, PPOConfig(total_timesteps=16, num_steps=16, num_minibatches=2, update_epochs=1), rewards=DynaRewards(rm))
     finally:
         ppo.compute_gae = orig
     # the voice reward arrived on the 10th step (index 9): it targets index 6, relabels 6..9
@@ -171,14 +184,14 @@ def test_relabeling_applies_r_h_g_steps_earlier():
 
 
 def test_same_seed_gives_identical_actions():
-    from rl_eval.algos.ppo import policy_fn, train
+    from rl_eval.algos.ppo import train
     from rl_eval.envs import make_env
 
     acts = []
     for _ in range(2):
         env = make_env("lane_following")
         agent = train(env, PPOConfig(total_timesteps=256, num_steps=128, num_minibatches=2, update_epochs=1, seed=3))
-        pol = policy_fn(agent, deterministic=False, seed=5)
+        pol = agent.policy(deterministic=False, seed=5)
         obs, _ = make_env("lane_following").reset(seed=1)
         acts.append(np.stack([pol(obs) for _ in range(5)]))
     np.testing.assert_array_equal(acts[0], acts[1])
@@ -186,16 +199,16 @@ def test_same_seed_gives_identical_actions():
 
 def test_override_bc_term_pulls_the_policy_to_the_coach_and_is_off_by_default():
     """PPOConfig.override_bc_coef (beyond the paper) imitates a_h; at 0 the paper's update is unchanged."""
-    from rl_eval.algos.ppo import policy_fn, train
+    from rl_eval.algos.ppo import train
 
     def always_coached():  # every step overridden with a hard left; no reward signal at all
-        return toy_env(lambda t: {"overridden": True, "executed_action": np.array([-0.8, 0.5, 0.0], np.float32)},
+        return toy_env(lambda t: _coach(True, np.array([-0.8, 0.5, 0.0], np.float32)),
                        reward=0.0, horizon=64)
 
     steer = {}
     for coef in (0.0, 1.0):
         cfg = PPOConfig(total_timesteps=1920, num_steps=64, num_minibatches=2, update_epochs=4, seed=0, override_bc_coef=coef)
-        steer[coef] = float(policy_fn(train(always_coached(), cfg), deterministic=True)(np.zeros(2, np.float32))[0])
+        steer[coef] = float(train(always_coached(), cfg).policy(deterministic=True)(np.zeros(2, np.float32))[0])
     assert steer[1.0] < -0.4  # cloned towards -0.8
     assert abs(steer[0.0]) < 0.2  # zero advantage: the paper's update has nothing to learn from
     with pytest.raises(ValueError, match="override_bc_coef"):
@@ -203,7 +216,7 @@ def test_override_bc_term_pulls_the_policy_to_the_coach_and_is_off_by_default():
 
 
 def test_epoch_log_reports_how_ppo_treats_the_overrides():
-    """EpochLog.override_* say whether an update moved pi(a_h|s) towards the coach; None without overrides."""
+    """RolloutLog.override_* say whether an update moved pi(a_h|s) towards the coach; None without overrides."""
     from rl_eval.algos.ppo import train
 
     def run(info_at, coef):
@@ -213,7 +226,7 @@ def test_epoch_log_reports_how_ppo_treats_the_overrides():
                              override_bc_coef=coef), on_log=logs.append)
         return logs
 
-    coached = run(lambda t: {"overridden": True, "executed_action": np.array([-0.8, 0.5, 0.0], np.float32)}, 1.0)
+    coached = run(lambda t: _coach(True, np.array([-0.8, 0.5, 0.0], np.float32)), 1.0)
     assert all(e.overridden_frac == 1.0 and e.override_logp_gain > 0 for e in coached)
     assert all(0.0 <= e.override_floor_frac <= 1.0 and np.isfinite(e.override_advantage) for e in coached)
     plain = run(lambda t: {}, 0.0)

@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-pytest.importorskip("highway_env")
+import highway_env  # noqa: F401,E402  (a hard dependency: a broken install fails here)
 
-from nli_taxonomy.instruction import ActionOverride, Instruction, NoOp, VoiceReward, command_for  # noqa: E402
+from nli_taxonomy.instruction import Instruction, command_for  # noqa: E402
 from nli_taxonomy.taxonomy import load_taxonomy  # noqa: E402
 from rl_eval.coach import CoachConfig, SimulatedCoach, TextChannel, heldout_utterances  # noqa: E402
-from rl_eval.commands import CommandChannel  # noqa: E402
+from rl_eval.commands import InstructionQueue  # noqa: E402
 from rl_eval.envs import make_env  # noqa: E402
-from rl_eval.wrappers import VoiceInstructionWrapper  # noqa: E402
+from rl_eval.wrappers import InstructionWrapper  # noqa: E402
 
 
 class WrongAboutLeft:
@@ -48,9 +48,9 @@ def test_text_channel_speaks_only_test_utterances_and_passes_on_classifier_error
 
 
 def _drive(coach_cfg, steps=120, steer=0.5):
-    ch = CommandChannel()
+    ch = InstructionQueue()
     coach = SimulatedCoach(coach_cfg, ch)
-    env = VoiceInstructionWrapper(make_env("full_lap"), ch, coach=coach)
+    env = InstructionWrapper(make_env("full_lap"), ch, coach=coach)
     env.reset(seed=0)
     for _ in range(steps):
         _, _, te, tr, _ = env.step(np.array([steer, 0.6, 0.0]))
@@ -74,10 +74,10 @@ def test_coach_is_silent_when_inactive_and_respects_silence_prob():
     cfg = CoachConfig(channel="oracle", silence_prob=1.0)
     coach, env = _drive(cfg)
     assert coach.stats.spoken == 0 and coach.stats.silent > 0
-    ch = CommandChannel()
+    ch = InstructionQueue()
     coach = SimulatedCoach(CoachConfig(channel="oracle", silence_prob=0.0), ch)
     coach.active = False
-    env = VoiceInstructionWrapper(make_env("full_lap"), ch, coach=coach)
+    env = InstructionWrapper(make_env("full_lap"), ch, coach=coach)
     env.reset(seed=0)
     for _ in range(50):
         env.step(np.array([0.5, 0.6, 0.0]))
@@ -129,7 +129,7 @@ def test_voice_cache_is_keyed_by_its_front_end(tmp_path):
 
 
 def test_steer_duration_overrides_t_d_for_steering_commands_only():
-    coach = SimulatedCoach(CoachConfig(channel="oracle", steer_duration_s=0.5), CommandChannel())
+    coach = SimulatedCoach(CoachConfig(channel="oracle", steer_duration_s=0.5), InstructionQueue())
     assert coach.speaker.say("turn_left").command.duration_s == 0.5
     assert coach.speaker.say("go_straight").command.duration_s == 0.5
     assert coach.speaker.say("speed_up").command.duration_s == load_taxonomy().default_duration_s
@@ -143,9 +143,9 @@ def test_voice_channel_hears_through_the_shared_front_end(tmp_path):
     from rl_eval.voice_cache import VoiceTranscriptCache
 
     cfg = CoachConfig(channel="voice", cache_dir=str(tmp_path))
-    assert cfg.stt_engine == "front-end"
+    assert cfg.stt_engine == "whisper-short"
     cache = VoiceTranscriptCache.for_coach(cfg)
-    assert "+n5+" in cache.path.name and "__front-end__" in cache.path.name
+    assert "+n5+" in cache.path.name and "__whisper-short__" in cache.path.name
     utterances = {"stop": [("u1", "Stop on the shoulder.")], "turn_left": [("u2", "Turn left here.")]}
     channel = VoiceChannel(load_taxonomy(), np.random.default_rng(0), cache, utterances=utterances)
     heard = cache.heard("u1", "Stop on the shoulder.")

@@ -8,8 +8,30 @@ import pytest
 
 pytest.importorskip("highway_env")
 
-from rl_eval.experiment import ExperimentConfig, RunSpec, load_config, preset, run_experiment  # noqa: E402
+from rl_eval.config import ExperimentConfig, load_config, preset
+from rl_eval.experiment import ConfigMismatch, RunSpec, run_experiment  # noqa: E402
 from rl_eval.report import write_report  # noqa: E402
+
+
+from conftest import nli_cli_app as _nli_app  # noqa: E402  (the app behind the `nli` script)
+
+
+def _strict_json(text: str):
+    """json.loads that refuses NaN / Infinity, as strict parsers do."""
+    def bad(c):
+        raise ValueError(f"non-standard JSON constant {c}")
+
+    return json.loads(text, parse_constant=bad)
+
+
+def _cli(args):
+    from typer.testing import CliRunner
+
+    app = _nli_app()
+
+    r = CliRunner().invoke(app, args)
+    assert r.exception is None or isinstance(r.exception, SystemExit), f"traceback, not a message: {r.exception!r}"
+    return r
 
 
 @pytest.fixture(scope="module")
@@ -21,15 +43,31 @@ def smoke_dir(tmp_path_factory):
 
 def test_smoke_comparison_writes_every_run_with_config_and_seed(smoke_dir):
     cfg = preset("smoke")
+    epochs = cfg.total_timesteps // cfg.ppo.num_steps
     for task in cfg.tasks:
         for m in cfg.methods:
             for s in cfg.seeds:
                 d = RunSpec(m, task, s).dir(smoke_dir)
-                res = json.loads((d / "result.json").read_text())
-                conf = json.loads((d / "config.json").read_text())
+                res = _strict_json((d / "result.json").read_text())
+                conf = _strict_json((d / "config.json").read_text())
                 assert conf["seed"] == s and conf["method"] == m and res["env_steps"] == cfg.total_timesteps
+                assert conf["experiment"] == cfg.to_dict() and conf["trained_with"]["override_bc_coef"] == 0.0
                 assert 0 <= res["lap_completion_pct"] <= 100
-                assert len(json.loads((d / "curve.json").read_text())) >= 1
+                assert res["episodes"] == (cfg.eval_episodes if task == "lane_following" else cfg.lap_eval_episodes)
+                curve = _strict_json((d / "curve.json").read_text())
+                assert len(curve) >= 1
+                # one learning-curve point per epoch, at the end of each rollout
+                assert [p["global_step"] for p in curve] == [cfg.ppo.num_steps * (i + 1) for i in range(epochs // cfg.curve_every_epochs)]
+                assert (d / "agent" / "model.safetensors").stat().st_size > 1000 and (d / "agent" / "config.json").is_file()
+                if m == "dyna_ppo_nli_oracle":  # coached from epoch 1 (coach.start_epoch): it spoke and overrode
+                    assert res["instructions_spoken"] > 0 and 0 < res["overridden_share"] < 1
+                    assert [p["coach_active"] for p in curve] == [e >= cfg.coach.start_epoch for e in range(epochs)]
+                    assert (d / "override_log.parquet").is_file() and res["beta"] is not None
+                else:  # the uncoached baseline hears nothing
+                    assert res["instructions_spoken"] == 0 and res["overridden_share"] == 0
+                    assert not any(p["coach_active"] for p in curve) and not (d / "override_log.parquet").exists()
+    exp = _strict_json((smoke_dir / "experiment.json").read_text())
+    assert exp == cfg.to_dict()
     import pyarrow.parquet as pq
 
     res = json.loads((RunSpec("dyna_ppo_nli_oracle", "full_lap", 1).dir(smoke_dir) / "result.json").read_text())
@@ -46,13 +84,55 @@ def test_smoke_report_has_the_paper_table(smoke_dir):
     assert "| | Success rate | Lap complete % | Cum. Rw | Avg Dev. (m)" in md
     assert "| DynaPPO |" in md and "| DynaPPO+NLI (oracle) |" in md
     assert (smoke_dir / "curve_full_lap.png").stat().st_size > 1000
+    cfg = preset("smoke")
+    table = md[md.index("**Table 2"):md.index("## Targets")]
+    rows = {line.split(" | ")[0].lstrip("| "): line.strip("| ").split(" | ") for line in table.splitlines()
+            if line.startswith("| DynaPPO")}
+    assert set(rows) == {"DynaPPO", "DynaPPO+NLI (oracle)"}
+    for label, cells in rows.items():  # every method has both tasks: lane-following success and the lap columns
+        assert "–" not in cells[1:7], (label, cells)
+        assert cells[-1] == str(len(cfg.seeds))
+    summary = json.loads((smoke_dir / "summary.json").read_text())
+    assert {t: set(ms) for t, ms in summary.items()} == {t: set(cfg.methods) for t in cfg.tasks}
+    for t in cfg.tasks:
+        for m in cfg.methods:
+            assert summary[t][m]["seeds"] == cfg.seeds and summary[t][m]["lap_completion_pct"]["n"] == len(cfg.seeds)
 
 
-def test_rerun_skips_finished_runs(smoke_dir):
+def test_rerun_skips_finished_runs(smoke_dir, monkeypatch):
+    import rl_eval.algos.ppo as ppo
+
     d = RunSpec("dyna_ppo", "full_lap", 1).dir(smoke_dir)
     before = (d / "result.json").stat().st_mtime_ns
-    run_experiment(preset("smoke"), smoke_dir, workers=1, progress=False)
+    write_report(smoke_dir)
+    summary = (smoke_dir / "summary.json").read_text()
+    trained = []
+    monkeypatch.setattr(ppo, "train", lambda *a, **k: trained.append(1))
+    results = run_experiment(preset("smoke"), smoke_dir, workers=1, progress=False)
     assert (d / "result.json").stat().st_mtime_ns == before
+    assert trained == [] and len(results) == 8 and not any("error" in r for r in results)
+    write_report(smoke_dir)
+    assert (smoke_dir / "summary.json").read_text() == summary
+
+
+def test_rerun_with_a_changed_config_is_refused(smoke_dir, monkeypatch):
+    """Another budget or coach in the same folder would mix old and new runs in one report: refused."""
+    from dataclasses import replace
+
+    import rl_eval.algos.ppo as ppo
+
+    trained = []
+    monkeypatch.setattr(ppo, "train", lambda *a, **k: trained.append(1))
+    snapshot = {p: p.stat().st_mtime_ns for p in smoke_dir.rglob("*.json")}
+    with pytest.raises(ConfigMismatch) as e:
+        run_experiment(replace(preset("smoke"), total_timesteps=256), smoke_dir, workers=1, progress=False)
+    msg = str(e.value)
+    assert "total_timesteps: 512 -> 256" in msg and str(RunSpec("dyna_ppo", "full_lap", 1).dir(smoke_dir)) in msg
+    assert "--overwrite" in msg and "new --out" in msg
+    smoke = preset("smoke")
+    with pytest.raises(ConfigMismatch, match="coach.min_gap_s: 2.0 -> 9.0"):
+        run_experiment(replace(smoke, coach=replace(smoke.coach, min_gap_s=9.0)), smoke_dir, workers=1, progress=False)
+    assert trained == [] and {p: p.stat().st_mtime_ns for p in smoke_dir.rglob("*.json")} == snapshot
 
 
 def test_notebook_executes_on_the_smoke_comparison(smoke_dir):
@@ -80,12 +160,15 @@ def test_config_file_errors_name_the_key(tmp_path):
 def test_cli_compare_and_eval(tmp_path):
     from typer.testing import CliRunner
 
-    from nli_taxonomy.cli import app
+    app = _nli_app()
 
     r = CliRunner().invoke(app, ["rl", "compare", "--config", "smoke", "--out", str(tmp_path), "--seed", "3",
                                  "--workers", "1", "--no-videos"])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "REPORT.md").is_file()
+    summary = _strict_json((tmp_path / "summary.json").read_text())  # no NaN: null (channel accuracy of uncoached runs)
+    assert summary["lane_following"]["dyna_ppo"]["channel_accuracy"]["mean"] is None
+    _strict_json((tmp_path / "steps_to_match.json").read_text())
     run = RunSpec("dyna_ppo", "lane_following", 3).dir(tmp_path)
     r = CliRunner().invoke(app, ["rl", "eval", str(run), "--episodes", "2"])
     assert r.exit_code == 0, r.output
@@ -97,13 +180,13 @@ def test_cli_compare_and_eval(tmp_path):
 def test_missing_classifier_fails_clearly_or_falls_back_loudly(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
-    import rl_eval.coach
-    from nli_taxonomy.cli import app
+    import rl_eval.commands
+    app = _nli_app()
 
-    def no_model(taxonomy=None):
+    def no_model(model=None, *, taxonomy=None, profile=None, num_threads=1):
         raise RuntimeError("model directory not found")
 
-    monkeypatch.setattr(rl_eval.coach, "load_interpreter", no_model)
+    monkeypatch.setattr(rl_eval.commands, "load_interpreter", no_model)
     args = ["rl", "compare", "--config", "smoke", "--methods", "dyna_ppo_nli_text", "--tasks", "lane_following",
             "--seed", "1", "--steps", "256", "--workers", "1", "--no-videos"]
     r = CliRunner().invoke(app, args + ["--out", str(tmp_path / "a")])
@@ -163,8 +246,8 @@ def test_bc_method_keeps_its_name_through_channel_mapping_and_gets_the_bc_weight
     from typer.testing import CliRunner
 
     import rl_eval.algos.ppo as ppo
-    from nli_taxonomy.cli import app
-    from rl_eval.experiment import parse_method
+    app = _nli_app()
+    from rl_eval.methods import parse_method
 
     assert parse_method("dyna_ppo_nli_bc_voice") == ("dyna_ppo_nli_bc", "voice")
     assert parse_method("dyna_ppo_nli_text") == ("dyna_ppo_nli", "text")
@@ -182,6 +265,9 @@ def test_bc_method_keeps_its_name_through_channel_mapping_and_gets_the_bc_weight
     run = RunSpec("dyna_ppo_nli_bc_oracle", "lane_following", 1).dir(tmp_path)
     assert json.loads((run / "config.json").read_text())["experiment"]["override_bc_coef"] == 0.5
     assert seen == {0.5: True, 0.0: True}
+    assert json.loads((run / "config.json").read_text())["trained_with"]["override_bc_coef"] == 0.5
+    paper_run = RunSpec("dyna_ppo_nli_oracle", "lane_following", 1).dir(tmp_path)
+    assert json.loads((paper_run / "config.json").read_text())["trained_with"]["override_bc_coef"] == 0.0
     assert "DynaPPO+NLI+BC (oracle)" in (tmp_path / "REPORT.md").read_text()
 
 
@@ -198,3 +284,106 @@ def test_gain_summary_reports_the_targets_for_the_paper_method_and_the_bc_extens
     assert "DynaPPO+NLI (text) / DynaPPO lap completion = 1.10x" in lines and "CIs overlap" in lines
     assert "DynaPPO+NLI+BC: voice keeps 90% of the text channel's gain (+45.0 vs +50.0 points)" in lines
     assert "DynaPPO+NLI: the text channel's gain (+4.0 points; voice +1.0) is within the seeds' noise" in lines
+
+
+# ------------------------------------------------------------------------------------------------
+# The issue's bugs (each test failed on the code before the fix)
+# ------------------------------------------------------------------------------------------------
+def test_bc_weight_in_the_ppo_settings_is_refused_pointing_at_the_method_weight(tmp_path, monkeypatch):
+    """A run labelled as the paper's method must not train with the BC term (PPOConfig.override_bc_coef):
+    the weight comes only from the method (dyna_ppo_nli_bc_*: ExperimentConfig.override_bc_coef; others 0)."""
+    from dataclasses import replace
+
+    p = tmp_path / "bc.json"
+    p.write_text(json.dumps({"methods": ["dyna_ppo_nli_text"], "ppo": {"override_bc_coef": 0.5}}))
+    with pytest.raises(ValueError, match=r"ExperimentConfig\.override_bc_coef"):
+        load_config(str(p))
+    t = tmp_path / "bc.toml"
+    t.write_text('methods = ["dyna_ppo_nli_text"]\n[ppo]\noverride_bc_coef = 0.5\n')
+    with pytest.raises(ValueError, match=r"ExperimentConfig\.override_bc_coef"):
+        load_config(str(t))
+    smoke = preset("smoke")
+    with pytest.raises(ValueError, match=r"ExperimentConfig\.override_bc_coef"):
+        replace(smoke, ppo=replace(smoke.ppo, override_bc_coef=0.5))
+    r = _cli(["rl", "compare", "--config", str(p), "--out", str(tmp_path / "out"), "--workers", "1"])
+    assert r.exit_code == 2 and "ExperimentConfig.override_bc_coef" in r.output, r.output
+    assert not (tmp_path / "out" / "full_lap").exists()
+
+
+def test_bc_weight_follows_the_method_whatever_the_experiment_weight(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    import rl_eval.algos.ppo as ppo
+    from rl_eval.experiment import run_one
+
+    seen, orig = {}, ppo.train
+
+    def spy(env, cfg, **kw):
+        seen[cfg.override_bc_coef] = seen.get(cfg.override_bc_coef, 0) + 1
+        return orig(env, cfg, **kw)
+
+    monkeypatch.setattr(ppo, "train", spy)
+    cfg = replace(preset("smoke"), tasks=["lane_following"], seeds=[1], total_timesteps=256, override_bc_coef=0.7,
+                  methods=["dyna_ppo", "dyna_ppo_nli_oracle", "dyna_ppo_nli_bc_oracle"])
+    for m in cfg.methods:
+        run_one(RunSpec(m, "lane_following", 1), cfg, tmp_path)
+    assert seen == {0.0: 2, 0.7: 1}
+
+
+def test_rerun_into_the_same_folder_with_another_budget_is_refused(tmp_path):
+    args = ["rl", "compare", "--config", "smoke", "--methods", "dyna_ppo", "--tasks", "lane_following", "--seed", "1",
+            "--workers", "1", "--no-videos", "--out", str(tmp_path)]
+    r = _cli(args + ["--steps", "256"])
+    assert r.exit_code == 0, r.output
+    res = RunSpec("dyna_ppo", "lane_following", 1).dir(tmp_path) / "result.json"
+    before = res.read_text()
+    r = _cli(args + ["--steps", "512"])
+    assert r.exit_code != 0, r.output  # the old code reused the 256-step run in a "512-step" report
+    assert "total_timesteps" in r.output and "seed1" in r.output and "--overwrite" in r.output
+    assert res.read_text() == before
+    # --overwrite redoes it with the new budget
+    r = _cli(args + ["--steps", "512", "--overwrite"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(res.read_text())["env_steps"] == 512
+    # adding a method and a seed with the same settings is fine; experiment.json then lists them all
+    r = _cli(args[:5] + ["ppo", "--tasks", "lane_following", "--seeds", "1,2", "--workers", "1", "--no-videos",
+                         "--out", str(tmp_path), "--steps", "512"])
+    assert r.exit_code == 0, r.output
+    exp = json.loads((tmp_path / "experiment.json").read_text())
+    assert exp["methods"] == ["ppo", "dyna_ppo"] and exp["seeds"] == [1, 2] and exp["total_timesteps"] == 512
+    assert "| PPO |" in (tmp_path / "REPORT.md").read_text() and "| DynaPPO |" in (tmp_path / "REPORT.md").read_text()
+    # a folder whose experiment.json is another experiment is refused too, even before any run differs
+    exp["ppo"]["learning_rate"] = 0.1
+    (tmp_path / "experiment.json").write_text(json.dumps(exp))
+    r = _cli(args + ["--steps", "512"])
+    assert r.exit_code != 0 and "experiment.json" in r.output and "ppo.learning_rate" in r.output, r.output
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--steps", "-5"], "--steps"),
+    (["--steps", "0"], "--steps"),
+    (["--steps", "300"], "total_timesteps (--steps) must be a multiple of ppo.num_steps (256), got 300"),
+    (["--seeds", "1,1"], "given twice"),
+    (["--seeds", "1,x"], "--seeds: expected comma-separated integers"),
+    (["--eval-episodes", "0"], "--eval-episodes"),
+    (["--methods", "dqn"], "unknown method 'dqn'; known: ppo, dyna_ppo,"),
+    (["--tasks", "full_lap,full_lap"], "listed twice: full_lap"),
+])
+def test_cli_refuses_bad_options_with_a_message(tmp_path, args, message):
+    r = _cli(["rl", "compare", "--config", "smoke", "--out", str(tmp_path), "--workers", "1"] + args)
+    assert r.exit_code == 2 and message in r.output, r.output
+    assert "Traceback" not in r.output and not (tmp_path / "experiment.json").exists()
+
+
+@pytest.mark.parametrize("suffix, text", [
+    (".json", '{"total_timesteps": "8192"}'),
+    (".toml", 'total_timesteps = "8192"\n'),
+])
+def test_a_wrongly_typed_config_value_is_one_message_naming_key_and_type(tmp_path, suffix, text):
+    p = tmp_path / f"bad{suffix}"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=r"total_timesteps: expected int, got str '8192'"):
+        load_config(str(p))
+    r = _cli(["rl", "compare", "--config", str(p), "--out", str(tmp_path / "out")])
+    assert r.exit_code == 2 and "total_timesteps: expected int, got str" in r.output, r.output
+    assert r.output.count("error:") == 1 and "Traceback" not in r.output

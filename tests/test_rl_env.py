@@ -4,9 +4,8 @@ import math
 
 import gymnasium as gym
 import numpy as np
+import highway_env  # noqa: F401  (a core dependency: a broken install fails, never skips)
 import pytest
-
-pytest.importorskip("highway_env")
 
 from rl_eval.actions import ActionMap  # noqa: E402
 from rl_eval.envs import ENV_IDS, make_env  # noqa: E402
@@ -124,7 +123,9 @@ def test_same_seed_same_episode():
 
 
 def test_front_view_image_and_the_residual_cnn_agent_train():
-    from rl_eval.algos.ppo import PPOConfig, make_agent, train
+    import torch
+
+    from rl_eval.algos.ppo import PPOConfig, train  # the agent comes from train(): no dependence on how it is built
 
     env = make_env("lane_following", observation="front_view")
     obs, _ = env.reset(seed=0)
@@ -132,9 +133,24 @@ def test_front_view_image_and_the_residual_cnn_agent_train():
     img = obs[:-1].reshape(3, 80, 160)
     assert img.std() > 0.01  # lane markings and road, not a blank frame
     assert obs[-1] == pytest.approx(env.unwrapped.task.start_speed_mps / env.unwrapped.task.reward.s_max_mps)
-    agent = make_agent(obs.shape[0], 3, 16, -0.5, encoder="cnn")
-    import torch
+    # it really trains: one rollout of 64 steps is logged with finite losses, and the update moves the CNN's
+    # convolutions (the weights are read at the start of the rollout and compared with the returned agent)
+    logs, start, acted = [], {}, {}
 
-    a, logp, v = agent.act(torch.as_tensor(obs).unsqueeze(0))
+    def on_epoch(epoch, agent):
+        if epoch == 0:
+            start.update({k: v.detach().clone() for k, v in agent.state_dict().items()})
+            with torch.no_grad():
+                acted["a"], _, acted["v"] = agent.act(torch.as_tensor(obs).unsqueeze(0))
+
+    trained = train(env, PPOConfig(total_timesteps=64, num_steps=64, num_minibatches=2, update_epochs=1, encoder="cnn", hidden_size=16),
+                    on_epoch=on_epoch, on_log=logs.append)
+    a, v = acted["a"], acted["v"]
     assert a.shape == (1, 3) and v.shape == (1, 1)
-    train(env, PPOConfig(total_timesteps=64, num_steps=64, num_minibatches=2, update_epochs=1, encoder="cnn", hidden_size=16))
+    assert [entry.global_step for entry in logs] == [64]
+    assert all(math.isfinite(x) for x in (logs[0].value_loss, logs[0].policy_loss, logs[0].entropy))
+    convs = [f"{name}.weight" for name, m in trained.named_modules() if isinstance(m, torch.nn.Conv2d)]
+    assert convs, "encoder='cnn' gave an agent without a convolution"
+    after = trained.state_dict()
+    assert set(after) == set(start)
+    assert [k for k in convs if not torch.equal(after[k], start[k])], "the PPO update left every convolution as it was"

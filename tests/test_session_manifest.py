@@ -67,3 +67,44 @@ def test_bare_audio_file_is_a_session(tmp_path):
     a = _wav(tmp_path, "coach 1.wav")
     (s,) = Manifest.load(a).sessions
     assert s.session_id == "coach_1" and s.audio_path == a.resolve() and s.video_path is None
+
+
+def test_lenient_load_isolates_a_bad_metadata_field_per_session(tmp_path):
+    _wav(tmp_path)
+    p = write_manifest(tmp_path / "m.json", [{"session_id": "good", "audio": "a.wav"},
+                                             {"session_id": "lvl", "audio": "a.wav", "training_level": "expert"},
+                                             {"session_id": "off", "audio": "a.wav", "offset_s": "soon"},
+                                             {"session_id": "bad id!", "audio": "a.wav"},
+                                             {"session_id": "gone", "audio": "gone.wav"}])
+    m, bad = Manifest.load_lenient(p)
+    assert [s.session_id for s in m.sessions] == ["good"]
+    errors = dict(bad)
+    assert list(errors) == ["lvl", "off", "bad id!", "gone"]
+    assert "m.json: session 'lvl': field 'training_level': 'expert' is not one of" in errors["lvl"]
+    assert "field 'offset_s'" in errors["off"] and "field 'session_id'" in errors["bad id!"]
+    assert "field 'audio'" in errors["gone"]
+    with pytest.raises(SessionError, match="training_level"):  # the strict loader still refuses the batch
+        Manifest.load(p)
+
+
+@pytest.mark.parametrize("doc,match", [
+    ({"version": 99}, r"m.json: 'version' 99 is not supported \(supported: 1\)"),
+    ({"version": True}, r"m.json: 'version' True is not supported"),
+    ({"version": 1, "notes": "x", "sesions": []}, r"m.json: unknown top-level key 'sesions'.*supported.*version 1"),
+])
+def test_unknown_top_level_keys_and_versions_are_refused(tmp_path, doc, match):
+    _wav(tmp_path)
+    (tmp_path / "m.json").write_text(json.dumps({**doc, "sessions": [{"session_id": "s", "audio": "a.wav"}]}))
+    for load in (Manifest.load, Manifest.load_lenient):
+        with pytest.raises(SessionError, match=match):
+            load(tmp_path / "m.json")
+
+
+def test_non_finite_offset_is_refused(tmp_path):
+    _wav(tmp_path)
+    for v in ("NaN", "Infinity", "-Infinity"):
+        (tmp_path / "m.json").write_text('{"sessions": [{"session_id": "s", "audio": "a.wav", "offset_s": %s}]}' % v)
+        with pytest.raises(SessionError, match=r"field 'offset_s': .*finite"):
+            Manifest.load(tmp_path / "m.json")
+        (m, bad) = Manifest.load_lenient(tmp_path / "m.json")
+        assert not m.sessions and "finite" in bad[0][1]

@@ -16,7 +16,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 def synth_dir(tmp_path_factory):
     from typer.testing import CliRunner
 
-    from nli_taxonomy.cli import app
+    from nli_coach.cli import app
 
     out = tmp_path_factory.mktemp("synth")
     res = CliRunner().invoke(app, ["corpus", "synth", "--out", str(out), "--sessions", "1", "--duration", "14",

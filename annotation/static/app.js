@@ -5,6 +5,7 @@ const $ = (id) => document.getElementById(id);
 const S = {
   config: null, annotator: null, order: null, queue: [], idx: 0, item: null,
   keyToLabel: {}, labelToKey: {}, names: {}, busy: false, view: "annotate",
+  team: false, csrf: null, // team mode: the login cookie is HttpOnly; writes carry the csrf value as a header
 };
 window.nliState = S; // for tests and the curious
 
@@ -12,13 +13,18 @@ function uid() {
   return (crypto.randomUUID ? crypto.randomUUID() : String(Date.now()) + Math.random()).replace(/-/g, "");
 }
 
-async function api(path, body) {
+async function api(path, body, retried) {
   const opts = body === undefined ? {} : {
     method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body),
   };
+  if (body !== undefined && S.csrf) opts.headers["X-CSRF-Token"] = S.csrf;
   const r = await fetch(path, opts);
   let data = null;
   try { data = await r.json(); } catch (e) { data = { error: r.statusText }; }
+  if (r.status === 401 && S.team && !retried && path !== "/api/login") {
+    await askToken(data && data.error); // logged out meanwhile (token replaced or removed): log in again, then retry once
+    return api(path, body, true);
+  }
   if (!r.ok) throw new Error((data && data.error) || `HTTP ${r.status}`);
   return data;
 }
@@ -49,6 +55,70 @@ function askName() {
       resolve(v);
     };
   });
+}
+
+// ---------------------------------------------------------------- team mode: log in with a token
+async function login(token) {
+  const r = await api("/api/login", { token });
+  S.annotator = r.annotator;
+  S.csrf = r.csrf;
+  $("annotator-name").textContent = r.annotator;
+  return r;
+}
+
+function askToken(why) {
+  const d = $("login-dialog");
+  $("login-error").textContent = why || "";
+  $("login-error").hidden = !why;
+  d.oncancel = (ev) => ev.preventDefault(); // Esc: nothing works without a login, so the box stays
+  if (!d.open) d.showModal();
+  $("login-token").focus();
+  return new Promise((resolve) => {
+    $("login-form").onsubmit = async (ev) => {
+      ev.preventDefault();
+      const v = $("login-token").value.trim();
+      if (!v) return;
+      try {
+        await login(v);
+        $("login-token").value = "";
+        d.close();
+        resolve(S.annotator);
+      } catch (e) {
+        $("login-error").textContent = e.message;
+        $("login-error").hidden = false;
+      }
+    };
+  });
+}
+
+async function startTeam(sess) {
+  S.team = true;
+  document.body.classList.add("team");
+  $("change-name").textContent = "log out";
+  // a link "...#token=TOKEN" logs in once: the token is sent to /api/login and leaves the address bar at once
+  const m = location.hash.match(/(?:^#|&)token=([^&]+)/);
+  if (m) {
+    history.replaceState(null, "", location.pathname + location.search);
+    try { await login(decodeURIComponent(m[1])); return; } catch (e) { await askToken(e.message); return; }
+  }
+  if (sess.annotator) { S.annotator = sess.annotator; S.csrf = sess.csrf; return; }
+  await askToken();
+}
+
+// a token link opened while the page is already open (only the fragment changes, nothing reloads)
+window.addEventListener("hashchange", async () => {
+  const m = S.team && location.hash.match(/(?:^#|&)token=([^&]+)/);
+  if (!m) return;
+  history.replaceState(null, "", location.pathname + location.search);
+  try { await login(decodeURIComponent(m[1])); location.reload(); } catch (e) { toast(e.message, true); }
+});
+
+async function logout() {
+  await api("/api/logout", {});
+  S.annotator = null; S.csrf = null;
+  $("annotator-name").textContent = "?";
+  await askToken();
+  location.reload();
 }
 
 // ---------------------------------------------------------------- building the label buttons
@@ -312,7 +382,7 @@ function onKey(ev) {
     if (ev.key === "Enter" && ev.target.id === "transcript" && !ev.shiftKey) { ev.preventDefault(); saveTranscript(); ev.target.blur(); }
     return;
   }
-  if ($("name-dialog").open || S.view !== "annotate") return;
+  if ($("name-dialog").open || $("login-dialog").open || S.view !== "annotate") return;
   if (ev.ctrlKey || ev.metaKey || ev.altKey) {
     if ((ev.ctrlKey || ev.metaKey) && ev.key === "z") { ev.preventDefault(); undo(); }
     return;
@@ -392,6 +462,8 @@ async function loadAgreement() {
 
 // ---------------------------------------------------------------- start
 async function main() {
+  const sess = await api("/api/session");
+  if (sess.team) await startTeam(sess);
   S.config = await api("/api/config");
   $("dataset-name").textContent = S.config.dataset;
   $("dataset-name").title = `${S.config.n_items} utterances`;
@@ -405,8 +477,10 @@ async function main() {
   if (!S.config.orders.includes(S.order)) S.order = S.config.default_order;
   sel.value = S.order;
   buildLabels();
-  S.annotator = localStorage.getItem("nli.annotator");
-  if (!S.annotator) await askName();
+  if (!S.team) { // single user: any name, remembered by this browser
+    S.annotator = localStorage.getItem("nli.annotator");
+    if (!S.annotator) await askName();
+  }
   $("annotator-name").textContent = S.annotator;
 
   document.addEventListener("keydown", onKey);
@@ -426,6 +500,7 @@ async function main() {
     const q = await loadQueue(); await openItem(q.resume);
   };
   $("change-name").onclick = async () => {
+    if (S.team) { await logout(); return; } // team mode: the token says who you are
     await askName();
     const q = await loadQueue();
     await openItem(q.resume);

@@ -14,15 +14,21 @@ remark tilts beta rather than replaces it; a product of factors cannot go below 
 targets are floored at ``voice_floor``). The reward at t-g becomes the (scaled) r_h itself, the
 rewards from t-g+1 to t are relabeled with beta*, and beta* then holds "until updated by another
 human input".
+
+:class:`DynaRewards` is that piece, plugged into PPO's rollout through
+:class:`rl_eval.algos.ppo.RolloutRewards`; :func:`train_dyna_ppo` puts the two together.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Sequence
 
 import numpy as np
 
-from rl_eval.algos.ppo import PPOConfig, train
+from rl_eval.algos.agent import Agent
+from rl_eval.algos.ppo import PPOConfig, Rollout, train
+from rl_eval.coach_step import VoiceRewardEvent
 
 
 @dataclass
@@ -116,8 +122,40 @@ class LinearRewardModel:
         return new
 
 
-def train_dyna_ppo(env, cfg: PPOConfig, rm_cfg: RewardModelConfig | None = None, **kwargs):
-    """Train Dyna-PPO; returns (agent, reward_model)."""
+class DynaRewards:
+    """Dyna's model learning inside PPO's rollout (Algorithm 1, lines 11-16; a :class:`RolloutRewards`).
+
+    Every step: the transition joins the buffer B and its reward becomes the model's (terminal
+    rewards pass through). A voice reward r_h that lands at step t refers to step ``t - g``: it
+    refits beta with r_h as that state's target, and the rewards of ``t - g .. t`` are relabelled
+    with the new beta. A voice reward whose state lies in the previous rollout (already learned
+    from) or in a previous episode changes nothing in this rollout. After each rollout beta is
+    refitted on B for the next one.
+    """
+
+    def __init__(self, model: LinearRewardModel) -> None:
+        self.model = model
+
+    def on_step(self, rollout: Rollout, step: int, voice_rewards: Sequence[VoiceRewardEvent]) -> None:
+        feats, term, rew = rollout.features, rollout.terminal, rollout.rewards
+        self.model.observe(feats[step], rew[step], bool(term[step]))
+        if not term[step]:
+            rew[step] = self.model.predict(feats[step])
+        for event in voice_rewards:
+            i0 = step - int(event.steps_back)
+            if i0 < 0:
+                continue  # the state it refers to is in the previous rollout, already learned from
+            if np.any(rollout.dones[i0 + 1 : step + 1]):
+                continue  # the episode the coach reacted to must be the current one
+            new = self.model.voice(feats[i0], float(event.reward), feats[i0 : step + 1], term[i0 : step + 1])
+            rew[i0 : step + 1] = np.where(term[i0 : step + 1], rew[i0 : step + 1], new)
+
+    def on_rollout_end(self) -> None:
+        self.model.fit()
+
+
+def train_dyna_ppo(env, cfg: PPOConfig, rm_cfg: RewardModelConfig | None = None, **kwargs) -> tuple[Agent, LinearRewardModel]:
+    """Train Dyna-PPO (Dyna-PPO+NLI when ``env`` is wrapped with a coach); returns (agent, reward model)."""
     model = LinearRewardModel(rm_cfg)
-    agent = train(env, cfg, reward_model=model, **kwargs)
+    agent = train(env, cfg, rewards=DynaRewards(model), **kwargs)
     return agent, model

@@ -1,17 +1,17 @@
 """PPO with the clipped objective and GAE, cleanrl-style: read it top to bottom.
 
 One change makes it the paper's policy learner for voice instructions (Sec. 4, "NL Instructions
-for Policy Learning"): on a step where a voice action a_h replaced the sampled action
-(``overridden``), the probability ratio is ``pi_theta(a_h|s) / max(pi_old(a_h|s), old_prob_floor)``
-(the paper's floor: 0.05) instead of ``pi_theta(a|s) / pi_old(a|s)``. Ordinary steps are unchanged.
-Beyond the paper, ``override_bc_coef > 0`` also adds a behaviour-cloning term on those steps; the
-paper's method is ``0``, the default (``rl_eval/README.md``, "Beyond the paper").
+for Policy Learning"): on a step where a voice action a_h replaced the sampled action (the wrapper's
+:class:`~rl_eval.coach_step.CoachStep` says ``overridden``), the probability ratio is
+``pi_theta(a_h|s) / max(pi_old(a_h|s), old_prob_floor)`` (the paper's floor: 0.05) instead of
+``pi_theta(a|s) / pi_old(a|s)``. Ordinary steps are unchanged. Beyond the paper,
+``override_bc_coef > 0`` also adds a behaviour-cloning term on those steps; the paper's method is
+``0``, the default (``rl_eval/README.md``, "Beyond the paper").
 
-The rollout loop reads two optional collaborators, so PPO, Dyna-PPO and Dyna-PPO+NLI share it:
-* the env's ``info`` may carry ``overridden`` / ``executed_action`` (from
-  :class:`rl_eval.wrappers.VoiceInstructionWrapper`) and ``voice_rewards``;
-* a ``reward_model`` (Dyna, :mod:`rl_eval.algos.dyna_ppo`) relabels the rollout's rewards and
-  applies voice rewards g steps back (Algorithm 1, lines 12-16).
+The file, in order: the hyperparameters; GAE and the ratio (tested on their own); the rollout
+storage; the interface through which Dyna changes a rollout's rewards (:class:`RolloutRewards`,
+implemented by :class:`rl_eval.algos.dyna_ppo.DynaRewards`: Algorithm 1, lines 11-16); what one
+rollout logs; the update; the training loop. The network is :class:`rl_eval.algos.agent.Agent`.
 """
 
 from __future__ import annotations
@@ -19,9 +19,15 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import asdict, dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
+import torch
+import torch.nn as nn
+import torch.optim as optim
+
+from rl_eval.algos.agent import Agent, AgentConfig
+from rl_eval.coach_step import CoachStep, VoiceRewardEvent, reward_features
 
 log = logging.getLogger("rl_eval")
 
@@ -139,89 +145,67 @@ def ppo_ratio(newlogprob, oldlogprob, overridden, old_prob_floor: float = 0.05):
     Sampled steps: ``exp(new - old)``. Voice-overridden steps (the paper's change):
     ``exp(new) / max(exp(old), old_prob_floor)``, i.e. ``exp(new - max(old, log floor))``.
     """
-    import torch
-
     floor = torch.full_like(oldlogprob, float(np.log(old_prob_floor)))
     old = torch.where(overridden.bool(), torch.maximum(oldlogprob, floor), oldlogprob)
     return torch.exp(newlogprob - old)
 
 
 # ------------------------------------------------------------------------------------------------
-# The agent
-# ------------------------------------------------------------------------------------------------
-LOG_SQRT_2PI = 0.5 * float(np.log(2 * np.pi))
-
-
-def make_agent(obs_dim: int, act_dim: int, hidden: int, init_logstd: float, encoder: str = "mlp"):
-    import torch
-    import torch.nn as nn
-
-    def encoders() -> list:
-        """[] for the kinematic MLP; [the paper's residual CNN] for images (one per head, not shared)."""
-        if encoder == "cnn":
-            from rl_eval.algos.cnn import make_residual_cnn
-
-            return [make_residual_cnn(out_dim=hidden)]
-        return []
-
-    enc_dim = hidden if encoder == "cnn" else obs_dim
-
-    def layer(i, o, std=np.sqrt(2), bias=0.0):
-        lin = nn.Linear(i, o)
-        nn.init.orthogonal_(lin.weight, std)
-        nn.init.constant_(lin.bias, bias)
-        return lin
-
-    class Agent(nn.Module):
-        """Gaussian actor (tanh MLP) and a critic; actions are [steer, throttle, brake]."""
-
-        def __init__(self) -> None:
-            super().__init__()
-            self.critic = nn.Sequential(*encoders(), layer(enc_dim, hidden), nn.Tanh(), layer(hidden, hidden), nn.Tanh(), layer(hidden, 1, 1.0))
-            self.actor_mean = nn.Sequential(
-                *encoders(), layer(enc_dim, hidden), nn.Tanh(), layer(hidden, hidden), nn.Tanh(), layer(hidden, act_dim, 0.01)
-            )
-            # start near "drive gently forward": throttle 0.5, no brake
-            with torch.no_grad():
-                self.actor_mean[-1].bias.copy_(torch.tensor([0.0, 0.5, 0.0][:act_dim]))
-            self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_logstd)))
-
-        def get_value(self, x):
-            return self.critic(x)
-
-        def dist(self, x):
-            mean = self.actor_mean(x)
-            std = torch.exp(self.actor_logstd.expand_as(mean))
-            return torch.distributions.Normal(mean, std)
-
-        def act(self, x):
-            """Rollout fast path: (sampled action, its log-prob, value) without building a distribution."""
-            mean = self.actor_mean(x)
-            std = torch.exp(self.actor_logstd)
-            a = mean + std * torch.randn_like(mean)
-            logp = (-((a - mean) ** 2) / (2 * std**2) - self.actor_logstd - LOG_SQRT_2PI).sum(1)
-            return a, logp, self.critic(x)
-
-        def log_prob(self, x, action):
-            mean = self.actor_mean(x)
-            std = torch.exp(self.actor_logstd)
-            return (-((action - mean) ** 2) / (2 * std**2) - self.actor_logstd - LOG_SQRT_2PI).sum(1)
-
-        def get_action_and_value(self, x, action=None):
-            d = self.dist(x)
-            if action is None:
-                action = d.sample()
-            return action, d.log_prob(action).sum(1), d.entropy().sum(1), self.critic(x)
-
-    return Agent()
-
-
-# ------------------------------------------------------------------------------------------------
-# Training
+# Rollout storage, and how Dyna changes its rewards
 # ------------------------------------------------------------------------------------------------
 @dataclass
-class EpochLog:
-    """What one rollout + update logs (cleanrl metric names)."""
+class Rollout:
+    """One rollout of ``num_steps`` transitions, as numpy arrays indexed by step."""
+
+    obs: np.ndarray
+    actions: np.ndarray
+    """the sampled action, or a_h where the coach overrode it"""
+    logprobs: np.ndarray
+    """log pi_old of ``actions``"""
+    rewards: np.ndarray
+    """the env's reward; a :class:`RolloutRewards` may relabel it"""
+    dones: np.ndarray
+    """1 = this state starts a new episode"""
+    values: np.ndarray
+    overridden: np.ndarray
+    """1 = a voice action replaced the sampled one (the ratio change applies)"""
+    features: np.ndarray
+    """the env's reward factors (r_s, r_d, r_o), for the reward model"""
+    terminal: np.ndarray
+    """terminal transition: its reward is r_T and is never relabelled"""
+    bootstrap: np.ndarray
+    """gamma * V(final obs) for truncated episodes"""
+
+    @classmethod
+    def empty(cls, n: int, obs_dim: int, act_dim: int) -> "Rollout":
+        return cls(
+            obs=np.zeros((n, obs_dim), dtype=np.float32), actions=np.zeros((n, act_dim), dtype=np.float32),
+            logprobs=np.zeros(n, dtype=np.float32), rewards=np.zeros(n, dtype=np.float64),
+            dones=np.zeros(n, dtype=np.float32), values=np.zeros(n, dtype=np.float32),
+            overridden=np.zeros(n, dtype=np.float32), features=np.zeros((n, 3), dtype=np.float64),
+            terminal=np.zeros(n, dtype=bool), bootstrap=np.zeros(n, dtype=np.float64),
+        )
+
+
+class RolloutRewards(Protocol):
+    """How a learner's rewards differ from the env's: Dyna's model learning (Algorithm 1, lines 11-16).
+
+    ``on_step`` runs after step ``step`` is stored (its env reward in ``rollout.rewards[step]``), with
+    the voice rewards that landed there; it may rewrite ``rollout.rewards[: step + 1]``.
+    ``on_rollout_end`` runs before GAE.
+    """
+
+    def on_step(self, rollout: Rollout, step: int, voice_rewards: Sequence[VoiceRewardEvent]) -> None: ...
+
+    def on_rollout_end(self) -> None: ...
+
+
+# ------------------------------------------------------------------------------------------------
+# What one rollout + update logs (cleanrl metric names)
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class RolloutLog:
+    """What one rollout and its update log."""
 
     global_step: int
     epoch: int
@@ -246,44 +230,116 @@ class EpochLog:
     """share of the overridden steps whose pi_old(a_h|s) was below the paper's floor (old_prob_floor)"""
 
 
+# ------------------------------------------------------------------------------------------------
+# The update: clipped surrogate with the paper's ratio, value loss, optional BC on a_h
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class UpdateStats:
+    value_loss: float
+    policy_loss: float
+    entropy: float
+    approx_kl: float
+    clipfrac: float
+
+
+def update(agent: Agent, optimizer: optim.Optimizer, rollout: Rollout, advantages: np.ndarray, returns: np.ndarray,
+           cfg: PPOConfig, rng: np.random.Generator) -> UpdateStats:
+    """``update_epochs`` passes of minibatch SGD over one rollout (cleanrl's update)."""
+    n = len(rollout.rewards)
+    b_obs = torch.as_tensor(rollout.obs)
+    b_act = torch.as_tensor(rollout.actions)
+    b_logp = torch.as_tensor(rollout.logprobs)
+    b_adv = torch.as_tensor(advantages, dtype=torch.float32)
+    b_ret = torch.as_tensor(returns, dtype=torch.float32)
+    b_val = torch.as_tensor(rollout.values)
+    b_over = torch.as_tensor(rollout.overridden)
+    clipfracs = []
+    approx_kl = torch.tensor(0.0)
+    for _ in range(cfg.update_epochs):
+        inds = rng.permutation(n)
+        for s0 in range(0, n, cfg.minibatch_size):
+            mb = torch.as_tensor(inds[s0 : s0 + cfg.minibatch_size])
+            _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_act[mb])
+            logratio = newlogprob - b_logp[mb]
+            ratio = ppo_ratio(newlogprob, b_logp[mb], b_over[mb], cfg.old_prob_floor)
+            with torch.no_grad():
+                approx_kl = ((torch.exp(logratio) - 1) - logratio).mean()
+                clipfracs.append(((ratio - 1.0).abs() > cfg.clip_coef).float().mean().item())
+            mb_adv = b_adv[mb]
+            if cfg.norm_adv:
+                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+            pg_loss1 = -mb_adv * ratio
+            pg_loss2 = -mb_adv * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)
+            pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+            newvalue = newvalue.view(-1)
+            if cfg.clip_vloss:
+                v_unclipped = (newvalue - b_ret[mb]) ** 2
+                v_clipped = b_val[mb] + torch.clamp(newvalue - b_val[mb], -cfg.clip_coef, cfg.clip_coef)
+                v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - b_ret[mb]) ** 2).mean()
+            else:
+                v_loss = 0.5 * ((newvalue - b_ret[mb]) ** 2).mean()
+            entropy_loss = entropy.mean()
+            loss = pg_loss - cfg.ent_coef * entropy_loss + v_loss * cfg.vf_coef
+            n_over = b_over[mb].sum()
+            if cfg.override_bc_coef > 0 and n_over > 0:  # not in the paper: imitate the coach's a_h
+                loss = loss - cfg.override_bc_coef * (newlogprob * b_over[mb]).sum() / n_over
+            optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+            optimizer.step()
+        if cfg.target_kl is not None and approx_kl > cfg.target_kl:
+            break
+    return UpdateStats(value_loss=float(v_loss.item()), policy_loss=float(pg_loss.item()),
+                       entropy=float(entropy_loss.item()), approx_kl=float(approx_kl.item()),
+                       clipfrac=float(np.mean(clipfracs)))
+
+
+def override_stats(agent: Agent, rollout: Rollout, advantages: np.ndarray, cfg: PPOConfig) -> dict[str, float]:
+    """Is PPO reinforcing the coach's actions or pushing away from them? (:class:`RolloutLog`'s override_*)"""
+    over = rollout.overridden > 0
+    if not over.any():
+        return {}
+    with torch.no_grad():
+        gain = agent.log_prob(torch.as_tensor(rollout.obs[over]), torch.as_tensor(rollout.actions[over]))
+        gain = gain - torch.as_tensor(rollout.logprobs[over])
+    return {
+        "override_advantage": float((advantages[over].mean() - advantages.mean()) / (advantages.std() + 1e-8)),
+        "override_logp_gain": float(gain.mean()),
+        "override_floor_frac": float((rollout.logprobs[over] < np.log(cfg.old_prob_floor)).mean()),
+    }
+
+
+# ------------------------------------------------------------------------------------------------
+# Training
+# ------------------------------------------------------------------------------------------------
+def _tensor(obs) -> torch.Tensor:
+    return torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+
+
 def train(
     env,
     cfg: PPOConfig,
-    reward_model=None,
-    on_epoch: Callable[[int, Any], None] | None = None,
-    on_log: Callable[[EpochLog], None] | None = None,
-):
+    rewards: RolloutRewards | None = None,
+    on_epoch: Callable[[int, Agent], None] | None = None,
+    on_log: Callable[[RolloutLog], None] | None = None,
+) -> Agent:
     """Train a PPO agent on ``env`` (a gymnasium env with the [steer, throttle, brake] action box).
 
-    ``reward_model`` (Dyna, :class:`rl_eval.algos.dyna_ppo.LinearRewardModel`): ``observe``, ``predict``,
-    ``fit`` and ``voice``; ``on_epoch(epoch, agent)`` runs before each
-    rollout (the coach schedule hooks in here). Returns the trained agent (a torch module).
+    ``rewards``: Dyna's relabelling (:class:`rl_eval.algos.dyna_ppo.DynaRewards`); ``None`` = plain PPO.
+    ``on_epoch(epoch, agent)`` runs before each rollout (the coach schedule hooks in here);
+    ``on_log`` gets a :class:`RolloutLog` after each update. Returns the trained :class:`Agent`.
     """
-    import torch
-    import torch.nn as nn
-    import torch.optim as optim
-
     torch.set_num_threads(cfg.torch_threads)
     np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
 
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
-    agent = make_agent(obs_dim, act_dim, cfg.hidden_size, cfg.init_logstd, cfg.encoder)
+    agent = Agent(AgentConfig(obs_dim=obs_dim, act_dim=act_dim, hidden_size=cfg.hidden_size,
+                              init_logstd=cfg.init_logstd, encoder=cfg.encoder))
     optimizer = optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
-
-    # ---- storage ------------------------------------------------------------------------------
     N = cfg.num_steps
-    obs_buf = np.zeros((N, obs_dim), dtype=np.float32)
-    act_buf = np.zeros((N, act_dim), dtype=np.float32)
-    logp_buf = np.zeros(N, dtype=np.float32)
-    rew_buf = np.zeros(N, dtype=np.float64)
-    done_buf = np.zeros(N, dtype=np.float32)  # 1 = this state starts a new episode
-    val_buf = np.zeros(N, dtype=np.float32)
-    over_buf = np.zeros(N, dtype=np.float32)  # the per-step "overridden" flag
-    feat_buf = np.zeros((N, 3), dtype=np.float64)  # reward factors (r_s, r_d, r_o) for the reward model
-    term_buf = np.zeros(N, dtype=bool)  # terminal transition: reward is r_T, never relabeled
-    boot_buf = np.zeros(N, dtype=np.float64)  # gamma * V(final obs) for truncated episodes
+    ro = Rollout.empty(N, obs_dim, act_dim)
 
     global_step = 0
     start = time.time()
@@ -301,53 +357,35 @@ def train(
         # ---- rollout ------------------------------------------------------------------------
         for step in range(N):
             global_step += 1
-            obs_buf[step] = next_obs
-            done_buf[step] = next_done
+            ro.obs[step] = next_obs
+            ro.dones[step] = next_done
             with torch.no_grad():
-                x = torch.as_tensor(next_obs, dtype=torch.float32).unsqueeze(0)
+                x = _tensor(next_obs)
                 action, logprob, value = agent.act(x)
             a = action[0].numpy()
             next_obs, reward, terminated, truncated, info = env.step(a)
-            # Algorithm 1 lines 8-10: a voice action replaced the sampled one -> learn from a_h
-            if info.get("overridden", False):
-                a_h = np.asarray(info["executed_action"], dtype=np.float32)
+            coach = CoachStep.of(info)
+            if coach.overridden:  # Algorithm 1 lines 8-10: a voice action replaced the sampled one -> learn from a_h
+                a = np.asarray(coach.human_action, dtype=np.float32)
                 with torch.no_grad():
-                    logprob = agent.log_prob(x, torch.as_tensor(a_h).unsqueeze(0))
-                a = a_h
-                over_buf[step] = 1.0
-            else:
-                over_buf[step] = 0.0
-            act_buf[step] = a
-            logp_buf[step] = float(logprob)
-            val_buf[step] = float(value)
-            rew_buf[step] = reward
-            feat_buf[step] = info.get("reward_features", np.zeros(3))
-            term_buf[step] = bool(terminated)
-            boot_buf[step] = 0.0
-            if reward_model is not None:
-                # Dyna model learning: policy learning sees the learned reward model's reward
-                reward_model.observe(feat_buf[step], reward, bool(terminated))
-                if not terminated:
-                    rew_buf[step] = reward_model.predict(feat_buf[step])
-                # Algorithm 1 lines 12-16: r_h updates beta at step t-g and relabels t-g..t-1
-                for r_h, back in info.get("voice_rewards", ()):
-                    n_voice += 1
-                    i0 = step - int(back)
-                    if i0 < 0:
-                        continue  # the state it refers to is in the previous rollout, already learned from
-                    # the episode the coach reacted to must be the current one
-                    if np.any(done_buf[i0 + 1 : step + 1]):
-                        continue
-                    new = reward_model.voice(feat_buf[i0], float(r_h), feat_buf[i0 : step + 1], term_buf[i0 : step + 1])
-                    rew_buf[i0 : step + 1] = np.where(term_buf[i0 : step + 1], rew_buf[i0 : step + 1], new)
+                    logprob = agent.log_prob(x, torch.as_tensor(a).unsqueeze(0))
+            ro.overridden[step] = float(coach.overridden)
+            ro.actions[step] = a
+            ro.logprobs[step] = float(logprob)
+            ro.values[step] = float(value)
+            ro.rewards[step] = reward
+            ro.features[step] = reward_features(info)
+            ro.terminal[step] = bool(terminated)
+            ro.bootstrap[step] = 0.0
+            n_voice += len(coach.voice_rewards)
+            if rewards is not None:  # Dyna: the reward model's reward, voice rewards at t-g (lines 11-16)
+                rewards.on_step(ro, step, coach.voice_rewards)
             ep_ret += reward
             ep_len += 1
             if terminated or truncated:
                 if truncated and not terminated:
                     with torch.no_grad():
-                        boot_buf[step] = cfg.gamma * float(
-                            agent.get_value(torch.as_tensor(next_obs, dtype=torch.float32).unsqueeze(0))
-                        )
+                        ro.bootstrap[step] = cfg.gamma * float(agent.get_value(_tensor(next_obs)))
                 finished_returns.append(ep_ret)
                 finished_lengths.append(ep_len)
                 ep_ret, ep_len = 0.0, 0
@@ -355,113 +393,29 @@ def train(
                 next_done = 1.0
             else:
                 next_done = 0.0
-
-        # ---- Dyna model learning: refit beta on the replay buffer for the next rollout -------
-        if reward_model is not None:
-            reward_model.fit()
-        rewards = rew_buf * cfg.reward_scale + boot_buf
+        if rewards is not None:
+            rewards.on_rollout_end()
 
         # ---- GAE ----------------------------------------------------------------------------
         with torch.no_grad():
-            next_value = float(agent.get_value(torch.as_tensor(next_obs, dtype=torch.float32).unsqueeze(0)))
+            next_value = float(agent.get_value(_tensor(next_obs)))
         advantages, returns = compute_gae(
-            rewards, val_buf.astype(np.float64), done_buf, next_value, next_done, cfg.gamma, cfg.gae_lambda
+            ro.rewards * cfg.reward_scale + ro.bootstrap, ro.values.astype(np.float64), ro.dones, next_value,
+            next_done, cfg.gamma, cfg.gae_lambda,
         )
 
         # ---- optimise policy and value ------------------------------------------------------
-        b_obs = torch.as_tensor(obs_buf)
-        b_act = torch.as_tensor(act_buf)
-        b_logp = torch.as_tensor(logp_buf)
-        b_adv = torch.as_tensor(advantages, dtype=torch.float32)
-        b_ret = torch.as_tensor(returns, dtype=torch.float32)
-        b_val = torch.as_tensor(val_buf)
-        b_over = torch.as_tensor(over_buf)
-        rng = np.random.default_rng(cfg.seed * 100_003 + epoch)
-        clipfracs = []
-        approx_kl = torch.tensor(0.0)
-        for _ in range(cfg.update_epochs):
-            inds = rng.permutation(N)
-            for s0 in range(0, N, cfg.minibatch_size):
-                mb = torch.as_tensor(inds[s0 : s0 + cfg.minibatch_size])
-                _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_act[mb])
-                logratio = newlogprob - b_logp[mb]
-                ratio = ppo_ratio(newlogprob, b_logp[mb], b_over[mb], cfg.old_prob_floor)
-                with torch.no_grad():
-                    approx_kl = ((torch.exp(logratio) - 1) - logratio).mean()
-                    clipfracs.append(((ratio - 1.0).abs() > cfg.clip_coef).float().mean().item())
-                mb_adv = b_adv[mb]
-                if cfg.norm_adv:
-                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                pg_loss1 = -mb_adv * ratio
-                pg_loss2 = -mb_adv * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)
-                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
-                newvalue = newvalue.view(-1)
-                if cfg.clip_vloss:
-                    v_unclipped = (newvalue - b_ret[mb]) ** 2
-                    v_clipped = b_val[mb] + torch.clamp(newvalue - b_val[mb], -cfg.clip_coef, cfg.clip_coef)
-                    v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - b_ret[mb]) ** 2).mean()
-                else:
-                    v_loss = 0.5 * ((newvalue - b_ret[mb]) ** 2).mean()
-                entropy_loss = entropy.mean()
-                loss = pg_loss - cfg.ent_coef * entropy_loss + v_loss * cfg.vf_coef
-                n_over = b_over[mb].sum()
-                if cfg.override_bc_coef > 0 and n_over > 0:  # not in the paper: imitate the coach's a_h
-                    loss = loss - cfg.override_bc_coef * (newlogprob * b_over[mb]).sum() / n_over
-                optimizer.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
-                optimizer.step()
-            if cfg.target_kl is not None and approx_kl > cfg.target_kl:
-                break
+        stats = update(agent, optimizer, ro, advantages, returns, cfg, np.random.default_rng(cfg.seed * 100_003 + epoch))
 
-        over = over_buf > 0
-        over_stats: dict[str, float | None] = {}
-        if over.any():  # is PPO reinforcing the coach's actions or pushing away from them?
-            with torch.no_grad():
-                gain = agent.log_prob(b_obs[over], b_act[over]) - b_logp[over]
-            over_stats = {
-                "override_advantage": float((advantages[over].mean() - advantages.mean()) / (advantages.std() + 1e-8)),
-                "override_logp_gain": float(gain.mean()),
-                "override_floor_frac": float((logp_buf[over] < np.log(cfg.old_prob_floor)).mean()),
-            }
-        y_pred, y_true = val_buf.astype(np.float64), returns
-        var_y = np.var(y_true)
-        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
         if on_log is not None:
-            on_log(
-                EpochLog(
-                    global_step=global_step,
-                    epoch=epoch,
-                    sps=global_step / (time.time() - start),
-                    episodic_return=float(np.mean(finished_returns)) if finished_returns else None,
-                    episodic_length=float(np.mean(finished_lengths)) if finished_lengths else None,
-                    value_loss=float(v_loss.item()),
-                    policy_loss=float(pg_loss.item()),
-                    entropy=float(entropy_loss.item()),
-                    approx_kl=float(approx_kl.item()),
-                    clipfrac=float(np.mean(clipfracs)),
-                    explained_variance=float(explained_var),
-                    overridden_frac=float(over_buf.mean()),
-                    voice_rewards=n_voice,
-                    **over_stats,
-                )
-            )
+            y_pred, var_y = ro.values.astype(np.float64), np.var(returns)
+            on_log(RolloutLog(
+                global_step=global_step, epoch=epoch, sps=global_step / (time.time() - start),
+                episodic_return=float(np.mean(finished_returns)) if finished_returns else None,
+                episodic_length=float(np.mean(finished_lengths)) if finished_lengths else None,
+                **asdict(stats),
+                explained_variance=float(np.nan if var_y == 0 else 1 - np.var(returns - y_pred) / var_y),
+                overridden_frac=float(ro.overridden.mean()), voice_rewards=n_voice,
+                **override_stats(agent, ro, advantages, cfg),
+            ))
     return agent
-
-
-def policy_fn(agent, deterministic: bool = True, seed: int = 0) -> Callable[[np.ndarray], np.ndarray]:
-    """obs -> action for evaluation: the Gaussian mean when deterministic."""
-    import torch
-
-    gen = torch.Generator().manual_seed(seed)
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            x = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-            mean = agent.actor_mean(x)
-            if deterministic:
-                return mean[0].numpy()
-            std = torch.exp(agent.actor_logstd)
-            return (mean + std * torch.randn(mean.shape, generator=gen))[0].numpy()
-
-    return act

@@ -16,7 +16,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from rl_eval.algos.ppo import EpochLog, make_agent
+from rl_eval.algos.agent import Agent, AgentConfig
+from rl_eval.algos.ppo import RolloutLog
+from rl_eval.coach_step import CoachStep
 
 
 @dataclass
@@ -43,7 +45,8 @@ class DeepCoachConfig:
         return asdict(self)
 
 
-def train_deep_coach(env, cfg: DeepCoachConfig, on_epoch=None, on_log=None):
+def train_deep_coach(env, cfg: DeepCoachConfig, on_epoch=None, on_log=None) -> Agent:
+    """Train the actor from the coach's evaluative feedback only (the env reward is not used)."""
     import torch
 
     torch.set_num_threads(1)
@@ -52,7 +55,7 @@ def train_deep_coach(env, cfg: DeepCoachConfig, on_epoch=None, on_log=None):
     rng = np.random.default_rng(cfg.seed)
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
-    agent = make_agent(obs_dim, act_dim, cfg.hidden_size, cfg.init_logstd)
+    agent = Agent(AgentConfig(obs_dim=obs_dim, act_dim=act_dim, hidden_size=cfg.hidden_size, init_logstd=cfg.init_logstd))
     opt = torch.optim.Adam(list(agent.actor_mean.parameters()) + [agent.actor_logstd], lr=cfg.learning_rate)
     weights = cfg.trace_decay ** np.arange(cfg.window)[::-1]  # newest step has weight 1
     replay: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]] = []
@@ -74,7 +77,8 @@ def train_deep_coach(env, cfg: DeepCoachConfig, on_epoch=None, on_log=None):
             hist_a.append(a)
             obs, r, term, trunc, info = env.step(a)
             ep_ret += r
-            for r_h, _back in info.get("voice_rewards", ()):
+            for event in CoachStep.of(info).voice_rewards:
+                r_h = event.reward
                 n_fb += 1
                 o = np.asarray(hist_o[-cfg.window :], dtype=np.float32)
                 aa = np.asarray(hist_a[-cfg.window :], dtype=np.float32)
@@ -97,7 +101,7 @@ def train_deep_coach(env, cfg: DeepCoachConfig, on_epoch=None, on_log=None):
                 rets.append(ep_ret)
                 ep_ret = 0.0
         if on_log is not None:
-            on_log(EpochLog(global_step=step, epoch=epoch, sps=step / (time.time() - start),
+            on_log(RolloutLog(global_step=step, epoch=epoch, sps=step / (time.time() - start),
                             episodic_return=float(np.mean(rets)) if rets else None, episodic_length=None,
                             value_loss=0.0, policy_loss=0.0, entropy=0.0, approx_kl=0.0, clipfrac=0.0,
                             explained_variance=0.0, overridden_frac=0.0, voice_rewards=n_fb))

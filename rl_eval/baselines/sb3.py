@@ -4,16 +4,27 @@ from __future__ import annotations
 
 import time
 
-from rl_eval.algos.ppo import EpochLog
+from rl_eval.algos.ppo import RolloutLog
 
 
-def train_sb3(algo: str, env, total_timesteps: int, seed: int, on_log=None, holder=None, log_every: int = 1024):
-    """Train SB3 ``sb3_ppo`` or ``sb3_sac`` (MlpPolicy, SB3 defaults except PPO's n_steps=1024)."""
+def train_sb3(algo: str, env, total_timesteps: int, seed: int, on_log=None, holder=None, log_every: int = 1024,
+              n_steps: int = 1024, batch_size: int = 128, n_epochs: int = 8):
+    """Train SB3 ``sb3_ppo`` or ``sb3_sac`` (MlpPolicy, SB3 defaults otherwise).
+
+    PPO collects ``n_steps`` per rollout, as our PPO's ``num_steps``: SB3 trains whole rollouts, so the
+    budget is kept only when it is a multiple of ``n_steps`` (the experiment checks that it is).
+    """
+    from nli_taxonomy.extras import require_extra
+
+    require_extra("rl", what="the stable-baselines3 baselines", modules=("stable_baselines3",))
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
     if algo == "sb3_ppo":
-        model = PPO("MlpPolicy", env, n_steps=1024, batch_size=128, n_epochs=8, seed=seed, device="cpu", verbose=0)
+        if total_timesteps % n_steps:
+            raise ValueError(f"sb3_ppo: total_timesteps ({total_timesteps}) must be a multiple of n_steps ({n_steps})")
+        model = PPO("MlpPolicy", env, n_steps=n_steps, batch_size=batch_size, n_epochs=n_epochs, seed=seed, device="cpu",
+                    verbose=0)
     elif algo == "sb3_sac":
         model = SAC("MlpPolicy", env, learning_starts=1000, seed=seed, device="cpu", verbose=0)
     else:
@@ -29,8 +40,10 @@ def train_sb3(algo: str, env, total_timesteps: int, seed: int, on_log=None, hold
             if self.num_timesteps % log_every == 0 and on_log is not None:
                 if holder is not None:
                     holder["policy"] = lambda o: model.predict(o, deterministic=True)[0]
-                on_log(EpochLog(self.num_timesteps, self.epoch, self.num_timesteps / (time.time() - self.t0), None, None,
-                                0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0))
+                on_log(RolloutLog(global_step=self.num_timesteps, epoch=self.epoch,
+                                  sps=self.num_timesteps / (time.time() - self.t0), episodic_return=None,
+                                  episodic_length=None, value_loss=0.0, policy_loss=0.0, entropy=0.0, approx_kl=0.0,
+                                  clipfrac=0.0, explained_variance=0.0, overridden_frac=0.0, voice_rewards=0))
                 self.epoch += 1
             return True
 

@@ -6,7 +6,11 @@
 
 from __future__ import annotations
 
-import gymnasium as gym
+from nli_taxonomy.extras import require_extra
+
+require_extra("rl", what="rl_eval.envs (the highway-env tasks)", modules=("gymnasium", "highway_env"))
+
+import gymnasium as gym  # after the check: without the rl extra, say so (not a ModuleNotFoundError)
 
 ENV_IDS = {
     "lane_following": "nli/LaneFollowing-v0",

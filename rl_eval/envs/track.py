@@ -120,19 +120,3 @@ class Track:
         h = self.heading[k]
         return _wrap(h[idx] - h[j])
 
-
-def pure_pursuit_steer(track: Track, pose: TrackPose, position: np.ndarray, heading: float,
-                       lookahead_m: float = 8.0, wheelbase_m: float = 5.0) -> float:
-    """Wheel angle (rad) that steers onto the lane centre ``lookahead_m`` ahead (pure pursuit).
-
-    The reference driver the simulated coach compares the agent against: it knows which way a
-    good driver would steer here. ``wheelbase_m`` = highway-env's vehicle length (its bicycle model
-    turns at ``v tan(delta) / length``).
-    """
-    k = pose.lane
-    n = track.n[k]
-    j = (pose.index + int(round(lookahead_m * n / track.n[0] / track.step_m))) % n
-    target = track.xy[k][j]
-    d = target - position
-    alpha = float(_wrap(np.arctan2(d[1], d[0]) - heading))
-    return float(np.arctan(2.0 * wheelbase_m * np.sin(alpha) / max(np.hypot(*d), 1e-6)))

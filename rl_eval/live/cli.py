@@ -1,48 +1,48 @@
-"""``nli live``: coach a driving/training agent by voice (or keyboard), with per-stage latency."""
+"""``nli live``: coach a driving/training agent by voice (or keyboard), with per-stage latency.
+
+Every option is a :class:`~rl_eval.live.session.LiveConfig` field: its default and help text are the
+field's (read from session.py's source by :mod:`nli_taxonomy.cli_options`, without importing it). The one
+deliberate difference is listed in :data:`CLI_DEFAULTS`.
+"""
 
 from __future__ import annotations
 
-from enum import Enum
 from pathlib import Path
 from typing import Optional
 
 import typer
 
+from nli_taxonomy.cli_options import field_option, module_constant, str_enum
 
-class SttEngine(str, Enum):
-    whisper_short = "whisper-short"
-    faster_whisper = "faster-whisper"
-    vosk = "vosk"
+LIVE = "rl_eval.live.session:LiveConfig"
 
+SttEngine = str_enum("SttEngine", module_constant("rl_eval.live.session", "STT_ENGINES"))
+Mode = str_enum("Mode", module_constant("rl_eval.live.session", "MODES"))
+RewardMode = str_enum("RewardMode", ("info", "immediate"))
 
-class Mode(str, Enum):
-    drive = "drive"
-    train = "train"
-
-
-class RewardMode(str, Enum):
-    info = "info"
-    immediate = "immediate"
+CLI_DEFAULTS = {"out": Path("runs/live")}
+"""where ``nli live`` deliberately differs from LiveConfig: the command always writes its report
+(LiveConfig.out = None, for library callers, writes none)"""
 
 
 def live(
-    source: str = typer.Option("mic", "--source", help="'mic' or an audio file (WAV, ...) played as a live stream."),
-    realtime: bool = typer.Option(True, "--realtime/--no-realtime", help="Play a file at speaking speed, or as fast as possible."),
-    device: Optional[str] = typer.Option(None, "--device", help="Microphone: PortAudio device index or name."),
-    env: str = typer.Option("full_lap", "--env", help="Task: lane_following | full_lap | avoidance."),
-    mode: Mode = typer.Option(Mode.drive, "--mode", help="drive: a lane keeper drives; train: PPO trains while you speak."),
-    model: Optional[Path] = typer.Option(None, "--model", help="Interpreter model folder (default: the shipped one)."),
-    stt: SttEngine = typer.Option(SttEngine.whisper_short, "--stt", help="Speech-to-text engine."),
-    stt_model: Optional[Path] = typer.Option(None, "--stt-model", help="STT model folder (required for vosk)."),
-    stt_threads: Optional[int] = typer.Option(None, "--stt-threads", min=1, help="Speech-to-text CPU threads (default: 2 driving, 1 training)."),
-    min_silence_ms: int = typer.Option(250, "--min-silence-ms", help="Trailing silence that ends an utterance."),
-    vad_threshold: float = typer.Option(0.5, "--vad-threshold", help="Silero probability that opens speech."),
-    steps: Optional[int] = typer.Option(None, "--steps", help="Env steps to run (default: until the file ends; mic: Ctrl-C)."),
-    keyboard: bool = typer.Option(False, "--keys/--no-keys", help="Also take keyboard shortcuts (type a key + Enter; '?' lists them)."),
-    reward_mode: RewardMode = typer.Option(RewardMode.info, "--reward-mode", help="info: r_h with steps_back for relabeling; immediate: also added to the step reward."),
-    video: Optional[Path] = typer.Option(None, "--video", help="Write an overlay video (mp4) of the run."),
-    seed: int = typer.Option(0, "--seed", help="Env (and PPO) seed."),
-    out: Optional[Path] = typer.Option(Path("runs/live"), "--out", help="Report folder (latency.md/json/png, live_log.jsonl, config.json)."),
+    source: str = field_option(LIVE, "source", "--source"),
+    realtime: bool = field_option(LIVE, "realtime", "--realtime/--no-realtime"),
+    device: Optional[str] = field_option(LIVE, "device", "--device"),
+    env: str = field_option(LIVE, "env", "--env"),
+    mode: Mode = field_option(LIVE, "mode", "--mode", enum=Mode),
+    model: Optional[Path] = field_option(LIVE, "model", "--model"),
+    stt: SttEngine = field_option(LIVE, "stt", "--stt", enum=SttEngine),
+    stt_model: Optional[Path] = field_option(LIVE, "stt_model", "--stt-model"),
+    stt_threads: Optional[int] = field_option(LIVE, "stt_threads", "--stt-threads", min=1),
+    min_silence_ms: int = field_option(LIVE, "min_silence_ms", "--min-silence-ms"),
+    vad_threshold: float = field_option(LIVE, "vad_threshold", "--vad-threshold"),
+    steps: Optional[int] = field_option(LIVE, "steps", "--steps"),
+    keyboard: bool = field_option(LIVE, "keyboard", "--keys/--no-keys"),
+    reward_mode: RewardMode = field_option(LIVE, "reward_mode", "--reward-mode", enum=RewardMode),
+    video: Optional[Path] = field_option(LIVE, "video", "--video"),
+    seed: int = field_option(LIVE, "seed", "--seed"),
+    out: Optional[Path] = field_option(LIVE, "out", "--out", default=CLI_DEFAULTS["out"]),
 ) -> None:
     """Listen (microphone or a WAV in real time) and coach the agent: each instruction is logged with
     its stage timings; the report gives p50/p95 from end of speech to command applied."""

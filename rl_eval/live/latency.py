@@ -22,7 +22,6 @@ Speech-to-text starts speculatively 100 ms into the trailing silence, so most of
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -30,7 +29,8 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
-from nli_taxonomy.atomic import atomic_write_bytes as _atomic_write
+
+from nli_taxonomy.atomic import atomic_path, atomic_write_json, atomic_write_text
 
 STAGES: tuple[tuple[str, str, str], ...] = (
     ("endpoint", "speech_end", "utterance_closed"),
@@ -113,11 +113,9 @@ def plot_latency(rows: Sequence[dict], path: Path, title: str = "Live latency pe
     ax2.set_title("per stage (ms)")
     ax2.tick_params(axis="x", rotation=45)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    fig.savefig(tmp, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 
@@ -140,7 +138,7 @@ def write_report(out_dir: str | os.PathLike, rows: Sequence[dict], *, meta: dict
         "instructions": list(rows),
     }
     paths = {"json": out / f"{name}.json", "md": out / f"{name}.md", "png": out / f"{name}.png"}
-    _atomic_write(paths["json"], json.dumps(doc, indent=2, default=str).encode())
+    atomic_write_json(paths["json"], doc, default=str)
     plot_latency(rows, paths["png"])
     lines = ["# Live coaching latency", ""]
     for k, v in (meta or {}).items():
@@ -166,5 +164,5 @@ def write_report(out_dir: str | os.PathLike, rows: Sequence[dict], *, meta: dict
         lines.append(f"| {i} | {r.get('text', '')} | {r.get('subtype') or ''} | {r.get('command', '')} | "
                      f"{'' if r.get('applied_step') is None else r['applied_step']} | "
                      f"{'' if tot is None else f'{tot:.0f}'} |")
-    _atomic_write(paths["md"], ("\n".join(lines) + "\n").encode())
+    atomic_write_text(paths["md"], "\n".join(lines) + "\n")
     return paths

@@ -1,10 +1,10 @@
-"""The live loop: audio source -> endpointer -> speech-to-text -> interpreter -> command channel.
+"""The live loop: audio source -> endpointer -> speech-to-text -> interpreter -> instruction queue.
 
 :class:`LiveListener` runs in a background thread next to a training loop or an env episode, and
-puts each interpreted utterance on a :class:`~rl_eval.commands.CommandChannel`, stamped at every
+puts each interpreted utterance on a :class:`~rl_eval.commands.InstructionQueue`, stamped at every
 stage (``speech_start``, ``speech_end``, ``utterance_closed``, ``transcript_ready``,
-``classified``); the env wrapper (:class:`rl_eval.live.wrapper.VoiceCommandWrapper`) stamps
-``applied`` and the step it landed on. :class:`KeyboardShortcuts` is the fallback channel for the
+``classified``); the env wrapper (:class:`rl_eval.wrappers.InstructionWrapper`) stamps
+``applied`` and the step it landed on. :class:`KeyboardShortcuts` is the fallback source for the
 same commands, keys generated from the taxonomy file.
 
 Failures never stop the training: a source that cannot open or dies mid-run, a transcriber that
@@ -25,7 +25,7 @@ import numpy as np
 
 from nli_taxonomy.heard import Heard
 from nli_taxonomy.instruction import Instruction, command_for
-from rl_eval.commands import CommandChannel, TimedInstruction
+from rl_eval.commands import InstructionQueue, TimedInstruction
 from rl_eval.live.endpointing import EndpointerOptions, StreamingEndpointer, Utterance
 from rl_eval.live.latency import stage_ms
 from rl_eval.live.sources import AudioSource, SourceEnded, SourceError
@@ -35,21 +35,6 @@ log = logging.getLogger("rl_eval.live")
 
 class Interprets(Protocol):
     def interpret(self, text: str) -> Instruction: ...
-
-
-def load_interpreter(model: str | None = None, *, profile: str | None = "racetrack") -> Interprets:
-    """The classifier engineer's :class:`nli_taxonomy.interpreter.Interpreter` (``model=None``: the
-    shipped default), with the environment profile of the taxonomy applied when it has one."""
-    try:
-        from nli_taxonomy.interpreter import Interpreter
-    except ImportError as e:
-        raise RuntimeError(f"the interpreter is not available ({e}); nli_taxonomy.interpreter is needed") from e
-    from nli_taxonomy import load_taxonomy
-
-    tax = load_taxonomy()
-    if profile and profile not in tax.environments:
-        profile = None
-    return Interpreter.from_pretrained(model, profile=profile, num_threads=1)
 
 
 def instruction_row(item: TimedInstruction, *, heard_index: int | None = None) -> dict:
@@ -89,8 +74,9 @@ def describe_command(ins: Instruction) -> str:
 class LiveLog:
     """The live log: one line per instruction (with its stage timings) and the rows for the report."""
 
-    def __init__(self, stream: TextIO | None = sys.stderr, t0: float | None = None) -> None:
+    def __init__(self, stream: TextIO | None | str = "stderr", t0: float | None = None) -> None:
         self.stream = stream
+        """where lines go: a text stream, None (silent) or "stderr" (whatever sys.stderr is when a line is written)"""
         self.t0 = time.monotonic() if t0 is None else t0
         self.rows: list[dict] = []
         self.on_not_applied: Callable[[dict], None] | None = None
@@ -99,7 +85,7 @@ class LiveLog:
 
     def _emit(self, line: str) -> None:
         if self.stream is not None:
-            print(line, file=self.stream, flush=True)
+            print(line, file=sys.stderr if self.stream == "stderr" else self.stream, flush=True)
 
     def applied(self, item: TimedInstruction) -> None:
         row = instruction_row(item)
@@ -136,7 +122,7 @@ class ListenerStats:
     noop: int = 0
     """interpreted but not actionable (describe, causal, none, abstained)"""
     sent: int = 0
-    """put on the channel"""
+    """put on the queue"""
     audio_s: float = 0.0
     speculative_hits: int = 0
     """final utterances whose transcript was ready from the tentative pass"""
@@ -146,20 +132,20 @@ class ListenerStats:
 
 
 class LiveListener:
-    """Listen on ``source`` in a background thread and put instructions on ``channel``.
+    """Listen on ``source`` in a background thread and put instructions on ``queue``.
 
     Args:
         source: an :class:`~rl_eval.live.sources.AudioSource`.
         transcriber: a ``corpus.stt.Transcriber`` (default engine: the short-window Whisper).
         interpreter: anything with ``interpret(text) -> Instruction``.
-        channel: where instructions go.
+        queue: where instructions go.
         endpointer: a :class:`StreamingEndpointer` (default options: 250 ms trailing silence).
         live_log: where lines go (``None``: nowhere).
         reconnect_s: when the source fails mid-run (a microphone unplugged), try to reopen it every
             this many seconds (``None``: stop listening; the training goes on either way).
     """
 
-    def __init__(self, source: AudioSource, transcriber, interpreter: Interprets, channel: CommandChannel, *,
+    def __init__(self, source: AudioSource, transcriber, interpreter: Interprets, queue: InstructionQueue, *,
                  endpointer: StreamingEndpointer | None = None, live_log: LiveLog | None = None,
                  reconnect_s: float | None = None) -> None:
         self.reconnect_s = reconnect_s
@@ -167,7 +153,7 @@ class LiveListener:
         self.source = source
         self.transcriber = transcriber
         self.interpreter = interpreter
-        self.channel = channel
+        self.queue = queue
         self.endpointer = endpointer or StreamingEndpointer(EndpointerOptions())
         self.live_log = live_log
         self.stats = ListenerStats()
@@ -362,7 +348,7 @@ class LiveListener:
             return
         self.stats.sent += 1
         self.sent.append(item)
-        self.channel.put(item)
+        self.queue.put(item)
 
 
 # --------------------------------------------------------------------------- keyboard fallback
@@ -381,16 +367,16 @@ def keymap(taxonomy) -> dict[str, str]:
 
 
 class KeyboardShortcuts:
-    """Fallback channel: type a key (then Enter) to send that subtype's command.
+    """Fallback source: type a key (then Enter) to send that subtype's command.
 
     Reads lines from ``stream`` (default stdin) in a daemon thread; every known key in a line is one
     instruction, stamped as applied-on-arrival (no speech stages). ``?`` prints the keys.
     """
 
-    def __init__(self, taxonomy, channel: CommandChannel, *, stream: TextIO | None = None,
+    def __init__(self, taxonomy, queue: InstructionQueue, *, stream: TextIO | None = None,
                  live_log: LiveLog | None = None, on_key: Callable[[str], None] | None = None) -> None:
         self.taxonomy = taxonomy
-        self.channel = channel
+        self.queue = queue
         self.stream = stream if stream is not None else sys.stdin
         self.keys = keymap(taxonomy)
         self.live_log = live_log
@@ -412,7 +398,7 @@ class KeyboardShortcuts:
         stamps = {k: t for k in ("speech_start", "speech_end", "utterance_closed", "transcript_ready", "classified")}
         item = TimedInstruction(self.instruction(key), stamps=stamps, source="keyboard")
         self.sent.append(item)
-        self.channel.put(item)
+        self.queue.put(item)
         return item
 
     def start(self) -> "KeyboardShortcuts":

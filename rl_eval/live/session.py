@@ -7,9 +7,7 @@ live log, and the report.
 
 from __future__ import annotations
 
-import json
 import logging
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -17,12 +15,13 @@ from typing import Callable, TextIO
 
 import numpy as np
 
-from rl_eval.commands import CommandChannel
+from nli_taxonomy.atomic import atomic_write_json, atomic_write_jsonl
+from rl_eval.commands import InstructionQueue, load_interpreter
 from rl_eval.live.endpointing import EndpointerOptions, StreamingEndpointer
 from rl_eval.live.latency import StageSummary, summarize, write_report
-from rl_eval.live.loop import KeyboardShortcuts, LiveListener, LiveLog, instruction_row, load_interpreter
+from rl_eval.live.loop import KeyboardShortcuts, LiveListener, LiveLog, instruction_row
 from rl_eval.live.sources import AudioSource, MicrophoneSource, open_source
-from rl_eval.live.wrapper import VoiceCommandWrapper
+from rl_eval.wrappers import InstructionWrapper
 
 log = logging.getLogger("rl_eval.live")
 
@@ -141,33 +140,33 @@ class LiveResult:
 
 
 def run_live(cfg: LiveConfig, *, source: AudioSource | None = None, transcriber=None, interpreter=None,
-             log_stream: TextIO | None = sys.stderr, on_frame: Callable | None = None) -> LiveResult:
+             log_stream: TextIO | None | str = "stderr", on_frame: Callable | None = None) -> LiveResult:
     """Run one live session (see :class:`LiveConfig`); objects passed in replace the configured ones."""
     from rl_eval.envs import make_env
 
     t_setup = time.monotonic()
     src = source or open_source(cfg.source, realtime=cfg.realtime, device=cfg.device)
     stt = transcriber or make_transcriber(cfg.stt, cfg.stt_model, threads=cfg.stt_threads)
-    interp = interpreter or load_interpreter(cfg.model)
+    interp = interpreter or load_interpreter(cfg.model, profile="racetrack")  # the live envs are racetracks
     warm_up(stt, interp)
     render = cfg.video is not None or on_frame is not None
     base_env = make_env(cfg.env, render_mode="rgb_array" if render else None)
-    channel = CommandChannel()
+    queue = InstructionQueue()
     live_log = LiveLog(stream=log_stream)
-    env = VoiceCommandWrapper(base_env, channel, reward_mode=cfg.reward_mode, on_applied=live_log.applied)
+    env = InstructionWrapper(base_env, queue, reward_mode=cfg.reward_mode, on_applied=live_log.applied, at_reset="keep")
     endpointer = StreamingEndpointer(EndpointerOptions(threshold=cfg.vad_threshold, min_silence_ms=cfg.min_silence_ms,
                                                        max_utterance_s=cfg.max_utterance_s))
-    listener = LiveListener(src, stt, interp, channel, endpointer=endpointer, live_log=live_log,
+    listener = LiveListener(src, stt, interp, queue, endpointer=endpointer, live_log=live_log,
                             reconnect_s=2.0 if isinstance(src, MicrophoneSource) else None)
     keys = None
     if cfg.keyboard:
         from nli_taxonomy import load_taxonomy
 
-        keys = KeyboardShortcuts(load_taxonomy(), channel, live_log=live_log)
+        keys = KeyboardShortcuts(load_taxonomy(), queue, live_log=live_log)
         live_log.note(keys.help())
     recorder = None
     if cfg.video:
-        from rl_eval.live.demo import OverlayVideo
+        from rl_eval.live.overlay import OverlayVideo
 
         recorder = OverlayVideo(cfg.video, fps=env.fps, audio=getattr(src, "audio", None))
         live_log.on_not_applied = lambda row: recorder.caption(heard=row["text"], applied=f"none ({row['not_applied']})")
@@ -196,7 +195,7 @@ def run_live(cfg: LiveConfig, *, source: AudioSource | None = None, transcriber=
         if recorder:
             recorder.close()
         env.close()
-    for item in channel.drain():  # classified but the run ended before a step took them
+    for item in queue.drain():  # classified but the run ended before a step took them
         row = instruction_row(item)
         row["not_applied"] = "run ended before the next step"
         live_log.rows.append(row)
@@ -226,7 +225,7 @@ def _finished(listener: LiveListener, since: list[float], tail_s: float) -> bool
     return time.monotonic() - since[0] >= tail_s
 
 
-def _drive(env: VoiceCommandWrapper, cfg: LiveConfig, listener, recorder, on_frame, pace: bool) -> int:
+def _drive(env: InstructionWrapper, cfg: LiveConfig, listener, recorder, on_frame, pace: bool) -> int:
     obs, info = env.reset(seed=cfg.seed)
     dt = 1.0 / env.fps
     t_next = time.monotonic()
@@ -255,7 +254,7 @@ def _drive(env: VoiceCommandWrapper, cfg: LiveConfig, listener, recorder, on_fra
     return env.total_steps
 
 
-def _train(env: VoiceCommandWrapper, cfg: LiveConfig, listener, recorder, on_frame) -> int:
+def _train(env: InstructionWrapper, cfg: LiveConfig, listener, recorder, on_frame) -> int:
     """Dyna-PPO+NLI (rl_eval.algos) trains on the wrapped env: voice overrides change the executed
     action (the PPO ratio change), voice rewards reach the reward model's relabeling with their
     measured steps_back (g = lat * fps)."""
@@ -289,7 +288,7 @@ def train_config(total_steps: int, seed: int):
                      seed=seed, torch_threads=1)
 
 
-def _hook_frames(env: VoiceCommandWrapper, recorder, on_frame) -> None:
+def _hook_frames(env: InstructionWrapper, recorder, on_frame) -> None:
     step = env.step
 
     def step_and_render(action):
@@ -306,8 +305,6 @@ def _hook_frames(env: VoiceCommandWrapper, recorder, on_frame) -> None:
 
 def write_outputs(cfg: LiveConfig, result: LiveResult, *, stt_engine: str) -> dict[str, Path]:
     """Report (latency.md/json/png), the live log (live_log.jsonl) and config.json into ``cfg.out``."""
-    from rl_eval.live.latency import _atomic_write
-
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"source": cfg.source, "stt": stt_engine, "env": cfg.env, "mode": cfg.mode, "env steps": result.steps,
@@ -315,9 +312,9 @@ def write_outputs(cfg: LiveConfig, result: LiveResult, *, stt_engine: str) -> di
             "min_silence_ms": cfg.min_silence_ms, **{k: v for k, v in result.stats.items()}}
     paths = write_report(out, result.rows, meta=meta, failures=result.failures)
     paths["log"] = out / "live_log.jsonl"
-    _atomic_write(paths["log"], "".join(json.dumps(r, default=str) + "\n" for r in result.rows).encode())
+    atomic_write_jsonl(paths["log"], result.rows, default=str)
     paths["config"] = out / "config.json"
-    _atomic_write(paths["config"], json.dumps(cfg.to_dict(), indent=2).encode())
+    atomic_write_json(paths["config"], cfg.to_dict())
     if cfg.video:
         paths["video"] = Path(cfg.video)
     return paths

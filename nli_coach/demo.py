@@ -1,4 +1,5 @@
-"""`make demo`: the whole toolkit end to end on the embedded defaults, leaving one readable report.
+"""`make demo` (``python -m nli_coach.demo``): the whole toolkit end to end on the embedded defaults,
+leaving one readable report.
 
 Each part contributes one step (a CLI command that writes its own REPORT.md and plots into a
 sub-folder). Steps run in order; a failing step is reported and the others still run, and the
@@ -8,16 +9,19 @@ shows its plots, with the wall time of each step.
 
 from __future__ import annotations
 
-import json
 import os
+import re
 import shlex
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import typer
+
+from nli_taxonomy.atomic import atomic_write_json, atomic_write_text
 
 
 @dataclass(frozen=True)
@@ -26,9 +30,25 @@ class Step:
     title: str
     commands: tuple[str, ...]  # shell words; {out} = this step's folder, {root} = the demo folder
     report: str = "report/REPORT.md"
+    check: Callable[[Path], str] | None = None
+    """after the commands: a finding about the step's folder, as Markdown, shown under its report"""
 
 
-NLI = f"{shlex.quote(sys.executable)} -m nli_taxonomy.cli"
+def same_as_shipped(out: Path) -> str:
+    """Does the head trained here equal the shipped model's, tensor for tensor? (README's reproducibility claim)"""
+    from safetensors.numpy import load_file
+
+    from nli_taxonomy.model import HEAD_NAME, default_model_dir
+
+    mine, shipped = load_file(str(out / "model" / HEAD_NAME)), load_file(str(default_model_dir() / HEAD_NAME))
+    if sorted(mine) != sorted(shipped) or any(mine[k].shape != shipped[k].shape for k in mine):
+        return "**Reproducibility:** the head trained here has other tensors than the shipped model's."
+    diff = max(float(abs(mine[k].astype("float64") - shipped[k]).max()) for k in mine)
+    verdict = "bit-identical to" if diff == 0 else f"differs from (largest tensor difference {diff:.3g})"
+    return f"**Reproducibility:** the head trained here (seed 0, embedded defaults) is {verdict} the shipped model's."
+
+
+NLI = f"{shlex.quote(sys.executable)} -m nli_coach"
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 STEPS: tuple[Step, ...] = (
@@ -40,6 +60,7 @@ STEPS: tuple[Step, ...] = (
             f"{NLI} evaluate --model {{out}}/model --split test --out {{out}}/report --seed 0",
             f"{NLI} predict --model {{out}}/model 'take left take left left'",
         ),
+        check=same_as_shipped,
     ),
     Step(
         "corpus",
@@ -92,8 +113,16 @@ def _run_step(step: Step, root: Path) -> dict:
                 ok = False
                 typer.echo(f"[{step.name}] FAILED (exit {rc}); see {log_path}", err=True)
                 break
+        finding = ""
+        if ok and step.check is not None:
+            try:
+                finding = step.check(out)
+            except (OSError, ValueError) as e:  # a missing or unreadable file: the step's output is incomplete
+                ok, finding = False, f"**Check failed:** {e}"
+            log.write(finding + "\n")
+            typer.echo(f"[{step.name}] {finding}")
     return {"name": step.name, "title": step.title, "ok": ok, "seconds": round(time.perf_counter() - t0, 1),
-            "report": str(Path(step.name) / step.report), "log": str(Path(step.name) / "demo.log")}
+            "report": str(Path(step.name) / step.report), "log": str(Path(step.name) / "demo.log"), "finding": finding}
 
 
 def _write_index(root: Path, results: list[dict]) -> Path:
@@ -106,23 +135,20 @@ def _write_index(root: Path, results: list[dict]) -> Path:
     lines.append("")
     for r in results:
         lines += [f"## {r['title']}", ""]
+        if r.get("finding"):
+            lines += [r["finding"], ""]
         rep = root / r["report"]
         if rep.is_file():
             body = rep.read_text()
             base = Path(r["report"]).parent
             # re-anchor relative image links so they resolve from the index
-            import re
-
             body = re.sub(r"\]\((?!https?:|/)([^)]+\.(?:png|jpg|svg|gif|mp4))\)", lambda m: f"]({base / m.group(1)})", body)
             body = re.sub(r"^(#+) ", lambda m: "##" + m.group(1) + " ", body, flags=re.M)
             lines += [body, ""]
         else:
             lines += [f"(no report: {r['report']} was not written)", ""]
-    path = root / "REPORT.md"
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, path)
-    (root / "demo_summary.json").write_text(json.dumps(results, indent=2))
+    path = atomic_write_text(root / "REPORT.md", "\n".join(lines))
+    atomic_write_json(root / "demo_summary.json", results)
     return path
 
 
