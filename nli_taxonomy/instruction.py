@@ -36,6 +36,12 @@ class ActionOverride:
     duration_s: float
     kind: str = field(default="action", init=False)
 
+    @property
+    def commanded(self) -> tuple[bool, bool, bool]:
+        """Which of ``[steer, throttle, brake]`` this command sets (a brake also closes the throttle)."""
+        return (self.steer is not None, self.throttle_delta is not None or (self.brake or 0.0) > 0,
+                self.brake is not None)
+
     def human_action(self, action: np.ndarray) -> np.ndarray:
         """a_h: the agent's action with the commanded components replaced (Algorithm 1, line 8).
 

@@ -66,6 +66,16 @@ class CoachConfig:
     """the coach predicts the car's lane offset this far ahead (at its current yaw rate) and corrects early"""
     kinds: str = "all"
     """which intents the coach voices: all | actions | rewards"""
+    traffic: str = "gap"
+    """how the coach speaks about other cars: ``gap`` (slow down under 12 m, stop under 6 m) or ``anticipate``
+    (as a driving instructor: by time to collision, gap / closing speed: stop under ttc_stop_s, slow down under
+    ttc_slow_s; a reproach after a near miss; praise for a safe gap kept behind a car)"""
+    ttc_stop_s: float = 1.5
+    """anticipate: stop when the time to collision with the car ahead falls under this"""
+    ttc_slow_s: float = 3.5
+    """anticipate: slow down when it falls under this"""
+    near_miss_m: float = 4.0
+    """anticipate: a gap under this that closes again without a collision earns a reproach"""
     steer_duration_s: float | None = None
     """t_d for the steering commands (turn left/right, go straight); None = the taxonomy's duration_s"""
     taxonomy_profile: str | None = "racetrack"
@@ -93,6 +103,10 @@ class CoachConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.traffic not in ("gap", "anticipate"):
+            raise ValueError(f"CoachConfig.traffic: expected gap or anticipate, got {self.traffic!r}")
+        if not 0 < self.ttc_stop_s <= self.ttc_slow_s:
+            raise ValueError(f"CoachConfig: need 0 < ttc_stop_s <= ttc_slow_s, got {self.ttc_stop_s}, {self.ttc_slow_s}")
         if self.kinds not in ("all", "actions", "rewards"):
             raise ValueError(f"CoachConfig.kinds: expected all, actions or rewards, got {self.kinds!r}")
         if self.channel not in CHANNELS:
@@ -277,6 +291,7 @@ class SimulatedCoach:
         self._heading_hist: list[float] = []
         self._omega_hist: list[float] = []
         self._collided = False
+        self._near_miss = False
 
     def reset(self) -> None:
         self._pending.clear()
@@ -286,6 +301,7 @@ class SimulatedCoach:
         self._heading_hist = []
         self._omega_hist = []
         self._collided = False
+        self._near_miss = False
 
     # ---- what would a coach say here? -----------------------------------------------------------
     def intent(self, env, info: dict, agent_action: np.ndarray) -> str | None:
@@ -299,8 +315,20 @@ class SimulatedCoach:
         he = info["heading_error_rad"]
         steer = float(np.clip(agent_action[0], -1, 1))
         self._steer_hist = (self._steer_hist + [steer])[-10:]
-        gap = env.lead_vehicle_gap_m()
-        if gap < 6.0 and speed > 1.0:
+        gap, closing = env.lead_vehicle()
+        anticipate = self.cfg.traffic == "anticipate"
+        if anticipate:
+            ttc = gap / closing if closing > 0.1 else np.inf
+            if gap < self.cfg.near_miss_m:
+                self._near_miss = True
+            elif self._near_miss and gap > 2 * self.cfg.near_miss_m:  # it got away with it: say so
+                self._near_miss = False
+                return "bad"
+            if speed > 1.0 and (ttc < self.cfg.ttc_stop_s or gap < 5.0):
+                return "stop"
+            if speed > 0.5 * p.s_min_mps and ttc < self.cfg.ttc_slow_s:
+                return "slow_down"
+        elif gap < 6.0 and speed > 1.0:
             return "stop"
         # Where will the car be in lookahead_s if it keeps turning as it does now? A coach judges the
         # car's motion (heading error, yaw rate vs. the bend), not the policy's noisy sampled action,
@@ -325,7 +353,7 @@ class SimulatedCoach:
         if abs(kappa) < 0.005 and abs(pred_lat) < 0.5 and len(self._omega_hist) >= hz:
             if float(np.std(self._omega_hist[-hz:])) > 0.15:
                 return "go_straight"
-        if gap < 12.0 and speed > p.s_min_mps:
+        if not anticipate and gap < 12.0 and speed > p.s_min_mps:
             return "slow_down"
         if speed < 0.5 * p.s_min_mps and gap > 15.0:
             return "speed_up"
@@ -337,6 +365,8 @@ class SimulatedCoach:
             f = reward_features(info)
             if abs(lat) > 1.6 or abs(np.degrees(he)) > 15:
                 return "terrible" if abs(lat) > 2.0 else "bad"
+            if anticipate and gap < 25.0 and closing < 0.5 and speed > p.s_min_mps:
+                return "good"  # a safe gap kept behind a car, at speed
             if f.min() > 0.8:
                 return "great"
             if f.min() > 0.5:

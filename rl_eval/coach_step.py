@@ -51,6 +51,9 @@ class CoachStep:
     """a_h as the agent learns from it (:meth:`ActionOverride.human_action`); the car executed it clipped"""
     override_subtype: str | None = None
     """the taxonomy subtype whose command is running (``turn_left``, ``stop`` ...)"""
+    commanded: tuple[bool, bool, bool] = (False, False, False)
+    """which components of ``human_action`` the command set (:attr:`ActionOverride.commanded`); the others
+    are the agent's own sample"""
     voice_rewards: tuple[VoiceRewardEvent, ...] = ()
     """voice rewards that landed at this step"""
 

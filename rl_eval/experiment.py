@@ -24,7 +24,7 @@ import math
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, is_dataclass, replace
+from dataclasses import asdict, dataclass, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -204,11 +204,12 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
     # 1. the environment, and the config that defines this run
     env = make_env(spec.task, observation=cfg.observation)
     eval_env = make_env(spec.task, observation=cfg.observation)
-    bc = method.bc_coef(cfg)
-    ppo_cfg = replace(cfg.ppo, seed=spec.seed, total_timesteps=cfg.total_timesteps, override_bc_coef=bc)
+    ppo_cfg = method.ppo_config(cfg, spec.seed)
+    bc = ppo_cfg.override_bc_coef
     run_cfg = {"method": spec.method, "task": spec.task, "seed": spec.seed, "experiment": cfg.to_dict(),
                "task_config": env.unwrapped.task.to_dict(),
-               "trained_with": {"label": method.label, "channel": method.channel, "override_bc_coef": bc}}
+               "trained_with": {"label": method.label, "channel": method.channel, "override_bc_coef": bc,
+                                **dict(method.ppo_overrides)}}
     stored = _finished_config(out)
     if stored is not None:
         diff = _mismatch(spec, stored, run_cfg["experiment"], run_cfg["task_config"])

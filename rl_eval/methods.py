@@ -64,6 +64,8 @@ class Method:
     """trains with the behaviour-cloning term, weight ExperimentConfig.override_bc_coef (beyond the paper)"""
     reward_model: bool = False
     """Dyna: the learned reward model relabels the rewards"""
+    ppo_overrides: tuple[tuple[str, Any], ...] = ()
+    """PPOConfig fields this method always trains with (how its BC term clones the coach)"""
     coach_overrides: tuple[tuple[str, Any], ...] = ()
     """CoachConfig fields this method's coach always uses (Deep COACH: evaluative feedback only, more of it)"""
     nli: bool = False
@@ -86,6 +88,11 @@ class Method:
         if not self.coached:
             return self
         return get_method(f"{self.family}_{channel}")
+
+    def ppo_config(self, cfg: ExperimentConfig, seed: int) -> PPOConfig:
+        """The PPO settings of one run: the config's, with the run's seed and budget and this method's BC."""
+        return replace(cfg.ppo, seed=seed, total_timesteps=cfg.total_timesteps, override_bc_coef=self.bc_coef(cfg),
+                       **dict(self.ppo_overrides))
 
     def coach_config(self, cfg: ExperimentConfig, seed: int, root: Path) -> CoachConfig:
         c = replace(cfg.coach, channel=self.channel, seed=seed, cache_dir=cfg.coach.cache_dir or str(Path(root) / "voice_cache"))
@@ -185,6 +192,15 @@ def _register_builtin_methods() -> None:
     for ch in ("oracle", "text", "voice"):
         register_method(Method(f"dyna_ppo_nli_bc_{ch}", f"DynaPPO+NLI+BC ({ch})", _train_ppo, family="dyna_ppo_nli_bc",
                                channel=ch, bc=True, reward_model=True, nli=True))
+    # issue 15: BC on the commanded components only, and weighted by advantage (AWR-style)
+    masked = (("bc_components", "commanded"),)
+    for ch in ("oracle", "text", "voice"):
+        register_method(Method(f"dyna_ppo_nli_bcc_{ch}", f"DynaPPO+NLI+BC commanded ({ch})", _train_ppo,
+                               family="dyna_ppo_nli_bcc", channel=ch, bc=True, reward_model=True, nli=True,
+                               ppo_overrides=masked))
+        register_method(Method(f"dyna_ppo_nli_awbc_{ch}", f"DynaPPO+NLI+AW-BC commanded ({ch})", _train_ppo,
+                               family="dyna_ppo_nli_awbc", channel=ch, bc=True, reward_model=True, nli=True,
+                               ppo_overrides=masked + (("bc_weighting", "advantage"),)))
     # the bare family names ran (and still run) on the text channel, in their own results folders
     register_method(Method("dyna_ppo_nli", "dyna_ppo_nli", _train_ppo, family="dyna_ppo_nli", channel="text",
                            reward_model=True, nli=True))

@@ -185,6 +185,7 @@ class InstructionWrapper(gym.Wrapper):
         info[CoachStep.KEY] = CoachStep(
             overridden=run is not None, human_action=a_h,
             override_subtype=run.item.instruction.subtype if run is not None else None, voice_rewards=tuple(rewards),
+            commanded=run.command.commanded if run is not None else (False, False, False),
         )
         if run is not None and self.log_overrides:
             self._log(run, agent_action, a_h, float(reward), obs, bool(terminated))

@@ -162,11 +162,14 @@ def test_method_registry_keeps_ids_labels_and_folders():
         m = methods.get_method(mid)
         assert m.id == mid and m.label == label == methods.METHOD_LABELS[mid]
         assert ex.RunSpec(mid, "full_lap", 3).dir(Path("/r")) == Path(f"/r/full_lap/{mid}/seed3")
-    assert set(methods.METHODS) == set(OLD_LABELS) | {"dyna_ppo_nli", "dyna_ppo_nli_bc"}  # the bare names ran on text
+    ISSUE15 = {f"dyna_ppo_nli_{f}_{ch}" for f in ("bcc", "awbc") for ch in ("oracle", "text", "voice")}  # BC variants
+    assert set(methods.METHODS) == set(OLD_LABELS) | {"dyna_ppo_nli", "dyna_ppo_nli_bc"} | ISSUE15  # bare names: text
     assert methods.parse_method("dyna_ppo_nli") == ("dyna_ppo_nli", "text")
     assert methods.parse_method("deep_coach") == ("deep_coach", "text") and methods.parse_method("ppo") == ("ppo", None)
     bc = {m.id for m in methods.METHODS.values() if m.bc}
-    assert bc == {"dyna_ppo_nli_bc", "dyna_ppo_nli_bc_oracle", "dyna_ppo_nli_bc_text", "dyna_ppo_nli_bc_voice"}
+    assert bc == {"dyna_ppo_nli_bc", "dyna_ppo_nli_bc_oracle", "dyna_ppo_nli_bc_text", "dyna_ppo_nli_bc_voice"} | ISSUE15
+    masked = methods.get_method("dyna_ppo_nli_awbc_text").ppo_config(ExperimentConfig(), seed=3)
+    assert (masked.bc_components, masked.bc_weighting, masked.seed, masked.override_bc_coef) == ("commanded", "advantage", 3, 0.5)
     cfg = dataclasses.replace(ExperimentConfig(), override_bc_coef=0.7)
     assert {m.bc_coef(cfg) for m in methods.METHODS.values() if not m.bc} == {0.0}
     assert methods.get_method("dyna_ppo_nli_bc_voice").bc_coef(cfg) == 0.7

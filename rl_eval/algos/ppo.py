@@ -77,6 +77,15 @@ class PPOConfig:
     override_bc_coef: float = 0.0
     """beyond the paper (0 = the paper): weight of a behaviour-cloning term, the mean -log pi_theta(a_h|s)
     over the voice-overridden steps of a minibatch, added to the loss"""
+    bc_components: str = "all"
+    """which components of a_h the BC term clones: ``all`` (a_h as executed, the agent's own sample in the
+    uncommanded components) or ``commanded`` (only those the instruction set: "slow down" teaches the
+    throttle, not the steering the agent happened to sample)"""
+    bc_weighting: str = "uniform"
+    """``uniform`` (every overridden step alike) or ``advantage`` (AWR-style: exp(A / bc_temperature), A the
+    normalised advantage, capped at 20: the coach's actions that turned out well count more)"""
+    bc_temperature: float = 1.0
+    """temperature of the advantage weighting"""
     reward_scale: float = 1.0
     """multiply rewards by this before GAE (terminal penalties are -50/-100)"""
     torch_threads: int = 1
@@ -95,6 +104,12 @@ class PPOConfig:
             raise ValueError(f"PPOConfig.old_prob_floor must be in (0, 1), got {self.old_prob_floor}")
         if self.override_bc_coef < 0:
             raise ValueError(f"PPOConfig.override_bc_coef must be >= 0, got {self.override_bc_coef}")
+        if self.bc_components not in ("all", "commanded"):
+            raise ValueError(f"PPOConfig.bc_components: expected all or commanded, got {self.bc_components!r}")
+        if self.bc_weighting not in ("uniform", "advantage"):
+            raise ValueError(f"PPOConfig.bc_weighting: expected uniform or advantage, got {self.bc_weighting!r}")
+        if not self.bc_temperature > 0:
+            raise ValueError(f"PPOConfig.bc_temperature must be > 0, got {self.bc_temperature}")
 
     @property
     def minibatch_size(self) -> int:
@@ -169,6 +184,8 @@ class Rollout:
     values: np.ndarray
     overridden: np.ndarray
     """1 = a voice action replaced the sampled one (the ratio change applies)"""
+    commanded: np.ndarray
+    """(n, act_dim) 1 where the instruction set that component of a_h (for the BC term's ``commanded`` mode)"""
     features: np.ndarray
     """the env's reward factors (r_s, r_d, r_o), for the reward model"""
     terminal: np.ndarray
@@ -182,7 +199,8 @@ class Rollout:
             obs=np.zeros((n, obs_dim), dtype=np.float32), actions=np.zeros((n, act_dim), dtype=np.float32),
             logprobs=np.zeros(n, dtype=np.float32), rewards=np.zeros(n, dtype=np.float64),
             dones=np.zeros(n, dtype=np.float32), values=np.zeros(n, dtype=np.float32),
-            overridden=np.zeros(n, dtype=np.float32), features=np.zeros((n, 3), dtype=np.float64),
+            overridden=np.zeros(n, dtype=np.float32), commanded=np.zeros((n, act_dim), dtype=np.float32),
+            features=np.zeros((n, 3), dtype=np.float64),
             terminal=np.zeros(n, dtype=bool), bootstrap=np.zeros(n, dtype=np.float64),
         )
 
@@ -253,6 +271,7 @@ def update(agent: Agent, optimizer: optim.Optimizer, rollout: Rollout, advantage
     b_ret = torch.as_tensor(returns, dtype=torch.float32)
     b_val = torch.as_tensor(rollout.values)
     b_over = torch.as_tensor(rollout.overridden)
+    b_cmd = torch.as_tensor(rollout.commanded)
     clipfracs = []
     approx_kl = torch.tensor(0.0)
     for _ in range(cfg.update_epochs):
@@ -282,7 +301,8 @@ def update(agent: Agent, optimizer: optim.Optimizer, rollout: Rollout, advantage
             loss = pg_loss - cfg.ent_coef * entropy_loss + v_loss * cfg.vf_coef
             n_over = b_over[mb].sum()
             if cfg.override_bc_coef > 0 and n_over > 0:  # not in the paper: imitate the coach's a_h
-                loss = loss - cfg.override_bc_coef * (newlogprob * b_over[mb]).sum() / n_over
+                loss = loss - cfg.override_bc_coef * bc_log_likelihood(agent, b_obs[mb], b_act[mb], newlogprob,
+                                                                       b_over[mb], b_cmd[mb], mb_adv, cfg)
             optimizer.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
@@ -292,6 +312,22 @@ def update(agent: Agent, optimizer: optim.Optimizer, rollout: Rollout, advantage
     return UpdateStats(value_loss=float(v_loss.item()), policy_loss=float(pg_loss.item()),
                        entropy=float(entropy_loss.item()), approx_kl=float(approx_kl.item()),
                        clipfrac=float(np.mean(clipfracs)))
+
+
+def bc_log_likelihood(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, logprob: torch.Tensor,
+                      overridden: torch.Tensor, commanded: torch.Tensor, adv: torch.Tensor, cfg: PPOConfig) -> torch.Tensor:
+    """The BC term's log pi_theta(a_h|s), averaged over a minibatch's overridden steps (beyond the paper).
+
+    ``bc_components="commanded"`` sums only the components the instruction set; ``bc_weighting="advantage"``
+    weights each step by exp(A / T) (capped at 20). With ``all`` and ``uniform`` it is the mean of ``logprob``.
+    """
+    lp = logprob
+    if cfg.bc_components == "commanded":
+        lp = (agent.dist(obs).log_prob(actions) * commanded).sum(1)
+    w = overridden
+    if cfg.bc_weighting == "advantage":
+        w = w * torch.clamp(torch.exp(adv.detach() / cfg.bc_temperature), max=20.0)
+    return (lp * w).sum() / w.sum().clamp_min(1e-8)
 
 
 def override_stats(agent: Agent, rollout: Rollout, advantages: np.ndarray, cfg: PPOConfig) -> dict[str, float]:
@@ -370,6 +406,7 @@ def train(
                 with torch.no_grad():
                     logprob = agent.log_prob(x, torch.as_tensor(a).unsqueeze(0))
             ro.overridden[step] = float(coach.overridden)
+            ro.commanded[step] = coach.commanded[:act_dim]
             ro.actions[step] = a
             ro.logprobs[step] = float(logprob)
             ro.values[step] = float(value)

@@ -282,8 +282,17 @@ class RacetrackTaskEnv(RacetrackEnv):
 
     def lead_vehicle_gap_m(self) -> float:
         """Distance to the nearest vehicle ahead in the ego's lane (inf when none within 40 m)."""
-        best = np.inf
+        return self.lead_vehicle()[0]
+
+    def lead_vehicle(self) -> tuple[float, float]:
+        """(gap m, closing speed m/s) to the nearest vehicle ahead in the ego's lane; (inf, 0) when none within 40 m.
+
+        The closing speed is the ego's speed minus the lead's along the ego's heading (> 0: catching up),
+        what a coach judges a time to collision by: ``gap / closing``.
+        """
+        best, closing = np.inf, 0.0
         ego = self.vehicle
+        fwd_dir = np.array([np.cos(ego.heading), np.sin(ego.heading)])
         for v in self.road.vehicles:
             if v is ego:
                 continue
@@ -291,8 +300,9 @@ class RacetrackTaskEnv(RacetrackEnv):
             dist = float(np.hypot(*d))
             if dist > 40:
                 continue
-            fwd = d @ np.array([np.cos(ego.heading), np.sin(ego.heading)])
+            fwd = d @ fwd_dir
             lat = abs(-d[0] * np.sin(ego.heading) + d[1] * np.cos(ego.heading))
-            if fwd > 0 and lat < 3.0:
-                best = min(best, fwd)
-        return best
+            if fwd > 0 and lat < 3.0 and fwd < best:
+                best = float(fwd)
+                closing = float(ego.speed - v.speed * np.cos(v.heading - ego.heading))
+        return best, closing
