@@ -143,12 +143,19 @@ class _EspeakLib:
             return cls._inst
 
     def synth(self, text: str, voice: str, rate_wpm: int, pitch: int | None) -> np.ndarray:
+        """One clip. libespeak-ng keeps some state between clips in a process (measured: the same sentence
+        comes out a few ms longer or shorter after another one), so clips are reproducible per process
+        sequence, not one by one; the ``espeak:`` CLI voices start a fresh process per clip."""
         with self._lock:
             if self.lib.espeak_SetVoiceByName(voice.encode()) != 0:
                 raise TtsError(f"espeaklib: unknown voice {voice!r}")
+            # every parameter on every call: the library keeps them between calls, and a clip must not
+            # depend on what was synthesised before it (a variant's pitch, an earlier rate)
             self.lib.espeak_SetParameter(1, int(rate_wpm), 0)  # espeakRATE
-            if pitch is not None:
-                self.lib.espeak_SetParameter(3, int(pitch), 0)  # espeakPITCH
+            self.lib.espeak_SetParameter(2, 100, 0)  # espeakVOLUME
+            self.lib.espeak_SetParameter(3, 50 if pitch is None else int(pitch), 0)  # espeakPITCH (50: the default)
+            self.lib.espeak_SetParameter(4, 50, 0)  # espeakRANGE
+            self.lib.espeak_SetParameter(7, 0, 0)  # espeakWORDGAP
             self._chunks = []
             buf = text.encode("utf-8")
             self.lib.espeak_Synth(ctypes.c_char_p(buf), ctypes.c_size_t(len(buf) + 1), 0, 1, 0, 0, None, None)

@@ -136,3 +136,78 @@ def interp(model_dir):
     from nli_taxonomy.interpreter import Interpreter
 
     return Interpreter.from_pretrained(model_dir, threshold=0.0, margin=0.0)
+
+
+# --------------------------------------------------------------------------- servers and browsers for tests
+CHROMIUM = __import__("shutil").which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = __import__("shutil").which("chromedriver") or "/usr/bin/chromedriver"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on (now)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServedApp:
+    """An ASGI app served by a real uvicorn in a thread on 127.0.0.1 (a real HTTP parser, real sockets)."""
+
+    def __init__(self, app, port: int | None = None) -> None:
+        import threading
+        import time
+
+        import uvicorn
+
+        self.port = port or free_port()
+        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        deadline = time.time() + 30
+        while not self.server.started and time.time() < deadline:
+            time.sleep(0.05)
+        assert self.server.started, "uvicorn did not start"
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=10)
+
+
+def start_chromium(tmp_path, *extra_flags: str):
+    """A real headless Chromium (Debian's chromium + chromium-driver: `make sysdeps`); the caller quits it."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    missing = [p for p in (CHROMIUM, CHROMEDRIVER) if not os.path.exists(p)]
+    if missing:  # `make sysdeps` installs both: a machine without them is a broken install, not a skip
+        pytest.fail(f"Debian chromium / chromium-driver missing ({', '.join(missing)}): run `make sysdeps` "
+                    "(apt-get install chromium chromium-driver)", pytrace=False)
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 "--disable-dev-shm-usage", "--window-size=1280,900", f"--user-data-dir={tmp_path / 'profile'}",
+                 *extra_flags):
+        opts.add_argument(flag)
+    d = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    d.set_script_timeout(30)
+    return d
+
+
+def wait_for(cond, timeout: float = 20.0, what: str = "condition"):
+    """Poll ``cond`` until it returns something true; fail naming ``what`` after ``timeout`` seconds."""
+    import time
+
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")

@@ -4,10 +4,6 @@ see the label persisted; a second annotator labels the same item and the agreeme
 from __future__ import annotations
 
 import os
-import shutil
-import socket
-import threading
-import time
 
 import pytest
 
@@ -17,70 +13,30 @@ from annotation.session import AnnotationSession
 from annotation.shortcuts import label_shortcuts
 from annotation.store import AnnotationStore
 from annotation.synthetic import make_fixture_dataset
+from conftest import ServedApp, start_chromium, wait_for
 from nli_taxonomy import load_taxonomy
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture()
 def server(tmp_path):
-    import uvicorn
     ds = make_fixture_dataset(tmp_path / "data", n_sessions=1, per_session=4)
     utts = load_utterances(ds)
     store = AnnotationStore(utts.default_db_path())
     session = AnnotationSession(utts, store, load_taxonomy())
-    port = _free_port()
-    srv = uvicorn.Server(uvicorn.Config(create_app(session), host="127.0.0.1", port=port, log_level="warning"))
-    t = threading.Thread(target=srv.run, daemon=True)
-    t.start()
-    deadline = time.time() + 30
-    while not srv.started and time.time() < deadline:
-        time.sleep(0.05)
-    assert srv.started, "uvicorn did not start"
-    yield f"http://127.0.0.1:{port}", session
-    srv.should_exit = True
-    t.join(timeout=10)
+    served = ServedApp(create_app(session))
+    yield served.url, session
+    served.stop()
 
 
 @pytest.fixture()
 def driver(tmp_path):
-    from selenium import webdriver  # dev extra, installed by `make install`
-    from selenium.webdriver.chrome.service import Service
-
-    missing = [p for p in (CHROMIUM, CHROMEDRIVER) if not os.path.exists(p)]
-    if missing:  # `make sysdeps` installs both: a machine without them is a broken install, not a skip
-        pytest.fail(f"Debian chromium / chromium-driver missing ({', '.join(missing)}): run `make sysdeps` "
-                    "(apt-get install chromium chromium-driver)", pytrace=False)
-
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage", "--window-size=1280,900",
-                 f"--user-data-dir={tmp_path / 'profile'}"):
-        opts.add_argument(flag)
-    d = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
-    d.set_script_timeout(30)
+    d = start_chromium(tmp_path)
     yield d
     d.quit()
 
 
-def _wait(cond, timeout=20.0, what="condition"):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
+_wait = wait_for
 
 
 def _enter_name(d, name):

@@ -17,6 +17,7 @@ from annotation.server import RemoteBindError, check_host, create_app
 from annotation.session import AnnotationSession
 from annotation.store import AnnotationStore
 from annotation.synthetic import make_fixture_dataset
+from conftest import ServedApp
 from nli_coach.cli import app as nli_app
 from nli_taxonomy import load_taxonomy
 
@@ -145,22 +146,10 @@ def test_size_limit_is_configurable(dataset, tmp_path):
 @pytest.fixture()
 def live(dataset, tmp_path):
     """A real uvicorn server (the raw-socket tests need a real HTTP parser)."""
-    import uvicorn
-
     session = _session(dataset, tmp_path)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    srv = uvicorn.Server(uvicorn.Config(create_app(session), host="127.0.0.1", port=port, log_level="warning"))
-    t = threading.Thread(target=srv.run, daemon=True)
-    t.start()
-    deadline = time.time() + 30
-    while not srv.started and time.time() < deadline:
-        time.sleep(0.05)
-    assert srv.started
-    yield port, session
-    srv.should_exit = True
-    t.join(timeout=10)
+    served = ServedApp(create_app(session))
+    yield served.port, session
+    served.stop()
 
 
 def _raw(port, head: bytes, chunks, timeout=8.0):

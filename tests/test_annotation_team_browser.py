@@ -4,9 +4,6 @@ a DNS-rebound name is refused, and a team-mode annotator logs in with a token an
 from __future__ import annotations
 
 import http.server
-import os
-import shutil
-import socket
 import threading
 import time
 
@@ -18,32 +15,12 @@ from annotation.session import AnnotationSession
 from annotation.shortcuts import label_shortcuts
 from annotation.store import AnnotationStore
 from annotation.synthetic import make_fixture_dataset
+from conftest import ServedApp, free_port, start_chromium, wait_for
 from nli_taxonomy import load_taxonomy
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
 REBIND = "rebind.test"  # Chromium resolves it to 127.0.0.1 (--host-resolver-rules): a DNS-rebinding attacker's name
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _serve_app(app, port):
-    import uvicorn
-
-    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    t = threading.Thread(target=srv.run, daemon=True)
-    t.start()
-    deadline = time.time() + 30
-    while not srv.started and time.time() < deadline:
-        time.sleep(0.05)
-    assert srv.started, "uvicorn did not start"
-    return srv, t
 
 
 def _make(tmp_path, team: bool):
@@ -52,7 +29,7 @@ def _make(tmp_path, team: bool):
     db = utts.default_db_path()
     store = AnnotationStore(db)
     session = AnnotationSession(utts, store, load_taxonomy())
-    port = _free_port()
+    port = free_port()
     tokens = {}
     security = None
     if team:
@@ -69,19 +46,17 @@ def _make(tmp_path, team: bool):
 @pytest.fixture()
 def single_server(tmp_path):
     app, port, session, _ = _make(tmp_path, team=False)
-    srv, t = _serve_app(app, port)
-    yield f"http://127.0.0.1:{port}", session
-    srv.should_exit = True
-    t.join(timeout=10)
+    served = ServedApp(app, port)
+    yield served.url, session
+    served.stop()
 
 
 @pytest.fixture()
 def team_server(tmp_path):
     app, port, session, tokens = _make(tmp_path, team=True)
-    srv, t = _serve_app(app, port)
-    yield f"http://127.0.0.1:{port}", session, tokens
-    srv.should_exit = True
-    t.join(timeout=10)
+    served = ServedApp(app, port)
+    yield served.url, session, tokens
+    served.stop()
 
 
 ATTACK_PAGE = """<!doctype html><html><body><script>
@@ -139,32 +114,12 @@ def attacker(tmp_path):
 
 @pytest.fixture()
 def driver(tmp_path):
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    missing = [p for p in (CHROMIUM, CHROMEDRIVER) if not os.path.exists(p)]
-    if missing:
-        pytest.fail(f"Debian chromium / chromium-driver missing ({', '.join(missing)}): run `make sysdeps`", pytrace=False)
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage", "--window-size=1280,900",
-                 f"--host-resolver-rules=MAP {REBIND} 127.0.0.1", f"--user-data-dir={tmp_path / 'profile'}"):
-        opts.add_argument(flag)
-    d = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
-    d.set_script_timeout(30)
+    d = start_chromium(tmp_path, f"--host-resolver-rules=MAP {REBIND} 127.0.0.1")
     yield d
     d.quit()
 
 
-def _wait(cond, timeout=20.0, what="condition"):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
+_wait = wait_for
 
 
 def _attack(d, page_url):
