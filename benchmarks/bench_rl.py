@@ -155,9 +155,9 @@ def main() -> None:
         write_report(out / "compare")
         print("compare", res["compare"], flush=True)
     res["load_average_end"] = os.getloadavg()
-    from rl_eval.experiment import write_json
+    from nli_taxonomy.atomic import atomic_write_json
 
-    write_json(out / "bench_rl.json", res)
+    atomic_write_json(out / "bench_rl.json", res, strict=True)
     print(json.dumps(res, indent=2))
     print(f"written: {out / 'bench_rl.json'}")
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import re
 from dataclasses import dataclass
@@ -221,17 +220,6 @@ def _classification(pairs_text, missed_gold) -> dict:
             "stt_cost_points": 100.0 * (acc_gold_m - acc_asr_m), "n_matched": n_m, "n_gold": len(labels)}
 
 
-def _finite_or_null(obj):
-    """A metric that came out NaN/Infinity (nothing to average) is ``null`` in metrics.json: strict JSON."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _finite_or_null(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite_or_null(v) for v in obj]
-    return obj
-
-
 def _fmt(v, unit="", digits=3) -> str:
     if v is None:
         return "n/a"
@@ -248,13 +236,13 @@ def write_report(dataset: str | os.PathLike, gold: str | os.PathLike, out: str |
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from nli_taxonomy.atomic import atomic_write_text
+    from nli_taxonomy.atomic import atomic_write_json, atomic_write_text
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     m = evaluate(dataset, gold, classify=classify)
     bound, tl, examples = m.pop("_boundary_ms"), m.pop("_timeline"), m.pop("_examples")
-    atomic_write_text(out / "metrics.json", json.dumps(_finite_or_null(m), indent=2, allow_nan=False))
+    atomic_write_json(out / "metrics.json", m, strict=True)
 
     fig, ax = plt.subplots(figsize=(6, 3.2))
     ax.hist(bound, bins=30, color="#4477aa")

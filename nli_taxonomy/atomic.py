@@ -63,10 +63,33 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def json_safe(o: Any) -> Any:
+    """``o`` with numpy values as Python ones, dataclasses as dicts and NaN / +-Infinity as ``None``:
+    what strict JSON parsers accept (Python's ``json`` would write ``NaN``, which they reject)."""
+    import math
+    from dataclasses import asdict, is_dataclass
+
+    if isinstance(o, dict):
+        return {k: json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [json_safe(v) for v in o]
+    if hasattr(o, "tolist") and type(o).__module__ == "numpy":  # an array or a numpy scalar
+        return json_safe(o.tolist())
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if is_dataclass(o) and not isinstance(o, type):
+        return json_safe(asdict(o))
+    return o
+
+
 def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2,
-                      default: Callable[[Any], Any] | None = None) -> Path:
-    """Write ``obj`` as JSON to ``path`` atomically."""
-    return atomic_write_text(path, json.dumps(obj, indent=indent, default=default, ensure_ascii=False) + "\n")
+                      default: Callable[[Any], Any] | None = None, strict: bool = False) -> Path:
+    """Write ``obj`` as JSON to ``path`` atomically. ``strict``: through :func:`json_safe` first (no NaN in
+    the file; a value it cannot make finite raises instead of being written)."""
+    if strict:
+        obj = json_safe(obj)
+    text = json.dumps(obj, indent=indent, default=default, ensure_ascii=False, allow_nan=not strict)
+    return atomic_write_text(path, text + "\n")
 
 
 def atomic_write_jsonl(path: str | os.PathLike, rows: Iterable[Any], *,

@@ -70,17 +70,6 @@ def _names(text: str) -> list[str]:
     return [x.strip() for x in text.split(",") if x.strip()]
 
 
-def _write_report(root: Path, out: Path | None = None, videos: bool = False) -> Path:
-    """rl_eval.report.write_report, then its JSON made strict (no NaN / Infinity: null)."""
-    from rl_eval.experiment import rewrite_json_strict
-    from rl_eval.report import write_report
-
-    p = write_report(root, out, videos=videos)
-    for name in ("summary.json", "steps_to_match.json"):
-        rewrite_json_strict(p.parent / name)
-    return p
-
-
 @rl_app.command("compare")
 def compare(
     config: str = typer.Option("demo", help=CONFIG_HELP),
@@ -157,7 +146,9 @@ def compare(
     except ConfigMismatch as e:
         _fail(str(e))
     failed = [r for r in results if "error" in r]
-    report = _write_report(out, videos=cfg.save_video)
+    from rl_eval.report import write_report
+
+    report = write_report(out, videos=cfg.save_video)
     typer.echo(f"{len(results) - len(failed)} runs finished; report: {report}")
     if failed:
         typer.secho(f"{len(failed)} run(s) failed: " + ", ".join(f"{r['task']}/{r['method']}/seed{r['seed']}" for r in failed),
@@ -285,7 +276,9 @@ def report_cmd(
     if len(roots) != 1:
         _fail(f"got {len(roots)} folders: give one, or --pool to pool several")
     try:
-        p = _write_report(roots[0], out, videos=videos)
+        from rl_eval.report import write_report
+
+        p = write_report(roots[0], out, videos=videos)
     except ValueError as e:
         _fail(str(e))
     typer.echo(f"report: {p}")
@@ -309,7 +302,8 @@ def robustness_cmd(
     from dataclasses import replace
 
     from rl_eval.config import load_config
-    from rl_eval.experiment import ConfigMismatch, write_json
+    from nli_taxonomy.atomic import atomic_write_json
+    from rl_eval.experiment import ConfigMismatch
     from rl_eval.robustness import robustness_table, run_robustness, variants
 
     def floats(x: str, option: str) -> tuple[float, ...]:
@@ -329,7 +323,7 @@ def robustness_cmd(
     md = "# Robustness to instruction errors\n\n" + robustness_table(summary) + "\n"
     out.mkdir(parents=True, exist_ok=True)
     (out / "ROBUSTNESS.md").write_text(md)
-    write_json(out / "robustness.json", summary)
+    atomic_write_json(out / "robustness.json", summary, strict=True)
     typer.echo(md)
 
 

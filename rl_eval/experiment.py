@@ -20,17 +20,15 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, is_dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
-from nli_taxonomy.atomic import atomic_write_json
+from nli_taxonomy.atomic import atomic_write_json, json_safe
 from rl_eval.config import ExperimentConfig
 from rl_eval.methods import METHODS, TrainContext, get_method
 
@@ -39,40 +37,6 @@ log = logging.getLogger("rl_eval")
 TEST_SEED0 = 10_000
 """seed of the first test episode (the next ones count up); the learning curve uses 50,000 on"""
 CURVE_SEED0 = 50_000
-
-
-# ------------------------------------------------------------------------------------------------
-# JSON on disk: atomic, strict (no NaN / Infinity: null)
-# ------------------------------------------------------------------------------------------------
-def strict_json(o: Any) -> Any:
-    """``o`` with numpy values as Python ones and NaN / +-Infinity as None (strict JSON parsers reject them)."""
-    if isinstance(o, dict):
-        return {k: strict_json(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [strict_json(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return strict_json(o.tolist())
-    if isinstance(o, np.generic):
-        o = o.item()
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if is_dataclass(o) and not isinstance(o, type):
-        return strict_json(asdict(o))
-    return o
-
-
-def write_json(path: str | os.PathLike, obj: Any) -> Path:
-    """Atomic (a unique temporary file, then rename: safe with parallel workers) and strict JSON."""
-    data = strict_json(obj)
-    json.dumps(data, allow_nan=False)  # raises if anything non-finite slipped through
-    return atomic_write_json(path, data)
-
-
-def rewrite_json_strict(path: str | os.PathLike) -> None:
-    """Rewrite a JSON file written by someone else with NaN / Infinity as null (no-op when absent)."""
-    p = Path(path)
-    if p.is_file():
-        write_json(p, json.loads(p.read_text(encoding="utf-8")))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -129,7 +93,7 @@ _ABSENT = object()
 
 def config_diff(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     """``["experiment.total_timesteps: 512 -> 256", ...]`` (dotted keys; JSON-normalised values)."""
-    a, b = _flat(json.loads(json.dumps(strict_json(old)))), _flat(json.loads(json.dumps(strict_json(new))))
+    a, b = _flat(json.loads(json.dumps(json_safe(old)))), _flat(json.loads(json.dumps(json_safe(new))))
     out = []
     for k in sorted(set(a) | set(b)):
         va, vb = a.get(k, _ABSENT), b.get(k, _ABSENT)
@@ -220,7 +184,7 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "result.json").unlink(missing_ok=True)
-    write_json(out / "config.json", run_cfg)
+    atomic_write_json(out / "config.json", run_cfg, strict=True)
 
     # 2. the coach (coached methods), speaking through the wrapper
     queue = InstructionQueue()
@@ -278,8 +242,8 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
     }
     if coach is not None and hasattr(coach.speaker, "accuracy"):
         result["channel_accuracy"] = coach.speaker.accuracy
-    write_json(out / "curve.json", curve)
-    write_json(out / "result.json", result)
+    atomic_write_json(out / "curve.json", curve, strict=True)
+    atomic_write_json(out / "result.json", result, strict=True)
     torch.set_num_threads(1)
     return result
 
@@ -381,7 +345,7 @@ def run_experiment(cfg: ExperimentConfig, root: str | Path, workers: int = 2, ra
     exp["methods"] = union(cfg.methods, [s.method for s in kept])
     exp["tasks"] = union(cfg.tasks, [s.task for s in kept])
     exp["seeds"] = union(cfg.seeds, sorted({s.seed for s in kept}))
-    write_json(root / "experiment.json", exp)
+    atomic_write_json(root / "experiment.json", exp, strict=True)
     specs = [RunSpec(m, t, s) for t in cfg.tasks for m in cfg.methods for s in cfg.seeds]
     done = set(kept)
     todo = [s for s in specs if s not in done]

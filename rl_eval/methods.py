@@ -140,12 +140,6 @@ class _Labels(Mapping):
 METHOD_LABELS: Mapping[str, str] = _Labels()
 
 
-def parse_method(name: str) -> tuple[str, str | None]:
-    """``dyna_ppo_nli_text`` -> (``dyna_ppo_nli``, ``text``); uncoached -> (id, None). (Kept for callers.)"""
-    m = get_method(name)
-    return m.family, m.channel
-
-
 def _train_ppo(ctx: TrainContext) -> Trained:
     # looked up at call time (rl_eval.algos.ppo.train, not a reference taken at import): tests spy on it
     from rl_eval.algos import ppo

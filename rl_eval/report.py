@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from nli_taxonomy.atomic import atomic_path, atomic_write_bytes, atomic_write_text
-from rl_eval.experiment import collect_results, config_diff, union, write_json
+from nli_taxonomy.atomic import atomic_path, atomic_write_bytes, atomic_write_json, atomic_write_text
+from rl_eval.experiment import collect_results, config_diff, union
 from rl_eval.methods import METHOD_LABELS
 from rl_eval.metrics import mean_ci
 
@@ -351,9 +351,9 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
     errors = [r for r in results if "error" in r]
     if errors:
         md += ["## Failed runs", ""] + [f"- {e['task']}/{e['method']}/seed{e['seed']}: {e['error']}" for e in errors]
-    write_json(out / "summary.json", agg)
+    atomic_write_json(out / "summary.json", agg, strict=True)
     if stm_d:
-        write_json(out / "steps_to_match.json", stm_d)
+        atomic_write_json(out / "steps_to_match.json", stm_d, strict=True)
     return atomic_write_text(out / "REPORT.md", "\n".join(md))
 
 
@@ -473,9 +473,9 @@ def write_pooled_report(roots: list[str | Path], out: str | Path, command: str |
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     agg = p["aggregate"]
-    write_json(out / "summary.json", agg)
-    write_json(out / "steps_to_match.json", p["steps_to_match"])
-    write_json(out / "pooled_from.json", {"command": command, "sources": p["sources"], "experiment": p["experiment"]})
+    atomic_write_json(out / "summary.json", agg, strict=True)
+    atomic_write_json(out / "steps_to_match.json", p["steps_to_match"], strict=True)
+    atomic_write_json(out / "pooled_from.json", {"command": command, "sources": p["sources"], "experiment": p["experiment"]}, strict=True)
     seeds = sorted({s for ms in agg.values() for a in ms.values() for s in a["seeds"]})
     e = p["experiment"]
     md = [f"# Pooled RL comparison: {len(seeds)} seeds from {len(p['sources'])} folders", ""]

@@ -247,7 +247,10 @@ def test_bc_method_keeps_its_name_through_channel_mapping_and_gets_the_bc_weight
 
     import rl_eval.algos.ppo as ppo
     app = _nli_app()
-    from rl_eval.methods import parse_method
+    from rl_eval.methods import get_method
+
+    def parse_method(name):
+        return get_method(name).family, get_method(name).channel
 
     assert parse_method("dyna_ppo_nli_bc_voice") == ("dyna_ppo_nli_bc", "voice")
     assert parse_method("dyna_ppo_nli_text") == ("dyna_ppo_nli", "text")

@@ -12,6 +12,7 @@ import pytest
 
 pytest.importorskip("highway_env")
 
+from nli_taxonomy.atomic import atomic_write_json  # noqa: E402
 from rl_eval import config as rl_config  # noqa: E402
 from rl_eval import experiment as ex  # noqa: E402
 from rl_eval import methods  # noqa: E402
@@ -157,6 +158,11 @@ OLD_LABELS = {  # METHOD_LABELS before the registry: ids, folders and labels mus
 }
 
 
+def _family_channel(name):
+    m = methods.get_method(name)
+    return m.family, m.channel
+
+
 def test_method_registry_keeps_ids_labels_and_folders():
     for mid, label in OLD_LABELS.items():
         m = methods.get_method(mid)
@@ -164,8 +170,8 @@ def test_method_registry_keeps_ids_labels_and_folders():
         assert ex.RunSpec(mid, "full_lap", 3).dir(Path("/r")) == Path(f"/r/full_lap/{mid}/seed3")
     ISSUE15 = {f"dyna_ppo_nli_{f}_{ch}" for f in ("bcc", "awbc") for ch in ("oracle", "text", "voice")}  # BC variants
     assert set(methods.METHODS) == set(OLD_LABELS) | {"dyna_ppo_nli", "dyna_ppo_nli_bc"} | ISSUE15  # bare names: text
-    assert methods.parse_method("dyna_ppo_nli") == ("dyna_ppo_nli", "text")
-    assert methods.parse_method("deep_coach") == ("deep_coach", "text") and methods.parse_method("ppo") == ("ppo", None)
+    assert _family_channel("dyna_ppo_nli") == ("dyna_ppo_nli", "text")
+    assert _family_channel("deep_coach") == ("deep_coach", "text") and _family_channel("ppo") == ("ppo", None)
     bc = {m.id for m in methods.METHODS.values() if m.bc}
     assert bc == {"dyna_ppo_nli_bc", "dyna_ppo_nli_bc_oracle", "dyna_ppo_nli_bc_text", "dyna_ppo_nli_bc_voice"} | ISSUE15
     masked = methods.get_method("dyna_ppo_nli_awbc_text").ppo_config(ExperimentConfig(), seed=3)
@@ -314,7 +320,7 @@ def _fake_folder(root: Path, seeds, cfg=None, with_runs=True):
     from rl_eval.report import aggregate, steps_to_match
 
     cfg = cfg or dataclasses.replace(preset("paper"), seeds=list(seeds), tasks=["full_lap"], methods=["dyna_ppo", "dyna_ppo_nli_bc_text"])
-    ex.write_json(root / "experiment.json", cfg.to_dict())
+    atomic_write_json(root / "experiment.json", cfg.to_dict(), strict=True)
     results = []
     for m in cfg.methods:
         for s in cfg.seeds:
@@ -327,11 +333,11 @@ def _fake_folder(root: Path, seeds, cfg=None, with_runs=True):
             results.append({**r, "curve": curve})
             if with_runs:
                 d = ex.RunSpec(m, "full_lap", s).dir(root)
-                ex.write_json(d / "result.json", r)
-                ex.write_json(d / "curve.json", curve)
+                atomic_write_json(d / "result.json", r, strict=True)
+                atomic_write_json(d / "curve.json", curve, strict=True)
     if not with_runs:  # only the report's files, as committed under benchmarks/results/
-        ex.write_json(root / "summary.json", aggregate(results))
-        ex.write_json(root / "steps_to_match.json", steps_to_match(results)[1])
+        atomic_write_json(root / "summary.json", aggregate(results), strict=True)
+        atomic_write_json(root / "steps_to_match.json", steps_to_match(results)[1], strict=True)
     return results
 
 

@@ -280,10 +280,6 @@ class RacetrackTaskEnv(RacetrackEnv):
         """The road's heading change (rad) at each distance ahead: the coach's 'upcoming curvature'."""
         return self.track.heading_ahead(self._pose, np.asarray(distances_m))
 
-    def lead_vehicle_gap_m(self) -> float:
-        """Distance to the nearest vehicle ahead in the ego's lane (inf when none within 40 m)."""
-        return self.lead_vehicle()[0]
-
     def lead_vehicle(self) -> tuple[float, float]:
         """(gap m, closing speed m/s) to the nearest vehicle ahead in the ego's lane; (inf, 0) when none within 40 m.
 
