@@ -33,8 +33,8 @@ class IfNoClassifier(str, Enum):
     oracle = "oracle"
 
 
-CONFIG_HELP = ("A packaged config (smoke | demo | paper | full | reference | tuning/...: `nli rl configs` lists them) "
-               "or a TOML/JSON ExperimentConfig file.")
+CONFIG_HELP = ("A packaged config (smoke | demo | paper | full | reference | traffic | ablation | tuning/...: "
+               "`nli rl configs` lists them) or a TOML/JSON ExperimentConfig (or ablation) file.")
 
 
 def _fail(msg: str) -> None:
@@ -98,10 +98,16 @@ def compare(
     """Run methods x tasks x seeds and write REPORT.md with the tables and learning curves."""
     from dataclasses import replace
 
+    from rl_eval.ablation import is_ablation
     from rl_eval.config import load_config
     from rl_eval.experiment import ConfigMismatch, run_experiment
     from rl_eval.methods import get_method
 
+    if is_ablation(config):
+        return _compare_ablation(config, out, workers, ray, seeds, seed, steps, eval_episodes, overwrite,
+                                 unsupported={"--channel": channel, "--methods": methods, "--tasks": tasks,
+                                              "--videos": videos},
+                                 if_no_classifier=if_no_classifier)
     try:
         cfg = load_config(config)
         over: dict = {}
@@ -127,19 +133,9 @@ def compare(
             cfg = replace(cfg, methods=list(dict.fromkeys(ms)))
     except ValueError as e:
         _fail(_name_options(str(e)))
-    needs = [m for m in cfg.methods if get_method(m).needs_classifier]
-    if needs:
-        try:
-            from rl_eval import commands
-
-            commands.load_interpreter()
-        except Exception as e:  # noqa: BLE001 - any load failure means no text channel
-            if if_no_classifier == IfNoClassifier.fail:
-                _fail(f"{e}\n(rerun with --if-no-classifier oracle to use the oracle channel instead)")
-            ms = [get_method(m).with_channel("oracle").id if m in needs else m for m in cfg.methods]
-            typer.secho(f"WARNING: the classifier is not available ({e}); running {needs} on the ORACLE channel",
-                        fg=typer.colors.YELLOW, err=True)
-            cfg = replace(cfg, methods=list(dict.fromkeys(ms)), name=f"{cfg.name} (ORACLE fallback: classifier missing)")
+    if not _check_classifier(cfg.methods, if_no_classifier):
+        ms = [get_method(m).with_channel("oracle").id if get_method(m).needs_classifier else m for m in cfg.methods]
+        cfg = replace(cfg, methods=list(dict.fromkeys(ms)), name=f"{cfg.name} (ORACLE fallback: classifier missing)")
     out.mkdir(parents=True, exist_ok=True)
     try:
         results = run_experiment(cfg, out, workers=workers, ray_address=ray, overwrite=overwrite)
@@ -150,6 +146,71 @@ def compare(
 
     report = write_report(out, videos=cfg.save_video)
     typer.echo(f"{len(results) - len(failed)} runs finished; report: {report}")
+    if failed:
+        typer.secho(f"{len(failed)} run(s) failed: " + ", ".join(f"{r['task']}/{r['method']}/seed{r['seed']}" for r in failed),
+                    fg=typer.colors.RED, err=True)
+        raise typer.Exit(1)
+
+
+def _check_classifier(methods: list[str], if_no_classifier: IfNoClassifier) -> bool:
+    """True when the text/voice channels' classifier loads (or none is needed); else fail or warn (oracle)."""
+    from rl_eval.methods import get_method
+
+    needs = [m for m in methods if get_method(m).needs_classifier]
+    if not needs:
+        return True
+    try:
+        from rl_eval import commands
+
+        commands.load_interpreter()
+        return True
+    except Exception as e:  # noqa: BLE001 - any load failure means no text channel
+        if if_no_classifier == IfNoClassifier.fail:
+            _fail(f"{e}\n(rerun with --if-no-classifier oracle to use the oracle channel instead)")
+        typer.secho(f"WARNING: the classifier is not available ({e}); running {needs} on the ORACLE channel",
+                    fg=typer.colors.YELLOW, err=True)
+        return False
+
+
+def _compare_ablation(config: str, out: Path, workers: int, ray: Optional[str], seeds: Optional[str],
+                      seed: Optional[int], steps: Optional[int], eval_episodes: Optional[int], overwrite: bool,
+                      unsupported: dict, if_no_classifier: IfNoClassifier) -> None:
+    """``nli rl compare --config ablation``: every arm in OUT/<arm>/, then OUT/REPORT.md with the gains."""
+    import shlex
+    import sys
+
+    from rl_eval.ablation import load_ablation, run_ablation, write_ablation_report
+    from rl_eval.experiment import ConfigMismatch
+
+    try:
+        given = [k for k, v in unsupported.items() if v]
+        if given:
+            raise ValueError(f"{', '.join(given)}: not with an ablation ({config}): each arm sets its own methods, "
+                             "tasks and channel; edit the file (or a copy) instead")
+        ab = load_ablation(config)
+        over: dict = {}
+        if seed is not None and seeds:
+            raise ValueError("give --seed or --seeds, not both")
+        if seed is not None or seeds:
+            over["seeds"] = [seed] if seed is not None else parse_seeds(seeds)
+        if steps is not None:
+            over["total_timesteps"] = steps
+        if eval_episodes is not None:
+            over["eval_episodes"] = over["lap_eval_episodes"] = eval_episodes
+        ab = ab.with_overrides(**over) if over else ab
+    except ValueError as e:
+        _fail(_name_options(str(e)))
+    methods = list(dict.fromkeys(m for a in ab.arms for m in a.config.methods))
+    if not _check_classifier(methods, if_no_classifier):
+        _fail("an ablation measures the paper's method on its own channel; it does not fall back to the oracle")
+    try:
+        results = run_ablation(ab, out, workers=workers, ray_address=ray, overwrite=overwrite)
+    except ConfigMismatch as e:
+        _fail(str(e))
+    report = write_ablation_report(ab, out, command="nli " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    failed = [r for rs in results.values() for r in rs if "error" in r]
+    typer.echo(f"{sum(len(rs) for rs in results.values()) - len(failed)} runs finished in {len(ab.arms)} arms; "
+               f"report: {report}")
     if failed:
         typer.secho(f"{len(failed)} run(s) failed: " + ", ".join(f"{r['task']}/{r['method']}/seed{r['seed']}" for r in failed),
                     fg=typer.colors.RED, err=True)

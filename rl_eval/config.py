@@ -166,6 +166,9 @@ class ExperimentConfig:
                 raise ValueError(f"{p}: not valid JSON: {e}") from None
         else:
             raise ValueError(f"{p}: a config file must end in .toml or .json")
+        if isinstance(d, dict) and "arms" in d:
+            raise ValueError(f"{p}: is an ablation (it has [arms.NAME] tables), not one comparison: "
+                             "`nli rl compare --config` runs it, rl_eval.ablation.load_ablation reads it")
         return cls.from_dict(d, where=str(p))
 
 

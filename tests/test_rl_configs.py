@@ -37,12 +37,17 @@ def _strict_json(text: str):
 # Packaged configs
 # ------------------------------------------------------------------------------------------------
 def test_every_packaged_config_validates_and_preset_is_its_file():
+    from rl_eval.ablation import is_ablation, load_ablation
+
     names = config_names()
     assert set(PRESETS) <= set(names)
     assert sum(n.startswith("tuning/") for n in names) >= 19  # the three tuning passes, one file per variant
     for n in names:
         p = config_path(n)
         assert p.is_relative_to(ROOT / "rl_eval" / "configs") and p.suffix == ".toml"
+        if is_ablation(n):  # arms of comparisons (tests/test_ablation.py)
+            assert load_ablation(n).arms and rl_config.config_description(n)
+            continue
         cfg = ExperimentConfig.from_file(p)  # validates: types, methods, tasks, budget, BC weight
         assert preset(n) == cfg == load_config(n) == load_config(str(p))
         assert cfg.ppo.override_bc_coef == 0.0
@@ -92,7 +97,7 @@ def test_json_configs_are_accepted_too(tmp_path):
         load_config(str(tmp_path / "x.yaml"))
     with pytest.raises(ValueError, match="config file not found"):
         load_config(str(tmp_path / "missing.toml"))
-    with pytest.raises(ValueError, match="unknown config 'nope'; packaged: demo, full, paper, reference, smoke"):
+    with pytest.raises(ValueError, match="unknown config 'nope'; packaged: ablation, demo, full, paper, reference, smoke, traffic"):
         load_config("nope")
     with pytest.raises(ValueError, match="unknown config"):
         load_config("../configs/paper")

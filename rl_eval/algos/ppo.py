@@ -86,6 +86,11 @@ class PPOConfig:
     normalised advantage, capped at 20: the coach's actions that turned out well count more)"""
     bc_temperature: float = 1.0
     """temperature of the advantage weighting"""
+    critic_warmup_epochs: int = 0
+    """issue 15's ablation (0 = the paper): for the first this many rollouts only the critic learns (the actor is
+    frozen while the coach overrides), so that when the policy starts learning, the advantages of the coach's
+    actions come from a critic bootstrapped on the overridden steps, not from an untrained one. The rollouts
+    count against the budget: the policy gets that many fewer updates"""
     reward_scale: float = 1.0
     """multiply rewards by this before GAE (terminal penalties are -50/-100)"""
     torch_threads: int = 1
@@ -110,6 +115,8 @@ class PPOConfig:
             raise ValueError(f"PPOConfig.bc_weighting: expected uniform or advantage, got {self.bc_weighting!r}")
         if not self.bc_temperature > 0:
             raise ValueError(f"PPOConfig.bc_temperature must be > 0, got {self.bc_temperature}")
+        if self.critic_warmup_epochs < 0:
+            raise ValueError(f"PPOConfig.critic_warmup_epochs must be >= 0, got {self.critic_warmup_epochs}")
 
     @property
     def minibatch_size(self) -> int:
@@ -261,8 +268,11 @@ class UpdateStats:
 
 
 def update(agent: Agent, optimizer: optim.Optimizer, rollout: Rollout, advantages: np.ndarray, returns: np.ndarray,
-           cfg: PPOConfig, rng: np.random.Generator) -> UpdateStats:
-    """``update_epochs`` passes of minibatch SGD over one rollout (cleanrl's update)."""
+           cfg: PPOConfig, rng: np.random.Generator, train_policy: bool = True) -> UpdateStats:
+    """``update_epochs`` passes of minibatch SGD over one rollout (cleanrl's update).
+
+    ``train_policy=False`` (the critic warm-up): the loss is the value loss alone, so the actor does not move.
+    """
     n = len(rollout.rewards)
     b_obs = torch.as_tensor(rollout.obs)
     b_act = torch.as_tensor(rollout.actions)
@@ -299,8 +309,10 @@ def update(agent: Agent, optimizer: optim.Optimizer, rollout: Rollout, advantage
                 v_loss = 0.5 * ((newvalue - b_ret[mb]) ** 2).mean()
             entropy_loss = entropy.mean()
             loss = pg_loss - cfg.ent_coef * entropy_loss + v_loss * cfg.vf_coef
+            if not train_policy:
+                loss = v_loss * cfg.vf_coef
             n_over = b_over[mb].sum()
-            if cfg.override_bc_coef > 0 and n_over > 0:  # not in the paper: imitate the coach's a_h
+            if train_policy and cfg.override_bc_coef > 0 and n_over > 0:  # not in the paper: imitate the coach's a_h
                 loss = loss - cfg.override_bc_coef * bc_log_likelihood(agent, b_obs[mb], b_act[mb], newlogprob,
                                                                        b_over[mb], b_cmd[mb], mb_adv, cfg)
             optimizer.zero_grad()
@@ -442,7 +454,8 @@ def train(
         )
 
         # ---- optimise policy and value ------------------------------------------------------
-        stats = update(agent, optimizer, ro, advantages, returns, cfg, np.random.default_rng(cfg.seed * 100_003 + epoch))
+        stats = update(agent, optimizer, ro, advantages, returns, cfg, np.random.default_rng(cfg.seed * 100_003 + epoch),
+                       train_policy=epoch >= cfg.critic_warmup_epochs)
 
         if on_log is not None:
             y_pred, var_y = ro.values.astype(np.float64), np.var(returns)
