@@ -1,7 +1,6 @@
 """Issue 15's ablation: the file, its checks, the critic warm-up, and `nli rl compare --config <ablation>` end to end."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
