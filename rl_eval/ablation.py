@@ -246,6 +246,13 @@ def summarise(ab: Ablation, root: str | Path) -> dict[str, Any]:
             "overridden_pct": mean_ci([100 * r["overridden_share"] for r in tr]).to_dict(),
             "instructions": mean_ci([r["instructions_spoken"] for r in tr]).to_dict(),
         }
+        if task == "avoidance":  # issue 15's safety target: at least as collision-free (interval not below)
+            row = rows[a.name]
+            for key in ("collision_free_pct", "collisions_per_1k_steps", "train_collisions_per_1k_steps"):
+                row[f"treatment_{key}"] = mean_ci([r.get(key) for r in tr]).to_dict()
+                row[f"baseline_{key}"] = mean_ci([r.get(key) for r in bs]).to_dict()
+            t_cf, b_cf = row["treatment_collision_free_pct"], row["baseline_collision_free_pct"]
+            row["as_safe"] = bool(t_cf["n"] > 1 and b_cf["n"] > 1 and t_cf["hi"] >= b_cf["lo"])
     return {"name": ab.name, "baseline": ab.baseline, "treatment": ab.treatment, "target_ratio": ab.target_ratio,
             "arms": rows}
 
@@ -292,14 +299,32 @@ def write_ablation_report(ab: Ablation, root: str | Path, command: str | None = 
                   f"| {'yes' if r['separate'] else 'no'} | {_fmt(r['override_advantage'], 3)} "
                   f"| {_fmt(r['override_logp_gain'], 3)} | {_fmt(r['overridden_pct'], 1, pct=True)} "
                   f"| {len(r['treatment_seeds'])} / {len(r['baseline_seeds'])} |")
-    md += ["", "Separate: the treatment's lap-completion interval lies above the baseline's. Seeds: treatment / baseline.",
-           "", "## What the arms say", ""]
+    md += ["", "Separate: the treatment's lap-completion interval lies above the baseline's. Seeds: treatment / baseline.", ""]
+    safety = {n: r for n, r in s["arms"].items() if "as_safe" in r}
+    if safety:
+        md += ["With other vehicles: collision-free test episodes % and collisions per 1,000 env steps (test, no coach; "
+               "training, with the coach). As safe: the treatment's collision-free interval is not below the baseline's.",
+               "", f"| arm | {tl} collision-free % | {bl} collision-free % | {tl} collisions /1k test | {bl} collisions "
+               f"/1k test | {tl} /1k training | {bl} /1k training | faster and as safe |", "|---|---|---|---|---|---|---|---|"]
+        for name, r in safety.items():
+            md.append(f"| {name} | {_fmt(r['treatment_collision_free_pct'], 0, pct=True)} "
+                      f"| {_fmt(r['baseline_collision_free_pct'], 0, pct=True)} | {_fmt(r['treatment_collisions_per_1k_steps'], 2)} "
+                      f"| {_fmt(r['baseline_collisions_per_1k_steps'], 2)} | {_fmt(r['treatment_train_collisions_per_1k_steps'], 2)} "
+                      f"| {_fmt(r['baseline_train_collisions_per_1k_steps'], 2)} "
+                      f"| {'yes' if r['separate'] and r['as_safe'] else 'no'} |")
+        md.append("")
+    md += ["## What the arms say", ""]
     for name, r in s["arms"].items():
         md.append(f"- **{name}** ({r['description']}): " + _verdict(r, ab.target_ratio))
     winners = [n for n, r in s["arms"].items() if r["separate"]]
     md += ["", "**" + (f"Arms whose gain separates from {bl}: {', '.join(winners)}." if winners else
                        f"No arm's gain separates from {bl}: none of these factors recovers the paper's "
-                       f"{ab.target_ratio:g}x here.") + "**", ""]
+                       f"{ab.target_ratio:g}x here.") + "**"]
+    if safety:
+        both = [n for n in winners if safety.get(n, {}).get("as_safe")]
+        md.append("**" + (f"Faster than {bl} and at least as collision-free: {', '.join(both)}." if both else
+                          f"No arm is both faster than {bl} (separate intervals) and at least as collision-free.") + "**")
+    md.append("")
     md += ["## The arms", ""] + [f"- `{a.name}/`: {a.description}. Changes: {_changes(a.changes)}; "
                                  f"methods {', '.join(a.config.methods)}; seeds {a.config.seeds[0]}-{a.config.seeds[-1]} "
                                  f"({len(a.config.seeds)})." for a in ab.arms] + [""]
@@ -312,6 +337,8 @@ def _verdict(r: dict[str, Any], target: float) -> str:
     parts = [f"{r['ratio']:.2f}x [{r['ratio_lo']:.2f}, {r['ratio_hi']:.2f}]"]
     parts.append("separates from the baseline" if r["separate"] else "does not separate from the baseline")
     parts.append(f"the paper's {target:g}x is {'inside' if r['target_in_ratio_ci'] else 'outside'} the ratio's interval")
+    if "as_safe" in r:
+        parts.append("at least as collision-free" if r["as_safe"] else "less collision-free (its interval is below)")
     adv = r["override_advantage"]["mean"]
     if adv is not None and np.isfinite(adv):
         parts.append(f"override advantage {adv:+.3f} sd")

@@ -165,3 +165,66 @@ def _toml(d: dict, prefix: str = "") -> str:
     for k, v in tables:
         out.append(_toml(v, f"{prefix}{k}."))
     return "\n".join(out) + "\n"
+
+
+class _ScriptedCoachEnv:
+    """A 2-d env whose 'coach' overrides at fixed steps of each 12-step episode (the takeover cost's unit test)."""
+
+    import gymnasium as _gym
+
+    observation_space = _gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+    action_space = _gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+    OVERRIDDEN = {3, 4, 5, 9}
+
+    def reset(self, seed=None, options=None):
+        self.t = 0
+        return np.zeros(2, dtype=np.float32), {}
+
+    def step(self, action):
+        from rl_eval.coach_step import CoachStep
+
+        over = self.t in self.OVERRIDDEN
+        coach = CoachStep(overridden=True, human_action=np.array([0.0, 0.2, 0.0]), override_subtype="slow_down",
+                          commanded=(False, True, True)) if over else CoachStep()
+        self.t += 1
+        return np.full(2, self.t / 12, dtype=np.float32), 1.0, False, self.t >= 12, {"coach": coach}
+
+
+def test_takeover_cost_charges_the_step_before_each_override(monkeypatch):
+    from rl_eval.algos import ppo
+
+    seen = []
+    real = ppo.compute_gae
+
+    def spy(rewards, *a, **k):
+        seen.append(np.array(rewards))
+        return real(rewards, *a, **k)
+
+    monkeypatch.setattr(ppo, "compute_gae", spy)
+    cfg = dict(total_timesteps=24, num_steps=24, num_minibatches=2, update_epochs=1, seed=0)
+    ppo.train(_ScriptedCoachEnv(), ppo.PPOConfig(**cfg))
+    ppo.train(_ScriptedCoachEnv(), ppo.PPOConfig(**cfg, takeover_cost=2.0))
+    plain, charged = seen
+    diff = plain - charged  # two 12-step episodes: overrides begin at steps 3 and 9 of each
+    assert np.flatnonzero(diff).tolist() == [2, 8, 14, 20] and np.allclose(diff[[2, 8, 14, 20]], 2.0)
+    with pytest.raises(ValueError, match="takeover_cost must be >= 0"):
+        ppo.PPOConfig(takeover_cost=-1.0)
+
+
+def test_an_avoidance_ablation_reports_safety_next_to_the_gain(tmp_path):
+    from rl_eval.ablation import run_ablation, write_ablation_report
+
+    d = json.loads(json.dumps(TINY))
+    d["tasks"] = ["avoidance"]
+    d["seeds"] = [1, 2]
+    d["total_timesteps"] = 256
+    d["arms"]["warm"] = {"description": "takeover cost", "compare_to": "base", "methods": ["dyna_ppo_nli_oracle"],
+                         "ppo": {"takeover_cost": 2.0}}
+    ab = ablation_from_dict(d, where="tiny")
+    run_ablation(ab, tmp_path, workers=1, progress=False)
+    md = write_ablation_report(ab, tmp_path).read_text()
+    s = _strict((tmp_path / "ablation_summary.json").read_text())
+    row = s["arms"]["warm"]
+    assert isinstance(row["as_safe"], bool) and row["treatment_collision_free_pct"]["n"] == 2
+    assert "| arm | DynaPPO+NLI (oracle) collision-free % |" in md and "faster and as safe" in md
+    assert ("at least as collision-free" in md) or ("less collision-free" in md)

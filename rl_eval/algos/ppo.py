@@ -91,6 +91,11 @@ class PPOConfig:
     frozen while the coach overrides), so that when the policy starts learning, the advantages of the coach's
     actions come from a critic bootstrapped on the overridden steps, not from an untrained one. The rollouts
     count against the budget: the policy gets that many fewer updates"""
+    takeover_cost: float = 0.0
+    """beyond the paper (0 = the paper; HG-DAgger / PVP-style): a takeover is a cost. The step before an override
+    begins, the agent's own action that made the coach step in, gets this much less reward (reward units: a
+    perfect step earns 1) in GAE, so the agent learns to avoid what the coach had to prevent, not only to copy
+    what the coach did"""
     reward_scale: float = 1.0
     """multiply rewards by this before GAE (terminal penalties are -50/-100)"""
     torch_threads: int = 1
@@ -115,6 +120,8 @@ class PPOConfig:
             raise ValueError(f"PPOConfig.bc_weighting: expected uniform or advantage, got {self.bc_weighting!r}")
         if not self.bc_temperature > 0:
             raise ValueError(f"PPOConfig.bc_temperature must be > 0, got {self.bc_temperature}")
+        if self.takeover_cost < 0:
+            raise ValueError(f"PPOConfig.takeover_cost must be >= 0, got {self.takeover_cost}")
         if self.critic_warmup_epochs < 0:
             raise ValueError(f"PPOConfig.critic_warmup_epochs must be >= 0, got {self.critic_warmup_epochs}")
 
@@ -199,6 +206,8 @@ class Rollout:
     """terminal transition: its reward is r_T and is never relabelled"""
     bootstrap: np.ndarray
     """gamma * V(final obs) for truncated episodes"""
+    takeover: np.ndarray
+    """1 = the agent's own action here made the coach take over at the next step (``takeover_cost``)"""
 
     @classmethod
     def empty(cls, n: int, obs_dim: int, act_dim: int) -> "Rollout":
@@ -209,6 +218,7 @@ class Rollout:
             overridden=np.zeros(n, dtype=np.float32), commanded=np.zeros((n, act_dim), dtype=np.float32),
             features=np.zeros((n, 3), dtype=np.float64),
             terminal=np.zeros(n, dtype=bool), bootstrap=np.zeros(n, dtype=np.float64),
+            takeover=np.zeros(n, dtype=np.float64),
         )
 
 
@@ -417,6 +427,9 @@ def train(
                 a = np.asarray(coach.human_action, dtype=np.float32)
                 with torch.no_grad():
                     logprob = agent.log_prob(x, torch.as_tensor(a).unsqueeze(0))
+            ro.takeover[step] = 0.0
+            if coach.overridden and step > 0 and not ro.overridden[step - 1] and not ro.dones[step]:
+                ro.takeover[step - 1] = 1.0  # the coach stepped in after the agent's own action at step - 1
             ro.overridden[step] = float(coach.overridden)
             ro.commanded[step] = coach.commanded[:act_dim]
             ro.actions[step] = a
@@ -448,9 +461,11 @@ def train(
         # ---- GAE ----------------------------------------------------------------------------
         with torch.no_grad():
             next_value = float(agent.get_value(_tensor(next_obs)))
+        gae_rewards = ro.rewards * cfg.reward_scale + ro.bootstrap
+        if cfg.takeover_cost > 0:  # beyond the paper: what the coach had to prevent costs the agent
+            gae_rewards = gae_rewards - cfg.takeover_cost * cfg.reward_scale * ro.takeover
         advantages, returns = compute_gae(
-            ro.rewards * cfg.reward_scale + ro.bootstrap, ro.values.astype(np.float64), ro.dones, next_value,
-            next_done, cfg.gamma, cfg.gae_lambda,
+            gae_rewards, ro.values.astype(np.float64), ro.dones, next_value, next_done, cfg.gamma, cfg.gae_lambda,
         )
 
         # ---- optimise policy and value ------------------------------------------------------
