@@ -4,7 +4,9 @@ What it watches (from the env): lane offset, heading error, speed, the road's be
 to a lead vehicle, collisions, and the agent's own steering. What it decides is an *intent*, a
 taxonomy subtype id (``turn_left``, ``slow_down``, ``great``, ...). Like a person it reacts late
 (``reaction_delay_s``), cannot talk non-stop (``min_gap_s``) and sometimes says nothing
-(``silence_prob``).
+(``silence_prob``). With ``pass_lane_change`` it also suggests lane changes to pass a slower car
+(``turn_left`` / ``turn_right`` toward a clear lane beside, :mod:`rl_eval.envs.traffic`), with the
+same subtypes: the classifier needs nothing new.
 
 How the intent reaches the agent is the *channel* (:class:`CoachChannel`):
 
@@ -76,6 +78,22 @@ class CoachConfig:
     """anticipate: slow down when it falls under this"""
     near_miss_m: float = 4.0
     """anticipate: a gap under this that closes again without a collision earns a reproach"""
+    pass_lane_change: bool = False
+    """anticipate: pass a slower car where the road allows, as a driving instructor would. When the ego closes
+    on the car ahead (time to collision under ttc_slow_s, or a gap under pass_gap_m while faster than it) with
+    room left to swerve (time to collision over 2 x ttc_stop_s), the road straight for the next 20 m and the
+    lane beside clear (see pass_clear_m), the coach says ``turn_left`` / ``turn_right`` toward that lane instead
+    of "slow down" ("stop" still wins under ttc_stop_s). Until the car has settled in the new lane (or pass_s
+    has run out) it says nothing that would steer it back, nor "go straight" or a reproach for the lane offset.
+    Off by default: the configs before it (traffic.toml included) reproduce exactly."""
+    pass_gap_m: float = 20.0
+    """pass_lane_change: suggest a pass once the car ahead is closer than this while the ego is faster than it"""
+    pass_clear_m: float = 10.0
+    """pass_lane_change: the lane beside is clear with no car within this (centre to centre) ahead or behind, plus
+    what the closing speed covers in ttc_slow_s (a faster car behind, a slower one ahead)"""
+    pass_s: float = 5.0
+    """pass_lane_change: a pass is in progress from the lane-change decision until the car is settled in the new
+    lane (within 0.5 m of its centre, heading within 6 degrees), at most this long"""
     steer_duration_s: float | None = None
     """t_d for the steering commands (turn left/right, go straight); None = the taxonomy's duration_s"""
     taxonomy_profile: str | None = "racetrack"
@@ -107,6 +125,11 @@ class CoachConfig:
             raise ValueError(f"CoachConfig.traffic: expected gap or anticipate, got {self.traffic!r}")
         if not 0 < self.ttc_stop_s <= self.ttc_slow_s:
             raise ValueError(f"CoachConfig: need 0 < ttc_stop_s <= ttc_slow_s, got {self.ttc_stop_s}, {self.ttc_slow_s}")
+        if self.pass_lane_change and self.traffic != "anticipate":
+            raise ValueError("CoachConfig.pass_lane_change: the coach passes by time to collision; needs traffic = 'anticipate'")
+        if not (self.pass_gap_m > 0 and self.pass_clear_m >= 0 and self.pass_s > 0):
+            raise ValueError(f"CoachConfig: need pass_gap_m > 0, pass_clear_m >= 0, pass_s > 0, got "
+                             f"{self.pass_gap_m}, {self.pass_clear_m}, {self.pass_s}")
         if self.kinds not in ("all", "actions", "rewards"):
             raise ValueError(f"CoachConfig.kinds: expected all, actions or rewards, got {self.kinds!r}")
         if self.channel not in CHANNELS:
@@ -248,6 +271,23 @@ class _Pending:
     arrive_step: int
     seen_step: int
     intent: str
+    is_pass: bool = False
+
+
+@dataclass
+class _Pass:
+    """A lane change the coach asked for, to pass a slower car."""
+
+    from_lane: int
+    to_lane: int
+    turn: str
+    """the instruction that started it: turn_left or turn_right"""
+    start_t: int
+    """env step it was decided at"""
+
+
+PASS_MAX_BEND_RAD = 0.2
+"""pass_lane_change: the road counts as straight enough when it turns less than this within 10 m and 20 m ahead"""
 
 
 @dataclass
@@ -260,6 +300,8 @@ class CoachStats:
     """utterances lost by the robustness injection"""
     misread: int = 0
     """utterances the channel delivered with a subtype other than the intent"""
+    passes: int = 0
+    """lane-change instructions to pass a slower car that reached the channel (pass_lane_change)"""
     by_intent: dict[str, int] = field(default_factory=dict)
 
 
@@ -292,6 +334,7 @@ class SimulatedCoach:
         self._omega_hist: list[float] = []
         self._collided = False
         self._near_miss = False
+        self._pass: _Pass | None = None
 
     def reset(self) -> None:
         self._pending.clear()
@@ -302,6 +345,7 @@ class SimulatedCoach:
         self._omega_hist = []
         self._collided = False
         self._near_miss = False
+        self._pass = None
 
     # ---- what would a coach say here? -----------------------------------------------------------
     def intent(self, env, info: dict, agent_action: np.ndarray) -> str | None:
@@ -317,6 +361,7 @@ class SimulatedCoach:
         self._steer_hist = (self._steer_hist + [steer])[-10:]
         gap, closing = env.lead_vehicle()
         anticipate = self.cfg.traffic == "anticipate"
+        passing = self._pass_in_progress(env, lat, he) if anticipate and self.cfg.pass_lane_change else None
         if anticipate:
             ttc = gap / closing if closing > 0.1 else np.inf
             if gap < self.cfg.near_miss_m:
@@ -326,6 +371,10 @@ class SimulatedCoach:
                 return "bad"
             if speed > 1.0 and (ttc < self.cfg.ttc_stop_s or gap < 5.0):
                 return "stop"
+            if self.cfg.pass_lane_change and passing is None:
+                turn = self._pass_turn(env, speed, gap, closing, ttc)
+                if turn is not None:
+                    return turn
             if speed > 0.5 * p.s_min_mps and ttc < self.cfg.ttc_slow_s:
                 return "slow_down"
         elif gap < 6.0 and speed > 1.0:
@@ -345,12 +394,16 @@ class SimulatedCoach:
         right = self.taxonomy.subtype("turn_right").implementation.steer
         yaw_left = speed * np.tan(left * smax) / L
         yaw_right = speed * np.tan(right * smax) / L
-        if pred_lat > self.cfg.lateral_tol_m and yaw_left < omega:
+        # mid-pass, still in the old lane: the offset from its centre is the lane change, not a drift
+        back = None
+        if passing is not None and env.vehicle.lane_index[2] != passing.to_lane:
+            back = "turn_left" if passing.turn == "turn_right" else "turn_right"
+        if pred_lat > self.cfg.lateral_tol_m and yaw_left < omega and back != "turn_left":
             return "turn_left"
-        if pred_lat < -self.cfg.lateral_tol_m and yaw_right > omega:
+        if pred_lat < -self.cfg.lateral_tol_m and yaw_right > omega and back != "turn_right":
             return "turn_right"
         bend = abs(kappa) > 0.015
-        if abs(kappa) < 0.005 and abs(pred_lat) < 0.5 and len(self._omega_hist) >= hz:
+        if passing is None and abs(kappa) < 0.005 and abs(pred_lat) < 0.5 and len(self._omega_hist) >= hz:
             if float(np.std(self._omega_hist[-hz:])) > 0.15:
                 return "go_straight"
         if not anticipate and gap < 12.0 and speed > p.s_min_mps:
@@ -363,7 +416,7 @@ class SimulatedCoach:
         if env.t - self._last_praise >= self.cfg.praise_every_s * env.task.policy_hz:
             self._last_praise = env.t
             f = reward_features(info)
-            if abs(lat) > 1.6 or abs(np.degrees(he)) > 15:
+            if passing is None and (abs(lat) > 1.6 or abs(np.degrees(he)) > 15):
                 return "terrible" if abs(lat) > 2.0 else "bad"
             if anticipate and gap < 25.0 and closing < 0.5 and speed > p.s_min_mps:
                 return "good"  # a safe gap kept behind a car, at speed
@@ -371,6 +424,35 @@ class SimulatedCoach:
                 return "great"
             if f.min() > 0.5:
                 return "good"
+        return None
+
+    # ---- passing a slower car (pass_lane_change) ---------------------------------------------
+    def _pass_in_progress(self, env, lat: float, he: float) -> _Pass | None:
+        """The pass under way, or None once the car has settled in the new lane or pass_s has run out."""
+        ps = self._pass
+        if ps is None:
+            return None
+        settled = env.vehicle.lane_index[2] == ps.to_lane and abs(lat) < 0.5 and abs(he) < np.radians(6.0)
+        if settled or env.t - ps.start_t > self.cfg.pass_s * env.task.policy_hz:
+            self._pass = None
+        return self._pass
+
+    def _pass_turn(self, env, speed: float, gap: float, closing: float, ttc: float) -> str | None:
+        """``turn_left`` / ``turn_right`` toward a clear lane beside, to pass the car ahead; None when not now."""
+        # the rl extra (highway-env): only a coach that passes needs it
+        from rl_eval.envs import traffic
+
+        cfg = self.cfg
+        if speed <= 0.5 * env.task.reward.s_min_mps or closing <= 0.5:
+            return None  # not catching up with it
+        if not (ttc < cfg.ttc_slow_s or gap < cfg.pass_gap_m) or ttc <= 2 * cfg.ttc_stop_s:
+            return None  # not yet, or too late to swerve: slow down / stop instead
+        if float(np.max(np.abs(env.road_ahead((10.0, 20.0))))) > PASS_MAX_BEND_RAD:
+            return None  # a bend ahead: no lane change here
+        for turn, lane in traffic.adjacent_lanes(env).items():
+            if traffic.lane_traffic(env, lane).clear(cfg.pass_clear_m, cfg.ttc_slow_s):
+                self._pass = _Pass(env.vehicle.lane_index[2], lane, turn, env.t)
+                return turn
         return None
 
     # ---- per step ---------------------------------------------------------------------------
@@ -382,7 +464,9 @@ class SimulatedCoach:
             w = float(np.angle(np.exp(1j * (self._heading_hist[-1] - self._heading_hist[-2])))) * hz
             self._omega_hist = (self._omega_hist + [w])[-2 * hz:]
         if self.active and not self._pending and step - self._last_spoken >= self.cfg.min_gap_s * hz:
+            before = self._pass
             intent = self.intent(env, info, agent_action)
+            is_pass = self._pass is not None and self._pass is not before  # intent() just decided a pass
             if intent is not None and self.cfg.kinds != "all":
                 is_action = self.taxonomy.subtype(intent).implementation.is_action
                 if (self.cfg.kinds == "rewards") == is_action:
@@ -391,11 +475,14 @@ class SimulatedCoach:
                 if self.rng.random() < self.cfg.silence_prob:
                     self.stats.silent += 1
                     self._last_spoken = step  # it let the moment pass
+                    intent = None
                 else:
                     delay = max(self.rng.normal(self.cfg.reaction_delay_s, self.cfg.reaction_jitter_s), 0.1)
                     delay += self.cfg.extra_delay_s
-                    self._pending.append(_Pending(step + max(int(round(delay * hz)), 1), step, intent))
+                    self._pending.append(_Pending(step + max(int(round(delay * hz)), 1), step, intent, is_pass))
                     self._last_spoken = step
+            if is_pass and intent is None:
+                self._pass = None  # not said: no pass under way
         due = [p for p in self._pending if p.arrive_step <= step + 1]
         self._pending = [p for p in self._pending if p.arrive_step > step + 1]
         for p in due:
@@ -414,6 +501,7 @@ class SimulatedCoach:
             return
         self.stats.spoken += 1
         self.stats.by_intent[p.intent] = self.stats.by_intent.get(p.intent, 0) + 1
+        self.stats.passes += int(p.is_pass)
         if ins.subtype != p.intent:
             self.stats.misread += 1
         ti = TimedInstruction(instruction=ins, source=f"coach:{self.speaker.name}")
