@@ -23,6 +23,15 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from rl_eval.actions import ACTION_HIGH, ACTION_LOW, ActionMap
+from rl_eval.envs.fast_observation import FastLaneObservation
+from rl_eval.envs.fast_road import (
+    FastIDMMixin,
+    FastVehicleMixin,
+    NeighbourLaneLookup,
+    accelerate_road,
+    matches_stock,
+)
+from rl_eval.envs.fast_track import FastTrack
 from rl_eval.envs.observation import LaneObservation
 from rl_eval.envs.track import Track
 from rl_eval.reward import RewardFunction, RewardParams
@@ -30,46 +39,24 @@ from rl_eval.reward import RewardFunction, RewardParams
 TASKS = ("lane_following", "full_lap", "avoidance")
 
 
-def _lane_candidates(network) -> dict[tuple[str, str], list[tuple[str, str, int]]]:
-    """For each edge of a closed track: the lanes of the previous, this and the next edge (graph order)."""
-    order = [(a, b) for a, tos in network.graph.items() for b in tos]
-    succ = {a: b for a, b in order}
-    pred = {b: a for a, b in order}
-    out = {}
-    for a, b in order:
-        edges = {(pred.get(a, a), a), (a, b), (b, succ.get(b, b))}
-        out[(a, b)] = [(x, y, i) for x, y in order if (x, y) in edges for i in range(len(network.graph[x][y]))]
-    return out
+def _no_observation() -> None:
+    return None
 
 
-class _NeighbourLaneLookup:
-    """highway-env finds a vehicle's lane by measuring every lane of the network at every physics
-    step (a third of a racetrack step). On a closed track the lane can only be on this, the previous
-    or the next edge, so look there: the same answer for a fraction of the cost."""
-
-    def on_state_update(self) -> None:
-        road = self.road
-        if not road:
-            return
-        cands = getattr(road, "_nli_candidates", None)
-        if cands is None:
-            cands = road._nli_candidates = _lane_candidates(road.network)
-        idx = cands.get(self.lane_index[:2]) if self.lane_index is not None else None
-        if not idx:
-            super().on_state_update()
-            return
-        net = road.network
-        d = [net.graph[a][b][i].distance_with_heading(self.position, self.heading) for a, b, i in idx]
-        self.lane_index = idx[int(np.argmin(d))]
-        self.lane = net.get_lane(self.lane_index)
-
-
-class TrackVehicle(_NeighbourLaneLookup, Vehicle):
+class PlainTrackVehicle(NeighbourLaneLookup, Vehicle):
     """The ego car (highway-env's kinematic bicycle) with the cheap lane lookup."""
 
 
-class TrackIDMVehicle(_NeighbourLaneLookup, IDMVehicle):
+class PlainTrackIDMVehicle(NeighbourLaneLookup, IDMVehicle):
     """Other traffic (highway-env's IDM + MOBIL driver) with the cheap lane lookup."""
+
+
+class TrackVehicle(FastVehicleMixin, PlainTrackVehicle):
+    """:class:`PlainTrackVehicle` with :mod:`rl_eval.envs.fast_road`'s exact fast step and collision check."""
+
+
+class TrackIDMVehicle(FastIDMMixin, PlainTrackIDMVehicle):
+    """:class:`PlainTrackIDMVehicle` with :mod:`rl_eval.envs.fast_road`'s exact fast decisions and step."""
 
 
 @dataclass(frozen=True)
@@ -134,6 +121,16 @@ class RacetrackTaskEnv(RacetrackEnv):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    fast_paths: bool | None = None
+    """the exact fast paths (same numbers, bit for bit, checked by tests/test_env_speed_identity.py):
+    the road, its lanes and the vehicles as :mod:`rl_eval.envs.fast_road`'s classes,
+    :mod:`rl_eval.envs.fast_observation`'s observation, :mod:`rl_eval.envs.fast_track`'s track, no
+    throw-away highway-env observation in ``reset``. False = the plain objects. None (default) =
+    on while the code they replicate is the checked one (:func:`~rl_eval.envs.fast_road.matches_stock`)."""
+    ego_class: type[Vehicle] | None = None
+    """the ego's class; None = TrackVehicle (PlainTrackVehicle without the fast paths)"""
+    traffic_class: type[IDMVehicle] | None = None
+    """the other vehicles' class; None = TrackIDMVehicle (PlainTrackIDMVehicle without the fast paths)"""
 
     def __init__(self, task: TaskConfig | str | None = None, render_mode: str | None = None, **overrides: Any) -> None:
         if task is None or isinstance(task, str):
@@ -141,8 +138,11 @@ class RacetrackTaskEnv(RacetrackEnv):
         if overrides:
             task = replace(task, **overrides)
         self.task = task
+        if self.fast_paths is None:
+            self.fast_paths = matches_stock()
         self.reward_fn = RewardFunction(task.reward)
-        self.obs_builder = LaneObservation(d_max_m=task.reward.d_max_m, speed_scale_mps=task.reward.s_max_mps)
+        obs_class = FastLaneObservation if self.fast_paths else LaneObservation
+        self.obs_builder = obs_class(d_max_m=task.reward.d_max_m, speed_scale_mps=task.reward.s_max_mps)
         config = {
             "observation": {"type": "Kinematics", "vehicles_count": 3},
             "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": True},
@@ -159,6 +159,7 @@ class RacetrackTaskEnv(RacetrackEnv):
         self._progress_total = 0.0
         self._last_progress_m = 0.0
         self.t = 0
+        self._skip_stock_observation = False
         super().__init__(config=config, render_mode=render_mode)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(self.obs_builder.size,), dtype=np.float32)
         self.action_space = gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
@@ -169,6 +170,11 @@ class RacetrackTaskEnv(RacetrackEnv):
         if hasattr(self, "obs_builder"):
             self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(self.obs_builder.size,), dtype=np.float32)
             self.action_space = gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
+        if getattr(self, "_skip_stock_observation", False):
+            # highway-env's reset builds its (pandas) Kinematics observation only to hand it to
+            # _info, which ignores it; ours comes from obs_builder. Observing has no side effect
+            # (no RNG draw for the "sorted" order), so skipping it changes nothing but the time.
+            self.observation_type.observe = _no_observation
 
     @property
     def episode_steps(self) -> int:
@@ -181,10 +187,17 @@ class RacetrackTaskEnv(RacetrackEnv):
             s = 1.4 * 348.3 / self.task.reward.s_target_mps  # a lap at target speed, with margin
         return int(round(s * self.task.policy_hz))
 
+    def _make_road(self) -> None:
+        super()._make_road()
+        if self.fast_paths:
+            accelerate_road(self.road)
+
     def _make_vehicles(self) -> None:
         rng = self.np_random
         lane_index = ("a", "b", int(rng.integers(2)))
-        ego = TrackVehicle.make_on_lane(self.road, lane_index, longitudinal=float(rng.uniform(20, 50)), speed=self.task.start_speed_mps)
+        ego_class = self.ego_class or (TrackVehicle if self.fast_paths else PlainTrackVehicle)
+        traffic_class = self.traffic_class or (TrackIDMVehicle if self.fast_paths else PlainTrackIDMVehicle)
+        ego = ego_class.make_on_lane(self.road, lane_index, longitudinal=float(rng.uniform(20, 50)), speed=self.task.start_speed_mps)
         ego.MAX_SPEED = 15.0
         self.controlled_vehicles = [ego]
         self.road.vehicles.append(ego)
@@ -194,7 +207,7 @@ class RacetrackTaskEnv(RacetrackEnv):
             tries += 1
             idx = self.road.network.random_lane_index(rng)
             lane = self.road.network.get_lane(idx)
-            v = TrackIDMVehicle.make_on_lane(
+            v = traffic_class.make_on_lane(
                 self.road, idx, longitudinal=float(rng.uniform(0, lane.length)), speed=3.0 + float(rng.uniform(0, 2.0))
             )
             v.target_speed = 3.0 + float(rng.uniform(0, 2.0))  # slower than the ego's target: it must be passed or followed
@@ -203,9 +216,14 @@ class RacetrackTaskEnv(RacetrackEnv):
                 placed += 1
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed, options=options)
+        self._skip_stock_observation = self.fast_paths
+        try:
+            super().reset(seed=seed, options=options)
+        finally:
+            self._skip_stock_observation = False
+            self.observation_type.__dict__.pop("observe", None)  # observe() works again after reset
         if self.track is None:
-            self.track = Track.from_network(self.road.network)
+            self.track = (FastTrack if self.fast_paths else Track).from_network(self.road.network)
         self.track.reset()
         self.obs_builder.features_range = None
         self._stopped_steps = 0
