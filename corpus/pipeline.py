@@ -44,7 +44,6 @@ import math
 import os
 import shutil
 import signal
-import sys
 import tempfile
 import threading
 import time
@@ -65,6 +64,7 @@ from corpus.stt import Segment, Transcriber, Word, load_transcriber
 from corpus.sync import SyncResult, detect_sync_tone
 from corpus.vad import SileroVad, SpeechRegion, VadOptions, refine_to_energy, split_at_word_pauses
 from nli_taxonomy.atomic import atomic_write_text
+from nli_taxonomy.processes import die_with_parent
 
 log = logging.getLogger("corpus")
 
@@ -722,10 +722,6 @@ def is_done(out_dir: str | os.PathLike, session_id: str) -> bool:
 
 
 # --------------------------------------------------------------------------- workers
-PARENT_POLL_S = 0.5
-"""How often a worker's watchdog checks that its parent is still alive."""
-
-
 def _worker_init(parent_pid: int) -> None:
     """Pool worker start: Ctrl-C is the parent's to handle, and the worker dies with the parent."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -736,34 +732,6 @@ def _worker_init(parent_pid: int) -> None:
         TqdmDefaultWriteLock.mp_lock = None
     except ImportError:
         pass
-
-
-def die_with_parent(parent_pid: int) -> None:
-    """End this process when ``parent_pid`` (its parent) ends, even by kill -9.
-
-    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` (the kernel kills us with the parent). Everywhere, too: a
-    daemon thread that exits when the parent pid changes (we were re-parented), every :data:`PARENT_POLL_S`.
-    """
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            libc = ctypes.CDLL(None, use_errno=True)
-            pr_set_pdeathsig = 1
-            libc.prctl(ctypes.c_int(pr_set_pdeathsig), ctypes.c_ulong(signal.SIGKILL), ctypes.c_ulong(0),
-                       ctypes.c_ulong(0), ctypes.c_ulong(0))
-        except (OSError, AttributeError):  # no libc prctl: the watchdog still works
-            pass
-    if os.getppid() != parent_pid:  # the parent died before the request took effect
-        os._exit(1)
-
-    def watch() -> None:
-        while True:
-            time.sleep(PARENT_POLL_S)
-            if os.getppid() != parent_pid:
-                os._exit(1)
-
-    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
 
 
 @contextmanager

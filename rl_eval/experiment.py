@@ -366,8 +366,11 @@ def run_experiment(cfg: ExperimentConfig, root: str | Path, workers: int = 2, ra
 
         from tqdm import tqdm
 
+        from nli_taxonomy.processes import die_with_parent
+
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, maxtasksperchild=1) as pool:
+        # a worker ends with this process, even after kill -9: none keeps writing into a folder a rerun will use
+        with ctx.Pool(workers, maxtasksperchild=1, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             it = pool.imap_unordered(_worker, args)
             for r in tqdm(it, total=len(args), disable=not progress, desc=f"{cfg.name} runs"):
                 results.append(r)

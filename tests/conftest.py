@@ -11,6 +11,8 @@ skips. Outside CI a skip is reported as usual and does not change the exit statu
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -211,3 +213,39 @@ def wait_for(cond, timeout: float = 20.0, what: str = "condition"):
             return v
         time.sleep(0.1)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+# ---- processes (kill -9 tests) ----
+def child_pids(pid: int) -> list[int]:
+    """The live child processes of ``pid`` (from /proc; zombies do not count)."""
+    kids = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        if int(fields[1]) == pid and fields[0] != "Z":
+            kids.append(int(d.name))
+    return kids
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2:].split()[0] != "Z"
+
+
+def reap(proc: subprocess.Popen, pids: list[int]) -> None:
+    """Test cleanup: end what this test started, by pid."""
+    for pid in [proc.pid, *pids]:
+        if pid_alive(pid):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    proc.wait(timeout=10)

@@ -390,3 +390,39 @@ def test_a_wrongly_typed_config_value_is_one_message_naming_key_and_type(tmp_pat
     r = _cli(["rl", "compare", "--config", str(p), "--out", str(tmp_path / "out")])
     assert r.exit_code == 2 and "total_timesteps: expected int, got str" in r.output, r.output
     assert r.output.count("error:") == 1 and "Traceback" not in r.output
+
+
+def test_compare_workers_die_with_a_killed_parent(tmp_path):
+    """kill -9 of `nli rl compare` must not leave workers training into the folder a rerun will use."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from conftest import child_pids, pid_alive, reap, wait_for
+
+    cfg = tmp_path / "slow.toml"
+    cfg.write_text('name = "slow"\nmethods = ["dyna_ppo"]\ntasks = ["full_lap"]\nseeds = [1, 2, 3, 4]\n'
+                   'total_timesteps = 20480\neval_episodes = 1\nlap_eval_episodes = 1\ncurve_episodes = 1\n'
+                   'save_video = false\n[ppo]\nnum_steps = 1024\n')
+    cmd = [sys.executable, "-m", "nli_coach.cli", "rl", "compare", "--config", str(cfg), "--out", str(tmp_path / "out"),
+           "--workers", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    workers: list[int] = []
+    try:
+        def training() -> bool:  # two workers have started a run (each writes its config.json first)
+            return len(list((tmp_path / "out").glob("full_lap/dyna_ppo/seed*/config.json"))) >= 2
+
+        wait_for(lambda: training() or proc.poll() is not None, 120, "two runs to start")
+        assert proc.poll() is None, proc.stderr.read()
+        workers = child_pids(proc.pid)
+        assert len(workers) >= 2, workers
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        t0 = time.monotonic()
+        wait_for(lambda: not any(pid_alive(w) for w in workers), 5, f"workers {workers} to die with their parent")
+        assert time.monotonic() - t0 < 5
+    finally:
+        reap(proc, workers)
+    assert not list((tmp_path / "out").glob("full_lap/dyna_ppo/seed*/result.json"))

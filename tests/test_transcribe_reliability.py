@@ -298,28 +298,7 @@ def test_unknown_manifest_keys_and_versions_are_usage_errors(tmp_path, doc, need
 
 
 # --------------------------------------------------------------------------- 2. Ctrl-C and kill -9
-def _children(pid: int) -> list[int]:
-    """The live child processes of ``pid`` (from /proc; zombies do not count)."""
-    kids = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            stat = (d / "stat").read_text()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2:].split()
-        if int(fields[1]) == pid and fields[0] != "Z":
-            kids.append(int(d.name))
-    return kids
-
-
-def _alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat[stat.rindex(")") + 2:].split()[0] != "Z"
+from conftest import child_pids as _children, pid_alive as _alive, reap as _reap  # noqa: E402
 
 
 def _wait(cond, timeout: float, what: str, proc=None):
@@ -350,17 +329,6 @@ def _transcribe_proc(manifest: Path, out: Path) -> subprocess.Popen:
 def _finished(out: Path) -> list[str]:
     d = out / "sessions"
     return sorted(p.name for p in d.iterdir() if (p / "session.json").exists()) if d.is_dir() else []
-
-
-def _reap(proc: subprocess.Popen, pids: list[int]) -> None:
-    """Test cleanup: end what this test started, by pid."""
-    for pid in [proc.pid, *pids]:
-        if _alive(pid):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-    proc.wait(timeout=10)
 
 
 @pytest.mark.integration
