@@ -129,7 +129,7 @@ def _stock_digest() -> str:
     return h.hexdigest()
 
 
-STOCK_DIGEST = "ea8433d269bd36e3e581038c4c89129b5f62d98833ecb1c7c9be268cc9a6238b"
+STOCK_DIGEST = "44950fe8e01970da1834e8dcac7ea5c9ab84db15727fe6c9282755e69b553bd1"
 """:func:`_stock_digest` of the code these fast paths were checked against (highway-env 1.12.2,
 by tests/test_env_speed_identity.py)."""
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rl_eval.envs.track import Track, TrackPose, _wrap
+from rl_eval.envs.track import Track, TrackPose
 
 
 class FastTrack(Track):
@@ -53,17 +53,4 @@ class FastTrack(Track):
             if best is None or d < best[0]:
                 best = (d, k, j)
         _, k, j = best
-        self._last = (k, j)
-        h = self.heading[k][j]
-        t = np.array([np.cos(h), np.sin(h)])
-        rel = position - self.xy[k][j]
-        along = float(rel @ t)
-        lateral = float(-rel[0] * t[1] + rel[1] * t[0])
-        frac = (j + along / self.step_m) / self.n[k]
-        return TrackPose(
-            lane=k,
-            index=j,
-            progress_m=(frac % 1.0) * self.length_m,
-            lateral_m=lateral,
-            heading_error_rad=float(_wrap(heading - h)),
-        )
+        return self._pose_at(position, heading, k, j)

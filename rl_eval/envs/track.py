@@ -96,6 +96,10 @@ class Track:
             if best is None or d < best[0]:
                 best = (d, k, j)
         _, k, j = best
+        return self._pose_at(position, heading, k, j)
+
+    def _pose_at(self, position: np.ndarray, heading: float, k: int, j: int) -> TrackPose:
+        """The pose relative to sample ``j`` of lane ``k`` (the nearest); remembered for the next search."""
         self._last = (k, j)
         h = self.heading[k][j]
         t = np.array([np.cos(h), np.sin(h)])
