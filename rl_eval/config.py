@@ -107,6 +107,14 @@ class ExperimentConfig:
                 "comes from the method, not from the PPO settings. Set ExperimentConfig.override_bc_coef (the "
                 "top-level `override_bc_coef` of a config file) and use a dyna_ppo_nli_bc_* method; every other "
                 "method, the paper's dyna_ppo_nli_* included, trains with 0.")
+        if self.ppo.takeover_subtypes:
+            from nli_taxonomy.taxonomy import load_taxonomy
+
+            known = load_taxonomy().action_ids()
+            bad = [x for x in self.ppo.takeover_subtypes if x not in known]
+            if bad:
+                raise ValueError(f"ExperimentConfig: ppo.takeover_subtypes {bad} are not action subtypes of the taxonomy; "
+                                 f"expected some of {list(known)}")
         if self.observation not in ("kinematic", "front_view"):
             raise ValueError(f"ExperimentConfig.observation: expected kinematic or front_view, got {self.observation!r}")
         if (self.observation == "front_view") != (self.ppo.encoder == "cnn"):

@@ -209,6 +209,22 @@ def test_takeover_cost_charges_the_step_before_each_override(monkeypatch):
     assert np.flatnonzero(diff).tolist() == [2, 8, 14, 20] and np.allclose(diff[[2, 8, 14, 20]], 2.0)
     with pytest.raises(ValueError, match="takeover_cost must be >= 0"):
         ppo.PPOConfig(takeover_cost=-1.0)
+    # only the named instructions' takeovers cost (the scripted coach says "slow_down")
+    ppo.train(_ScriptedCoachEnv(), ppo.PPOConfig(**cfg, takeover_cost=2.0, takeover_subtypes=("stop",)))
+    ppo.train(_ScriptedCoachEnv(), ppo.PPOConfig(**cfg, takeover_cost=2.0, takeover_subtypes=("stop", "slow_down")))
+    assert np.array_equal(seen[2], plain) and np.array_equal(seen[3], charged)
+
+
+def test_takeover_subtypes_must_be_taxonomy_actions():
+    from dataclasses import replace
+
+    from rl_eval.config import ExperimentConfig
+
+    p = preset("smoke")
+    ok = ExperimentConfig.from_dict({**p.to_dict(), "ppo": {**p.ppo.to_dict(), "takeover_subtypes": ["stop", "slow_down"]}})
+    assert ok.ppo.takeover_subtypes == ("stop", "slow_down")
+    with pytest.raises(ValueError, match=r"takeover_subtypes \['brake'\] are not action subtypes"):
+        replace(p, ppo=replace(p.ppo, takeover_subtypes=("brake",)))
 
 
 def test_an_avoidance_ablation_reports_safety_next_to_the_gain(tmp_path):

@@ -96,6 +96,9 @@ class PPOConfig:
     begins, the agent's own action that made the coach step in, gets this much less reward (reward units: a
     perfect step earns 1) in GAE, so the agent learns to avoid what the coach had to prevent, not only to copy
     what the coach did"""
+    takeover_subtypes: tuple[str, ...] = ()
+    """the instructions whose takeovers cost (taxonomy subtype ids, e.g. ``["stop", "slow_down"]``: the coach had to
+    prevent a collision); empty = every override"""
     reward_scale: float = 1.0
     """multiply rewards by this before GAE (terminal penalties are -50/-100)"""
     torch_threads: int = 1
@@ -428,7 +431,8 @@ def train(
                 with torch.no_grad():
                     logprob = agent.log_prob(x, torch.as_tensor(a).unsqueeze(0))
             ro.takeover[step] = 0.0
-            if coach.overridden and step > 0 and not ro.overridden[step - 1] and not ro.dones[step]:
+            if coach.overridden and step > 0 and not ro.overridden[step - 1] and not ro.dones[step] and (
+                    not cfg.takeover_subtypes or coach.override_subtype in cfg.takeover_subtypes):
                 ro.takeover[step - 1] = 1.0  # the coach stepped in after the agent's own action at step - 1
             ro.overridden[step] = float(coach.overridden)
             ro.commanded[step] = coach.commanded[:act_dim]
