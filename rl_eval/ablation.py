@@ -171,6 +171,18 @@ def load_ablation(name_or_path: str | os.PathLike) -> Ablation:
     return ablation_from_dict(_read(p), where=str(p))
 
 
+def load_ablation_folder(root: str | Path) -> Ablation:
+    """The ablation an ``OUT`` folder was run with (its ``ablation.json``: the file and each arm as run)."""
+    p = Path(root) / "ablation.json"
+    if not p.is_file():
+        raise ValueError(f"{root}: not an ablation folder (no ablation.json)")
+    d = json.loads(p.read_text(encoding="utf-8"))
+    ab = ablation_from_dict(d["source"], where=str(p))
+    arms = [replace(a, config=ExperimentConfig.from_dict(d["arms"][a.name], where=f"{p} arms.{a.name}"))
+            if a.name in d.get("arms", {}) else a for a in ab.arms]
+    return replace(ab, arms=arms)
+
+
 def run_ablation(ab: Ablation, root: str | Path, workers: int = 2, ray_address: str | None = None,
                  overwrite: bool = False, progress: bool = True) -> dict[str, list[dict[str, Any]]]:
     """Run every arm (``OUT/<arm>/``, resumable like a comparison); returns each arm's results."""

@@ -285,8 +285,10 @@ def evaluate_cmd(
     seed: int = typer.Option(module_constant("rl_eval.experiment", "TEST_SEED0"),
                              help="Seed of the first test episode (the training runs' tests start here too)."),
     video: Path = typer.Option(None, help="Also render the first test episode to this mp4."),
+    stochastic: bool = typer.Option(False, help="Sample actions as in training (seeded by --seed) instead of the "
+                                                "Gaussian's mean, the test protocol of every table."),
 ) -> None:
-    """Evaluate a trained agent: success rate, lap completion, cumulative reward, lane deviation."""
+    """Evaluate a trained agent: success rate, lap completion, cumulative reward, lane deviation, collisions."""
     from rl_eval.envs import make_env
     from rl_eval.experiment import AGENT_DIR, load_agent
     from rl_eval.metrics import evaluate, run_episode
@@ -301,14 +303,15 @@ def evaluate_cmd(
         agent = load_agent(run)
     except (OSError, ValueError) as e:
         _fail(str(e))
-    m = evaluate(env, agent.policy(), episodes, seed0=seed)
-    typer.echo(json.dumps({"task": t, **m}, indent=2))
+    policy = agent.policy(deterministic=not stochastic, seed=seed)
+    m = evaluate(env, policy, episodes, seed0=seed)
+    typer.echo(json.dumps({"task": t, "policy": "stochastic" if stochastic else "deterministic", **m}, indent=2))
     if video:
         from rl_eval.report import write_video
 
         venv = make_env(t, render_mode="rgb_array")
         frames: list = []
-        run_episode(venv, agent.policy(), seed, frames=frames)
+        run_episode(venv, agent.policy(deterministic=not stochastic, seed=seed), seed, frames=frames)
         write_video(frames, video)
         typer.echo(f"video: {video}")
 
@@ -337,6 +340,14 @@ def report_cmd(
     if len(roots) != 1:
         _fail(f"got {len(roots)} folders: give one, or --pool to pool several")
     try:
+        if (roots[0] / "ablation.json").is_file():  # an ablation: every arm's report and the table of gains
+            from rl_eval.ablation import load_ablation_folder, write_ablation_report
+
+            if out is not None:
+                raise ValueError(f"{roots[0]} is an ablation folder: its REPORT.md is written there (no --out)")
+            p = write_ablation_report(load_ablation_folder(roots[0]), roots[0])
+            typer.echo(f"report: {p}")
+            return
         from rl_eval.report import write_report
 
         p = write_report(roots[0], out, videos=videos)

@@ -64,6 +64,11 @@ class ExperimentConfig:
     """kinematic (numpy features, fast) or front_view (image + speed; needs ppo.encoder = cnn)"""
     save_video: bool = True
     """render one test episode per method (first seed, full-lap-type task) in the report"""
+    test_policy: str = "deterministic"
+    """how test episodes (and the learning curve) drive: ``deterministic`` (the Gaussian's mean, the tables'
+    protocol) or ``sampled`` (actions sampled as in training, seeded: the driver that trained; the mean of a
+    policy whose sampling noise, clipped to the action box, brakes now and then can be a faster driver than
+    any it was trained as)"""
 
     def __post_init__(self) -> None:
         _check_types(self, type(self), "ExperimentConfig", skip=("ppo", "reward_model", "coach"))
@@ -115,6 +120,8 @@ class ExperimentConfig:
             if bad:
                 raise ValueError(f"ExperimentConfig: ppo.takeover_subtypes {bad} are not action subtypes of the taxonomy; "
                                  f"expected some of {list(known)}")
+        if self.test_policy not in ("deterministic", "sampled"):
+            raise ValueError(f"ExperimentConfig.test_policy: expected deterministic or sampled, got {self.test_policy!r}")
         if self.observation not in ("kinematic", "front_view"):
             raise ValueError(f"ExperimentConfig.observation: expected kinematic or front_view, got {self.observation!r}")
         if (self.observation == "front_view") != (self.ppo.encoder == "cnn"):

@@ -126,10 +126,27 @@ def _finished_config(d: Path) -> dict[str, Any] | None:
         return {}
 
 
+def with_new_defaults(old: dict[str, Any], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``old`` (a stored experiment dict) with every key it lacks set to today's default.
+
+    A setting added after a run was made is absent from its config.json; new settings default to the
+    behaviour before them, so the run was made with the default and stays reusable.
+    """
+    if defaults is None:
+        defaults = ExperimentConfig().to_dict()
+    out = dict(old)
+    for k, v in defaults.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(v, dict) and isinstance(out[k], dict):
+            out[k] = with_new_defaults(out[k], v)
+    return out
+
+
 def _mismatch(spec: RunSpec, stored: dict[str, Any], cfg_dict: dict[str, Any], tcfg: dict[str, Any] | None) -> list[str]:
     if not stored:
         return ["config.json: missing or unreadable"]
-    old = run_identity(spec, stored.get("experiment", {}), stored.get("task_config"))
+    old = run_identity(spec, with_new_defaults(stored.get("experiment", {})), stored.get("task_config"))
     new = run_identity(spec, cfg_dict, tcfg)
     return config_diff(old, new)
 
@@ -201,8 +218,10 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
     curve: list[dict] = []
     holder: dict[str, Any] = {}
 
+    sampled = cfg.test_policy == "sampled"
+
     def on_epoch(epoch: int, agent) -> None:
-        holder["policy"] = agent.policy()
+        holder["policy"] = agent.policy(deterministic=not sampled, seed=CURVE_SEED0)
         if coach is not None:
             start, stop = cfg.coach.start_epoch, cfg.coach.stop_after_epochs
             coach.active = epoch >= start and (stop is None or epoch < start + stop)
@@ -221,15 +240,21 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
     if trained.agent is not None:
         trained.agent.save_pretrained(out / AGENT_DIR)
 
-    # 4. test: the deterministic policy, no coach
+    # 4. test: the deterministic policy (or, test_policy = "sampled", the agent's sampled actions), no coach
     lane = spec.task == "lane_following" or cfg.lap_eval_episodes is None
-    test = evaluate(eval_env, trained.policy, cfg.eval_episodes if lane else cfg.lap_eval_episodes, seed0=TEST_SEED0)
+    policy = trained.policy
+    if sampled:
+        if trained.agent is None:
+            raise ValueError(f"{spec.method}: test_policy = 'sampled' needs an agent with a Gaussian policy (PPO, "
+                             "Dyna-PPO, Deep COACH methods)")
+        policy = trained.agent.policy(deterministic=False, seed=TEST_SEED0)
+    test = evaluate(eval_env, policy, cfg.eval_episodes if lane else cfg.lap_eval_episodes, seed0=TEST_SEED0)
 
     # 5. write (result.json last: it marks the run finished)
     if coach is not None:
         save_override_log(wenv.override_log, out / "override_log.parquet")
     result = {
-        "method": spec.method, "task": spec.task, "seed": spec.seed, **test,
+        "method": spec.method, "task": spec.task, "seed": spec.seed, **test, "test_policy": cfg.test_policy,
         "env_steps": wenv.total_steps, "train_s": train_s, "env_steps_per_s": wenv.total_steps / max(train_s, 1e-9),
         "instructions_spoken": coach.stats.spoken if coach else 0,
         "instructions_misread": coach.stats.misread if coach else 0,
@@ -308,7 +333,7 @@ def check_folder(cfg: ExperimentConfig, root: str | Path, overwrite: bool = Fals
             old = json.loads(ep.read_text(encoding="utf-8"))
         except json.JSONDecodeError:
             old = {}
-        exp_diff = config_diff(_experiment_settings(old), _experiment_settings(cfg_dict))
+        exp_diff = config_diff(_experiment_settings(with_new_defaults(old)), _experiment_settings(cfg_dict))
     runs = finished_runs(root)
     tcfgs: dict[str, dict] = {}
     bad: dict[RunSpec, list[str]] = {}

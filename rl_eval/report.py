@@ -309,7 +309,9 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
                f"{exp['eval_episodes']} test episodes per lane-following run, {exp.get('lap_eval_episodes') or exp['eval_episodes']} per lap run; "
                f"coach ({exp['coach']['channel']} channel unless the method says otherwise) from epoch {exp['coach']['start_epoch']}"
                + (f" for {exp['coach']['stop_after_epochs']} epochs" if exp['coach']['stop_after_epochs'] else " to the end")
-               + f"; rollout {exp['ppo']['num_steps']} steps/epoch. Test episodes run the deterministic policy without the coach.", ""]
+               + f"; rollout {exp['ppo']['num_steps']} steps/epoch. Test episodes run the "
+               + ("policy's sampled actions (test_policy = sampled)" if exp.get("test_policy") == "sampled" else "deterministic policy")
+               + " without the coach.", ""]
     if "lane_following" in agg or "full_lap" in agg:
         md += [results_table(agg, "lane_following", "full_lap", "Table 2 — tasks without other vehicles"), ""]
     if "avoidance" in agg:

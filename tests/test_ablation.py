@@ -140,6 +140,11 @@ def test_cli_runs_an_ablation_and_reports_each_arm(tmp_path):
     md = (out / "REPORT.md").read_text()
     assert "| base |" in md and "| warm | ppo.critic_warmup_epochs = 1 |" in md and "(base)" in md
     assert json.loads((out / "ablation.json").read_text())["source"]["treatment"] == "dyna_ppo_nli_oracle"
+    before = (out / "REPORT.md").read_text()
+    (out / "REPORT.md").unlink()
+    r = CliRunner().invoke(app, ["rl", "report", str(out)])  # rewrites the ablation's report from its folder
+    assert r.exit_code == 0, r.output
+    assert (out / "REPORT.md").read_text().split("Which factor")[1] == before.split("Which factor")[1]
     # rerun: every run is reused; a changed arm is refused, naming the run
     stamp = {p: p.stat().st_mtime_ns for p in out.rglob("result.json")}
     r = CliRunner().invoke(app, ["rl", "compare", "--config", str(cfg), "--out", str(out), "--workers", "1"])

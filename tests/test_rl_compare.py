@@ -135,6 +135,39 @@ def test_rerun_with_a_changed_config_is_refused(smoke_dir, monkeypatch):
     assert trained == [] and {p: p.stat().st_mtime_ns for p in smoke_dir.rglob("*.json")} == snapshot
 
 
+def test_a_run_made_before_a_setting_existed_is_reused(smoke_dir, monkeypatch, tmp_path):
+    """A setting added later (test_policy, coach.pass_lane_change) defaults to the old behaviour: old runs stay valid."""
+    import shutil
+
+    import rl_eval.algos.ppo as ppo
+
+    root = tmp_path / "old"
+    shutil.copytree(smoke_dir, root)
+    for p in [root / "experiment.json", *root.glob("*/*/seed*/config.json")]:
+        d = json.loads(p.read_text())
+        exp = d.get("experiment", d)
+        exp.pop("test_policy")
+        exp["coach"].pop("pass_lane_change")
+        p.write_text(json.dumps(d))
+    trained = []
+    monkeypatch.setattr(ppo, "train", lambda *a, **k: trained.append(1))
+    run_experiment(preset("smoke"), root, workers=1, progress=False)
+    assert trained == []
+
+
+def test_sampled_test_policy_drives_the_agent_as_it_trained(tmp_path):
+    from dataclasses import replace
+
+    cfg = replace(preset("smoke"), methods=["dyna_ppo"], tasks=["full_lap"], seeds=[1], test_policy="sampled")
+    (r,) = run_experiment(cfg, tmp_path, workers=1, progress=False)
+    assert r["test_policy"] == "sampled"
+    det = run_experiment(replace(cfg, test_policy="deterministic"), tmp_path / "det", workers=1, progress=False)[0]
+    assert det["test_policy"] == "deterministic" and det["lap_completion_pct"] != r["lap_completion_pct"]
+    assert "sampled actions (test_policy = sampled)" in write_report(tmp_path).read_text()
+    with pytest.raises(ValueError, match="test_policy: expected deterministic or sampled"):
+        replace(cfg, test_policy="mean")
+
+
 def test_notebook_executes_on_the_smoke_comparison(smoke_dir):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
@@ -172,7 +205,10 @@ def test_cli_compare_and_eval(tmp_path):
     run = RunSpec("dyna_ppo", "lane_following", 3).dir(tmp_path)
     r = CliRunner().invoke(app, ["rl", "eval", str(run), "--episodes", "2"])
     assert r.exit_code == 0, r.output
-    assert json.loads(r.output)["episodes"] == 2
+    assert json.loads(r.output)["episodes"] == 2 and json.loads(r.output)["policy"] == "deterministic"
+    r = CliRunner().invoke(app, ["rl", "eval", str(run), "--episodes", "2", "--stochastic"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["policy"] == "stochastic"
     r = CliRunner().invoke(app, ["rl", "eval", str(tmp_path / "nope")])
     assert r.exit_code != 0 and "not a run folder" in r.output
 

@@ -69,8 +69,10 @@ def test_presets_keep_their_settings():
 
 def test_tuning_configs_put_the_bc_weight_on_the_bc_method():
     """The old scripts set PPOConfig.override_bc_coef on dyna_ppo_nli_text; the configs name the method that trains so."""
+    from rl_eval.ablation import is_ablation
+
     for n in config_names():
-        if not n.startswith("tuning/"):
+        if not n.startswith("tuning/") or is_ablation(n):
             continue
         cfg = preset(n)
         assert cfg.name == Path(n).name and len(cfg.methods) == 1 and cfg.save_video is False
@@ -97,7 +99,7 @@ def test_json_configs_are_accepted_too(tmp_path):
         load_config(str(tmp_path / "x.yaml"))
     with pytest.raises(ValueError, match="config file not found"):
         load_config(str(tmp_path / "missing.toml"))
-    with pytest.raises(ValueError, match="unknown config 'nope'; packaged: ablation, demo, full, paper, reference, smoke, traffic"):
+    with pytest.raises(ValueError, match="unknown config 'nope'; packaged: ablation, demo, full, paper, reference, smoke, traffic, traffic2"):
         load_config("nope")
     with pytest.raises(ValueError, match="unknown config"):
         load_config("../configs/paper")
