@@ -294,9 +294,11 @@ def test_every_nli_example_uses_a_real_subcommand_and_real_options(name, cmd, ar
         return
     config = ctx.params.get("config") if path[:1] == ["rl"] else None
     if config and (Path(config).suffix not in (".toml", ".json") or (REPO / config).is_file()):
+        from rl_eval.ablation import is_ablation, load_ablation
         from rl_eval.config import load_config  # a packaged config the example names (not the reader's own file)
 
-        load_config(str(REPO / config) if (REPO / config).is_file() else config)
+        target = str(REPO / config) if (REPO / config).is_file() else config
+        (load_ablation if is_ablation(target) else load_config)(target)  # an ablation file or one comparison
     if path[:1] == ["rl"]:
         from rl_eval.methods import METHOD_LABELS
 
