@@ -34,12 +34,14 @@ from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
 from rl_eval.coach_step import reward_features
 from rl_eval import commands
 from rl_eval.commands import InstructionQueue, TimedInstruction
+from rl_eval.voice_cache import STT_ENGINES
 
 log = logging.getLogger("rl_eval")
 
 CHANNELS = ("oracle", "text", "voice")
 """how the coach's words reach the agent: the intent's command exactly, the classifier on the text, or TTS -> STT -> classifier"""
-VOICE_STT_ENGINES = ("whisper-short", "faster-whisper")
+VOICE_STT_ENGINES = tuple(e for e in STT_ENGINES if e != "vosk")
+"""the coach's voice channel hears English: every engine but Vosk (no English Vosk model ships)"""
 
 
 @dataclass

@@ -31,14 +31,18 @@ def _default_voice() -> str:
     return DEFAULT_VOICE if espeak_cli_available() else "espeaklib:en-us"
 
 
+STT_ENGINES = ("whisper-short", "faster-whisper", "vosk")
+"""the STT engines a voice transcript can come from, named as everywhere in the toolkit"""
+
+
 class VoiceTranscriptCache:
     def __init__(self, voice: str = "default", stt_engine: str = "faster-whisper", cache_dir: str | os.PathLike | None = None,
                  pad_s: float = 0.5, bias: bool = True) -> None:
         if pad_s < 0:
             raise ValueError(f"VoiceTranscriptCache: pad_s must be >= 0, got {pad_s}")
         self.voice = _default_voice() if voice in ("default", "", None) else voice
-        if stt_engine not in ("whisper-short", "faster-whisper", "vosk"):
-            raise ValueError(f"VoiceTranscriptCache: unknown STT engine {stt_engine!r}; expected whisper-short, faster-whisper or vosk")
+        if stt_engine not in STT_ENGINES:
+            raise ValueError(f"VoiceTranscriptCache: unknown STT engine {stt_engine!r}; expected one of {STT_ENGINES}")
         self.engine = stt_engine
         self.pad_s = float(pad_s)
         self.bias = bool(bias) and self.engine == "faster-whisper"  # the prompt is Whisper's; Vosk has none
