@@ -39,7 +39,8 @@ def test_the_packaged_ablation_varies_one_factor_per_arm_on_fresh_seeds():
     assert is_ablation("ablation") and not is_ablation("paper")
     assert (ab.baseline, ab.treatment, ab.target_ratio) == ("dyna_ppo", "dyna_ppo_nli_text", 2.3)
     arms = {a.name: a for a in ab.arms}
-    assert set(arms) == {"paper", "critic_warmup", "td_short", "td_long", "rate_high", "rate_low", "front_view"}
+    assert set(arms) == {"paper", "critic_warmup", "td_short", "td_long", "rate_high", "rate_low", "front_view", "takeover"}
+    assert arms["takeover"].config.ppo.takeover_cost == 2.0 and arms["takeover"].compare_to == "paper"
     paper = arms["paper"].config
     ref = preset("paper")
     assert (paper.total_timesteps, paper.coach, paper.ppo) == (ref.total_timesteps, ref.coach, ref.ppo)
