@@ -17,13 +17,18 @@ PARENT_POLL_S = 0.5
 """How often a worker's watchdog checks that its parent is still alive."""
 
 
-def die_with_parent(parent_pid: int) -> None:
+def die_with_parent(parent_pid: int, kernel_signal: bool = True) -> None:
     """End this process when ``parent_pid`` (its parent) ends, even by kill -9.
 
     Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` (the kernel kills us with the parent). Everywhere, too: a
     daemon thread that exits when the parent pid changes (we were re-parented), every :data:`PARENT_POLL_S`.
+
+    ``kernel_signal=False``: the watchdog only. Linux sends the parent-death signal when the *thread* that
+    started the child ends, and ``multiprocessing.Pool`` starts replacement workers (``maxtasksperchild``)
+    from a helper thread that ends at ``terminate()``: the signal would kill idle workers that hold the
+    pool's queue lock, and ``terminate()`` would then wait for that lock forever.
     """
-    if sys.platform.startswith("linux"):
+    if kernel_signal and sys.platform.startswith("linux"):
         try:
             import ctypes
 

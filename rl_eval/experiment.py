@@ -395,7 +395,8 @@ def run_experiment(cfg: ExperimentConfig, root: str | Path, workers: int = 2, ra
 
         ctx = mp.get_context("spawn")
         # a worker ends with this process, even after kill -9: none keeps writing into a folder a rerun will use
-        with ctx.Pool(workers, maxtasksperchild=1, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
+        # (the watchdog only: Pool starts replacement workers from a thread, see die_with_parent)
+        with ctx.Pool(workers, maxtasksperchild=1, initializer=die_with_parent, initargs=(os.getpid(), False)) as pool:
             it = pool.imap_unordered(_worker, args)
             for r in tqdm(it, total=len(args), disable=not progress, desc=f"{cfg.name} runs"):
                 results.append(r)

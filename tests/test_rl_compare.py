@@ -462,3 +462,20 @@ def test_compare_workers_die_with_a_killed_parent(tmp_path):
     finally:
         reap(proc, workers)
     assert not list((tmp_path / "out").glob("full_lap/dyna_ppo/seed*/result.json"))
+
+
+def test_compare_with_two_workers_finishes_more_runs_than_workers(tmp_path):
+    """Pool workers are replaced after each run (maxtasksperchild=1); ending the pool must not hang on a lost lock."""
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "three.toml"
+    cfg.write_text('name = "three"\nmethods = ["dyna_ppo"]\ntasks = ["lane_following"]\nseeds = [1, 2, 3, 4, 5]\n'
+                   'total_timesteps = 256\neval_episodes = 1\nlap_eval_episodes = 1\ncurve_episodes = 1\n'
+                   'save_video = false\n[ppo]\nnum_steps = 256\nnum_minibatches = 4\nupdate_epochs = 1\n')
+    cmd = [sys.executable, "-m", "nli_coach.cli", "rl", "compare", "--config", str(cfg), "--out", str(tmp_path / "out"),
+           "--workers", "2"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert len(list((tmp_path / "out").glob("lane_following/dyna_ppo/seed*/result.json"))) == 5
+    assert (tmp_path / "out" / "REPORT.md").is_file()
