@@ -184,14 +184,17 @@ def load_ablation_folder(root: str | Path) -> Ablation:
 
 
 def run_ablation(ab: Ablation, root: str | Path, workers: int = 2, ray_address: str | None = None,
-                 overwrite: bool = False, progress: bool = True) -> dict[str, list[dict[str, Any]]]:
-    """Run every arm (``OUT/<arm>/``, resumable like a comparison); returns each arm's results."""
+                 overwrite: bool = False, progress: bool = True, command: str | None = None) -> dict[str, list[dict[str, Any]]]:
+    """Run every arm (``OUT/<arm>/``, resumable like a comparison); returns each arm's results.
+
+    ``OUT/ablation.json`` records the file, each arm as run and ``command`` (the report quotes it).
+    """
     from rl_eval.experiment import run_experiment
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(root / "ablation.json", {"source": ab.source, "arms": {a.name: a.config.to_dict() for a in ab.arms}},
-                      strict=True)
+    atomic_write_json(root / "ablation.json", {"source": ab.source, "arms": {a.name: a.config.to_dict() for a in ab.arms},
+                                               "command": command}, strict=True)
     return {a.name: run_experiment(a.config, root / a.name, workers=workers, ray_address=ray_address,
                                    overwrite=overwrite, progress=progress) for a in ab.arms}
 
@@ -255,6 +258,7 @@ def summarise(ab: Ablation, root: str | Path) -> dict[str, Any]:
             "target_in_ratio_ci": bool(np.isfinite(lo) and lo <= ab.target_ratio <= hi),
             "override_advantage": mean_ci(_curve_mean(tr, "override_advantage")).to_dict(),
             "override_logp_gain": mean_ci(_curve_mean(tr, "override_logp_gain")).to_dict(),
+            "override_floor_pct": mean_ci([100 * x for x in _curve_mean(tr, "override_floor_frac")]).to_dict(),
             "overridden_pct": mean_ci([100 * r["overridden_share"] for r in tr]).to_dict(),
             "instructions": mean_ci([r["instructions_spoken"] for r in tr]).to_dict(),
         }
@@ -282,10 +286,15 @@ def _changes(ch: dict[str, Any]) -> str:
 
 
 def write_ablation_report(ab: Ablation, root: str | Path, command: str | None = None) -> Path:
-    """``OUT/REPORT.md`` and ``OUT/ablation_summary.json``; each arm's own REPORT.md in its folder."""
+    """``OUT/REPORT.md`` and ``OUT/ablation_summary.json``; each arm's own REPORT.md in its folder.
+
+    ``command`` (default: the one ``ablation.json`` recorded) is quoted at the top.
+    """
     from rl_eval.report import _fmt, _label, write_report
 
     root = Path(root)
+    if command is None and (root / "ablation.json").is_file():
+        command = json.loads((root / "ablation.json").read_text(encoding="utf-8")).get("command")
     for a in ab.arms:
         if (root / a.name / "experiment.json").is_file() and list((root / a.name).glob("*/*/seed*/result.json")):
             write_report(root / a.name, videos=False)
@@ -301,15 +310,17 @@ def write_ablation_report(ab: Ablation, root: str | Path, command: str | None = 
            "of the means has a 95% percentile bootstrap interval (10,000 resamples of the seeds). Override "
            "advantage: the mean GAE advantage of the coach's overridden steps in rollout standard deviations; "
            "log pi(a_h) gain: how far one update moved the policy towards the coach's actions (both averaged over "
-           "the coached epochs; the paper's ratio change can only help where both are > 0).", "",
+           "the coached epochs; the paper's ratio change can only help where both are > 0); below floor: the share of "
+           "overridden steps whose pi_old(a_h|s) was under the paper's floor (0.05), where the floored ratio applies.", "",
            f"| arm | changes | {tl} lap % | {bl} lap % (arm) | ratio [95% CI] | separate | override advantage (sd) "
-           "| log pi(a_h) gain | overridden % | seeds |", "|---|---|---|---|---|---|---|---|---|---|"]
+           "| log pi(a_h) gain | below floor % | overridden % | seeds |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in s["arms"].items():
         ratio = "–" if not np.isfinite(r["ratio"]) else f"{r['ratio']:.2f}x [{r['ratio_lo']:.2f}, {r['ratio_hi']:.2f}]"
         md.append(f"| {name} | {_changes(r['changes'])} | {_fmt(r['treatment_lap_pct'], pct=True)} "
                   f"| {_fmt(r['baseline_lap_pct'], pct=True)} ({r['compare_to']}) | {ratio} "
                   f"| {'yes' if r['separate'] else 'no'} | {_fmt(r['override_advantage'], 3)} "
-                  f"| {_fmt(r['override_logp_gain'], 3)} | {_fmt(r['overridden_pct'], 1, pct=True)} "
+                  f"| {_fmt(r['override_logp_gain'], 3)} | {_fmt(r['override_floor_pct'], 0, pct=True)} "
+                  f"| {_fmt(r['overridden_pct'], 1, pct=True)} "
                   f"| {len(r['treatment_seeds'])} / {len(r['baseline_seeds'])} |")
     md += ["", "Separate: the treatment's lap-completion interval lies above the baseline's. Seeds: treatment / baseline.", ""]
     safety = {n: r for n, r in s["arms"].items() if "as_safe" in r}

@@ -203,11 +203,12 @@ def _compare_ablation(config: str, out: Path, workers: int, ray: Optional[str], 
     methods = list(dict.fromkeys(m for a in ab.arms for m in a.config.methods))
     if not _check_classifier(methods, if_no_classifier):
         _fail("an ablation measures the paper's method on its own channel; it does not fall back to the oracle")
+    command = "nli " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     try:
-        results = run_ablation(ab, out, workers=workers, ray_address=ray, overwrite=overwrite)
+        results = run_ablation(ab, out, workers=workers, ray_address=ray, overwrite=overwrite, command=command)
     except ConfigMismatch as e:
         _fail(str(e))
-    report = write_ablation_report(ab, out, command="nli " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    report = write_ablation_report(ab, out, command=command)
     failed = [r for rs in results.values() for r in rs if "error" in r]
     typer.echo(f"{sum(len(rs) for rs in results.values()) - len(failed)} runs finished in {len(ab.arms)} arms; "
                f"report: {report}")
