@@ -35,7 +35,7 @@ def evaluate_run(run: Path, episodes: int | None = None) -> dict:
     n = episodes or (exp["eval_episodes"] if cfg["task"] == "lane_following" else exp.get("lap_eval_episodes") or exp["eval_episodes"])
     agent = load_agent(run)
     out = {"run": str(run), "task": cfg["task"], "method": cfg["method"], "seed": cfg["seed"], "episodes": n}
-    for name, policy in (("deterministic", agent.policy()), ("stochastic", agent.policy(deterministic=False, seed=TEST_SEED0))):
+    for name, policy in (("deterministic", agent.policy()), ("sampled", agent.policy(deterministic=False, seed=TEST_SEED0))):
         env = make_env(cfg["task"], observation=exp.get("observation", "kinematic"))
         speeds: list[float] = []
 
@@ -76,7 +76,7 @@ def main() -> None:
           "|---|---|---|---|---|---|---|"]
     for g, rs in groups.items():
         table[g] = {}
-        for pol in ("deterministic", "stochastic"):
+        for pol in ("deterministic", "sampled"):
             agg = {k: mean_ci([r[pol][k] for r in rs]).to_dict() for k in rs[0][pol]}
             table[g][pol] = agg
 

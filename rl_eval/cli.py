@@ -286,8 +286,8 @@ def evaluate_cmd(
     seed: int = typer.Option(module_constant("rl_eval.experiment", "TEST_SEED0"),
                              help="Seed of the first test episode (the training runs' tests start here too)."),
     video: Path = typer.Option(None, help="Also render the first test episode to this mp4."),
-    stochastic: bool = typer.Option(False, help="Sample actions as in training (seeded by --seed) instead of the "
-                                                "Gaussian's mean, the test protocol of every table."),
+    sampled: bool = typer.Option(False, help="Sample actions as in training (seeded by --seed) instead of taking the "
+                                             "Gaussian's mean (ExperimentConfig.test_policy's two protocols)."),
 ) -> None:
     """Evaluate a trained agent: success rate, lap completion, cumulative reward, lane deviation, collisions."""
     from rl_eval.envs import make_env
@@ -304,15 +304,15 @@ def evaluate_cmd(
         agent = load_agent(run)
     except (OSError, ValueError) as e:
         _fail(str(e))
-    policy = agent.policy(deterministic=not stochastic, seed=seed)
+    policy = agent.policy(deterministic=not sampled, seed=seed)
     m = evaluate(env, policy, episodes, seed0=seed)
-    typer.echo(json.dumps({"task": t, "policy": "stochastic" if stochastic else "deterministic", **m}, indent=2))
+    typer.echo(json.dumps({"task": t, "policy": "sampled" if sampled else "deterministic", **m}, indent=2))
     if video:
         from rl_eval.report import write_video
 
         venv = make_env(t, render_mode="rgb_array")
         frames: list = []
-        run_episode(venv, agent.policy(deterministic=not stochastic, seed=seed), seed, frames=frames)
+        run_episode(venv, agent.policy(deterministic=not sampled, seed=seed), seed, frames=frames)
         write_video(frames, video)
         typer.echo(f"video: {video}")
 

@@ -206,9 +206,9 @@ def test_cli_compare_and_eval(tmp_path):
     r = CliRunner().invoke(app, ["rl", "eval", str(run), "--episodes", "2"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.output)["episodes"] == 2 and json.loads(r.output)["policy"] == "deterministic"
-    r = CliRunner().invoke(app, ["rl", "eval", str(run), "--episodes", "2", "--stochastic"])
+    r = CliRunner().invoke(app, ["rl", "eval", str(run), "--episodes", "2", "--sampled"])
     assert r.exit_code == 0, r.output
-    assert json.loads(r.output)["policy"] == "stochastic"
+    assert json.loads(r.output)["policy"] == "sampled"
     r = CliRunner().invoke(app, ["rl", "eval", str(tmp_path / "nope")])
     assert r.exit_code != 0 and "not a run folder" in r.output
 
