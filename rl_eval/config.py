@@ -122,6 +122,11 @@ class ExperimentConfig:
                                  f"expected some of {list(known)}")
         if self.test_policy not in ("deterministic", "sampled"):
             raise ValueError(f"ExperimentConfig.test_policy: expected deterministic or sampled, got {self.test_policy!r}")
+        if self.test_policy == "sampled":
+            sb3 = [m for m in self.methods if get_method(m).family.startswith("sb3_")]
+            if sb3:
+                raise ValueError(f"ExperimentConfig.test_policy = 'sampled' needs our agents' Gaussian policy; {sb3} "
+                                 "are tested by SB3's own predict (use test_policy = 'deterministic')")
         if self.observation not in ("kinematic", "front_view"):
             raise ValueError(f"ExperimentConfig.observation: expected kinematic or front_view, got {self.observation!r}")
         if (self.observation == "front_view") != (self.ppo.encoder == "cnn"):

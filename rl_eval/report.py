@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from nli_taxonomy.atomic import atomic_path, atomic_write_bytes, atomic_write_json, atomic_write_text
-from rl_eval.experiment import collect_results, config_diff, union
+from rl_eval.experiment import collect_results, config_diff, union, with_new_defaults
 from rl_eval.methods import METHOD_LABELS
 from rl_eval.metrics import mean_ci
 
@@ -437,6 +437,7 @@ def pool_folders(roots: list[str | Path]) -> dict[str, Any]:
         sources.append({"folder": str(r), "from": how, "name": exps[-1].get("name"),
                         "cells": {t: {m: a["seeds"] for m, a in ms.items()} for t, ms in agg.items()}})
     keep = ("methods", "tasks", "seeds", "save_video", "name")
+    exps = [with_new_defaults(e) for e in exps]  # a setting added since a folder ran: it ran with the default
     base = {k: v for k, v in exps[0].items() if k not in keep}
     for r, e in zip(roots[1:], exps[1:]):
         diff = config_diff(base, {k: v for k, v in e.items() if k not in keep})

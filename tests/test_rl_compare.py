@@ -166,6 +166,8 @@ def test_sampled_test_policy_drives_the_agent_as_it_trained(tmp_path):
     assert "sampled actions (test_policy = sampled)" in write_report(tmp_path).read_text()
     with pytest.raises(ValueError, match="test_policy: expected deterministic or sampled"):
         replace(cfg, test_policy="mean")
+    with pytest.raises(ValueError, match=r"needs our agents' Gaussian policy; \['sb3_ppo'\]"):
+        replace(cfg, methods=["sb3_ppo"])  # refused before anything trains
 
 
 def test_notebook_executes_on_the_smoke_comparison(smoke_dir):
