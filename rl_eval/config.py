@@ -136,6 +136,7 @@ class ExperimentConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["reward_model"] = self.reward_model.to_dict()
+        d["ppo"] = self.ppo.to_dict()
         return d
 
     @classmethod

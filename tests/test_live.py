@@ -252,10 +252,12 @@ def test_noise_only_sends_nothing():
 def test_device_lost_mid_run_is_reported_and_training_keeps_stepping():
     from rl_eval.live.session import LiveConfig, run_live
 
-    res = run_live(LiveConfig(source="flaky", env="lane_following", steps=300, pace=False),
-                   source=_RaisingSource(n_ok=5), transcriber=ScriptedTranscriber([]),
+    # the device dies after ~20 ms; 3,000 unpaced steps take ~0.4 s (the env runs ~8,000 steps/s), so the run
+    # outlives the microphone whatever the machine's load (300 steps once did, before the env got faster)
+    res = run_live(LiveConfig(source="flaky", env="lane_following", steps=3000, pace=False),
+                   source=_RaisingSource(n_ok=2), transcriber=ScriptedTranscriber([]),
                    interpreter=KeywordInterpreter(), log_stream=None)
-    assert res.steps == 300  # the env kept running after the microphone died
+    assert res.steps == 3000  # the env kept running after the microphone died
     assert res.listener_state == "failed"
     assert any("audio source lost mid-run: device unplugged" in f for f in res.failures)
 

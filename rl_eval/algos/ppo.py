@@ -133,7 +133,10 @@ class PPOConfig:
         return self.num_steps // self.num_minibatches
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """JSON-shaped (lists, not tuples): what a run's config.json holds."""
+        d = asdict(self)
+        d["takeover_subtypes"] = list(self.takeover_subtypes)
+        return d
 
 
 # ------------------------------------------------------------------------------------------------
