@@ -42,6 +42,8 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark
 
+from rl_eval.envs.traffic import nearby_edges
+
 _F64 = np.dtype(np.float64)
 _PI = math.pi
 _TWO_PI = 2 * math.pi
@@ -295,12 +297,10 @@ def accelerate_road(road: Road) -> Road:
 def lane_candidates(network) -> dict[tuple[str, str], list[tuple[str, str, int]]]:
     """For each edge of a closed track: the lanes of the previous, this and the next edge (graph order)."""
     order = [(a, b) for a, tos in network.graph.items() for b in tos]
-    succ = {a: b for a, b in order}
-    pred = {b: a for a, b in order}
     out = {}
-    for a, b in order:
-        edges = {(pred.get(a, a), a), (a, b), (b, succ.get(b, b))}
-        out[(a, b)] = [(x, y, i) for x, y in order if (x, y) in edges for i in range(len(network.graph[x][y]))]
+    for edge in order:
+        edges = nearby_edges(network, edge, hops=1)
+        out[edge] = [(x, y, i) for x, y in order if (x, y) in edges for i in range(len(network.graph[x][y]))]
     return out
 
 
