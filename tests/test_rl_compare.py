@@ -430,21 +430,27 @@ def test_a_wrongly_typed_config_value_is_one_message_naming_key_and_type(tmp_pat
     assert r.output.count("error:") == 1 and "Traceback" not in r.output
 
 
+def _compare_cmd(tmp_path, task: str, seeds: int, steps: int, ppo: str) -> list[str]:
+    """`nli rl compare --workers 2` of dyna_ppo on ``task``, seeds 1..``seeds``, one test episode (a subprocess's argv)."""
+    import sys
+
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(f'name = "sub"\nmethods = ["dyna_ppo"]\ntasks = ["{task}"]\nseeds = {list(range(1, seeds + 1))}\n'
+                   f'total_timesteps = {steps}\neval_episodes = 1\nlap_eval_episodes = 1\ncurve_episodes = 1\n'
+                   f'save_video = false\n[ppo]\n{ppo}\n')
+    return [sys.executable, "-m", "nli_coach.cli", "rl", "compare", "--config", str(cfg), "--out", str(tmp_path / "out"),
+            "--workers", "2"]
+
+
 def test_compare_workers_die_with_a_killed_parent(tmp_path):
     """kill -9 of `nli rl compare` must not leave workers training into the folder a rerun will use."""
     import signal
     import subprocess
-    import sys
     import time
 
     from conftest import child_pids, pid_alive, reap, wait_for
 
-    cfg = tmp_path / "slow.toml"
-    cfg.write_text('name = "slow"\nmethods = ["dyna_ppo"]\ntasks = ["full_lap"]\nseeds = [1, 2, 3, 4]\n'
-                   'total_timesteps = 20480\neval_episodes = 1\nlap_eval_episodes = 1\ncurve_episodes = 1\n'
-                   'save_video = false\n[ppo]\nnum_steps = 1024\n')
-    cmd = [sys.executable, "-m", "nli_coach.cli", "rl", "compare", "--config", str(cfg), "--out", str(tmp_path / "out"),
-           "--workers", "2"]
+    cmd = _compare_cmd(tmp_path, "full_lap", seeds=4, steps=20480, ppo="num_steps = 1024")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
     workers: list[int] = []
@@ -469,14 +475,9 @@ def test_compare_workers_die_with_a_killed_parent(tmp_path):
 def test_compare_with_two_workers_finishes_more_runs_than_workers(tmp_path):
     """Pool workers are replaced after each run (maxtasksperchild=1); ending the pool must not hang on a lost lock."""
     import subprocess
-    import sys
 
-    cfg = tmp_path / "three.toml"
-    cfg.write_text('name = "three"\nmethods = ["dyna_ppo"]\ntasks = ["lane_following"]\nseeds = [1, 2, 3, 4, 5]\n'
-                   'total_timesteps = 256\neval_episodes = 1\nlap_eval_episodes = 1\ncurve_episodes = 1\n'
-                   'save_video = false\n[ppo]\nnum_steps = 256\nnum_minibatches = 4\nupdate_epochs = 1\n')
-    cmd = [sys.executable, "-m", "nli_coach.cli", "rl", "compare", "--config", str(cfg), "--out", str(tmp_path / "out"),
-           "--workers", "2"]
+    cmd = _compare_cmd(tmp_path, "lane_following", seeds=5, steps=256,
+                       ppo="num_steps = 256\nnum_minibatches = 4\nupdate_epochs = 1")
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-2000:]
     assert len(list((tmp_path / "out").glob("lane_following/dyna_ppo/seed*/result.json"))) == 5
