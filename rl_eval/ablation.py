@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from nli_taxonomy.atomic import atomic_write_json, atomic_write_text
-from rl_eval.config import ExperimentConfig, config_path
+from rl_eval.config import ExperimentConfig, config_file, read_config_file
 from rl_eval.methods import get_method
 
 SUITE_KEYS = ("name", "baseline", "treatment", "target_ratio", "arms")
@@ -89,33 +89,10 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _read(path: Path) -> dict[str, Any]:
-    import tomllib
-
-    if path.suffix == ".json":
-        try:
-            return json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not valid JSON: {e}") from None
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML: {e}") from None
-
-
-def _path(name_or_path: str | os.PathLike) -> Path:
-    p = Path(name_or_path)
-    if p.is_file() or p.suffix in (".toml", ".json"):
-        if not p.is_file():
-            raise ValueError(f"{p}: config file not found")
-        return p
-    return config_path(str(name_or_path))
-
-
 def is_ablation(name_or_path: str | os.PathLike) -> bool:
     """Does this config (a packaged name or a file) define arms? (False for a plain comparison or a bad name.)"""
     try:
-        d = _read(_path(name_or_path))
+        d = read_config_file(config_file(name_or_path))
     except ValueError:
         return False
     return isinstance(d, dict) and "arms" in d
@@ -123,6 +100,8 @@ def is_ablation(name_or_path: str | os.PathLike) -> bool:
 
 def ablation_from_dict(d: dict[str, Any], where: str = "ablation") -> Ablation:
     """Build and check an :class:`Ablation`; every error names the file, the arm and the key."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: expected a table of settings and [arms.NAME] tables, got {type(d).__name__}")
     if not isinstance(d.get("arms"), dict) or not d["arms"]:
         raise ValueError(f"{where}: an ablation needs [arms.NAME] tables (at least one)")
     for k in ("baseline", "treatment"):
@@ -167,8 +146,8 @@ def ablation_from_dict(d: dict[str, Any], where: str = "ablation") -> Ablation:
 
 def load_ablation(name_or_path: str | os.PathLike) -> Ablation:
     """A packaged ablation (``ablation``) or a TOML/JSON ablation file."""
-    p = _path(name_or_path)
-    return ablation_from_dict(_read(p), where=str(p))
+    p = config_file(name_or_path)
+    return ablation_from_dict(read_config_file(p), where=str(p))
 
 
 def load_ablation_folder(root: str | Path) -> Ablation:

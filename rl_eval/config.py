@@ -170,27 +170,32 @@ class ExperimentConfig:
     def from_file(cls, path: str | os.PathLike) -> "ExperimentConfig":
         """Load a TOML (``.toml``) or JSON (``.json``) ExperimentConfig file."""
         p = Path(path)
-        if not p.is_file():
-            raise ValueError(f"{p}: config file not found")
-        text = p.read_text(encoding="utf-8")
-        if p.suffix == ".toml":
-            import tomllib
-
-            try:
-                d = tomllib.loads(text)
-            except tomllib.TOMLDecodeError as e:
-                raise ValueError(f"{p}: not valid TOML: {e}") from None
-        elif p.suffix == ".json":
-            try:
-                d = json.loads(text)
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{p}: not valid JSON: {e}") from None
-        else:
-            raise ValueError(f"{p}: a config file must end in .toml or .json")
+        d = read_config_file(p)
         if isinstance(d, dict) and "arms" in d:
             raise ValueError(f"{p}: is an ablation (it has [arms.NAME] tables), not one comparison: "
                              "`nli rl compare --config` runs it, rl_eval.ablation.load_ablation reads it")
         return cls.from_dict(d, where=str(p))
+
+
+def read_config_file(path: str | os.PathLike) -> Any:
+    """The data of a ``.toml`` or ``.json`` config file; every error names the file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: config file not found")
+    text = p.read_text(encoding="utf-8")
+    if p.suffix == ".toml":
+        import tomllib
+
+        try:
+            return tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"{p}: not valid TOML: {e}") from None
+    if p.suffix == ".json":
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{p}: not valid JSON: {e}") from None
+    raise ValueError(f"{p}: a config file must end in .toml or .json")
 
 
 _SUBCONFIGS = {"ppo": PPOConfig, "reward_model": RewardModelConfig, "coach": CoachConfig}
@@ -302,12 +307,17 @@ def preset(name: str) -> ExperimentConfig:
     return ExperimentConfig.from_file(config_path(name))
 
 
-def load_config(name_or_path: str | os.PathLike) -> ExperimentConfig:
-    """A packaged config name (``paper``) or a path to a TOML/JSON ExperimentConfig file."""
+def config_file(name_or_path: str | os.PathLike) -> Path:
+    """The file of a packaged config name (``paper``) or of a path to a TOML/JSON file."""
     p = Path(name_or_path)
     if p.is_file() or p.suffix in (".toml", ".json"):
-        return ExperimentConfig.from_file(p)
-    return preset(str(name_or_path))
+        return p
+    return config_path(str(name_or_path))
+
+
+def load_config(name_or_path: str | os.PathLike) -> ExperimentConfig:
+    """A packaged config name (``paper``) or a path to a TOML/JSON ExperimentConfig file."""
+    return ExperimentConfig.from_file(config_file(name_or_path))
 
 
 def config_description(name: str) -> str:
