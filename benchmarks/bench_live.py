@@ -2,8 +2,8 @@
 
 1. STT stage alone on >= 20 held-out (test split) coach utterances of 1-3 s, spoken by espeak-ng:
    bare faster-whisper (``WhisperModel.transcribe``, its defaults: beam 5, 30 s window), the
-   pipeline's standard engine (``corpus.stt.FasterWhisperTranscriber``: beam 1, word timestamps,
-   taxonomy prompt) and the short-window engine (``corpus.short_window``): time per utterance
+   pipeline's standard engine (``corpus.speech.stt.FasterWhisperTranscriber``: beam 1, word timestamps,
+   taxonomy prompt) and the short-window engine (``corpus.speech.short_window``): time per utterance
    (p50/p95) and word error rate against the text that was spoken.
 2. End to end, from the end of each utterance to the command applied, with the WAV played in real
    time: (a) ``drive`` - the agent acts at the env's control rate (10 Hz, as the paper's car);
@@ -39,7 +39,7 @@ def _pct(xs, q):
 
 
 def _front_end_text(threads: int):
-    from corpus.frontend import load_front_end
+    from corpus.speech.frontend import load_front_end
 
     fe = load_front_end(cpu_threads=threads)
     return lambda a: fe.hear(a).text
@@ -49,16 +49,16 @@ def bench_stt(audios, texts, threads: int) -> dict:
     import jiwer
     from faster_whisper import WhisperModel
 
-    from corpus.stt import FasterWhisperTranscriber, default_whisper_model
-    from corpus.short_window import ShortWindowWhisperTranscriber
+    from corpus.speech.stt import FasterWhisperTranscriber, default_whisper_model
+    from corpus.speech.short_window import ShortWindowWhisperTranscriber
 
     bare = WhisperModel(default_whisper_model(), device="cpu", compute_type="int8", cpu_threads=threads)
     engines = {
         "bare faster-whisper (beam 5, 30 s window)": lambda a: " ".join(
             s.text for s in bare.transcribe(a, language="en")[0]),
-        "corpus.stt standard (beam 1, words, prompt)": FasterWhisperTranscriber(cpu_threads=threads).transcribe,
-        "short-window (corpus.short_window)": ShortWindowWhisperTranscriber(cpu_threads=threads).transcribe,
-        "command front end (corpus.frontend: 5-best, what nli live runs)": _front_end_text(threads),
+        "corpus.speech.stt standard (beam 1, words, prompt)": FasterWhisperTranscriber(cpu_threads=threads).transcribe,
+        "short-window (corpus.speech.short_window)": ShortWindowWhisperTranscriber(cpu_threads=threads).transcribe,
+        "command front end (corpus.speech.frontend: 5-best, what nli live runs)": _front_end_text(threads),
     }
     out = {}
     refs = [_words(t) for t in texts]
@@ -80,7 +80,7 @@ def bench_stt(audios, texts, threads: int) -> dict:
 
 def bench_e2e(audio, spans, mode: str, interpreter, threads: int, min_silence_ms: int, steps=None) -> dict:
     from rl_eval.live.session import LiveConfig, make_transcriber, run_live
-    from rl_eval.live.sources import ArraySource
+    from corpus.speech.sources import ArraySource
 
     src = ArraySource(audio, realtime=True, name="coach-track")
     cfg = LiveConfig(source="coach-track", env="full_lap", mode=mode, stt_threads=threads,
@@ -116,7 +116,7 @@ def bench_throughput(audio, interpreter, steps: int, threads: int, seed: int, re
     from rl_eval.envs import make_env
     from rl_eval.live.loop import LiveListener
     from rl_eval.live.session import make_transcriber, train_config
-    from rl_eval.live.sources import ArraySource
+    from corpus.speech.sources import ArraySource
     from rl_eval.wrappers import InstructionWrapper
 
     cfg = train_config(steps, seed)

@@ -44,7 +44,7 @@ def main(argv=None) -> int:
 
     import numpy as np
 
-    from corpus.audio import SAMPLE_RATE, load_audio
+    from corpus.speech.audio import SAMPLE_RATE, load_audio
     from corpus.pipeline import TranscribeConfig, run_pipeline
     from corpus.quality import evaluate
     from corpus.session import Manifest
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     # --- bare faster-whisper on the same audio
     from faster_whisper import WhisperModel
 
-    from corpus.stt import default_whisper_model
+    from corpus.speech.stt import default_whisper_model
 
     model = WhisperModel(default_whisper_model(), device="cpu", compute_type="int8", cpu_threads=args.threads)
     model.transcribe(np.zeros(SAMPLE_RATE, np.float32), language="en")  # warm-up

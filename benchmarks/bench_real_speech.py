@@ -62,14 +62,14 @@ class Clip:
     audio: np.ndarray | None = None  # synthetic clips are made in memory
 
     def load(self) -> np.ndarray:
-        from corpus.audio import load_audio
+        from corpus.speech.audio import load_audio
 
         return self.audio if self.audio is not None else load_audio(self.file)
 
 
 def synthetic_clips(clips: list[Clip], voices: list[str]) -> list[Clip]:
     """The same words spoken by TTS voices (volume, not the figure that counts), 0.3 s of silence around."""
-    from corpus.audio import SAMPLE_RATE
+    from corpus.speech.audio import SAMPLE_RATE
     from corpus.tts import synthesize, voiced_extent
 
     out = []
@@ -149,7 +149,7 @@ def transcribe_path(clips: list[Clip], interpreter, workdir: Path) -> list[Outco
     from corpus.session import Manifest, Session
     from nli_taxonomy.heard import Heard, Hypothesis
 
-    from corpus.audio import write_wav
+    from corpus.speech.audio import write_wav
 
     paths = []
     for i, c in enumerate(clips):
@@ -176,11 +176,11 @@ def transcribe_path(clips: list[Clip], interpreter, workdir: Path) -> list[Outco
 
 # --------------------------------------------------------------------------- path 2: nli live
 def live_path(clips: list[Clip], interpreter) -> tuple[list[Outcome], list[dict]]:
-    from corpus.audio import SAMPLE_RATE
+    from corpus.speech.audio import SAMPLE_RATE
     from rl_eval.commands import InstructionQueue
     from rl_eval.live.loop import LiveListener
     from rl_eval.live.session import make_transcriber
-    from rl_eval.live.sources import ArraySource
+    from corpus.speech.sources import ArraySource
 
     gap = np.zeros(int(GAP_S * SAMPLE_RATE), np.float32)
     parts, spans, t = [gap], [], GAP_S
@@ -291,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from nli_taxonomy.atomic import atomic_write_text
     from nli_taxonomy.interpreter import Interpreter
-    from corpus.frontend import COMMAND_OPTIONS
+    from corpus.speech.frontend import COMMAND_OPTIONS
 
     clips = load_clips(args.clips)
     interpreter = Interpreter.from_pretrained(args.model, num_threads=2)

@@ -3,12 +3,11 @@
 Pipeline modules (one idea each; heavy libraries are imported inside functions, so ``import corpus``
 stays light):
 
-* ``corpus.audio``    any container -> 16 kHz mono float32 (PyAV), atomic WAV writes
+* ``corpus.speech``   speech in one room: audio I/O, VAD and endpointing, live sources, STT engines, the
+  command front end (see its ``__init__``)
 * ``corpus.video``    real frame timestamps (PyAV), thumbnails
 * ``corpus.session``  sessions and manifests, validated (errors name session and field)
 * ``corpus.sync``     sync tone: make it, find it (audio/video offset)
-* ``corpus.vad``      Silero VAD (ONNX) regions; long regions split at word pauses
-* ``corpus.stt``      ``Transcriber`` protocol; faster-whisper (bundled tiny.en) and Vosk engines
 * ``corpus.align``    utterance -> start/end/reaction frame
 * ``corpus.pipeline`` ``nli transcribe``: parallel, resumable (keyed on input content + settings), atomic per
   session, stops cleanly on Ctrl-C

@@ -51,7 +51,7 @@ def _finite_non_negative(value: float) -> float:
     return value
 
 
-_VAD = "corpus.vad.VadOptions"
+_VAD = "corpus.speech.vad.VadOptions"
 _CFG = "corpus.pipeline.TranscribeConfig"
 
 app = typer.Typer(name="corpus", help="Corpus pipeline: synthetic sessions, quality report, statistics.",
@@ -105,7 +105,7 @@ def transcribe(
     with the same settings; other settings or recordings are refused (--overwrite redoes them). Ctrl-C
     keeps what is finished (exit 130); run the same command again to go on."""
     from corpus.pipeline import TranscribeConfig
-    from corpus.vad import VadOptions
+    from corpus.speech.vad import VadOptions
 
     with _exit_on(2, ValueError):
         config = TranscribeConfig(
@@ -150,7 +150,7 @@ def _transcribe(source: Path, out: Path, config, overwrite: bool, ray_address: O
         manifest, invalid = Manifest.load_lenient(source)
     stt_model = config.stt_model
     if config.stt_engine == "vosk":  # fail fast, before any worker starts, when the model folder is missing
-        from corpus.stt import SttError, resolve_vosk_model
+        from corpus.speech.stt import SttError, resolve_vosk_model
 
         with _exit_on(2, SttError):
             resolve_vosk_model(stt_model)

@@ -57,12 +57,12 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from corpus.align import DEFAULT_REACTION_LAG_S, NO_VIDEO, align_to_frames
-from corpus.audio import SAMPLE_RATE, AudioError, load_audio, write_wav
+from corpus.speech.audio import SAMPLE_RATE, AudioError, load_audio, write_wav
 from corpus.export import to_srt, to_vtt, write_dataset
 from corpus.session import Manifest, Session
-from corpus.stt import Segment, Transcriber, Word, load_transcriber
+from corpus.speech.stt import Segment, Transcriber, Word, load_transcriber
 from corpus.sync import SyncResult, detect_sync_tone
-from corpus.vad import SileroVad, SpeechRegion, VadOptions, refine_to_energy, split_at_word_pauses
+from corpus.speech.vad import SileroVad, SpeechRegion, VadOptions, refine_to_energy, split_at_word_pauses
 from nli_taxonomy.atomic import atomic_write_text
 from nli_taxonomy.processes import die_with_parent
 
@@ -131,7 +131,7 @@ class TranscribeConfig:
     thumbnails: bool = True
     """Save a JPEG of each utterance's reaction frame."""
     command_front_end: bool = True
-    """Re-hear every utterance of up to ``corpus.frontend.COMMAND_MAX_S`` with the shared command front end
+    """Re-hear every utterance of up to ``corpus.speech.frontend.COMMAND_MAX_S`` with the shared command front end
     (the one ``nli live`` and the voice channel use): its best reading becomes ``text`` and its n-best go
     in ``hypotheses``, so a clip gives the same answer here as live (issue 12). ``words`` keep the timing
     pass's words and times."""
@@ -172,7 +172,7 @@ SPEED_ONLY = ("workers", "cpu_threads")
 
 
 def _front_end_key() -> str:
-    from corpus.frontend import COMMAND_MAX_S, COMMAND_OPTIONS, CONTEXT_AFTER_S, CONTEXT_BEFORE_S
+    from corpus.speech.frontend import COMMAND_MAX_S, COMMAND_OPTIONS, CONTEXT_AFTER_S, CONTEXT_BEFORE_S
 
     return f"{COMMAND_OPTIONS.key()}:max{COMMAND_MAX_S:g}:ctx{CONTEXT_BEFORE_S:g}/{CONTEXT_AFTER_S:g}"
 
@@ -290,7 +290,7 @@ def _models(config: TranscribeConfig):
         _WORKER["vad"] = _WORKER.get("vad") or SileroVad()
         _WORKER["key"] = key
     if config.command_front_end and "front_end" not in _WORKER:
-        from corpus.frontend import load_front_end
+        from corpus.speech.frontend import load_front_end
 
         _WORKER["front_end"] = load_front_end(cpu_threads=config.cpu_threads)
     return _WORKER["vad"], _WORKER["stt"]
@@ -298,7 +298,7 @@ def _models(config: TranscribeConfig):
 
 def hear_command(audio: np.ndarray, start_s: float, end_s: float, config: TranscribeConfig):
     """The command front end's :class:`~nli_taxonomy.heard.Heard` for a short utterance, else ``None``."""
-    from corpus.frontend import COMMAND_MAX_S, CONTEXT_AFTER_S, CONTEXT_BEFORE_S
+    from corpus.speech.frontend import COMMAND_MAX_S, CONTEXT_AFTER_S, CONTEXT_BEFORE_S
 
     if not config.command_front_end or end_s - start_s > COMMAND_MAX_S:
         return None

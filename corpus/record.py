@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE, write_wav
+from corpus.speech.audio import SAMPLE_RATE, write_wav
 from nli_taxonomy.atomic import atomic_write_json
 
 
@@ -100,7 +100,7 @@ def record_session(video: str | os.PathLike, out_dir: str | os.PathLike, *, sess
     audio = np.concatenate(chunks) if chunks else np.zeros(0, np.float32)
     if audio.size == 0:
         raise RecordError("no audio was captured")
-    from corpus.audio import as_mono_16k
+    from corpus.speech.audio import as_mono_16k
 
     write_wav(sdir / "audio.wav", as_mono_16k(audio, rate))
     offset = first_sample / rate + latency

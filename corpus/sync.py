@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE
+from corpus.speech.audio import SAMPLE_RATE
 
 SYNC_TONE_HZ = 2000.0
 SYNC_TONE_S = 0.25

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE, write_wav
+from corpus.speech.audio import SAMPLE_RATE, write_wav
 from corpus.session import TRAINING_LEVELS, write_manifest
 from corpus.sync import sync_tone
 from nli_taxonomy.atomic import atomic_path, atomic_write_json

@@ -24,7 +24,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE, as_mono_16k
+from corpus.speech.audio import SAMPLE_RATE, as_mono_16k
 
 DEFAULT_VOICE = "espeak:en-us"
 _ESPEAK_VARIANTS = ("en-us", "en-us+f3", "en+m3", "en-us+f2", "en-gb-x-rp+m1", "en-us+klatt2")

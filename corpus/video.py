@@ -12,7 +12,7 @@ from typing import Iterable
 
 import numpy as np
 
-from corpus.audio import open_media
+from corpus.speech.audio import open_media
 from nli_taxonomy.atomic import atomic_path
 
 

@@ -1,7 +1,7 @@
 """What a speech recogniser heard in one utterance, in the form the interpreter weighs (issue 12).
 
 A recogniser is not sure of what it heard: "stop" said quickly can come out as "start" or "stuff".
-Rather than hand the classifier one string, the speech front end (:mod:`corpus.frontend`) hands it
+Rather than hand the classifier one string, the speech front end (:mod:`corpus.speech.frontend`) hands it
 the recogniser's n-best readings with their log probabilities, and
 :meth:`nli_taxonomy.interpreter.Interpreter.interpret_heard` classifies every reading and averages
 the class probabilities, weighted by how likely the recogniser found each reading. A clip the

@@ -110,7 +110,7 @@ class CoachConfig:
     stt_pad_s: float = 0.5
     """voice channel: silence before and after each synthesized utterance, as a microphone recording has"""
     stt_prompt: bool = True
-    """voice channel: give the STT the taxonomy prompt (corpus.stt.whisper_prompt)"""
+    """voice channel: give the STT the taxonomy prompt (corpus.speech.stt.whisper_prompt)"""
     cache_dir: str | None = None
     """where voice transcripts are cached (None = ~/.cache/nli-coach/voice)"""
     # robustness injections (rl_eval.report's sensitivity sweep)

@@ -3,13 +3,13 @@
 The voice channel is TTS -> STT -> classifier. Synthesising and transcribing at every coach
 remark would make RL runs crawl, and the result depends only on the utterance, the voice and the
 engine, so :class:`VoiceTranscriptCache` computes each transcript once (``corpus.tts.synthesize`` ->
-``corpus.stt.load_transcriber(...).transcribe``) and keeps it in
+``corpus.speech.stt.load_transcriber(...).transcribe``) and keeps it in
 ``<cache_dir>/<voice>__<engine>__<front end>.json``.
 
 The front end is what a microphone recording has and a bare TTS clip lacks: ``pad_s`` of silence
 before and after the words (Whisper drops the first consonant of a clip that starts at its first
 sample: "Stop" -> "Top", "slow" -> "so"), and optionally the STT's taxonomy prompt (``bias``, Whisper's
-``initial_prompt`` in the coaching register, :func:`corpus.stt.whisper_prompt`).
+``initial_prompt`` in the coaching register, :func:`corpus.speech.stt.whisper_prompt`).
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ class VoiceTranscriptCache:
         self.dir = Path(cache_dir) if cache_dir else DEFAULT_CACHE
         front = f"pad{self.pad_s:g}" + ("+prompt" if self.bias else "")
         if self.engine == "whisper-short":  # keyed by every option that changes what it hears
-            from corpus.frontend import COMMAND_OPTIONS
+            from corpus.speech.frontend import COMMAND_OPTIONS
 
             front += "+" + COMMAND_OPTIONS.key("+")
         safe = re.sub(r"[^A-Za-z0-9_.+-]", "_", f"{self.voice}__{self.engine}__{front}")
@@ -73,12 +73,12 @@ class VoiceTranscriptCache:
             return 0
         import numpy as np
 
-        from corpus.audio import SAMPLE_RATE
-        from corpus.stt import load_transcriber
+        from corpus.speech.audio import SAMPLE_RATE
+        from corpus.speech.stt import load_transcriber
         from corpus.tts import synthesize
 
         if self.engine == "whisper-short":
-            from corpus.frontend import load_front_end
+            from corpus.speech.frontend import load_front_end
 
             stt = load_front_end()
         else:

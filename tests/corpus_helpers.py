@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE, write_wav
+from corpus.speech.audio import SAMPLE_RATE, write_wav
 from corpus.sync import sync_tone
 
 TEXTS = ("Take a right.", "You need to slow down.", "Good job, keep going.")

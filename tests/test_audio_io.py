@@ -1,4 +1,4 @@
-"""corpus.audio: any container -> 16 kHz mono float32, and named errors for bad files."""
+"""corpus.speech.audio: any container -> 16 kHz mono float32, and named errors for bad files."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import fractions
 import numpy as np
 import pytest
 
-from corpus.audio import SAMPLE_RATE, AudioError, as_mono_16k, load_audio, write_wav
+from corpus.speech.audio import SAMPLE_RATE, AudioError, as_mono_16k, load_audio, write_wav
 
 
 def _encode(path, codec, rate, channels, seconds=1.0, fmt=None):

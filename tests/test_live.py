@@ -13,16 +13,16 @@ import time
 import numpy as np
 import pytest
 
-from corpus.audio import SAMPLE_RATE
-from corpus.stt import Segment
+from corpus.speech.audio import SAMPLE_RATE
+from corpus.speech.stt import Segment
 from nli_taxonomy import load_taxonomy
 from nli_taxonomy.instruction import Instruction, command_for
 from rl_eval.coach_step import CoachStep
 from rl_eval.commands import InstructionQueue, TimedInstruction
-from rl_eval.live.endpointing import FRAME_S, EndpointerOptions, StreamingEndpointer
+from corpus.speech.endpointing import FRAME_S, EndpointerOptions, StreamingEndpointer
 from rl_eval.live.latency import STAGE_NAMES, stage_ms, summarize, write_report
 from rl_eval.live.loop import KeyboardShortcuts, LiveListener, keymap
-from rl_eval.live.sources import (ArraySource, AudioSource, MicrophoneSource, SourceEnded, SourceError,
+from corpus.speech.sources import (ArraySource, AudioSource, MicrophoneSource, SourceEnded, SourceError,
                                   silence_source)
 
 # the default TTS voice (espeak:) is the Debian espeak-ng that `make sysdeps` installs: missing = a failure
@@ -275,7 +275,7 @@ def test_stt_error_on_one_utterance_is_reported_and_listening_continues():
     channel = InstructionQueue()
     lst = LiveListener(ArraySource(np.zeros(16, np.float32), realtime=False), stt, KeywordInterpreter(), channel,
                        endpointer=ep)
-    from rl_eval.live.endpointing import Utterance
+    from corpus.speech.endpointing import Utterance
 
     for i in range(2):
         lst._handle(Utterance(np.zeros(8000, np.float32), 0.0, 0.5, 0.0, 0.5, 0.75, index=i))
@@ -425,7 +425,7 @@ def test_cli_mic_without_device_exits_nonzero(nli_app, tmp_path):
 
 
 def test_speculative_transcript_is_used_only_when_the_speech_did_not_resume():
-    from rl_eval.live.endpointing import Utterance
+    from corpus.speech.endpointing import Utterance
 
     stt = ScriptedTranscriber(["turn left", "turn left and then right", "slow down"])
     channel = InstructionQueue()
@@ -451,7 +451,7 @@ def test_speculative_transcript_is_used_only_when_the_speech_did_not_resume():
     ("you need to slow down you need to", False),
 ])
 def test_decoding_loop_detector(text, loop):
-    from corpus.short_window import looks_like_a_loop
+    from corpus.speech.short_window import looks_like_a_loop
 
     assert looks_like_a_loop(text.split()) is loop
 

@@ -14,7 +14,7 @@ import av
 import numpy as np
 import pytest
 
-from corpus.audio import SAMPLE_RATE, load_audio
+from corpus.speech.audio import SAMPLE_RATE, load_audio
 from rl_eval.live.overlay import OverlayVideo
 
 FPS = 20

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from corpus.audio import SAMPLE_RATE, write_wav
+from corpus.speech.audio import SAMPLE_RATE, write_wav
 from corpus.pipeline import pack_regions, region_utterances
 from corpus.schema import UTTERANCE_COLUMNS
 from corpus.session import write_manifest
-from corpus.stt import Word
-from corpus.vad import SpeechRegion, VadOptions
+from corpus.speech.stt import Word
+from corpus.speech.vad import SpeechRegion, VadOptions
 from corpus_helpers import TEXTS, make_session, write_video
 
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from corpus.audio import SAMPLE_RATE, load_audio
+from corpus.speech.audio import SAMPLE_RATE, load_audio
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIPS = Path(os.environ.get("NLI_REALSPEECH", ROOT.parent / "shared" / "realspeech"))
@@ -48,7 +48,7 @@ def interpreter():
 
 @pytest.fixture(scope="module")
 def front_end():
-    from corpus.frontend import load_front_end
+    from corpus.speech.frontend import load_front_end
 
     return load_front_end(cpu_threads=1)
 
@@ -60,7 +60,7 @@ def _gap(s: float) -> np.ndarray:
 def test_endpointer_finds_every_word_after_digital_silence(clips_dir):
     """Silero's state must not go stale over frames under the floor: before the fix, half of the
     words after a muted stretch were never heard."""
-    from rl_eval.live.endpointing import StreamingEndpointer
+    from corpus.speech.endpointing import StreamingEndpointer
 
     rows = [json.loads(x) for x in (clips_dir / "manifest.jsonl").read_text().splitlines() if x.strip()][::5]
     parts, spans, t = [_gap(1.2)], [], 1.2

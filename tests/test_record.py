@@ -60,7 +60,7 @@ def test_record_writes_a_session_with_a_known_offset(tmp_path, monkeypatch):
 
     monkeypatch.setitem(sys.modules, "sounddevice",
                         _fake_sd([{"name": "fake mic", "max_input_channels": 1, "default_samplerate": 16000}]))
-    from corpus.audio import load_audio
+    from corpus.speech.audio import load_audio
     from corpus.record import record_session
     from corpus.session import Manifest
 

@@ -12,7 +12,7 @@ from corpus.session import Manifest, SessionError, write_manifest
 def _wav(tmp_path, name="a.wav"):
     import numpy as np
 
-    from corpus.audio import write_wav
+    from corpus.speech.audio import write_wav
 
     return write_wav(tmp_path / name, np.zeros(1600, np.float32))
 

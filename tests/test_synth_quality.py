@@ -27,7 +27,7 @@ def synth_dir(tmp_path_factory):
 
 
 def test_synth_writes_video_audio_gold_from_the_test_split_only(synth_dir):
-    from corpus.audio import SAMPLE_RATE, load_audio
+    from corpus.speech.audio import SAMPLE_RATE, load_audio
     from corpus.instructions import load_instruction_corpus
     from corpus.sync import detect_sync_tone
     from corpus.video import read_frame_times

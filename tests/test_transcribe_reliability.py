@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from corpus.audio import SAMPLE_RATE, write_wav
+from corpus.speech.audio import SAMPLE_RATE, write_wav
 from corpus.session import write_manifest
 from corpus_helpers import TEXTS, make_session
 
@@ -198,7 +198,7 @@ def test_non_finite_numbers_are_usage_errors_naming_the_option(tmp_path, option,
 
 def test_config_refuses_non_finite_numbers():
     from corpus.pipeline import TranscribeConfig
-    from corpus.vad import VadOptions
+    from corpus.speech.vad import VadOptions
 
     for kw in ({"offset_s": math.inf}, {"offset_s": math.nan}, {"reaction_lag_s": math.nan},
                {"sync_search_s": math.inf}, {"beam_size": 0}):

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from corpus.align import NO_VIDEO, align_to_frames, frame_at
-from corpus.audio import SAMPLE_RATE
-from corpus.stt import Word
+from corpus.speech.audio import SAMPLE_RATE
+from corpus.speech.stt import Word
 from corpus.sync import detect_sync_tone, sync_tone
-from corpus.vad import SileroVad, VadOptions, regions_from_probs, split_at_word_pauses
+from corpus.speech.vad import SileroVad, VadOptions, regions_from_probs, split_at_word_pauses
 
 FRAME = 0.032
 

@@ -47,7 +47,7 @@ def live(
     """Listen (microphone or a WAV in real time) and coach the agent: each instruction is logged with
     its stage timings; the report gives p50/p95 from end of speech to command applied."""
     from rl_eval.live.session import LiveConfig, run_live
-    from rl_eval.live.sources import SourceError
+    from corpus.speech.sources import SourceError
 
     try:
         cfg = LiveConfig(source=source, realtime=realtime, device=device, env=env, mode=mode.value,
@@ -60,7 +60,7 @@ def live(
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2)
     if cfg.source in ("mic", "microphone"):
-        from rl_eval.live.sources import MicrophoneSource
+        from corpus.speech.sources import MicrophoneSource
 
         try:  # fail before loading models when there is no microphone at all
             probe = MicrophoneSource(cfg.device)
@@ -75,7 +75,7 @@ def live(
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(1)
     except Exception as e:  # model folders etc.: the engines' own messages name the file
-        from corpus.stt import SttError
+        from corpus.speech.stt import SttError
 
         if isinstance(e, (SttError, RuntimeError, OSError, ValueError)):
             typer.echo(f"error: {e}", err=True)

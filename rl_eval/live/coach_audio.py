@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE
+from corpus.speech.audio import SAMPLE_RATE
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from corpus.audio import SAMPLE_RATE
+from corpus.speech.audio import SAMPLE_RATE
 from nli_taxonomy.atomic import atomic_write_text
 
 
@@ -39,10 +39,10 @@ def keyword_interpreter():
 def run_demo(out: str | Path, *, n_commands: int = 10, gap_s: float = 1.6, seed: int = 0,
              stt: str = "whisper-short", model: str | None = None, interpreter=None) -> dict:
     """Speak ``n_commands`` test-split commands, drive with them live, write video + report."""
-    from corpus.audio import write_wav
+    from corpus.speech.audio import write_wav
     from rl_eval.live.coach_audio import synthesize_track, test_split_commands
     from rl_eval.live.session import LiveConfig, run_live
-    from rl_eval.live.sources import ArraySource
+    from corpus.speech.sources import ArraySource
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -26,9 +26,9 @@ import numpy as np
 from nli_taxonomy.heard import Heard
 from nli_taxonomy.instruction import Instruction, command_for
 from rl_eval.commands import InstructionQueue, TimedInstruction
-from rl_eval.live.endpointing import EndpointerOptions, StreamingEndpointer, Utterance
+from corpus.speech.endpointing import EndpointerOptions, StreamingEndpointer, Utterance
 from rl_eval.live.latency import stage_ms
-from rl_eval.live.sources import AudioSource, SourceEnded, SourceError
+from corpus.speech.sources import AudioSource, SourceEnded, SourceError
 
 log = logging.getLogger("rl_eval.live")
 
@@ -135,8 +135,8 @@ class LiveListener:
     """Listen on ``source`` in a background thread and put instructions on ``queue``.
 
     Args:
-        source: an :class:`~rl_eval.live.sources.AudioSource`.
-        transcriber: a ``corpus.stt.Transcriber`` (default engine: the short-window Whisper).
+        source: an :class:`~corpus.speech.sources.AudioSource`.
+        transcriber: a ``corpus.speech.stt.Transcriber`` (default engine: the short-window Whisper).
         interpreter: anything with ``interpret(text) -> Instruction``.
         queue: where instructions go.
         endpointer: a :class:`StreamingEndpointer` (default options: 250 ms trailing silence).

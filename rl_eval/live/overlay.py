@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE
+from corpus.speech.audio import SAMPLE_RATE
 from nli_taxonomy.atomic import atomic_path
 from rl_eval.coach_step import CoachStep
 

@@ -17,10 +17,10 @@ import numpy as np
 
 from nli_taxonomy.atomic import atomic_write_json, atomic_write_jsonl
 from rl_eval.commands import InstructionQueue, load_interpreter
-from rl_eval.live.endpointing import EndpointerOptions, StreamingEndpointer
+from corpus.speech.endpointing import EndpointerOptions, StreamingEndpointer
 from rl_eval.live.latency import StageSummary, summarize, write_report
 from rl_eval.live.loop import KeyboardShortcuts, LiveListener, LiveLog, instruction_row
-from rl_eval.live.sources import AudioSource, MicrophoneSource, open_source
+from corpus.speech.sources import AudioSource, MicrophoneSource, open_source
 from rl_eval.wrappers import InstructionWrapper
 
 log = logging.getLogger("rl_eval.live")
@@ -99,16 +99,16 @@ class LiveConfig:
 
 
 def make_transcriber(engine: str = "whisper-short", model: str | None = None, *, threads: int = 2):
-    """The speech-to-text engine by name (all implement ``corpus.stt.Transcriber``)."""
+    """The speech-to-text engine by name (all implement ``corpus.speech.stt.Transcriber``)."""
     if engine == "whisper-short":  # the shared command front end (same answers as nli transcribe)
-        from corpus.frontend import load_front_end
+        from corpus.speech.frontend import load_front_end
 
         return load_front_end(model, cpu_threads=threads)
     if engine == "vosk":
-        from rl_eval.live.vosk_stream import VoskStreamingTranscriber
+        from corpus.speech.vosk_stream import VoskStreamingTranscriber
 
         return VoskStreamingTranscriber(model)
-    from corpus.stt import load_transcriber
+    from corpus.speech.stt import load_transcriber
 
     return load_transcriber(engine, model, cpu_threads=threads)
 

@@ -29,7 +29,7 @@ from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE
+from corpus.speech.audio import SAMPLE_RATE
 
 log = logging.getLogger("corpus")
 
@@ -176,7 +176,7 @@ class FasterWhisperTranscriber:
             return []
         segments, _info = self._model.transcribe(
             audio, language=self.language, beam_size=self.beam_size, word_timestamps=True,
-            vad_filter=False,  # we segment with our own Silero pass (see corpus.vad)
+            vad_filter=False,  # we segment with our own Silero pass (see corpus.speech.vad)
             condition_on_previous_text=False, initial_prompt=self.initial_prompt, temperature=0.0)
         out: list[Segment] = []
         for s in segments:

@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE, as_mono_16k
+from corpus.speech.audio import SAMPLE_RATE, as_mono_16k
 
 log = logging.getLogger("rl_eval.live")
 
@@ -155,7 +155,7 @@ class WavSource(ArraySource):
     """A WAV (or any file PyAV decodes) played as a live stream; see :class:`ArraySource`."""
 
     def __init__(self, path: str | os.PathLike, **kwargs) -> None:
-        from corpus.audio import AudioError, load_audio
+        from corpus.speech.audio import AudioError, load_audio
 
         try:
             audio = load_audio(path)

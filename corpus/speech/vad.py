@@ -25,7 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE
+from corpus.speech.audio import SAMPLE_RATE
 
 FRAME_SAMPLES = 512
 """Silero's frame at 16 kHz (32 ms)."""
@@ -34,40 +34,66 @@ _BLOCK_FRAMES = 512
 
 
 @dataclass(frozen=True)
-class VadOptions:
-    """Segmentation parameters; every one is a CLI option of ``nli transcribe``."""
+class SpeechDetectionOptions:
+    """When speech starts and ends on Silero's per-frame probability: the fields and rules that the
+    recording segmenter (:class:`VadOptions`) and the live endpointer
+    (:class:`corpus.speech.endpointing.EndpointerOptions`) share; each sets its own defaults."""
 
     threshold: float = 0.5
     """Speech starts when Silero's probability reaches this."""
     neg_threshold: float | None = None
     """Speech ends below this (default ``threshold - 0.15``): hysteresis against flicker."""
     min_silence_ms: int = 500
+    """A pause at least this long ends the speech."""
+    min_speech_ms: int = 200
+    """Speech shorter than this is dropped (clicks, breaths)."""
+    max_utterance_s: float = 8.0
+    """Speech longer than this is split or closed."""
+
+    @property
+    def end_threshold(self) -> float:
+        """The probability below which speech counts as ended (``neg_threshold`` or ``threshold - 0.15``)."""
+        return self.neg_threshold if self.neg_threshold is not None else max(self.threshold - 0.15, 0.01)
+
+    def __post_init__(self) -> None:
+        name_ = type(self).__name__
+        for name in ("threshold", "neg_threshold", "max_utterance_s"):  # NaN passes every comparison below
+            v = getattr(self, name)
+            if v is not None and not math.isfinite(v):
+                raise ValueError(f"{name_}.{name} must be a finite number, got {v}")
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"{name_}.threshold must be in (0, 1), got {self.threshold}")
+        if self.neg_threshold is not None and not 0.0 <= self.neg_threshold <= self.threshold:
+            raise ValueError(f"{name_}.neg_threshold must be in [0, threshold={self.threshold}], "
+                             f"got {self.neg_threshold}")
+        for name in ("min_silence_ms", "min_speech_ms"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name_}.{name} must be >= 0, got {getattr(self, name)}")
+        if self.max_utterance_s <= 0:
+            raise ValueError(f"{name_}.max_utterance_s must be > 0, got {self.max_utterance_s}")
+
+
+@dataclass(frozen=True)
+class VadOptions(SpeechDetectionOptions):
+    """Segmentation of a recording; every field is a CLI option of ``nli transcribe``."""
+
+    min_silence_ms: int = 500
     """A pause at least this long ends a region. faster-whisper's 2000 merges a coaching session into one
     chunk; 300 cut "See? That's how it's done!" in two on the synthetic sessions; 500 split none."""
     min_speech_ms: int = 200
     """Regions shorter than this are dropped (clicks, breaths)."""
-    speech_pad_ms: int = 30
-    """Added to both ends of each region (never past the neighbour's midpoint)."""
     max_utterance_s: float = 8.0
     """Regions longer than this are split at word pauses after speech-to-text."""
+    speech_pad_ms: int = 30
+    """Added to both ends of each region (never past the neighbour's midpoint)."""
     min_word_pause_ms: int = 150
     """Only word gaps at least this long are split candidates."""
 
     def __post_init__(self) -> None:
-        for name in ("threshold", "neg_threshold", "max_utterance_s"):  # NaN passes every comparison below
-            v = getattr(self, name)
-            if v is not None and not math.isfinite(v):
-                raise ValueError(f"VadOptions.{name} must be a finite number, got {v}")
-        if not 0.0 < self.threshold < 1.0:
-            raise ValueError(f"VadOptions.threshold must be in (0, 1), got {self.threshold}")
-        if self.neg_threshold is not None and not 0.0 <= self.neg_threshold <= self.threshold:
-            raise ValueError(f"VadOptions.neg_threshold must be in [0, threshold={self.threshold}], "
-                             f"got {self.neg_threshold}")
-        for name in ("min_silence_ms", "min_speech_ms", "speech_pad_ms", "min_word_pause_ms"):
+        super().__post_init__()
+        for name in ("speech_pad_ms", "min_word_pause_ms"):
             if getattr(self, name) < 0:
                 raise ValueError(f"VadOptions.{name} must be >= 0, got {getattr(self, name)}")
-        if self.max_utterance_s <= 0:
-            raise ValueError(f"VadOptions.max_utterance_s must be > 0, got {self.max_utterance_s}")
 
 
 @dataclass(frozen=True)
@@ -145,7 +171,7 @@ class SileroVad:
 def regions_from_probs(probs: np.ndarray, options: VadOptions, duration_s: float,
                        frame_s: float = FRAME_SAMPLES / SAMPLE_RATE) -> list[SpeechRegion]:
     """Hysteresis state machine over per-frame probabilities (pure function, unit-tested directly)."""
-    neg = options.neg_threshold if options.neg_threshold is not None else max(options.threshold - 0.15, 0.01)
+    neg = options.end_threshold
     raw: list[list[float]] = []
     start: int | None = None
     silence_from: int | None = None

@@ -2,7 +2,7 @@
 
 A coach's command is a word or a short phrase. The same clip must give the same answer on every
 path, so all three hear short utterances through :func:`load_front_end`: Whisper ``tiny.en`` on a
-short window (:class:`corpus.short_window.ShortWindowWhisperTranscriber`: the utterance, 0.3 s of
+short window (:class:`corpus.speech.short_window.ShortWindowWhisperTranscriber`: the utterance, 0.3 s of
 silence before it, at least 5 s in all) returning its ``n_best`` readings with their log
 probabilities (:class:`nli_taxonomy.heard.Heard`). The interpreter weighs every reading
 (:meth:`nli_taxonomy.interpreter.Interpreter.interpret_heard`), so a clip heard as "stop" or "start"
@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import os
 
-from corpus.short_window import ShortWindowOptions, ShortWindowWhisperTranscriber
+from corpus.speech.short_window import ShortWindowOptions, ShortWindowWhisperTranscriber
 
 COMMAND_OPTIONS = ShortWindowOptions(min_window_s=5.0, pre_pad_s=0.3, post_pad_s=0.5, beam_size=1, n_best=5,
                                      repetition_penalty=1.3)

@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE
-from corpus.stt import Segment, SttError, Word, default_whisper_model
+from corpus.speech.audio import SAMPLE_RATE
+from corpus.speech.stt import Segment, SttError, Word, default_whisper_model
 from nli_taxonomy.heard import Heard, Hypothesis
 
 log = logging.getLogger("corpus")
@@ -155,7 +155,7 @@ def trim_loops(words) -> list[str]:
 
 
 class ShortWindowWhisperTranscriber:
-    """A :class:`corpus.stt.Transcriber` that encodes only the utterance, not a 30 s window.
+    """A :class:`corpus.speech.stt.Transcriber` that encodes only the utterance, not a 30 s window.
 
     Args:
         model: CTranslate2 Whisper folder (default: the bundled ``tiny.en``).

@@ -1,11 +1,11 @@
 """Streaming endpointing: Silero VAD frame by frame, closing an utterance after a short silence.
 
-The corpus pipeline (``corpus.vad``) segments whole recordings; live speech needs the decision
+The corpus pipeline (``corpus.speech.vad``) segments whole recordings; live speech needs the decision
 "the coach has stopped talking" as soon as possible, because every millisecond of trailing silence
 waited for is latency the agent feels. Silero gives a speech probability per 32 ms frame; an
 utterance opens when it reaches ``threshold`` and closes after ``min_silence_ms`` below
 ``neg_threshold`` (hysteresis), so the close decision comes ``min_silence_ms`` (+ <= 1 frame) after
-the last speech frame. The same batched ONNX export as ``corpus.vad`` runs here, with its LSTM state
+the last speech frame. The same batched ONNX export as ``corpus.speech.vad`` runs here, with its LSTM state
 carried across calls; onnxruntime only, no torch.
 
 >>> ep = StreamingEndpointer()                       # doctest: +SKIP
@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus.audio import SAMPLE_RATE
-from corpus.vad import FRAME_SAMPLES, silero_model_path
+from corpus.speech.audio import SAMPLE_RATE
+from corpus.speech.vad import FRAME_SAMPLES, SpeechDetectionOptions, silero_model_path
 
 FRAME_S = FRAME_SAMPLES / SAMPLE_RATE
 _CONTEXT = 64
@@ -29,21 +29,18 @@ _STALE_FRAMES = 8
 
 
 @dataclass(frozen=True)
-class EndpointerOptions:
-    """When an utterance opens and closes (all times in ms/s of audio)."""
+class EndpointerOptions(SpeechDetectionOptions):
+    """When a live utterance opens and closes (all times in ms/s of audio); the fields shared with the
+    recording segmenter, and their checks, are :class:`corpus.speech.vad.SpeechDetectionOptions`."""
 
-    threshold: float = 0.5
-    """Speech opens when Silero's probability reaches this."""
-    neg_threshold: float | None = None
-    """Speech counts as ended below this (default ``threshold - 0.15``)."""
     min_silence_ms: int = 250
     """Trailing silence that closes an utterance: the endpointing part of the latency."""
     min_speech_ms: int = 150
     """Shorter bursts (clicks, a cough) are discarded, never transcribed."""
-    pre_roll_ms: int = 200
-    """Audio kept from before the opening frame (Silero opens a frame or two late)."""
     max_utterance_s: float = 8.0
     """An utterance is force-closed at this length (a coach talking without pause, or steady noise)."""
+    pre_roll_ms: int = 200
+    """Audio kept from before the opening frame (Silero opens a frame or two late)."""
     speculate_ms: int | None = 100
     """After this much trailing silence a *tentative* utterance is emitted, so speech-to-text can
     run while the endpointer is still waiting for ``min_silence_ms``: if the speech does not resume,
@@ -54,13 +51,9 @@ class EndpointerOptions:
     of a muted input cost next to nothing, which keeps the listener off the training's CPU."""
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.threshold < 1.0:
-            raise ValueError(f"EndpointerOptions.threshold must be in (0, 1), got {self.threshold}")
-        if self.neg_threshold is not None and not 0.0 <= self.neg_threshold <= self.threshold:
-            raise ValueError(f"EndpointerOptions.neg_threshold must be in [0, threshold], got {self.neg_threshold}")
-        for name in ("min_silence_ms", "min_speech_ms", "pre_roll_ms"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"EndpointerOptions.{name} must be >= 0, got {getattr(self, name)}")
+        super().__post_init__()
+        if self.pre_roll_ms < 0:
+            raise ValueError(f"EndpointerOptions.pre_roll_ms must be >= 0, got {self.pre_roll_ms}")
         if self.min_silence_ms < FRAME_S * 1000:
             raise ValueError(f"EndpointerOptions.min_silence_ms must be >= one VAD frame ({FRAME_S * 1000:.0f} ms), "
                              f"got {self.min_silence_ms}")
@@ -205,7 +198,7 @@ class StreamingEndpointer:
                 i = j
         else:
             self._quiet_run += k
-        neg = o.neg_threshold if o.neg_threshold is not None else max(o.threshold - 0.15, 0.01)
+        neg = o.end_threshold
         sil_frames = int(np.ceil(o.min_silence_ms / 1000.0 / FRAME_S))
         max_frames = int(o.max_utterance_s / FRAME_S)
         pre_frames = int(round(o.pre_roll_ms / 1000.0 / FRAME_S))
