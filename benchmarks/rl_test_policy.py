@@ -40,7 +40,7 @@ def evaluate_run(run: Path, episodes: int | None = None) -> dict:
         speeds: list[float] = []
 
         def watch(obs, policy=policy, env=env):
-            speeds.append(float(env.unwrapped.vehicle.speed))
+            speeds.append(float(env.unwrapped.vehicle.speed))  # noqa: B023  called within this iteration
             return policy(obs)
 
         eps = [run_episode(env, watch, TEST_SEED0 + i) for i in range(n)]

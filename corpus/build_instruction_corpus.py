@@ -711,4 +711,4 @@ if __name__ == "__main__":
         raise SystemExit(main())
     except BrokenPipeError:  # `... | head` closed stdout early; not an error of the build
         sys.stderr.close()
-        raise SystemExit(0)
+        raise SystemExit(0) from None

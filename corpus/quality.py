@@ -58,7 +58,7 @@ def match_utterances(pred: list[dict], gold: list[dict], min_frac: float = 0.5) 
             if shorter > 0 and ov >= min_frac * shorter:
                 cands.append((ov, i, j))
     used_p, used_g, pairs = set(), set(), []
-    for ov, i, j in sorted(cands, reverse=True):
+    for _ov, i, j in sorted(cands, reverse=True):
         if i not in used_p and j not in used_g:
             used_p.add(i)
             used_g.add(j)

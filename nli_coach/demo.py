@@ -142,7 +142,7 @@ def _write_index(root: Path, results: list[dict]) -> Path:
             body = rep.read_text()
             base = Path(r["report"]).parent
             # re-anchor relative image links so they resolve from the index
-            body = re.sub(r"\]\((?!https?:|/)([^)]+\.(?:png|jpg|svg|gif|mp4))\)", lambda m: f"]({base / m.group(1)})", body)
+            body = re.sub(r"\]\((?!https?:|/)([^)]+\.(?:png|jpg|svg|gif|mp4))\)", lambda m: f"]({base / m.group(1)})", body)  # noqa: B023  used at once
             body = re.sub(r"^(#+) ", lambda m: "##" + m.group(1) + " ", body, flags=re.M)
             lines += [body, ""]
         else:

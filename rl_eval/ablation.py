@@ -222,7 +222,7 @@ def summarise(ab: Ablation, root: str | Path) -> dict[str, Any]:
 
         def runs(arm: str, method: str) -> list[dict[str, Any]]:
             seeds = set(ab.arm(arm).config.seeds)
-            return [r for r in results[arm] if r["method"] == method and r["task"] == task and r["seed"] in seeds]
+            return [r for r in results[arm] if r["method"] == method and r["task"] == task and r["seed"] in seeds]  # noqa: B023  used at once
 
         tr, bs = runs(a.name, ab.treatment), runs(a.compare_to, ab.baseline)
         lap_t, lap_b = [r["lap_completion_pct"] for r in tr], [r["lap_completion_pct"] for r in bs]

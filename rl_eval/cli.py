@@ -408,7 +408,7 @@ def check_envs() -> None:
 
     from rl_eval.envs import ENV_IDS
 
-    for task, env_id in ENV_IDS.items():
+    for env_id in ENV_IDS.values():
         check_env(gym.make(env_id).unwrapped, skip_render_check=True)
         typer.echo(f"{env_id}: ok")
 

@@ -409,7 +409,7 @@ def _folder_summary(root: Path) -> tuple[dict, dict, str]:
     mp = root / "steps_to_match.json"
     stm = json.loads(mp.read_text(encoding="utf-8")) if mp.is_file() else {}
     for task in agg.values():  # a strict summary.json has null where the report had NaN
-        for m, a in task.items():
+        for a in task.values():
             for k, v in a.items():
                 if isinstance(v, dict):
                     a[k] = _nan_for_none(v)

@@ -216,7 +216,7 @@ def test_every_readme_block_is_run_or_listed_with_a_reason():
         if how.startswith("partly run"):
             body = next(b for n, la, f, b in _blocks() if (n, la, f) == (name, lang, first))
             assert any(_strip_comment(ln) in RUN_COMMANDS for ln in body.splitlines()), (name, first)
-    for name, lang, first, _ in _blocks():
+    for name, lang, _first, _ in _blocks():
         assert lang in ("bash", "python"), f"{name}: a ```{lang} block: teach this test how to check it"
 
 

@@ -104,7 +104,7 @@ def test_offroad_terminates_with_the_papers_penalty():
 def test_standing_still_terminates_with_zero():
     env = make_env("lane_following", start_speed_mps=0.0)
     env.reset(seed=0)
-    for i in range(100):
+    for i in range(100):  # noqa: B007  i is read after the loop
         _, r, term, _, info = env.step(np.array([0.0, 0.0, 1.0]))
         if term:
             break

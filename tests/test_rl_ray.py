@@ -8,7 +8,7 @@ import pytest
 ray = pytest.importorskip("ray")
 pytest.importorskip("highway_env")
 
-from rl_eval.config import preset
+from rl_eval.config import preset  # noqa: E402
 from rl_eval.experiment import RunSpec, run_experiment  # noqa: E402
 
 

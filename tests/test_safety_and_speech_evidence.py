@@ -8,7 +8,7 @@
 
 A real Interpreter on the tiny random BERT (as in test_interpreter.py) is used throughout; its
 predictions are arbitrary, so decisions are tested on hand-made vectors, and fusion against the
-classifier's own ``predict_scores``. 
+classifier's own ``predict_scores``.
 """
 
 from __future__ import annotations

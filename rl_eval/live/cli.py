@@ -58,7 +58,7 @@ def live(
                          seed=seed, out=str(out) if out else None)
     except ValueError as e:
         typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2)
+        raise typer.Exit(2) from None
     if cfg.source in ("mic", "microphone"):
         from corpus.speech.sources import MicrophoneSource
 
@@ -68,18 +68,18 @@ def live(
             probe.close()
         except SourceError as e:
             typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(1)
+            raise typer.Exit(1) from None
     try:
         result = run_live(cfg)
     except SourceError as e:
         typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
     except Exception as e:  # model folders etc.: the engines' own messages name the file
         from corpus.speech.stt import SttError
 
         if isinstance(e, (SttError, RuntimeError, OSError, ValueError)):
             typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(1)
+            raise typer.Exit(1) from None
         raise
     tot = result.summary.get("total")
     applied = sum(1 for r in result.rows if r.get("applied_step") is not None)
