@@ -19,6 +19,7 @@ import typer
 from typer.core import TyperGroup
 
 from corpus import cli as corpus_cli
+from nli_taxonomy.cli_options import fail
 
 
 class _ServeByDefault(TyperGroup):
@@ -64,9 +65,15 @@ DATASET_HELP = "Utterance dataset folder written by `nli transcribe` (utterances
 DB_HELP = "Annotation database (SQLite). Default: DATASET/annotations/annotations.sqlite (FILE.annotations.sqlite for a file)."
 
 
-def _fail(msg: str, code: int = 2) -> typer.Exit:
-    typer.secho(f"error: {msg}", err=True, fg=typer.colors.RED)
-    return typer.Exit(code)
+def _claim(out: Path, command: str, check_only: bool = False) -> None:
+    """Refuse an ``--out`` that nli-coach did not write (exit 2); ``check_only``: before the input is read."""
+    from nli_taxonomy.outdir import ForeignOutputError, check_output, claim_output
+
+    try:
+        (check_output if check_only else claim_output)(out, command)
+    except ForeignOutputError as e:
+        typer.secho(f"error: {e}", err=True, fg=typer.colors.RED)
+        raise typer.Exit(2) from None
 
 
 def _open(dataset: Path, db: Optional[Path], taxonomy: Optional[Path] = None):
@@ -79,16 +86,16 @@ def _open(dataset: Path, db: Optional[Path], taxonomy: Optional[Path] = None):
         tax = load_taxonomy(taxonomy)
         utts = load_utterances(dataset)
     except (DatasetError, TaxonomyError) as e:
-        raise _fail(str(e)) from None
+        raise fail(str(e)) from None
     except Exception as e:  # IO errors: say which file
-        raise _fail(f"{dataset}: {type(e).__name__}: {e}") from None
+        raise fail(f"{dataset}: {type(e).__name__}: {e}") from None
     db_path = db or utts.default_db_path()
     try:
         store = AnnotationStore(db_path, dataset=str(utts.source))
     except StoreError as e:  # names the database file and the problem
-        raise _fail(str(e)) from None
+        raise fail(str(e)) from None
     except Exception as e:
-        raise _fail(f"annotation database {db_path}: {type(e).__name__}: {e}") from None
+        raise fail(f"annotation database {db_path}: {type(e).__name__}: {e}") from None
     return utts, store, tax
 
 
@@ -101,7 +108,7 @@ def _db_path(dataset: Path, db: Optional[Path]) -> Path:
     try:
         return load_utterances(dataset).default_db_path()
     except DatasetError as e:
-        raise _fail(str(e)) from None
+        raise fail(str(e)) from None
 
 
 def _suggestion_service(store, utts, model: Optional[Path], no_model: bool, transcripts=None):
@@ -110,7 +117,7 @@ def _suggestion_service(store, utts, model: Optional[Path], no_model: bool, tran
     transcripts = transcripts if transcripts is not None else store.transcripts()
     items = [(it.item_id, transcripts.get(it.item_id, (it.text, 0))[0]) for it in utts.items]
     if model is not None and not model.exists():
-        raise _fail(f"--model {model}: no such folder (a classifier saved with save_pretrained)")
+        raise fail(f"--model {model}: no such folder (a classifier saved with save_pretrained)")
     return SuggestionService(store, items, lambda: InterpreterSuggester(str(model) if model else None), enabled=not no_model)
 
 
@@ -145,9 +152,9 @@ def serve(
             host = check_host(host, allow_remote=True)  # normalised ([::1] -> ::1) or refused as malformed
             team_mode = team or allow_remote or not is_loopback(host)
         except RemoteBindError as e:
-            raise _fail(str(e)) from None
+            raise fail(str(e)) from None
         if allowed_host and not team_mode:
-            raise _fail("--allowed-host makes the app reachable under other names: it needs team mode (--team, with annotator "
+            raise fail("--allowed-host makes the app reachable under other names: it needs team mode (--team, with annotator "
                         "tokens from `nli annotate users add DATASET NAME`)")
         if team_mode:  # refuse before creating anything when nobody could log in
             from annotation.users import UserStore
@@ -156,12 +163,12 @@ def serve(
             if UserStore.count_in(db_path) == 0:
                 how = f"`nli annotate users add {dataset} NAME`" + (f" --db {db}" if db else "")
                 if is_loopback(host):
-                    raise _fail(f"team mode (--team / --allow-remote) needs annotator tokens and {db_path} has none: create one per "
+                    raise fail(f"team mode (--team / --allow-remote) needs annotator tokens and {db_path} has none: create one per "
                                 f"annotator with {how} (it prints the token once)")
                 try:
                     check_host(host)
                 except RemoteBindError as e:
-                    raise _fail(str(e).replace("`nli annotate users add DATASET NAME`", how)) from None
+                    raise fail(str(e).replace("`nli annotate users add DATASET NAME`", how)) from None
     utts, store, tax = _open(dataset, db, taxonomy)
     if no_model and order is OrderChoice.least_confident:
         typer.secho("note: --order least-confident needs the model's confidences; without --model it is dataset order", fg=typer.colors.YELLOW, err=True)
@@ -175,7 +182,7 @@ def serve(
         try:
             name = check_annotator(name)
         except StoreError as e:
-            raise _fail(str(e)) from None
+            raise fail(str(e)) from None
         sugg.start(background=False)
         run_tui(session, name, Order(order.value))
         return
@@ -185,11 +192,11 @@ def serve(
         users = UserStore(store.path) if team_mode else None
         security = ServerSecurity(bind_host=host, port=port, users=users, allowed_hosts=tuple(allowed_host), max_body_bytes=max_body_kb * 1000)
     except (UserError, ValueError) as e:
-        raise _fail(str(e)) from None
+        raise fail(str(e)) from None
     try:
         sock = bind_socket(host, port)  # before anything is printed: a port in use is the only message
     except BindError as e:
-        raise _fail(e.strerror) from None
+        raise fail(e.strerror) from None
     sugg = _suggestion_service(store, utts, model, no_model)
     session = AnnotationSession(utts, store, tax, sugg, media_roots=media_root, default_order=Order(order.value))
     sugg.start(background=True)
@@ -229,7 +236,7 @@ def _users(dataset: Path, db: Optional[Path]):
         AnnotationStore(path).close()  # a garbage --db is named here, not as a users problem
         return UserStore(path)
     except (StoreError, UserError) as e:
-        raise _fail(str(e)) from None
+        raise fail(str(e)) from None
 
 
 @users_app.command("add")
@@ -246,7 +253,7 @@ def users_add(
     try:
         token = users.add(name, replace=replace)
     except UserError as e:
-        raise _fail(str(e)) from None
+        raise fail(str(e)) from None
     name = name.strip()
     typer.echo(f"annotator {name!r}: token {'replaced' if replace else 'created'} in {users.path}")
     typer.echo(f"token (shown once: give it to {name} privately): {token}")
@@ -280,7 +287,7 @@ def users_remove(
     """Remove an annotator's token: a running server refuses it from the next request. Their labels stay in the log."""
     users = _users(dataset, db)
     if not users.remove(name):
-        raise _fail(f"no annotator {name.strip()!r} in {users.path}; `nli annotate users list {dataset}` shows who has a token")
+        raise fail(f"no annotator {name.strip()!r} in {users.path}; `nli annotate users list {dataset}` shows who has a token")
     typer.echo(f"removed {name.strip()!r}: their token no longer works (their labels stay in the log)")
 
 
@@ -294,7 +301,9 @@ def agreement(
     """Cohen's kappa per pair, Fleiss' kappa, Krippendorff's alpha, per-subtype agreement, disagreements, model vs people."""
     from annotation.agreement import agreement_report, write_agreement_report
 
+    _claim(out, "nli annotate agreement", check_only=True)
     utts, store, tax = _open(dataset, db, taxonomy)
+    _claim(out, "nli annotate agreement")
     rep = agreement_report(store, tax, utts)
     paths = write_agreement_report(rep, out)
     o = rep["overall"]
@@ -326,7 +335,7 @@ def adjudicate(
     try:
         name = check_annotator(name)
     except StoreError as e:
-        raise _fail(str(e)) from None
+        raise fail(str(e)) from None
     keys = label_shortcuts(tax)
     by_key = {k: lab for lab, k in keys.items()}
     todo = [d for d in session.disagreement_views() if redo or d["gold"] is None]
@@ -371,12 +380,14 @@ def export(
     """Export gold labels as training splits, or tasks for Label Studio, or a plain JSONL/CSV."""
     from annotation.export import ExportConfig, export_splits
 
+    _claim(out, "nli annotate export", check_only=True)
     utts, store, tax = _open(dataset, db, taxonomy)
+    _claim(out, "nli annotate export")
     if fmt is ExportFormat.splits:
         try:
             summary = export_splits(store, utts, tax, out, ExportConfig(seed, validation_fraction, test_fraction, min_annotators))
         except ValueError as e:
-            raise _fail(str(e), 1) from None
+            raise fail(str(e), 1) from None
         typer.echo(f"{summary['n_gold']} gold utterances -> {out}: " + ", ".join(f"{k} {v}" for k, v in summary["splits"].items()))
         typer.echo(f"train on them: nli train --data {out}")
         return
@@ -409,17 +420,17 @@ def import_(
     from annotation.interop import import_label_studio, import_plain
 
     if not file.is_file():
-        raise _fail(f"{file}: no such file")
+        raise fail(f"{file}: no such file")
     utts, store, tax = _open(dataset, db, taxonomy)
     kind = fmt.value
     if kind == "auto":
         kind = {".json": "label-studio", ".jsonl": "jsonl", ".csv": "csv"}.get(file.suffix.lower(), "")
         if not kind:
-            raise _fail(f"{file}: cannot tell the format from the extension; pass --format")
+            raise fail(f"{file}: cannot tell the format from the extension; pass --format")
     try:
         res = (import_label_studio if kind == "label-studio" else import_plain)(file, store, utts, tax, annotator=annotator)
     except ValueError as e:
-        raise _fail(str(e)) from None
+        raise fail(str(e)) from None
     for err in res.errors[:20]:
         typer.secho(f"  ! {err}", fg=typer.colors.RED, err=True)
     if len(res.errors) > 20:
@@ -439,6 +450,7 @@ def demo(
     """End to end on embedded data: fixture dataset, three simulated annotators, agreement, gold export, corpus stats."""
     from annotation.demo import run_demo
 
+    _claim(out, "nli annotate demo")
     summary = run_demo(out, seed=seed, use_model=not no_model, model_dir=model)
     typer.echo(json.dumps(summary, indent=2))
     typer.echo(f"report: {out / 'README.md'}")
@@ -453,10 +465,11 @@ def corpus_stats(
     from annotation.stats import write_stats_report
     from corpus.stats import summary_line
 
+    _claim(out, "nli corpus stats")
     try:
         st = write_stats_report(source, out, db=db)
     except ValueError as e:
-        raise _fail(str(e)) from None
+        raise fail(str(e)) from None
     typer.echo(summary_line(st))
     typer.echo(f"report: {st['report']}")
 

@@ -360,12 +360,6 @@ class AnnotationStore:
         with self._lock:
             return [self._event(r) for r in self._conn.execute(q + " ORDER BY seq", args)]
 
-    def effective_events(self) -> list[Event]:
-        """The log without undo events and the events they cancelled."""
-        evs = self.events()
-        undone = {e.undoes for e in evs if e.action == "undo"}
-        return [e for e in evs if e.action != "undo" and e.seq not in undone]
-
     # Derived state is cached per item and brought up to date incrementally: the log is append-only
     # and SQLite commits writers one at a time, so "every seq above the last one seen" is exactly
     # what other connections (threads or processes) added since.

@@ -13,11 +13,7 @@ from typing import Iterator, Optional
 
 import typer
 
-
-def _fail(msg: str, code: int = 2) -> typer.Exit:
-    """Say what went wrong on stderr; the caller raises the returned exit (``code``)."""
-    typer.secho(f"error: {msg}", err=True, fg=typer.colors.RED)
-    return typer.Exit(code)
+from nli_taxonomy.cli_options import fail
 
 
 @contextmanager
@@ -26,7 +22,7 @@ def _exit_on(code: int, *errors: type[Exception]) -> Iterator[None]:
     try:
         yield
     except errors as e:
-        raise _fail(str(e), code) from None
+        raise fail(str(e), code) from None
 
 
 def _default(cls_path: str, field: str):
@@ -142,10 +138,11 @@ def _transcribe(source: Path, out: Path, config, overwrite: bool, ray_address: O
 
     from corpus.pipeline import OutputFolderError, PipelineError, preflight, run_pipeline
     from corpus.session import Manifest, SessionError
+    from nli_taxonomy.outdir import ForeignOutputError, check_output, claim_output
 
     console = Console(stderr=True, soft_wrap=True)
-    if out.exists() and not out.is_dir():  # before the manifest: the cheapest mistake to report
-        raise _fail(f"--out {out}: is a file, not a folder")
+    with _exit_on(2, ForeignOutputError):  # before the manifest: the cheapest mistake to report
+        check_output(out, "nli transcribe")
     with _exit_on(2, SessionError):
         manifest, invalid = Manifest.load_lenient(source)
     stt_model = config.stt_model
@@ -155,14 +152,16 @@ def _transcribe(source: Path, out: Path, config, overwrite: bool, ray_address: O
         with _exit_on(2, SttError):
             resolve_vosk_model(stt_model)
     elif stt_model and ("/" in stt_model or stt_model.startswith(".")) and not Path(stt_model).expanduser().is_dir():
-        raise _fail(f"--stt-model {stt_model}: folder not found")
+        raise fail(f"--stt-model {stt_model}: folder not found")
     n = len(manifest.sessions) + len(invalid)
+    with _exit_on(2, ForeignOutputError):
+        claim_output(out, "nli transcribe")
     try:
         preflight(manifest, out, config, overwrite=overwrite)  # run_pipeline checks again, under its lock
     except OutputFolderError as e:
-        raise _fail(f"--out {e}") from None
+        raise fail(f"--out {e}") from None
     except PipelineError as e:
-        raise _fail(str(e)) from None
+        raise fail(str(e)) from None
     with Progress(TextColumn("[bold]transcribe"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.description}"), console=console) as prog:
         task = prog.add_task("", total=n)
@@ -178,9 +177,9 @@ def _transcribe(source: Path, out: Path, config, overwrite: bool, ray_address: O
             results = run_pipeline(manifest, out, config, overwrite=overwrite, invalid=invalid, on_result=on_result,
                                    ray_address=ray_address)
         except OutputFolderError as e:
-            raise _fail(f"--out {e}") from None
+            raise fail(f"--out {e}") from None
         except PipelineError as e:
-            raise _fail(str(e)) from None
+            raise fail(str(e)) from None
     failed = [r for r in results if r.status == "failed"]
     done = [r for r in results if r.status == "done"]
     summary = json.loads((out / "summary.json").read_text())
@@ -225,10 +224,12 @@ def synth(
     """Render synthetic coaching sessions: highway-env video + TTS coach + noise + sync tone + gold."""
     from corpus.synth import SynthConfig, synth_sessions
     from corpus.tts import TtsError
+    from nli_taxonomy.outdir import claim_output
 
     with _exit_on(2, ValueError, TtsError):
         cfg = SynthConfig(sessions=sessions, duration_s=duration, seed=seed, snr_db=snr_db, offset_s=offset,
                           voices=tuple(voice or ()), **({"levels": tuple(levels)} if levels else {}))
+        claim_output(out, "nli corpus synth")  # its ForeignOutputError is a ValueError
         path = synth_sessions(cfg, out, progress=lambda sid: typer.echo(f"  rendered {sid}", err=True))
     typer.echo(f"{sessions} session(s) -> {path}")
 
@@ -242,7 +243,10 @@ def report(
 ) -> None:
     """Pipeline quality vs gold: WER, boundary error, segmentation P/R, frame and sync error, accuracy."""
     from corpus.quality import QualityError, write_report
+    from nli_taxonomy.outdir import ForeignOutputError, claim_output
 
+    with _exit_on(2, ForeignOutputError):
+        claim_output(out, "nli corpus report")
     with _exit_on(2, QualityError):
         path = write_report(dataset, gold, out, classify=classify)
     typer.echo(f"report -> {path}")
@@ -257,6 +261,10 @@ def demo(
     workers: int = typer.Option(2, "--workers", "-j", help="Transcription worker processes."),
 ) -> None:
     """The corpus part end to end: synth -> transcribe -> report (report in OUT/report/report.md)."""
+    from nli_taxonomy.outdir import ForeignOutputError, claim_output
+
+    with _exit_on(2, ForeignOutputError):
+        claim_output(out, "nli corpus demo")
     synth(out=out / "sessions", sessions=sessions, duration=duration, seed=seed, snr_db=20.0, offset=None,
           voice=None, levels=None)
     from corpus.pipeline import TranscribeConfig

@@ -717,10 +717,6 @@ def _run_one(session: Session, out_dir: str, config: TranscribeConfig, **read) -
         raise
 
 
-def is_done(out_dir: str | os.PathLike, session_id: str) -> bool:
-    return (Path(out_dir) / "sessions" / session_id / "session.json").exists()
-
-
 # --------------------------------------------------------------------------- workers
 def _worker_init(parent_pid: int) -> None:
     """Pool worker start: Ctrl-C is the parent's to handle, and the worker dies with the parent."""

@@ -23,7 +23,7 @@ from typing import List, Optional
 
 import typer
 
-from nli_taxonomy.cli_options import field_option
+from nli_taxonomy.cli_options import fail, field_option
 
 from nli_taxonomy.atomic import atomic_write_json
 
@@ -42,11 +42,6 @@ class Backend(str, Enum):
 TRAIN_ARGS = "nli_taxonomy.training:TrainingArguments"
 """where ``nli train``'s option defaults and help texts come from"""
 _DATA_DEFAULT = "(default: the app's dataset; in `nli`, the shipped instruction corpus)"
-
-
-def _fail(msg: str, code: int = 2) -> None:
-    typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code)
 
 
 def train(
@@ -74,9 +69,11 @@ def train(
     from nli_taxonomy.data import DataError, load_labeled_splits
     from nli_taxonomy.encoder import EncoderError
     from nli_taxonomy.taxonomy import load_taxonomy
+    from nli_taxonomy.outdir import ForeignOutputError, check_output, claim_output
     from nli_taxonomy.training import TrainingArguments, train_classifier
 
     try:
+        check_output(out, "nli train")  # before the minutes of training, not after
         extra = {}
         if pool_layers is not None:
             try:
@@ -90,11 +87,11 @@ def train(
         )
         tax = load_taxonomy()
         splits = load_labeled_splits(data, tax)
-    except (ValueError, DataError) as e:
-        _fail(str(e))
+    except (ValueError, DataError) as e:  # ForeignOutputError is a ValueError
+        raise fail(str(e)) from None
     missing = [s for s in ("train", "validation") if s not in splits]
     if missing:
-        _fail(f"{data}: needs train and validation splits for training, missing {missing} (found {list(splits)})")
+        raise fail(f"{data}: needs train and validation splits for training, missing {missing} (found {list(splits)})")
     typer.echo(
         f"training {args.mode} classifier on {len(splits['train'])} utterances "
         f"(validation {len(splits['validation'])}), encoder {encoder}, seed {seed}",
@@ -103,8 +100,12 @@ def train(
     try:
         clf, res = train_classifier(splits["train"], splits["validation"], tax, args)
     except EncoderError as e:
-        _fail(str(e))
+        raise fail(str(e)) from None
     clf.config.metrics["data"] = str(data)
+    try:
+        claim_output(out, "nli train")
+    except ForeignOutputError as e:
+        raise fail(str(e)) from None
     clf.save_pretrained(out)
     atomic_write_json(out / "history.json", [vars(e) for e in res.history], indent=1)
     typer.echo(
@@ -135,21 +136,27 @@ def evaluate(
     from nli_taxonomy.data import DataError
     from nli_taxonomy.harness import run_evaluation
     from nli_taxonomy.model import ModelLoadError
+    from nli_taxonomy.outdir import ForeignOutputError, check_output, claim_output
     from nli_taxonomy.report import write_report
 
     if folds == 1 or folds < 0:
-        _fail(f"--folds must be 0 (off) or >= 2, got {folds}")
+        raise fail(f"--folds must be 0 (off) or >= 2, got {folds}")
     if fold_heads is not None and fold_heads < 1:
-        _fail(f"--fold-heads must be >= 1, got {fold_heads}")
+        raise fail(f"--fold-heads must be >= 1, got {fold_heads}")
     try:
+        check_output(out, "nli evaluate")
         report = run_evaluation(model, data, split, folds=folds, fold_heads=fold_heads, baselines=baselines,
                                 baseline_train=baseline_train, n_boot=n_boot, seed=seed, backend=backend.value)
     except (ModelLoadError, DataError, ValueError) as e:
-        _fail(str(e))
+        raise fail(str(e)) from None
     invoked_as_cli = bool(sys.argv) and Path(sys.argv[0]).name in ("nli", "cli.py", "__main__.py")
     report["command"] = " ".join(["nli", *sys.argv[1:]]) if invoked_as_cli else None
     report["config"] = {"model": str(model) if model else None, "data": data, "baseline_train": baseline_train, "split": split, "folds": folds,
                         "fold_heads": fold_heads, "baselines": baselines, "n_boot": n_boot, "seed": seed, "backend": backend.value}
+    try:
+        claim_output(out, "nli evaluate")
+    except ForeignOutputError as e:
+        raise fail(str(e)) from None
     md = write_report(report, out)
     for name, r in report["results"].items():
         typer.echo(
@@ -185,7 +192,7 @@ def predict(
             model, profile=profile, threshold=threshold, margin=margin, backend=backend.value, quantize=int8
         )
     except (ModelLoadError, TaxonomyError, ValueError) as e:
-        _fail(str(e))
+        raise fail(str(e)) from None
     stream = texts == ["-"]
     if stream:
         # Stream: one line in, one JSON object out, in input order, so a live pipe gets answers as it

@@ -240,3 +240,14 @@ def str_enum(name: str, values: tuple[str, ...] | list[str]):
     import enum
 
     return enum.Enum(name, {v.replace("-", "_"): v for v in values}, type=str)
+
+
+def fail(msg: str, code: int = 2) -> typer.Exit:
+    """Print ``error: msg`` on stderr and return the exit for the caller to raise.
+
+    Every ``nli`` command ends on bad input the same way, one red line and ``code`` (2: bad usage, 1: the
+    work failed), never a traceback. Returning instead of raising keeps the stop visible where it happens:
+    ``raise fail(f"--out {out}: is a file") from None``.
+    """
+    typer.secho(f"error: {msg}", err=True, fg=typer.colors.RED)
+    return typer.Exit(code)

@@ -15,7 +15,7 @@ from typing import List, Optional
 
 import typer
 
-from nli_taxonomy.cli_options import field_doc, field_help, field_option, module_constant, parameter_default, parameter_option, str_enum
+from nli_taxonomy.cli_options import fail, field_doc, field_help, field_option, module_constant, parameter_default, parameter_option, str_enum
 
 rl_app = typer.Typer(help="RL harness: PPO / Dyna-PPO / Dyna-PPO+NLI with a simulated voice coach on highway-env.",
                      no_args_is_help=True)
@@ -35,11 +35,6 @@ class IfNoClassifier(str, Enum):
 
 CONFIG_HELP = ("A packaged config (smoke | demo | paper | full | reference | traffic | ablation | tuning/...: "
                "`nli rl configs` lists them) or a TOML/JSON ExperimentConfig (or ablation) file.")
-
-
-def _fail(msg: str) -> None:
-    typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(2)
 
 
 def parse_seeds(text: str, option: str = "--seeds") -> list[int]:
@@ -100,6 +95,7 @@ def compare(
 
     from rl_eval.ablation import is_ablation
     from rl_eval.config import load_config
+    from nli_taxonomy.outdir import ForeignOutputError, claim_output
     from rl_eval.experiment import ConfigMismatch, run_experiment
     from rl_eval.methods import get_method
 
@@ -132,15 +128,15 @@ def compare(
             ms = [get_method(m).with_channel(channel.value).id if get_method(m).nli else m for m in cfg.methods]
             cfg = replace(cfg, methods=list(dict.fromkeys(ms)))
     except ValueError as e:
-        _fail(_name_options(str(e)))
+        raise fail(_name_options(str(e))) from None
     if not _check_classifier(cfg.methods, if_no_classifier):
         ms = [get_method(m).with_channel("oracle").id if get_method(m).needs_classifier else m for m in cfg.methods]
         cfg = replace(cfg, methods=list(dict.fromkeys(ms)), name=f"{cfg.name} (ORACLE fallback: classifier missing)")
-    out.mkdir(parents=True, exist_ok=True)
     try:
+        claim_output(out, "nli rl compare")
         results = run_experiment(cfg, out, workers=workers, ray_address=ray, overwrite=overwrite)
-    except ConfigMismatch as e:
-        _fail(str(e))
+    except (ConfigMismatch, ForeignOutputError) as e:
+        raise fail(str(e)) from None
     failed = [r for r in results if "error" in r]
     from rl_eval.report import write_report
 
@@ -166,7 +162,7 @@ def _check_classifier(methods: list[str], if_no_classifier: IfNoClassifier) -> b
         return True
     except Exception as e:  # noqa: BLE001 - any load failure means no text channel
         if if_no_classifier == IfNoClassifier.fail:
-            _fail(f"{e}\n(rerun with --if-no-classifier oracle to use the oracle channel instead)")
+            raise fail(f"{e}\n(rerun with --if-no-classifier oracle to use the oracle channel instead)") from None
         typer.secho(f"WARNING: the classifier is not available ({e}); running {needs} on the ORACLE channel",
                     fg=typer.colors.YELLOW, err=True)
         return False
@@ -179,6 +175,7 @@ def _compare_ablation(config: str, out: Path, workers: int, ray: Optional[str], 
     import shlex
     import sys
 
+    from nli_taxonomy.outdir import ForeignOutputError, claim_output
     from rl_eval.ablation import load_ablation, run_ablation, write_ablation_report
     from rl_eval.experiment import ConfigMismatch
 
@@ -199,15 +196,16 @@ def _compare_ablation(config: str, out: Path, workers: int, ray: Optional[str], 
             over["eval_episodes"] = over["lap_eval_episodes"] = eval_episodes
         ab = ab.with_overrides(**over) if over else ab
     except ValueError as e:
-        _fail(_name_options(str(e)))
+        raise fail(_name_options(str(e))) from None
     methods = list(dict.fromkeys(m for a in ab.arms for m in a.config.methods))
     if not _check_classifier(methods, if_no_classifier):
-        _fail("an ablation measures the paper's method on its own channel; it does not fall back to the oracle")
+        raise fail("an ablation measures the paper's method on its own channel; it does not fall back to the oracle")
     command = "nli " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     try:
+        claim_output(out, "nli rl compare")
         results = run_ablation(ab, out, workers=workers, ray_address=ray, overwrite=overwrite, command=command)
-    except ConfigMismatch as e:
-        _fail(str(e))
+    except (ConfigMismatch, ForeignOutputError) as e:
+        raise fail(str(e)) from None
     report = write_ablation_report(ab, out, command=command)
     failed = [r for rs in results.values() for r in rs if "error" in r]
     typer.echo(f"{sum(len(rs) for rs in results.values()) - len(failed)} runs finished in {len(ab.arms)} arms; "
@@ -258,6 +256,7 @@ def train(
     from dataclasses import replace
 
     from rl_eval.config import load_config
+    from nli_taxonomy.outdir import ForeignOutputError, claim_output
     from rl_eval.experiment import ConfigMismatch, RunSpec, run_one
 
     try:
@@ -269,12 +268,13 @@ def train(
             over["eval_episodes"] = over["lap_eval_episodes"] = eval_episodes
         cfg = replace(cfg, **over)
     except ValueError as e:
-        _fail(_name_options(str(e)))
+        raise fail(_name_options(str(e))) from None
     spec = RunSpec(method, task.value, cfg.seeds[0])
     try:
+        claim_output(out, "nli rl train")
         res = run_one(spec, cfg, out, overwrite=overwrite)
-    except ConfigMismatch as e:
-        _fail(str(e))
+    except (ConfigMismatch, ForeignOutputError) as e:
+        raise fail(str(e)) from None
     typer.echo(json.dumps({k: v for k, v in res.items() if k != "instructions_by_intent"}, indent=2))
 
 
@@ -296,14 +296,14 @@ def evaluate_cmd(
 
     cfg_p, agent_p = run / "config.json", run / AGENT_DIR
     if not cfg_p.is_file() or not agent_p.is_dir():
-        _fail(f"{run}: not a run folder (needs config.json and {AGENT_DIR}/)")
+        raise fail(f"{run}: not a run folder (needs config.json and {AGENT_DIR}/)")
     cfgd = json.loads(cfg_p.read_text())
     t = task.value if task else cfgd["task"]
     env = make_env(t, observation=cfgd["experiment"].get("observation", "kinematic"))
     try:
         agent = load_agent(run)
     except (OSError, ValueError) as e:
-        _fail(str(e))
+        raise fail(str(e)) from None
     policy = agent.policy(deterministic=not sampled, seed=seed)
     m = evaluate(env, policy, episodes, seed0=seed)
     typer.echo(json.dumps({"task": t, "policy": "sampled" if sampled else "deterministic", **m}, indent=2))
@@ -326,21 +326,28 @@ def report_cmd(
     videos: bool = typer.Option(False, help="Render a test-episode mp4 per method."),
 ) -> None:
     """(Re)write REPORT.md for a finished or partial comparison, or pool several (--pool)."""
+    from nli_taxonomy.outdir import check_output, claim_output
+
     if pool:
         if out is None:
-            _fail("--pool needs --out (the pooled report's folder)")
+            raise fail("--pool needs --out (the pooled report's folder)")
         from rl_eval.report import write_pooled_report
 
         cmd = "nli rl report --pool " + " ".join(str(r) for r in roots) + f" --out {out}"
         try:
+            claim_output(out, "nli rl report")  # a ValueError
             p = write_pooled_report(roots, out, command=cmd)
         except ValueError as e:
-            _fail(str(e))
+            raise fail(str(e)) from None
         typer.echo(f"report: {p}")
         return
     if len(roots) != 1:
-        _fail(f"got {len(roots)} folders: give one, or --pool to pool several")
+        raise fail(f"got {len(roots)} folders: give one, or --pool to pool several")
     try:
+        if out is not None:
+            claim_output(out, "nli rl report")
+        else:  # REPORT.md goes into the comparison itself: it must be one (a missing folder is reported below)
+            check_output(roots[0], "nli rl report", "folder")
         if (roots[0] / "ablation.json").is_file():  # an ablation: every arm's report and the table of gains
             from rl_eval.ablation import load_ablation_folder, write_ablation_report
 
@@ -353,7 +360,7 @@ def report_cmd(
 
         p = write_report(roots[0], out, videos=videos)
     except ValueError as e:
-        _fail(str(e))
+        raise fail(str(e)) from None
     typer.echo(f"report: {p}")
 
 
@@ -375,9 +382,10 @@ def robustness_cmd(
     from dataclasses import replace
 
     from rl_eval.config import load_config
-    from nli_taxonomy.atomic import atomic_write_json
+    from nli_taxonomy.atomic import atomic_write_json, atomic_write_text
     from rl_eval.experiment import ConfigMismatch
     from rl_eval.robustness import robustness_table, run_robustness, variants
+    from nli_taxonomy.outdir import claim_output
 
     def floats(x: str, option: str) -> tuple[float, ...]:
         try:
@@ -390,12 +398,12 @@ def robustness_cmd(
         if seeds:
             cfg = replace(cfg, seeds=parse_seeds(seeds))
         sweep = variants(floats(drop, "--drop"), floats(delay, "--delay"), floats(mislabel, "--mislabel"))
+        claim_output(out, "nli rl robustness")  # its ForeignOutputError is a ValueError
         summary = run_robustness(cfg, out, sweep=sweep, workers=workers)
     except (ValueError, ConfigMismatch) as e:
-        _fail(str(e))
+        raise fail(str(e)) from None
     md = "# Robustness to instruction errors\n\n" + robustness_table(summary) + "\n"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "ROBUSTNESS.md").write_text(md)
+    atomic_write_text(out / "ROBUSTNESS.md", md)
     atomic_write_json(out / "robustness.json", summary, strict=True)
     typer.echo(md)
 

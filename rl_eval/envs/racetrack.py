@@ -237,9 +237,6 @@ class RacetrackTaskEnv(RacetrackEnv):
         obs = self.obs_builder.observe(self, pose, self._last_action)
         return obs, self._make_info(pose, None, np.zeros(3))
 
-    def _observe_only(self) -> np.ndarray:
-        return self.obs_builder.observe(self, self._pose, self._last_action)
-
     def step(self, action):
         a = self.task.actions.clip(np.asarray(action, dtype=np.float64).reshape(3))
         ego = self.vehicle
