@@ -59,7 +59,7 @@ import numpy as np
 from corpus.align import DEFAULT_REACTION_LAG_S, NO_VIDEO, align_to_frames
 from corpus.speech.audio import SAMPLE_RATE, AudioError, load_audio, write_wav
 from corpus.export import to_srt, to_vtt, write_dataset
-from corpus.session import Manifest, Session
+from corpus.session import Manifest, Session, is_session_id
 from corpus.speech.stt import Segment, Transcriber, Word, load_transcriber
 from corpus.sync import SyncResult, detect_sync_tone
 from corpus.speech.vad import SileroVad, SpeechRegion, VadOptions, refine_to_energy, split_at_word_pauses
@@ -583,7 +583,12 @@ def clean_stale(out: Path) -> None:
 
 
 def install_session(tmp: Path, final: Path) -> None:
-    """Move a complete session folder into place; an old one (``--overwrite``) is swapped out only now."""
+    """Move a complete session folder into place; an old one (``--overwrite``) is swapped out only now.
+
+    ``final`` must be a session folder beside ``tmp`` (``OUT/sessions/<id>``): a path that is not -- ``sessions/.``
+    is ``sessions`` itself -- would swap out every other session, so it is refused before anything moves."""
+    if final.parent != tmp.parent or not is_session_id(final.name):
+        raise ValueError(f"{final}: not a session folder of {tmp.parent} (session id {final.name!r}); nothing was moved")
     if final.exists():
         trash = final.with_name(f".{final.name}.old.{os.getpid()}")
         os.replace(final, trash)

@@ -46,6 +46,12 @@ class SessionError(ValueError):
     """A manifest or session is invalid; the message names the file, the session and the field."""
 
 
+def is_session_id(sid: object) -> bool:
+    """True for a safe session id: it names the folder ``OUT/sessions/<id>``, so ``.``, ``..``, ``a/b``, a
+    leading dot (a hidden name the pipeline uses for its temporary folders) and anything else are refused."""
+    return isinstance(sid, str) and bool(_ID_RE.match(sid))
+
+
 @dataclass(frozen=True)
 class Session:
     """One coaching session. Paths are absolute after loading."""
@@ -57,6 +63,11 @@ class Session:
     training_level: str = ""
     offset_s: float | None = None
     gold_path: Path | None = None
+
+    def __post_init__(self) -> None:  # every way in (manifest, bare file, API, Ray) meets this check
+        if not is_session_id(self.session_id):
+            raise SessionError(f"session id {self.session_id!r}: letters, digits, '_', '-', '.' (starting with a "
+                               "letter or digit, max 128); it names the session's folder")
 
     def as_json(self) -> dict:
         d = asdict(self)
@@ -128,7 +139,11 @@ class Manifest:
             suffix = p.suffix.lower()
             if suffix not in AUDIO_SUFFIXES | VIDEO_SUFFIXES:
                 raise SessionError(f"{p}: expected a manifest .json or an audio/video file, got {suffix or 'no suffix'}")
-            sid = re.sub(r"[^A-Za-z0-9_.-]", "_", p.stem) or "session"
+            sid = re.sub(r"[^A-Za-z0-9_.-]", "_", p.stem).lstrip("._-")
+            if not is_session_id(sid):
+                raise SessionError(
+                    f"{p}: the file name gives no usable session id ({p.stem!r}: it needs a letter or digit, "
+                    "at most 128 characters): rename the file, or list it in a manifest .json with a session_id")
             is_video = suffix in VIDEO_SUFFIXES and suffix != ".webm"
             return cls((Session(sid, p.resolve(), p.resolve() if is_video else None),), p)
         items = _read_items(p)
