@@ -216,6 +216,26 @@ def plain_rows(store: AnnotationStore, utterances: UtteranceSet, *, model: str |
     return rows
 
 
+CSV_FORMULA_PREFIXES = ("=", "+", "-", "@", "\t", "\r")
+"""A cell starting with one of these is a formula to Excel / LibreOffice / Google Sheets (``=HYPERLINK(...)``
+in a transcript edit would run when the export is opened), so the CSV export writes it with a leading ``'``."""
+
+
+def csv_cell(value: Any) -> Any:
+    """``value`` as a spreadsheet shows it as text: a string starting with a formula character, or with ``'``
+    (so the escape can be undone exactly), gets a leading ``'`` (OWASP's advice); other values are kept."""
+    if isinstance(value, str) and value.startswith(CSV_FORMULA_PREFIXES + ("'",)):
+        return "'" + value
+    return value
+
+
+def csv_uncell(value: Any) -> Any:
+    """The inverse of :func:`csv_cell`, for reading an exported CSV back."""
+    if isinstance(value, str) and value.startswith("'"):
+        return value[1:]
+    return value
+
+
 def export_plain(store: AnnotationStore, utterances: UtteranceSet, out_path: str | Path, *, model: str | None = None) -> dict[str, Any]:
     """Write :func:`plain_rows` as JSONL (``.jsonl``) or CSV (``.csv``; lists joined with ``|``)."""
     out = Path(out_path)
@@ -228,7 +248,7 @@ def export_plain(store: AnnotationStore, utterances: UtteranceSet, out_path: str
         cols = ["id", "text", "original_text", "session_id", "participant_id", "training_level", "audio_path", "thumbnail_path",
                 "suggestion", "suggestion_confidence", "gold"] + [f"labels:{a}" for a in annotators]
         with atomic_path(out) as tmp, tmp.open("w", encoding="utf-8", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=cols)
+            w = csv.DictWriter(f, fieldnames=[csv_cell(c) for c in cols])
             w.writeheader()
             for r in rows:
                 flat = {k: r[k] for k in cols if k in r}
@@ -236,7 +256,7 @@ def export_plain(store: AnnotationStore, utterances: UtteranceSet, out_path: str
                 flat["gold"] = "|".join(r["gold"] or [])
                 for a in annotators:
                     flat[f"labels:{a}"] = "|".join(r["annotations"].get(a, []))
-                w.writerow(flat)
+                w.writerow({csv_cell(k): csv_cell(v) for k, v in flat.items()})
     else:
         raise ValueError(f"{out}: use a .jsonl or .csv file name for the plain export")
     return {"path": str(out), "n_rows": len(rows)}
@@ -274,7 +294,8 @@ def import_plain(
                 rows.append((where, obj))
         elif suffix == ".csv":
             with p.open(encoding="utf-8", newline="") as f:
-                rows = [(f"{p}:{n}", r) for n, r in enumerate(csv.DictReader(f), 2)]
+                rows = [(f"{p}:{n}", {csv_uncell(k): csv_uncell(v) for k, v in r.items()})
+                        for n, r in enumerate(csv.DictReader(f), 2)]
         else:
             raise ValueError(f"{p}: use a .jsonl or .csv file for a plain import")
     except OSError as e:
