@@ -134,12 +134,29 @@ def _num(v: Any, kind: type, where: str, name: str) -> Any:
         raise DatasetError(f"{where}: field {name!r} must be a number, got {v!r}") from None
 
 
+def unroutable_id(item_id: str) -> str | None:
+    """Why ``item_id`` cannot be one URL path segment (``None``: it can). Servers decode ``%2F`` before routing
+    and browsers drop ``.`` / ``..`` segments, so encoding does not help: such ids are refused at load."""
+    if item_id in (".", ".."):
+        return "is a relative path segment"
+    for ch, name in (("/", "'/'"), ("\\", "'\\'")):
+        if ch in item_id:
+            return f"contains {name}"
+    if any(ord(c) < 32 or ord(c) == 127 for c in item_id):
+        return "contains a control character"
+    return None
+
+
 def item_from_row(row: dict[str, Any], where: str, fallback_id: str) -> Item:
     """Build an :class:`Item` from one row (schema columns; ``id`` accepted for ``utterance_id``)."""
     text = _clean(row.get("text"))
     if text is None:
         raise DatasetError(f"{where}: missing required field 'text'")
     item_id = next((str(_clean(row[k])) for k in _ID_KEYS if _clean(row.get(k)) not in (None, "")), fallback_id)
+    problem = unroutable_id(item_id)
+    if problem:
+        raise DatasetError(f"{where}: utterance id {item_id!r} {problem}: the annotation app addresses an item by its id "
+                           "in a URL (/api/items/<id>), where it could not be reached; rename it in the dataset")
     labels = _as_labels(row.get("labels"), where)
     label = _clean(row.get("label"))
     if not labels and isinstance(label, str) and label:

@@ -54,3 +54,38 @@ def test_csv_cell_is_undone_exactly():
 
     for v in FORMULAS + ("plain", "", "a=b", "''", 0.5, None):
         assert csv_uncell(csv_cell(v)) == v
+
+
+# --------------------------------------------------------------------------- 5. ids the web app cannot route
+@pytest.mark.parametrize("bad,problem", [("clip/001", "contains '/'"), ("a\\b", "contains '\\\\'"),
+                                         ("..", "relative path segment"), ("a\nb", "control character")])
+def test_an_item_id_the_app_cannot_route_is_refused_at_load(tmp_path, bad, problem):
+    from annotation.dataset import DatasetError
+
+    f = tmp_path / "utts.jsonl"
+    f.write_text(json.dumps({"id": "ok-1", "text": "stop"}) + "\n" + json.dumps({"id": bad, "text": "go"}) + "\n")
+    with pytest.raises(DatasetError, match=rf"utts.jsonl:2: utterance id .* {problem}"):
+        load_utterances(f)
+    r = _nli("annotate", "serve", f, "--tui", "--no-model", "--annotator", "ana", input="q\n")  # refused before it starts
+    assert r.exit_code == 2 and "utts.jsonl:2" in r.output and "/api/items/<id>" in r.output, r.output
+
+
+def test_every_id_the_app_accepts_is_reachable(tmp_path):
+    """What load lets through, the server routes: odd but legal ids reach /api/items/{id}."""
+    from urllib.parse import quote
+
+    from fastapi.testclient import TestClient
+
+    from annotation.server import create_app
+    from annotation.session import AnnotationSession
+    from nli_taxonomy import load_taxonomy
+
+    ids = ["clip 001", "a?b", "a#b", "50%", "é.ü", "...", "a..b"]
+    f = tmp_path / "utts.jsonl"
+    f.write_text("".join(json.dumps({"id": i, "text": "stop"}) + "\n" for i in ids))
+    utts = load_utterances(f)
+    c = TestClient(create_app(AnnotationSession(utts, AnnotationStore(tmp_path / "a.sqlite"), load_taxonomy())),
+                   base_url="http://127.0.0.1")
+    for i in ids:
+        r = c.get(f"/api/items/{quote(i, safe='')}", params={"annotator": "ana"})
+        assert r.status_code == 200 and r.json()["item_id"] == i, (i, r.status_code, r.text[:200])
