@@ -1,8 +1,8 @@
 """Annotation benchmarks: click latency, state derivation, agreement speed, and kill -9 durability.
 
-Run: ``python -m annotation.bench --out reports/bench-annotation`` (re-runnable; writes bench.json/.md).
+Run: ``python benchmarks/bench_annotation.py --out reports/bench-annotation`` (re-runnable; writes bench.json/.md).
 
-Team load test: ``python -m annotation.bench team-load --annotators 10 --seconds 300 --out benchmarks/results/annotation_team/``
+Team load test: ``python benchmarks/bench_annotation.py team-load --annotators 10 --seconds 300 --out benchmarks/results/annotation_team/``
 starts the real ``nli annotate --team`` server process, lets N annotators (threads, one keep-alive HTTP connection
 and one token each) label at once, measures write and read latency, then kills the server with SIGKILL while they
 are still clicking, restarts it and checks that every acknowledged label is there (team_load.json / .md).
@@ -136,7 +136,7 @@ def bench(out: Path, n_clicks: int = 300, n_events: int = 10_000, n_kill_trials:
         res["kill9"] = {"trials": n_kill_trials, "acknowledged_clicks": acked_total, "acknowledged_lost": lost, "committed_not_acknowledged": extra}
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench.json").write_text(json.dumps(res, indent=2), encoding="utf-8")
-    md = ["# Annotation benchmarks", "", "Measured with `python -m annotation.bench` (SQLite WAL, synchronous=FULL).", ""]
+    md = ["# Annotation benchmarks", "", "Measured with `python benchmarks/bench_annotation.py` (SQLite WAL, synchronous=FULL).", ""]
     md += [f"- {k}: {v}" for k, v in res.items() if k != "config"]
     (out / "bench.md").write_text("\n".join(md) + "\n", encoding="utf-8")
     return res
@@ -395,7 +395,7 @@ def _team_md(r: dict) -> str:
     return "\n".join([
         "# Annotation server: team load test",
         "",
-        f"`python -m annotation.bench team-load --annotators {c['annotators']} --seconds {c['seconds']:g} --items {c['items']} "
+        f"`python benchmarks/bench_annotation.py team-load --annotators {c['annotators']} --seconds {c['seconds']:g} --items {c['items']} "
         f"--think-ms {c['think_ms'][0]:g} {c['think_ms'][1]:g} --seed {c['seed']}`",
         "",
         f"{c['annotators']} annotators, each with their own token and connection, labeled at once for {r['duration_s']} s "
@@ -425,7 +425,7 @@ def _team_md(r: dict) -> str:
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["team-load"]:
-        ap = argparse.ArgumentParser(prog="python -m annotation.bench team-load",
+        ap = argparse.ArgumentParser(prog="python benchmarks/bench_annotation.py team-load",
                                      description="N annotators label at once against `nli annotate --team`, then kill -9 and check.")
         ap.add_argument("--annotators", type=int, default=10)
         ap.add_argument("--seconds", type=float, default=300.0)

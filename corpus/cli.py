@@ -174,8 +174,13 @@ def _transcribe(source: Path, out: Path, config, overwrite: bool, ray_address: O
                 prog.update(task, description=f"{r.session_id}: {r.status} ({r.n_utterances} utt)")
 
         try:
+            runner = None
+            if ray_address:
+                from corpus.cluster import RaySessions
+
+                runner = RaySessions(ray_address)
             results = run_pipeline(manifest, out, config, overwrite=overwrite, invalid=invalid, on_result=on_result,
-                                   ray_address=ray_address)
+                                   runner=runner)
         except OutputFolderError as e:
             raise fail(f"--out {e}") from None
         except PipelineError as e:

@@ -36,7 +36,7 @@ from corpus.pipeline import (
     PipelineError,
     SessionResult,
     TranscribeConfig,
-    _run_one,
+    run_session,
     install_session,
     session_entry,
 )
@@ -114,8 +114,8 @@ def session_task(session: Session, config: TranscribeConfig, fingerprint: dict, 
             if video is not None:
                 video_file = work / "in" / f"video{session.video_path.suffix}"
                 video_file.write_bytes(video)
-        r = _run_one(session, str(work / "out"), config, fingerprint=fingerprint, audio_file=audio_file,
-                     video_file=video_file)
+        r = run_session(session, str(work / "out"), config, fingerprint=fingerprint, audio_file=audio_file,
+                        video_file=video_file)
         files: dict[str, bytes] = {}
         if r.status == "done":
             root = work / "out" / "sessions" / session.session_id
@@ -191,3 +191,24 @@ def run_on_ray(todo: list[Session], out: Path, config: TranscribeConfig,
         for ref in pending:
             ray.cancel(ref, force=True)
         raise
+
+
+class RaySessions:
+    """``run_pipeline(..., runner=RaySessions(address))``: the sessions to do as Ray tasks (a
+    :class:`corpus.pipeline.SessionRunner`). ``address``: ``"local"``, ``"auto"`` or ``HOST:PORT``."""
+
+    def __init__(self, address: str) -> None:
+        self.address = address
+        self._started = False
+
+    def open(self) -> None:
+        self._started = connect(self.address)
+
+    def run(self, todo: list[Session], out: Path, config: TranscribeConfig,
+            on_done: Callable[[SessionResult], None]) -> None:
+        run_on_ray(todo, out, config, on_done)
+
+    def close(self) -> None:
+        if self._started:  # a cluster we only joined stays up
+            disconnect()
+            self._started = False

@@ -52,7 +52,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Protocol
 
 import numpy as np
 
@@ -703,8 +703,9 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
     return SessionResult(session.session_id, "done", len(rows), audio_s, t_end - t0)
 
 
-def _run_one(session: Session, out_dir: str, config: TranscribeConfig, **read) -> SessionResult:
-    """Worker entry point: never raises for a bad session, so one cannot stop the pool."""
+def run_session(session: Session, out_dir: str, config: TranscribeConfig, **read) -> SessionResult:
+    """One session into ``out_dir`` (a worker's entry point, local or remote): never raises for a bad session,
+    so one cannot stop the batch."""
     t0 = time.perf_counter()
     tmp = _tmp_dir(Path(out_dir), session.session_id)
     try:
@@ -806,7 +807,7 @@ def _run_pool(todo: list[Session], out: Path, config: TranscribeConfig, on_done:
                              initializer=_worker_init, initargs=(os.getpid(),))
     try:
         with _sigint_ignored():
-            futs = {ex.submit(_run_one, s, str(out), config): s for s in todo}
+            futs = {ex.submit(run_session, s, str(out), config): s for s in todo}
         for f in as_completed(futs):
             try:
                 r = f.result()
@@ -829,15 +830,32 @@ def preflight(manifest: Manifest, out_dir: str | os.PathLike, config: Transcribe
     check_settings(out, scan_finished(out), manifest, config, overwrite)
 
 
+class SessionRunner(Protocol):
+    """Somewhere else to run the sessions to do (:class:`corpus.cluster.RaySessions`: Ray tasks).
+
+    Passed in by the caller, so the pipeline knows no backend: without one, sessions run here, in
+    ``config.workers`` processes."""
+
+    def open(self) -> None:
+        """Connect (a bad address fails here, before anything is written); raises :class:`PipelineError`."""
+
+    def run(self, todo: list[Session], out: Path, config: TranscribeConfig,
+            on_done: Callable[[SessionResult], None]) -> None:
+        """Run ``todo`` into ``out``; ``on_done`` gets every session's result, in finishing order."""
+
+    def close(self) -> None:
+        """Let go of what :meth:`open` took (called even when :meth:`run` raised)."""
+
+
 def run_pipeline(manifest: Manifest, out_dir: str | os.PathLike, config: TranscribeConfig, *,
                  overwrite: bool = False, invalid: list[tuple[str, str]] | None = None,
                  on_result: Callable[[SessionResult], None] | None = None,
-                 ray_address: str | None = None) -> list[SessionResult]:
+                 runner: SessionRunner | None = None) -> list[SessionResult]:
     """Process every session of ``manifest`` into ``out_dir``; returns one result per session.
 
     Finished sessions made from the same input and settings are skipped unless ``overwrite`` (see the module
-    docstring for what is refused); sessions run in ``config.workers`` processes, or as Ray tasks with
-    ``ray_address`` (``"local"``, ``"auto"``, ``HOST:PORT``; :mod:`corpus.cluster`); afterwards the dataset
+    docstring for what is refused); sessions run in ``config.workers`` processes, or on ``runner``
+    (``runner=RaySessions("local")``: Ray tasks, :mod:`corpus.cluster`); afterwards the dataset
     (HF + Parquet) is rebuilt from all finished sessions, including earlier runs'.
 
     Raises :class:`OutputFolderError` / :class:`SettingsConflict` before anything is written, and
@@ -874,28 +892,22 @@ def run_pipeline(manifest: Manifest, out_dir: str | os.PathLike, config: Transcr
                         problem = f"cannot read the input to check it against the finished session: {e}"
                     on_done(SessionResult(s.session_id, "failed", error=problem) if problem
                             else SessionResult(s.session_id, "skipped"))
-                ray_started = False
-                if todo and ray_address:
-                    from corpus.cluster import connect
-
-                    ray_started = connect(ray_address)  # a bad address fails here, before anything is written
+                remote = runner if todo else None
+                if remote is not None:
+                    remote.open()  # a bad address fails here, before anything is written
                     stop.reinstall()
                 try:
                     record.write(partial=True)
-                    if todo and ray_address:
-                        from corpus.cluster import run_on_ray
-
-                        run_on_ray(todo, out, config, on_done)
+                    if remote is not None:
+                        remote.run(todo, out, config, on_done)
                     elif todo and (config.workers == 1 or len(todo) == 1):
                         for s in todo:
-                            on_done(_run_one(s, str(out), config))
+                            on_done(run_session(s, str(out), config))
                     elif todo:
                         _run_pool(todo, out, config, on_done)
                 finally:
-                    if ray_started:
-                        from corpus.cluster import disconnect
-
-                        disconnect()
+                    if remote is not None:
+                        remote.close()
             except KeyboardInterrupt:
                 stop.signum = stop.signum or signal.SIGINT
             if stop.signum is not None:

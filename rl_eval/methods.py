@@ -11,15 +11,28 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Protocol
 
 import numpy as np
 
 from rl_eval.coach import CoachConfig
 
 if TYPE_CHECKING:  # pragma: no cover
+    from rl_eval.algos.dyna_ppo import RewardModelConfig
     from rl_eval.algos.ppo import PPOConfig
-    from rl_eval.config import ExperimentConfig
+
+
+class ComparisonSettings(Protocol):
+    """What a method reads from its comparison's settings; :class:`rl_eval.config.ExperimentConfig` is one.
+
+    Named here rather than imported: the config checks its method ids against this registry, so the
+    registry cannot depend on the config (one direction, no cycle)."""
+
+    ppo: PPOConfig
+    coach: CoachConfig
+    reward_model: RewardModelConfig
+    total_timesteps: int
+    override_bc_coef: float
 
 
 @dataclass
@@ -28,7 +41,7 @@ class TrainContext:
 
     env: Any
     """the env wrapped in :class:`~rl_eval.wrappers.InstructionWrapper` (the coach, if any, speaks through it)"""
-    cfg: ExperimentConfig
+    cfg: ComparisonSettings
     method: "Method"
     seed: int
     ppo: PPOConfig
@@ -79,7 +92,7 @@ class Method:
     def needs_classifier(self) -> bool:
         return self.channel in ("text", "voice")
 
-    def bc_coef(self, cfg: ExperimentConfig) -> float:
+    def bc_coef(self, cfg: ComparisonSettings) -> float:
         """The BC weight this method trains with: ExperimentConfig.override_bc_coef for BC methods, else 0."""
         return float(cfg.override_bc_coef) if self.bc else 0.0
 
@@ -89,12 +102,12 @@ class Method:
             return self
         return get_method(f"{self.family}_{channel}")
 
-    def ppo_config(self, cfg: ExperimentConfig, seed: int) -> PPOConfig:
+    def ppo_config(self, cfg: ComparisonSettings, seed: int) -> PPOConfig:
         """The PPO settings of one run: the config's, with the run's seed and budget and this method's BC."""
         return replace(cfg.ppo, seed=seed, total_timesteps=cfg.total_timesteps, override_bc_coef=self.bc_coef(cfg),
                        **dict(self.ppo_overrides))
 
-    def coach_config(self, cfg: ExperimentConfig, seed: int, root: Path) -> CoachConfig:
+    def coach_config(self, cfg: ComparisonSettings, seed: int, root: Path) -> CoachConfig:
         c = replace(cfg.coach, channel=self.channel, seed=seed, cache_dir=cfg.coach.cache_dir or str(Path(root) / "voice_cache"))
         return replace(c, **dict(self.coach_overrides)) if self.coach_overrides else c
 

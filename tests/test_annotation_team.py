@@ -7,6 +7,7 @@ from __future__ import annotations
 import re
 import socket
 import sqlite3
+from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
@@ -237,8 +238,9 @@ def test_single_user_mode_is_unchanged(dataset, tmp_path):
 # --- load: 10 annotators at once, then kill -9 ------------------------------------------------------------
 
 
-def test_team_load_short_run_keeps_every_acknowledged_label(tmp_path):
-    from annotation.bench import team_load
+def test_team_load_short_run_keeps_every_acknowledged_label(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_annotation import team_load  # benchmarks/bench_annotation.py
 
     res = team_load(tmp_path / "out", annotators=10, seconds=5, items=300, seed=1)
     w = res["writes"]

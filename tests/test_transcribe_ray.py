@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 ray = pytest.importorskip("ray")
 
-from corpus.cluster import FAULT_ENV, RAY_MAX_RETRIES  # noqa: E402
+from corpus.cluster import FAULT_ENV, RAY_MAX_RETRIES, RaySessions  # noqa: E402
 from corpus.pipeline import TranscribeConfig, run_pipeline  # noqa: E402
 from corpus.session import Manifest, write_manifest  # noqa: E402
 from corpus_helpers import TEXTS, make_session  # noqa: E402
@@ -85,7 +85,7 @@ def test_ray_gives_the_local_rows_byte_for_byte_and_survives_a_killed_worker(ray
     # the folder is the same resumable folder: a local re-run skips all three, a Ray re-run too
     again = run_pipeline(Manifest.load(manifest), out, TranscribeConfig(workers=1))
     assert [r.status for r in again] == ["skipped"] * 3
-    again = run_pipeline(Manifest.load(manifest), out, TranscribeConfig(), ray_address="local")
+    again = run_pipeline(Manifest.load(manifest), out, TranscribeConfig(), runner=RaySessions("local"))
     assert [r.status for r in again] == ["skipped"] * 3
 
 
@@ -93,7 +93,7 @@ def test_a_session_whose_every_attempt_dies_is_reported_not_lost(ray_local, mani
     (faults / "s0").write_text("99")  # every attempt dies
     out = tmp_path / "ds"
     try:
-        results = run_pipeline(Manifest.load(manifest), out, TranscribeConfig(), ray_address="local")
+        results = run_pipeline(Manifest.load(manifest), out, TranscribeConfig(), runner=RaySessions("local"))
     finally:
         left = int((faults / "s0").read_text())
         (faults / "s0").write_text("0")
@@ -104,5 +104,5 @@ def test_a_session_whose_every_attempt_dies_is_reported_not_lost(ray_local, mani
     assert [f["session_id"] for f in json.loads((out / "failures.json").read_text())] == ["s0"]
     assert not (out / "sessions" / "s0").exists()
     # and the next run does it (the fault is gone)
-    again = run_pipeline(Manifest.load(manifest), out, TranscribeConfig(), ray_address="local")
+    again = run_pipeline(Manifest.load(manifest), out, TranscribeConfig(), runner=RaySessions("local"))
     assert sorted((r.session_id, r.status) for r in again) == [("s0", "done"), ("s1", "skipped"), ("s2", "skipped")]
