@@ -546,28 +546,19 @@ def prepare_output(out: Path) -> None:
 
 @contextmanager
 def output_lock(out: Path) -> Iterator[None]:
-    """One writer per ``OUT`` at a time (``OUT/.transcribe.lock``, released by the OS even on kill -9)."""
+    """One writer per ``OUT`` at a time (``OUT/.transcribe.lock``, released by the OS even on kill -9; the
+    lock ``nli rl compare`` takes too: :func:`nli_taxonomy.outdir.folder_lock`)."""
+    from nli_taxonomy.outdir import FolderBusyError, folder_lock
+
+    lock = folder_lock(out, ".transcribe.lock", "nli transcribe")
     try:
-        import fcntl
-    except ImportError:  # not POSIX: no lock
-        yield
-        return
-    f = open(out / ".transcribe.lock", "a+", encoding="utf-8")
+        lock.__enter__()
+    except FolderBusyError as e:
+        raise OutputFolderError(str(e)) from None
     try:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            f.seek(0)
-            pid = f.read().strip()
-            raise OutputFolderError(f"{out}: another nli transcribe{f' (pid {pid})' if pid else ''} is writing this "
-                                    "folder; wait for it to end, or use another output folder") from None
-        f.seek(0)
-        f.truncate()
-        f.write(str(os.getpid()))
-        f.flush()
         yield
     finally:
-        f.close()
+        lock.__exit__(None, None, None)
 
 
 def clean_stale(out: Path) -> None:

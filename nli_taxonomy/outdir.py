@@ -6,13 +6,17 @@ someone else's folder -- a Hugging Face dataset, a model, a home directory -- wo
 their files. A folder is ours when it holds :data:`MARKER` (written when a command claims an empty
 or new folder) or, for folders written before the marker existed, one of :data:`LEGACY_SIGNATURES`.
 Anything else that is not empty is refused with :class:`ForeignOutputError` and nothing is touched.
+
+:func:`folder_lock` keeps a second process out of a folder one is writing (``nli transcribe``, ``nli rl compare``).
 """
 
 from __future__ import annotations
 
 import json
 import os
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 from nli_taxonomy.atomic import atomic_write_text
 
@@ -81,3 +85,35 @@ def claim_output(out: str | os.PathLike, command: str, option: str = "--out") ->
     except OSError as e:
         raise ForeignOutputError(f"{option} {p}: cannot create or write the folder: {e.strerror or e}") from None
     return p
+
+
+class FolderBusyError(ValueError):
+    """Another nli-coach process is writing the folder (it holds the folder's lock); nothing was changed."""
+
+
+@contextmanager
+def folder_lock(folder: str | os.PathLike, lock_name: str, command: str) -> Iterator[None]:
+    """One writer per output folder at a time: ``FOLDER/lock_name``, locked with ``flock`` (the OS releases
+    it even on kill -9, so a crashed run never blocks the next) and holding the writer's pid for the message.
+    Raises :class:`FolderBusyError` at once when another process holds it. Not POSIX: no lock."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield
+        return
+    f = open(Path(folder) / lock_name, "a+", encoding="utf-8")
+    try:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            pid = f.read().strip()
+            raise FolderBusyError(f"{folder}: another {command}{f' (pid {pid})' if pid else ''} is writing this "
+                                  "folder; wait for it to end, or use another output folder") from None
+        f.seek(0)
+        f.truncate()
+        f.write(str(os.getpid()))
+        f.flush()
+        yield
+    finally:
+        f.close()

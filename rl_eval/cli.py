@@ -95,7 +95,7 @@ def compare(
 
     from rl_eval.ablation import is_ablation
     from rl_eval.config import load_config
-    from nli_taxonomy.outdir import ForeignOutputError, claim_output
+    from nli_taxonomy.outdir import FolderBusyError, ForeignOutputError, claim_output
     from rl_eval.experiment import ConfigMismatch, run_experiment
     from rl_eval.methods import get_method
 
@@ -135,7 +135,7 @@ def compare(
     try:
         claim_output(out, "nli rl compare")
         results = run_experiment(cfg, out, workers=workers, ray_address=ray, overwrite=overwrite)
-    except (ConfigMismatch, ForeignOutputError) as e:
+    except (ConfigMismatch, ForeignOutputError, FolderBusyError) as e:
         raise fail(str(e)) from None
     failed = [r for r in results if "error" in r]
     from rl_eval.report import write_report
@@ -175,7 +175,7 @@ def _compare_ablation(config: str, out: Path, workers: int, ray: Optional[str], 
     import shlex
     import sys
 
-    from nli_taxonomy.outdir import ForeignOutputError, claim_output
+    from nli_taxonomy.outdir import FolderBusyError, ForeignOutputError, claim_output
     from rl_eval.ablation import load_ablation, run_ablation, write_ablation_report
     from rl_eval.experiment import ConfigMismatch
 
@@ -204,7 +204,7 @@ def _compare_ablation(config: str, out: Path, workers: int, ray: Optional[str], 
     try:
         claim_output(out, "nli rl compare")
         results = run_ablation(ab, out, workers=workers, ray_address=ray, overwrite=overwrite, command=command)
-    except (ConfigMismatch, ForeignOutputError) as e:
+    except (ConfigMismatch, ForeignOutputError, FolderBusyError) as e:
         raise fail(str(e)) from None
     report = write_ablation_report(ab, out, command=command)
     failed = [r for rs in results.values() for r in rs if "error" in r]

@@ -29,6 +29,7 @@ from typing import Any
 
 
 from nli_taxonomy.atomic import atomic_write_json, json_safe
+from nli_taxonomy.outdir import folder_lock
 from rl_eval.config import ExperimentConfig
 from rl_eval.methods import METHODS, TrainContext, get_method
 
@@ -365,6 +366,16 @@ def run_experiment(cfg: ExperimentConfig, root: str | Path, workers: int = 2, ra
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
+    with folder_lock(root, RUN_LOCK, "nli rl compare"):  # FolderBusyError: a second run on root would mix the two
+        return _run_experiment(cfg, root, workers, ray_address, progress, overwrite)
+
+
+RUN_LOCK = ".compare.lock"
+"""Held in a comparison folder while a run writes it (:func:`nli_taxonomy.outdir.folder_lock`)."""
+
+
+def _run_experiment(cfg: ExperimentConfig, root: Path, workers: int, ray_address: str | None, progress: bool,
+                    overwrite: bool) -> list[dict[str, Any]]:
     kept = check_folder(cfg, root, overwrite=overwrite)
     exp = cfg.to_dict()
     exp["methods"] = union(cfg.methods, [s.method for s in kept])
