@@ -76,17 +76,27 @@ def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, *,
     if wav_short and not allow_truncated:
         declared, present = wav_short
         raise AudioError(f"{p}: truncated WAV: the header declares {declared} bytes of samples but only {present} "
-                         "are in the file (pass allow_truncated=True to use what is there)")
+                         f"are in the file. {_truncated_remedy(p)}")
     audio = np.concatenate(chunks).astype(np.float32, copy=False) if chunks else np.zeros(0, np.float32)
     if audio.size == 0:
         raise AudioError(f"{p}: the audio stream decodes to 0 samples (empty recording)")
     got_s = audio.size / sample_rate
     if declared_s and declared_s > 1.0 and got_s < 0.9 * declared_s and not allow_truncated:
-        raise AudioError(f"{p}: truncated: the header declares {declared_s:.2f} s but only {got_s:.2f} s decode "
-                         "(pass allow_truncated=True to use what is there)")
+        raise AudioError(f"{p}: truncated: the header declares {declared_s:.2f} s but only {got_s:.2f} s decode. "
+                         f"{_truncated_remedy(p)}")
     if not np.all(np.isfinite(audio)):
         raise AudioError(f"{p}: audio contains NaN/inf samples")
     return np.clip(audio, -1.0, 1.0)
+
+
+def _truncated_remedy(p: Path) -> str:
+    """What a user can do about a truncated file: no ``nli`` flag takes a half file, so say how to make a whole one."""
+    import shlex
+
+    src, dst = shlex.quote(str(p)), shlex.quote(str(p.with_name(p.stem + "-fixed.wav")))
+    return (f"To use what is there, save a copy whose header matches it, e.g. `sox --ignore-length {src} {dst}` "
+            f"(or `ffmpeg -i {src} {dst}`), and give the copy instead; or record / export the file again. "
+            "(In Python: load_audio(path, allow_truncated=True).)")
 
 
 def _wav_truncation(p: Path) -> tuple[int, int] | None:
