@@ -164,11 +164,40 @@ class TranscribeConfig:
         all fields but :data:`SPEED_ONLY`, plus the command front end's decoding options when it is on."""
         d = {k: v for k, v in self.to_json().items() if k not in SPEED_ONLY}
         d["front_end"] = _front_end_key() if self.command_front_end else None
+        folder = self.model_folder()
+        if folder is not None:  # a retrained model in the same folder is another model: its bytes are the key
+            d["stt_model_sha256"] = folder_digest(folder)
         return d
+
+    def model_folder(self) -> Path | None:
+        """The local speech-to-text model folder this config reads (``None``: the bundled model or a model name)."""
+        ref = self.stt_model
+        if ref is None and self.stt_engine == "vosk":
+            ref = os.environ.get("NLI_VOSK_MODEL")
+        if not ref:
+            return None
+        p = Path(ref).expanduser()
+        return p.resolve() if p.is_dir() else None
 
 
 SPEED_ONLY = ("workers", "cpu_threads")
 """:class:`TranscribeConfig` fields that change how fast a session is done, not what it gives."""
+
+_DIGESTS: dict[tuple, str] = {}
+
+
+def folder_digest(folder: Path) -> str:
+    """sha256 over every file of ``folder`` (relative path and bytes, in path order). Cached by the files'
+    paths, sizes and mtimes, so the many calls of one run read a model folder once."""
+    files = sorted(p for p in folder.rglob("*") if p.is_file())
+    stats = tuple((str(p.relative_to(folder)), st.st_size, st.st_mtime_ns) for p in files for st in (p.stat(),))
+    key = (str(folder), stats)
+    if key not in _DIGESTS:
+        h = hashlib.sha256()
+        for p, (rel, size, _) in zip(files, stats):
+            h.update(f"{rel}\0{size}\0{sha256_file(p)}\n".encode())
+        _DIGESTS[key] = h.hexdigest()
+    return _DIGESTS[key]
 
 
 def _front_end_key() -> str:
@@ -437,6 +466,10 @@ def input_conflict(out: Path, info: dict, session: Session) -> str | None:
         if (a or {}).get("sha256") != (b or {}).get("sha256"):
             problems.append(f"its {role} is a different recording: {_describe(a)} when it was transcribed, "
                             f"{_describe(b)} now")
+    a, b = old_inputs.get("video"), inputs.get("video")
+    if a and b and a.get("sha256") == b.get("sha256") and a.get("path") != b.get("path"):
+        problems.append(f"its video is {b.get('path')} now, {a.get('path')} when it was transcribed (the rows "
+                        "name the video they were aligned to)")
     old_entry = fp.get("entry") or {}
     for k, v in session_entry(session).items():
         if k not in old_entry or old_entry[k] != v:
