@@ -1,34 +1,32 @@
-"""Keyboard shortcuts for the taxonomy's subtypes, generated from the taxonomy file.
+"""Keyboard shortcuts for the taxonomy's subtypes: the one keymap of :mod:`nli_taxonomy.keymap`.
 
-Keys are handed out in taxonomy order (digits first, then letters), so adding a subtype to the
-TOML gives it a key in the web app and the terminal mode with no code change. Letters the apps
-use for their own actions are never handed out.
+The taxonomy file's ``[keys]`` hands them out in file order, so adding a subtype to the TOML gives it
+a key in the web app, the terminal mode and ``nli live`` with no code change. The keys the apps use
+for their own actions (``[keys] commands``: skip, undo, ...) are never a label's.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+from nli_taxonomy.keymap import Keymap
 from nli_taxonomy.taxonomy import Taxonomy
-
-# Keys the apps keep for themselves: skip, undo, note, transcript, accept suggestion, quit/help (TUI).
-RESERVED_KEYS = {"s": "skip", "z": "undo", "n": "note", "t": "edit transcript", "a": "accept model suggestion", "?": "help"}
-_POOL = "1234567890qwertyuiopdfghjklxcvbm"
 
 
 def label_shortcuts(taxonomy: Taxonomy) -> dict[str, str]:
-    """``{subtype_id: key}`` in taxonomy order.
+    """``{subtype_id: key}`` in taxonomy order (``Keymap.of(taxonomy).labels``).
 
     >>> from nli_taxonomy import load_taxonomy
     >>> keys = label_shortcuts(load_taxonomy())
     >>> keys[load_taxonomy().label_names[0]]
     '1'
     """
-    pool = [k for k in _POOL if k not in RESERVED_KEYS]
-    names = taxonomy.label_names
-    if len(names) > len(pool):
-        raise ValueError(f"{taxonomy.source}: {len(names)} subtypes but only {len(pool)} shortcut keys; shorten the taxonomy")
-    return dict(zip(names, pool))
+    return dict(Keymap.of(taxonomy).labels)
+
+
+def command_keys(taxonomy: Taxonomy) -> dict[str, str]:
+    """``{key: action}`` the apps keep for themselves (the taxonomy's ``[keys] commands``)."""
+    return dict(Keymap.of(taxonomy).commands)
 
 
 def taxonomy_config(taxonomy: Taxonomy) -> dict[str, Any]:
@@ -58,7 +56,7 @@ def taxonomy_config(taxonomy: Taxonomy) -> dict[str, Any]:
             }
             for t in taxonomy.types
         ],
-        "reserved_keys": RESERVED_KEYS,
+        "reserved_keys": command_keys(taxonomy),
     }
 
 

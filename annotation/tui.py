@@ -1,6 +1,6 @@
 """Terminal mode (``nli annotate DATASET --tui``): text-only labeling in a plain prompt loop, for SSH.
 
-Same keys as the web app (generated from the taxonomy), same store, same validation. Each answer
+Same keys as the web app (the taxonomy's one keymap, :mod:`nli_taxonomy.keymap`), same store, same validation. Each answer
 is committed before the next prompt, so closing the terminal loses nothing.
 """
 
@@ -9,7 +9,8 @@ from __future__ import annotations
 from typing import Callable
 
 from annotation.session import AnnotationSession, ConflictError, Order
-from annotation.shortcuts import RESERVED_KEYS, label_shortcuts
+from annotation.shortcuts import command_keys, label_shortcuts
+from nli_taxonomy.keymap import Keymap
 from annotation.store import StoreError
 
 
@@ -18,9 +19,11 @@ def _legend(session: AnnotationSession) -> str:
     lines = ["Labels (type one or more keys or ids, e.g. '1 e' for an action plus Causal):"]
     for t in session.taxonomy.types:
         lines.append(f"  {t.name:<10} " + "  ".join(f"[{keys[s.id]}] {s.name}" for s in t.subtypes))
+    key = Keymap.of(session.taxonomy).command_key
     lines.append(
-        "Other: [a] accept model suggestion  [s] skip  [z] undo  [n TEXT] note  [t TEXT] fix transcript  "
-        "[Enter] next  [b] back  [?] help  [q] quit"
+        f"Other: [{key('accept model suggestion')}] accept model suggestion  [{key('skip')}] skip  [{key('undo')}] undo  "
+        f"[{key('note')} TEXT] note  [{key('edit transcript')} TEXT] fix transcript  "
+        f"[Enter] next  [{key('back')}] back  [{key('help')}] help  [{key('quit')}] quit"
     )
     return "\n".join(lines)
 
@@ -36,6 +39,8 @@ def run_tui(
     """Label until the queue is done or the user quits; returns the annotator's progress."""
     keys = label_shortcuts(session.taxonomy)
     by_key = {k: lab for lab, k in keys.items()}
+    commands = command_keys(session.taxonomy)
+    key = Keymap.of(session.taxonomy).command_key
     names = {s.id: s.name for s in session.taxonomy.subtypes}
     q = session.queue(annotator, order)
     ids = [r["item_id"] for r in q["items"]]
@@ -63,42 +68,42 @@ def run_tui(
         try:
             if answer == "":
                 pos += 1
-            elif answer in ("q", "quit", "exit"):
+            elif answer in (key("quit"), "quit", "exit"):
                 break
-            elif answer in ("?", "help"):
+            elif answer in (key("help"), "help"):
                 print_fn(_legend(session))
-            elif answer == "b":
+            elif answer == key("back"):
                 pos = max(0, pos - 1)
-            elif answer == "s":
+            elif answer == key("skip"):
                 session.skip(view["item_id"], annotator, source="tui")
                 pos += 1
-            elif answer == "z":
+            elif answer == key("undo"):
                 ev = session.undo(annotator, source="tui")
                 if ev is None:
                     print_fn("  nothing to undo")
                 else:
                     print_fn("  undone")
                     pos = ids.index(ev.item_id) if ev.item_id in ids else pos
-            elif answer == "a":
+            elif answer == key("accept model suggestion"):
                 if not (sug and sug["labels"]):
                     print_fn("  no model suggestion for this item")
                 else:
                     session.label(view["item_id"], annotator, sug["labels"], source="tui")
                     pos += 1
-            elif cmd == "n" and rest:
+            elif cmd == key("note") and rest:
                 labels = mine["labels"] if mine and mine["status"] == "labeled" else None
                 if labels:
                     session.label(view["item_id"], annotator, labels, note=rest, source="tui")
                 else:
                     session.skip(view["item_id"], annotator, note=rest, source="tui")
                 print_fn("  note saved")
-            elif cmd == "t" and rest:
+            elif cmd == key("edit transcript") and rest:
                 session.edit_transcript(view["item_id"], annotator, rest, base_version=view["transcript_version"], source="tui")
                 print_fn("  transcript saved (original kept)")
             else:
                 tokens = [x for x in answer.replace(",", " ").split() if x]
                 labels = [by_key.get(x, x) for x in tokens]
-                bad = [x for x in tokens if x in RESERVED_KEYS]
+                bad = [x for x in tokens if x in commands]
                 if bad:
                     raise ValueError(f"{bad[0]!r} is a command key, not a label; type '?' for help")
                 session.label(view["item_id"], annotator, labels, source="tui")

@@ -16,7 +16,7 @@ from typing import Any, Mapping
 
 DEFAULT_TAXONOMY_PATH = Path(__file__).with_name("taxonomy.toml")
 
-_TOP_KEYS = {"name", "version", "defaults", "types", "environments", "safety"}
+_TOP_KEYS = {"name", "version", "defaults", "types", "environments", "safety", "keys"}
 _TYPE_KEYS = {"id", "name", "description", "subtypes"}
 _SUBTYPE_KEYS = {"id", "name", "description", "examples", "implementation"}
 _IMPL_KEYS = {"steer", "throttle_delta", "brake", "duration_s", "reward"}
@@ -108,6 +108,16 @@ class InstructionType:
 
 
 @dataclass(frozen=True)
+class KeySettings:
+    """The file's ``[keys]`` table (:mod:`nli_taxonomy.keymap` turns it into the one keymap of every app)."""
+
+    labels: str
+    """the keys handed to the subtypes, one each, in file order"""
+    commands: Mapping[str, str]
+    """``{key: action}``: the apps' own keys (skip, undo, help...), never handed to a subtype"""
+
+
+@dataclass(frozen=True)
 class Taxonomy:
     """The loaded taxonomy. ``label_names`` is the classifier's label order (file order)."""
 
@@ -119,6 +129,8 @@ class Taxonomy:
     source: str = str(DEFAULT_TAXONOMY_PATH)
     safety: Mapping[str, SafetyRule] = field(default_factory=dict)
     """Per-subtype :class:`SafetyRule` (the file's ``[safety]`` table); a subtype without one has none."""
+    keys: KeySettings = field(default_factory=lambda: KeySettings("", {}))
+    """the file's ``[keys]`` (a file without one uses the shipped file's)"""
 
     # --- queries -------------------------------------------------------------------------------
     @property
@@ -278,12 +290,41 @@ def parse_taxonomy(data: Mapping[str, Any], source: str = "<taxonomy>") -> Taxon
         types.append(InstructionType(tid, _require(rt, "name", str, where), rt.get("description", ""), tuple(subs)))
     envs = data.get("environments", {})
     tax = Taxonomy(name, version, tuple(types), default_duration, envs, source,
-                   _parse_safety(data.get("safety", {}), seen, source))
+                   _parse_safety(data.get("safety", {}), seen, source),
+                   _parse_keys(data["keys"] if "keys" in data else _shipped_keys(), len(seen), source))
     for profile, over in envs.items():  # validate profiles eagerly, so a typo fails at load time
         if not isinstance(over, dict):
             raise TaxonomyError(f"{source}: environments.{profile}: expected a table")
         tax.with_overrides(over)
     return tax
+
+
+@lru_cache(maxsize=1)
+def _shipped_keys() -> dict[str, Any]:
+    """The shipped file's ``[keys]`` table: the keys of a taxonomy file that has none."""
+    return tomllib.loads(DEFAULT_TAXONOMY_PATH.read_text(encoding="utf-8"))["keys"]
+
+
+def _parse_keys(raw: Any, n_subtypes: int, source: str) -> KeySettings:
+    """``[keys]``: single lowercase keys (the web app lower-cases what is typed), none listed twice, none both a
+    label key and a command key, and enough label keys for every subtype."""
+    where = f"{source}: keys"
+    if not isinstance(raw, dict) or set(raw) != {"labels", "commands"}:
+        raise TaxonomyError(f"{where}: expected a table with 'labels' (a string of keys) and 'commands' "
+                            "(a table of key = action)")
+    labels, commands = raw["labels"], raw["commands"]
+    if not isinstance(labels, str) or not isinstance(commands, dict) or not all(
+            isinstance(v, str) for v in commands.values()):
+        raise TaxonomyError(f"{where}: labels must be a string, commands a table of key = action")
+    for k in [*labels, *commands]:
+        if len(k) != 1 or k != k.lower() or k.isspace():
+            raise TaxonomyError(f"{where}: {k!r} is not one lowercase key")
+    twice = sorted({k for k in labels if labels.count(k) > 1} | (set(labels) & set(commands)))
+    if twice:
+        raise TaxonomyError(f"{where}: key(s) {twice} taken twice (a key is one label or one command)")
+    if len(labels) < n_subtypes:
+        raise TaxonomyError(f"{where}: {n_subtypes} subtypes but only {len(labels)} label keys")
+    return KeySettings(labels, dict(commands))
 
 
 def _parse_safety(raw: Any, ids: set[str], source: str) -> dict[str, SafetyRule]:

@@ -264,7 +264,7 @@ def test_the_ui_offers_exactly_the_taxonomys_labels_and_shortcuts(dataset, tmp_p
     own actions are the reserved ones and never shadow a label key."""
     import re
 
-    from annotation.shortcuts import RESERVED_KEYS
+    from annotation.shortcuts import command_keys
 
     c, _ = _client(dataset, tmp_path)
     tax = load_taxonomy()
@@ -287,6 +287,6 @@ def test_the_ui_offers_exactly_the_taxonomys_labels_and_shortcuts(dataset, tmp_p
     assert all(len(k) == 1 and k == k.lower() and k != " " for k in keys.values())
     on_key = js[js.index("function onKey("):js.index("// ---------------------------------------------------------------- adjudication")]
     assert "const k = ev.key.toLowerCase();" in on_key and "S.keyToLabel[k]" in on_key
-    own = set(re.findall(r'case "(.)":', on_key)) - {" "}
-    assert own == set(RESERVED_KEYS) - {"?"}, own  # '?' is the terminal mode's help
-    assert not own & set(keys.values()), "a label key shadows one of the page's own keys"
+    own = set(re.findall(r'case "([a-z ]{2,})":', on_key))  # the page's own keys, by action ([keys] commands)
+    assert own == set(command_keys(tax).values()) - {"back", "help", "quit"}, own  # those are the terminal mode's
+    assert not set(command_keys(tax)) & set(keys.values()), "a label key shadows one of the page's own keys"

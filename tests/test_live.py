@@ -17,6 +17,7 @@ from corpus.speech.audio import SAMPLE_RATE
 from corpus.speech.stt import Segment
 from nli_taxonomy import load_taxonomy
 from nli_taxonomy.instruction import Instruction, command_for
+from nli_taxonomy.keymap import Keymap
 from rl_eval.coach_step import CoachStep
 from rl_eval.commands import InstructionQueue, TimedInstruction
 from corpus.speech.endpointing import FRAME_S, EndpointerOptions, StreamingEndpointer
@@ -358,7 +359,8 @@ def test_keymap_covers_every_actionable_subtype_with_distinct_keys():
     keys = keymap(tax)
     assert sorted(keys.values()) == sorted(tax.actionable_ids())
     assert len(set(keys)) == len(keys) and all(len(k) == 1 for k in keys)
-    assert keys["l"] == "turn_left" and keys["r"] == "turn_right"
+    labels = Keymap.of(tax).labels  # the annotation app's keys too: one keymap
+    assert keys[labels["turn_left"]] == "turn_left" and keys[labels["turn_right"]] == "turn_right"
 
 
 def test_keyboard_shortcuts_send_the_taxonomy_command():

@@ -217,7 +217,7 @@ function renderItem(item, fresh) {
     sug.className = "suggestion has";
     sug.innerHTML = `Model suggests <b>${escapeHtml(names)}</b>` +
       (c == null ? "" : ` <span class="conf" title="classifier confidence">${Math.round(100 * c)}%</span>`) +
-      ` <button id="accept" class="btn small">accept <kbd>a</kbd></button>`;
+      ` <button id="accept" class="btn small">accept <kbd>${commandKey("accept model suggestion")}</kbd></button>`;
     $("accept").onclick = acceptSuggestion;
   } else if (item.suggestion) {
     sug.className = "suggestion";
@@ -375,6 +375,11 @@ async function playAudio(fromStart) {
 }
 
 // ---------------------------------------------------------------- keyboard
+function commandKey(action) {  // the taxonomy's [keys] commands, as /api/config serves them
+  const keys = S.config.taxonomy.reserved_keys;
+  return Object.keys(keys).find((k) => keys[k] === action) || "";
+}
+
 function onKey(ev) {
   const tag = (ev.target.tagName || "").toLowerCase();
   if (tag === "textarea" || tag === "input" || tag === "select") {
@@ -390,14 +395,17 @@ function onKey(ev) {
   const k = ev.key.toLowerCase();
   if (S.keyToLabel[k]) { ev.preventDefault(); toggleLabel(S.keyToLabel[k]); return; }
   switch (ev.key) {
-    case " ": ev.preventDefault(); playAudio(false); break;
-    case "Enter": case "ArrowRight": ev.preventDefault(); move(1); break;
-    case "ArrowLeft": ev.preventDefault(); move(-1); break;
-    case "s": skipItem(); break;
-    case "z": undo(); break;
-    case "a": acceptSuggestion(); break;
-    case "n": ev.preventDefault(); $("note").focus(); break;
-    case "t": ev.preventDefault(); $("transcript").focus(); break;
+    case " ": ev.preventDefault(); playAudio(false); return;
+    case "Enter": case "ArrowRight": ev.preventDefault(); move(1); return;
+    case "ArrowLeft": ev.preventDefault(); move(-1); return;
+  }
+  // the page's own keys come from the taxonomy's [keys] commands (/api/config), like the label keys
+  switch (S.config.taxonomy.reserved_keys[k]) {
+    case "skip": skipItem(); break;
+    case "undo": undo(); break;
+    case "accept model suggestion": acceptSuggestion(); break;
+    case "note": ev.preventDefault(); $("note").focus(); break;
+    case "edit transcript": ev.preventDefault(); $("transcript").focus(); break;
   }
 }
 
@@ -465,6 +473,7 @@ async function main() {
   const sess = await api("/api/session");
   if (sess.team) await startTeam(sess);
   S.config = await api("/api/config");
+  for (const el of document.querySelectorAll("kbd[data-command]")) el.textContent = commandKey(el.dataset.command);
   $("dataset-name").textContent = S.config.dataset;
   $("dataset-name").title = `${S.config.n_items} utterances`;
   const sel = $("order");

@@ -25,6 +25,7 @@ import numpy as np
 
 from nli_taxonomy.heard import Heard
 from nli_taxonomy.instruction import Instruction, command_for
+from nli_taxonomy.keymap import Keymap
 from rl_eval.commands import InstructionQueue, TimedInstruction
 from corpus.speech.endpointing import EndpointerOptions, StreamingEndpointer, Utterance
 from rl_eval.live.latency import stage_ms
@@ -353,24 +354,17 @@ class LiveListener:
 
 # --------------------------------------------------------------------------- keyboard fallback
 def keymap(taxonomy) -> dict[str, str]:
-    """One key per actionable subtype, generated from the taxonomy (file order): the first letter of
-    the last word of its name not taken yet ("Turn Left" -> l), then of the other words, then any
-    letter of the name, else a digit. ``{key: subtype_id}``."""
-    keys: dict[str, str] = {}
-    digits = iter("1234567890")
-    for sid in taxonomy.actionable_ids():
-        name = taxonomy.subtype(sid).name.lower()
-        cand = [w[0] for w in reversed(name.split()) if w] + [c for c in name if c.isalpha()]
-        key = next((c for c in cand if c not in keys), None) or next(digits)
-        keys[key] = sid
-    return keys
+    """``{key: subtype_id}`` for the actionable subtypes: the taxonomy's one keymap
+    (:class:`nli_taxonomy.keymap.Keymap`), so a key sends what it labels in the annotation app."""
+    actionable = set(taxonomy.actionable_ids())
+    return {k: sid for k, sid in Keymap.of(taxonomy).subtype_of().items() if sid in actionable}
 
 
 class KeyboardShortcuts:
     """Fallback source: type a key (then Enter) to send that subtype's command.
 
     Reads lines from ``stream`` (default stdin) in a daemon thread; every known key in a line is one
-    instruction, stamped as applied-on-arrival (no speech stages). ``?`` prints the keys.
+    instruction, stamped as applied-on-arrival (no speech stages). The help key (``?``) prints the keys.
     """
 
     def __init__(self, taxonomy, queue: InstructionQueue, *, stream: TextIO | None = None,
@@ -379,6 +373,7 @@ class KeyboardShortcuts:
         self.queue = queue
         self.stream = stream if stream is not None else sys.stdin
         self.keys = keymap(taxonomy)
+        self.help_key = Keymap.of(taxonomy).command_key("help")
         self.live_log = live_log
         self.sent: list[TimedInstruction] = []
         self._thread: threading.Thread | None = None
@@ -409,6 +404,6 @@ class KeyboardShortcuts:
     def _run(self) -> None:
         for line in self.stream:
             for ch in line.strip().lower():
-                if ch == "?" and self.live_log:
+                if ch == self.help_key and self.live_log:
                     self.live_log.note(self.help())
                 self.press(ch)
