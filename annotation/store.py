@@ -10,6 +10,7 @@ each other, and an undo is itself an event that names the event it cancels.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import threading
 import uuid
@@ -145,6 +146,25 @@ def _loads_labels(s: str | None) -> tuple[str, ...] | None:
     return None if s is None else tuple(json.loads(s))
 
 
+def private_db_files(path: str | os.PathLike) -> None:
+    """Make the database at ``path`` and its ``-wal`` / ``-shm`` / ``-journal`` files mode 0600: they hold every
+    label, note and transcript and the annotators' token hashes. A new database is created 0600 (never readable
+    by others, not even for a moment); a file this user cannot chmod is left as it is."""
+    p = os.fspath(path)
+    try:
+        os.close(os.open(p, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
+    except FileExistsError:
+        pass
+    except OSError:  # a folder, no permission: the open that follows names the problem
+        return
+    for f in (p, p + "-wal", p + "-shm", p + "-journal"):
+        try:
+            if os.path.isfile(f) and (os.stat(f).st_mode & 0o077):
+                os.chmod(f, 0o600)
+        except OSError:
+            pass
+
+
 class AnnotationStore:
     """The event log of one dataset's annotations.
 
@@ -181,6 +201,8 @@ class AnnotationStore:
                              "or a new path") from None
 
     def _open(self, dataset: str | None) -> None:
+        if self.path != ":memory:":
+            private_db_files(self.path)
         self._conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
         self._conn.row_factory = sqlite3.Row
         with self._lock:
@@ -188,6 +210,7 @@ class AnnotationStore:
                 mode = self._conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
                 if str(mode).lower() != "wal":
                     raise StoreError(f"{self.path}: could not switch SQLite to WAL mode (got {mode!r})")
+                private_db_files(self.path)  # the -wal / -shm files SQLite just made
             self._conn.execute("PRAGMA synchronous=FULL")  # a committed click survives power loss too
             self._conn.execute("PRAGMA busy_timeout=30000")
             self._conn.execute("PRAGMA foreign_keys=ON")

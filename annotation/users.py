@@ -27,7 +27,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from annotation.store import StoreError, check_annotator
+from annotation.store import StoreError, check_annotator, private_db_files
 
 CSRF_HEADER = "X-CSRF-Token"
 _TOKEN_RE = re.compile(r"^nli_([0-9a-f]{12})_([A-Za-z0-9_-]{40,100})$")
@@ -63,9 +63,11 @@ class UserStore:
         self._lock = threading.Lock()
         try:
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+            private_db_files(self.path)  # the token hashes: 0600, as the event log
             self._conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
             self._conn.execute("PRAGMA busy_timeout=30000")
             self._conn.executescript(_SCHEMA)
+            private_db_files(self.path)
         except (OSError, sqlite3.DatabaseError) as e:
             raise UserError(f"annotation database {self.path}: cannot keep annotator tokens there ({e})") from None
 

@@ -89,3 +89,29 @@ def test_every_id_the_app_accepts_is_reachable(tmp_path):
     for i in ids:
         r = c.get(f"/api/items/{quote(i, safe='')}", params={"annotator": "ana"})
         assert r.status_code == 200 and r.json()["item_id"] == i, (i, r.status_code, r.text[:200])
+
+
+# --------------------------------------------------------------------------- 4 (part). the database is private
+def test_database_wal_and_token_store_are_0600(tmp_path):
+    import os
+    import stat
+
+    from annotation.users import UserStore
+
+    old = os.umask(0o022)  # a usual umask: new files would be 0644
+    try:
+        db = tmp_path / "ann" / "annotations.sqlite"
+        st = AnnotationStore(db)
+        st.record("u1", "ana", "label", labels=["stop"])
+        users = UserStore(db)
+        users.add("ana")
+        for f in (db, db.with_name(db.name + "-wal"), db.with_name(db.name + "-shm")):
+            assert f.exists(), f
+            assert stat.S_IMODE(f.stat().st_mode) == 0o600, (f, oct(f.stat().st_mode))
+        st.close()
+        users.close()
+        os.chmod(db, 0o644)  # a database made by an older version is tightened when it is opened
+        AnnotationStore(db).close()
+        assert stat.S_IMODE(db.stat().st_mode) == 0o600
+    finally:
+        os.umask(old)
