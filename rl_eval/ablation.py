@@ -9,7 +9,7 @@ compare``). An arm that runs only the ``treatment`` method is measured against t
 the arm it names in ``compare_to``: changing the coach does not change an uncoached baseline.
 
 The report (``OUT/REPORT.md``, ``OUT/ablation_summary.json``) gives, per arm, the treatment's and the
-baseline's lap completion with their 95% t-intervals, the ratio of the means with a 95% percentile
+baseline's lap completion with their 95% percentile bootstrap intervals (:func:`rl_eval.metrics.mean_ci`), the ratio of the means with a 95% percentile
 bootstrap interval over seeds, and PPO's diagnostics of the coach's actions (override advantage and the
 log pi(a_h) gain per update), then says which arms, if any, separate from the baseline and whose ratio
 interval holds the paper's figure.
@@ -285,7 +285,7 @@ def write_ablation_report(ab: Ablation, root: str | Path, command: str | None = 
         md += ["```bash", command, "```", ""]
     md += [f"Which factor, if any, recovers the paper's {ab.target_ratio:g}x lap-completion gain of {tl} over {bl}? "
            "Each arm is the shared settings with its own changes, run as a comparison in its own folder (its "
-           f"REPORT.md has the full tables and curves). Lap completion: mean [95% t-interval] over seeds; the ratio "
+           f"REPORT.md has the full tables and curves). Lap completion: mean [95% percentile bootstrap interval] over seeds; the ratio "
            "of the means has a 95% percentile bootstrap interval (10,000 resamples of the seeds). Override "
            "advantage: the mean GAE advantage of the coach's overridden steps in rollout standard deviations; "
            "log pi(a_h) gain: how far one update moved the policy towards the coach's actions (both averaged over "
@@ -295,11 +295,11 @@ def write_ablation_report(ab: Ablation, root: str | Path, command: str | None = 
            "| log pi(a_h) gain | below floor % | overridden % | seeds |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in s["arms"].items():
         ratio = "–" if not np.isfinite(r["ratio"]) else f"{r['ratio']:.2f}x [{r['ratio_lo']:.2f}, {r['ratio_hi']:.2f}]"
-        md.append(f"| {name} | {_changes(r['changes'])} | {_fmt(r['treatment_lap_pct'], pct=True)} "
-                  f"| {_fmt(r['baseline_lap_pct'], pct=True)} ({r['compare_to']}) | {ratio} "
+        md.append(f"| {name} | {_changes(r['changes'])} | {_fmt(r['treatment_lap_pct'])} "
+                  f"| {_fmt(r['baseline_lap_pct'])} ({r['compare_to']}) | {ratio} "
                   f"| {'yes' if r['separate'] else 'no'} | {_fmt(r['override_advantage'], 3)} "
-                  f"| {_fmt(r['override_logp_gain'], 3)} | {_fmt(r['override_floor_pct'], 0, pct=True)} "
-                  f"| {_fmt(r['overridden_pct'], 1, pct=True)} "
+                  f"| {_fmt(r['override_logp_gain'], 3)} | {_fmt(r['override_floor_pct'], 0)} "
+                  f"| {_fmt(r['overridden_pct'], 1)} "
                   f"| {len(r['treatment_seeds'])} / {len(r['baseline_seeds'])} |")
     md += ["", "Separate: the treatment's lap-completion interval lies above the baseline's. Seeds: treatment / baseline.", ""]
     safety = {n: r for n, r in s["arms"].items() if "as_safe" in r}
@@ -309,8 +309,8 @@ def write_ablation_report(ab: Ablation, root: str | Path, command: str | None = 
                "", f"| arm | {tl} collision-free % | {bl} collision-free % | {tl} collisions /1k test | {bl} collisions "
                f"/1k test | {tl} /1k training | {bl} /1k training | faster and as safe |", "|---|---|---|---|---|---|---|---|"]
         for name, r in safety.items():
-            md.append(f"| {name} | {_fmt(r['treatment_collision_free_pct'], 0, pct=True)} "
-                      f"| {_fmt(r['baseline_collision_free_pct'], 0, pct=True)} | {_fmt(r['treatment_collisions_per_1k_steps'], 2)} "
+            md.append(f"| {name} | {_fmt(r['treatment_collision_free_pct'], 0)} "
+                      f"| {_fmt(r['baseline_collision_free_pct'], 0)} | {_fmt(r['treatment_collisions_per_1k_steps'], 2)} "
                       f"| {_fmt(r['baseline_collisions_per_1k_steps'], 2)} | {_fmt(r['treatment_train_collisions_per_1k_steps'], 2)} "
                       f"| {_fmt(r['baseline_train_collisions_per_1k_steps'], 2)} "
                       f"| {'yes' if r['separate'] and r['as_safe'] else 'no'} |")

@@ -9,7 +9,7 @@ Safety next to them in every table: collisions per 1,000 env steps, in test and 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -98,15 +98,33 @@ def t975(df: int) -> float:
     return _T975[keys[-1]] if df <= 30 else 1.96
 
 
+METRIC_RANGES: dict[str, tuple[float, float]] = {
+    "success_rate": (0.0, 100.0), "lap_completion_pct": (0.0, 100.0), "collision_free_pct": (0.0, 100.0),
+    "overridden_share": (0.0, 1.0), "channel_accuracy": (0.0, 1.0),
+    "avg_deviation_m": (0.0, math.inf), "instructions_spoken": (0.0, math.inf), "env_steps_per_s": (0.0, math.inf),
+    "steps_to_target": (0.0, math.inf), "collisions_per_1k_steps": (0.0, math.inf),
+    "train_collisions_per_1k_steps": (0.0, math.inf),
+}
+"""the values a metric can take (unlisted: any real number); no interval leaves them"""
+
+N_BOOT = 10_000
+"""bootstrap resamples of the seeds behind every interval (seeded: the same values give the same interval)"""
+
+
 @dataclass
 class MeanCI:
-    """Mean across seeds with a two-sided 95% t-interval."""
+    """Mean across seeds with a two-sided 95% percentile-bootstrap interval.
+
+    A percentile interval is made of resampled means, so it never leaves the range of the values, nor
+    therefore the metric's (a t-interval gave lap completion 94.4 [86.2, 102.6] on fresh seeds). ``values``
+    (the seeds' values) lets disjoint seed sets be pooled exactly (:func:`rl_eval.report.pool_stats`)."""
 
     mean: float
     lo: float
     hi: float
     n: int
     std: float
+    values: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -114,12 +132,23 @@ class MeanCI:
     def fmt(self, digits: int = 1) -> str:
         if self.n < 2 or math.isnan(self.lo):
             return f"{self.mean:.{digits}f}"
-        return f"{self.mean:.{digits}f} ± {(self.hi - self.mean):.{digits}f}"
+        return f"{self.mean:.{digits}f} [{self.lo:.{digits}f}, {self.hi:.{digits}f}]"
+
+
+def bootstrap_ci(x: np.ndarray, n_boot: int = N_BOOT, seed: int = 0) -> tuple[float, float]:
+    """The 2.5 and 97.5 percentiles of the mean of ``x`` resampled with replacement ``n_boot`` times."""
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(len(x), size=(n_boot, len(x)))].mean(1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
 
 
 def mean_ci(values) -> MeanCI:
-    """>>> mean_ci([1.0, 2.0, 3.0]).mean
-    2.0
+    """The mean of ``values`` (None and NaN left out) with its bootstrap interval.
+
+    >>> ci = mean_ci([1.0, 2.0, 3.0])
+    >>> ci.mean, 1.0 <= ci.lo <= ci.hi <= 3.0
+    (2.0, True)
     """
     x = np.asarray([v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))], dtype=np.float64)
     n = len(x)
@@ -127,10 +156,9 @@ def mean_ci(values) -> MeanCI:
         return MeanCI(float("nan"), float("nan"), float("nan"), 0, float("nan"))
     m = float(x.mean())
     if n < 2:
-        return MeanCI(m, float("nan"), float("nan"), n, float("nan"))
-    sd = float(x.std(ddof=1))
-    h = t975(n - 1) * sd / math.sqrt(n)
-    return MeanCI(m, m - h, m + h, n, sd)
+        return MeanCI(m, float("nan"), float("nan"), n, float("nan"), x.tolist())
+    lo, hi = bootstrap_ci(x)
+    return MeanCI(m, min(lo, m), max(hi, m), n, float(x.std(ddof=1)), x.tolist())
 
 
 def steps_to_target(curve: list[dict], key: str, target: float) -> int | None:

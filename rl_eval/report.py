@@ -15,7 +15,7 @@ import numpy as np
 from nli_taxonomy.atomic import atomic_path, atomic_write_bytes, atomic_write_json, atomic_write_text
 from rl_eval.experiment import collect_results, config_diff, union, with_new_defaults
 from rl_eval.methods import METHOD_LABELS
-from rl_eval.metrics import mean_ci
+from rl_eval.metrics import METRIC_RANGES, mean_ci
 
 
 def _label(m: str) -> str:
@@ -58,14 +58,13 @@ _NONE = {"n": 0, "mean": None, "lo": None, "hi": None}
 """a metric that older result folders (pooled from summary.json) do not have"""
 
 
-def _fmt(d: dict, digits: int = 1, pct: bool = False) -> str:
-    """``mean [lo, hi]``; ``pct`` clips the interval to [0, 100] (a t-interval knows no bounds)."""
+def _fmt(d: dict, digits: int = 1) -> str:
+    """``mean [lo, hi]`` (the interval is bounded where it is made: :class:`rl_eval.metrics.MeanCI`)."""
     if d["n"] == 0 or d["mean"] is None or np.isnan(d["mean"]):
         return "–"
     if d["n"] < 2 or np.isnan(d["lo"]):
         return f"{d['mean']:.{digits}f}"
-    lo, hi = (max(d["lo"], 0.0), min(d["hi"], 100.0)) if pct else (d["lo"], d["hi"])
-    return f"{d['mean']:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+    return f"{d['mean']:.{digits}f} [{d['lo']:.{digits}f}, {d['hi']:.{digits}f}]"
 
 
 def results_table(agg, success_task: str, lap_task: str, title: str) -> str:
@@ -81,14 +80,14 @@ def results_table(agg, success_task: str, lap_task: str, title: str) -> str:
     for m in methods:
         s = agg.get(success_task, {}).get(m)
         l = agg.get(lap_task, {}).get(m)
-        row = [_label(m), _fmt(s["success_rate"], 0, pct=True) if s else "–"]
+        row = [_label(m), _fmt(s["success_rate"], 0) if s else "–"]
         if l:
             ov = dict(l["overridden_share"])
             for k in ("mean", "lo", "hi"):
                 ov[k] = ov[k] * 100 if ov[k] is not None else None
-            row += [_fmt(l["lap_completion_pct"], pct=True), _fmt(l["cumulative_reward"]), _fmt(l["avg_deviation_m"], 2),
+            row += [_fmt(l["lap_completion_pct"]), _fmt(l["cumulative_reward"]), _fmt(l["avg_deviation_m"], 2),
                     _fmt(l.get("collisions_per_1k_steps", _NONE), 2), _fmt(l.get("train_collisions_per_1k_steps", _NONE), 2),
-                    _fmt(l["instructions_spoken"], 0), _fmt(ov, 1, pct=True), str(len(l["seeds"]))]
+                    _fmt(l["instructions_spoken"], 0), _fmt(ov, 1), str(len(l["seeds"]))]
         else:
             row += ["–"] * 8
         lines.append("| " + " | ".join(row) + " |")
@@ -233,11 +232,11 @@ def budget_table(results, task: str = "full_lap", base: str = "dyna_ppo", key: s
              "**bold** ratio = the intervals do not overlap):", "", head, "|" + "---|" * (1 + 2 * len(others) + 1)]
     for st in steps:
         b = mean_ci([c[st] for c in curves[base].values()])
-        cells = [_fmt(b.to_dict(), pct=True)]
+        cells = [_fmt(b.to_dict())]
         ratios = []
         for m in others:
             x = mean_ci([c[st] for c in curves[m].values()])
-            cells.append(_fmt(x.to_dict(), pct=True))
+            cells.append(_fmt(x.to_dict()))
             sep = not (np.isnan(x.lo) or np.isnan(b.hi)) and x.lo > b.hi
             r = x.mean / b.mean if b.mean else float("inf")
             ratios.append(f"**{r:.2f}x**" if sep else f"{r:.2f}x")
@@ -362,17 +361,21 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
 # ------------------------------------------------------------------------------------------------
 # Pooling finished comparisons (e.g. two seed sets of the same preset) into one table
 # ------------------------------------------------------------------------------------------------
-def pool_stats(parts: list[dict[str, Any]]) -> dict[str, Any]:
-    """Combine ``{mean, std, n}`` summaries of disjoint samples into the summary of their union.
+def pool_stats(parts: list[dict[str, Any]], bounds: tuple[float, float] = (-math.inf, math.inf)) -> dict[str, Any]:
+    """Combine ``{mean, std, n[, values]}`` summaries of disjoint samples into the summary of their union.
 
-    Exactly what :func:`rl_eval.metrics.mean_ci` gives on the concatenated values (mean, sample standard
-    deviation, two-sided 95% t-interval): the pooled sum of squares is
-    ``sum((n_i - 1) s_i^2 + n_i (m_i - m)^2)``.
+    When every part keeps its seeds' ``values`` (summaries written since issue 22): exactly
+    :func:`rl_eval.metrics.mean_ci` on the concatenated values, bootstrap interval included. Older summaries
+    kept only mean, std and n: the pooled mean and sample standard deviation (pooled sum of squares
+    ``sum((n_i - 1) s_i^2 + n_i (m_i - m)^2)``) with a t-interval cut to ``bounds``, the metric's range
+    (:data:`rl_eval.metrics.METRIC_RANGES`), so no interval leaves it either way.
     """
-    from rl_eval.metrics import t975
+    from rl_eval.metrics import mean_ci, t975
 
     nan = float("nan")
     ps = [p for p in parts if p and (p.get("n") or 0) > 0 and p.get("mean") is not None and math.isfinite(p["mean"])]
+    if ps and all(len(p.get("values") or []) == p["n"] for p in ps):
+        return mean_ci([v for p in ps for v in p["values"]]).to_dict()
     n = sum(int(p["n"]) for p in ps)
     if n == 0:
         return {"mean": nan, "lo": nan, "hi": nan, "n": 0, "std": nan}
@@ -386,7 +389,7 @@ def pool_stats(parts: list[dict[str, Any]]) -> dict[str, Any]:
         ss += within + p["n"] * (p["mean"] - m) ** 2
     sd = math.sqrt(ss / (n - 1))
     h = t975(n - 1) * sd / math.sqrt(n)
-    return {"mean": m, "lo": m - h, "hi": m + h, "n": n, "std": sd}
+    return {"mean": m, "lo": max(m - h, bounds[0]), "hi": min(m + h, bounds[1]), "n": n, "std": sd}
 
 
 def _nan_for_none(o: Any) -> Any:
@@ -455,7 +458,8 @@ def pool_folders(roots: list[str | Path]) -> dict[str, Any]:
                     raise ValueError(f"{t}/{m}: seed {s} is in both {seen[s]} and {r}; pooled seeds must be disjoint")
                 seen[s] = r
         metrics = sorted({k for _, a in parts for k, v in a.items() if isinstance(v, dict)})
-        cell: dict[str, Any] = {k: pool_stats([a.get(k) for _, a in parts]) for k in metrics}
+        cell: dict[str, Any] = {k: pool_stats([a.get(k) for _, a in parts], METRIC_RANGES.get(k, (-math.inf, math.inf)))
+                                for k in metrics}
         cell["seeds"] = sorted(seen)
         cell["steps_to_target_reached"] = sum(int(a.get("steps_to_target_reached") or 0) for _, a in parts)
         pooled.setdefault(t, {})[m] = cell
@@ -484,10 +488,11 @@ def write_pooled_report(roots: list[str | Path], out: str | Path, command: str |
     md = [f"# Pooled RL comparison: {len(seeds)} seeds from {len(p['sources'])} folders", ""]
     if command:
         md += ["```bash", command, "```", ""]
-    md += ["Same statistics as each folder's REPORT.md (`rl_eval.report`: mean across seeds and a two-sided 95% "
-           "t-interval), computed for the union of the folders' seeds: from the runs' result.json where a folder "
-           "has them, else from each table cell's n, mean and standard deviation in the folder's summary.json, "
-           "which gives the same numbers. The folders ran the same configuration apart from their seeds "
+    md += ["Same statistics as each folder's REPORT.md (`rl_eval.metrics.mean_ci`: mean across seeds and a 95% "
+           "percentile bootstrap interval), computed for the union of the folders' seeds: from the runs' result.json "
+           "where a folder has them, or the seeds' values its summary.json keeps (since issue 22); a summary.json "
+           "from before keeps only each cell's n, mean and standard deviation, which give the pooled mean and a "
+           "t-interval cut to the metric's range. The folders ran the same configuration apart from their seeds "
            "(checked).", "",
            "| folder | pooled from | cells (task / method: seeds) |", "|---|---|---|"]
     for s in p["sources"]:
@@ -515,8 +520,8 @@ def write_pooled_report(roots: list[str | Path], out: str | Path, command: str |
             ratio = f"**{ratio}**" if sep else ratio
         r = reached.get(m)
         share = f"{r['reached']}/{r['seeds']}" if r else "–"
-        md.append(f"| {_label(m)} | {_fmt(lf[m]['success_rate'], 0, pct=True) if m in lf else '–'} "
-                  f"| {_fmt(fl[m]['lap_completion_pct'], pct=True) if m in fl else '–'} | {ratio} | {share} |")
+        md.append(f"| {_label(m)} | {_fmt(lf[m]['success_rate'], 0) if m in lf else '–'} "
+                  f"| {_fmt(fl[m]['lap_completion_pct']) if m in fl else '–'} | {ratio} | {share} |")
     md += ["", "Bold: the 95% intervals do not overlap the baseline's. Learning curves and the budget tables are "
            "per folder (each folder's REPORT.md): a summary.json does not hold the curves.", ""]
     atomic_write_bytes(out / "REPORT.md", "\n".join(md).encode("utf-8"))
