@@ -115,12 +115,14 @@ def make_fixture_dataset(
                     "end_frame": int(end_s * fps),
                     "reaction_frame": rf,
                     "text": text,
+                    "text_source": "timing pass",
                     "words": [
                         {"word": w, "start_s": start_s + j * dur / max(1, len(text.split())), "end_s": start_s + (j + 1) * dur / max(1, len(text.split())), "probability": 0.9}
                         for j, w in enumerate(text.split())
                     ],
                     "avg_confidence": 0.9,
                     "hypotheses": [{"text": text, "logprob": -0.1}],
+                    "phrases_scored": False,
                     "stt_engine": "faster-whisper",
                     "stt_model": "fixture",
                     "audio_path": audio_rel,

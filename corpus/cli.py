@@ -257,6 +257,29 @@ def report(
     typer.echo(f"report -> {path}")
 
 
+@app.command("predict")
+def predict(
+    dataset: Path = typer.Argument(..., help="A dataset folder written by `nli transcribe`."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o",
+                                       help="Where predictions.jsonl / .parquet go (default: DATASET/predictions)."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Classifier folder (default: the shipped model)."),
+) -> None:
+    """Each utterance's instruction, from its n-best readings: the same decision as `nli live` makes."""
+    from corpus.predict import PredictError, predict_dataset
+    from nli_taxonomy.interpreter import Interpreter
+    from nli_taxonomy.model import ModelLoadError
+    from nli_taxonomy.outdir import ForeignOutputError, claim_output
+
+    target = out or dataset / "predictions"
+    with _exit_on(2, ForeignOutputError):
+        claim_output(target, "nli corpus predict")
+    with _exit_on(2, PredictError, ModelLoadError):
+        preds = predict_dataset(dataset, target, Interpreter.from_pretrained(model))
+    acted = sum(not ins.is_noop for ins in preds)
+    typer.echo(f"{len(preds)} utterances, {acted} with a command -> {target / 'predictions.jsonl'}, "
+               f"{target / 'predictions.parquet'}")
+
+
 @app.command("demo")
 def demo(
     out: Path = typer.Option(..., "--out", "-o", help="Folder for sessions/, dataset/ and report/."),

@@ -54,7 +54,7 @@ def utterance_features():
 
     word = {"word": Value("string"), "start_s": Value("float64"), "end_s": Value("float64"),
             "probability": Value("float64")}
-    kinds = {"string": Value("string"), "float64": Value("float64"), "int64": Value("int64")}
+    kinds = {"string": Value("string"), "float64": Value("float64"), "int64": Value("int64"), "bool": Value("bool")}
     feats = {}
     for name, doc in UTTERANCE_COLUMNS.items():
         kind = doc.split(":", 1)[0].strip()

@@ -132,9 +132,13 @@ class TranscribeConfig:
     """Save a JPEG of each utterance's reaction frame."""
     command_front_end: bool = True
     """Re-hear every utterance of up to ``corpus.speech.frontend.COMMAND_MAX_S`` with the shared command front end
-    (the one ``nli live`` and the voice channel use): its best reading becomes ``text`` and its n-best go
-    in ``hypotheses``, so a clip gives the same answer here as live (issue 12). ``words`` keep the timing
-    pass's words and times."""
+    (the one ``nli live`` and the voice channel use): its readings, scored, go in ``hypotheses``, so
+    ``nli corpus predict`` gives the same answer as live (issues 12, 20). ``words`` keep the timing
+    pass's words and times; ``text`` follows ``text_from``."""
+    text_from: str = "timing"
+    """``timing``: ``text`` is the timing pass's transcript (the recogniser over the VAD region);
+    ``best``: the reading the front end's recogniser scores highest, where it scored both (issue 20
+    measured both on ``nli corpus demo``: see ``corpus/speech/frontend.py``)."""
 
     def __post_init__(self) -> None:
         for name in ("reaction_lag_s", "offset_s", "sync_search_s", "window_s"):  # NaN passes every comparison
@@ -143,6 +147,8 @@ class TranscribeConfig:
                 raise ValueError(f"{name} must be a finite number, got {v!r}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.text_from not in ("timing", "best"):
+            raise ValueError(f"text_from must be 'timing' or 'best', got {self.text_from!r}")
         if self.beam_size < 1:
             raise ValueError(f"beam_size must be >= 1, got {self.beam_size}")
         if self.cpu_threads < 0:
@@ -201,9 +207,9 @@ def folder_digest(folder: Path) -> str:
 
 
 def _front_end_key() -> str:
-    from corpus.speech.frontend import COMMAND_MAX_S, COMMAND_OPTIONS, CONTEXT_AFTER_S, CONTEXT_BEFORE_S
+    from corpus.speech.frontend import COMMAND_MAX_S, CONTEXT_AFTER_S, CONTEXT_BEFORE_S, front_end_key
 
-    return f"{COMMAND_OPTIONS.key()}:max{COMMAND_MAX_S:g}:ctx{CONTEXT_BEFORE_S:g}/{CONTEXT_AFTER_S:g}"
+    return f"{front_end_key()}:max{COMMAND_MAX_S:g}:ctx{CONTEXT_BEFORE_S:g}/{CONTEXT_AFTER_S:g}"
 
 
 @dataclass
@@ -325,15 +331,32 @@ def _models(config: TranscribeConfig):
     return _WORKER["vad"], _WORKER["stt"]
 
 
-def hear_command(audio: np.ndarray, start_s: float, end_s: float, config: TranscribeConfig):
-    """The command front end's :class:`~nli_taxonomy.heard.Heard` for a short utterance, else ``None``."""
+def hear_command(audio: np.ndarray, start_s: float, end_s: float, config: TranscribeConfig, timing_text: str = ""):
+    """The command front end's :class:`~nli_taxonomy.heard.Heard` for a short utterance, else ``None``
+    (the timing pass's transcript is scored with its readings)."""
     from corpus.speech.frontend import COMMAND_MAX_S, CONTEXT_AFTER_S, CONTEXT_BEFORE_S
 
     if not config.command_front_end or end_s - start_s > COMMAND_MAX_S:
         return None
     a = max(int((start_s - CONTEXT_BEFORE_S) * SAMPLE_RATE), 0)
-    heard = _WORKER["front_end"].hear(audio[a:int((end_s + CONTEXT_AFTER_S) * SAMPLE_RATE)])
+    heard = _WORKER["front_end"].hear(audio[a:int((end_s + CONTEXT_AFTER_S) * SAMPLE_RATE)],
+                                      also=[timing_text] if timing_text else [])
     return heard if heard.hypotheses else None
+
+
+def row_text(heard, timing_text: str, config: TranscribeConfig) -> tuple[str, str]:
+    """The row's ``text`` and which reading it is (``text_source``).
+
+    ``text_from="timing"``: the timing pass's transcript, always (the front end's readings are in
+    ``hypotheses``). ``"best"``: the reading the recogniser itself scores highest, when the front end
+    scored the timing pass's transcript with its readings (short utterances), else the timing pass's.
+    """
+    if config.text_from == "best" and heard is not None and any(h.source == "timing" or h.text == timing_text
+                                                                for h in heard.hypotheses):
+        best = heard.hypotheses[0]
+        if best.source != "phrase":
+            return best.text, "timing pass" if best.text == timing_text else "front end"
+    return timing_text, "timing pass"
 
 
 def resolve_offset(session: Session, audio: np.ndarray, has_video: bool, config: TranscribeConfig) -> SyncResult:
@@ -632,6 +655,20 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
                     video_file: str | os.PathLike | None = None) -> SessionResult:
     """Transcribe and align one session into ``OUT/sessions/<id>`` (atomically). Raises on bad input.
 
+    numpy's BLAS runs on one thread throughout (:mod:`corpus.speech.threads`), so the rows are the same
+    bits locally, on Ray and under any ``OMP_NUM_THREADS`` (issue 21)."""
+    from corpus.speech.threads import one_blas_thread
+
+    with one_blas_thread():
+        return _process_session(session, out_dir, config, fingerprint=fingerprint, audio_file=audio_file,
+                                video_file=video_file)
+
+
+def _process_session(session: Session, out_dir: str | os.PathLike, config: TranscribeConfig, *,
+                     fingerprint: dict | None = None, audio_file: str | os.PathLike | None = None,
+                     video_file: str | os.PathLike | None = None) -> SessionResult:
+    """:func:`process_session`'s work.
+
     ``audio_file``/``video_file`` read the media from elsewhere (a Ray worker's local copy) while the rows and
     records name the session's own paths; ``fingerprint`` is then the record of those bytes.
     """
@@ -690,14 +727,17 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
             if frame_times is not None and config.thumbnails:
                 thumb = str(rel / "thumbs" / f"{uid}.jpg")
                 thumbs.append((span.reaction_frame, tmp / "thumbs" / f"{uid}.jpg"))
-            heard = hear_command(speech, start_a, end_a, config)
+            timing_text = join_words(uws)
+            heard = hear_command(speech, start_a, end_a, config, timing_text)
+            text, text_source = row_text(heard, timing_text, config)
             rows.append({
                 "session_id": session.session_id, "utterance_id": uid,
                 "participant_id": session.participant_id, "training_level": session.training_level,
                 "start_s": round(start_v, 4), "end_s": round(end_v, 4),
                 "start_frame": span.start_frame, "end_frame": span.end_frame, "reaction_frame": span.reaction_frame,
-                "text": heard.text if heard else join_words(uws),
+                "text": text, "text_source": text_source,
                 "hypotheses": [h.to_dict() for h in heard.hypotheses] if heard else [],
+                "phrases_scored": bool(heard.phrases_scored) if heard else False,
                 "words": [w.shifted(-sync.offset_s).as_dict() for w in uws],
                 "avg_confidence": float(np.mean([w.probability for w in uws])),
                 "stt_engine": stt.engine, "stt_model": stt.model_name,

@@ -30,6 +30,9 @@ class Hypothesis:
 
     text: str
     logprob: float = 0.0
+    source: str = field(default="", compare=False)
+    """Where the reading came from: ``free`` (the recogniser's own decoding), ``phrase`` (a taxonomy
+    phrase the front end scored against the audio), ``""`` (unknown)."""
 
     def to_dict(self) -> dict:
         return {"text": self.text, "logprob": round(float(self.logprob), 4)}
@@ -45,6 +48,10 @@ class Heard:
     hypotheses: tuple[Hypothesis, ...] = ()
     no_speech_prob: float = 0.0
     engine: str = ""
+    phrases_scored: bool = False
+    """The front end scored the taxonomy's ``spoken`` phrases against this audio (issue 20): the
+    phrases absent from ``hypotheses`` were pruned as far from it, so an acoustic safety rule may
+    read their absence as "the audio does not sound like them"."""
     temperature: float = field(default=1.0, compare=False)
     """Softens (> 1) or sharpens (< 1) the weights: ``softmax(logprob / temperature)``."""
 
@@ -71,4 +78,5 @@ class Heard:
 
     def to_dict(self) -> dict:
         return {"hypotheses": [h.to_dict() for h in self.hypotheses],
-                "no_speech_prob": round(float(self.no_speech_prob), 4), "engine": self.engine}
+                "no_speech_prob": round(float(self.no_speech_prob), 4), "engine": self.engine,
+                "phrases_scored": self.phrases_scored}

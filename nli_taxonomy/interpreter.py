@@ -34,6 +34,8 @@ log = logging.getLogger("nli_taxonomy")
 DEFAULT_MAX_CHARS = 1000
 """Longer input is refused: a coach speaks sentences; a 10,000-character paste is not an instruction."""
 _WORD = re.compile(r"[^\W\d_]+", re.UNICODE)
+_WORD_KEY = re.compile(r"[a-z0-9']+")
+"""The words of a reading, as the speech front end keys them (``corpus.speech.commands.normalise``)."""
 MIN_READING_WEIGHT = 0.02
 """Readings of a :class:`Heard` weighing less than this are not classified (each costs an encoder call)."""
 
@@ -204,14 +206,21 @@ class Interpreter:
             return replace(self.interpret(heard.text), heard=heard)
         screened = [screen_input(h.text, self.max_chars, self._vocab) for h in heard.hypotheses]
         weights = heard.weights()
+        lps = np.array([h.logprob for h in heard.hypotheses], dtype=np.float64)
+        lps = np.where(np.isfinite(lps), lps, -np.inf)
+        best_lp = float(lps.max()) if np.isfinite(lps).any() else 0.0
+        near = self._heard_reach()  # readings this close to the best are classified whatever their weight
         weights = np.where(weights >= MIN_READING_WEIGHT, weights, 0.0)  # the n-best's long tail costs
         weights /= weights.sum()                                         # encoder time and says nothing
         ok = [i for i, sc in enumerate(screened) if sc.text is not None and weights[i] > 0]
+        look = [i for i, sc in enumerate(screened)
+                if sc.text is not None and (weights[i] > 0 or lps[i] >= best_lp - near)]
         none = self.taxonomy.label_names.index("none") if "none" in self.taxonomy.label_names else None
         fused = np.zeros(len(self.taxonomy.label_names))
         multi = np.zeros(len(self.taxonomy.label_names))
-        scored = self._probs([screened[i].text for i in ok], batch_size)
-        for (p, m), i in zip(scored, ok):
+        scored = dict(zip(look, self._probs([screened[i].text for i in look], batch_size)))
+        for i in ok:
+            p, m = scored[i]
             fused += weights[i] * p
             multi += weights[i] * m
         rejected = float(sum(weights[i] for i in range(len(screened)) if screened[i].text is None))
@@ -225,7 +234,49 @@ class Interpreter:
             cl = split_clauses(best)
             if len(cl) > 1:
                 ins = self._with_sequence(ins, self._probs(cl, batch_size))
-        return replace(ins, heard=heard)
+        names = self.taxonomy.label_names
+        readings = [(names[int(np.argmax(scored[i][0]))], float(lps[i])) for i in look]
+        return replace(self._heard_rules(ins, heard, readings, best_lp, fused / fused.sum()), heard=heard)
+
+    def _heard_reach(self) -> float:
+        """How far below the best reading the acoustic safety rules look (nats)."""
+        return max([r.heard_near_nats for r in self.taxonomy.safety.values() if r.heard_near_nats is not None]
+                   + [0.0])
+
+    def _heard_rules(self, ins: Instruction, heard: Heard, readings: list[tuple[str, float]], best_lp: float,
+                     probs: np.ndarray) -> Instruction:
+        """The taxonomy's acoustic safety rules (issue 20) on the readings' own log-likelihoods.
+
+        ``readings``: (the subtype each reading is classified as, its log-likelihood). A reading of a
+        watched subtype ("stop") within ``heard_near_nats`` of the best reading makes the command at
+        least ``heard_at_least`` (slow down), never a no-op; a subtype with ``heard_support_nats`` (speed
+        up) acts only when one of its spoken phrases scores within that margin of the best reading.
+        """
+        rules = self.taxonomy.safety
+        names = self.taxonomy.label_names
+        for sid, rule in rules.items():
+            if rule.heard_near_nats is None or ins.subtype in (sid, rule.heard_at_least) and not ins.is_noop:
+                continue
+            near = [lp for sub, lp in readings if sub == sid and lp >= best_lp - rule.heard_near_nats]
+            if near and rule.heard_at_least in names:
+                forced = rule.heard_at_least
+                conf = float(probs[names.index(sid)] + probs[names.index(forced)])
+                return replace(ins, type=self.taxonomy.type_of(forced), subtype=forced, confidence=conf,
+                               command=self._commands[forced], labels=(forced,), then=())
+        rule = rules.get(ins.subtype or "")
+        if rule is not None and rule.heard_support_nats is not None and not ins.is_noop and heard.phrases_scored:
+            own = {" ".join(_WORD_KEY.findall(p)) for p in self.taxonomy.subtype(ins.subtype).spoken}
+            support = max((h.logprob for h in heard.hypotheses if " ".join(_WORD_KEY.findall(h.text.lower())) in own),
+                          default=-np.inf)
+            if support < best_lp - rule.heard_support_nats:
+                why = (f"abstained (safety rule): doubtful {ins.subtype}: none of its spoken phrases is within "
+                       f"{rule.heard_support_nats:g} nats of what was heard")
+                if rule.fallback in names and self.taxonomy.subtype(rule.fallback).actionable:
+                    fb = rule.fallback
+                    return replace(ins, type=self.taxonomy.type_of(fb), subtype=fb, command=self._commands[fb],
+                                   labels=(fb,), then=())
+                return replace(ins, command=NoOp(reason=why), then=())
+        return ins
 
     # --- decisions --------------------------------------------------------------------------------
     def _probs(self, texts: list[str], batch_size: int) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -18,10 +18,11 @@ DEFAULT_TAXONOMY_PATH = Path(__file__).with_name("taxonomy.toml")
 
 _TOP_KEYS = {"name", "version", "defaults", "types", "environments", "safety", "keys"}
 _TYPE_KEYS = {"id", "name", "description", "subtypes"}
-_SUBTYPE_KEYS = {"id", "name", "description", "examples", "implementation"}
+_SUBTYPE_KEYS = {"id", "name", "description", "examples", "spoken", "implementation"}
 _IMPL_KEYS = {"steer", "throttle_delta", "brake", "duration_s", "reward"}
 _ACTION_KEYS = {"steer", "throttle_delta", "brake"}
-_SAFETY_KEYS = {"min_confidence", "opposes", "max_opposing", "fallback"}
+_SAFETY_KEYS = {"min_confidence", "opposes", "max_opposing", "fallback", "heard_near_nats", "heard_at_least",
+                "heard_support_nats"}
 
 
 class TaxonomyError(ValueError):
@@ -83,6 +84,17 @@ class SafetyRule:
     max_opposing: float = 1.0
     fallback: str = "none"
     """another subtype id, or ``"none"``: a no-op (whether or not the taxonomy has a ``none`` subtype)"""
+    heard_near_nats: float | None = None
+    """Safety in the acoustics (issue 20): when a reading of this subtype scores within this many nats
+    (natural-log units of the recogniser's likelihood) of the best reading, the command is at least
+    ``heard_at_least``, whatever the best reading says. A "stop" heard as "start" still slows the car."""
+    heard_at_least: str = "none"
+    """The command a near reading of this subtype forces (a subtype id); see ``heard_near_nats``."""
+    heard_support_nats: float | None = None
+    """This subtype's command needs the audio to sound like one of its own ``spoken`` phrases: when the
+    front end scored the phrases (short utterances), one of them must score within this many nats of
+    the best reading; otherwise the command is doubtful and becomes ``fallback``. "Run" or "one"
+    classified as speed-up, with no "go" or "faster" in the audio, does nothing."""
 
 
 @dataclass(frozen=True)
@@ -92,6 +104,10 @@ class Subtype:
     type_id: str
     description: str = ""
     examples: tuple[str, ...] = ()
+    spoken: tuple[str, ...] = ()
+    """Short phrases a coach says alone for this subtype ("stop", "take a left"): the speech front end
+    scores each against the audio (:mod:`corpus.speech.commands`), so a command the free decoding
+    missed is still heard."""
     implementation: Implementation = field(default_factory=Implementation)
 
     @property
@@ -154,6 +170,10 @@ class Taxonomy:
 
     def type_of(self, subtype_id: str) -> str:
         return self.subtype(subtype_id).type_id
+
+    def spoken_phrases(self) -> list[tuple[str, str]]:
+        """``(phrase, subtype id)`` for every subtype's ``spoken`` phrases, in file order."""
+        return [(p, s.id) for s in self.subtypes for p in s.spoken]
 
     def actionable_ids(self) -> list[str]:
         return [s.id for s in self.subtypes if s.actionable]
@@ -282,6 +302,7 @@ def parse_taxonomy(data: Mapping[str, Any], source: str = "<taxonomy>") -> Taxon
                     type_id=tid,
                     description=rs.get("description", ""),
                     examples=tuple(rs.get("examples", ())),
+                    spoken=_spoken(rs.get("spoken", []), swhere),
                     implementation=Implementation(**{k: float(v) for k, v in impl.items()}),
                 )
             )
@@ -327,6 +348,21 @@ def _parse_keys(raw: Any, n_subtypes: int, source: str) -> KeySettings:
     return KeySettings(labels, dict(commands))
 
 
+def _spoken(raw: Any, where: str) -> tuple[str, ...]:
+    """A subtype's ``spoken`` phrases: short, lowercase words (the front end adds case and punctuation)."""
+    if not isinstance(raw, list) or any(not isinstance(p, str) for p in raw):
+        raise TaxonomyError(f"{where}.spoken: expected a list of phrases, got {raw!r}")
+    out = []
+    for p in raw:
+        words = p.split()
+        if not words or len(words) > 4 or p != p.lower() or not all(w.replace("'", "").isalpha() for w in words):
+            raise TaxonomyError(f"{where}.spoken: {p!r} is not a short phrase (1-4 lowercase words, letters only)")
+        out.append(" ".join(words))
+    if len(set(out)) != len(out):
+        raise TaxonomyError(f"{where}.spoken: a phrase is listed twice")
+    return tuple(out)
+
+
 def _parse_safety(raw: Any, ids: set[str], source: str) -> dict[str, SafetyRule]:
     """``[safety]``: one inline table per subtype id; every name it mentions must be a subtype."""
     if not isinstance(raw, dict):
@@ -350,8 +386,18 @@ def _parse_safety(raw: Any, ids: set[str], source: str) -> dict[str, SafetyRule]
         fallback = r.get("fallback", "none")
         if not isinstance(fallback, str) or (fallback != "none" and (fallback not in ids or fallback == sid)):
             raise TaxonomyError(f"{where}.fallback: expected another subtype id (\"none\" for a no-op), got {fallback!r}")
+        for k in ("heard_near_nats", "heard_support_nats"):
+            if k in r and (isinstance(r[k], bool) or not isinstance(r[k], (int, float)) or not 0.0 <= float(r[k]) <= 50.0):
+                raise TaxonomyError(f"{where}.{k}: expected a number of nats in [0, 50], got {r[k]!r}")
+        at_least = r.get("heard_at_least", "none")
+        if ("heard_near_nats" in r) != ("heard_at_least" in r):
+            raise TaxonomyError(f"{where}: heard_near_nats and heard_at_least go together")
+        if not isinstance(at_least, str) or (at_least != "none" and at_least not in ids):
+            raise TaxonomyError(f"{where}.heard_at_least: expected a subtype id, got {at_least!r}")
         rules[sid] = SafetyRule(float(r.get("min_confidence", 0.0)), tuple(opposes),
-                                float(r.get("max_opposing", 1.0)), fallback)
+                                float(r.get("max_opposing", 1.0)), fallback,
+                                float(r["heard_near_nats"]) if "heard_near_nats" in r else None, at_least,
+                                float(r["heard_support_nats"]) if "heard_support_nats" in r else None)
     for sid, rule in rules.items():  # a fallback chain must end: stop -> slow_down -> none, never a loop
         chain, cur = [sid], rule.fallback
         while cur in rules:

@@ -49,9 +49,9 @@ class VoiceTranscriptCache:
         self.dir = Path(cache_dir) if cache_dir else DEFAULT_CACHE
         front = f"pad{self.pad_s:g}" + ("+prompt" if self.bias else "")
         if self.engine == "whisper-short":  # keyed by every option that changes what it hears
-            from corpus.speech.frontend import COMMAND_OPTIONS
+            from corpus.speech.frontend import front_end_key
 
-            front += "+" + COMMAND_OPTIONS.key("+")
+            front += "+" + front_end_key(sep="+")
         safe = re.sub(r"[^A-Za-z0-9_.+-]", "_", f"{self.voice}__{self.engine}__{front}")
         self.path = self.dir / f"{safe}.json"
         self._data: dict[str, dict[str, str]] = {}

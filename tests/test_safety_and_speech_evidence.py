@@ -309,7 +309,7 @@ def test_heard_from_text_text_and_to_dict():
     h = Heard((Hypothesis("Stop.", -1.23456789), Hypothesis("Start.", -2.5)), no_speech_prob=0.123456, engine="whisper")
     assert h.text == "Stop."
     assert h.to_dict() == {"hypotheses": [{"text": "Stop.", "logprob": -1.2346}, {"text": "Start.", "logprob": -2.5}],
-                           "no_speech_prob": 0.1235, "engine": "whisper"}
+                           "no_speech_prob": 0.1235, "engine": "whisper", "phrases_scored": False}
     json.dumps(h.to_dict(), allow_nan=False)
 
 
@@ -332,7 +332,13 @@ def test_single_hypothesis_is_the_same_as_interpret(interp, text):
     assert interp.interpret_heard(Heard.from_text(text)).command == interp.interpret(text).command
 
 
-def test_hypotheses_are_fused_with_the_recognisers_weights(interp):
+def without_acoustic_rules(tax):
+    """The taxonomy with its [safety] heard_* margins off: the fusion alone decides."""
+    return replace(tax, safety={k: replace(r, heard_near_nats=None, heard_support_nats=None) for k, r in tax.safety.items()})
+
+
+def test_hypotheses_are_fused_with_the_recognisers_weights(interp, monkeypatch):
+    monkeypatch.setattr(interp, "taxonomy", without_acoustic_rules(interp.taxonomy))  # the tiny model's readings are arbitrary
     heard = Heard((Hypothesis("take a left", -0.2), Hypothesis("take a right", -1.1), Hypothesis("stop stop stop", -1.6)))
     texts = [h.text for h in heard.hypotheses]
     p = interp.classifier.predict_scores(texts).probs.astype(np.float64)
@@ -390,7 +396,8 @@ def test_uncertain_hearing_between_stop_and_start_never_accelerates(scripted):
     script["go faster"] = {"speed_up": 0.95}
     ins = interp.interpret_heard(Heard((Hypothesis("go faster", -0.6), Hypothesis("stop", -1.0))))
     assert ins.scores["speed_up"] > ins.scores["stop"] > 0.3
-    assert isinstance(ins.command, NoOp) and "safety rule" in ins.command.reason
+    # issue 20: audio this close to "stop" slows the car (it was a no-op before the acoustic rule)
+    assert ins.subtype == "slow_down" and ins.command == command_for(TAX, "slow_down")
     assert interp.interpret("go faster").command == command_for(TAX, "speed_up")  # alone it would accelerate
     ins = interp.interpret_heard(Heard((Hypothesis("stop", -0.6), Hypothesis("go faster", -1.0))))
     assert ins.subtype == "slow_down" and ins.command == command_for(TAX, "slow_down")
@@ -524,3 +531,87 @@ def test_to_dict_is_json_with_then_and_heard(scripted):
         assert "then" in back and "heard" in back
         assert set(back) >= {"text", "type", "subtype", "confidence", "command", "labels", "scores"}
     assert json.loads(json.dumps(interp.interpret_heard(Heard()).to_dict()))["heard"]["hypotheses"] == []
+
+
+# === 5. safety in the acoustics (issue 20) =====================================================
+def test_shipped_acoustic_rules_and_spoken_phrases_load():
+    assert TAX.safety["stop"].heard_near_nats is not None and TAX.safety["stop"].heard_at_least == "slow_down"
+    assert TAX.safety["speed_up"].heard_support_nats is not None
+    phrases = dict(TAX.spoken_phrases())
+    assert phrases["stop"] == "stop" and phrases["left"] == "turn_left" and phrases["go"] == "speed_up"
+    assert all(sid in NAMES for sid in phrases.values())
+
+
+@pytest.mark.parametrize("spoken, message", [
+    (["Stop"], "not a short phrase"), (["stop!"], "not a short phrase"), ("stop", "expected a list"),
+    (["stop", "stop"], "listed twice"), (["a b c d e"], "not a short phrase"), ([3], "expected a list"),
+])
+def test_bad_spoken_phrases_are_clear_errors(spoken, message):
+    raw = raw_copy()
+    raw["types"][0]["subtypes"][5]["spoken"] = spoken  # the stop subtype
+    with pytest.raises(TaxonomyError, match=message):
+        parse_taxonomy(raw, "t.toml")
+
+
+@pytest.mark.parametrize("edit, message", [
+    ({"heard_near_nats": 2.0}, "go together"), ({"heard_near_nats": -1, "heard_at_least": "slow_down"}, "nats"),
+    ({"heard_near_nats": 2.0, "heard_at_least": "brake_hard"}, "heard_at_least"), ({"heard_support_nats": True}, "nats"),
+])
+def test_bad_acoustic_rules_are_clear_errors(edit, message):
+    raw = raw_copy()
+    raw["safety"]["stop"] = {"min_confidence": 0.6, "fallback": "slow_down"} | edit
+    with pytest.raises(TaxonomyError, match=message):
+        parse_taxonomy(raw, "t.toml")
+
+
+def test_audio_close_to_stop_slows_the_car_never_a_noop(scripted):
+    """'stop' heard as 'start' (best) with 'stop' within heard_near_nats: at least slow down."""
+    interp, script = scripted
+    near = TAX.safety["stop"].heard_near_nats
+    script["Start."] = {"none": 0.97}
+    script["stop"] = {"stop": 0.97}
+    ins = interp.interpret_heard(Heard((Hypothesis("Start.", -1.0), Hypothesis("stop", -1.0 - 0.8 * near))))
+    assert ins.subtype in ("stop", "slow_down") and isinstance(ins.command, ActionOverride), ins
+    assert not throttle_up(ins.command)
+    far = interp.interpret_heard(Heard((Hypothesis("Start.", -1.0), Hypothesis("stop", -1.0 - near - 3.0))))
+    assert far.is_noop  # far from stop: the best reading decides
+
+
+def test_audio_close_to_stop_overrides_a_speed_up(scripted):
+    interp, script = scripted
+    script["Go faster."] = {"speed_up": 0.99}
+    script["stop"] = {"stop": 0.99}
+    near = TAX.safety["stop"].heard_near_nats
+    ins = interp.interpret_heard(Heard((Hypothesis("Go faster.", -0.2), Hypothesis("stop", -0.2 - 0.9 * near))))
+    assert ins.subtype == "slow_down" and ins.command == command_for(TAX, "slow_down")
+
+
+def test_a_speed_up_the_audio_does_not_support_does_nothing(scripted):
+    """heard_support_nats: when the front end scored the phrases, a speed-up needs one of its own
+    spoken phrases ("go", "faster", ...) within the margin of the best reading ("Run." alone: no)."""
+    interp, script = scripted
+    support = TAX.safety["speed_up"].heard_support_nats
+    script["Run."] = {"speed_up": 0.999}
+    script["Go."] = {"speed_up": 0.999}
+    alone = interp.interpret_heard(Heard((Hypothesis("Run.", -0.5), Hypothesis("Fun.", -9.0)), phrases_scored=True))
+    assert alone.is_noop and "spoken phrases" in alone.command.reason
+    far = interp.interpret_heard(Heard((Hypothesis("Run.", -0.5), Hypothesis("Go.", -0.5 - support - 0.5)),
+                                       phrases_scored=True))
+    assert far.is_noop
+    near = interp.interpret_heard(Heard((Hypothesis("Go.", -0.3), Hypothesis("Fun.", -9.0)), phrases_scored=True))
+    assert near.subtype == "speed_up" and throttle_up(near.command)
+    # without phrase scoring (a long utterance, typed text) the rule has nothing to read
+    unscored = interp.interpret_heard(Heard((Hypothesis("Run.", -0.5), Hypothesis("Fun.", -9.0))))
+    assert unscored.subtype == "speed_up" and throttle_up(unscored.command)
+
+
+def test_acoustic_rules_come_from_the_taxonomy_file(scripted, monkeypatch):
+    """The margins are data: with heard_near_nats 0 a near stop no longer forces anything."""
+    interp, script = scripted
+    script["Start."] = {"none": 0.97}
+    script["stop"] = {"stop": 0.97}
+    heard = Heard((Hypothesis("Start.", -1.0), Hypothesis("stop", -1.5)))
+    assert not interp.interpret_heard(heard).is_noop
+    monkeypatch.setattr(interp, "taxonomy", replace(
+        TAX, safety=dict(TAX.safety) | {"stop": replace(TAX.safety["stop"], heard_near_nats=0.0)}))
+    assert interp.interpret_heard(heard).is_noop

@@ -30,6 +30,7 @@ from __future__ import annotations
 import os
 
 from corpus.speech.short_window import ShortWindowOptions, ShortWindowWhisperTranscriber
+from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
 
 COMMAND_OPTIONS = ShortWindowOptions(min_window_s=5.0, pre_pad_s=0.3, post_pad_s=0.5, beam_size=1, n_best=5,
                                      repetition_penalty=1.3)
@@ -45,8 +46,38 @@ COMMAND_MAX_S = 4.0
 """Utterances up to this long are commands for the front end; ``nli transcribe`` re-hears them with it."""
 
 
+def command_phrases(taxonomy: Taxonomy | None = None) -> tuple[list[str], list[str]]:
+    """The taxonomy's ``spoken`` phrases, and those of the subtypes an acoustic safety rule watches
+    (``[safety]`` ``heard_near_nats``): these are scored on every short utterance, never pruned early."""
+    tax = taxonomy or load_taxonomy()
+    watched = {sid for sid, rule in tax.safety.items() if rule.heard_near_nats is not None}
+    pairs = tax.spoken_phrases()
+    return [p for p, _ in pairs], [p for p, sid in pairs if sid in watched]
+
+
 def load_front_end(model: str | os.PathLike | None = None, *, options: ShortWindowOptions | None = None,
-                   cpu_threads: int = 1, word_timestamps: bool = False) -> ShortWindowWhisperTranscriber:
-    """The shared command front end (default: bundled ``tiny.en`` with :data:`COMMAND_OPTIONS`)."""
+                   cpu_threads: int = 1, word_timestamps: bool = False,
+                   taxonomy: Taxonomy | None = None) -> ShortWindowWhisperTranscriber:
+    """The shared command front end (default: bundled ``tiny.en`` with :data:`COMMAND_OPTIONS`, scoring
+    the phrases of ``taxonomy``, default the shipped one)."""
+    phrases, watched = command_phrases(taxonomy)
     return ShortWindowWhisperTranscriber(model, options=options or COMMAND_OPTIONS, cpu_threads=cpu_threads,
-                                         word_timestamps=word_timestamps)
+                                         word_timestamps=word_timestamps, phrases=phrases, always_scored=watched)
+
+
+def front_end_key(options: ShortWindowOptions | None = None, taxonomy: Taxonomy | None = None, sep: str = ":") -> str:
+    """The options and the phrases that change what the front end hears, as one string (resume and cache
+    keys: a result heard with other phrases or options is never reused)."""
+    import hashlib
+
+    phrases, watched = command_phrases(taxonomy)
+    digest = hashlib.sha256(("\n".join(phrases) + "|" + "\n".join(watched)).encode()).hexdigest()[:12]
+    return (options or COMMAND_OPTIONS).key(sep) + f"{sep}phrases-{digest}"
+
+
+def describe_front_end(options: ShortWindowOptions | None = None) -> str:
+    """One line for reports: the engine and the options that change what it hears."""
+    o = options or COMMAND_OPTIONS
+    phr = (f", taxonomy phrases scored on utterances up to {o.score_phrases_max_s:g} s (prune {o.prune_nats:g} nats)"
+           if o.score_phrases_max_s else "")
+    return f"short-window tiny.en, {o.n_best}-best, window {o.min_window_s:g} s{phr}"

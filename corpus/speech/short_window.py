@@ -30,10 +30,13 @@ import os
 import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
 from corpus.speech.audio import SAMPLE_RATE
+from corpus.speech.commands import PhraseScorer, ScorerOptions, canonical, normalise
+from corpus.speech.threads import one_blas_thread
 from corpus.speech.stt import Segment, SttError, Word, default_whisper_model
 from nli_taxonomy.heard import Heard, Hypothesis
 
@@ -76,7 +79,18 @@ class ShortWindowOptions:
     probability: on silence the short window says "you" with p(no speech) = 0.99; espeak-ng
     commands score <= 0.37 (measured), noise 0.6-0.8."""
 
+    score_phrases_max_s: float = 2.5
+    """Utterances up to this long (speech only) also get the taxonomy's spoken phrases scored against
+    them (:mod:`corpus.speech.commands`) when the engine was given phrases; 0 turns it off. Spoken
+    commands are short; a longer utterance is a sentence the free decoding reads better."""
+    prune_nats: float = 4.0
+    """A phrase whose first token scores this far below the best first token is not scored further."""
+
     def __post_init__(self) -> None:
+        if not self.score_phrases_max_s >= 0:
+            raise ValueError(f"ShortWindowOptions.score_phrases_max_s must be >= 0, got {self.score_phrases_max_s}")
+        if not self.prune_nats > 0:
+            raise ValueError(f"ShortWindowOptions.prune_nats must be > 0, got {self.prune_nats}")
         if not 0.0 < self.min_window_s <= 30.0:
             raise ValueError(f"ShortWindowOptions.min_window_s must be in (0, 30], got {self.min_window_s}")
         for name in ("pre_pad_s", "post_pad_s"):
@@ -98,8 +112,11 @@ class ShortWindowOptions:
 
     def key(self, sep: str = ":") -> str:
         """The options that change what is heard, as one string (records and cache keys)."""
-        return sep.join([f"win{self.min_window_s:g}", f"pre{self.pre_pad_s:g}", f"post{self.post_pad_s:g}",
-                         f"beam{self.beam_size}", f"n{self.n_best}", f"rep{self.repetition_penalty:g}"])
+        parts = [f"win{self.min_window_s:g}", f"pre{self.pre_pad_s:g}", f"post{self.post_pad_s:g}",
+                 f"beam{self.beam_size}", f"n{self.n_best}", f"rep{self.repetition_penalty:g}"]
+        if self.score_phrases_max_s:
+            parts.append(f"phr{self.score_phrases_max_s:g}/{self.prune_nats:g}")
+        return sep.join(parts)
 
 
 def _norm_words(text: str) -> tuple[str, ...]:
@@ -172,7 +189,8 @@ class ShortWindowWhisperTranscriber:
     engine = "whisper-short"
 
     def __init__(self, model: str | os.PathLike | None = None, *, options: ShortWindowOptions | None = None,
-                 cpu_threads: int = 2, compute_type: str = "int8", word_timestamps: bool = False) -> None:
+                 cpu_threads: int = 2, compute_type: str = "int8", word_timestamps: bool = False,
+                 phrases: Sequence[str] = (), always_scored: Sequence[str] = ()) -> None:
         from faster_whisper import WhisperModel
         from faster_whisper.tokenizer import Tokenizer
 
@@ -198,8 +216,14 @@ class ShortWindowWhisperTranscriber:
         # (measured on espeak-ng utterances) and CTranslate2 crashed on one of them.
         self._prompt = list(self._tok.sot_sequence)
         self._last_no_speech_prob = 0.0
+        self._encoded_np: np.ndarray | None = None
         self.fallbacks = 0
         """utterances whose short-window decoding looped (trimmed or re-decoded, see ``loop_fix``)"""
+        self.phrases = tuple(dict.fromkeys(normalise(p) for p in phrases if normalise(p)))
+        """command phrases scored against every short utterance (``hear``); () = free decoding only"""
+        self.always_scored = frozenset(normalise(p) for p in always_scored)
+        self._scorer = PhraseScorer(self._wm.model, self._tok, ScorerOptions(prune_nats=self.options.prune_nats)) \
+            if self.phrases else None
 
     # ------------------------------------------------------------------ features
     def window(self, n_samples: int, min_window_s: float | None = None) -> tuple[np.ndarray, float, int]:
@@ -219,7 +243,8 @@ class ShortWindowWhisperTranscriber:
         pre = int(round(offset_s * SAMPLE_RATE))
         n = min(audio.size, buf.size - pre)
         buf[pre:pre + n] = audio[:n]
-        feats = self._fe(buf, padding=0)[:, :frames]
+        with one_blas_thread():  # the same bits at any thread count (corpus.speech.threads)
+            feats = self._fe(buf, padding=0)[:, :frames]
         if feats.shape[1] < frames:  # the STFT drops the last partial hop
             feats = np.pad(feats, ((0, 0), (0, frames - feats.shape[1])), mode="edge")
         return np.ascontiguousarray(feats[None], dtype=np.float32), offset_s, offset_s + n / SAMPLE_RATE
@@ -230,21 +255,43 @@ class ShortWindowWhisperTranscriber:
         decoded = self._decode_nbest(audio, 1)
         return decoded[0][0] if decoded else []
 
-    def hear(self, audio: np.ndarray, n_best: int | None = None) -> Heard:
-        """The utterance's ``n_best`` readings (default ``options.n_best``) with their log probabilities.
+    def hear(self, audio: np.ndarray, n_best: int | None = None, also: Sequence[str] = ()) -> Heard:
+        """The utterance's readings with their log probabilities, best first.
 
-        Every reading goes through the same clean-up as :meth:`transcribe` (loops trimmed, restarts
-        after the speech dropped); readings that clean up to the same words are merged, keeping the
-        likelier one. Silence and noise give a :class:`Heard` with no hypotheses.
+        The free decoding's ``n_best`` readings (default ``options.n_best``) go through the same
+        clean-up as :meth:`transcribe` (loops trimmed, restarts after the speech dropped); readings that
+        clean up to the same words are merged, keeping the likelier one. When the engine has command
+        phrases and the utterance is short (``options.score_phrases_max_s``), every reading and every
+        phrase is scored by forced decoding (:class:`corpus.speech.commands.PhraseScorer`), so all
+        the scores mean the same thing and the readings are ordered by them; ``also`` are more readings
+        to score with them (``nli transcribe`` passes the timing pass's transcript). Silence and noise
+        give a :class:`Heard` with no hypotheses.
         """
+        audio = np.ascontiguousarray(audio, dtype=np.float32).reshape(-1)
+        self._encoded_np = None
         decoded = self._decode_nbest(audio, n_best or self.options.n_best)
         nsp = self._last_no_speech_prob
-        hyps: dict[tuple[str, ...], Hypothesis] = {}
+        hyps: dict[str, Hypothesis] = {}
         for segments, logprob in decoded:
             text = " ".join(x.text.strip() for x in segments if x.text.strip()).strip()
-            key = _norm_words(text)
+            key = normalise(text)
             if key and key not in hyps:
-                hyps[key] = Hypothesis(text, logprob)
+                hyps[key] = Hypothesis(text, logprob, "free")
+        o = self.options
+        if (self._scorer is not None and hyps and self._encoded_np is not None
+                and 0 < audio.size / SAMPLE_RATE <= o.score_phrases_max_s):
+            for text in also:
+                if normalise(text) and normalise(text) not in hyps:
+                    hyps[normalise(text)] = Hypothesis(text, -np.inf, "timing")
+            scores = self._scorer.score(self._encoded_np, list(hyps) + list(self.phrases),
+                                        always=self.always_scored, prunable=frozenset(self.phrases) - set(hyps))
+            # a reading that is a taxonomy phrase is written as one ("yes" -> "Yes."): the classifier then
+            # reads the same words the same way, whatever case and marks the decoder chose
+            merged = {k: Hypothesis(canonical(k) if k in self.phrases else h.text, scores[k], h.source)
+                      for k, h in hyps.items() if k in scores}
+            merged.update({k: Hypothesis(canonical(k), v, "phrase") for k, v in scores.items() if k not in merged})
+            hyps = dict(sorted(merged.items(), key=lambda kv: -kv[1].logprob))
+            return Heard(tuple(hyps.values()), nsp, self.describe(), phrases_scored=True)
         return Heard(tuple(hyps.values()), nsp, self.describe())
 
     def describe(self) -> str:
@@ -279,7 +326,9 @@ class ShortWindowWhisperTranscriber:
         feats, offset_s, speech_end_s = self.features(audio, min_window_s)
         n_frames = feats.shape[2]
         o = self.options
-        encoded = self._wm.model.encode(ctranslate2.StorageView.from_array(feats), to_cpu=False)
+        encoded = self._wm.model.encode(ctranslate2.StorageView.from_array(feats), to_cpu=True)
+        if min_window_s == self.options.min_window_s:  # the window the phrases are scored on
+            self._encoded_np = np.array(encoded)
         duration_s = speech_end_s - offset_s
         max_len = min(int(o.max_tokens_per_s * duration_s) + 12, 440 - len(self._prompt))
         beam = max(o.beam_size, n_best)

@@ -30,6 +30,7 @@ from typing import Protocol, Sequence, runtime_checkable
 import numpy as np
 
 from corpus.speech.audio import SAMPLE_RATE
+from corpus.speech.threads import one_blas_thread
 
 log = logging.getLogger("corpus")
 
@@ -174,15 +175,16 @@ class FasterWhisperTranscriber:
         audio = np.ascontiguousarray(audio, dtype=np.float32)
         if audio.size == 0:
             return []
-        segments, _info = self._model.transcribe(
-            audio, language=self.language, beam_size=self.beam_size, word_timestamps=True,
-            vad_filter=False,  # we segment with our own Silero pass (see corpus.speech.vad)
-            condition_on_previous_text=False, initial_prompt=self.initial_prompt, temperature=0.0)
         out: list[Segment] = []
-        for s in segments:
-            words = tuple(Word(w.word.strip(), float(w.start), float(w.end), float(w.probability))
-                          for w in (s.words or []) if w.word.strip())
-            out.append(Segment(float(s.start), float(s.end), s.text.strip(), words))
+        with one_blas_thread():  # features and alignment: the same bits at any thread count (corpus.speech.threads)
+            segments, _info = self._model.transcribe(
+                audio, language=self.language, beam_size=self.beam_size, word_timestamps=True,
+                vad_filter=False,  # we segment with our own Silero pass (see corpus.speech.vad)
+                condition_on_previous_text=False, initial_prompt=self.initial_prompt, temperature=0.0)
+            for s in segments:
+                words = tuple(Word(w.word.strip(), float(w.start), float(w.end), float(w.probability))
+                              for w in (s.words or []) if w.word.strip())
+                out.append(Segment(float(s.start), float(s.end), s.text.strip(), words))
         return out
 
 
