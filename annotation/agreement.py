@@ -19,7 +19,7 @@ from nli_taxonomy.atomic import atomic_path, atomic_write_json, atomic_write_tex
 from nli_taxonomy.taxonomy import Taxonomy
 
 from annotation.dataset import UtteranceSet
-from annotation.gold import disagreements, gold_labels, labeled_only
+from annotation.gold import disagreements, gold_labels, labeled_only, valid_adjudications
 from annotation.store import AnnotationStore
 
 # --- coefficients --------------------------------------------------------------------------------
@@ -202,7 +202,7 @@ def agreement_report(
         "cohen_kappa": _round(cohen_kappa(gh, gm)),
     }
 
-    adjudicated = store.adjudications()
+    adjudicated = valid_adjudications(store)  # only adjudications that follow the rules count as gold
     dis = []
     for i in disagreements(current):
         text = ""

@@ -244,18 +244,23 @@ def users_add(
     dataset: Path = typer.Argument(..., help=DATASET_HELP),
     name: str = typer.Argument(..., help="The annotator's name (recorded with each of their labels)."),
     replace: bool = typer.Option(False, "--replace", help="NAME already has a token: make a new one (the old one stops working)."),
+    role: str = typer.Option("annotator", "--role", help="annotator (labels items) or adjudicator (also decides gold on disagreements)."),
     db: Optional[Path] = typer.Option(None, help=DB_HELP),
 ) -> None:
     """Create an annotator's token and print it once (only a salted hash is stored)."""
-    from annotation.users import UserError
+    from annotation.users import UserError, check_role
 
+    try:
+        check_role(role)  # before the database is touched
+    except UserError as e:
+        raise fail(f"--role: {e}") from None
     users = _users(dataset, db)
     try:
-        token = users.add(name, replace=replace)
+        token = users.add(name, replace=replace, role=role)
     except UserError as e:
         raise fail(str(e)) from None
     name = name.strip()
-    typer.echo(f"annotator {name!r}: token {'replaced' if replace else 'created'} in {users.path}")
+    typer.echo(f"{role} {name!r}: token {'replaced' if replace else 'created'} in {users.path}")
     typer.echo(f"token (shown once: give it to {name} privately): {token}")
     typer.echo(f"{name} opens the app and pastes it in the login box, or opens http://HOST:PORT/#token=<the token> once; "
                "scripts send the header 'Authorization: Bearer <the token>'.")
@@ -275,7 +280,7 @@ def users_list(
         return
     typer.echo(f"{len(rows)} annotator(s) in {users.path}:")
     for r in rows:
-        typer.echo(f"  {r['name']}  (key id {r['key_id']}, created {r['created_at']})")
+        typer.echo(f"  {r['name']}  {r['role']}  (key id {r['key_id']}, created {r['created_at']})")
 
 
 @users_app.command("remove")
@@ -325,7 +330,7 @@ def adjudicate(
     taxonomy: Optional[Path] = typer.Option(None, help="Taxonomy TOML (default: the shipped one)."),
 ) -> None:
     """Choose the gold label for each disagreement in the terminal (the web app has the same view: Disagreements tab)."""
-    from annotation.session import AnnotationSession
+    from annotation.session import AdjudicationError, AnnotationSession
     from annotation.shortcuts import label_shortcuts
     from annotation.store import StoreError, check_annotator
 
@@ -334,7 +339,8 @@ def adjudicate(
     name = annotator or typer.prompt("adjudicator name")
     try:
         name = check_annotator(name)
-    except StoreError as e:
+        role = session.adjudicator_role(name)  # a team database: only an adjudicator's account
+    except (StoreError, AdjudicationError) as e:
         raise fail(str(e)) from None
     keys = label_shortcuts(tax)
     by_key = {k: lab for lab, k in keys.items()}
@@ -352,8 +358,12 @@ def adjudicate(
                 break
             labels = d["labels"].get(ans) or [by_key.get(x, x) for x in ans.replace(",", " ").split()]
             try:
-                session.adjudicate(d["item_id"], name, labels, source="cli")
-                done += 1
+                session.adjudicate(d["item_id"], name, labels, role=role, source="cli")
+                pending = session.adjudication_status(d["item_id"], name)["pending"]
+                if pending:
+                    typer.secho(f"  recorded, not gold yet: {pending}", fg=typer.colors.YELLOW)
+                else:
+                    done += 1
                 break
             except ValueError as e:
                 typer.secho(f"  ! {e}", fg=typer.colors.RED)

@@ -11,9 +11,15 @@
    must be ``application/json`` (415), which a foreign page cannot send without a CORS preflight, and this
    server never answers a preflight with CORS headers.
 4. **Team mode** (:mod:`annotation.users`): every request but the page, its static files and the
-   session/login/logout calls needs a token, as ``Authorization: Bearer TOKEN`` or the login cookie: 401
-   otherwise. A write that relies on the cookie must also carry ``X-CSRF-Token``: 403 otherwise. The token's
-   annotator is put in ``request.state.annotator``; the routes record every write under that name.
+   session/login/logout calls needs a token as ``Authorization: Bearer TOKEN``, or the login cookie (a
+   server-side session id that logout revokes): 401 otherwise. A write that relies on the cookie must also
+   carry ``X-CSRF-Token``: 403 otherwise. The account's name and role are put in ``request.state.annotator``
+   and ``request.state.role``; the routes record every write under that name.
+5. **Failed logins** (a wrong token at ``/api/login`` or as a Bearer header) are counted per client address
+   and per account (the token's key id names it): after :data:`LOGIN_FAILURES_ALLOWED` in
+   :data:`LOGIN_WINDOW_S` seconds, every login or Bearer request from that address or for that account gets
+   429 with ``Retry-After`` until the oldest failure is a window old. Behind a reverse proxy every client has
+   the proxy's address, so the per-address limit is shared there.
 
 Every answer also gets ``X-Frame-Options: DENY`` (no clickjacking of the label buttons),
 ``Cross-Origin-Resource-Policy: same-origin`` (no embedding the audio or frames elsewhere),
@@ -25,7 +31,11 @@ from __future__ import annotations
 import hmac
 import ipaddress
 import json
+import math
 import socket
+import threading
+import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Awaitable, Callable
 from urllib.parse import urlsplit
@@ -33,6 +43,9 @@ from urllib.parse import urlsplit
 from annotation.users import CSRF_HEADER, UserStore, csrf_for
 
 DEFAULT_MAX_BODY_BYTES = 1_000_000
+LOGIN_FAILURES_ALLOWED = 5
+LOGIN_WINDOW_S = 60.0
+_MAX_TRACKED = 10_000  # addresses / accounts with recent failures kept in memory; older ones are dropped first
 LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 # Reachable without a token in team mode: the page and its code (to show the login box), and the login itself.
@@ -98,6 +111,59 @@ def split_host_header(value: str) -> tuple[str, int | None] | None:
     return name.lower(), int(port) if port else None
 
 
+def _clock() -> float:
+    return time.monotonic()
+
+
+class LoginLimiter:
+    """Failed logins in a sliding window, per client address and per account, kept in the server's memory (a
+    restart forgets them, which costs a guesser nothing: a token's secret has 256 random bits)."""
+
+    def __init__(self, limit: int = LOGIN_FAILURES_ALLOWED, window_s: float = LOGIN_WINDOW_S) -> None:
+        self.limit, self.window_s = limit, window_s
+        self._fails: dict[str, deque[float]] = {}
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _keys(address: str, account: str | None) -> list[tuple[str, str]]:
+        keys = [(f"addr:{address}", f"address {address}")]
+        if account is not None:
+            keys.insert(0, (f"user:{account}", f"annotator {account!r}"))
+        return keys
+
+    def wait(self, address: str, account: str | None) -> tuple[int, str] | None:
+        """(seconds to wait, what is held) when this address or account used up its failures, else None."""
+        now = _clock()
+        with self._lock:
+            for key, what in self._keys(address, account):
+                q = self._fails.get(key)
+                while q and q[0] <= now - self.window_s:
+                    q.popleft()
+                if q is not None and not q:
+                    del self._fails[key]
+                elif q is not None and len(q) >= self.limit:
+                    return max(1, math.ceil(q[0] + self.window_s - now)), what
+        return None
+
+    def failed(self, address: str, account: str | None) -> None:
+        now = _clock()
+        with self._lock:
+            for key, _ in self._keys(address, account):
+                self._fails.setdefault(key, deque()).append(now)
+            if len(self._fails) > _MAX_TRACKED:
+                for k in [k for k, q in self._fails.items() if q[-1] <= now - self.window_s]:
+                    del self._fails[k]
+
+    def refusal(self, address: str, account: str | None) -> tuple[str, int] | None:
+        """The 429 message and Retry-After seconds when held, else None."""
+        held = self.wait(address, account)
+        if held is None:
+            return None
+        secs, what = held
+        return (f"too many failed logins for {what}: try again in {secs} s (at most {self.limit} wrong tokens per "
+                f"{int(self.window_s)} s per annotator and per address)", secs)
+
+
 @dataclass(frozen=True)
 class ServerSecurity:
     """How one server checks requests. The default is the single-user loopback server (no login)."""
@@ -107,6 +173,7 @@ class ServerSecurity:
     users: UserStore | None = None  # team mode when set
     allowed_hosts: tuple[str, ...] = ()
     max_body_bytes: int = DEFAULT_MAX_BODY_BYTES
+    limiter: LoginLimiter = field(default_factory=LoginLimiter, repr=False, compare=False)
     _names: frozenset[str] = field(default=frozenset(), init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -257,7 +324,7 @@ class SecurityMiddleware:
 
         if sec.team:
             state = scope.setdefault("state", {})
-            token, via = None, None
+            token, via, acct = None, None, None
             auth = headers.get("authorization")
             if auth is not None:
                 scheme, _, value = auth.partition(" ")
@@ -266,11 +333,21 @@ class SecurityMiddleware:
                                       [(b"www-authenticate", b'Bearer realm="nli annotate"')])
                     return
                 token, via = value.strip(), "header"
+                address = (scope.get("client") or ("?",))[0]
+                owner = sec.users.owner_of(token)
+                refused = sec.limiter.refusal(address, owner)
+                if refused is not None:
+                    await self._reply(send_secured, 429, refused[0], [(b"retry-after", str(refused[1]).encode())])
+                    return
+                acct = sec.users.identify(token)
+                if acct is None:
+                    sec.limiter.failed(address, owner)
             else:
-                token = _cookie(headers.get("cookie", ""), sec.cookie_name)
+                token = _cookie(headers.get("cookie", ""), sec.cookie_name)  # a session id (see annotation.users)
                 via = "cookie" if token else None
-            user = sec.users.verify(token) if token else None
-            state["annotator"], state["token"] = user, (token if user else None)
+                acct = sec.users.session(token) if token else None
+            user = acct.name if acct else None
+            state["annotator"], state["role"], state["token"] = user, (acct.role if acct else None), (token if acct else None)
             public = path in PUBLIC_PATHS or path.startswith(PUBLIC_PREFIXES)
             if not public:
                 challenge = [(b"www-authenticate", b'Bearer realm="nli annotate"')]
@@ -281,7 +358,8 @@ class SecurityMiddleware:
                     return
                 if user is None:
                     await self._reply(send_secured, 401, "the token is not valid (mistyped, replaced, or its annotator was removed "
-                                      "with `nli annotate users remove`); ask for a new one", challenge)
+                                      "with `nli annotate users remove`), or the login session ended (logged out or expired: "
+                                      "log in again); ask for a new token if it keeps failing", challenge)
                     return
                 if write and via == "cookie":
                     sent = headers.get(CSRF_HEADER.lower(), "")

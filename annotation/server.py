@@ -27,9 +27,9 @@ from pydantic import BaseModel, Field  # noqa: E402
 from annotation.agreement import agreement_report
 from annotation.dataset import resolve_media
 from annotation.security import DEFAULT_MAX_BODY_BYTES, SecurityMiddleware, ServerSecurity, normalise_host
-from annotation.session import AnnotationSession, ConflictError, Order
+from annotation.session import AdjudicationError, AnnotationSession, ConflictError, Order
 from annotation.store import EventConflictError, StoreError
-from annotation.users import csrf_for
+from annotation.users import SESSION_TTL_S, csrf_for
 
 __all__ = ["DEFAULT_MAX_BODY_BYTES", "BindError", "RemoteBindError", "ServerSecurity", "bind_socket", "check_host", "create_app",
            "display_url", "is_loopback", "serve"]
@@ -71,6 +71,8 @@ class AdjudicateBody(BaseModel):
     annotator: str | None = Field(default=None, min_length=1, max_length=64)
     labels: list[str] = Field(min_length=1)
     event_id: str | None = Field(default=None, max_length=64)
+    force: bool = False  # a forced review of an item without a disagreement (needs a reason; logged as such)
+    reason: str | None = Field(default=None, max_length=4000)
 
 
 class LoginBody(BaseModel):
@@ -177,7 +179,7 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
 
     @app.exception_handler(HTTPException)
     async def _http(request: Request, exc: HTTPException):
-        return JSONResponse(status_code=exc.status_code, content={"error": str(exc.detail)})
+        return JSONResponse(status_code=exc.status_code, content={"error": str(exc.detail)}, headers=getattr(exc, "headers", None))
 
     def item_or_404(item_id: str) -> None:
         if item_id not in session.utterances:
@@ -188,6 +190,8 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
             return fn(*args, **kwargs)
         except (ConflictError, EventConflictError) as e:
             raise HTTPException(409, str(e)) from None
+        except AdjudicationError as e:
+            raise HTTPException(e.status, str(e)) from None
         except (StoreError, ValueError) as e:
             raise HTTPException(400, str(e)) from None
         except KeyError as e:
@@ -221,23 +225,35 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
         if not sec.team:
             return {"team": False}
         token = getattr(request.state, "token", None)
-        return {"team": True, "annotator": getattr(request.state, "annotator", None), "csrf": csrf_for(token) if token else None}
+        return {"team": True, "annotator": getattr(request.state, "annotator", None), "role": getattr(request.state, "role", None),
+                "csrf": csrf_for(token) if token else None}
 
     if sec.team:
         @app.post("/api/login")
         def login(request: Request, response: Response, body: LoginBody = Body(...)):
-            user = sec.users.verify(body.token.strip())
-            if user is None:
+            """Check the token and open a server-side session: the cookie holds a session id, never the token."""
+            token = body.token.strip()
+            address = request.client.host if request.client else "?"
+            owner = sec.users.owner_of(token)
+            refused = sec.limiter.refusal(address, owner)
+            if refused is not None:
+                raise HTTPException(429, refused[0], headers={"Retry-After": str(refused[1])})
+            acct = sec.users.identify(token)
+            if acct is None:
+                sec.limiter.failed(address, owner)
                 raise HTTPException(401, "the token is not valid (mistyped, replaced, or its annotator was removed); "
                                          "ask whoever runs the server for yours (`nli annotate users add DATASET NAME`)")
-            response.set_cookie(sec.cookie_name, body.token.strip(), httponly=True, samesite="strict", path="/",
+            sid = sec.users.open_session(acct.name)
+            response.set_cookie(sec.cookie_name, sid, httponly=True, samesite="strict", path="/", max_age=int(SESSION_TTL_S),
                                 secure=request.url.scheme == "https")
-            return {"annotator": user, "csrf": csrf_for(body.token.strip())}
+            return {"annotator": acct.name, "role": acct.role, "csrf": csrf_for(sid)}
 
         @app.post("/api/logout")
-        def logout(response: Response):
+        def logout(request: Request, response: Response):
+            """End the login session on the server (its cookie stops working everywhere) and drop the cookie."""
+            revoked = sec.users.close_session(request.cookies.get(sec.cookie_name))
             response.delete_cookie(sec.cookie_name, path="/", httponly=True, samesite="strict")
-            return {"ok": True}
+            return {"ok": True, "revoked": revoked}
 
     @app.get("/", include_in_schema=False)
     def index():
@@ -307,8 +323,10 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
     def adjudicate(request: Request, item_id: str, body: AdjudicateBody = Body(...)):
         annotator = who(request, body.annotator)
         item_or_404(item_id)
-        ev = guard(session.adjudicate, item_id, annotator, body.labels, event_id=body.event_id)
-        return {"event": ev.to_json()}
+        role = getattr(request.state, "role", None) if sec.team else None  # team mode: the account's; else the database's
+        ev = guard(session.adjudicate, item_id, annotator, body.labels, role=role, force=body.force, reason=body.reason,
+                   event_id=body.event_id)
+        return {"event": ev.to_json(), **session.adjudication_status(item_id, annotator)}
 
     return app
 

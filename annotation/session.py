@@ -16,10 +16,11 @@ from urllib.parse import quote
 from nli_taxonomy.taxonomy import Taxonomy
 
 from annotation.dataset import Item, UtteranceSet, resolve_media
-from annotation.gold import disagreements, labeled_only
+from annotation.gold import adjudication_states, disagreements, has_disagreement, judge_adjudications, labeled_only
 from annotation.shortcuts import taxonomy_config, validate_labels
-from annotation.store import AnnotationStore, Event, check_annotator
+from annotation.store import ADJUDICATOR_ROLES, AnnotationStore, Event, check_annotator
 from annotation.suggest import SuggestionService
+from annotation.users import UserStore
 
 
 class Order(str, Enum):
@@ -32,6 +33,15 @@ class Order(str, Enum):
 
 class ConflictError(ValueError):
     """The transcript changed since the client loaded it (another annotator edited it)."""
+
+
+class AdjudicationError(ValueError):
+    """An adjudication the rules refuse; ``status`` is the HTTP answer that fits (403: not an adjudicator, 409:
+    nothing to decide), so the web app and the terminal give the same message."""
+
+    def __init__(self, message: str, status: int) -> None:
+        super().__init__(message)
+        self.status = status
 
 
 class AnnotationSession:
@@ -181,17 +191,56 @@ class AnnotationSession:
     def undo(self, annotator: str, *, scope: str = "annotate", event_id: str | None = None, source: str = "web") -> Event | None:
         return self.store.undo(annotator, scope=scope, event_id=event_id, source=source)
 
-    def adjudicate(self, item_id: str, annotator: str, labels: list[str], *, event_id: str | None = None, source: str = "web") -> Event:
+    def adjudicator_role(self, annotator: str, role: str | None = None) -> str:
+        """The role ``annotator`` adjudicates as, or an :class:`AdjudicationError` (403) when it is not an adjudicator's.
+        ``role`` is a logged-in account's; without it (terminal, single-user server) the database says: its owner
+        when it has no accounts, else the account's role."""
+        name = check_annotator(annotator)
+        if role is None:
+            role = UserStore.local_role(self.store.path, name)
+        if role in ADJUDICATOR_ROLES:
+            return role
+        how = "`nli annotate users add DATASET NAME --role adjudicator` (with --replace for an existing account)"
+        if role is None:
+            raise AdjudicationError(f"{name!r} has no account in this team database ({self.store.path}): only an adjudicator "
+                                    f"adjudicates; the owner makes one with {how}", 403)
+        raise AdjudicationError(f"{name!r} is an {role}: only an adjudicator adjudicates (an adjudicator's account: {how})", 403)
+
+    def adjudicate(
+        self, item_id: str, annotator: str, labels: list[str], *, role: str | None = None, force: bool = False,
+        reason: str | None = None, event_id: str | None = None, source: str = "web",
+    ) -> Event:
+        """Record an adjudicator's gold label for an item with a disagreement, or, with ``force`` and a ``reason``, a
+        forced review of any item (logged as such). One in the adjudicator's own favour is recorded but is not gold
+        until a second adjudicator chooses the same labels (:mod:`annotation.gold`)."""
         item = self.utterances.get(item_id)
         labs = validate_labels(self.taxonomy, labels)
         if not labs:
             raise ValueError(f"item {item_id}: a gold label needs at least one subtype")
+        role = self.adjudicator_role(annotator, role)
+        reason = (reason or "").strip() or None
+        if force and reason is None:
+            raise ValueError(f"item {item_id}: a forced review needs a reason (it is logged with the gold label)")
+        retry = event_id is not None and self.store.has_event(event_id)  # the stored event (or a 409), whatever the item is now
+        if not force and not retry and not has_disagreement(self.store.current().get(item_id, {})):
+            theirs = {a: list(x.labels) for a, x in labeled_only(self.store.current().get(item_id, {})).items()}
+            raise AdjudicationError(f"item {item_id} has no disagreement between annotators (labels: {theirs or 'none yet'}): "
+                                    "nothing to adjudicate; an adjudicator can force a review (force: true, with a reason)", 409)
         _, version = self.transcript(item)
-        return self.store.record(item_id, annotator, "adjudicate", labels=labs, transcript_version=version, event_id=event_id, source=source)
+        return self.store.record(item_id, annotator, "adjudicate", labels=labs, transcript_version=version, event_id=event_id,
+                                 source=source, note=reason if force else None, review="forced" if force else "disagreement",
+                                 role=role)
+
+    def adjudication_status(self, item_id: str, adjudicator: str | None = None) -> dict[str, Any]:
+        """The item's gold label under the rules now, who chose it, and why ``adjudicator``'s choice is not gold (if not)."""
+        st = judge_adjudications(self.store.current().get(item_id, {}), self.store.adjudication_events().get(item_id, ()),
+                                 self.store.has_accounts())
+        why = next((p["why"] for p in st.pending if p["adjudicator"] == adjudicator), None)
+        return {"gold": list(st.gold) if st.gold else None, "adjudicators": list(st.adjudicators), "pending": why}
 
     def disagreement_views(self) -> list[dict[str, Any]]:
         current = self.store.current()
-        adj = self.store.adjudications()
+        adj = adjudication_states(self.store)
         transcripts = self.store.transcripts()
         out = []
         for i in sorted(disagreements(current), key=lambda i: self.utterances.position(i) if i in self.utterances else 1 << 30):
@@ -208,8 +257,9 @@ class AnnotationSession:
                     "image_url": self.media_url(item.thumbnail_path),
                     "labels": {a: list(x.labels) for a, x in sorted(lab.items())},
                     "notes": {a: x.note for a, x in sorted(lab.items()) if x.note},
-                    "gold": list(adj[i][0]) if i in adj else None,
-                    "adjudicator": adj[i][1] if i in adj else None,
+                    "gold": list(adj[i].gold) if i in adj and adj[i].gold else None,
+                    "adjudicator": ", ".join(adj[i].adjudicators) if i in adj and adj[i].gold else None,
+                    "pending": list(adj[i].pending) if i in adj else [],
                 }
             )
         return out

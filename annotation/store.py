@@ -19,11 +19,15 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: adjudications record the adjudicator's role and why the item was reviewed (issue 21)
 ACTIONS = ("label", "skip", "undo", "edit_transcript", "adjudicate")
 # What an undo may cancel, by scope: an annotator's undo never touches their adjudications.
 UNDO_SCOPES = {"annotate": ("label", "skip", "edit_transcript"), "adjudicate": ("adjudicate",)}
 MAX_NAME_LEN = 64
+# Why an adjudicator decided an item: it had a disagreement, or an adjudicator forced a review (with a reason, in note).
+REVIEWS = ("disagreement", "forced")
+# Who an adjudication was made as: an adjudicator's account, or the owner of a database without accounts (single-user).
+ADJUDICATOR_ROLES = ("adjudicator", "single-user")
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -42,7 +46,9 @@ CREATE TABLE IF NOT EXISTS events (
     note TEXT,
     undoes INTEGER REFERENCES events(seq),  -- undo: the event it cancels
     source TEXT NOT NULL DEFAULT 'web',
-    created_at TEXT NOT NULL
+    created_at TEXT NOT NULL,
+    review TEXT,                            -- adjudicate: 'disagreement' or 'forced' (schema 2)
+    role TEXT                               -- adjudicate: the adjudicator's role when they decided (schema 2)
 );
 CREATE INDEX IF NOT EXISTS events_item ON events(item_id);
 CREATE INDEX IF NOT EXISTS events_annotator ON events(annotator);
@@ -72,7 +78,7 @@ class EventConflictError(StoreError):
 
 # What a client chose (a retry repeats them); the rest (suggestion shown, transcript version, time) is the
 # server's record of the moment and may differ between a request and its retry.
-_CLIENT_FIELDS = ("item_id", "annotator", "action", "labels", "transcript", "note")
+_CLIENT_FIELDS = ("item_id", "annotator", "action", "labels", "transcript", "note", "review")
 
 
 @dataclass(frozen=True)
@@ -92,6 +98,8 @@ class Event:
     undoes: int | None
     source: str
     created_at: str
+    review: str | None = None
+    role: str | None = None
 
     def to_json(self) -> dict[str, Any]:
         d = dict(self.__dict__)
@@ -188,6 +196,7 @@ class AnnotationStore:
         self._cur: dict[str, dict[str, ItemLabel]] = {}
         self._tr: dict[str, tuple[str, int]] = {}
         self._adj: dict[str, tuple[tuple[str, ...], str]] = {}
+        self._adj_events: dict[str, tuple[Event, ...]] = {}
         try:
             self._open(dataset)
         except (sqlite3.DatabaseError, StoreError) as e:  # garbage, a folder, no permission: name the file and the problem
@@ -218,10 +227,28 @@ class AnnotationStore:
             row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
             if row is None:
                 self._conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+            elif int(row[0]) == 1:
+                self._migrate_1_to_2()
             elif int(row[0]) != SCHEMA_VERSION:
                 raise StoreError(f"{self.path}: annotation database schema {row[0]}, this version reads {SCHEMA_VERSION}")
             if dataset:
                 self._conn.execute("INSERT OR IGNORE INTO meta VALUES ('dataset', ?)", (dataset,))
+
+    def _migrate_1_to_2(self) -> None:
+        """A database from before roles gains the two adjudication columns (its events stay as they were: their
+        role is unknown, see :func:`annotation.gold.adjudication_states`). One transaction, so two processes
+        opening it at once migrate it once."""
+        self._conn.execute("BEGIN IMMEDIATE")
+        try:
+            cols = {r[1] for r in self._conn.execute("PRAGMA table_info(events)")}
+            for col in ("review", "role"):
+                if col not in cols:
+                    self._conn.execute(f"ALTER TABLE events ADD COLUMN {col} TEXT")
+            self._conn.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION),))
+            self._conn.execute("COMMIT")
+        except BaseException:
+            self._conn.execute("ROLLBACK")
+            raise
 
     def close(self) -> None:
         with self._lock:
@@ -250,6 +277,8 @@ class AnnotationStore:
         source: str = "web",
         event_id: str | None = None,
         created_at: str | None = None,
+        review: str | None = None,
+        role: str | None = None,
     ) -> Event:
         """Append one event and commit it before returning. The same ``event_id`` twice with the same request is
         stored once (a retry); with a different request it is an :class:`EventConflictError`."""
@@ -260,6 +289,10 @@ class AnnotationStore:
             raise StoreError(f"action {action!r} needs labels (an empty list clears the label)")
         if action == "edit_transcript" and (transcript is None or not transcript.strip()):
             raise StoreError("edit_transcript needs a non-empty transcript")
+        if (review is not None or role is not None) and action != "adjudicate":
+            raise StoreError(f"review and role are recorded with adjudications only, not with {action!r}")
+        if review is not None and review not in REVIEWS:
+            raise StoreError(f"unknown review {review!r}; use one of {', '.join(REVIEWS)}")
         return self._insert(
             event_id=event_id or uuid.uuid4().hex,
             item_id=str(item_id),
@@ -275,6 +308,8 @@ class AnnotationStore:
             undoes=None,
             source=source,
             created_at=created_at or _now(),
+            review=review,
+            role=role,
         )
 
     def undo(self, annotator: str, *, scope: str = "annotate", event_id: str | None = None, source: str = "web") -> Event | None:
@@ -359,6 +394,8 @@ class AnnotationStore:
             undoes=row["undoes"],
             source=row["source"],
             created_at=row["created_at"],
+            review=row["review"],
+            role=row["role"],
         )
 
     def _by_seq(self, seq: int) -> Event:
@@ -404,6 +441,7 @@ class AnnotationStore:
         per: dict[str, ItemLabel] = {}
         transcript: tuple[str, int] | None = None
         adjudication: tuple[tuple[str, ...], str] | None = None
+        adj_events: list[Event] = []
         for e in self._item_events.get(item_id, ()):
             if e.action == "undo" or e.seq in self._undone:
                 continue
@@ -424,7 +462,9 @@ class AnnotationStore:
                 transcript = (e.transcript, e.seq)
             elif e.action == "adjudicate":
                 adjudication = (tuple(e.labels), e.annotator) if e.labels else None
-        for cache, value in ((self._cur, per or None), (self._tr, transcript), (self._adj, adjudication)):
+                adj_events.append(e)
+        for cache, value in ((self._cur, per or None), (self._tr, transcript), (self._adj, adjudication),
+                             (self._adj_events, tuple(adj_events) or None)):
             if value is None:
                 cache.pop(item_id, None)
             else:
@@ -446,10 +486,26 @@ class AnnotationStore:
             return dict(self._tr)
 
     def adjudications(self) -> dict[str, tuple[tuple[str, ...], str]]:
-        """``{item_id: (labels, adjudicator)}``: the latest effective adjudication (the gold label)."""
+        """``{item_id: (labels, adjudicator)}``: the latest effective adjudication event, whether or not it is valid;
+        the gold label is :func:`annotation.gold.gold_labels`, which applies the adjudication rules."""
         self._sync()
         with self._lock:
             return dict(self._adj)
+
+    def adjudication_events(self) -> dict[str, tuple[Event, ...]]:
+        """``{item_id: (adjudicate events not undone, in log order)}``: what the gold rules judge."""
+        self._sync()
+        with self._lock:
+            return dict(self._adj_events)
+
+    def has_accounts(self) -> bool:
+        """Whether this database holds team-mode accounts (the ``users`` table of :mod:`annotation.users`): an
+        adjudication made before roles is then nobody's known adjudicator."""
+        with self._lock:
+            try:
+                return self._conn.execute("SELECT 1 FROM users LIMIT 1").fetchone() is not None
+            except sqlite3.OperationalError:  # no users table: never a team database
+                return False
 
     def annotators(self) -> list[str]:
         """Annotators with a current label or skip, in order of their earliest one."""

@@ -146,7 +146,7 @@ def test_unauthenticated_requests_are_401_with_a_message(team):
     assert session.store.events() == []
     # the page itself loads, so the login box can be shown
     assert c.get("/").status_code == 200 and c.get("/static/app.js").status_code == 200
-    assert c.get("/api/session").json() == {"team": True, "annotator": None, "csrf": None}
+    assert c.get("/api/session").json() == {"team": True, "annotator": None, "role": None, "csrf": None}
 
 
 def test_writes_are_bound_to_the_tokens_annotator(team):
@@ -160,14 +160,14 @@ def test_writes_are_bound_to_the_tokens_annotator(team):
     r = c.post(f"/api/items/{ITEM}/adjudicate", json={"annotator": "lead", "labels": ["stop"]}, headers=_bearer(tokens["ben"]))
     assert r.status_code == 403
     r = c.post(f"/api/items/{ITEM}/adjudicate", json={"labels": ["stop"]}, headers=_bearer(tokens["ben"]))
-    assert r.status_code == 200 and r.json()["event"]["annotator"] == "ben"
+    assert r.status_code == 403 and "only an adjudicator" in r.json()["error"]  # ben is an annotator (issue 21, 4)
     r = c.post("/api/undo", json={}, headers=_bearer(tokens["ana"]))
     assert r.status_code == 200 and r.json()["item_id"] == ITEM
     assert c.get("/api/queue", params={"annotator": "ben"}, headers=_bearer(tokens["ana"])).status_code == 403
     q = c.get("/api/queue", headers=_bearer(tokens["ana"])).json()  # no annotator: the token's
     assert q["progress"]["labeled"] == 1
     assert session.store.current()[ITEM]["ana"].labels == ("stop",)
-    assert {e.annotator for e in session.store.events()} == {"ana", "ben"}
+    assert {e.annotator for e in session.store.events()} == {"ana"}
 
 
 def test_removed_annotator_is_locked_out_at_once(team):
@@ -185,12 +185,13 @@ def test_cookie_login_needs_the_csrf_header_for_writes(team):
     r = c.post("/api/login", json={"token": tokens["ana"]})
     assert r.status_code == 200 and r.json()["annotator"] == "ana"
     csrf = r.json()["csrf"]
-    assert csrf == csrf_for(tokens["ana"]) and csrf != tokens["ana"]
     cookie = r.headers["set-cookie"]
+    sid = c.cookies.get("nli_annotate_8765")  # a server-side session id, not the token
+    assert csrf == csrf_for(sid) and csrf != tokens["ana"] and tokens["ana"] not in cookie
     assert "HttpOnly" in cookie and "SameSite=strict" in cookie.replace("Strict", "strict")
     assert c.get("/api/config").status_code == 200  # reads ride on the cookie (media too)
     assert c.get("/media/audio/s00-0000.wav").status_code == 200
-    assert c.get("/api/session").json() == {"team": True, "annotator": "ana", "csrf": csrf}
+    assert c.get("/api/session").json() == {"team": True, "annotator": "ana", "role": "annotator", "csrf": csrf}
     r = c.post(LABEL, json={"labels": ["stop"]})
     assert r.status_code == 403 and CSRF_HEADER in r.json()["error"]
     r = c.post(LABEL, json={"labels": ["stop"]}, headers={CSRF_HEADER: "0" * len(csrf)})

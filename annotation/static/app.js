@@ -62,6 +62,7 @@ async function login(token) {
   const r = await api("/api/login", { token });
   S.annotator = r.annotator;
   S.csrf = r.csrf;
+  S.role = r.role; // annotator | adjudicator: only an adjudicator's gold labels are accepted
   $("annotator-name").textContent = r.annotator;
   return r;
 }
@@ -101,7 +102,7 @@ async function startTeam(sess) {
     history.replaceState(null, "", location.pathname + location.search);
     try { await login(decodeURIComponent(m[1])); return; } catch (e) { await askToken(e.message); return; }
   }
-  if (sess.annotator) { S.annotator = sess.annotator; S.csrf = sess.csrf; return; }
+  if (sess.annotator) { S.annotator = sess.annotator; S.csrf = sess.csrf; S.role = sess.role; return; }
   await askToken();
 }
 
@@ -437,18 +438,25 @@ async function loadDisagreements() {
       (d.audio_url ? ` <audio controls preload="none" src="${d.audio_url}"></audio>` : "") + `</div>` +
       `<ul>${who}</ul><div class="gold-row">${buttons}</div>` +
       `<div class="row"><button class="btn primary small save-gold">Save gold</button> <span class="gold-status muted">` +
-      (d.gold ? `gold: ${d.gold.map((l) => S.names[l]).join(" + ")} (by ${escapeHtml(d.adjudicator)})` : "not adjudicated") + `</span></div>`;
+      goldText(d.gold, d.adjudicator, (d.pending || []).map((p) => `${escapeHtml(p.adjudicator)}: ${escapeHtml(p.why)}`).join("; ")) +
+      `</span></div>`;
     for (const b of card.querySelectorAll(".gold-row .label-btn")) b.onclick = () => b.classList.toggle("selected");
     card.querySelector(".save-gold").onclick = async () => {
       const labels = [...card.querySelectorAll(".gold-row .selected")].map((b) => b.dataset.label);
       try {
-        await api(`/api/items/${encodeURIComponent(d.item_id)}/adjudicate`, { annotator: S.annotator, labels: ordered(labels), event_id: uid() });
-        card.querySelector(".gold-status").textContent = `gold: ${ordered(labels).map((l) => S.names[l]).join(" + ")} (by ${S.annotator})`;
-        toast("gold label saved");
+        const r = await api(`/api/items/${encodeURIComponent(d.item_id)}/adjudicate`, { annotator: S.annotator, labels: ordered(labels), event_id: uid() });
+        card.querySelector(".gold-status").innerHTML = goldText(r.gold, r.adjudicators.join(", "), r.pending ? escapeHtml(r.pending) : "");
+        toast(r.pending ? "recorded, not gold yet: " + r.pending : "gold label saved", !!r.pending);
       } catch (e) { toast(e.message, true); }
     };
     list.appendChild(card);
   }
+}
+
+// the gold label (valid adjudications only) and why any other adjudication does not count yet
+function goldText(gold, by, pending) {
+  const g = gold ? `gold: ${gold.map((l) => escapeHtml(S.names[l] || l)).join(" + ")} (by ${escapeHtml(by)})` : "not adjudicated";
+  return g + (pending ? ` <span class="pending">pending: ${pending}</span>` : "");
 }
 
 function fmt(x) { return x === null || x === undefined ? "n/a" : (typeof x === "number" ? x.toFixed(3) : String(x)); }
