@@ -1,12 +1,14 @@
 """The simulated coach: watches the true state, decides what a driving coach would say, and says it.
 
-What it watches (from the env): lane offset, heading error, speed, the road's bend ahead, the gap
-to a lead vehicle, collisions, and the agent's own steering. What it decides is an *intent*, a
-taxonomy subtype id (``turn_left``, ``slow_down``, ``great``, ...). Like a person it reacts late
-(``reaction_delay_s``), cannot talk non-stop (``min_gap_s``) and sometimes says nothing
-(``silence_prob``). With ``pass_lane_change`` it also suggests lane changes to pass a slower car
-(``turn_left`` / ``turn_right`` toward a clear lane beside, :mod:`rl_eval.envs.traffic`), with the
-same subtypes: the classifier needs nothing new.
+What it watches (from the env): lane offset, heading error, speed, yaw rate, the road's bend ahead,
+the gap to a lead vehicle, collisions. What it decides is an *intent*, a taxonomy subtype id: the
+situations it recognises and the subtype it says in each are one table, :class:`Says` (below),
+checked against the taxonomy when the coach is built. A step is two calls: :meth:`SimulatedCoach.observe`
+updates its state from the env, :meth:`SimulatedCoach.decide` says what it would say now and changes
+nothing. Like a person it reacts late (``reaction_delay_s``), cannot talk non-stop (``min_gap_s``) and
+sometimes says nothing (``silence_prob``). With ``pass_lane_change`` it also suggests lane changes to
+pass a slower car (``Says.steer_left`` / ``steer_right`` toward a clear lane beside,
+:mod:`rl_eval.envs.traffic`), with the same subtypes: the classifier needs nothing new.
 
 How the intent reaches the agent is the *channel* (:class:`CoachChannel`):
 
@@ -16,9 +18,9 @@ How the intent reaches the agent is the *channel* (:class:`CoachChannel`):
 * ``voice``: that utterance through TTS -> STT -> the classifier (transcripts cached per
   utterance and voice, so training stays fast).
 
-The coach talks only while ``active`` (the experiment switches it on at ``start_epoch``, the
-paper's 15, and off after ``stop_after_epochs``). Everything it says goes to a
-:class:`~rl_eval.commands.InstructionQueue` at the simulated moment it would arrive.
+The coach talks only while ``active``, which one training callback sets, its :class:`CoachSchedule`
+(``coach.schedule``: on at ``start_epoch``, the paper's 15, off after ``stop_after_epochs``). Everything
+it says goes to a :class:`~rl_eval.commands.InstructionQueue` at the simulated moment it would arrive.
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ from typing import Any
 import numpy as np
 
 from nli_taxonomy.instruction import Instruction, command_for
-from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
+from nli_taxonomy.taxonomy import Taxonomy, TaxonomyError, load_taxonomy
+from rl_eval.algos.callbacks import Callback
 from rl_eval.coach_step import reward_features
 from rl_eval import commands
 from rl_eval.commands import InstructionQueue, TimedInstruction
@@ -42,6 +45,67 @@ CHANNELS = ("oracle", "text", "voice")
 """how the coach's words reach the agent: the intent's command exactly, the classifier on the text, or TTS -> STT -> classifier"""
 VOICE_STT_ENGINES = tuple(e for e in STT_ENGINES if e != "vosk")
 """the coach's voice channel hears English: every engine but Vosk (no English Vosk model ships)"""
+
+
+# ------------------------------------------------------------------------------------------------
+# What the coach says in each situation: the one table of its words
+# ------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Says:
+    """The subtype the coach says in each situation it recognises (:meth:`SimulatedCoach.decide`).
+
+    Every value is a subtype id of the taxonomy; :meth:`check` refuses one the taxonomy lacks when the coach
+    is built, so a renamed or removed label fails there, naming the file, not mid-training.
+    """
+
+    collision: str = "accident"
+    """the car hit something"""
+    near_miss: str = "bad"
+    """anticipate: a gap under near_miss_m reopened without a collision (a reproach)"""
+    about_to_hit: str = "stop"
+    """the car ahead is about to be hit (under ttc_stop_s; gap: closer than 6 m)"""
+    closing_in: str = "slow_down"
+    """closing on the car ahead (under ttc_slow_s; gap: closer than 12 m above s_min)"""
+    steer_left: str = "turn_left"
+    """the car will leave its lane on the right within lookahead_s; or the lane to pass in is on the left"""
+    steer_right: str = "turn_right"
+    """the mirror image"""
+    weaving: str = "go_straight"
+    """on a straight, the yaw rate swings (std over 0.15 rad/s in the last second)"""
+    too_slow: str = "speed_up"
+    """under half of s_min with the road ahead free"""
+    too_fast: str = "slow_down"
+    """near s_max, or above the target speed in a bend"""
+    far_off_line: str = "terrible"
+    """judging the stretch: more than 2 m off the lane centre"""
+    off_line: str = "bad"
+    """judging the stretch: more than 1.6 m off the centre, or 15 degrees off the lane's heading"""
+    safe_gap: str = "good"
+    """judging the stretch (anticipate): a safe gap kept behind a car, at speed"""
+    drove_well: str = "great"
+    """judging the stretch: every reward factor over 0.8"""
+    drove_ok: str = "good"
+    """judging the stretch: every reward factor over 0.5"""
+
+    def check(self, taxonomy: Taxonomy) -> None:
+        """Every situation's subtype exists in ``taxonomy``; the steering ones steer (left < 0 < right)."""
+        known = set(taxonomy.label_names)
+        for situation, sub in asdict(self).items():
+            if sub not in known:
+                raise TaxonomyError(
+                    f"{taxonomy.source}: the simulated coach says {sub!r} when {situation.replace('_', ' ')} "
+                    f"(rl_eval.coach.Says.{situation}), but the taxonomy has no subtype {sub!r}; "
+                    f"known: {', '.join(taxonomy.label_names)}")
+        for situation, sign in (("steer_left", -1.0), ("steer_right", 1.0)):
+            sub = getattr(self, situation)
+            steer = taxonomy.subtype(sub).implementation.steer
+            if steer is None or steer * sign <= 0:
+                raise TaxonomyError(f"{taxonomy.source}: Says.{situation} = {sub!r} must steer "
+                                    f"{'left (steer < 0)' if sign < 0 else 'right (steer > 0)'}, its steer is {steer}")
+
+
+SAYS = Says()
+"""the coach's words (:class:`Says`'s defaults: the taxonomy's Table 1 subtypes)"""
 
 
 @dataclass
@@ -282,10 +346,24 @@ class _Pass:
 
     from_lane: int
     to_lane: int
-    turn: str
-    """the instruction that started it: turn_left or turn_right"""
+    side: str
+    """where the new lane is: ``left`` or ``right`` (said as ``Says.steer_left`` / ``steer_right``)"""
     start_t: int
     """env step it was decided at"""
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the coach would say now and why (:meth:`SimulatedCoach.decide`); saying it is :meth:`~SimulatedCoach.tick`'s."""
+
+    situation: str | None = None
+    """the :class:`Says` field it recognised; None: nothing worth a word"""
+    intent: str | None = None
+    """the subtype it would say (``Says.<situation>``)"""
+    judged_at: int | None = None
+    """the env step it judged the stretch just driven at (the praise clock restarts, said or not)"""
+    starts_pass: _Pass | None = None
+    """the lane change to pass a slower car this starts, once said"""
 
 
 PASS_MAX_BEND_RAD = 0.2
@@ -307,16 +385,39 @@ class CoachStats:
     by_intent: dict[str, int] = field(default_factory=dict)
 
 
+class CoachSchedule(Callback):
+    """When the coach may speak: silent until rollout ``start_epoch``, then for ``stop_after_epochs`` rollouts
+    (None: to the end of training). The one place the coach is switched on and off; the harness passes it to
+    the trainer with its other callbacks. What was decided before a switch-off is still delivered."""
+
+    def __init__(self, coach: "SimulatedCoach") -> None:
+        self.coach = coach
+
+    def speaks_in(self, epoch: int) -> bool:
+        start, stop = self.coach.cfg.start_epoch, self.coach.cfg.stop_after_epochs
+        return epoch >= start and (stop is None or epoch < start + stop)
+
+    def on_training_start(self, learner: Any) -> None:
+        self.coach.active = False
+
+    def on_rollout_start(self, epoch: int) -> None:
+        self.coach.active = self.speaks_in(epoch)
+
+
 class SimulatedCoach:
     """Decides intents from the true state and puts the spoken instructions into a channel.
 
-    Call :meth:`reset` at each episode start and :meth:`tick` after each env step; an instruction
-    decided at step t arrives (is ``put``) at step ``t + delay``. ``TimedInstruction.stamps`` get
-    ``seen_step`` (the state the coach reacted to) and ``spoken_step``.
+    Two calls a step, as a person watching the car: :meth:`observe` updates what the coach has seen (the car's
+    motion every step; a collision, a near miss, the end of a pass when it is free to speak), and
+    :meth:`decide` says what it would say now, changing nothing. :meth:`tick` (the wrapper calls it after each
+    env step) does both, and says the decision with a reaction delay: an instruction decided at step t arrives
+    (is ``put``) at step ``t + delay``, its ``TimedInstruction.stamps`` holding ``seen_step`` (the state the
+    coach reacted to) and ``spoken_step``. :meth:`reset` at each episode start. When it may speak at all is
+    :attr:`schedule`'s (a training callback); ``active`` is what the schedule sets.
     """
 
     def __init__(self, cfg: CoachConfig, queue: InstructionQueue, taxonomy: Taxonomy | None = None,
-                 speaker: CoachChannel | None = None, interpreter=None) -> None:
+                 speaker: CoachChannel | None = None, interpreter=None, says: Says = SAYS) -> None:
         self.cfg = cfg
         self.rng = np.random.default_rng(cfg.seed)
         base = taxonomy or load_taxonomy()
@@ -324,63 +425,110 @@ class SimulatedCoach:
         if cfg.steer_duration_s is not None:
             steering = [s for s in self.taxonomy.action_ids() if self.taxonomy.subtype(s).implementation.steer is not None]
             self.taxonomy = self.taxonomy.with_overrides({s: {"duration_s": cfg.steer_duration_s} for s in steering})
+        says.check(self.taxonomy)  # before the channel: a missing word fails here, not after loading a classifier
+        self.says = says
         self.speaker = speaker or make_channel(cfg, self.taxonomy, self.rng, interpreter=interpreter)
         self.queue = queue
         self.active = True
+        self.schedule = CoachSchedule(self)
         self.stats = CoachStats()
         self._pending: list[_Pending] = []
         self._last_spoken = -10**9
-        self._last_praise = 0
-        self._steer_hist: list[float] = []
-        self._heading_hist: list[float] = []
-        self._omega_hist: list[float] = []
-        self._collided = False
-        self._near_miss = False
-        self._pass: _Pass | None = None
+        self.reset()
 
     def reset(self) -> None:
+        """A new episode: nothing pending, nothing seen."""
         self._pending.clear()
         self._last_spoken = -10**9
         self._last_praise = 0
-        self._steer_hist = []
-        self._heading_hist = []
-        self._omega_hist = []
+        self._heading_hist: list[float] = []
+        self._omega_hist: list[float] = []
         self._collided = False
+        self._crash_news = False
+        """observe saw the collision just now (said once per episode)"""
         self._near_miss = False
-        self._pass = None
+        self._gap_reopened = False
+        """observe saw a near miss's gap reopen just now"""
+        self._pass: _Pass | None = None
 
-    # ---- what would a coach say here? -----------------------------------------------------------
-    def intent(self, env, info: dict, agent_action: np.ndarray) -> str | None:
-        """The subtype a coach would say now, or None."""
-        p = env.task.reward
-        if info.get("crashed") and not self._collided:
+    # ---- per step ---------------------------------------------------------------------------
+    def tick(self, env, info: dict, step: int) -> None:
+        """After env step ``step`` (of the episode): observe; when free to speak, decide and say; deliver what is due."""
+        hz = env.task.policy_hz
+        free = self.active and not self._pending and step - self._last_spoken >= self.cfg.min_gap_s * hz
+        self.observe(env, info, free=free)
+        if free:
+            self._say(self.decide(env, info), step, hz)
+        due = [p for p in self._pending if p.arrive_step <= step + 1]
+        self._pending = [p for p in self._pending if p.arrive_step > step + 1]
+        for p in due:
+            self._deliver(p, step)
+
+    # ---- observation: the coach's state from the env ---------------------------------------
+    def observe(self, env, info: dict, free: bool = True) -> None:
+        """Update what the coach has seen after an env step.
+
+        The car's motion (heading, yaw rate) every step. A collision, a near miss and the end of a pass only
+        when ``free`` (nothing pending, the gap since its last words past): a coach notices what it can react to.
+        """
+        hz = env.task.policy_hz
+        self._heading_hist = (self._heading_hist + [float(env.vehicle.heading)])[-4:]
+        if len(self._heading_hist) >= 2:
+            w = float(np.angle(np.exp(1j * (self._heading_hist[-1] - self._heading_hist[-2])))) * hz
+            self._omega_hist = (self._omega_hist + [w])[-2 * hz:]
+        if not free:
+            return
+        self._crash_news = bool(info.get("crashed")) and not self._collided
+        self._gap_reopened = False
+        if self._crash_news:
             self._collided = True
-            return "accident"
+            return
+        if self.cfg.traffic != "anticipate":
+            return
+        if self.cfg.pass_lane_change:
+            self._end_pass_if_done(env, info["lateral_m"], info["heading_error_rad"])
+        gap = env.lead_vehicle()[0]
+        if gap < self.cfg.near_miss_m:
+            self._near_miss = True
+        elif self._near_miss and gap > 2 * self.cfg.near_miss_m:  # it got away with it
+            self._near_miss = False
+            self._gap_reopened = True
+
+    def _end_pass_if_done(self, env, lat: float, he: float) -> None:
+        """The pass is over once the car has settled in the new lane or pass_s has run out."""
+        ps = self._pass
+        if ps is None:
+            return
+        settled = env.vehicle.lane_index[2] == ps.to_lane and abs(lat) < 0.5 and abs(he) < np.radians(6.0)
+        if settled or env.t - ps.start_t > self.cfg.pass_s * env.task.policy_hz:
+            self._pass = None
+
+    # ---- decision: what would a coach say here? (changes nothing) ---------------------------
+    def decide(self, env, info: dict) -> Decision:
+        """What the coach would say now, from what it has observed and the env; no state changes."""
+        cfg, p, say = self.cfg, env.task.reward, self._decision
+        if self._crash_news:
+            return say("collision")
         speed = info["speed"]
         lat = info["lateral_m"]
         he = info["heading_error_rad"]
-        steer = float(np.clip(agent_action[0], -1, 1))
-        self._steer_hist = (self._steer_hist + [steer])[-10:]
         gap, closing = env.lead_vehicle()
-        anticipate = self.cfg.traffic == "anticipate"
-        passing = self._pass_in_progress(env, lat, he) if anticipate and self.cfg.pass_lane_change else None
+        passing = self._pass
+        anticipate = cfg.traffic == "anticipate"
         if anticipate:
             ttc = gap / closing if closing > 0.1 else np.inf
-            if gap < self.cfg.near_miss_m:
-                self._near_miss = True
-            elif self._near_miss and gap > 2 * self.cfg.near_miss_m:  # it got away with it: say so
-                self._near_miss = False
-                return "bad"
-            if speed > 1.0 and (ttc < self.cfg.ttc_stop_s or gap < 5.0):
-                return "stop"
-            if self.cfg.pass_lane_change and passing is None:
-                turn = self._pass_turn(env, speed, gap, closing, ttc)
-                if turn is not None:
-                    return turn
-            if speed > 0.5 * p.s_min_mps and ttc < self.cfg.ttc_slow_s:
-                return "slow_down"
+            if self._gap_reopened:
+                return say("near_miss")
+            if speed > 1.0 and (ttc < cfg.ttc_stop_s or gap < 5.0):
+                return say("about_to_hit")
+            if cfg.pass_lane_change and passing is None:
+                ps = self._pass_to(env, speed, gap, closing, ttc)
+                if ps is not None:
+                    return say(f"steer_{ps.side}", starts_pass=ps)
+            if speed > 0.5 * p.s_min_mps and ttc < cfg.ttc_slow_s:
+                return say("closing_in")
         elif gap < 6.0 and speed > 1.0:
-            return "stop"
+            return say("about_to_hit")
         # Where will the car be in lookahead_s if it keeps turning as it does now? A coach judges the
         # car's motion (heading error, yaw rate vs. the bend), not the policy's noisy sampled action,
         # and speaks before the car leaves its lane, not after.
@@ -388,59 +536,52 @@ class SimulatedCoach:
         hh = self._heading_hist
         omega = float(np.angle(np.exp(1j * (hh[-1] - hh[-3])))) * hz / 2 if len(hh) >= 3 else 0.0
         kappa = float(env.road_ahead((10.0,))[0]) / 10.0  # rad per metre of the road ahead
-        T = self.cfg.lookahead_s
+        T = cfg.lookahead_s
         pred_lat = lat + speed * T * (np.sin(he) + (omega - speed * kappa) * T / 2)
         L = env.vehicle.LENGTH
         smax = env.task.actions.steer_max_rad
-        left = self.taxonomy.subtype("turn_left").implementation.steer
-        right = self.taxonomy.subtype("turn_right").implementation.steer
+        left = self.taxonomy.subtype(self.says.steer_left).implementation.steer
+        right = self.taxonomy.subtype(self.says.steer_right).implementation.steer
         yaw_left = speed * np.tan(left * smax) / L
         yaw_right = speed * np.tan(right * smax) / L
         # mid-pass, still in the old lane: the offset from its centre is the lane change, not a drift
         back = None
         if passing is not None and env.vehicle.lane_index[2] != passing.to_lane:
-            back = "turn_left" if passing.turn == "turn_right" else "turn_right"
-        if pred_lat > self.cfg.lateral_tol_m and yaw_left < omega and back != "turn_left":
-            return "turn_left"
-        if pred_lat < -self.cfg.lateral_tol_m and yaw_right > omega and back != "turn_right":
-            return "turn_right"
+            back = "left" if passing.side == "right" else "right"
+        if pred_lat > cfg.lateral_tol_m and yaw_left < omega and back != "left":
+            return say("steer_left")
+        if pred_lat < -cfg.lateral_tol_m and yaw_right > omega and back != "right":
+            return say("steer_right")
         bend = abs(kappa) > 0.015
         if passing is None and abs(kappa) < 0.005 and abs(pred_lat) < 0.5 and len(self._omega_hist) >= hz:
             if float(np.std(self._omega_hist[-hz:])) > 0.15:
-                return "go_straight"
+                return say("weaving")
         if not anticipate and gap < 12.0 and speed > p.s_min_mps:
-            return "slow_down"
+            return say("closing_in")
         if speed < 0.5 * p.s_min_mps and gap > 15.0:
-            return "speed_up"
+            return say("too_slow")
         if speed > p.s_max_mps - 0.5 or (bend and speed > p.s_target_mps + 1.0):
-            return "slow_down"
+            return say("too_fast")
         # evaluative feedback on the stretch just driven
-        if env.t - self._last_praise >= self.cfg.praise_every_s * env.task.policy_hz:
-            self._last_praise = env.t
-            f = reward_features(info)
-            if passing is None and (abs(lat) > 1.6 or abs(np.degrees(he)) > 15):
-                return "terrible" if abs(lat) > 2.0 else "bad"
-            if anticipate and gap < 25.0 and closing < 0.5 and speed > p.s_min_mps:
-                return "good"  # a safe gap kept behind a car, at speed
-            if f.min() > 0.8:
-                return "great"
-            if f.min() > 0.5:
-                return "good"
-        return None
+        if env.t - self._last_praise < cfg.praise_every_s * hz:
+            return Decision()
+        judged = {"judged_at": env.t}
+        f = reward_features(info)
+        if passing is None and (abs(lat) > 1.6 or abs(np.degrees(he)) > 15):
+            return say("far_off_line" if abs(lat) > 2.0 else "off_line", **judged)
+        if anticipate and gap < 25.0 and closing < 0.5 and speed > p.s_min_mps:
+            return say("safe_gap", **judged)
+        if f.min() > 0.8:
+            return say("drove_well", **judged)
+        if f.min() > 0.5:
+            return say("drove_ok", **judged)
+        return Decision(**judged)
 
-    # ---- passing a slower car (pass_lane_change) ---------------------------------------------
-    def _pass_in_progress(self, env, lat: float, he: float) -> _Pass | None:
-        """The pass under way, or None once the car has settled in the new lane or pass_s has run out."""
-        ps = self._pass
-        if ps is None:
-            return None
-        settled = env.vehicle.lane_index[2] == ps.to_lane and abs(lat) < 0.5 and abs(he) < np.radians(6.0)
-        if settled or env.t - ps.start_t > self.cfg.pass_s * env.task.policy_hz:
-            self._pass = None
-        return self._pass
+    def _decision(self, situation: str, **kw: Any) -> Decision:
+        return Decision(situation, getattr(self.says, situation), **kw)
 
-    def _pass_turn(self, env, speed: float, gap: float, closing: float, ttc: float) -> str | None:
-        """``turn_left`` / ``turn_right`` toward a clear lane beside, to pass the car ahead; None when not now."""
+    def _pass_to(self, env, speed: float, gap: float, closing: float, ttc: float) -> _Pass | None:
+        """A lane change toward a clear lane beside, to pass the car ahead; None when not now."""
         # the rl extra (highway-env): only a coach that passes needs it
         from rl_eval.envs import traffic
 
@@ -451,44 +592,32 @@ class SimulatedCoach:
             return None  # not yet, or too late to swerve: slow down / stop instead
         if float(np.max(np.abs(env.road_ahead((10.0, 20.0))))) > PASS_MAX_BEND_RAD:
             return None  # a bend ahead: no lane change here
-        for turn, lane in traffic.adjacent_lanes(env).items():
+        for side, lane in traffic.adjacent_lanes(env).items():
             if traffic.lane_traffic(env, lane).clear(cfg.pass_clear_m, cfg.ttc_slow_s):
-                self._pass = _Pass(env.vehicle.lane_index[2], lane, turn, env.t)
-                return turn
+                return _Pass(env.vehicle.lane_index[2], lane, side, env.t)
         return None
 
-    # ---- per step ---------------------------------------------------------------------------
-    def tick(self, env, info: dict, agent_action: np.ndarray, step: int) -> None:
-        """Observe the state after env step ``step``; deliver due utterances to the channel."""
-        hz = env.task.policy_hz
-        self._heading_hist = (self._heading_hist + [float(env.vehicle.heading)])[-4:]
-        if len(self._heading_hist) >= 2:
-            w = float(np.angle(np.exp(1j * (self._heading_hist[-1] - self._heading_hist[-2])))) * hz
-            self._omega_hist = (self._omega_hist + [w])[-2 * hz:]
-        if self.active and not self._pending and step - self._last_spoken >= self.cfg.min_gap_s * hz:
-            before = self._pass
-            intent = self.intent(env, info, agent_action)
-            is_pass = self._pass is not None and self._pass is not before  # intent() just decided a pass
-            if intent is not None and self.cfg.kinds != "all":
-                is_action = self.taxonomy.subtype(intent).implementation.is_action
-                if (self.cfg.kinds == "rewards") == is_action:
-                    intent = None
-            if intent is not None:
-                if self.rng.random() < self.cfg.silence_prob:
-                    self.stats.silent += 1
-                    self._last_spoken = step  # it let the moment pass
-                    intent = None
-                else:
-                    delay = max(self.rng.normal(self.cfg.reaction_delay_s, self.cfg.reaction_jitter_s), 0.1)
-                    delay += self.cfg.extra_delay_s
-                    self._pending.append(_Pending(step + max(int(round(delay * hz)), 1), step, intent, is_pass))
-                    self._last_spoken = step
-            if is_pass and intent is None:
-                self._pass = None  # not said: no pass under way
-        due = [p for p in self._pending if p.arrive_step <= step + 1]
-        self._pending = [p for p in self._pending if p.arrive_step > step + 1]
-        for p in due:
-            self._deliver(p, step)
+    # ---- saying it: reaction delay, rate of speech, silence -----------------------------------
+    def _say(self, d: Decision, step: int, hz: int) -> None:
+        intent = d.intent
+        if intent is not None and self.cfg.kinds != "all":
+            is_action = self.taxonomy.subtype(intent).implementation.is_action
+            if (self.cfg.kinds == "rewards") == is_action:
+                intent = None
+        if intent is not None:
+            if self.rng.random() < self.cfg.silence_prob:
+                self.stats.silent += 1
+                self._last_spoken = step  # it let the moment pass
+                intent = None
+            else:
+                delay = max(self.rng.normal(self.cfg.reaction_delay_s, self.cfg.reaction_jitter_s), 0.1)
+                delay += self.cfg.extra_delay_s
+                self._pending.append(_Pending(step + max(int(round(delay * hz)), 1), step, intent, d.starts_pass is not None))
+                self._last_spoken = step
+        if d.judged_at is not None:
+            self._last_praise = d.judged_at
+        if d.starts_pass is not None and intent is not None:
+            self._pass = d.starts_pass  # said: the pass is under way
 
     def _deliver(self, p: _Pending, step: int) -> None:
         if self.rng.random() < self.cfg.drop_prob:

@@ -30,6 +30,7 @@ from typing import Any
 
 from nli_taxonomy.atomic import atomic_write_json, json_safe
 from nli_taxonomy.outdir import folder_lock
+from rl_eval.algos.callbacks import Callback, CallbackList
 from rl_eval.config import ExperimentConfig
 from rl_eval.methods import METHODS, TrainContext, get_method
 
@@ -167,6 +168,33 @@ def load_agent(run_dir: str | Path):
     return Agent.from_pretrained(d)
 
 
+class LearningCurve(Callback):
+    """The run's learning curve: every ``curve_every_epochs`` updates, the policy on ``curve_episodes`` episodes.
+
+    Each point is the update's log, the evaluation's metrics and whether the coach spoke in that rollout.
+    """
+
+    def __init__(self, spec: RunSpec, cfg: ExperimentConfig, eval_env, coach=None) -> None:
+        self.spec, self.cfg, self.eval_env, self.coach = spec, cfg, eval_env, coach
+        self.points: list[dict[str, Any]] = []
+        self.learner: Any = None
+
+    def on_training_start(self, learner: Any) -> None:
+        self.learner = learner
+
+    def on_update_end(self, log_entry) -> None:
+        from rl_eval.metrics import evaluate
+
+        cfg, spec = self.cfg, self.spec
+        if (log_entry.epoch + 1) % cfg.curve_every_epochs:
+            return
+        policy = self.learner.policy(deterministic=cfg.test_policy != "sampled", seed=CURVE_SEED0)
+        m = evaluate(self.eval_env, policy, cfg.curve_episodes, seed0=CURVE_SEED0)
+        self.points.append({**asdict(log_entry), **m, "coach_active": bool(self.coach is not None and self.coach.active)})
+        log.info("%s %s seed%d step %d: lap %.1f%% success %.0f%% overridden %.2f", spec.task, spec.method, spec.seed,
+                 log_entry.global_step, m["lap_completion_pct"], m["success_rate"], log_entry.overridden_frac)
+
+
 def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=None, overwrite: bool = False) -> dict[str, Any]:
     """Train one method on one task with one seed, evaluate, write the run folder; returns the result.
 
@@ -211,32 +239,15 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
         from rl_eval.coach import SimulatedCoach
 
         coach = SimulatedCoach(method.coach_config(cfg, spec.seed, Path(root)), queue, interpreter=interpreter)
-        coach.active = False
     safety = SafetyMonitor(env)
     wenv = InstructionWrapper(safety, queue, coach=coach, lat_s=cfg.lat_s, log_overrides=coach is not None)
 
-    # 3. train, with the coach's schedule and the learning curve hooked in
-    curve: list[dict] = []
-    holder: dict[str, Any] = {}
-
-    sampled = cfg.test_policy == "sampled"
-
-    def on_epoch(epoch: int, agent) -> None:
-        holder["policy"] = agent.policy(deterministic=not sampled, seed=CURVE_SEED0)
-        if coach is not None:
-            start, stop = cfg.coach.start_epoch, cfg.coach.stop_after_epochs
-            coach.active = epoch >= start and (stop is None or epoch < start + stop)
-
-    def on_log(entry) -> None:
-        if (entry.epoch + 1) % cfg.curve_every_epochs:
-            return
-        m = evaluate(eval_env, holder["policy"], cfg.curve_episodes, seed0=CURVE_SEED0)
-        curve.append({**asdict(entry), **m, "coach_active": bool(coach is not None and coach.active)})
-        log.info("%s %s seed%d step %d: lap %.1f%% success %.0f%% overridden %.2f", spec.task, spec.method, spec.seed,
-                 entry.global_step, m["lap_completion_pct"], m["success_rate"], entry.overridden_frac)
-
+    # 3. train, with the coach's schedule and the learning curve as callbacks (the schedule first: the curve
+    #    records whether the coach spoke)
+    curve = LearningCurve(spec, cfg, eval_env, coach)
+    callback = CallbackList([coach.schedule if coach is not None else None, curve])
     t0 = time.time()
-    trained = method.train(TrainContext(wenv, cfg, method, spec.seed, ppo_cfg, on_epoch, on_log, holder))
+    trained = method.train(TrainContext(wenv, cfg, method, spec.seed, ppo_cfg, callback))
     train_s = time.time() - t0
     if trained.agent is not None:
         trained.agent.save_pretrained(out / AGENT_DIR)
@@ -244,7 +255,7 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
     # 4. test: the deterministic policy (or, test_policy = "sampled", the agent's sampled actions), no coach
     lane = spec.task == "lane_following" or cfg.lap_eval_episodes is None
     policy = trained.policy
-    if sampled:
+    if cfg.test_policy == "sampled":
         if trained.agent is None:
             raise ValueError(f"{spec.method}: test_policy = 'sampled' needs an agent with a Gaussian policy (PPO, "
                              "Dyna-PPO, Deep COACH methods)")
@@ -263,12 +274,12 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
         "overridden_share": wenv.overridden_steps / max(wenv.total_steps, 1),
         "train_collisions": safety.collisions,
         "train_collisions_per_1k_steps": safety.collisions_per_1k_steps,
-        "steps_to_target": steps_to_target(curve, "lap_completion_pct", cfg.steps_target_pct),
+        "steps_to_target": steps_to_target(curve.points, "lap_completion_pct", cfg.steps_target_pct),
         **trained.extra,
     }
     if coach is not None and hasattr(coach.speaker, "accuracy"):
         result["channel_accuracy"] = coach.speaker.accuracy
-    atomic_write_json(out / "curve.json", curve, strict=True)
+    atomic_write_json(out / "curve.json", curve.points, strict=True)
     atomic_write_json(out / "result.json", result, strict=True)
     torch.set_num_threads(1)
     return result

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, Protocol
 
 import numpy as np
 
+from rl_eval.algos.callbacks import Callback
 from rl_eval.coach import CoachConfig
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -46,10 +47,8 @@ class TrainContext:
     seed: int
     ppo: PPOConfig
     """the PPO settings this run trains with: seed, budget and the method's BC weight filled in"""
-    on_epoch: Callable[[int, Any], None]
-    on_log: Callable[[Any], None]
-    holder: dict[str, Any]
-    """``holder["policy"]``: the policy the learning curve evaluates (trainers without on_epoch set it)"""
+    callback: Callback
+    """the harness's hooks (:mod:`rl_eval.algos.callbacks`): the coach's schedule and the learning curve"""
 
 
 @dataclass
@@ -163,7 +162,7 @@ def _train_ppo(ctx: TrainContext) -> Trained:
 
         rm = LinearRewardModel(ctx.cfg.reward_model)
         rewards = DynaRewards(rm)
-    agent = ppo.train(ctx.env, ctx.ppo, rewards=rewards, on_epoch=ctx.on_epoch, on_log=ctx.on_log)
+    agent = ppo.train(ctx.env, ctx.ppo, rewards=rewards, callback=ctx.callback)
     return Trained(agent.policy(), agent, {"beta": rm.beta.tolist() if rm is not None else None})
 
 
@@ -172,7 +171,7 @@ def _train_deep_coach(ctx: TrainContext) -> Trained:
 
     dc = DeepCoachConfig(total_timesteps=ctx.cfg.total_timesteps, seed=ctx.seed, hidden_size=ctx.cfg.ppo.hidden_size,
                          num_steps=ctx.cfg.ppo.num_steps)
-    agent = train_deep_coach(ctx.env, dc, on_epoch=ctx.on_epoch, on_log=ctx.on_log)
+    agent = train_deep_coach(ctx.env, dc, callback=ctx.callback)
     return Trained(agent.policy(), agent)
 
 
@@ -181,7 +180,7 @@ def _sb3_trainer(algo: str) -> Callable[[TrainContext], Trained]:
         from rl_eval.baselines.sb3 import train_sb3
 
         # the same rollouts and minibatches as our PPO (the defaults: 1024 x 8 epochs x 128, SB3's reference run)
-        model = train_sb3(algo, ctx.env, ctx.cfg.total_timesteps, ctx.seed, on_log=ctx.on_log, holder=ctx.holder,
+        model = train_sb3(algo, ctx.env, ctx.cfg.total_timesteps, ctx.seed, callback=ctx.callback,
                           log_every=ctx.ppo.num_steps, n_steps=ctx.ppo.num_steps,
                           batch_size=ctx.ppo.minibatch_size, n_epochs=ctx.ppo.update_epochs)
         return Trained(lambda o: model.predict(o, deterministic=True)[0])

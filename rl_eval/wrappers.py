@@ -94,7 +94,8 @@ class InstructionWrapper(gym.Wrapper):
     Args:
         env: an environment with the paper's ``[steer, throttle, brake]`` action.
         queue: where the sources put instructions (a new one when omitted).
-        coach: a :class:`~rl_eval.coach.SimulatedCoach` to tick after every step.
+        coach: a :class:`~rl_eval.coach.SimulatedCoach` to tick after every step (it observes the env, and
+            decides and speaks when free to); when it may speak is its ``schedule``'s, a training callback.
         lat_s: the preset latency for instructions without a ``speech_end`` stamp.
         reward_mode: ``"info"`` (report r_h in the record only) or ``"immediate"`` (also add it now).
         voice_scale: r_h -> reward units for ``"immediate"``.
@@ -192,7 +193,7 @@ class InstructionWrapper(gym.Wrapper):
         if rewards and self.reward_mode == "immediate":
             reward = float(reward) + self.voice_scale * sum(e.reward for e in rewards)
         if self.coach is not None:
-            self.coach.tick(self.env.unwrapped, info, agent_action, self.t)
+            self.coach.tick(self.env.unwrapped, info, self.t)
         self.t += 1
         self.total_steps += 1
         self._last_obs = obs

@@ -95,16 +95,21 @@ def test_ratio_interval_is_a_seeded_bootstrap():
 
 
 def test_critic_warmup_freezes_the_actor_and_trains_the_critic():
+    from rl_eval.algos.callbacks import Callback
     from rl_eval.algos.ppo import PPOConfig, train
     from rl_eval.envs import make_env
 
     snaps = []
 
-    def on_epoch(epoch, agent):
-        snaps.append({k: v.clone() for k, v in agent.state_dict().items()})
+    class Snapshots(Callback):  # the weights before each rollout
+        def on_training_start(self, learner):
+            self.agent = learner
+
+        def on_rollout_start(self, epoch):
+            snaps.append({k: v.clone() for k, v in self.agent.state_dict().items()})
 
     cfg = PPOConfig(total_timesteps=192, num_steps=64, num_minibatches=2, update_epochs=2, critic_warmup_epochs=2, seed=3)
-    agent = train(make_env("lane_following"), cfg, on_epoch=on_epoch)
+    agent = train(make_env("lane_following"), cfg, callback=Snapshots())
     final = agent.state_dict()
     actor = [k for k in final if k.startswith("actor")]
     critic = [k for k in final if k.startswith("critic")]

@@ -217,14 +217,22 @@ def test_override_bc_term_pulls_the_policy_to_the_coach_and_is_off_by_default():
 
 def test_epoch_log_reports_how_ppo_treats_the_overrides():
     """RolloutLog.override_* say whether an update moved pi(a_h|s) towards the coach; None without overrides."""
+    from rl_eval.algos.callbacks import Callback
     from rl_eval.algos.ppo import train
 
+    class Logs(Callback):
+        def __init__(self):
+            self.logs = []
+
+        def on_update_end(self, log):
+            self.logs.append(log)
+
     def run(info_at, coef):
-        logs = []
+        logs = Logs()
         env = toy_env(info_at, reward=0.0, horizon=64)
         train(env, PPOConfig(total_timesteps=256, num_steps=64, num_minibatches=2, update_epochs=4, seed=0,
-                             override_bc_coef=coef), on_log=logs.append)
-        return logs
+                             override_bc_coef=coef), callback=logs)
+        return logs.logs
 
     coached = run(lambda t: _coach(True, np.array([-0.8, 0.5, 0.0], np.float32)), 1.0)
     assert all(e.overridden_frac == 1.0 and e.override_logp_gain > 0 for e in coached)

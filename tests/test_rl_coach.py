@@ -152,3 +152,85 @@ def test_voice_channel_hears_through_the_shared_front_end(tmp_path):
     assert heard.hypotheses and heard.text.lower().startswith("stop")
     assert channel.say("stop").heard == heard and channel.say("stop").subtype == "stop"
     assert channel.say("turn_left").subtype == "turn_left"
+
+
+# ------------------------------------------------------------------------------------------------ the coach's words
+def _taxonomy_without(subtype: str, path):
+    """A copy of the shipped taxonomy file without ``subtype`` (its block, its safety rule, its mentions in lists)."""
+    import re
+
+    from nli_taxonomy.taxonomy import DEFAULT_TAXONOMY_PATH
+
+    blocks = DEFAULT_TAXONOMY_PATH.read_text().split("  [[types.subtypes]]\n")
+    text = "  [[types.subtypes]]\n".join(b for b in blocks if not b.lstrip().startswith(f'id = "{subtype}"'))
+    text = re.sub(rf'(?m)^{subtype} = \{{.*\}}\n', "", text)
+    text = re.sub(rf'"{subtype}",\s*|,\s*"{subtype}"', "", text)
+    path.write_text(text)
+    tax = load_taxonomy(path)
+    assert subtype not in tax.label_names
+    return tax
+
+
+def test_the_coachs_words_are_taxonomy_subtypes():
+    """Every situation of the one table (Says) names a subtype of the shipped taxonomy; the steering words steer."""
+    from dataclasses import asdict
+
+    from rl_eval.coach import SAYS
+
+    tax = load_taxonomy(profile="racetrack")
+    words = asdict(SAYS)
+    assert set(words.values()) <= set(tax.label_names)
+    assert {"stop", "slow_down", "turn_left", "turn_right", "accident", "great"} <= set(words.values())
+    assert tax.subtype(SAYS.steer_left).implementation.steer < 0 < tax.subtype(SAYS.steer_right).implementation.steer
+    coach = SimulatedCoach(CoachConfig(channel="oracle"), InstructionQueue())
+    assert coach.says is SAYS
+
+
+def test_a_taxonomy_without_a_word_the_coach_says_is_refused_when_the_coach_is_built(tmp_path):
+    from dataclasses import replace
+
+    from nli_taxonomy.taxonomy import TaxonomyError
+    from rl_eval.coach import SAYS
+
+    path = tmp_path / "taxonomy.toml"
+    tax = _taxonomy_without("stop", path)
+    with pytest.raises(TaxonomyError, match=r"taxonomy\.toml.*'stop'.*about to hit") as err:
+        SimulatedCoach(CoachConfig(channel="oracle"), InstructionQueue(), taxonomy=tax)
+    assert str(path) in str(err.value) and "Says.about_to_hit" in str(err.value)
+    # a table that names a subtype the taxonomy lacks, or a steering word that does not steer, is refused too
+    with pytest.raises(TaxonomyError, match="'brake_hard'"):
+        SimulatedCoach(CoachConfig(channel="oracle"), InstructionQueue(), says=replace(SAYS, about_to_hit="brake_hard"))
+    with pytest.raises(TaxonomyError, match="steer_left = 'slow_down' must steer left"):
+        SimulatedCoach(CoachConfig(channel="oracle"), InstructionQueue(), says=replace(SAYS, steer_left="slow_down"))
+
+
+def test_decide_is_a_query_and_observe_updates_what_the_coach_saw():
+    """decide() changes nothing (asking twice gives the same answer); observe() is what moves the coach's state."""
+    env = make_env("full_lap").unwrapped
+    env.reset(seed=0)
+    coach = SimulatedCoach(CoachConfig(channel="oracle", silence_prob=0.0), InstructionQueue())
+    _, _, _, _, info = env.step(np.array([0.0, 0.6, 0.0]))
+    crashed = {**info, "crashed": True}
+    coach.observe(env, crashed)
+    first = coach.decide(env, crashed)
+    assert first.intent == "accident" and first.situation == "collision"
+    assert coach.decide(env, crashed) == first  # a query: no state moved
+    coach.observe(env, crashed)  # seen once: the same collision is not news again
+    assert coach.decide(env, crashed).intent != "accident"
+    coach.reset()
+    coach.observe(env, crashed)
+    assert coach.decide(env, crashed).intent == "accident"  # a new episode
+
+
+def test_the_schedule_callback_switches_the_coach_on_and_off_by_rollout():
+    """CoachSchedule is the one switch: off at the start of training, on from start_epoch for stop_after_epochs."""
+    coach = SimulatedCoach(CoachConfig(channel="oracle", start_epoch=2, stop_after_epochs=3), InstructionQueue())
+    assert coach.active  # outside training (tests, nli live's keyboard) a coach speaks
+    coach.schedule.on_training_start(learner=None)
+    seen = []
+    for epoch in range(7):
+        coach.schedule.on_rollout_start(epoch)
+        seen.append(coach.active)
+    assert seen == [False, False, True, True, True, False, False]
+    forever = SimulatedCoach(CoachConfig(channel="oracle", start_epoch=1), InstructionQueue()).schedule
+    assert [forever.speaks_in(e) for e in (0, 1, 50)] == [False, True, True]

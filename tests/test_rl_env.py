@@ -125,6 +125,7 @@ def test_same_seed_same_episode():
 def test_front_view_image_and_the_residual_cnn_agent_train():
     import torch
 
+    from rl_eval.algos.callbacks import Callback
     from rl_eval.algos.ppo import PPOConfig, train  # the agent comes from train(): no dependence on how it is built
 
     env = make_env("lane_following", observation="front_view")
@@ -137,14 +138,21 @@ def test_front_view_image_and_the_residual_cnn_agent_train():
     # convolutions (the weights are read at the start of the rollout and compared with the returned agent)
     logs, start, acted = [], {}, {}
 
-    def on_epoch(epoch, agent):
-        if epoch == 0:
-            start.update({k: v.detach().clone() for k, v in agent.state_dict().items()})
-            with torch.no_grad():
-                acted["a"], _, acted["v"] = agent.act(torch.as_tensor(obs).unsqueeze(0))
+    class Hooks(Callback):
+        def on_training_start(self, agent):
+            self.agent = agent
+
+        def on_rollout_start(self, epoch):
+            if epoch == 0:
+                start.update({k: v.detach().clone() for k, v in self.agent.state_dict().items()})
+                with torch.no_grad():
+                    acted["a"], _, acted["v"] = self.agent.act(torch.as_tensor(obs).unsqueeze(0))
+
+        def on_update_end(self, log):
+            logs.append(log)
 
     trained = train(env, PPOConfig(total_timesteps=64, num_steps=64, num_minibatches=2, update_epochs=1, encoder="cnn", hidden_size=16),
-                    on_epoch=on_epoch, on_log=logs.append)
+                    callback=Hooks())
     a, v = acted["a"], acted["v"]
     assert a.shape == (1, 3) and v.shape == (1, 1)
     assert [entry.global_step for entry in logs] == [64]

@@ -10,6 +10,12 @@ from rl_eval.commands import InstructionQueue
 from rl_eval.envs import make_env
 
 
+def _says(coach, env, info):
+    """What the coach says now: it observes the env, then decides (the two calls tick makes when it is free)."""
+    coach.observe(env, info)
+    return coach.decide(env, info).intent
+
+
 def _coach_at(gap, closing, speed=6.0, **cfg):
     """The anticipating coach's intent with the car ahead at ``gap`` m, closing at ``closing`` m/s."""
     env = make_env("avoidance").unwrapped
@@ -28,21 +34,21 @@ def _coach_at(gap, closing, speed=6.0, **cfg):
 ])
 def test_anticipating_coach_judges_time_to_collision(gap, closing, want):
     coach, env, info = _coach_at(gap, closing)
-    got = coach.intent(env, info, np.array([0.0, 0.6, 0.0]))
+    got = _says(coach, env, info)
     assert (got if got in ("stop", "slow_down") else None) == want
 
 
 def test_a_near_miss_earns_a_reproach_once_the_gap_reopens():
     coach, env, info = _coach_at(3.0, -1.0, speed=0.5)  # too slow to stop for; the gap is a near miss
-    assert coach.intent(env, info, np.zeros(3)) != "bad"
+    assert _says(coach, env, info) != "bad"
     env.lead_vehicle = lambda: (9.0, -1.0)
-    assert coach.intent(env, info, np.zeros(3)) == "bad"
-    assert coach.intent(env, info, np.zeros(3)) != "bad"  # said once
+    assert _says(coach, env, info) == "bad"
+    assert _says(coach, env, info) != "bad"  # said once
 
 
 def test_the_gap_coach_is_the_default_and_unchanged():
     coach, env, info = _coach_at(12.0, 10.0, traffic="gap")
-    assert coach.intent(env, info, np.array([0.0, 0.6, 0.0])) != "stop"  # 12 m is not under 6 m
+    assert _says(coach, env, info) != "stop"  # 12 m is not under 6 m
 
 
 def test_commanded_components_and_masked_bc():
@@ -151,18 +157,20 @@ def _passing_coach(**cfg):
 
 
 def test_the_turn_toward_the_other_lane_leads_there():
-    """The side is measured, not assumed: the taxonomy's steer for the turn adjacent_lanes names moves the car over."""
+    """The side is measured, not assumed: the taxonomy's steer for the coach's word for that side moves the car over."""
     from rl_eval.envs.traffic import adjacent_lanes
 
-    steer = _passing_coach().taxonomy
+    coach = _passing_coach()
     for lane in (0, 1):
         env, info = _scene(lane, lead_gap=None)
-        (turn, other), = adjacent_lanes(env).items()
-        assert (turn, other) == (("turn_right", 1) if lane == 0 else ("turn_left", 0))
+        (side, other), = adjacent_lanes(env).items()
+        assert (side, other) == (("right", 1) if lane == 0 else ("left", 0))
+        turn = getattr(coach.says, f"steer_{side}")
+        assert turn == ("turn_right" if side == "right" else "turn_left")
         for t in range(40):
             a = _keeper(env, info, offset=_lane_offset(env, other))
             if t < 10:
-                a[0] = steer.subtype(turn).implementation.steer
+                a[0] = coach.taxonomy.subtype(turn).implementation.steer
             _, _, _, _, info = env.step(a)
         assert env.vehicle.lane_index[2] == other and abs(info["lateral_m"]) < 0.5
 
@@ -171,14 +179,13 @@ def test_the_turn_toward_the_other_lane_leads_there():
 def test_closing_on_a_slower_car_with_the_lane_beside_clear_the_coach_says_pass(lane, want):
     env, info = _scene(lane)  # 15 m behind a car 2 m/s slower: 7.5 s to collision
     coach = _passing_coach()
-    assert coach.intent(env, info, np.zeros(3)) == want
+    assert _says(coach, env, info) == want
     # the coach as before: nothing about traffic yet at 7.5 s (and slow_down, not a turn, at 3.3 s)
     old = SimulatedCoach(CoachConfig(channel="oracle", traffic="anticipate"), InstructionQueue())
-    assert old.intent(env, info, np.zeros(3)) not in ("turn_left", "turn_right", "slow_down", "stop")
+    assert _says(old, env, info) not in ("turn_left", "turn_right", "slow_down", "stop")
     env, info = _scene(lane, lead_gap=10.0, ego_speed=7.0)
-    assert _passing_coach().intent(env, info, np.zeros(3)) == want
-    assert SimulatedCoach(CoachConfig(channel="oracle", traffic="anticipate"), InstructionQueue()).intent(
-        env, info, np.zeros(3)) == "slow_down"
+    assert _says(_passing_coach(), env, info) == want
+    assert _says(SimulatedCoach(CoachConfig(channel="oracle", traffic="anticipate"), InstructionQueue()), env, info) == "slow_down"
 
 
 @pytest.mark.parametrize("beside", [
@@ -190,37 +197,40 @@ def test_closing_on_a_slower_car_with_the_lane_beside_clear_the_coach_says_pass(
 def test_with_the_lane_beside_occupied_the_coach_slows_down(beside):
     ahead, speed = beside
     env, info = _scene(0, lead_gap=10.0, ego_speed=7.0, others=[(1, ahead, speed)])  # 3.3 s to collision
-    assert _passing_coach().intent(env, info, np.zeros(3)) == "slow_down"
+    assert _says(_passing_coach(), env, info) == "slow_down"
 
 
 def test_stop_still_wins_and_no_pass_into_a_bend():
     env, info = _scene(0, lead_gap=8.0, lead_speed=3.0, ego_speed=8.0)  # 1.6 s: too late to swerve
-    assert _passing_coach().intent(env, info, np.zeros(3)) == "slow_down"
+    assert _says(_passing_coach(), env, info) == "slow_down"
     env, info = _scene(0, lead_gap=6.5, lead_speed=3.0, ego_speed=8.0)  # 1.3 s
-    assert _passing_coach().intent(env, info, np.zeros(3)) == "stop"
+    assert _says(_passing_coach(), env, info) == "stop"
     env, info = _scene(0, lead_gap=15.0, s=50.0)  # 8 m before the bend
     assert float(np.max(np.abs(env.road_ahead((10.0, 20.0))))) > 0.2
-    assert _passing_coach().intent(env, info, np.zeros(3)) not in ("turn_left", "turn_right")
+    assert _says(_passing_coach(), env, info) not in ("turn_left", "turn_right")
 
 
 def test_mid_pass_the_coach_does_not_steer_it_back():
     env, info = _scene(0)
     coach = _passing_coach()
-    assert coach.intent(env, info, np.zeros(3)) == "turn_right"
+    decided = [coach.decide(env, info) for _ in range(2)]  # a query: asking twice changes nothing
+    assert decided[0] == decided[1] and decided[0].intent == "turn_right" and coach._pass is None
+    coach.tick(env, info, step=0)  # said: the pass is under way
+    assert [p.intent for p in coach._pending] == ["turn_right"] and coach._pass == decided[0].starts_pass
     for _ in range(8):  # the car swings right, still in its old lane: a drift, were it not the pass
         _, _, _, _, info = env.step(np.array([0.3, 0.6, 0.0]))
     assert env.vehicle.lane_index[2] == 0 and info["lateral_m"] > 1.0
     fresh = _passing_coach()
     fresh._heading_hist = coach._heading_hist = [env.vehicle.heading] * 3
-    assert fresh.intent(env, info, np.zeros(3)) == "turn_left"  # a coach that did not ask for it corrects
-    assert coach.intent(env, info, np.zeros(3)) not in ("turn_left", "go_straight", "bad", "terrible")
+    assert _says(fresh, env, info) == "turn_left"  # a coach that did not ask for it corrects
+    assert _says(coach, env, info) not in ("turn_left", "go_straight", "bad", "terrible")
     settled = lambda: env.vehicle.lane_index[2] == 1 and abs(info["lateral_m"]) < 0.5 and abs(info["heading_error_rad"]) < 0.1
     for _ in range(40):
         if settled():
             break
         _, _, _, _, info = env.step(_keeper(env, info, offset=_lane_offset(env, 1)))
     assert settled() and coach._pass is not None and env.t - coach._pass.start_t < coach.cfg.pass_s * 10
-    coach.intent(env, info, np.zeros(3))
+    coach.observe(env, info)
     assert coach._pass is None  # settled in the new lane: the pass is over, lane keeping as ever
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -27,6 +27,7 @@ import torch.nn as nn
 import torch.optim as optim
 
 from rl_eval.algos.agent import Agent, AgentConfig
+from rl_eval.algos.callbacks import Callback
 from rl_eval.coach_step import CoachStep, VoiceRewardEvent, reward_features
 
 log = logging.getLogger("rl_eval")
@@ -384,14 +385,14 @@ def train(
     env,
     cfg: PPOConfig,
     rewards: RolloutRewards | None = None,
-    on_epoch: Callable[[int, Agent], None] | None = None,
-    on_log: Callable[[RolloutLog], None] | None = None,
+    callback: Callback | None = None,
 ) -> Agent:
     """Train a PPO agent on ``env`` (a gymnasium env with the [steer, throttle, brake] action box).
 
     ``rewards``: Dyna's relabelling (:class:`rl_eval.algos.dyna_ppo.DynaRewards`); ``None`` = plain PPO.
-    ``on_epoch(epoch, agent)`` runs before each rollout (the coach schedule hooks in here);
-    ``on_log`` gets a :class:`RolloutLog` after each update. Returns the trained :class:`Agent`.
+    ``callback`` (:mod:`rl_eval.algos.callbacks`): ``on_rollout_start(epoch)`` before each rollout (the
+    coach's schedule), ``on_update_end`` with a :class:`RolloutLog` after each update (the learning curve).
+    Returns the trained :class:`Agent`.
     """
     torch.set_num_threads(cfg.torch_threads)
     np.random.seed(cfg.seed)
@@ -411,9 +412,10 @@ def train(
     next_done = 0.0
     num_epochs = max(cfg.total_timesteps // N, 1)
     ep_ret, ep_len = 0.0, 0
+    callback = callback or Callback()
+    callback.on_training_start(agent)
     for epoch in range(num_epochs):
-        if on_epoch is not None:
-            on_epoch(epoch, agent)
+        callback.on_rollout_start(epoch)
         if cfg.anneal_lr:
             optimizer.param_groups[0]["lr"] = (1.0 - epoch / num_epochs) * cfg.learning_rate
         finished_returns, finished_lengths = [], []
@@ -479,15 +481,14 @@ def train(
         stats = update(agent, optimizer, ro, advantages, returns, cfg, np.random.default_rng(cfg.seed * 100_003 + epoch),
                        train_policy=epoch >= cfg.critic_warmup_epochs)
 
-        if on_log is not None:
-            y_pred, var_y = ro.values.astype(np.float64), np.var(returns)
-            on_log(RolloutLog(
-                global_step=global_step, epoch=epoch, sps=global_step / (time.time() - start),
-                episodic_return=float(np.mean(finished_returns)) if finished_returns else None,
-                episodic_length=float(np.mean(finished_lengths)) if finished_lengths else None,
-                **asdict(stats),
-                explained_variance=float(np.nan if var_y == 0 else 1 - np.var(returns - y_pred) / var_y),
-                overridden_frac=float(ro.overridden.mean()), voice_rewards=n_voice,
-                **override_stats(agent, ro, advantages, cfg),
-            ))
+        y_pred, var_y = ro.values.astype(np.float64), np.var(returns)
+        callback.on_update_end(RolloutLog(
+            global_step=global_step, epoch=epoch, sps=global_step / (time.time() - start),
+            episodic_return=float(np.mean(finished_returns)) if finished_returns else None,
+            episodic_length=float(np.mean(finished_lengths)) if finished_lengths else None,
+            **asdict(stats),
+            explained_variance=float(np.nan if var_y == 0 else 1 - np.var(returns - y_pred) / var_y),
+            overridden_frac=float(ro.overridden.mean()), voice_rewards=n_voice,
+            **override_stats(agent, ro, advantages, cfg),
+        ))
     return agent

@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from rl_eval.algos.agent import Agent, AgentConfig
+from rl_eval.algos.callbacks import Callback
 from rl_eval.algos.ppo import RolloutLog
 from rl_eval.coach_step import CoachStep
 
@@ -45,8 +46,10 @@ class DeepCoachConfig:
         return asdict(self)
 
 
-def train_deep_coach(env, cfg: DeepCoachConfig, on_epoch=None, on_log=None) -> Agent:
-    """Train the actor from the coach's evaluative feedback only (the env reward is not used)."""
+def train_deep_coach(env, cfg: DeepCoachConfig, callback: Callback | None = None) -> Agent:
+    """Train the actor from the coach's evaluative feedback only (the env reward is not used).
+
+    ``callback``: the hooks of :mod:`rl_eval.algos.callbacks`, at the same points as PPO's."""
     import torch
 
     torch.set_num_threads(1)
@@ -65,9 +68,10 @@ def train_deep_coach(env, cfg: DeepCoachConfig, on_epoch=None, on_log=None) -> A
     start = time.time()
     step = 0
     n_epochs = max(cfg.total_timesteps // cfg.num_steps, 1)
+    callback = callback or Callback()
+    callback.on_training_start(agent)
     for epoch in range(n_epochs):
-        if on_epoch is not None:
-            on_epoch(epoch, agent)
+        callback.on_rollout_start(epoch)
         n_fb, rets, ep_ret = 0, [], 0.0
         for _ in range(cfg.num_steps):
             step += 1
@@ -100,9 +104,8 @@ def train_deep_coach(env, cfg: DeepCoachConfig, on_epoch=None, on_log=None) -> A
                 hist_o, hist_a = [], []
                 rets.append(ep_ret)
                 ep_ret = 0.0
-        if on_log is not None:
-            on_log(RolloutLog(global_step=step, epoch=epoch, sps=step / (time.time() - start),
-                            episodic_return=float(np.mean(rets)) if rets else None, episodic_length=None,
-                            value_loss=0.0, policy_loss=0.0, entropy=0.0, approx_kl=0.0, clipfrac=0.0,
-                            explained_variance=0.0, overridden_frac=0.0, voice_rewards=n_fb))
+        callback.on_update_end(RolloutLog(global_step=step, epoch=epoch, sps=step / (time.time() - start),
+                                          episodic_return=float(np.mean(rets)) if rets else None, episodic_length=None,
+                                          value_loss=0.0, policy_loss=0.0, entropy=0.0, approx_kl=0.0, clipfrac=0.0,
+                                          explained_variance=0.0, overridden_frac=0.0, voice_rewards=n_fb))
     return agent

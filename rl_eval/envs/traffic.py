@@ -1,7 +1,7 @@
 """Traffic queries on the racetrack env for the coach: the lanes beside the ego and who is in them.
 
 Functions of a :class:`~rl_eval.envs.racetrack.RacetrackTaskEnv` (or anything with its ``vehicle`` and
-``road``): which steering instruction leads into which neighbouring lane, and how far the nearest cars
+``road``): on which side each neighbouring lane lies, and how far the nearest cars
 ahead and behind in a lane are, with the speeds they close at. The coach asks them before it suggests
 a lane change to pass a slower car (``CoachConfig.pass_lane_change``).
 """
@@ -17,12 +17,12 @@ RADIUS_M = 40.0
 
 
 def adjacent_lanes(env) -> dict[str, int]:
-    """The ego's neighbouring lanes on its road segment, keyed by the turn that leads there (left first).
+    """The ego's neighbouring lanes on its road segment, keyed by their side, ``left`` or ``right`` (left first).
 
     The side is measured, not assumed: a lane whose centre is right of the ego (the ego is on its
     left, negative lateral coordinate in highway-env's frame, where positive is right of travel) is
-    reached by ``turn_right``. On the racetrack lane 1 lies right of lane 0 all the way round, so
-    ``{"turn_right": 1}`` from lane 0 and ``{"turn_left": 0}`` from lane 1.
+    ``right``. On the racetrack lane 1 lies right of lane 0 all the way round, so ``{"right": 1}`` from
+    lane 0 and ``{"left": 0}`` from lane 1. The coach says the side's steering word (``Says.steer_right``).
     """
     ego = env.vehicle
     a, b, i = ego.lane_index
@@ -31,8 +31,8 @@ def adjacent_lanes(env) -> dict[str, int]:
     for j in (i - 1, i + 1):
         if 0 <= j < len(lanes):
             _, lat = lanes[j].local_coordinates(ego.position)
-            out["turn_right" if lat < 0 else "turn_left"] = j
-    return dict(sorted(out.items()))  # turn_left before turn_right: pass on the left where both are possible
+            out["right" if lat < 0 else "left"] = j
+    return dict(sorted(out.items()))  # left before right: pass on the left where both are possible
 
 
 @dataclass(frozen=True)

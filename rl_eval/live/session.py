@@ -16,6 +16,7 @@ from typing import Callable, TextIO
 import numpy as np
 
 from nli_taxonomy.atomic import atomic_write_json, atomic_write_jsonl
+from rl_eval.algos.callbacks import Callback
 from rl_eval.commands import InstructionQueue, load_interpreter
 from corpus.speech.endpointing import EndpointerOptions, StreamingEndpointer
 from rl_eval.live.latency import StageSummary, summarize, write_report
@@ -262,14 +263,8 @@ def _train(env: InstructionWrapper, cfg: LiveConfig, listener, recorder, on_fram
 
     if recorder or on_frame:
         _hook_frames(env, recorder, on_frame)
-    ended: list[float] = []
-
-    def until_the_source_ends(epoch, agent) -> None:  # checked before each rollout
-        if cfg.steps is None and _finished(listener, ended, cfg.tail_s):
-            raise _StopTraining
-
     try:
-        train_dyna_ppo(env, train_config(cfg.steps or 10_000_000, cfg.seed), on_epoch=until_the_source_ends)
+        train_dyna_ppo(env, train_config(cfg.steps or 10_000_000, cfg.seed), callback=_UntilTheSourceEnds(cfg, listener))
     except _StopTraining:
         pass
     return env.total_steps
@@ -277,6 +272,18 @@ def _train(env: InstructionWrapper, cfg: LiveConfig, listener, recorder, on_fram
 
 class _StopTraining(Exception):
     """Raised from the rollout hook when the audio file has played out (``--steps`` not given)."""
+
+
+class _UntilTheSourceEnds(Callback):
+    """Stops training before a rollout once the audio has played out (only when ``--steps`` is not given)."""
+
+    def __init__(self, cfg: LiveConfig, listener) -> None:
+        self.cfg, self.listener = cfg, listener
+        self.ended: list[float] = []
+
+    def on_rollout_start(self, epoch: int) -> None:
+        if self.cfg.steps is None and _finished(self.listener, self.ended, self.cfg.tail_s):
+            raise _StopTraining
 
 
 def train_config(total_steps: int, seed: int):
