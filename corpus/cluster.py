@@ -15,8 +15,10 @@ output folder and its records, the dataset.
   (:data:`RAY_MAX_RETRIES`, ``retry_exceptions`` for an exception escaping the task); after the last
   attempt the session is reported failed with Ray's reason, never lost. A bad recording is not retried:
   the task reports it like the local pool does.
-* ``"local"`` starts a private Ray instance on this machine (stopped at the end); a connected session
-  (``ray.init`` already called, as the tests do) is used as it is.
+* ``"local"`` starts a private Ray instance on this machine (stopped at the end) that ends with this
+  process even after kill -9: its processes carry a marker and a watchdog kills them
+  (:class:`nli_taxonomy.processes.ProcessReaper`; Ray's own agents would wait for a minute and more on the dead
+  GCS). A connected session (``ray.init`` already called, as the tests do) is used as it is.
 
 Every node needs nli-coach installed with its models (the bundled Whisper/Silero, or the same
 ``--stt-model`` path). Test hook: with ``$NLI_TRANSCRIBE_FAULT_DIR`` set, a task whose session id names a
@@ -41,6 +43,7 @@ from corpus.pipeline import (
     session_entry,
 )
 from corpus.session import Session
+from nli_taxonomy.processes import ProcessReaper
 
 RAY_MAX_RETRIES = 2
 """Retries of a session's task after its worker died (so 3 attempts in all)."""
@@ -57,24 +60,36 @@ def _import_ray():
     return ray
 
 
+_reaper: ProcessReaper | None = None  # the watchdog of the private instance connect("local") started
+
+
 def connect(address: str) -> bool:
     """Connect to (or, for ``"local"``, start) Ray; returns whether this call started it (and must stop it)."""
+    global _reaper
     ray = _import_ray()
     if ray.is_initialized():
         return False
     try:
         if address == "local":
+            _reaper = ProcessReaper()  # before ray.init: a kill -9 during start-up leaves nothing either
             ray.init(num_cpus=max(os.cpu_count() or 1, 1), include_dashboard=False, log_to_driver=False)
         else:
             ray.init(address=address, log_to_driver=False)
     except (ConnectionError, RuntimeError, ValueError) as e:
+        disconnect()
         raise PipelineError(f"--ray {address}: cannot connect to a Ray cluster there ({e})") from None
     return True
 
 
 def disconnect() -> None:
     """Stop the Ray instance :func:`connect` started (or leave the cluster it joined)."""
-    _import_ray().shutdown()
+    global _reaper
+    try:
+        _import_ray().shutdown()
+    finally:
+        if _reaper is not None:
+            _reaper.close()
+            _reaper = None
 
 
 def read_input(path: Path) -> tuple[bytes, dict]:

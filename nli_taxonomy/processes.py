@@ -2,16 +2,20 @@
 
 A pool worker outliving a killed ``nli transcribe`` or ``nli rl compare`` keeps writing into a folder
 that a rerun is about to use, and keeps a core busy; :func:`die_with_parent` in a pool's initializer
-prevents both.
+prevents both. Processes we do not start ourselves (a private Ray instance's daemons and agents) get a
+:class:`ProcessReaper` instead: a watchdog that kills them when their owner dies.
 """
 
 from __future__ import annotations
 
 import os
+import select
 import signal
+import subprocess
 import sys
 import threading
 import time
+import uuid
 
 PARENT_POLL_S = 0.5
 """How often a worker's watchdog checks that its parent is still alive."""
@@ -48,3 +52,108 @@ def die_with_parent(parent_pid: int, kernel_signal: bool = True) -> None:
                 os._exit(1)
 
     threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
+
+
+REAPER_ENV = "NLI_PROCESS_OWNER"
+"""The marker a :class:`ProcessReaper` puts in the environment: every process started after it inherits it."""
+REAP_FOR_S = 10.0
+"""How long the watchdog keeps killing marked processes after the owner died (they may still be starting)."""
+
+
+def marked_processes(marker: str, skip: frozenset[int] = frozenset()) -> list[int]:
+    """Pids of this user's processes whose environment holds ``REAPER_ENV=marker`` (Linux /proc; [] elsewhere)."""
+    needle = f"{REAPER_ENV}={marker}".encode()
+    found = []
+    try:
+        names = os.listdir("/proc")
+    except OSError:
+        return []
+    for d in names:
+        if not d.isdigit() or int(d) in skip:
+            continue
+        try:
+            with open(f"/proc/{d}/environ", "rb") as f:
+                env = f.read().split(b"\0")
+        except OSError:  # gone, or another user's
+            continue
+        if needle in env:
+            found.append(int(d))
+    return found
+
+
+def reap(marker: str, skip: frozenset[int], for_s: float = REAP_FOR_S) -> None:
+    """SIGKILL every marked process until none is left (1 s without one) or ``for_s`` is over."""
+    end, quiet_since = time.monotonic() + for_s, None
+    while time.monotonic() < end:
+        pids = marked_processes(marker, skip)
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+        if pids:
+            quiet_since = None
+        elif quiet_since is None:
+            quiet_since = time.monotonic()
+        elif time.monotonic() - quiet_since > 1.0:
+            return
+        time.sleep(0.1)
+
+
+class ProcessReaper:
+    """Everything this process starts from now on, and everything those start, ends with it, even after kill -9.
+
+    For daemons that outlive their starter (a private Ray instance: Ray's DashboardAgent and RuntimeEnvAgent
+    wait forever on the dead GCS when their raylet dies). A marker goes into ``os.environ``, so every process
+    started afterwards inherits it, and a watchdog process (its own session, so Ctrl-C does not end it first)
+    waits on a pipe from this one: at end of file, or when it is re-parented, this process is gone, and it
+    kills every marked process. :meth:`close` (after a clean shutdown) ends the watchdog without killing
+    anything and takes the marker out of the environment. Linux: the marker is read from ``/proc``;
+    elsewhere the watchdog finds nothing to kill.
+    """
+
+    def __init__(self) -> None:
+        self.marker = uuid.uuid4().hex
+        self._previous = os.environ.get(REAPER_ENV)
+        self._proc = subprocess.Popen(
+            [sys.executable, os.path.abspath(__file__), str(os.getpid()), self.marker],  # by path: no package import
+            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+            env={k: v for k, v in os.environ.items() if k != REAPER_ENV},
+        )
+        os.environ[REAPER_ENV] = self.marker
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """The processes ended cleanly: stop the watchdog (it kills nothing) and drop the marker."""
+        if self._previous is None:
+            os.environ.pop(REAPER_ENV, None)
+        else:
+            os.environ[REAPER_ENV] = self._previous
+        if self._proc.poll() is None:
+            try:
+                self._proc.stdin.write(b"done\n")
+                self._proc.stdin.close()
+                self._proc.wait(timeout_s)
+            except (OSError, subprocess.TimeoutExpired):
+                self._proc.kill()
+                self._proc.wait()
+
+
+def _watch(parent_pid: int, marker: str) -> None:
+    """The watchdog of :class:`ProcessReaper`: wait for ``done`` (clean end) or for the parent to go, then reap."""
+    buf = b""
+    while True:
+        ready, _, _ = select.select([0], [], [], PARENT_POLL_S)
+        if ready:
+            chunk = os.read(0, 4096)
+            if not chunk:
+                break  # every writer is gone: the owner died
+            buf += chunk
+            if b"done\n" in buf:
+                return
+        elif os.getppid() != parent_pid:
+            break
+    reap(marker, frozenset({os.getpid(), parent_pid}))
+
+
+if __name__ == "__main__":
+    _watch(int(sys.argv[1]), sys.argv[2])

@@ -6,6 +6,11 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -106,3 +111,75 @@ def test_a_session_whose_every_attempt_dies_is_reported_not_lost(ray_local, mani
     # and the next run does it (the fault is gone)
     again = run_pipeline(Manifest.load(manifest), out, TranscribeConfig(), runner=RaySessions("local"))
     assert sorted((r.session_id, r.status) for r in again) == [("s0", "done"), ("s1", "skipped"), ("s2", "skipped")]
+
+
+def _procs() -> dict[int, tuple[int, str, str, str]]:
+    """``{pid: (ppid, start time, state, command line)}`` of every process /proc shows."""
+    out = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                stat = f.read()
+            with open(f"/proc/{d}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            continue
+        rest = stat[stat.rindex(")") + 2:].split()
+        out[int(d)] = (int(rest[1]), rest[19], rest[0], cmd)
+    return out
+
+
+def _descendants(root: int, procs) -> dict[int, tuple[int, str, str, str]]:
+    found, todo = {}, [root]
+    while todo:
+        parent = todo.pop()
+        for pid, info in procs.items():
+            if info[0] == parent and pid not in found:
+                found[pid] = info
+                todo.append(pid)
+    return found
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_killed_transcribe_leaves_no_process_of_its_private_ray_instance(manifest, tmp_path):
+    """kill -9 of `nli transcribe --ray local`: every process of its private Ray instance ends within seconds
+    (Ray's DashboardAgent and RuntimeEnvAgent used to outlive it by more than a minute)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}  # never join the suite's own instance
+    env.update(HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1")
+    nli = Path(sys.executable).with_name("nli")
+    p = subprocess.Popen([str(nli), "transcribe", str(manifest), "-o", str(tmp_path / "ds"), "--ray", "local"], env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    seen: dict[int, tuple[int, str, str, str]] = {}
+    try:
+        deadline = time.monotonic() + 45
+        while time.monotonic() < deadline and p.poll() is None:
+            seen.update(_descendants(p.pid, _procs()))
+            names = " ".join(info[3] for info in seen.values())
+            if "ray::DashboardAgent" in names and "ray::RuntimeEnvAgent" in names:
+                break
+            time.sleep(0.1)
+        assert p.poll() is None, f"nli transcribe ended before its Ray agents were seen: {p.stderr.read().decode()[-2000:]}"
+        assert "ray::DashboardAgent" in " ".join(i[3] for i in seen.values()), seen
+        seen.update(_descendants(p.pid, _procs()))
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        deadline = time.monotonic() + 15
+        while True:
+            now = _procs()
+            alive = {pid: info[3] for pid, info in seen.items() if pid in now and now[pid][1] == info[1] and now[pid][2] != "Z"}
+            if not alive or time.monotonic() > deadline:
+                break
+            time.sleep(0.25)
+        assert not alive, f"still running 15 s after kill -9 of nli transcribe: {alive}"
+    finally:
+        if p.poll() is None:
+            p.kill()
+        now = _procs()
+        for pid, info in seen.items():  # whatever the failure left behind (only this test's processes)
+            if pid in now and now[pid][1] == info[1]:
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except OSError:
+                    pass
