@@ -166,6 +166,8 @@ def main(argv=None) -> int:
                    "or 'keyword' (the keyword baseline: only when no model is trained yet)")
     p.add_argument("--skip", default="", help="comma list of sections to skip: stt,drive,train,throughput")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--snr", type=float, default=None,
+                   help="mix car-cabin noise under the whole track at this SNR, dB (bench_real_speech.car_noise)")
     a = p.parse_args(argv)
     skip = set(filter(None, a.skip.split(",")))
     import torch
@@ -177,6 +179,15 @@ def main(argv=None) -> int:
     audio, spans = synthesize_track(items, gap_s=a.gap_s, min_s=1.0, max_s=3.0)
     spans = spans[:a.utterances]
     audio = audio[:int((spans[-1].end_s + a.gap_s) * 16000)]
+    if a.snr is not None:  # the car keeps running between the commands: noise under the gaps too
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from bench_real_speech import car_noise, speech_rms
+
+        level = float(np.sqrt(np.mean([speech_rms(audio[int(s.start_s * 16000):int(s.end_s * 16000)]) ** 2
+                                       for s in spans])))
+        noise = car_noise(audio.size, np.random.default_rng([a.seed, 7]))
+        audio = np.clip(audio + noise * level * 10 ** (-a.snr / 20), -1, 1).astype(np.float32)
+        print(f"car-cabin noise at {a.snr:g} dB SNR under the whole track", flush=True)
     print(f"coach track: {len(spans)} test-split utterances of 1-3 s, {len(audio) / 16000:.1f} s; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
     if a.interpreter == "keyword":
@@ -232,8 +243,10 @@ def main(argv=None) -> int:
 
 
 def _markdown(res: dict) -> str:
-    L = ["# bench_live (issue 6)", "", f"load average {res['load_average_1min']:.1f} on {res['cpu_count']} cores "
-         "(the machine is shared: figures under load read slow)", ""]
+    snr = res["config"].get("snr")
+    noise = f"car-cabin noise under the whole track at {snr:g} dB SNR" if snr is not None else "a clean track"
+    L = ["# bench_live (issues 6, 20)", "", f"{noise}; load average {res['load_average_1min']:.1f} on "
+         f"{res['cpu_count']} cores (the machine is shared: figures under load read slow)", ""]
     if "stt" in res:
         L += ["## STT stage alone", "", "| engine | p50 ms | p95 ms | WER |", "|---|---:|---:|---:|"]
         for k, v in res["stt"].items():

@@ -8,7 +8,12 @@ Measures, on the same audio:
   wall time / audio duration (includes process start-up and model loading), and
   ``pipeline_rtf_steady`` = the same without the one-off start-up (per-session work only, summed over
   workers and divided by the number of workers);
-* quality against gold: WER, boundary error, segmentation P/R, frame error, sync error.
+* quality against gold: WER, boundary error, segmentation P/R, frame error, sync error;
+* **does the pipeline lose words its own recogniser hears?** (issue 20) The same audio through bare
+  faster-whisper with the same model and its *default* settings (beam 5, its 30 s windows, whole
+  recording) against the pipeline's rows (``text`` joined in order): the word difference rate with
+  the bare transcript as reference, and the share of the bare transcript's words the pipeline
+  deletes. ``--manifest`` runs it on any recordings (e.g. real long-form speech).
 
 Targets: pipeline RTF <= 0.10 and <= 1.3x bare; WER <= 10 %, median boundary error <= 150 ms, frame error
 <= 1 frame at 10 fps once the offset is known. Re-runnable; writes ``--out``/bench_pipeline.json (+ .md).
@@ -76,6 +81,10 @@ def main(argv=None) -> int:
                                    condition_on_previous_text=False)
         list(segs)
     bare_s = time.perf_counter() - t
+    bare_default = []  # the recogniser on its own defaults: what the pipeline must not lose
+    for a in audios:
+        segs, _ = model.transcribe(a, language="en")
+        bare_default.append(" ".join(x.text.strip() for x in segs))
     del model
     print(f"bare faster-whisper: {bare_s:.1f} s for {audio_s:.0f} s audio (RTF {bare_s / audio_s:.3f})", flush=True)
 
@@ -94,6 +103,32 @@ def main(argv=None) -> int:
     stage = {k: sum(x[k] for x in loads) for k in loads[0]} if loads else {}
     print(f"pipeline: {wall_s:.1f} s wall (RTF {wall_s / audio_s:.3f}), steady RTF {steady_s / audio_s:.3f}", flush=True)
 
+    import jiwer
+
+    def norm(text: str) -> str:
+        import re
+
+        return " ".join(re.findall(r"[a-z0-9']+", text.lower()))
+
+    refs, hyps = [], []
+    for sess, bare in zip(manifest.sessions, bare_default):
+        f = ds / "sessions" / sess.session_id / "utterances.jsonl"
+        rows = [json.loads(x) for x in f.read_text().splitlines()] if f.is_file() else []
+        refs.append(norm(bare) or "-")
+        hyps.append(norm(" ".join(r["text"] for r in rows)))
+    diff = jiwer.process_words(refs, hyps)
+    n_ref = sum(len(r.split()) for r in refs)
+    vs_bare = {"word_diff_rate": diff.wer, "deleted_share": diff.deletions / max(n_ref, 1),
+               "inserted_share": diff.insertions / max(n_ref, 1), "bare_words": n_ref,
+               "text_sources": {}}
+    for sess in manifest.sessions:
+        f = ds / "sessions" / sess.session_id / "utterances.jsonl"
+        for x in (f.read_text().splitlines() if f.is_file() else []):
+            src = json.loads(x).get("text_source", "?")
+            vs_bare["text_sources"][src] = vs_bare["text_sources"].get(src, 0) + 1
+    print(f"pipeline vs bare faster-whisper (default settings): {100 * diff.wer:.1f}% of words differ, "
+          f"{100 * vs_bare['deleted_share']:.1f}% deleted", flush=True)
+
     m = {}
     if args.manifest is None or any(s.gold_path for s in manifest.sessions):
         m = evaluate(ds, manifest_path, classify=False)
@@ -106,6 +141,7 @@ def main(argv=None) -> int:
         "pipeline_rtf_steady": steady_s / audio_s,
         "ratio_wall_vs_bare": wall_s / bare_s, "ratio_steady_vs_bare": steady_s / bare_s,
         "stage_seconds_summed": stage, "failed": [r.session_id for r in failed],
+        "pipeline_vs_bare_default": vs_bare,
         "quality": {k: m.get(k) for k in ("wer", "wer_matched", "boundary_median_ms", "boundary_p90_ms",
                                            "segmentation_precision", "segmentation_recall",
                                            "frame_error_known_offset_mean", "frame_error_known_offset_p90",
@@ -130,7 +166,12 @@ def main(argv=None) -> int:
           f"| segmentation P / R | {fmt(q['segmentation_precision'])} / {fmt(q['segmentation_recall'])} | |",
           f"| frame error, offset known: mean / p90 / max | {fmt(q['frame_error_known_offset_mean'], 2)} / "
           f"{fmt(q['frame_error_known_offset_p90'], 1)} / {q['frame_error_known_offset_max']} | <= 1 |",
-          f"| sync offset error max (ms) | {fmt(q['sync_error_ms_max'], 1)} | |", "",
+          f"| sync offset error max (ms) | {fmt(q['sync_error_ms_max'], 1)} | |",
+          f"| words differing from bare faster-whisper's default transcript (same audio) | "
+          f"{100 * vs_bare['word_diff_rate']:.1f}% ({100 * vs_bare['deleted_share']:.1f}% deleted, "
+          f"{100 * vs_bare['inserted_share']:.1f}% inserted, of {vs_bare['bare_words']} words) | pipeline loses "
+          f"no word its recogniser hears |",
+          f"| rows by text source | {', '.join(f'{k}: {v}' for k, v in vs_bare['text_sources'].items())} | |", "",
           "Stage seconds (summed over sessions): " + ", ".join(f"{k} {v:.1f}" for k, v in stage.items())]
     (args.out / "bench_pipeline.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))

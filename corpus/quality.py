@@ -172,6 +172,8 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
     wer_all = float(jiwer.wer([r for r in refs if r], [h for r, h in zip(refs, hyps) if r])) if any(refs) else None
     metrics = {
         "n_sessions": len(sessions), "n_gold_utterances": n_gold, "n_pred_utterances": n_pred, "n_matched": n_match,
+        "text_sources": _count(f"{r.get('stt_engine', '?')} ({r.get('text_source', 'front end or timing pass')})"
+                               for r in rows),
         "wer": wer_all,
         "wer_matched": float(jiwer.wer([normalize_text(a) for a, _, _ in pairs_text],
                                        [normalize_text(b) for _, b, _ in pairs_text])) if pairs_text else None,
@@ -194,6 +196,13 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
     }
     metrics["classification"] = _classification(pairs_text, missed_gold) if classify else {"skipped": "--no-classify"}
     return metrics
+
+
+def _count(keys) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for k in keys:
+        out[k] = out.get(k, 0) + 1
+    return out
 
 
 def _classification(pairs_text, missed_gold) -> dict:
@@ -283,6 +292,8 @@ def write_report(dataset: str | os.PathLike, gold: str | os.PathLike, out: str |
         "# Corpus pipeline quality report", "",
         f"Dataset `{Path(dataset)}` vs gold `{Path(gold)}`: {m['n_sessions']} sessions, "
         f"{m['n_gold_utterances']} gold / {m['n_pred_utterances']} predicted utterances, {m['n_matched']} matched.", "",
+        "Who wrote each row's text: " + ", ".join(f"{k}: {v}" for k, v in m.get("text_sources", {}).items())
+        + " (the command front end's scored readings are in `hypotheses`).", "",
         "| metric | value | target | met |", "|---|---|---|---|",
         f"| WER (all text) | {_fmt(m['wer'] * 100 if m['wer'] is not None else None, ' %', 1)} | <= 10 % | "
         f"{ok(m['wer'], TARGETS['wer'])} |",

@@ -22,7 +22,7 @@ UTTERANCE_COLUMNS: dict[str, str] = {
     "text_source": "string: which reading `text` is: 'timing pass' (the recogniser over the VAD region) or 'front end' (the command front end's best-scored reading)",
     "words": "list<struct<word: string, start_s: float64, end_s: float64, probability: float64>>",
     "avg_confidence": "float64: mean word probability",
-    "hypotheses": "list<struct<text: string, logprob: float64>>: the command front end's readings with their log-likelihoods, best first: its free decoding and, for utterances up to 2.5 s, the taxonomy's spoken phrases scored against the audio (utterances up to 4 s; [] otherwise)",
+    "hypotheses": "list<struct<text: string, logprob: float64>>: the command front end's readings with their log-likelihoods, best first: its free decoding and, for utterances up to 4 s, the taxonomy's spoken phrases scored against the audio (utterances up to 4 s; [] otherwise)",
     "phrases_scored": "bool: the front end scored the taxonomy's spoken phrases against this utterance (a phrase absent from hypotheses was pruned as far from the audio)",
     "stt_engine": "string: faster-whisper | vosk",
     "stt_model": "string: model name or path",

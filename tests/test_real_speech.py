@@ -99,7 +99,10 @@ def test_transcribe_and_live_paths_agree_on_real_clips(clips_dir, interpreter, t
         assert a.commands == b.commands == ([c.expected] if c.expected else []), (c.word, a, b)
     rows = [json.loads(x) for f in sorted((tmp_path / "dataset" / "sessions").glob("*/utterances.jsonl"))
             for x in f.read_text().splitlines()]
-    assert rows and all(r["hypotheses"] and r["hypotheses"][0]["text"] == r["text"] for r in rows)
+    assert rows and all(r["hypotheses"] and r["phrases_scored"] and r["text_source"] == "timing pass" for r in rows)
+    for r in rows:  # the readings ordered by the recogniser's own score (issue 20)
+        lps = [h["logprob"] for h in r["hypotheses"]]
+        assert lps == sorted(lps, reverse=True), r["hypotheses"]
 
 
 @pytest.mark.integration
@@ -123,10 +126,45 @@ def test_real_speech_benchmark_writes_its_report(clips_dir, tmp_path):
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import bench_real_speech as bench
 
-    assert bench.main(["--clips", str(sub), "--out", str(tmp_path / "out"), "--paths", "live",
-                       "--synthetic-voices", "espeak:en-us"]) == 0
+    assert bench.main(["--clips", str(sub), "--out", str(tmp_path / "out"), "--paths", "live", "--half", "all",
+                       "--synthetic-voices", "espeak:en-us", "--snr", "10"]) == 0
     res = json.loads((tmp_path / "out" / "real_speech.json").read_text())
     live = res["paths"]["live"]
     assert (live["command_n"], live["command_right"], live["noncommand_n"], live["false_triggers"]) == (2, 2, 2, 0)
     assert "CC BY 4.0" in (tmp_path / "out" / "real_speech.md").read_text()
     assert res["synthetic"]["live"]["command_n"] == 2  # the same words in a TTS voice
+    noisy = res["conditions"]["10 dB SNR"]["live"]  # the same clips in car noise, every figure again
+    assert noisy["command_n"] == 2 and noisy["endpointing"]["words"] == 4
+    assert "10 dB SNR, live" in (tmp_path / "out" / "real_speech.md").read_text()
+
+
+def test_the_speaker_split_is_disjoint_and_covers_the_folder(clips_dir):
+    """Tune on one half, report the other (issue 20): no speaker in both, every clip in one."""
+    import tomllib
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bench_real_speech as bench
+
+    split = tomllib.loads(bench.SPLIT.read_text())
+    assert not set(split["tune"]) & set(split["check"])
+    clips = bench.load_clips(clips_dir)
+    tune, check = bench.select_half(clips, "tune"), bench.select_half(clips, "check")
+    assert len(tune) + len(check) == len(clips)
+    assert {bench.speaker_of(c.file) for c in tune}.isdisjoint(bench.speaker_of(c.file) for c in check)
+    for half in (tune, check):  # each half holds every driving command word
+        assert {c.word for c in half} >= {"left", "right", "go", "stop"}
+
+
+def test_car_noise_is_seeded_and_at_the_asked_snr(clips_dir):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bench_real_speech as bench
+
+    clips = bench.load_clips(clips_dir)[:3]
+    a = bench.with_noise(clips, 10.0, 0, [clips[0].load()])
+    b = bench.with_noise(clips, 10.0, 0, [clips[0].load()])
+    assert all(np.array_equal(x.audio, y.audio) for x, y in zip(a, b))
+    for c, noisy in zip(clips, a):
+        clean = c.load()
+        noise = noisy.audio - clean
+        snr = 20 * np.log10(bench.speech_rms(clean) / np.sqrt(np.mean(noise.astype(np.float64) ** 2)))
+        assert abs(snr - 10.0) < 1.0, snr

@@ -79,8 +79,8 @@ class ShortWindowOptions:
     probability: on silence the short window says "you" with p(no speech) = 0.99; espeak-ng
     commands score <= 0.37 (measured), noise 0.6-0.8."""
 
-    score_phrases_max_s: float = 2.5
-    """Utterances up to this long (speech only) also get the taxonomy's spoken phrases scored against
+    score_phrases_max_s: float = 4.0
+    """Utterances up to this long (the audio handed over) also get the taxonomy's spoken phrases scored against
     them (:mod:`corpus.speech.commands`) when the engine was given phrases; 0 turns it off. Spoken
     commands are short; a longer utterance is a sentence the free decoding reads better."""
     prune_nats: float = 4.0
