@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--voices", default="espeak:en-us,espeak:en-us+f3,espeak:en-gb-x-rp+m1,espeak:en-us+m3",
                     help="TTS voices that also say every word ('' for none)")
     ap.add_argument("--near", default="0,1,1.5,2,2.5,3,4", help="heard_near_nats candidates for stop")
-    ap.add_argument("--lead", default="0,0.5,1,1.5,2", help="heard_support_nats candidates for speed_up")
+    ap.add_argument("--support", default="0,0.5,1,1.5,2", help="heard_support_nats candidates for speed_up")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "real_speech")
     args = ap.parse_args(argv)
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
 
     tax = interp.taxonomy
     rows = []
-    for near, lead in itertools.product([float(x) for x in args.near.split(",")], [float(x) for x in args.lead.split(",")]):
+    for near, lead in itertools.product([float(x) for x in args.near.split(",")], [float(x) for x in args.support.split(",")]):
         safety = dict(tax.safety)
         safety["stop"] = replace(safety["stop"], heard_near_nats=near)
         safety["speed_up"] = replace(safety["speed_up"], heard_support_nats=lead)

@@ -203,7 +203,11 @@ class Interpreter:
         if not heard.hypotheses or not any(h.text.strip() for h in heard.hypotheses):
             return Instruction("", None, None, 0.0, NoOp(reason="heard nothing"), heard=heard)
         if len(heard.hypotheses) == 1:
-            return replace(self.interpret(heard.text), heard=heard)
+            ins = self.interpret(heard.text)
+            if heard.phrases_scored and ins.subtype is not None:  # the acoustic rules still read the phrases
+                ins = self._heard_rules(ins, heard, [(ins.subtype, heard.hypotheses[0].logprob)],
+                                        heard.hypotheses[0].logprob, np.array([ins.scores[n] for n in self.taxonomy.label_names]))
+            return replace(ins, heard=heard)
         screened = [screen_input(h.text, self.max_chars, self._vocab) for h in heard.hypotheses]
         weights = heard.weights()
         lps = np.array([h.logprob for h in heard.hypotheses], dtype=np.float64)

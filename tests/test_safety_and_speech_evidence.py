@@ -615,3 +615,13 @@ def test_acoustic_rules_come_from_the_taxonomy_file(scripted, monkeypatch):
     monkeypatch.setattr(interp, "taxonomy", replace(
         TAX, safety=dict(TAX.safety) | {"stop": replace(TAX.safety["stop"], heard_near_nats=0.0)}))
     assert interp.interpret_heard(heard).is_noop
+
+
+def test_the_acoustic_rules_apply_to_a_single_reading_too(scripted):
+    """'Run.' alone (every phrase pruned as far from the audio) is no speed-up."""
+    interp, script = scripted
+    script["Run."] = {"speed_up": 0.999}
+    ins = interp.interpret_heard(Heard((Hypothesis("Run.", -1.0),), phrases_scored=True))
+    assert ins.is_noop and "spoken phrases" in ins.command.reason
+    typed = interp.interpret_heard(Heard((Hypothesis("Run.", -1.0),)))  # no phrase scoring: the text decides
+    assert typed.subtype == "speed_up" and throttle_up(typed.command)
