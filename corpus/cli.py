@@ -134,11 +134,11 @@ def run_transcribe(source: Path, out: Path, config, overwrite: bool = False, ray
 
 def _transcribe(source: Path, out: Path, config, overwrite: bool, ray_address: Optional[str]) -> None:
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from corpus.pipeline import OutputFolderError, PipelineError, preflight, run_pipeline
     from corpus.session import Manifest, SessionError
     from nli_taxonomy.outdir import ForeignOutputError, check_output, claim_output
+    from nli_taxonomy.progress import Progress
 
     console = Console(stderr=True, soft_wrap=True)
     with _exit_on(2, ForeignOutputError):  # before the manifest: the cheapest mistake to report
@@ -162,16 +162,15 @@ def _transcribe(source: Path, out: Path, config, overwrite: bool, ray_address: O
         raise fail(f"--out {e}") from None
     except PipelineError as e:
         raise fail(str(e)) from None
-    with Progress(TextColumn("[bold]transcribe"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TextColumn("{task.description}"), console=console) as prog:
-        task = prog.add_task("", total=n)
+    # a bar on a terminal; piped (make demo, a log), a line at least every 10 s: sessions done, eta
+    with Progress("transcribe", total=n, unit="session") as prog:
 
         def on_result(r) -> None:
-            prog.advance(task)
             if r.status == "failed":
-                prog.console.print(f"[red]FAILED[/red] {r.session_id}: {r.error}")
+                prog.write(f"FAILED {r.session_id}: {r.error}")
+                prog.advance()
             else:
-                prog.update(task, description=f"{r.session_id}: {r.status} ({r.n_utterances} utt)")
+                prog.advance(note=f"{r.session_id}: {r.status} ({r.n_utterances} utt)")
 
         try:
             runner = None
@@ -235,7 +234,14 @@ def synth(
         cfg = SynthConfig(sessions=sessions, duration_s=duration, seed=seed, snr_db=snr_db, offset_s=offset,
                           voices=tuple(voice or ()), **({"levels": tuple(levels)} if levels else {}))
         claim_output(out, "nli corpus synth")  # its ForeignOutputError is a ValueError
-        path = synth_sessions(cfg, out, progress=lambda sid: typer.echo(f"  rendered {sid}", err=True))
+        from nli_taxonomy.progress import Progress
+
+        # a bar on a terminal, else a line per session and at least every 10 s while one renders
+        with Progress("synth", total=sessions, unit="session", every_s=10) as bar:
+            def rendered(sid: str) -> None:
+                bar.write(f"  rendered {sid}")
+                bar.advance(note=f"last: {sid}")
+            path = synth_sessions(cfg, out, progress=rendered)
     typer.echo(f"{sessions} session(s) -> {path}")
 
 

@@ -3,7 +3,9 @@ leaving one readable report.
 
 Each part contributes one step (a CLI command that writes its own REPORT.md and plots into a
 sub-folder). Steps run in order; a failing step is reported and the others still run, and the
-demo exits non-zero if any failed. The index (``<out>/REPORT.md``) links every part's report and
+demo exits non-zero if any failed. Each command's output goes, line by line as it comes, both to the
+step's ``demo.log`` and to the terminal (``[step] ...``), with a ``still running`` line whenever it
+is silent for 10 s; at the end the demo prints how long each step took (also in the index). The index (``<out>/REPORT.md``) links every part's report and
 shows its plots, with the wall time of each step.
 """
 
@@ -14,14 +16,16 @@ import re
 import shlex
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import IO, Callable
 
 import typer
 
 from nli_taxonomy.atomic import atomic_write_json, atomic_write_text
+from nli_taxonomy.progress import HEARTBEAT_S, fmt_seconds
 
 
 @dataclass(frozen=True)
@@ -97,19 +101,79 @@ STEPS: tuple[Step, ...] = (
 )
 
 
+def run_command(cmd: str, log: IO[str], name: str, *, echo: Callable[[str], None] = typer.echo,
+                heartbeat_s: float = HEARTBEAT_S) -> tuple[int, float]:
+    """Run ``cmd`` (a shell line): its output (stdout and stderr, in order) goes line by line to ``log``
+    and to the terminal as ``[name] line``, as it comes; while it prints nothing for ``heartbeat_s``
+    seconds, a ``[name] still running`` line says for how long. Returns (exit status, seconds)."""
+    t0 = time.monotonic()
+    last = [t0]
+    lock = threading.Lock()
+    proc = subprocess.Popen(cmd, shell=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})  # a child's lines as it prints them
+
+    def emit(line: bytes) -> None:
+        text = line.decode("utf-8", "replace").rstrip()
+        with lock:
+            log.write(text + "\n")
+            log.flush()
+            echo(f"[{name}] {text}")
+            last[0] = time.monotonic()
+
+    def pump() -> None:
+        assert proc.stdout is not None
+        rest = b""
+        while chunk := proc.stdout.read1(1 << 16):
+            # a progress bar redraws its line with \r: each redraw is a line here
+            *lines, rest = (rest + chunk).replace(b"\r\n", b"\n").replace(b"\r", b"\n").split(b"\n")
+            for line in lines:
+                if line.strip():
+                    emit(line)
+        if rest.strip():
+            emit(rest)
+
+    reader = threading.Thread(target=pump, name="nli-demo-tee", daemon=True)
+    reader.start()
+    try:
+        while True:
+            try:
+                rc = proc.wait(timeout=min(1.0, heartbeat_s))
+                break
+            except subprocess.TimeoutExpired:
+                with lock:
+                    now = time.monotonic()
+                    if now - last[0] >= heartbeat_s:
+                        last[0] = now
+                        echo(f"[{name}] still running ({fmt_seconds(now - t0)}): {_short(cmd)}")
+    finally:
+        if proc.poll() is None:  # interrupted: do not leave the command running
+            proc.kill()
+            proc.wait()
+        reader.join(timeout=5)
+    return rc, time.monotonic() - t0
+
+
+def _short(cmd: str, width: int = 100) -> str:
+    cmd = cmd.replace(shlex.quote(sys.executable), "python")
+    return cmd if len(cmd) <= width else cmd[: width - 3] + "..."
+
+
 def _run_step(step: Step, root: Path) -> dict:
     out = root / step.name
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "demo.log"
     t0 = time.perf_counter()
     ok = True
+    commands = []
     with open(log_path, "w") as log:
         for cmd in step.commands:
             cmd = cmd.format(out=shlex.quote(str(out)), root=shlex.quote(str(root)))
             log.write(f"$ {cmd}\n")
             log.flush()
             typer.echo(f"[{step.name}] $ {cmd}")
-            rc = subprocess.run(cmd, shell=True, stdout=log, stderr=subprocess.STDOUT, env=os.environ).returncode
+            rc, seconds = run_command(cmd, log, step.name)
+            commands.append({"command": _short(cmd), "seconds": round(seconds, 1), "exit": rc})
+            typer.echo(f"[{step.name}] exit {rc} after {fmt_seconds(seconds)}")
             if rc != 0:
                 ok = False
                 typer.echo(f"[{step.name}] FAILED (exit {rc}); see {log_path}", err=True)
@@ -123,7 +187,19 @@ def _run_step(step: Step, root: Path) -> dict:
             log.write(finding + "\n")
             typer.echo(f"[{step.name}] {finding}")
     return {"name": step.name, "title": step.title, "ok": ok, "seconds": round(time.perf_counter() - t0, 1),
-            "report": str(Path(step.name) / step.report), "log": str(Path(step.name) / "demo.log"), "finding": finding}
+            "report": str(Path(step.name) / step.report), "log": str(Path(step.name) / "demo.log"), "finding": finding,
+            "commands": commands}
+
+
+def step_times(results: list[dict]) -> list[str]:
+    """How long each step (and each of its commands) took, as Markdown lines, the total last."""
+    lines = ["| step | command | wall time |", "|---|---|---|"]
+    for r in results:
+        lines.append(f"| {r['name']} | | {fmt_seconds(r['seconds'])} |")
+        for c in r.get("commands", []):
+            lines.append(f"| | `{c['command']}` | {fmt_seconds(c['seconds'])} |")
+    lines.append(f"| **total** | | **{fmt_seconds(sum(r['seconds'] for r in results))}** |")
+    return lines
 
 
 def _write_index(root: Path, results: list[dict]) -> Path:
@@ -133,7 +209,7 @@ def _write_index(root: Path, results: list[dict]) -> Path:
     for r in results:
         status = "ok" if r["ok"] else f"FAILED (see `{r['log']}`)"
         lines.append(f"| {r['title']} | {status} | {r['seconds']:.0f} s | [{r['report']}]({r['report']}) |")
-    lines.append("")
+    lines += ["", f"Total wall time {fmt_seconds(sum(r['seconds'] for r in results))}; per command:", "", *step_times(results), ""]
     for r in results:
         lines += [f"## {r['title']}", ""]
         if r.get("finding"):
@@ -160,6 +236,10 @@ def main(out: Path = typer.Option(Path("reports/demo"), help="Folder for the dem
     steps = [s for s in STEPS if not only or s.name in only]
     results = [_run_step(s, out.resolve()) for s in steps]
     index = _write_index(out, results)
+    typer.echo("\nhow long each step took:")
+    for r in results:
+        typer.echo(f"  {r['name']:<12} {fmt_seconds(r['seconds']):>7}  {'ok' if r['ok'] else 'FAILED'}")
+    typer.echo(f"  {'total':<12} {fmt_seconds(sum(r['seconds'] for r in results)):>7}")
     typer.echo(f"report: {index}")
     if not all(r["ok"] for r in results):
         raise typer.Exit(1)

@@ -10,6 +10,7 @@ Everything returns JSON-ready dicts; :mod:`nli_taxonomy.report` renders them.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -264,10 +265,12 @@ def cross_validate(
     k: int = 5,
     seed: int = 0,
     val_share: float = 0.1,
+    on_fold: Callable[[dict[str, Any], float], None] | None = None,
 ) -> dict[str, Any]:
     """K-fold CV: each fold is scored by a model fit on the other folds (``fit_predict(train, val, test)``).
 
-    A stratified ``val_share`` of the training folds is held out for early stopping.
+    A stratified ``val_share`` of the training folds is held out for early stopping. ``on_fold`` is
+    called with each fold's row and the seconds it took, as it finishes.
     """
     y = examples.label_indices(taxonomy)
     folds = stratified_folds(y, k, seed)
@@ -279,6 +282,7 @@ def cross_validate(
         val_idx = rest[inner[0]]
         tr_idx = np.setdiff1d(rest, val_idx)
         test = examples.subset(test_idx)
+        t_fold = time.perf_counter()
         pred = fit_predict(examples.subset(tr_idx), examples.subset(val_idx), test)
         yt = test.label_indices(taxonomy)
         yhat = pred.probs.argmax(1)
@@ -293,6 +297,8 @@ def cross_validate(
                 "command_accuracy": float(np.mean([keys[a] == keys[b] for a, b in zip(yt, yhat)])),
             }
         )
+        if on_fold is not None:
+            on_fold(rows[-1], time.perf_counter() - t_fold)
     summary = {
         m: {"mean": float(np.mean([r[m] for r in rows])), "std": float(np.std([r[m] for r in rows]))}
         for m in ("accuracy", "macro_f1", "command_accuracy")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,10 @@ from nli_taxonomy.training import EmbeddingCache, TrainingArguments, train_class
 
 log = logging.getLogger("nli_taxonomy")
 MODEL_NAME = "bert_mlp"
+
+
+def _say(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
 
 
 def _training_args_of(clf: InstructionClassifier) -> TrainingArguments:
@@ -44,6 +49,7 @@ def run_evaluation(
     n_boot: int = 1000,
     seed: int = 0,
     backend: str = "auto",
+    progress: bool = True,
 ) -> dict[str, Any]:
     """Score ``model`` (a directory, a loaded classifier, or ``None`` for the shipped default).
 
@@ -58,12 +64,15 @@ def run_evaluation(
         baselines: also score TF-IDF + logistic regression and the keyword rules.
         baseline_train: where the TF-IDF baseline learns from when ``data`` has no train split (a
             single file); without either it is skipped.
+        progress: say on stderr what it is doing (a line per stage; in CV, per fold and every 10 s).
     """
+    say = _say if progress else (lambda text: None)
     tax = taxonomy or load_taxonomy()
     clf = model if isinstance(model, InstructionClassifier) else InstructionClassifier.from_pretrained(model, backend=backend)
     splits = load_labeled_splits(data, tax)
     origin = str(data) if isinstance(data, (str, Path)) else "<in-memory dataset>"
     examples = pick_split(splits, split, origin)
+    say(f"evaluate: scoring {MODEL_NAME} on {split} ({len(examples)} utterances, {n_boot} bootstrap resamples)")
     t0 = time.perf_counter()
     scores = clf.predict_scores(examples.texts)
     predict_s = time.perf_counter() - t0
@@ -82,6 +91,7 @@ def run_evaluation(
         elif baseline_train is not None:
             train_split = load_labeled_splits(baseline_train, tax).get("train")
     if baselines:
+        say("evaluate: scoring the baselines (TF-IDF + logistic regression, keyword rules)")
         if train_split is not None:
             tfidf = TfidfLogReg(tax.label_names, seed=seed).fit(train_split, tax)
             results["tfidf_logreg"] = evaluate_predictions(
@@ -119,7 +129,7 @@ def run_evaluation(
             fold_args = dataclasses.replace(fold_args, ensemble=fold_heads)
         report["cv"] = run_cross_validation(
             LabeledExamples.concat([splits["train"], splits["validation"]], "train+validation"),
-            tax, fold_args, folds, seed=seed, baselines=baselines,
+            tax, fold_args, folds, seed=seed, baselines=baselines, progress=progress,
         )
     return report
 
@@ -132,22 +142,48 @@ def run_cross_validation(
     *,
     seed: int = 0,
     baselines: bool = True,
+    progress: bool = True,
 ) -> dict[str, Any]:
-    """K-fold CV of the classifier (retrained per fold with ``args``) and of the TF-IDF baseline."""
+    """K-fold CV of the classifier (retrained per fold with ``args``) and of the TF-IDF baseline.
+
+    ``progress``: a line on stderr per fold (its accuracy, time, the time left) and, while a fold
+    trains, one at least every 10 s (head, epoch, validation accuracy, time left for the head).
+    """
+    from nli_taxonomy.progress import fmt_seconds
+    from nli_taxonomy.training import EpochPrinter
+
+    say = _say if progress else (lambda text: None)
     if args.mode == "finetune":
         log.warning("k-fold CV of a fine-tuned model retrains the encoder %d times; this takes a while", k)
-    cache = EmbeddingCache(args.encoder, args.max_length, pool_layers=args.pool_layers) if args.mode == "frozen" else None
+    cache = EmbeddingCache(args.encoder, args.max_length, pool_layers=args.pool_layers, progress=progress) if args.mode == "frozen" else None
     quiet = dataclasses.replace(args, seed=seed)
+    fold_no = [0]
 
     def fit_mlp(tr: LabeledExamples, va: LabeledExamples, te: LabeledExamples) -> Predictions:
-        clf, _ = train_classifier(tr, va, taxonomy, quiet, embeddings=cache, on_epoch=lambda e: None, progress=False)
+        fold_no[0] += 1
+        say(f"cv {MODEL_NAME} fold {fold_no[0]}/{k}: training on {len(tr)} utterances ({quiet.ensemble} head(s))")
+        # an epoch line at a head's first epoch and when 10 s passed since the last one
+        printer = EpochPrinter(quiet.epochs, quiet.patience, quiet.epochs + 1, quiet.ensemble,
+                               prefix=f"cv {MODEL_NAME} fold {fold_no[0]}/{k}  ", line_on_best=False)
+        on_epoch = printer if progress else (lambda e: None)
+        clf, _ = train_classifier(tr, va, taxonomy, quiet, embeddings=cache, on_epoch=on_epoch, progress=False)
         s = clf.scores_from_embeddings(cache(te.texts)) if cache is not None else clf.predict_scores(te.texts)
         return Predictions(MODEL_NAME, s.probs, s.multi)
 
     def fit_tfidf(tr: LabeledExamples, va: LabeledExamples, te: LabeledExamples) -> Predictions:
         return Predictions("tfidf_logreg", TfidfLogReg(taxonomy.label_names, seed=seed).fit(tr, taxonomy).predict_proba(te.texts))
 
-    models = {MODEL_NAME: cross_validate(examples, taxonomy, fit_mlp, k, seed)}
+    def on_fold(name: str):
+        spent: list[float] = []
+
+        def report(row: dict[str, Any], seconds: float) -> None:
+            spent.append(seconds)
+            left = (k - len(spent)) * sum(spent) / len(spent)
+            say(f"cv {name} fold {len(spent)}/{k}: accuracy {row['accuracy']:.4f}, {fmt_seconds(seconds)}"
+                + (f"; eta {fmt_seconds(left)}" if len(spent) < k else ""))
+        return report
+
+    models = {MODEL_NAME: cross_validate(examples, taxonomy, fit_mlp, k, seed, on_fold=on_fold(MODEL_NAME))}
     if baselines:
-        models["tfidf_logreg"] = cross_validate(examples, taxonomy, fit_tfidf, k, seed)
+        models["tfidf_logreg"] = cross_validate(examples, taxonomy, fit_tfidf, k, seed, on_fold=on_fold("tfidf_logreg"))
     return {"k": k, "n": len(examples), "heads": args.ensemble, "models": models}

@@ -11,6 +11,7 @@ import dataclasses
 import logging
 import math
 import os
+import threading
 import sys
 import time
 from dataclasses import dataclass, field
@@ -198,13 +199,15 @@ class EmbeddingCache:
     def __call__(self, texts: Sequence[str]) -> np.ndarray:
         missing = list(dict.fromkeys(t for t in texts if t not in self._vectors))
         if missing:
-            from tqdm import tqdm
+            from nli_taxonomy.progress import Progress
 
             t0 = time.perf_counter()
             encode = self._encoder()
             try:
-                for t in tqdm(missing, desc="sentence vectors", unit="utt", disable=None if self.progress else True, file=sys.stderr, leave=False):
-                    self._vectors[t] = encode(t).astype(np.float32)
+                with Progress("sentence vectors", total=len(missing), unit="utt", enabled=self.progress) as bar:
+                    for t in missing:
+                        self._vectors[t] = encode(t).astype(np.float32)
+                        bar.advance()
             finally:  # an interrupted run keeps what it computed
                 self.seconds += time.perf_counter() - t0
                 self._save()
@@ -213,14 +216,71 @@ class EmbeddingCache:
         return np.stack([self._vectors[t] for t in texts])
 
 
-def _print_epoch(e: EpochLog, total: int, members: int = 1) -> None:
+def _print_epoch(e: EpochLog, total: int, members: int = 1, timing: str = "") -> None:
     from tqdm import tqdm
 
     tqdm.write(
         (f"head {e.member}  " if members > 1 else "") + f"epoch {e.epoch:>3}/{total}  train_loss {e.train_loss:.4f}  val_loss {e.val_loss:.4f}  "
-        f"val_acc {e.val_accuracy:.4f}{'  *best' if e.best else ''}",
+        f"val_acc {e.val_accuracy:.4f}{'  *best' if e.best else ''}" + (f"  [{timing}]" if timing else ""),
         file=sys.stderr,
     )
+
+
+class EpochPrinter:
+    """The default ``on_epoch``: an epoch line every ``log_every`` epochs, on a better epoch, and at
+    least every ``every_s`` seconds (the heads together; ``line_on_best=False``: not on a better epoch), with the time per epoch, the time elapsed
+    and the time left for that head: from stopping early (``patience`` epochs without a better one)
+    to running every epoch. ``head_done`` says when a head of an ensemble has finished."""
+
+    def __init__(self, epochs: int, patience: int, log_every: int, members: int = 1, every_s: float | None = None,
+                 prefix: str = "", print_line: Callable[[str], None] | None = None, line_on_best: bool = True) -> None:
+        from nli_taxonomy.progress import HEARTBEAT_S
+
+        self.epochs, self.patience, self.log_every, self.members = epochs, patience, log_every, members
+        self.every_s = HEARTBEAT_S if every_s is None else every_s
+        self.prefix, self.print_line, self.line_on_best = prefix, print_line, line_on_best
+        self._lock = threading.Lock()
+        self._last = -math.inf
+        self._spent: dict[int, float] = {}
+        self._best: dict[int, int] = {}
+
+    def timing(self, e: EpochLog) -> str:
+        from nli_taxonomy.progress import fmt_seconds
+
+        spent = self._spent[e.member]
+        per = spent / e.epoch
+        most = (self.epochs - e.epoch) * per
+        least = min(self.epochs - e.epoch, max(0, self.patience - (e.epoch - self._best.get(e.member, 0)))) * per
+        eta = fmt_seconds(most) if fmt_seconds(least) == fmt_seconds(most) else f"{fmt_seconds(least)}..{fmt_seconds(most)}"
+        return f"{per:.2f} s/epoch, {fmt_seconds(spent)} elapsed, eta {eta}"
+
+    def __call__(self, e: EpochLog) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self._spent[e.member] = self._spent.get(e.member, 0.0) + e.seconds
+            if e.best:
+                self._best[e.member] = e.epoch
+            if not ((e.best and self.line_on_best) or e.epoch % self.log_every == 0 or e.epoch == 1 or now - self._last >= self.every_s):
+                return
+            self._last = now
+            timing = self.timing(e)
+        if self.print_line is None and not self.prefix:
+            _print_epoch(e, self.epochs, self.members, timing)
+        else:
+            line = self.prefix + (f"head {e.member}  " if self.members > 1 else "") + (
+                f"epoch {e.epoch}/{self.epochs}  val_acc {e.val_accuracy:.4f}  [{timing}]")
+            (self.print_line or (lambda s: print(s, file=sys.stderr, flush=True)))(line)
+
+    def head_done(self, member: int, fit: _HeadFit) -> _HeadFit:
+        if self.members > 1:
+            from nli_taxonomy.progress import fmt_seconds
+
+            with self._lock:
+                spent = self._spent.get(member, 0.0)
+            line = (f"{self.prefix}head {member} of {self.members} done: best epoch {fit.best_epoch}/{len(fit.history)}, "
+                    f"val_acc {fit.best_accuracy:.4f}, {fmt_seconds(spent)}")
+            (self.print_line or (lambda s: print(s, file=sys.stderr, flush=True)))(line)
+        return fit
 
 
 def class_weight_vector(y: np.ndarray, n_labels: int) -> np.ndarray:
@@ -277,9 +337,8 @@ def train_classifier(
     y_tr, y_va = train.label_indices(taxonomy), validation.label_indices(taxonomy)
     m_tr, m_va = train.multi_hot(taxonomy), validation.multi_hot(taxonomy)
     weights = torch.from_numpy(class_weight_vector(y_tr, n_labels)) if args.class_weights else None
-    log_fn = on_epoch or (
-        lambda e: (e.best or e.epoch % args.log_every == 0 or e.epoch == 1) and _print_epoch(e, args.epochs, args.ensemble)
-    )
+    log_fn = on_epoch or EpochPrinter(args.epochs, args.patience, args.log_every, args.ensemble)
+    head_done = log_fn.head_done if isinstance(log_fn, EpochPrinter) else (lambda i, fit: fit)
     data = _Data(encoder_dir, train, validation, y_tr, y_va, m_tr, m_va)
 
     t_embed = 0.0
@@ -312,7 +371,7 @@ def train_classifier(
             workers = min(args.ensemble, max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)))
             with ThreadPoolExecutor(workers, thread_name_prefix="nli-head") as pool:
                 fits = list(pool.map(
-                    lambda i: _fit_head(i, member_seeds[i], args, config, data, weights, None, log_fn, progress),
+                    lambda i: head_done(i, _fit_head(i, member_seeds[i], args, config, data, weights, None, log_fn, progress)),
                     range(args.ensemble),
                 ))
         else:

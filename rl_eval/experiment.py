@@ -407,21 +407,29 @@ def _run_experiment(cfg: ExperimentConfig, root: Path, workers: int, ray_address
     elif ray_address:
         results = _run_ray(args, ray_address)
     elif workers <= 1 or len(args) <= 1:
-        results = [_worker(a) for a in args]
+        from nli_taxonomy.progress import Progress
+
+        # a bar on a terminal; else a line at least every 10 s (runs done, the one training, eta)
+        with Progress(f"{cfg.name} runs", total=len(args), unit="run", enabled=progress) as bar:
+            for a in args:
+                bar.advance(0, note=f"on {a[0].task}/{a[0].method}/seed{a[0].seed}")
+                results.append(_worker(a))
+                bar.advance()
     else:
         import multiprocessing as mp
 
-        from tqdm import tqdm
-
         from nli_taxonomy.processes import die_with_parent
+        from nli_taxonomy.progress import Progress
 
         ctx = mp.get_context("spawn")
         # a worker ends with this process, even after kill -9: none keeps writing into a folder a rerun will use
         # (the watchdog only: Pool starts replacement workers from a thread, see die_with_parent)
         with ctx.Pool(workers, maxtasksperchild=1, initializer=die_with_parent, initargs=(os.getpid(), False)) as pool:
             it = pool.imap_unordered(_worker, args)
-            for r in tqdm(it, total=len(args), disable=not progress, desc=f"{cfg.name} runs"):
-                results.append(r)
+            with Progress(f"{cfg.name} runs ({workers} workers)", total=len(args), unit="run", enabled=progress) as bar:
+                for r in it:
+                    results.append(r)
+                    bar.advance(note=f"last: {r.get('task')}/{r.get('method')}/seed{r.get('seed')}")
     errors = [r for r in results if "error" in r]
     for e in errors:
         log.error("run %s/%s/seed%s failed: %s", e["task"], e["method"], e["seed"], e["error"])

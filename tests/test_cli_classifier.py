@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -35,7 +36,8 @@ def env(tmp_path_factory, nli_app):
          "--lr", "0.01", "--patience", "200", "--batch-size", "8", "--seed", "0", "--min-coverage", "1.0", "--pool-layers", "1,2"],
     )
     assert res.exit_code == 0, res.output
-    yield {"root": root, "model": root / "model", "data": data, "train_output": res.output, "app": nli_app}
+    yield {"root": root, "model": root / "model", "data": data, "train_output": res.output, "train_stderr": res.stderr,
+           "train_stdout": res.stdout, "app": nli_app}
     mp.undo()
 
 
@@ -44,6 +46,21 @@ def test_train_writes_model_and_config_with_seed(env):
     assert cfg["seed"] == 0 and cfg["training"]["epochs"] == 200 and cfg["label_names"] == TAX.label_names
     assert (env["model"] / "head.safetensors").is_file() and (env["model"] / "history.json").is_file()
     assert "val_acc" in env["train_output"] and "best epoch" in env["train_output"]
+
+
+def test_train_prints_epoch_loss_accuracy_and_eta_on_stderr(env):
+    """Piped (make demo, a log), training still says how far it is: an epoch line with the losses, the
+    validation accuracy, the time per epoch and the time left; the model path alone goes to stdout."""
+    err = env["train_stderr"]
+    for head in range(4):  # the default ensemble: four heads, each saying how far it is, then that it is done
+        lines = [x for x in err.splitlines() if x.startswith(f"head {head}  epoch ")]
+        assert lines and lines[0].startswith(f"head {head}  epoch   1/200"), err
+        assert {"epoch  10/200", "epoch  20/200"} <= {x[8:21] for x in lines}  # every --log-every (10) epochs
+        for x in lines:
+            assert re.search(r"train_loss \d\.\d{4}  val_loss \d\.\d{4}  val_acc \d\.\d{4}", x), x
+            assert re.search(r"\[\d+\.\d\d s/epoch, \S+ elapsed, eta \S+\]$", x), x
+        assert re.search(rf"^head {head} of 4 done: best epoch \d+/\d+, val_acc \d\.\d{{4}}, \S+$", err, re.M), err
+    assert "epoch" not in env["train_stdout"]  # stdout: the model folder alone
 
 
 def test_predict_stdin_writes_one_json_object_per_line(env):
@@ -80,6 +97,11 @@ def test_evaluate_writes_report(env):
                               "--folds", "2", "--n-boot", "50"])
     assert res.exit_code == 0, res.output
     assert "accuracy 1.0000" in res.output and "2-fold CV" in res.output
+    # what it is doing, on stderr: the stages, then each CV fold as it ends, with the time left
+    assert "evaluate: scoring bert_mlp on test" in res.stderr
+    assert "cv bert_mlp fold 1/2: training on" in res.stderr
+    assert re.search(r"cv bert_mlp fold 1/2: accuracy \d\.\d{4}, \S+; eta \S+", res.stderr), res.stderr
+    assert re.search(r"cv tfidf_logreg fold 2/2: accuracy \d\.\d{4}, \S+$", res.stderr, re.M), res.stderr
     md = (out / "REPORT.md").read_text()
     assert "| bert_mlp | 100.0%" in md and (out / "confusion_matrix.png").is_file()
     one_file = runner.invoke(env["app"], ["evaluate", "--model", str(env["model"]), "--data", str(env["data"] / "test.jsonl"),
