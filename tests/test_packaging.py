@@ -341,3 +341,121 @@ def test_the_rl_envs_without_the_rl_extra_say_so():
     assert res.returncode != 0
     assert ("MissingExtraError: rl_eval.envs (the highway-env tasks) needs the 'rl' extra: "
             "pip install 'nli-coach[rl]'") in res.stderr
+
+
+# --------------------------------------------------------------------------- (c) each extra alone, as pip resolves it
+# Installing each extra alone and running its commands takes minutes and gigabytes per extra, so pip resolves
+# instead: the built wheel of this tree, ``pip install --dry-run --report`` of ``nli-coach[EXTRA]`` into a fresh
+# empty venv, with the machine's pip configuration (its index, find-links and constraints, as ``make install``
+# uses) and torch pinned first as the Makefile does. Every third-party module the extra's part can import (its
+# modules and every first-party module they import, lazy imports included, followed transitively) must come
+# from a distribution in that resolution. Modules map to distributions through the installed environment.
+# Checked: corpus and rl (each resolution takes 15-50 s here). annotate is left to (a) and (b): annotation.cli
+# imports corpus.cli, whose lazy imports a static walk cannot tell from what an annotate command runs.
+INSTALL_CHECKED = {"corpus": "corpus", "rl": "rl_eval"}  # extra -> the part whose commands it serves
+# Reachable, and needed only behind a flag that names its own extra: --ray (the ray extra; README).
+FLAG_EXTRAS = {"ray": "--ray (nli transcribe, nli rl compare) needs the ray extra"}
+
+
+def first_party_modules() -> dict[str, Path]:
+    mods = {}
+    for package in FIRST_PARTY:
+        for p in (ROOT / package).rglob("*.py"):
+            mods[".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")] = p
+    return mods
+
+
+def reachable_imports(package: str) -> dict[str, str]:
+    """``top-level module -> "file:line"`` of every third-party import that ``package``'s modules, or a
+    first-party module they import (at any depth, inside functions too), make."""
+    mods = first_party_modules()
+    found: dict[str, str] = {}
+    seen: set[str] = set()
+    todo = [m for m in mods if m.split(".")[0] == package]
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        path = mods[name]
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+            else:
+                continue
+            for dotted in names:
+                parts = dotted.split(".")
+                if parts[0] in FIRST_PARTY:  # the module and the packages above it run
+                    todo += [m for m in (".".join(parts[:i]) for i in range(1, len(parts) + 1)) if m in mods]
+                elif parts[0] not in sys.stdlib_module_names and parts[0] != "__future__":
+                    found.setdefault(parts[0], f"{path.relative_to(ROOT)}:{node.lineno}")
+    return found
+
+
+def makefile_torch() -> str:
+    import re
+
+    m = re.search(r"pip install -q (torch==\S+)", (ROOT / "Makefile").read_text(encoding="utf-8"))
+    assert m, "the Makefile no longer installs torch first; update this test"
+    return m.group(1)
+
+
+def _resolve(wheel: Path, extra: str, tmp: Path) -> set[str]:
+    venv, report = tmp / f"venv-{extra}", tmp / f"report-{extra}.json"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    res = subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "--dry-run",
+                          "--quiet", "--report", str(report), makefile_torch(), f"{SELF}[{extra}] @ {wheel.as_uri()}"],
+                         capture_output=True, text=True, timeout=600, check=False)
+    assert res.returncode == 0, f"pip could not resolve {SELF}[{extra}] in a fresh venv:\n{res.stderr[-3000:]}"
+    return {canonicalize_name(i["metadata"]["name"]) for i in json.loads(report.read_text())["install"]}
+
+
+@pytest.fixture(scope="module")
+def resolved(tmp_path_factory) -> dict[str, set[str]]:
+    """``extra -> every distribution pip would install`` for ``nli-coach[extra]`` alone in a fresh venv."""
+    import shutil
+    from concurrent.futures import ThreadPoolExecutor
+
+    tmp = tmp_path_factory.mktemp("extras-resolved")
+    src = tmp / "src"  # build from a copy: pip's in-tree build would leave build/ and egg-info in the checkout
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(ROOT / name, src / name)
+    for package in FIRST_PARTY:
+        shutil.copytree(ROOT / package, src / package, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    res = subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation", "-w",
+                          str(tmp / "wheel"), str(src)], capture_output=True, text=True, timeout=300, check=False)
+    assert res.returncode == 0, res.stderr[-3000:]
+    (wheel,) = (tmp / "wheel").glob("*.whl")
+    with ThreadPoolExecutor(2) as ex:
+        jobs = {x: ex.submit(_resolve, wheel, x, tmp) for x in INSTALL_CHECKED}
+        return {x: j.result() for x, j in jobs.items()}
+
+
+def test_reachable_imports_follow_first_party_modules():
+    reach = reachable_imports("rl_eval")
+    assert reach["faster_whisper"].startswith("corpus/speech/")  # the voice channel, through rl_eval.voice_cache
+    assert "stable_baselines3" in reach and "fastapi" not in reach
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("extra", sorted(INSTALL_CHECKED))
+def test_each_extra_alone_installs_every_module_its_part_imports(resolved, extra):
+    have = resolved[extra]
+    assert SELF in have and "torch" in have
+    flagged = set().union(*(declared(x) for x in FLAG_EXTRAS)) - declared(extra)
+    needed = dict(reachable_imports(INSTALL_CHECKED[extra]))
+    for m in EXTRA_MODULES[extra]:  # what require_extra looks for when a command starts
+        needed.setdefault(m, f"nli_taxonomy.extras.EXTRA_MODULES[{extra!r}]")
+    problems = []
+    for module, where in sorted(needed.items()):
+        dists = module_dists().get(module, set())
+        if module in NEVER_IMPORTED or dists & have:
+            continue
+        if dists and dists <= flagged:
+            continue  # behind a flag that names its extra (FLAG_EXTRAS)
+        problems.append(f"{module} ({where}): from {sorted(dists) or '?'}")
+    assert not problems, (f"pip install '{SELF}[{extra}]' alone does not install what {INSTALL_CHECKED[extra]} "
+                          "imports:\n" + "\n".join(problems))
