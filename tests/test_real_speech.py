@@ -168,3 +168,33 @@ def test_car_noise_is_seeded_and_at_the_asked_snr(clips_dir):
         noise = noisy.audio - clean
         snr = 20 * np.log10(bench.speech_rms(clean) / np.sqrt(np.mean(noise.astype(np.float64) ** 2)))
         assert abs(snr - 10.0) < 1.0, snr
+
+
+def test_endpointer_can_drop_a_murmur_at_the_noise_level(clips_dir):
+    """EndpointerOptions.min_snr_db (issue 20, off by default): a word said over the cabin noise is
+    kept, the same word murmured at the noise level is dropped; with the option off both are heard."""
+    from corpus.speech.endpointing import EndpointerOptions, StreamingEndpointer
+
+    word = load_audio(clips_dir / "clips" / "stop_988e2f9a_nohash_0.wav")
+    rng = np.random.default_rng(0)
+    noise_rms = 0.01
+    frames = word[: word.size // 512 * 512].reshape(-1, 512)
+    level = np.percentile(np.sqrt((frames.astype(np.float64) ** 2).mean(axis=1)), 90)  # the word's loud frames
+    loud = word / level * noise_rms * 10 ** (15 / 20)
+    quiet = word / level * noise_rms * 10 ** (-3 / 20)
+    track = np.concatenate([np.zeros(int(3.0 * SAMPLE_RATE)), loud, np.zeros(int(1.5 * SAMPLE_RATE)), quiet,
+                            np.zeros(int(1.5 * SAMPLE_RATE))]).astype(np.float32)
+    track += (rng.standard_normal(track.size) * noise_rms).astype(np.float32)
+
+    def utterances(opts):
+        ep = StreamingEndpointer(opts)
+        got = [u for i in range(0, track.size, 1600) for u in ep.feed(track[i:i + 1600], i / SAMPLE_RATE) if u.final]
+        return got + [u for u in ep.flush(track.size / SAMPLE_RATE)], ep
+
+    quiet_at = 3.0 + word.size / SAMPLE_RATE + 1.5
+    gated, ep = utterances(EndpointerOptions(min_snr_db=6.0))
+    assert any(3.0 <= u.start_s < quiet_at for u in gated), [(u.start_s, u.end_s) for u in gated]
+    assert not any(u.start_s >= quiet_at - 0.2 for u in gated) and ep.dropped_quiet >= 1
+    assert EndpointerOptions().min_snr_db is None
+    with pytest.raises(ValueError, match="min_snr_db"):
+        EndpointerOptions(min_snr_db=-3.0)

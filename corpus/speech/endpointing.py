@@ -14,6 +14,7 @@ carried across calls; onnxruntime only, no torch.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -49,9 +50,25 @@ class EndpointerOptions(SpeechDetectionOptions):
     floor_dbfs: float = -70.0
     """Frames whose peak is below this are silence without asking Silero (speech never is): hours
     of a muted input cost next to nothing, which keeps the listener off the training's CPU."""
+    min_snr_db: float | None = None
+    """An utterance whose loud frames (90th percentile of its speech frames' level) are less than this
+    many dB above the background (the median level of the last ``noise_window_s`` of non-speech
+    frames) is dropped: in a moving car the coach speaks over the cabin noise, while a murmur at the
+    noise level (the radio, a passenger, the engine) is not the coach (issue 20). ``None`` (the
+    default): off. Without a background yet (the first second, or digital silence) nothing is dropped.
+    Measured on the tune half of shared/realspeech in car noise at 10 dB SNR (``nli live``'s path): off,
+    6/12 command words, 3/49 false triggers, 2/80 words lost by the endpointer; 3 dB: 6/12, 1/49, 4/80;
+    6 dB: 5/12, 1/49, 17/80; 9 dB: 5/12, 0/49, 30/80. It trades the coach's quieter words for fewer
+    false triggers, so it stays an option."""
+    noise_window_s: float = 3.0
+    """How much recent non-speech audio the background level is taken over."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.min_snr_db is not None and not (math.isfinite(self.min_snr_db) and 0 <= self.min_snr_db <= 40):
+            raise ValueError(f"EndpointerOptions.min_snr_db must be in [0, 40] dB or None, got {self.min_snr_db}")
+        if not 0.5 <= self.noise_window_s <= 60:
+            raise ValueError(f"EndpointerOptions.noise_window_s must be in [0.5, 60] s, got {self.noise_window_s}")
         if self.pre_roll_ms < 0:
             raise ValueError(f"EndpointerOptions.pre_roll_ms must be >= 0, got {self.pre_roll_ms}")
         if self.min_silence_ms < FRAME_S * 1000:
@@ -105,6 +122,11 @@ class _Open:
     chunks: list = field(default_factory=list)
 
 
+def _level_db(frame: np.ndarray) -> float:
+    """A frame's RMS level, dBFS (digital silence: -120)."""
+    return float(10.0 * np.log10(np.mean(np.square(frame, dtype=np.float64)) + 1e-12))
+
+
 class StreamingEndpointer:
     """Feed audio in chunks of any size; get back the utterances that closed in them.
 
@@ -136,8 +158,11 @@ class StreamingEndpointer:
         self._open: _Open | None = None
         self._history: list[np.ndarray] = []  # recent frames for the pre-roll
         self._n_closed = 0
+        self._background: list[float] = []  # dB level of recent non-speech frames
         self.frames_seen = 0
         self.speech_frames = 0
+        self.dropped_quiet = 0
+        """utterances dropped as no louder than the background (``min_snr_db``)"""
 
     def _reset_vad_state(self) -> None:
         self._h = np.zeros((1, 1, 128), np.float32)
@@ -211,6 +236,10 @@ class StreamingEndpointer:
             self._frame += 1
             self.frames_seen += 1
             op = self._open
+            if op is None and p < o.threshold and o.min_snr_db is not None:
+                self._background.append(_level_db(frame))
+                if len(self._background) > int(o.noise_window_s / FRAME_S):
+                    self._background.pop(0)
             if op is None:
                 self._history.append(frame)
                 if len(self._history) > pre_frames + 1:
@@ -240,6 +269,12 @@ class StreamingEndpointer:
         if speech_frames * FRAME_S * 1000 < o.min_speech_ms:
             return None
         n_pre = len(op.chunks) - (self._frame - op.start_frame)  # pre-roll frames kept in front
+        if o.min_snr_db is not None and len(self._background) >= int(1.0 / FRAME_S):
+            speech = [_level_db(c) for c in op.chunks[n_pre:n_pre + speech_frames]]
+            if speech and np.percentile(speech, 90) - np.median(self._background) < o.min_snr_db:
+                if final:
+                    self.dropped_quiet += 1
+                return None  # no louder than the cabin: not the coach
         keep_until = n_pre + speech_frames + 2  # +2 frames (64 ms) after the last speech frame
         audio = np.concatenate(op.chunks[:keep_until])
         return Utterance(audio=audio, start_s=op.start_frame * FRAME_S, end_s=(op.last_speech_frame + 1) * FRAME_S,
