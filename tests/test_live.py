@@ -112,11 +112,12 @@ def test_endpointer_finds_each_utterance_and_closes_after_min_silence():
     tentative = [u for u in utts if not u.final]
     utts = [u for u in utts if u.final]
     assert len(utts) == len(spans)
-    # each final utterance was announced once, 100 ms into its silence, with the same audio
+    # each final utterance was announced once, speculate_ms into its silence, with the same audio
+    spec = opts.speculate_ms / 1000.0
     assert [t.key for t in tentative] == [u.key for u in utts]
     for t, u in zip(tentative, utts):
         np.testing.assert_array_equal(t.audio, u.audio)
-        assert 0.1 <= t.t_closed - t.t_speech_end <= 0.1 + 2 * FRAME_S and t.t_closed < u.t_closed
+        assert spec - 1e-6 <= t.t_closed - t.t_speech_end <= spec + 2 * FRAME_S and t.t_closed < u.t_closed
     for u, (s, e) in zip(utts, spans):
         assert abs(u.start_s - s) < 0.15 and abs(u.end_s - e) < 0.2, (u.start_s, u.end_s, s, e)
         # the close decision comes min_silence_ms (+ < 2 frames) after the last speech frame

@@ -1,5 +1,7 @@
 """The simulated coach and its channels."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -145,7 +147,11 @@ def test_voice_channel_hears_through_the_shared_front_end(tmp_path):
     cfg = CoachConfig(channel="voice", cache_dir=str(tmp_path))
     assert cfg.stt_engine == "whisper-short"
     cache = VoiceTranscriptCache.for_coach(cfg)
-    assert "+n5+" in cache.path.name and "__whisper-short__" in cache.path.name
+    from corpus.speech.frontend import front_end_key
+
+    # keyed by every option and phrase that changes what the front end hears
+    assert re.sub(r"[^A-Za-z0-9_.+-]", "_", front_end_key(sep="+")) in cache.path.name
+    assert "__whisper-short__" in cache.path.name
     utterances = {"stop": [("u1", "Stop on the shoulder.")], "turn_left": [("u2", "Turn left here.")]}
     channel = VoiceChannel(load_taxonomy(), np.random.default_rng(0), cache, utterances=utterances)
     heard = cache.heard("u1", "Stop on the shoulder.")

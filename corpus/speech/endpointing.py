@@ -42,7 +42,7 @@ class EndpointerOptions(SpeechDetectionOptions):
     """An utterance is force-closed at this length (a coach talking without pause, or steady noise)."""
     pre_roll_ms: int = 200
     """Audio kept from before the opening frame (Silero opens a frame or two late)."""
-    speculate_ms: int | None = 100
+    speculate_ms: int | None = 64
     """After this much trailing silence a *tentative* utterance is emitted, so speech-to-text can
     run while the endpointer is still waiting for ``min_silence_ms``: if the speech does not resume,
     the final utterance is the same audio and its transcript is already there (the STT time hides

@@ -61,9 +61,10 @@ import os
 from corpus.speech.short_window import ShortWindowOptions, ShortWindowWhisperTranscriber
 from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
 
-COMMAND_OPTIONS = ShortWindowOptions(min_window_s=5.0, pre_pad_s=0.3, post_pad_s=0.5, beam_size=1, n_best=5,
+COMMAND_OPTIONS = ShortWindowOptions(min_window_s=5.0, pre_pad_s=0.3, post_pad_s=0.5, beam_size=1, n_best=3,
                                      repetition_penalty=1.3)
-"""The front end's decoding options (greedy for plain transcripts, a 5-wide beam for ``hear``)."""
+"""The front end's decoding options (greedy for plain transcripts, a 3-wide beam for ``hear``: with the phrases
+scored, 3 free readings decide as 5 did on the tune half, 45/48 command words, 8 false triggers, at ~20 ms less)."""
 
 CONTEXT_BEFORE_S = 0.2
 """Audio kept before the speech onset: the live endpointer's pre-roll (``EndpointerOptions.pre_roll_ms``),

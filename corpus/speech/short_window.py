@@ -83,12 +83,17 @@ class ShortWindowOptions:
     """Utterances up to this long (the audio handed over) also get the taxonomy's spoken phrases scored against
     them (:mod:`corpus.speech.commands`) when the engine was given phrases; 0 turns it off. Spoken
     commands are short; a longer utterance is a sentence the free decoding reads better."""
-    prune_nats: float = 4.0
+    score_phrases_max_words: int = 4
+    """... and whose best free reading has at most this many words (a spoken phrase has 1-4): a
+    sentence ("you can probably speed up") is read by the free decoding and the classifier alone."""
+    prune_nats: float = 3.0
     """A phrase whose first token scores this far below the best first token is not scored further."""
 
     def __post_init__(self) -> None:
         if not self.score_phrases_max_s >= 0:
             raise ValueError(f"ShortWindowOptions.score_phrases_max_s must be >= 0, got {self.score_phrases_max_s}")
+        if self.score_phrases_max_words < 1:
+            raise ValueError(f"ShortWindowOptions.score_phrases_max_words must be >= 1, got {self.score_phrases_max_words}")
         if not self.prune_nats > 0:
             raise ValueError(f"ShortWindowOptions.prune_nats must be > 0, got {self.prune_nats}")
         if not 0.0 < self.min_window_s <= 30.0:
@@ -115,7 +120,7 @@ class ShortWindowOptions:
         parts = [f"win{self.min_window_s:g}", f"pre{self.pre_pad_s:g}", f"post{self.post_pad_s:g}",
                  f"beam{self.beam_size}", f"n{self.n_best}", f"rep{self.repetition_penalty:g}"]
         if self.score_phrases_max_s:
-            parts.append(f"phr{self.score_phrases_max_s:g}/{self.prune_nats:g}")
+            parts.append(f"phr{self.score_phrases_max_s:g}/{self.score_phrases_max_words}w/{self.prune_nats:g}")
         return sep.join(parts)
 
 
@@ -278,8 +283,9 @@ class ShortWindowWhisperTranscriber:
             if key and key not in hyps:
                 hyps[key] = Hypothesis(text, logprob, "free")
         o = self.options
+        best_words = len(next(iter(hyps)).split()) if hyps else 0
         if (self._scorer is not None and hyps and self._encoded_np is not None
-                and 0 < audio.size / SAMPLE_RATE <= o.score_phrases_max_s):
+                and 0 < audio.size / SAMPLE_RATE <= o.score_phrases_max_s and best_words <= o.score_phrases_max_words):
             for text in also:
                 if normalise(text) and normalise(text) not in hyps:
                     hyps[normalise(text)] = Hypothesis(text, -np.inf, "timing")
