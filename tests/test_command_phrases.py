@@ -86,3 +86,14 @@ def test_front_end_key_names_the_phrases():
                                      for t in tax.types))
     assert front_end_key(taxonomy=tax) != front_end_key(taxonomy=fewer)
     assert front_end_key(taxonomy=tax) == front_end_key()
+
+
+@pytest.mark.integration
+def test_a_failed_scoring_keeps_what_free_decoding_heard(front_end, monkeypatch):
+    def broken(*a, **k):
+        raise RuntimeError("forced decoding returned 2 steps for 3 tokens")
+
+    monkeypatch.setattr(front_end._scorer, "score", broken)
+    heard = front_end.hear(load_audio(CLIPS / "stop_988e2f9a_nohash_0.wav"))
+    assert heard.hypotheses and not heard.phrases_scored
+    assert all(h.source == "free" for h in heard.hypotheses) and normalise(heard.text) == "stop"

@@ -289,8 +289,13 @@ class ShortWindowWhisperTranscriber:
             for text in also:
                 if normalise(text) and normalise(text) not in hyps:
                     hyps[normalise(text)] = Hypothesis(text, -np.inf, "timing")
-            scores = self._scorer.score(self._encoded_np, list(hyps) + list(self.phrases),
-                                        always=self.always_scored, prunable=frozenset(self.phrases) - set(hyps))
+            try:
+                scores = self._scorer.score(self._encoded_np, list(hyps) + list(self.phrases),
+                                            always=self.always_scored, prunable=frozenset(self.phrases) - set(hyps))
+            except RuntimeError as e:  # never lose what free decoding heard over the scoring
+                log.warning("phrase scoring failed (%s); keeping the free readings", e)
+                free = tuple(h for h in hyps.values() if h.source == "free")
+                return Heard(free, nsp, self.describe())
             # a reading that is a taxonomy phrase is written as one ("yes" -> "Yes."): the classifier then
             # reads the same words the same way, whatever case and marks the decoder chose
             merged = {k: Hypothesis(canonical(k) if k in self.phrases else h.text, scores[k], h.source)
