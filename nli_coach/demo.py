@@ -94,7 +94,7 @@ STEPS: tuple[Step, ...] = (
         "6. Real voices: real people (Speech Commands, CC BY 4.0; the check half of the speaker split), clean and "
         "in car noise at 10 dB SNR, and real-world text, next to synthetic voices",
         (f"{shlex.quote(sys.executable)} {shlex.quote(str(BENCH / 'bench_real_speech.py'))} --out {{out}}/report "
-         "--half check --snr 10 --synthetic-voices espeak:en-us,espeak:en-us+f3",
+         "--half check --snr 10 --synthetic-voices espeak:en-us",
          f"{shlex.quote(sys.executable)} {shlex.quote(str(BENCH / 'bench_external_text.py'))} --out {{out}}/report",
          "cat {out}/report/real_speech.md {out}/report/external_text.md > {out}/report/REPORT.md"),
     ),
