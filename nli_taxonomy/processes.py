@@ -81,11 +81,48 @@ def marked_processes(marker: str, skip: frozenset[int] = frozenset()) -> list[in
     return found
 
 
-def reap(marker: str, skip: frozenset[int], for_s: float = REAP_FOR_S) -> None:
-    """SIGKILL every marked process until none is left (1 s without one) or ``for_s`` is over."""
+def _stat(pid: str) -> tuple[int, str] | None:
+    """(parent pid, start time) of a process from ``/proc/PID/stat`` (None when it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return int(fields[1]), fields[19].decode()
+
+
+def descendants(root: int) -> dict[int, str]:
+    """``{pid: start time}`` of every living descendant of ``root`` (Linux /proc; {} elsewhere)."""
+    try:
+        names = [d for d in os.listdir("/proc") if d.isdigit()]
+    except OSError:
+        return {}
+    info = {int(d): st for d in names if (st := _stat(d)) is not None}
+    children: dict[int, list[int]] = {}
+    for pid, (ppid, _) in info.items():
+        children.setdefault(ppid, []).append(pid)
+    out, todo = {}, [root]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            if c not in out:
+                out[c] = info[c][1]
+                todo.append(c)
+    return out
+
+
+def reap(marker: str, skip: frozenset[int], for_s: float = REAP_FOR_S, known: dict[int, str] | None = None) -> None:
+    """SIGKILL every marked process, and every process in ``known`` that is still the same process (its
+    start time), until none is left (1 s without one) or ``for_s`` is over."""
     end, quiet_since = time.monotonic() + for_s, None
+    known = dict(known or {})
     while time.monotonic() < end:
         pids = marked_processes(marker, skip)
+        for pid, started in list(known.items()):
+            st = _stat(str(pid))
+            if st is None or st[1] != started:
+                known.pop(pid)  # gone (or its pid reused): never kill a stranger
+            elif pid not in skip and pid not in pids:
+                pids.append(pid)
         for pid in pids:
             try:
                 os.kill(pid, signal.SIGKILL)
@@ -139,9 +176,15 @@ class ProcessReaper:
 
 
 def _watch(parent_pid: int, marker: str) -> None:
-    """The watchdog of :class:`ProcessReaper`: wait for ``done`` (clean end) or for the parent to go, then reap."""
+    """The watchdog of :class:`ProcessReaper`: wait for ``done`` (clean end) or for the parent to go, then reap.
+
+    Besides the marked processes it reaps every descendant of the parent it saw while the parent lived: a
+    daemon that a child started with an environment of its own (Ray's agents, now and then) carries no
+    marker, but it was in the parent's process tree."""
     buf = b""
+    known: dict[int, str] = {}
     while True:
+        known.update(descendants(parent_pid))
         ready, _, _ = select.select([0], [], [], PARENT_POLL_S)
         if ready:
             chunk = os.read(0, 4096)
@@ -152,7 +195,7 @@ def _watch(parent_pid: int, marker: str) -> None:
                 return
         elif os.getppid() != parent_pid:
             break
-    reap(marker, frozenset({os.getpid(), parent_pid}))
+    reap(marker, frozenset({os.getpid(), parent_pid}), known=known)
 
 
 if __name__ == "__main__":

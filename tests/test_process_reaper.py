@@ -19,7 +19,8 @@ import subprocess, sys, time
 from nli_taxonomy.processes import ProcessReaper
 r = ProcessReaper()
 # its own session and process group: only the marker ties it to the owner
-child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"], start_new_session=True)
+env = None if sys.argv[1] != "bare" else {"PATH": "/usr/bin:/bin"}  # "bare": a child with an environment of its own
+child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"], start_new_session=True, env=env)
 if sys.argv[1] == "close":
     r.close()
 print(child.pid, r._proc.pid, flush=True)
@@ -52,6 +53,23 @@ def test_what_the_owner_started_dies_with_it_after_kill_9():
     p, child, watchdog = _owner("keep")
     try:
         assert _alive(child) and _alive(watchdog)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        assert _wait_gone([child, watchdog], 8) == []
+    finally:
+        for pid in (p.pid, child, watchdog):
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_a_child_without_the_marker_dies_with_the_owner_too():
+    """Ray sometimes starts its agents with an environment of their own (no marker): the watchdog also reaps
+    the owner's descendants it saw (the cause of a flaky kill -9 test in a full-suite run)."""
+    p, child, watchdog = _owner("bare")
+    try:
+        with open(f"/proc/{child}/environ", "rb") as f:
+            assert b"NLI_PROCESS_OWNER" not in f.read()
+        time.sleep(1.0)  # the watchdog's next look at the process tree
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         assert _wait_gone([child, watchdog], 8) == []
