@@ -24,6 +24,8 @@ from typing import IO, Callable
 
 import typer
 
+from nli_taxonomy.outdir import claim_output
+
 from nli_taxonomy.atomic import atomic_write_json, atomic_write_text
 from nli_taxonomy.progress import HEARTBEAT_S, fmt_seconds
 
@@ -160,7 +162,9 @@ def _short(cmd: str, width: int = 100) -> str:
 
 def _run_step(step: Step, root: Path) -> dict:
     out = root / step.name
-    out.mkdir(parents=True, exist_ok=True)
+    # the step's folder is nli-coach's (marked before demo.log goes in), so a command writing into it with
+    # --out {out} (nli corpus demo) does not refuse it as someone else's folder
+    claim_output(out, "make demo")
     log_path = out / "demo.log"
     t0 = time.perf_counter()
     ok = True

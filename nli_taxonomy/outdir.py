@@ -35,6 +35,7 @@ LEGACY_SIGNATURES: tuple[frozenset[str], ...] = tuple(frozenset(s) for s in (
     {"export_config.json"}, {"label_studio_tasks.json"},           # nli annotate export
     {"annotations.csv"}, {"annotations.jsonl"},
     {"agreement.json"}, {"demo_config.json"},                      # nli annotate agreement / demo
+    {"demo_summary.json"}, {"demo.log"},                           # make demo: its root and its step folders
 ))
 """Files that only nli-coach writes, each set found together: a folder from before :data:`MARKER` existed."""
 

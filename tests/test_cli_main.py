@@ -93,3 +93,15 @@ def test_demo_reports_whether_its_retrained_head_is_the_shipped_one(tmp_path):
     w[k] = w[k] + np.float32(0.25)
     save_file(w, str(tmp_path / "model" / HEAD_NAME))
     assert "differs from (largest tensor difference 0.25)" in demo.same_as_shipped(tmp_path)
+
+
+def test_a_demo_step_may_write_into_its_own_folder(tmp_path, monkeypatch):
+    """`nli corpus demo --out {out}` runs in the step's folder, which already holds demo.log: the folder must be
+    nli-coach's, not refused as someone else's (a fresh-clone make demo failed its corpus step on this)."""
+    claim = f"{sys.executable} -c \"from nli_taxonomy.outdir import claim_output; claim_output('{{out}}', 'nli corpus demo')\""
+    steps = (demo.Step("fake", "Fake step", (claim, "mkdir -p {out}/report && echo '# ok' > {out}/report/REPORT.md")),)
+    monkeypatch.setattr(demo, "STEPS", steps)
+    result = CliRunner().invoke(demo_app(), ["--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    (r,) = json.loads((tmp_path / "demo_summary.json").read_text())
+    assert [c["exit"] for c in r["commands"]] == [0, 0]
