@@ -49,10 +49,12 @@ def _wait_gone(pids, seconds: float) -> list[int]:
     return [x for x in pids if _alive(x)]
 
 
-def test_what_the_owner_started_dies_with_it_after_kill_9():
-    p, child, watchdog = _owner("keep")
+def _owner_dies_and_takes_along(mode: str, check=lambda child: None) -> None:
+    """kill -9 of an owner started in ``mode``: its child and the watchdog are gone within 8 s."""
+    p, child, watchdog = _owner(mode)
     try:
         assert _alive(child) and _alive(watchdog)
+        check(child)
         os.kill(p.pid, signal.SIGKILL)
         p.wait()
         assert _wait_gone([child, watchdog], 8) == []
@@ -60,23 +62,21 @@ def test_what_the_owner_started_dies_with_it_after_kill_9():
         for pid in (p.pid, child, watchdog):
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+def test_what_the_owner_started_dies_with_it_after_kill_9():
+    _owner_dies_and_takes_along("keep")
 
 
 def test_a_child_without_the_marker_dies_with_the_owner_too():
     """Ray sometimes starts its agents with an environment of their own (no marker): the watchdog also reaps
     the owner's descendants it saw (the cause of a flaky kill -9 test in a full-suite run)."""
-    p, child, watchdog = _owner("bare")
-    try:
+    def unmarked(child: int) -> None:
         with open(f"/proc/{child}/environ", "rb") as f:
             assert b"NLI_PROCESS_OWNER" not in f.read()
         time.sleep(1.0)  # the watchdog's next look at the process tree
-        os.kill(p.pid, signal.SIGKILL)
-        p.wait()
-        assert _wait_gone([child, watchdog], 8) == []
-    finally:
-        for pid in (p.pid, child, watchdog):
-            if _alive(pid):
-                os.kill(pid, signal.SIGKILL)
+
+    _owner_dies_and_takes_along("bare", unmarked)
 
 
 def test_a_clean_close_kills_nothing():
