@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Hashable, Sequence
 
 from nli_taxonomy.atomic import atomic_path, atomic_write_json, atomic_write_text
+from nli_taxonomy.config_base import ConfigBase
 from nli_taxonomy.taxonomy import Taxonomy
 
 from annotation.dataset import UtteranceSet
@@ -93,7 +94,7 @@ def krippendorff_alpha_nominal(units: Sequence[Sequence[Hashable]]) -> float | N
 
 
 @dataclass(frozen=True)
-class AgreementOptions:
+class AgreementOptions(ConfigBase):
     """What the agreement report covers."""
 
     max_disagreements: int = 200

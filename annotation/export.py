@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import random
 from collections import Counter, defaultdict
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from nli_taxonomy.atomic import atomic_write_json, atomic_write_jsonl
+from nli_taxonomy.config_base import ConfigBase
 from nli_taxonomy.taxonomy import Taxonomy
 
 from annotation.dataset import UtteranceSet
@@ -25,7 +26,7 @@ SPLITS = ("train", "validation", "test")
 
 
 @dataclass(frozen=True)
-class ExportConfig:
+class ExportConfig(ConfigBase):
     """How gold utterances are split for training."""
 
     seed: int = 0
@@ -37,7 +38,7 @@ class ExportConfig:
     min_annotators: int = 1
     """An unadjudicated item is gold only if at least this many people labeled it, all alike."""
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         for name in ("validation_fraction", "test_fraction"):
             v = getattr(self, name)
             if not 0.0 <= v < 1.0:
@@ -120,7 +121,7 @@ def export_splits(
     summary = {
         "dataset": str(utterances.source),
         "taxonomy": {"name": taxonomy.name, "version": taxonomy.version},
-        "config": asdict(config),
+        "config": config.to_dict(),
         "n_gold": len(records),
         "n_items": len(utterances),
         "splits": {s: len(splits[s]) for s in SPLITS},

@@ -37,12 +37,13 @@ import tempfile
 import tomllib
 import unicodedata
 from collections import Counter, defaultdict
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from corpus.instructions import DEFAULT_DATA_DIR, SOURCES, SPLITS, CorpusError, InstructionRecord
 from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
 from nli_taxonomy.atomic import atomic_write_json, atomic_write_jsonl, atomic_write_text
+from nli_taxonomy.config_base import ConfigBase
 
 DEFAULT_SOURCES_DIR = DEFAULT_DATA_DIR / "sources"
 DEFAULT_CARD = Path(__file__).with_name("DATA_CARD.md")
@@ -57,7 +58,7 @@ _SOURCE_RANK = {s: i for i, s in enumerate(SOURCES)}  # paper first: kept over i
 
 
 @dataclass
-class BuildConfig:
+class BuildConfig(ConfigBase):
     """Everything that decides the build's output; written to ``build_config.json``."""
 
     seed: int = 13
@@ -509,7 +510,7 @@ def build(
         atomic_write_jsonl(out_dir / f"{s}.jsonl", (r.to_json() for r in records[s]))
     atomic_write_text(out_dir / "stats.json", json.dumps(stats, indent=2) + "\n")
     atomic_write_json(out_dir / "duplicates.json", {"removed": removed, "near_duplicate_groups": group_list}, indent=1)
-    atomic_write_text(out_dir / "build_config.json", json.dumps(asdict(cfg), indent=2) + "\n")
+    atomic_write_text(out_dir / "build_config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
     if card is not None:
         update_card(Path(card), stats, cfg)
     return stats

@@ -13,7 +13,7 @@ from typing import Iterator, Optional
 
 import typer
 
-from nli_taxonomy.cli_options import fail
+from nli_taxonomy.cli_options import fail, field_option
 
 
 @contextmanager
@@ -23,14 +23,6 @@ def _exit_on(code: int, *errors: type[Exception]) -> Iterator[None]:
         yield
     except errors as e:
         raise fail(str(e), code) from None
-
-
-def _default(cls_path: str, field: str):
-    """A config dataclass field's default (the CLI restates no numbers)."""
-    import importlib
-
-    mod, cls = cls_path.rsplit(".", 1)
-    return getattr(importlib.import_module(mod), cls).__dataclass_fields__[field].default
 
 
 def _finite(value: Optional[float]) -> Optional[float]:
@@ -47,8 +39,10 @@ def _finite_non_negative(value: float) -> float:
     return value
 
 
-_VAD = "corpus.speech.vad.VadOptions"
-_CFG = "corpus.pipeline.TranscribeConfig"
+_VAD = "corpus.speech.vad:VadOptions"
+_CFG = "corpus.pipeline:TranscribeConfig"
+"""``nli transcribe``'s options are these dataclasses' fields: :func:`nli_taxonomy.cli_options.field_option` takes
+each default and help text from the field (read from the source: ``nli --help`` imports neither module)"""
 
 app = typer.Typer(name="corpus", help="Corpus pipeline: synthetic sessions, quality report, statistics.",
                   no_args_is_help=True, add_completion=False)
@@ -62,31 +56,23 @@ class SttEngine(str, Enum):
 def transcribe(
     source: Path = typer.Argument(..., help="A manifest .json, a single-session .json, or an audio/video file."),
     out: Path = typer.Option(..., "--out", "-o", help="Output dataset folder (created; resumable)."),
-    stt: SttEngine = typer.Option(SttEngine.faster_whisper, "--stt", help="Speech-to-text engine."),
-    stt_model: Optional[str] = typer.Option(None, "--stt-model", help="Model folder or name (default: bundled "
-                                            "tiny.en; for vosk: a model folder or $NLI_VOSK_MODEL)."),
-    bias: bool = typer.Option(False, "--bias/--no-bias", help="Bias recognition towards the taxonomy vocabulary "
-                              "(Whisper initial prompt; off by default: it raised tiny.en's WER here)."),
-    vosk_grammar: bool = typer.Option(False, "--vosk-grammar", help="Vosk: restrict to the taxonomy's words."),
-    beam_size: int = typer.Option(_default(_CFG, "beam_size"), min=1, help="Whisper beam width (1 = greedy, fastest)."),
-    workers: int = typer.Option(_default(_CFG, "workers"), "--workers", "-j", min=1,
-                                help="Parallel worker processes (ignored with --ray)."),
-    cpu_threads: int = typer.Option(_default(_CFG, "cpu_threads"), min=0, help="STT threads per worker."),
-    offset: Optional[float] = typer.Option(None, "--offset", callback=_finite,
-                                           help="Audio/video offset for every session, seconds "
-                                           "(audio time of video t=0); overrides manifest and sync tone."),
-    reaction_lag: float = typer.Option(_default(_CFG, "reaction_lag_s"), "--reaction-lag", callback=_finite_non_negative,
-                                       help="Reaction frame = frame shown this long before the utterance starts (s)."),
-    vad_threshold: float = typer.Option(_default(_VAD, "threshold"), callback=_finite,
-                                        help="Silero speech probability threshold, in (0, 1)."),
-    min_silence_ms: int = typer.Option(_default(_VAD, "min_silence_ms"), min=0,
-                                       help="A pause this long ends a speech region (ms)."),
-    min_speech_ms: int = typer.Option(_default(_VAD, "min_speech_ms"), min=0, help="Shorter speech regions are dropped."),
-    speech_pad_ms: int = typer.Option(_default(_VAD, "speech_pad_ms"), min=0, help="Padding added to each region's ends."),
-    max_utterance_s: float = typer.Option(_default(_VAD, "max_utterance_s"), callback=_finite,
-                                          help="Longer regions are split at word pauses (s)."),
-    thumbnails: bool = typer.Option(True, "--thumbnails/--no-thumbnails", help="Save reaction-frame JPEGs."),
-    command_front_end: bool = typer.Option(_default(_CFG, "command_front_end"), "--command-front-end/--no-command-front-end",
+    stt: SttEngine = field_option(_CFG, "stt_engine", "--stt", enum=SttEngine),
+    stt_model: Optional[str] = field_option(_CFG, "stt_model", "--stt-model"),
+    bias: bool = field_option(_CFG, "bias", "--bias/--no-bias"),
+    vosk_grammar: bool = field_option(_CFG, "vosk_grammar", "--vosk-grammar"),
+    beam_size: int = field_option(_CFG, "beam_size", min=1),
+    workers: int = field_option(_CFG, "workers", "--workers", "-j", min=1,
+                                help="Parallel worker processes, one session each (ignored with --ray)."),
+    cpu_threads: int = field_option(_CFG, "cpu_threads", min=0),
+    offset: Optional[float] = field_option(_CFG, "offset_s", "--offset", callback=_finite),
+    reaction_lag: float = field_option(_CFG, "reaction_lag_s", "--reaction-lag", callback=_finite_non_negative),
+    vad_threshold: float = field_option(_VAD, "threshold", "--vad-threshold", callback=_finite),
+    min_silence_ms: int = field_option(_VAD, "min_silence_ms", min=0),
+    min_speech_ms: int = field_option(_VAD, "min_speech_ms", min=0),
+    speech_pad_ms: int = field_option(_VAD, "speech_pad_ms", min=0),
+    max_utterance_s: float = field_option(_VAD, "max_utterance_s", callback=_finite),
+    thumbnails: bool = field_option(_CFG, "thumbnails", "--thumbnails/--no-thumbnails"),
+    command_front_end: bool = field_option(_CFG, "command_front_end", "--command-front-end/--no-command-front-end",
                                            help="Re-hear utterances up to 4 s with the command front end that "
                                                 "nli live uses (n-best readings in the 'hypotheses' column)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo this run's sessions already finished in OUT "

@@ -64,6 +64,7 @@ from corpus.speech.stt import Segment, Transcriber, Word, load_transcriber
 from corpus.sync import SyncResult, detect_sync_tone
 from corpus.speech.vad import SileroVad, SpeechRegion, VadOptions, refine_to_energy, split_at_word_pauses
 from nli_taxonomy.atomic import atomic_write_text
+from nli_taxonomy.config_base import ConfigBase
 from nli_taxonomy.processes import die_with_parent
 
 log = logging.getLogger("corpus")
@@ -98,7 +99,7 @@ class PipelineInterrupted(KeyboardInterrupt):
 
 
 @dataclass(frozen=True)
-class TranscribeConfig:
+class TranscribeConfig(ConfigBase):
     """Everything ``nli transcribe`` can be told; written to ``OUT/transcribe_config.json``."""
 
     stt_engine: str = "faster-whisper"
@@ -140,7 +141,7 @@ class TranscribeConfig:
     ``best``: the reading the front end's recogniser scores highest, where it scored both (issue 20
     measured both on ``nli corpus demo``: see ``corpus/speech/frontend.py``)."""
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         for name in ("reaction_lag_s", "offset_s", "sync_search_s", "window_s"):  # NaN passes every comparison
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
@@ -162,13 +163,10 @@ class TranscribeConfig:
         if not 1.0 <= self.window_s <= 30.0:
             raise ValueError(f"window_s must be in [1, 30] (Whisper's window), got {self.window_s}")
 
-    def to_json(self) -> dict:
-        return asdict(self)
-
     def output_settings(self) -> dict:
         """The settings that change what a session's output holds (the resume key, with the input's content):
         all fields but :data:`SPEED_ONLY`, plus the command front end's decoding options when it is on."""
-        d = {k: v for k, v in self.to_json().items() if k not in SPEED_ONLY}
+        d = {k: v for k, v in self.to_dict().items() if k not in SPEED_ONLY}
         d["front_end"] = _front_end_key() if self.command_front_end else None
         folder = self.model_folder()
         if folder is not None:  # a retrained model in the same folder is another model: its bytes are the key
@@ -576,7 +574,7 @@ class ConfigRecord:
         self.write(partial=True)
 
     def write(self, partial: bool) -> None:
-        doc: dict = {"config": self.config.to_json(), "output_settings": self.current, "manifest": self.manifest,
+        doc: dict = {"config": self.config.to_dict(), "output_settings": self.current, "manifest": self.manifest,
                      "partial": partial, "n_finished_sessions": len(self.settings_of)}
         other = {sid: settings_diff(s, self.current) for sid, s in sorted(self.settings_of.items())}
         other = {sid: d for sid, d in other.items() if d}

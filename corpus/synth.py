@@ -35,6 +35,7 @@ from corpus.speech.audio import SAMPLE_RATE, write_wav
 from corpus.session import TRAINING_LEVELS, write_manifest
 from corpus.sync import sync_tone
 from nli_taxonomy.atomic import atomic_path, atomic_write_json
+from nli_taxonomy.config_base import ConfigBase
 
 log = logging.getLogger("corpus")
 
@@ -62,7 +63,7 @@ test-split utterances, no noise): hibari heart 2 %, espeak en-us 9 %, en-gb-x-rp
 
 
 @dataclass(frozen=True)
-class SynthConfig:
+class SynthConfig(ConfigBase):
     """Options of ``nli corpus synth``; written to ``synth_config.json``."""
 
     sessions: int = 4
@@ -92,7 +93,7 @@ class SynthConfig:
     width: int = 320
     height: int = 192
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         for name in ("duration_s", "snr_db", "offset_s"):  # NaN passes comparisons, and JSON cannot hold it
             v = getattr(self, name)
             if v is not None and not math.isfinite(v):
@@ -406,6 +407,6 @@ def synth_sessions(cfg: SynthConfig, out_dir: str | os.PathLike, progress=None) 
         entries.append(synth_session(cfg, i, out, by_label, voices, weights))
         if progress:
             progress(entries[-1]["session_id"])
-    (out / "synth_config.json").write_text(json.dumps({**asdict(cfg), "voices_used": voices,
+    (out / "synth_config.json").write_text(json.dumps({**cfg.to_dict(), "voices_used": voices,
                                                        "voice_weights": weights}, indent=2))
     return write_manifest(out / "manifest.json", entries)

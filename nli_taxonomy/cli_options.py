@@ -116,12 +116,19 @@ def _one_line(doc: str) -> str:
 
 @lru_cache(maxsize=None)
 def dataclass_fields(target: str) -> dict[str, FieldDoc]:
-    """``{field: FieldDoc}`` of the dataclass ``module:Class``, from its source."""
+    """``{field: FieldDoc}`` of the dataclass ``module:Class``, from its source; fields inherited from a base
+    class (defined in the module or imported into it by name) come first, as in :func:`dataclasses.fields`,
+    and a field the class redeclares takes its default and docstring from there."""
     module, cls = _split(target)
     node = next((n for n in _module_ast(module).body if isinstance(n, ast.ClassDef) and n.name == cls), None)
     if node is None:
         raise ValueError(f"cli_options: no class {cls!r} in {module}")
     out: dict[str, FieldDoc] = {}
+    for base in reversed(node.bases):  # the MRO's order for single and simple multiple inheritance
+        base_target = _class_target(module, base.id) if isinstance(base, ast.Name) else None
+        if base_target is not None:
+            inherited = dataclass_fields(base_target)
+            out.update({k: v for k, v in inherited.items() if k not in out})
     body = node.body
     for i, st in enumerate(body):
         if isinstance(st, ast.AnnAssign) and isinstance(st.target, ast.Name):
@@ -134,6 +141,24 @@ def dataclass_fields(target: str) -> dict[str, FieldDoc]:
                 value = _named_constant(module, st.value.id)
             out[st.target.id] = FieldDoc(st.target.id, value, doc)
     return out
+
+
+def _class_target(module: str, name: str) -> str | None:
+    """``module:name`` for a class defined in ``module``, ``other:name`` for one imported with
+    ``from other import name``; None for anything else (a builtin, ``Enum``, a name from outside the project)."""
+    tree = _module_ast(module)
+    if any(isinstance(n, ast.ClassDef) and n.name == name for n in tree.body):
+        return f"{module}:{name}"
+    for st in tree.body:
+        if isinstance(st, ast.ImportFrom) and st.module and st.level == 0:
+            for alias in st.names:
+                if (alias.asname or alias.name) == name:
+                    try:
+                        _module_file(st.module)
+                    except ValueError:
+                        return None
+                    return f"{st.module}:{alias.name}"
+    return None
 
 
 def _named_constant(module: str, name: str) -> Any:

@@ -28,6 +28,7 @@ import numpy as np
 from nli_taxonomy.encoder import BUNDLED_MINILM, DEFAULT_MAX_LENGTH, EncoderError, resolve_encoder
 from nli_taxonomy.taxonomy import Taxonomy
 from nli_taxonomy.atomic import atomic_path, atomic_write_json
+from nli_taxonomy.config_base import ConfigBase
 
 if TYPE_CHECKING:  # pragma: no cover
     import torch
@@ -46,7 +47,7 @@ class ModelLoadError(ValueError):
 
 
 @dataclass
-class ClassifierConfig:
+class ClassifierConfig(ConfigBase):
     """Everything needed to rebuild a classifier, written as ``config.json`` next to its weights."""
 
     label_names: list[str]
@@ -78,7 +79,7 @@ class ClassifierConfig:
     metrics: dict[str, Any] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         self._check_types()
         if self.mode not in ("frozen", "finetune"):
             raise ValueError(f"mode must be 'frozen' or 'finetune', got {self.mode!r}")
@@ -126,19 +127,13 @@ class ClassifierConfig:
 
     @classmethod
     def from_json(cls, d: dict[str, Any], where: str) -> "ClassifierConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ModelLoadError(f"{where}: unknown key(s) {unknown}; this nli-coach knows {sorted(names)}")
-        missing = [k for k in ("label_names", "taxonomy_name", "taxonomy_version") if k not in d]
-        if missing:
-            raise ModelLoadError(f"{where}: missing key(s) {missing}")
-        if d.get("format_version", FORMAT_VERSION) > FORMAT_VERSION:
+        """:meth:`from_dict` for a model folder's ``config.json``: its errors are :class:`ModelLoadError`."""
+        if isinstance(d, dict) and isinstance(d.get("format_version"), int) and d["format_version"] > FORMAT_VERSION:
             raise ModelLoadError(f"{where}: format_version {d['format_version']} is newer than this nli-coach reads")
         try:
-            return cls(**d)
+            return cls.from_dict(d, where=where)
         except (TypeError, ValueError) as e:
-            raise ModelLoadError(f"{where}: {e}") from None
+            raise ModelLoadError(str(e)) from None
 
     @classmethod
     def for_taxonomy(cls, taxonomy: Taxonomy, **kw: Any) -> "ClassifierConfig":
@@ -349,7 +344,7 @@ class InstructionClassifier:
             cfg = dataclasses.replace(cfg, encoder=ENCODER_SUBDIR)
         with atomic_path(d / HEAD_NAME) as tmp:
             save_file(self.head_weights, str(tmp), metadata={"format": "nli-coach-mlp-head", "version": str(FORMAT_VERSION)})
-        atomic_write_json(d / CONFIG_NAME, dataclasses.asdict(cfg))
+        atomic_write_json(d / CONFIG_NAME, cfg.to_dict())
         return d
 
     def _save_encoder(self, target: Path) -> None:

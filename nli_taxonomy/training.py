@@ -7,7 +7,6 @@ vectors of every utterance are computed once and cached, so an epoch is a few ma
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import os
@@ -20,6 +19,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from nli_taxonomy.config_base import ConfigBase
 from nli_taxonomy.data import LabeledExamples
 from nli_taxonomy.encoder import BUNDLED_MINILM, DEFAULT_MAX_LENGTH, encoder_hidden_size, resolve_encoder
 from nli_taxonomy.model import ClassifierConfig, InstructionClassifier, build_head, stack_heads
@@ -29,7 +29,7 @@ log = logging.getLogger("nli_taxonomy")
 
 
 @dataclass
-class TrainingArguments:
+class TrainingArguments(ConfigBase):
     """Hyperparameters of one training run (written into the model's ``config.json``)."""
 
     encoder: str = BUNDLED_MINILM
@@ -70,7 +70,7 @@ class TrainingArguments:
     log_every: int | None = None
     """Print the validation line every N epochs (default: 10 frozen, 1 finetune)."""
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         if self.mode not in ("frozen", "finetune"):
             raise ValueError(f"mode must be 'frozen' or 'finetune', got {self.mode!r}")
         frozen = self.mode == "frozen"
@@ -331,7 +331,7 @@ def train_classifier(
         ensemble_size=args.ensemble,
         max_length=args.max_length,
         seed=args.seed,
-        training=dataclasses.asdict(args),
+        training=args.to_dict(),
     )
     n_labels = len(config.label_names)
     y_tr, y_va = train.label_indices(taxonomy), validation.label_indices(taxonomy)

@@ -11,11 +11,12 @@ is 21 degrees: enough for the racetrack's 15 m bends at the target speed.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from nli_taxonomy import instruction
+from nli_taxonomy.config_base import ConfigBase
 
 ACTION_LOW = instruction.ACTION_LOW.astype(np.float32)
 """the taxonomy's action box as the env's float32 ``Box`` bounds"""
@@ -23,7 +24,7 @@ ACTION_HIGH = instruction.ACTION_HIGH.astype(np.float32)
 
 
 @dataclass(frozen=True)
-class ActionMap:
+class ActionMap(ConfigBase):
     """How ``[steer, throttle, brake]`` becomes (acceleration m/s^2, steering rad)."""
 
     steer_max_rad: float = math.radians(70.0)
@@ -34,9 +35,6 @@ class ActionMap:
     """deceleration at full brake"""
     drag_per_s: float = 0.4
     """linear drag coefficient: deceleration = drag * speed"""
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
     def clip(self, action: np.ndarray) -> np.ndarray:
         """Clip to the valid box: steer in [-1, 1], throttle and brake in [0, 1]."""

@@ -33,8 +33,9 @@ class IfNoClassifier(str, Enum):
     oracle = "oracle"
 
 
-CONFIG_HELP = ("A packaged config (smoke | demo | paper | full | reference | traffic | ablation | tuning/...: "
-               "`nli rl configs` lists them) or a TOML/JSON ExperimentConfig (or ablation) file.")
+CONFIG_HELP = ("A packaged config (smoke | demo | paper | full | reference | traffic | traffic2 | ablation: "
+               "`nli rl configs` lists them) or a TOML/JSON ExperimentConfig (or ablation) file, e.g. a tuning pass's "
+               "variant, benchmarks/data/rl_tuning/pass4/bc0.5_start0.toml.")
 
 
 def parse_seeds(text: str, option: str = "--seeds") -> list[int]:

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from nli_taxonomy.config_base import ConfigBase
 from nli_taxonomy.instruction import Instruction, command_for
 from nli_taxonomy.taxonomy import Taxonomy, TaxonomyError, load_taxonomy
 from rl_eval.algos.callbacks import Callback
@@ -109,7 +110,7 @@ SAYS = Says()
 
 
 @dataclass
-class CoachConfig:
+class CoachConfig(ConfigBase):
     """How the simulated coach behaves."""
 
     channel: str = "text"
@@ -186,7 +187,7 @@ class CoachConfig:
     """inject: this share of utterances carries a random wrong actionable subtype"""
     seed: int = 0
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         if self.traffic not in ("gap", "anticipate"):
             raise ValueError(f"CoachConfig.traffic: expected gap or anticipate, got {self.traffic!r}")
         if not 0 < self.ttc_stop_s <= self.ttc_slow_s:
@@ -206,9 +207,6 @@ class CoachConfig:
             v = getattr(self, k)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"CoachConfig.{k} must be in [0, 1], got {v}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -1,20 +1,20 @@
 """One comparison's configuration as data: :class:`ExperimentConfig`, read from TOML or JSON.
 
-The packaged configurations are files: ``rl_eval/configs/*.toml`` (the presets, e.g. ``paper.toml``)
-and ``rl_eval/configs/tuning/`` (the tuning passes), loaded by :func:`load_config` / :func:`preset` /
-:meth:`ExperimentConfig.from_file`. Unknown keys and wrongly typed values are refused, naming the key.
+The packaged configurations are files: ``rl_eval/configs/*.toml`` (the presets, e.g. ``paper.toml``), loaded
+by name or path with :func:`load_config` / :func:`preset` / :meth:`ExperimentConfig.from_file`. The tuning history
+is data, not package code: ``benchmarks/data/rl_tuning/<pass>/<variant>.toml``, run by path
+(``--config benchmarks/data/rl_tuning/pass4/bc0.5_start0.toml``). Unknown keys and wrongly typed values are
+refused, naming the key (:mod:`nli_taxonomy.config_base`).
 """
 
 from __future__ import annotations
 
-import json
 import os
-import types
-import typing
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from nli_taxonomy.config_base import ConfigBase, read_config_file
 from rl_eval.algos.dyna_ppo import RewardModelConfig
 from rl_eval.algos.ppo import PPOConfig
 from rl_eval.coach import CoachConfig
@@ -22,10 +22,12 @@ from rl_eval.methods import get_method
 
 CONFIG_DIR = Path(__file__).with_name("configs")
 """the packaged configurations: ``<name>.toml`` (a bare ``--config NAME``)"""
+TUNING_DIR_IN_REPO = "benchmarks/data/rl_tuning"
+"""where the tuning passes' variants are, in a checkout (data, not package code: run them by path)"""
 
 
 @dataclass
-class ExperimentConfig:
+class ExperimentConfig(ConfigBase):
     """One comparison: which methods on which tasks with which seeds, for how many env steps."""
 
     name: str = "compare"
@@ -70,8 +72,8 @@ class ExperimentConfig:
     policy whose sampling noise, clipped to the action box, brakes now and then can be a faster driver than
     any it was trained as)"""
 
-    def __post_init__(self) -> None:
-        _check_types(self, type(self), "ExperimentConfig", skip=("ppo", "reward_model", "coach"))
+    def validate(self) -> None:
+        self.check_types(skip=("ppo", "reward_model", "coach"))
         for m in self.methods:
             get_method(m)
         from rl_eval.envs.racetrack import TASKS
@@ -133,38 +135,11 @@ class ExperimentConfig:
             raise ValueError(f"ExperimentConfig: observation {self.observation!r} needs ppo.encoder "
                              f"{'cnn' if self.observation == 'front_view' else 'mlp'}, got {self.ppo.encoder!r}")
 
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["reward_model"] = self.reward_model.to_dict()
-        d["ppo"] = self.ppo.to_dict()
-        return d
-
     @classmethod
-    def from_dict(cls, d: dict[str, Any], where: str = "config") -> "ExperimentConfig":
-        """Build from a (TOML/JSON) dict: unknown keys and wrongly typed values are refused, naming the key."""
-        if not isinstance(d, dict):
-            raise ValueError(f"{where}: expected a table of ExperimentConfig fields, got {type(d).__name__}")
-        _check_keys(d, cls, where, "")
-        d = dict(d)
-        errors = _type_errors(d, cls, "", skip=_SUBCONFIGS)
-        for k, typ in _SUBCONFIGS.items():
-            if k in d:
-                if not isinstance(d[k], dict):
-                    errors.append(f"{k}: expected a table of {typ.__name__} fields, got {type(d[k]).__name__} {d[k]!r}")
-                    continue
-                sub = dict(d[k])
-                _check_keys(sub, typ, where, k)
-                errors += _type_errors(sub, typ, f"{k}.")
-        if errors:
-            raise ValueError(f"{where}: " + "; ".join(errors))
-        d = _coerce(d, cls)
-        for k, typ in _SUBCONFIGS.items():
-            if k in d:
-                d[k] = typ(**_coerce(dict(d[k]), typ))
-        try:
-            return cls(**d)
-        except ValueError as e:
-            raise ValueError(f"{where}: {e}") from None
+    def from_dict(cls, d: Any, where: str | None = "config") -> "ExperimentConfig":
+        """Build from a (TOML/JSON) dict: unknown keys and wrongly typed values are refused, naming the key
+        (:meth:`nli_taxonomy.config_base.ConfigBase.from_dict`, with ``where`` = ``config`` by default)."""
+        return super().from_dict(d, where=where)
 
     @classmethod
     def from_file(cls, path: str | os.PathLike) -> "ExperimentConfig":
@@ -176,118 +151,14 @@ class ExperimentConfig:
                              "`nli rl compare --config` runs it, rl_eval.ablation.load_ablation reads it")
         return cls.from_dict(d, where=str(p))
 
-
-def read_config_file(path: str | os.PathLike) -> Any:
-    """The data of a ``.toml`` or ``.json`` config file; every error names the file."""
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"{p}: config file not found")
-    text = p.read_text(encoding="utf-8")
-    if p.suffix == ".toml":
-        import tomllib
-
-        try:
-            return tomllib.loads(text)
-        except tomllib.TOMLDecodeError as e:
-            raise ValueError(f"{p}: not valid TOML: {e}") from None
-    if p.suffix == ".json":
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{p}: not valid JSON: {e}") from None
-    raise ValueError(f"{p}: a config file must end in .toml or .json")
-
-
-_SUBCONFIGS = {"ppo": PPOConfig, "reward_model": RewardModelConfig, "coach": CoachConfig}
-
-
-def _check_keys(d: dict, typ: type, where: str, prefix: str) -> None:
-    known = {f.name for f in fields(typ)}
-    bad = set(d) - known
-    if bad:
-        inside = f" in {prefix!r}" if prefix else ""
-        raise ValueError(f"{where}: unknown key(s) {sorted(bad)}{inside}; allowed: {sorted(known)}")
-
-
-def _type_name(t: Any) -> str:
-    origin = typing.get_origin(t)
-    if origin in (typing.Union, types.UnionType):
-        return " or ".join("null" if a is type(None) else _type_name(a) for a in typing.get_args(t))
-    if origin in (list, tuple):
-        args = typing.get_args(t)
-        inner = _type_name(args[0]) if args else "value"
-        return f"a list of {inner}" + (f" ({len(args)} values)" if origin is tuple and Ellipsis not in args else "")
-    return getattr(t, "__name__", str(t))
-
-
-def _type_ok(v: Any, t: Any) -> bool:
-    origin = typing.get_origin(t)
-    if t is Any:
-        return True
-    if origin in (typing.Union, types.UnionType):
-        return any(_type_ok(v, a) for a in typing.get_args(t))
-    if t is type(None):
-        return v is None
-    if t is bool:
-        return isinstance(v, bool)
-    if t is int:
-        return isinstance(v, int) and not isinstance(v, bool)
-    if t is float:
-        return isinstance(v, (int, float)) and not isinstance(v, bool)
-    if t is str:
-        return isinstance(v, str)
-    if origin is list:
-        (a,) = typing.get_args(t) or (Any,)
-        return isinstance(v, list) and all(_type_ok(x, a) for x in v)
-    if origin is tuple:
-        args = typing.get_args(t)
-        if not isinstance(v, (list, tuple)):
-            return False
-        if len(args) == 2 and args[1] is Ellipsis:
-            return all(_type_ok(x, args[0]) for x in v)
-        return len(v) == len(args) and all(_type_ok(x, a) for x, a in zip(v, args))
-    if origin is dict or t is dict:
-        return isinstance(v, dict)
-    if isinstance(t, type):
-        return isinstance(v, t)
-    return True  # a hint we do not model: the dataclass's own checks decide
-
-
-def _type_errors(d: dict, typ: type, prefix: str, skip=()) -> list[str]:
-    hints = typing.get_type_hints(typ)
-    out = []
-    for k, v in d.items():
-        if k in skip or k not in hints:
-            continue
-        if not _type_ok(v, hints[k]):
-            out.append(f"{prefix}{k}: expected {_type_name(hints[k])}, got {type(v).__name__} {v!r}")
-    return out
-
-
-def _check_types(obj: Any, typ: type, where: str, skip=()) -> None:
-    errors = _type_errors({f.name: getattr(obj, f.name) for f in fields(typ)}, typ, f"{where}.", skip=skip)
-    if errors:
-        raise ValueError("; ".join(errors))
-
-
-def _coerce(d: dict, typ: type) -> dict:
-    """ints where floats are declared -> float; lists where tuples are declared -> tuple."""
-    hints = typing.get_type_hints(typ)
-    for k, v in list(d.items()):
-        t = hints.get(k)
-        args = [a for a in typing.get_args(t) if a is not type(None)] if typing.get_args(t) else []
-        if (t is float or (float in args and len(args) == 1)) and isinstance(v, int) and not isinstance(v, bool):
-            d[k] = float(v)
-        elif typing.get_origin(t) is tuple and isinstance(v, list):
-            d[k] = tuple(float(x) if typing.get_args(t)[0] is float else x for x in v)
-    return d
+    load = from_file  # ConfigBase.load, with the ablation check
 
 
 # ------------------------------------------------------------------------------------------------
 # Named configurations: rl_eval/configs/*.toml
 # ------------------------------------------------------------------------------------------------
 def config_names() -> list[str]:
-    """Every packaged config: ``smoke``, ``paper``, ..., ``tuning/pass4_bc_seeds0-9/bc0.5_start0``, ..."""
+    """Every packaged config: ``ablation``, ``demo``, ``full``, ``paper``, ..."""
     return sorted(str(p.relative_to(CONFIG_DIR).with_suffix("")) for p in CONFIG_DIR.rglob("*.toml"))
 
 
@@ -296,14 +167,19 @@ def config_path(name: str) -> Path:
     p = CONFIG_DIR / f"{name}.toml"
     if ".." in Path(name).parts or not p.is_file():
         top = [n for n in config_names() if "/" not in n]
-        raise ValueError(f"unknown config {name!r}; packaged: {', '.join(top)} (and tuning/...: `nli rl configs` "
-                         "lists them all), or a path to a .toml/.json ExperimentConfig file")
+        moved = ""
+        if Path(name).parts[:1] == ("tuning",):  # the tuning passes were packaged configs until issue 22 (3)
+            moved = (f"; the tuning passes moved out of the package: --config "
+                     f"{TUNING_DIR_IN_REPO}/{Path(name).relative_to('tuning')}.toml (a path)")
+        raise ValueError(f"unknown config {name!r}; packaged: {', '.join(top)} (`nli rl configs` lists them), or a "
+                         f"path to a .toml/.json ExperimentConfig file{moved}")
     return p
 
 
 def preset(name: str) -> ExperimentConfig:
     """A packaged config by name: ``smoke`` (tests, < 1 min), ``demo`` (<= 5 min), ``full`` (all methods),
-    ``paper`` (the README comparison), ``reference`` (SB3), ``tuning/...`` (the tuning passes)."""
+    ``paper`` (the README comparison), ``reference`` (SB3), ``traffic``, ``ablation``; a tuning pass's
+    variant is a file: :func:`load_config` with its path."""
     return ExperimentConfig.from_file(config_path(name))
 
 

@@ -22,13 +22,15 @@ limit of 10 m/s, so we keep the paper's ratios 2 : 3 : 4 and map 10 km/h -> 4 m/
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from nli_taxonomy.config_base import ConfigBase
+
 
 @dataclass(frozen=True)
-class RewardParams:
+class RewardParams(ConfigBase):
     """Parameters of the paper's reward; speeds in m/s, distances in m, angles in degrees."""
 
     s_min_mps: float = 4.0
@@ -54,7 +56,7 @@ class RewardParams:
     stopped_timeout_s: float = 3.0
     """how long the car may stand still before the episode ends"""
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         if not 0 < self.s_min_mps < self.s_target_mps < self.s_max_mps:
             raise ValueError(
                 f"RewardParams: need 0 < s_min < s_target < s_max, got "
@@ -64,11 +66,6 @@ class RewardParams:
             raise ValueError(f"RewardParams: d_max_m and a_max_deg must be > 0, got {self.d_max_m}, {self.a_max_deg}")
         if len(self.beta) != 3:
             raise ValueError(f"RewardParams.beta: expected 3 weights (speed, deviation, orientation), got {self.beta}")
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["beta"] = list(self.beta)
-        return d
 
 
 def speed_factor(speed_mps: float, p: RewardParams) -> float:

@@ -9,7 +9,7 @@ rl_eval import annotation; the map does not). Every dependency counts:
 * imports at module level, inside functions (a lazy import is still a dependency), under ``if TYPE_CHECKING``;
 * ``importlib.import_module("...")`` / ``__import__("...")`` with a literal name;
 * a string that names a project module as a whole (``"rl_eval.config:ExperimentConfig"``,
-  ``"corpus.pipeline.TranscribeConfig"``): the ``module:Name`` targets :mod:`nli_taxonomy.cli_options` reads
+  ``"corpus.pipeline:TranscribeConfig"``): the ``module:Name`` targets :mod:`nli_taxonomy.cli_options` reads
   option defaults from, and the dotted names a computed ``import_module`` is fed;
 * ``python -m PACKAGE`` in a subprocess's argument list.
 
@@ -40,9 +40,7 @@ ALLOWED: dict[str, frozenset[str]] = {
 }
 """package -> the other project packages it may use"""
 
-COMPUTED_IMPORTS: dict[str, str] = {
-    "corpus/cli.py": "_default(): the dataclass paths in this file's _CFG / _VAD strings",
-}
+COMPUTED_IMPORTS: dict[str, str] = {}  # corpus/cli.py's _default() was one; it reads cli_options' targets now
 """files allowed an ``import_module`` with a computed name -> where the names come from"""
 
 _NAME = re.compile(r"(?P<module>[A-Za-z_]\w*(?:\.\w+)*)(?::\w+)?")

@@ -21,6 +21,8 @@ from rl_eval.config import ExperimentConfig, config_names, config_path, load_con
 
 ROOT = Path(__file__).parents[1]
 PRESETS = ("smoke", "demo", "full", "paper", "reference")
+TUNING_DIR = ROOT / "benchmarks" / "data" / "rl_tuning"
+TUNING = sorted(TUNING_DIR.rglob("*.toml"))
 
 
 from conftest import nli_cli_app as _nli_app  # noqa: E402  (the app behind the `nli` script)
@@ -41,7 +43,8 @@ def test_every_packaged_config_validates_and_preset_is_its_file():
 
     names = config_names()
     assert set(PRESETS) <= set(names)
-    assert sum(n.startswith("tuning/") for n in names) >= 19  # the three tuning passes, one file per variant
+    assert not any("/" in n for n in names)  # the tuning history is data (benchmarks/data/rl_tuning), not presets
+    assert len(TUNING) >= 20  # the tuning passes, one file per variant
     for n in names:
         p = config_path(n)
         assert p.is_relative_to(ROOT / "rl_eval" / "configs") and p.suffix == ".toml"
@@ -71,23 +74,36 @@ def test_tuning_configs_put_the_bc_weight_on_the_bc_method():
     """The old scripts set PPOConfig.override_bc_coef on dyna_ppo_nli_text; the configs name the method that trains so."""
     from rl_eval.ablation import is_ablation
 
-    for n in config_names():
-        if not n.startswith("tuning/") or is_ablation(n):
+    for p in TUNING:
+        if is_ablation(str(p)):
             continue
-        cfg = preset(n)
-        assert cfg.name == Path(n).name and len(cfg.methods) == 1 and cfg.save_video is False
+        cfg = load_config(str(p))
+        assert cfg.name == p.stem and len(cfg.methods) == 1 and cfg.save_video is False
+        assert cfg.ppo.override_bc_coef == 0.0 and rl_config.read_config_file(p) and p.read_text().startswith("#")
         m = methods.get_method(cfg.methods[0])
         assert m.bc == (m.family == "dyna_ppo_nli_bc")
-    assert preset("tuning/pass4/bc0.5_start0").methods == ["dyna_ppo_nli_bc_text"]
-    assert preset("tuning/pass4/bc0.5_start0").override_bc_coef == 0.5 and preset("tuning/pass4/bc1.0").override_bc_coef == 1.0
-    assert preset("tuning/pass3/paper_nli").methods == ["dyna_ppo_nli_text"]
-    assert preset("tuning/pass1/coach_sparse").coach.min_gap_s == 4.0 and preset("tuning/pass1/coach_sparse").seeds == [0, 1, 2, 3, 4]
+    tune = lambda name: load_config(TUNING_DIR / f"{name}.toml")  # noqa: E731
+    assert tune("pass4/bc0.5_start0").methods == ["dyna_ppo_nli_bc_text"]
+    assert tune("pass4/bc0.5_start0").override_bc_coef == 0.5 and tune("pass4/bc1.0").override_bc_coef == 1.0
+    assert tune("pass3/paper_nli").methods == ["dyna_ppo_nli_text"]
+    assert tune("pass1/coach_sparse").coach.min_gap_s == 4.0 and tune("pass1/coach_sparse").seeds == [0, 1, 2, 3, 4]
     tuning = ROOT / "benchmarks" / "results" / "rl_compare" / "TUNING.md"
     text = tuning.read_text()
     assert not list(tuning.parent.glob("tune_*.py")), "the tuning scripts became configs"
-    for n in config_names():
-        if n.startswith("tuning/"):
-            assert f"--config {n} " in text, f"TUNING.md gives the command for {n}"
+    for p in TUNING:
+        rel = p.relative_to(ROOT).as_posix()
+        assert f"--config {rel} " in text, f"TUNING.md gives the command for {rel}"
+
+
+def test_the_tuning_history_is_data_not_package_code():
+    """Issue 22 (3): the tuning passes live in benchmarks/data/rl_tuning (no __init__.py, not installed), are run
+    by path, and an old ``tuning/...`` name says where its file went."""
+    assert not (ROOT / "rl_eval" / "configs" / "tuning").exists()
+    assert not list(TUNING_DIR.rglob("*.py"))
+    cfg = load_config(str(TUNING_DIR / "pass4" / "bc0.5_start0.toml"))
+    assert cfg.name == "bc0.5_start0"
+    with pytest.raises(ValueError, match=r"moved out of the package: --config benchmarks/data/rl_tuning/pass4/bc0.5_start0.toml"):
+        load_config("tuning/pass4/bc0.5_start0")
 
 
 def test_json_configs_are_accepted_too(tmp_path):

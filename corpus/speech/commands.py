@@ -33,6 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nli_taxonomy.config_base import ConfigBase
+
 END_MARKS = (".", "!", "?", ",", "...")
 """Tokens that may end a spoken command besides end-of-text (their probabilities are summed)."""
 
@@ -56,7 +58,7 @@ def canonical(key: str) -> str:
 
 
 @dataclass(frozen=True)
-class ScorerOptions:
+class ScorerOptions(ConfigBase):
     """How phrases are scored (all in nats, natural-log units of Whisper's probabilities)."""
 
     prune_nats: float = 6.0
@@ -67,7 +69,7 @@ class ScorerOptions:
     max_batch: int = 64
     """Trie nodes decoded in one call at most."""
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         if not self.prune_nats > 0:
             raise ValueError(f"ScorerOptions.prune_nats must be > 0, got {self.prune_nats}")
         if self.max_batch < 1:

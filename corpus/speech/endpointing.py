@@ -15,7 +15,7 @@ carried across calls; onnxruntime only, no torch.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -63,8 +63,8 @@ class EndpointerOptions(SpeechDetectionOptions):
     noise_window_s: float = 3.0
     """How much recent non-speech audio the background level is taken over."""
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
+    def validate(self) -> None:
+        super().validate()
         if self.min_snr_db is not None and not (math.isfinite(self.min_snr_db) and 0 <= self.min_snr_db <= 40):
             raise ValueError(f"EndpointerOptions.min_snr_db must be in [0, 40] dB or None, got {self.min_snr_db}")
         if not 0.5 <= self.noise_window_s <= 60:
@@ -79,9 +79,6 @@ class EndpointerOptions(SpeechDetectionOptions):
                              f"or None, got {self.speculate_ms}")
         if self.max_utterance_s <= 0.5:
             raise ValueError(f"EndpointerOptions.max_utterance_s must be > 0.5, got {self.max_utterance_s}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass

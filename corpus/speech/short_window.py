@@ -28,7 +28,7 @@ import logging
 import math
 import os
 import re
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -38,6 +38,7 @@ from corpus.speech.audio import SAMPLE_RATE
 from corpus.speech.commands import PhraseScorer, ScorerOptions, canonical, normalise
 from corpus.speech.threads import one_blas_thread
 from corpus.speech.stt import Segment, SttError, Word, default_whisper_model
+from nli_taxonomy.config_base import ConfigBase
 from nli_taxonomy.heard import Heard, Hypothesis
 
 log = logging.getLogger("corpus")
@@ -47,7 +48,7 @@ _FULL_FRAMES = 3000
 
 
 @dataclass(frozen=True)
-class ShortWindowOptions:
+class ShortWindowOptions(ConfigBase):
     """Decoding options of :class:`ShortWindowWhisperTranscriber` (all have CLI flags in ``nli live``)."""
 
     min_window_s: float = 5.0
@@ -89,7 +90,7 @@ class ShortWindowOptions:
     prune_nats: float = 3.0
     """A phrase whose first token scores this far below the best first token is not scored further."""
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         if not self.score_phrases_max_s >= 0:
             raise ValueError(f"ShortWindowOptions.score_phrases_max_s must be >= 0, got {self.score_phrases_max_s}")
         if self.score_phrases_max_words < 1:
@@ -111,9 +112,6 @@ class ShortWindowOptions:
             raise ValueError(f"ShortWindowOptions.loop_fix must be 'trim' or 'full_window', got {self.loop_fix!r}")
         if self.max_tokens_per_s <= 0:
             raise ValueError(f"ShortWindowOptions.max_tokens_per_s must be > 0, got {self.max_tokens_per_s}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
     def key(self, sep: str = ":") -> str:
         """The options that change what is heard, as one string (records and cache keys)."""

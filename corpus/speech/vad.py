@@ -26,6 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from corpus.speech.audio import SAMPLE_RATE
+from nli_taxonomy.config_base import ConfigBase
 
 FRAME_SAMPLES = 512
 """Silero's frame at 16 kHz (32 ms)."""
@@ -34,7 +35,7 @@ _BLOCK_FRAMES = 512
 
 
 @dataclass(frozen=True)
-class SpeechDetectionOptions:
+class SpeechDetectionOptions(ConfigBase):
     """When speech starts and ends on Silero's per-frame probability: the fields and rules that the
     recording segmenter (:class:`VadOptions`) and the live endpointer
     (:class:`corpus.speech.endpointing.EndpointerOptions`) share; each sets its own defaults."""
@@ -55,7 +56,7 @@ class SpeechDetectionOptions:
         """The probability below which speech counts as ended (``neg_threshold`` or ``threshold - 0.15``)."""
         return self.neg_threshold if self.neg_threshold is not None else max(self.threshold - 0.15, 0.01)
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         name_ = type(self).__name__
         for name in ("threshold", "neg_threshold", "max_utterance_s"):  # NaN passes every comparison below
             v = getattr(self, name)
@@ -89,8 +90,8 @@ class VadOptions(SpeechDetectionOptions):
     min_word_pause_ms: int = 150
     """Only word gaps at least this long are split candidates."""
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
+    def validate(self) -> None:
+        super().validate()
         for name in ("speech_pad_ms", "min_word_pause_ms"):
             if getattr(self, name) < 0:
                 raise ValueError(f"VadOptions.{name} must be >= 0, got {getattr(self, name)}")

@@ -19,6 +19,7 @@ import torch
 import torch.nn as nn
 
 from nli_taxonomy.atomic import atomic_write_json, atomic_write_bytes
+from nli_taxonomy.config_base import ConfigBase
 
 LOG_SQRT_2PI = 0.5 * float(np.log(2 * np.pi))
 CONFIG_NAME = "config.json"
@@ -26,7 +27,7 @@ WEIGHTS_NAME = "model.safetensors"
 
 
 @dataclass(frozen=True)
-class AgentConfig:
+class AgentConfig(ConfigBase):
     """What defines the network (everything :meth:`Agent.from_pretrained` needs)."""
 
     obs_dim: int
@@ -38,7 +39,7 @@ class AgentConfig:
     encoder: str = "mlp"
     """mlp (kinematic observation) or cnn (front-view image + speed: the paper's residual CNN, one per head)"""
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         if self.encoder not in ("mlp", "cnn"):
             raise ValueError(f"AgentConfig.encoder: expected mlp or cnn, got {self.encoder!r}")
         if self.obs_dim < 1 or self.act_dim < 1 or self.hidden_size < 1:

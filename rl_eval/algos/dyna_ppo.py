@@ -21,10 +21,12 @@ human input".
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+
+from nli_taxonomy.config_base import ConfigBase
 
 from rl_eval.algos.agent import Agent
 from rl_eval.algos.ppo import PPOConfig, Rollout, train
@@ -32,7 +34,7 @@ from rl_eval.coach_step import VoiceRewardEvent
 
 
 @dataclass
-class RewardModelConfig:
+class RewardModelConfig(ConfigBase):
     """The learned reward model."""
 
     beta_init: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -49,11 +51,6 @@ class RewardModelConfig:
     """negative / tiny voice targets become this before the log (the model's reward is >= 0)"""
     voice_direct: bool = True
     """set the reward at t-g to the scaled r_h itself (the regression's target for that state)"""
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["beta_init"] = list(self.beta_init)
-        return d
 
 
 class LinearRewardModel:

@@ -19,13 +19,14 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import asdict, dataclass
-from typing import Any, Protocol, Sequence
+from typing import Protocol, Sequence
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.optim as optim
 
+from nli_taxonomy.config_base import ConfigBase
 from rl_eval.algos.agent import Agent, AgentConfig
 from rl_eval.algos.callbacks import Callback
 from rl_eval.coach_step import CoachStep, VoiceRewardEvent, reward_features
@@ -34,7 +35,7 @@ log = logging.getLogger("rl_eval")
 
 
 @dataclass
-class PPOConfig:
+class PPOConfig(ConfigBase):
     """Hyperparameters (cleanrl names)."""
 
     total_timesteps: int = 60_000
@@ -107,7 +108,7 @@ class PPOConfig:
     seed: int = 1
     """seeds torch, numpy and the env"""
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         if self.num_steps % self.num_minibatches:
             raise ValueError(
                 f"PPOConfig: num_steps ({self.num_steps}) must be divisible by num_minibatches ({self.num_minibatches})"
@@ -132,12 +133,6 @@ class PPOConfig:
     @property
     def minibatch_size(self) -> int:
         return self.num_steps // self.num_minibatches
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-shaped (lists, not tuples): what a run's config.json holds."""
-        d = asdict(self)
-        d["takeover_subtypes"] = list(self.takeover_subtypes)
-        return d
 
 
 # ------------------------------------------------------------------------------------------------

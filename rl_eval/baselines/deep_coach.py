@@ -12,9 +12,11 @@ reward subtypes (great/good/bad/terrible/...), through the same channel (text by
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
+
+from nli_taxonomy.config_base import ConfigBase
 
 from rl_eval.algos.agent import Agent, AgentConfig
 from rl_eval.algos.callbacks import Callback
@@ -23,7 +25,7 @@ from rl_eval.coach_step import CoachStep
 
 
 @dataclass
-class DeepCoachConfig:
+class DeepCoachConfig(ConfigBase):
     total_timesteps: int = 12_288
     learning_rate: float = 3e-4
     """Adam step size"""
@@ -41,9 +43,6 @@ class DeepCoachConfig:
     num_steps: int = 1024
     """steps per 'epoch' (for the coach schedule and logging)"""
     seed: int = 1
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def train_deep_coach(env, cfg: DeepCoachConfig, callback: Callback | None = None) -> Agent:

@@ -13,7 +13,7 @@ paper's (:mod:`rl_eval.reward`), the observation is a numpy kinematic vector
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gymnasium as gym
@@ -22,6 +22,7 @@ from highway_env.envs.racetrack_env import RacetrackEnv
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from nli_taxonomy.config_base import ConfigBase
 from rl_eval.actions import ACTION_HIGH, ACTION_LOW, ActionMap
 from rl_eval.envs.fast_observation import FastLaneObservation
 from rl_eval.envs.fast_road import (
@@ -60,7 +61,7 @@ class TrackIDMVehicle(FastIDMMixin, PlainTrackIDMVehicle):
 
 
 @dataclass(frozen=True)
-class TaskConfig:
+class TaskConfig(ConfigBase):
     """Everything that defines a task; recorded with every run."""
 
     task: str = "full_lap"
@@ -78,7 +79,7 @@ class TaskConfig:
     reward: RewardParams = field(default_factory=RewardParams)
     actions: ActionMap = field(default_factory=ActionMap)
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         if self.task not in TASKS:
             raise ValueError(f"TaskConfig.task: unknown task {self.task!r}; expected one of {TASKS}")
         if self.simulation_hz % self.policy_hz:
@@ -91,20 +92,6 @@ class TaskConfig:
         if self.other_vehicles is not None:
             return self.other_vehicles
         return 3 if self.task == "avoidance" else 0
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["reward"] = self.reward.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TaskConfig":
-        d = dict(d)
-        rw = d.pop("reward", {}) or {}
-        am = d.pop("actions", {}) or {}
-        if "beta" in rw:
-            rw["beta"] = tuple(rw["beta"])
-        return cls(**d, reward=RewardParams(**rw), actions=ActionMap(**am))
 
 
 class RacetrackTaskEnv(RacetrackEnv):

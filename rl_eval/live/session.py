@@ -16,6 +16,7 @@ from typing import Callable, TextIO
 import numpy as np
 
 from nli_taxonomy.atomic import atomic_write_json, atomic_write_jsonl
+from nli_taxonomy.config_base import ConfigBase
 from rl_eval.algos.callbacks import Callback
 from rl_eval.commands import InstructionQueue, load_interpreter
 from corpus.speech.endpointing import EndpointerOptions, StreamingEndpointer
@@ -32,7 +33,7 @@ MODES = ("drive", "train")
 
 
 @dataclass
-class LiveConfig:
+class LiveConfig(ConfigBase):
     """One ``nli live`` run (written to ``config.json`` next to the report)."""
 
     source: str = "mic"
@@ -77,7 +78,7 @@ class LiveConfig:
     out: str | None = None
     """report folder (latency.md/json/png, live_log.jsonl, config.json)"""
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
         if self.stt not in STT_ENGINES:
             raise ValueError(f"--stt: unknown engine {self.stt!r}; choose one of {', '.join(STT_ENGINES)}")
         if self.mode not in MODES:
@@ -94,9 +95,6 @@ class LiveConfig:
             raise ValueError(f"--stt-threads must be >= 1, got {self.stt_threads}")
         EndpointerOptions(threshold=self.vad_threshold, min_silence_ms=self.min_silence_ms,
                           max_utterance_s=self.max_utterance_s)  # validates
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def make_transcriber(engine: str = "whisper-short", model: str | None = None, *, threads: int = 2):

@@ -1,1 +1,0 @@
-"""The tuning passes of benchmarks/results/rl_compare/TUNING.md as ExperimentConfig files (one per variant)."""
