@@ -9,6 +9,9 @@ Layout of a dataset folder ``OUT`` (all paths in rows are relative to ``OUT``)::
                                                       #   audio/*.wav, thumbs/*.jpg, <id>.srt, <id>.vtt
     OUT/transcribe_config.json, OUT/summary.json      # what made the data; the last run (``partial``)
     OUT/failures.json, OUT/.transcribe.lock           # failed sessions; held while a run writes OUT
+
+Every row is a :class:`corpus.rows.UtteranceRow`: the JSONL records, the Parquet schema and the HF ``Features``
+are generated from that dataclass, and :func:`read_session_utterances` reads the rows back through it.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import shutil
 from pathlib import Path
 from typing import Iterable
 
-from corpus.schema import UTTERANCE_COLUMNS
+from corpus.rows import FIELD_NAMES, UtteranceRow, hf_features
 from nli_taxonomy.jsonl import iter_jsonl
 
 
@@ -49,40 +52,33 @@ def to_vtt(rows: Iterable[dict]) -> str:
 
 
 def utterance_features():
-    """``datasets.Features`` for :data:`corpus.schema.UTTERANCE_COLUMNS` (one place, used by all writers)."""
-    from datasets import Features, Sequence, Value
-
-    word = {"word": Value("string"), "start_s": Value("float64"), "end_s": Value("float64"),
-            "probability": Value("float64")}
-    kinds = {"string": Value("string"), "float64": Value("float64"), "int64": Value("int64"), "bool": Value("bool")}
-    feats = {}
-    for name, doc in UTTERANCE_COLUMNS.items():
-        kind = doc.split(":", 1)[0].strip()
-        if name == "words":
-            feats[name] = [word]
-        elif name == "hypotheses":
-            feats[name] = [{"text": Value("string"), "logprob": Value("float64")}]
-        elif kind.startswith("list<string>"):
-            feats[name] = Sequence(Value("string"))
-        else:
-            feats[name] = kinds[kind]
-    return Features(feats)
+    """``datasets.Features`` of the utterance dataset: :func:`corpus.rows.hf_features` (one place, used by all writers)."""
+    return hf_features()
 
 
-def read_session_rows(out_dir: str | os.PathLike) -> list[dict]:
-    """All rows of finished sessions under ``OUT/sessions``, ordered by session then utterance."""
-    rows: list[dict] = []
+def read_session_utterances(out_dir: str | os.PathLike, error: type[Exception] = ValueError) -> list[UtteranceRow]:
+    """All rows of finished sessions under ``OUT/sessions``, ordered by session then utterance.
+
+    Each line goes through :meth:`UtteranceRow.from_dict`: a malformed one raises ``error`` (the calling
+    part's own) naming its ``file:line``, the utterance and the field.
+    """
+    rows: list[UtteranceRow] = []
     sessions = Path(out_dir) / "sessions"
     if not sessions.is_dir():
         return rows
     for d in sorted(p for p in sessions.iterdir() if p.is_dir() and not p.name.startswith(".")):
         f = d / "utterances.jsonl"
         if (d / "session.json").exists() and f.exists():
-            rows.extend(obj for _, obj in iter_jsonl(f))
+            rows.extend(UtteranceRow.from_dict(obj, where, error) for where, obj in iter_jsonl(f, error))
     return rows
 
 
-def write_dataset(out_dir: str | os.PathLike, rows: list[dict] | None = None) -> int:
+def read_session_rows(out_dir: str | os.PathLike, error: type[Exception] = ValueError) -> list[dict]:
+    """:func:`read_session_utterances` as JSONL records (every field present, older rows with defaults)."""
+    return [r.to_dict() for r in read_session_utterances(out_dir, error)]
+
+
+def write_dataset(out_dir: str | os.PathLike, rows: list[UtteranceRow] | None = None) -> int:
     """(Re)build ``OUT``'s HF dataset and ``utterances.parquet`` from the finished sessions, atomically.
 
     Returns the number of rows. The Arrow files are written into a temporary folder and moved in
@@ -93,9 +89,10 @@ def write_dataset(out_dir: str | os.PathLike, rows: list[dict] | None = None) ->
 
     datasets.disable_progress_bars()  # our own progress bar is the one that matters
     out = Path(out_dir)
-    rows = read_session_rows(out) if rows is None else rows
-    feats = utterance_features()
-    cols = {k: [r.get(k) for r in rows] for k in UTTERANCE_COLUMNS}
+    rows = read_session_utterances(out) if rows is None else rows
+    feats = hf_features()
+    records = [r.to_dict() for r in rows]
+    cols = {k: [r[k] for r in records] for k in FIELD_NAMES}
     ds = Dataset.from_dict(cols, features=feats)
     tmp = out / f".hf-{os.getpid()}.tmp"
     if tmp.exists():

@@ -59,6 +59,7 @@ import numpy as np
 from corpus.align import DEFAULT_REACTION_LAG_S, NO_VIDEO, align_to_frames
 from corpus.speech.audio import SAMPLE_RATE, AudioError, load_audio, write_wav
 from corpus.export import to_srt, to_vtt, write_dataset
+from corpus.rows import HypothesisRecord, UtteranceRow, WordRecord
 from corpus.session import Manifest, Session, is_session_id
 from corpus.speech.stt import Segment, Transcriber, Word, load_transcriber
 from corpus.sync import SyncResult, detect_sync_tone
@@ -712,7 +713,7 @@ def _process_session(session: Session, out_dir: str | os.PathLike, config: Trans
         raise NoSpeechError(f"{session.audio_path}: the VAD found {len(regions)} speech region(s) but "
                             f"{stt.engine} recognised no words in them (noise only?)")
     tmp.mkdir(parents=True)
-    rows: list[dict] = []
+    rows: list[UtteranceRow] = []
     thumbs: list[tuple[int, Path]] = []
     rel = Path("sessions") / session.session_id
     for region, ws in zip(bounds, words):
@@ -728,28 +729,29 @@ def _process_session(session: Session, out_dir: str | os.PathLike, config: Trans
             timing_text = join_words(uws)
             heard = hear_command(speech, start_a, end_a, config, timing_text)
             text, text_source = row_text(heard, timing_text, config)
-            rows.append({
-                "session_id": session.session_id, "utterance_id": uid,
-                "participant_id": session.participant_id, "training_level": session.training_level,
-                "start_s": round(start_v, 4), "end_s": round(end_v, 4),
-                "start_frame": span.start_frame, "end_frame": span.end_frame, "reaction_frame": span.reaction_frame,
-                "text": text, "text_source": text_source,
-                "hypotheses": [h.to_dict() for h in heard.hypotheses] if heard else [],
-                "phrases_scored": bool(heard.phrases_scored) if heard else False,
-                "words": [w.shifted(-sync.offset_s).as_dict() for w in uws],
-                "avg_confidence": float(np.mean([w.probability for w in uws])),
-                "stt_engine": stt.engine, "stt_model": stt.model_name,
-                "audio_path": str(rel / "audio" / f"{uid}.wav"), "thumbnail_path": thumb,
-                "video_path": str(session.video_path) if session.video_path else "",
-                "labels": [], "label": "",
-            })
+            rows.append(UtteranceRow(
+                session_id=session.session_id, utterance_id=uid,
+                participant_id=session.participant_id, training_level=session.training_level,
+                start_s=round(start_v, 4), end_s=round(end_v, 4),
+                start_frame=span.start_frame, end_frame=span.end_frame, reaction_frame=span.reaction_frame,
+                text=text, text_source=text_source,
+                hypotheses=tuple(HypothesisRecord(**h.to_dict()) for h in heard.hypotheses) if heard else (),
+                phrases_scored=bool(heard.phrases_scored) if heard else False,
+                words=tuple(WordRecord(**w.shifted(-sync.offset_s).as_dict()) for w in uws),
+                avg_confidence=float(np.mean([w.probability for w in uws])),
+                stt_engine=stt.engine, stt_model=stt.model_name,
+                audio_path=str(rel / "audio" / f"{uid}.wav"), thumbnail_path=thumb,
+                video_path=str(session.video_path) if session.video_path else "",
+                labels=(), label="",
+            ))
     if thumbs:
         save_frames(video_src, [i for i, _ in thumbs], [p for _, p in thumbs])
+    records = [r.to_dict() for r in rows]
     (tmp / "utterances.jsonl").write_text(
-        "".join(dumps_strict(r, f"session {session.session_id!r}: utterance {r['utterance_id']}") + "\n" for r in rows),
+        "".join(dumps_strict(r, f"session {session.session_id!r}: utterance {r['utterance_id']}") + "\n" for r in records),
         encoding="utf-8")
-    (tmp / f"{session.session_id}.srt").write_text(to_srt(rows), encoding="utf-8")
-    (tmp / f"{session.session_id}.vtt").write_text(to_vtt(rows), encoding="utf-8")
+    (tmp / f"{session.session_id}.srt").write_text(to_srt(records), encoding="utf-8")
+    (tmp / f"{session.session_id}.vtt").write_text(to_vtt(records), encoding="utf-8")
     t_end = time.perf_counter()
     info = {
         "session": session.as_json(), "audio_s": audio_s, "n_utterances": len(rows), "n_regions": len(regions),

@@ -56,7 +56,7 @@ def predict_dataset(dataset: str | os.PathLike, out: str | os.PathLike, interpre
     ds = Path(dataset)
     if not (ds / "sessions").is_dir():
         raise PredictError(f"{ds}: not a dataset written by `nli transcribe` (no sessions/ folder)")
-    rows = read_session_rows(ds)
+    rows = read_session_rows(ds, PredictError)
     if not rows:
         raise PredictError(f"{ds}: the dataset has no finished utterances")
     interpreter = interpreter or Interpreter.from_pretrained()

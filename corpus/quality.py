@@ -106,7 +106,7 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
     ds, gold = Path(dataset), Path(gold)
     if not (ds / "sessions").is_dir():
         raise QualityError(f"{ds}: not a dataset folder written by `nli transcribe` (no sessions/)")
-    rows = read_session_rows(ds)
+    rows = read_session_rows(ds, QualityError)
     docs = _gold_docs(gold)
     by_sess: dict[str, list[dict]] = {}
     for r in rows:
