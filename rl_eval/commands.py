@@ -9,28 +9,10 @@ stamped with the step it landed on. :func:`load_interpreter` gives every source 
 from __future__ import annotations
 
 import queue
-import time
-from dataclasses import dataclass, field
 
-from nli_taxonomy.instruction import Instruction
+from nli_taxonomy.timed import TimedInstruction  # defined a floor down (no RL in it); importable from here as before
 
-
-@dataclass
-class TimedInstruction:
-    """An instruction plus the timestamps of its path through the system (``time.monotonic`` s).
-
-    ``stamps`` keys used by the live path: ``speech_start``, ``speech_end``, ``transcript_ready``,
-    ``classified``, ``applied``. ``applied_step`` is the wrapper's env step (counted over all
-    episodes) it landed on.
-    """
-
-    instruction: Instruction
-    stamps: dict[str, float] = field(default_factory=dict)
-    source: str = "unknown"
-    applied_step: int | None = None
-
-    def stamp(self, name: str, t: float | None = None) -> None:
-        self.stamps[name] = time.monotonic() if t is None else t
+__all__ = ["InstructionQueue", "TimedInstruction", "load_interpreter"]
 
 
 class InstructionQueue:

@@ -14,4 +14,5 @@ Heavy engines are imported inside functions, so ``import corpus.speech`` stays l
 * ``corpus.speech.short_window``  Whisper on the utterance only (no 30 s padding), n-best readings
 * ``corpus.speech.commands``     the taxonomy's command phrases scored against the audio (forced decoding)
 * ``corpus.speech.frontend``     the one command front end every path hears short utterances through
+* ``corpus.speech.listener``     the live listener: source -> endpointer -> speech-to-text -> interpreter -> a queue
 """
