@@ -10,6 +10,15 @@ Reports subtype accuracy (the label the plug-in acts on), type accuracy, command
 whose normalised text also occurs in the training corpus (short phrases such as "good job" do).
 
     .venv/bin/python benchmarks/bench_external_text.py [--model DIR] [--out DIR]
+
+``--families`` (issue 24) adds the honest measure of phrasing nobody here wrote for the model: every phrasing
+family of the instruction corpus (a source file such as ``v3_praise.txt``, or the slot-filling templates) is
+held out in turn, a model is trained on the rest with the default recipe (``--fold-ensemble`` heads; the
+validation split minus the family stops it early), and it is scored on every item of the held-out family.
+Folds are written to ``families/folds.jsonl`` as they finish, keyed by the recipe and the corpus, so an
+interrupted run resumes and a changed recipe or corpus retrains::
+
+    .venv/bin/python benchmarks/bench_external_text.py --families [--fold-ensemble 1] [--workers 2] [--seed 0]
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 DATA = ROOT / "benchmarks" / "data" / "external_text" / "external_text.jsonl"
 
 
@@ -33,7 +43,25 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", default=None, help="classifier folder (default: the shipped model)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "external_text")
+    ap.add_argument("--families", nargs="?", const="all", default=None, metavar="NAMES",
+                    help="also run leave-one-family-out: all families, or a comma-separated list")
+    ap.add_argument("--families-only", action="store_true", help="run only the leave-one-family-out measure")
+    ap.add_argument("--fold-ensemble", type=int, default=1,
+                    help="heads per fold model (the shipped model has 4)")
+    ap.add_argument("--groups", type=int, default=5,
+                    help="deal the families into this many folds (0: one fold per family, 41 models)")
+    ap.add_argument("--workers", type=int, default=2, help="folds trained side by side (one core each)")
+    ap.add_argument("--seed", type=int, default=0, help="training seed of every fold")
+    ap.add_argument("--data", type=Path, default=None, help="instruction corpus folder (default: the shipped one)")
     args = ap.parse_args(argv)
+    if args.families_only and args.families is None:
+        args.families = "all"
+    if args.families is not None:
+        from leave_family_out import run_families  # benchmarks/ is on sys.path
+
+        run_families(args)
+        if args.families_only:
+            return 0
     from corpus.build_instruction_corpus import dedup_key as normalise
     from corpus.instructions import load_instruction_corpus
     from nli_taxonomy.atomic import atomic_write_text

@@ -385,6 +385,13 @@ def record_id(c: Candidate) -> str:
     return "ins-" + hashlib.sha1(c.key.encode()).hexdigest()[:12]
 
 
+def record_families(sources_dir: Path = DEFAULT_SOURCES_DIR, tax: Taxonomy | None = None, seed: int = BuildConfig.seed) -> dict[str, str]:
+    """Record id -> the phrasing family it was written in: its source file's stem (``stop``, ``v3_praise``),
+    or ``templates`` for slot-filled items. The leave-one-family-out benchmark holds each family out in turn."""
+    kept, _, _ = deduplicate(read_sources(sources_dir, tax or load_taxonomy(), seed))
+    return {record_id(c): Path(c.where.split(":")[0]).stem for c in kept}
+
+
 def to_records(splits: dict[str, list[Candidate]], tax: Taxonomy) -> dict[str, list[InstructionRecord]]:
     out = {}
     for s, cs in splits.items():

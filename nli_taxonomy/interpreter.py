@@ -351,12 +351,16 @@ class Interpreter:
     def _with_sequence(self, ins: Instruction, clauses: list[tuple[np.ndarray, np.ndarray]]) -> Instruction:
         """A compound's clauses (scores of each, in order), each decided like an utterance.
 
-        The first command is the whole utterance's (labelling rule 14); when the whole is too split
-        between its commands to act on ("go straight, then turn right": 0.52 go_straight), the first
-        clause alone decides it. Later clauses add only confident actions, and only after an action
+        Every step is kept: when the first clause is an action, it is the instruction's subtype and command
+        (labelling rules 10 and 14: the first, immediate command), whatever the whole utterance reads as. The
+        whole often leans to its last step ("turn left at the lights and then stop behind the van" reads as
+        stop), which would lose the first one. The whole utterance decides only when its first clause is no
+        action ("good, then turn left"). Later clauses add only confident actions, and only after an action
         (a reward or a no-op first makes it no sequence to carry out)."""
-        if isinstance(ins.command, NoOp) and isinstance(self.decide(clauses[0][0])[2], ActionOverride):
-            ins = replace(self._instruction(ins.text, clauses[0][0], clauses[0][1]), heard=ins.heard)
+        if isinstance(self.decide(clauses[0][0])[2], ActionOverride):
+            first = self._instruction(ins.text, clauses[0][0], clauses[0][1])
+            labels = first.labels + tuple(x for x in ins.labels if x not in first.labels and x != "none")
+            ins = replace(first, labels=labels, heard=ins.heard)
         if not isinstance(ins.command, ActionOverride):
             return ins
         then = []

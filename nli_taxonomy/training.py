@@ -469,8 +469,11 @@ def _fit_head(member, seed, args, config, data, class_weights, encoder_module, l
 
         tokenizer = load_tokenizer(data.encoder_dir, args.max_length)
         params.append({"params": encoder_module.parameters(), "lr": args.encoder_lr})
-    opt = torch.optim.AdamW(params, weight_decay=args.weight_decay)
+    # foreach: one fused update over all parameter tensors (the same AdamW; ~20% of a frozen-mode epoch on CPU)
+    opt = torch.optim.AdamW(params, weight_decay=args.weight_decay, foreach=True)
     train, validation = data.train, data.validation
+    y_tr, m_tr = torch.from_numpy(data.y_tr), torch.from_numpy(data.m_tr)
+    y_va, m_va = torch.from_numpy(data.y_va), torch.from_numpy(data.m_va)
 
     def batch_inputs(idx: torch.Tensor, split: str, grad: bool) -> torch.Tensor:
         if encoder_module is None:
@@ -489,7 +492,7 @@ def _fit_head(member, seed, args, config, data, class_weights, encoder_module, l
             for s in range(0, len(validation), 128):
                 idx = torch.arange(s, min(s + 128, len(validation)))
                 logits, multi = head(batch_inputs(idx, "validation", False))
-                yb, mb = torch.from_numpy(data.y_va[idx.numpy()]), torch.from_numpy(data.m_va[idx.numpy()])
+                yb, mb = y_va[idx], m_va[idx]
                 loss = ce(logits, yb) + args.multilabel_weight * bce(multi, mb)
                 losses += float(loss) * len(idx)
                 correct += int((logits.argmax(1) == yb).sum())
@@ -514,16 +517,17 @@ def _fit_head(member, seed, args, config, data, class_weights, encoder_module, l
         if encoder_module is not None:
             encoder_module.train()
         perm = torch.randperm(len(train), generator=gen)
-        total = 0.0
+        total = torch.zeros((), dtype=torch.float64)
         for s in range(0, len(train), args.batch_size):
             idx = perm[s : s + args.batch_size]
             logits, multi = head(batch_inputs(idx, "train", True))
-            yb, mb = torch.from_numpy(data.y_tr[idx.numpy()]), torch.from_numpy(data.m_tr[idx.numpy()])
+            yb, mb = y_tr[idx], m_tr[idx]
             loss = ce(logits, yb) + args.multilabel_weight * bce(multi, mb)
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += loss.item() * len(idx)
+            total += loss.detach() * len(idx)
+        total = float(total)
         val_loss, val_acc = evaluate()
         improved = (val_acc, -val_loss) > (best[0], -best[1])
         if improved:
