@@ -1,10 +1,15 @@
 """The agent every learner here trains: a Gaussian actor and a critic over ``[steer, throttle, brake]``.
 
+The actor's distribution is ``AgentConfig.action_dist``: ``gaussian`` (the default; the env clips its samples, so
+the mean, the deterministic action, can lie outside the box and never brakes while clipped samples do) or
+``tanh_gaussian`` (the Gaussian squashed by tanh onto each action's range: every sample and the deterministic
+action ``center + half * tanh(mean)`` lie inside the box, so the test driver is the one that trained).
+
 Saved and loaded as a plain directory, like Hugging Face models::
 
     agent.save_pretrained("runs/x/agent")        # config.json + model.safetensors
     agent = Agent.from_pretrained("runs/x/agent")
-    act = agent.policy()                           # obs -> action (the Gaussian mean)
+    act = agent.policy()                           # obs -> action (the env action of the Gaussian's mean)
 """
 
 from __future__ import annotations
@@ -17,11 +22,17 @@ from typing import Callable
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from nli_taxonomy.atomic import atomic_write_json, atomic_write_bytes
 from nli_taxonomy.config_base import ConfigBase
 
 LOG_SQRT_2PI = 0.5 * float(np.log(2 * np.pi))
+LOG_2 = float(np.log(2.0))
+ACTION_DISTS = ("gaussian", "tanh_gaussian")
+SQUASH_EPS = 1e-3
+"""tanh_gaussian: an action on the box edge (the coach's brake = 1, throttle = 0) is scored as the point this
+fraction of the half-range inside it (brake 0.9995 of [0, 1]): atanh(1) is infinite"""
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 
@@ -38,10 +49,32 @@ class AgentConfig(ConfigBase):
     """initial log standard deviation of the Gaussian policy"""
     encoder: str = "mlp"
     """mlp (kinematic observation) or cnn (front-view image + speed: the paper's residual CNN, one per head)"""
+    action_dist: str = "gaussian"
+    """gaussian (samples clipped by the env; an agent folder without this key is one) or tanh_gaussian (squashed
+    onto the box [action_low, action_high]: the deterministic action is inside it)"""
+    action_low: tuple[float, ...] | None = None
+    """tanh_gaussian: the box's lower bounds (default: the taxonomy's [steer, throttle, brake] box for 3
+    actions, -1 otherwise); unused by gaussian"""
+    action_high: tuple[float, ...] | None = None
+    """tanh_gaussian: the box's upper bounds (default: 1)"""
 
     def validate(self) -> None:
         if self.encoder not in ("mlp", "cnn"):
             raise ValueError(f"AgentConfig.encoder: expected mlp or cnn, got {self.encoder!r}")
+        if self.action_dist not in ACTION_DISTS:
+            raise ValueError(f"AgentConfig.action_dist: expected one of {ACTION_DISTS}, got {self.action_dist!r}")
+        if self.action_dist == "tanh_gaussian":
+            from nli_taxonomy.instruction import ACTION_HIGH, ACTION_LOW
+
+            box = self.act_dim == len(ACTION_LOW)
+            low = self.action_low if self.action_low is not None else (ACTION_LOW.tolist() if box else [-1.0] * self.act_dim)
+            high = self.action_high if self.action_high is not None else (ACTION_HIGH.tolist() if box else [1.0] * self.act_dim)
+            low, high = tuple(float(v) for v in low), tuple(float(v) for v in high)
+            if len(low) != self.act_dim or len(high) != self.act_dim or not all(lo < hi for lo, hi in zip(low, high)):
+                raise ValueError(f"AgentConfig: action_low / action_high must be {self.act_dim} bounds with low < high, "
+                                 f"got {low} / {high}")
+            object.__setattr__(self, "action_low", low)
+            object.__setattr__(self, "action_high", high)
         if self.obs_dim < 1 or self.act_dim < 1 or self.hidden_size < 1:
             raise ValueError(f"AgentConfig: obs_dim, act_dim and hidden_size must be >= 1, got {self}")
 
@@ -55,7 +88,8 @@ def _layer(i: int, o: int, std: float = float(np.sqrt(2)), bias: float = 0.0) ->
 
 
 class Agent(nn.Module):
-    """Gaussian actor (tanh MLP, state-independent std) and critic; actions are [steer, throttle, brake]."""
+    """Gaussian actor (tanh MLP, state-independent std; optionally tanh-squashed onto the box) and critic;
+    actions are [steer, throttle, brake]."""
 
     def __init__(self, config: AgentConfig) -> None:
         super().__init__()
@@ -74,41 +108,139 @@ class Agent(nn.Module):
         self.actor_mean = nn.Sequential(
             *encoders(), _layer(enc_dim, h), nn.Tanh(), _layer(h, h), nn.Tanh(), _layer(h, config.act_dim, 0.01)
         )
-        # start near "drive gently forward": throttle 0.5, no brake
+        # start near "drive gently forward": throttle 0.5, no brake (tanh_gaussian: raw [0, 0, -1] is throttle 0.5,
+        # brake 0.12, where tanh is not yet flat, so braking can still be learned; raw brake 0 would be brake 0.5)
+        start = [0.0, 0.0, -1.0] if config.action_dist == "tanh_gaussian" else [0.0, 0.5, 0.0]
         with torch.no_grad():
-            self.actor_mean[-1].bias.copy_(torch.tensor([0.0, 0.5, 0.0][: config.act_dim]))
+            self.actor_mean[-1].bias.copy_(torch.tensor(start[: config.act_dim]))
         self.actor_logstd = nn.Parameter(torch.full((1, config.act_dim), float(config.init_logstd)))
+        # not parameters nor buffers: a gaussian agent's state_dict (and its saved weights) is what it always was
+        self._squash = config.action_dist == "tanh_gaussian"
+        if self._squash:
+            low, high = (torch.tensor(b, dtype=torch.float32).unsqueeze(0) for b in (config.action_low, config.action_high))
+            self._center, self._half = (high + low) / 2, (high - low) / 2
+            self._log_half = torch.log(self._half)
+
+        def linears(seq: nn.Sequential):  # (weight, bias) per layer of a plain MLP head: the rollout's fast path
+            mods = list(seq)
+            if len(mods) != 5 or not all(isinstance(m, nn.Linear) for m in mods[::2]):
+                return None
+            return tuple((m.weight, m.bias) for m in mods[::2])
+
+        self._actor_layers, self._critic_layers = linears(self.actor_mean), linears(self.critic)
+        self._std_cache = None
+
+    # ---- the action distribution -----------------------------------------------------------------
+    # Every learner stores and scores the distribution's *raw* sample u (the Gaussian's draw): for
+    # ``gaussian`` the env gets u itself and clips it; for ``tanh_gaussian`` it gets
+    # ``env_action(u) = center + half * tanh(u)``, inside the box. ``raw_action`` maps an action of the
+    # box (the coach's a_h) back to u. Log-probabilities are densities of the action the env got.
+    def _mlp(self, layers: tuple, seq: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+        """``seq(x)`` without nn.Module's call overhead: the same kernels on the same tensors, so the same bits."""
+        if layers is None:  # a CNN encoder: the modules themselves
+            return seq(x)
+        (w1, b1), (w2, b2), (w3, b3) = layers
+        return F.linear(torch.tanh(F.linear(torch.tanh(F.linear(x, w1, b1)), w2, b2)), w3, b3)
+
+    def _std_terms(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(std, 2 std^2) of the actor's current log-std, cached until the parameter changes (its version)."""
+        version = self.actor_logstd._version
+        if self._std_cache is None or self._std_cache[0] != version:
+            with torch.no_grad():
+                std = torch.exp(self.actor_logstd)
+                self._std_cache = (version, std, 2 * std**2)
+        return self._std_cache[1], self._std_cache[2]
+
+    def _squash_correction(self, u: torch.Tensor) -> torch.Tensor:
+        """Per component log |d env_action / du| = log(half) + log(1 - tanh(u)^2), in the stable form
+        ``2 (log 2 - u - softplus(-2u))`` (no cancellation for large |u|)."""
+        return self._log_half + 2.0 * (LOG_2 - u - F.softplus(-2.0 * u))
+
+    def _log_prob_components_of(self, mean: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The tanh_gaussian's per-component log density of ``env_action(u)`` (one formula for rollout and update)."""
+        logstd = self.actor_logstd
+        normal = -((u - mean) ** 2) / (2 * torch.exp(2 * logstd)) - logstd - LOG_SQRT_2PI
+        return normal - self._squash_correction(u)
+
+    def env_action(self, u: torch.Tensor) -> torch.Tensor:
+        """What the env gets for the raw sample ``u``: u itself (gaussian: the env clips it) or the box point."""
+        if not self._squash:
+            return u
+        return self._center + self._half * torch.tanh(u)
+
+    def raw_action(self, action: torch.Tensor, raw: torch.Tensor | None = None,
+                   executed: torch.Tensor | None = None) -> torch.Tensor:
+        """The raw sample that gives ``action`` (the coach's a_h): the inverse of :meth:`env_action`.
+
+        tanh_gaussian: an action on the box edge (brake = 1, throttle = 0) has no finite pre-image, so it is
+        clamped to ``(-1 + SQUASH_EPS, 1 - SQUASH_EPS)`` of the range before atanh. With the agent's own raw
+        sample ``raw`` and the action it ``executed``, the components of ``action`` the coach left alone
+        (equal to ``executed``) keep ``raw`` exactly. gaussian: ``action`` itself.
+        """
+        if not self._squash:
+            return action
+        y = torch.clamp((action - self._center) / self._half, -1.0 + SQUASH_EPS, 1.0 - SQUASH_EPS)
+        u = torch.atanh(y)
+        if raw is not None and executed is not None:
+            u = torch.where(action == executed, raw, u)
+        return u
 
     # ---- what the learners call ------------------------------------------------------------
     def get_value(self, x: torch.Tensor) -> torch.Tensor:
         return self.critic(x)
 
     def dist(self, x: torch.Tensor) -> torch.distributions.Normal:
+        """The Gaussian over the raw sample u (for tanh_gaussian: before the squashing)."""
         mean = self.actor_mean(x)
-        return torch.distributions.Normal(mean, torch.exp(self.actor_logstd.expand_as(mean)))
+        return torch.distributions.Normal(mean, torch.exp(self.actor_logstd.expand_as(mean)), validate_args=False)
 
     def act(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Rollout fast path: (sampled action, its log-prob, value) without building a distribution."""
-        mean = self.actor_mean(x)
-        std = torch.exp(self.actor_logstd)
-        a = mean + std * torch.randn_like(mean)
-        logp = (-((a - mean) ** 2) / (2 * std**2) - self.actor_logstd - LOG_SQRT_2PI).sum(1)
-        return a, logp, self.critic(x)
+        """Rollout fast path: (raw sample u, its log-prob, value), no gradients, no distribution object.
+
+        The env gets :meth:`env_action` of u. Bit for bit what the plain module calls give.
+        """
+        with torch.inference_mode():
+            mean = self._mlp(self._actor_layers, self.actor_mean, x)
+            std, two_var = self._std_terms()
+            a = mean + std * torch.randn_like(mean)
+            if self._squash:
+                logp = self._log_prob_components_of(mean, a).sum(1)
+            else:
+                logp = (-((a - mean) ** 2) / two_var - self.actor_logstd - LOG_SQRT_2PI).sum(1)
+            return a, logp, self._mlp(self._critic_layers, self.critic, x)
+
+    def log_prob_components(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """(n, act_dim) log densities per component of the action ``env_action(u)`` (they sum to the log-prob)."""
+        if self._squash:
+            return self._log_prob_components_of(self.actor_mean(x), u)
+        return self.dist(x).log_prob(u)
 
     def log_prob(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """log pi(action | x) for a raw sample ``action`` (u; :meth:`raw_action` maps a box action to it)."""
+        if self._squash:
+            return self.log_prob_components(x, action).sum(1)
         mean = self.actor_mean(x)
         std = torch.exp(self.actor_logstd)
         return (-((action - mean) ** 2) / (2 * std**2) - self.actor_logstd - LOG_SQRT_2PI).sum(1)
 
     def get_action_and_value(self, x: torch.Tensor, action: torch.Tensor | None = None):
-        """cleanrl's (action, log-prob, entropy, value) for the update."""
+        """cleanrl's (raw action, log-prob, entropy, value) for the update.
+
+        The entropy is the Gaussian's over u (for tanh_gaussian the squashed density has no closed form).
+        """
         d = self.dist(x)
         if action is None:
             action = d.sample()
-        return action, d.log_prob(action).sum(1), d.entropy().sum(1), self.critic(x)
+        if self._squash:
+            logp = self._log_prob_components_of(d.loc, action).sum(1)
+        else:
+            logp = d.log_prob(action).sum(1)
+        return action, logp, d.entropy().sum(1), self.critic(x)
 
     def policy(self, deterministic: bool = True, seed: int = 0) -> Callable[[np.ndarray], np.ndarray]:
-        """obs -> action for evaluation: the Gaussian mean when deterministic, else a seeded sample."""
+        """obs -> action for evaluation: the env action of the Gaussian's mean when deterministic (gaussian: the
+        mean, which the env clips; tanh_gaussian: ``center + half * tanh(mean)``, inside the box), else of a
+        seeded sample."""
         gen = torch.Generator().manual_seed(seed)
 
         def act(obs: np.ndarray) -> np.ndarray:
@@ -116,9 +248,9 @@ class Agent(nn.Module):
                 x = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
                 mean = self.actor_mean(x)
                 if deterministic:
-                    return mean[0].numpy()
+                    return self.env_action(mean)[0].numpy()
                 std = torch.exp(self.actor_logstd)
-                return (mean + std * torch.randn(mean.shape, generator=gen))[0].numpy()
+                return self.env_action(mean + std * torch.randn(mean.shape, generator=gen))[0].numpy()
 
         return act
 

@@ -27,7 +27,7 @@ import torch.nn as nn
 import torch.optim as optim
 
 from nli_taxonomy.config_base import ConfigBase
-from rl_eval.algos.agent import Agent, AgentConfig
+from rl_eval.algos.agent import ACTION_DISTS, Agent, AgentConfig
 from rl_eval.algos.callbacks import Callback
 from rl_eval.coach_step import CoachStep, VoiceRewardEvent, reward_features
 
@@ -74,6 +74,11 @@ class PPOConfig(ConfigBase):
     """mlp (kinematic observation) or cnn (front-view image + speed: the paper's 5-layer residual CNN)"""
     init_logstd: float = -0.5
     """initial log standard deviation of the Gaussian policy"""
+    action_dist: str = "gaussian"
+    """the policy's distribution over [steer, throttle, brake] (:class:`rl_eval.algos.agent.AgentConfig`):
+    ``gaussian`` (issue 23's default and every earlier result: the env clips the samples, the deterministic action
+    is the unclipped mean) or ``tanh_gaussian`` (squashed onto the env's action box: the deterministic action
+    tanh(mean) drives like the samples that trained)"""
     old_prob_floor: float = 0.05
     """the paper's floor on pi_old(a_h|s) for voice-overridden steps"""
     override_bc_coef: float = 0.0
@@ -115,6 +120,8 @@ class PPOConfig(ConfigBase):
             )
         if self.encoder not in ("mlp", "cnn"):
             raise ValueError(f"PPOConfig.encoder: expected mlp or cnn, got {self.encoder!r}")
+        if self.action_dist not in ACTION_DISTS:
+            raise ValueError(f"PPOConfig.action_dist: expected one of {ACTION_DISTS}, got {self.action_dist!r}")
         if not 0 < self.old_prob_floor < 1:
             raise ValueError(f"PPOConfig.old_prob_floor must be in (0, 1), got {self.old_prob_floor}")
         if self.override_bc_coef < 0:
@@ -294,18 +301,21 @@ def update(agent: Agent, optimizer: optim.Optimizer, rollout: Rollout, advantage
     b_val = torch.as_tensor(rollout.values)
     b_over = torch.as_tensor(rollout.overridden)
     b_cmd = torch.as_tensor(rollout.commanded)
-    clipfracs = []
+    over = rollout.overridden > 0
+    bc = train_policy and cfg.override_bc_coef > 0 and bool(over.any())  # not in the paper: imitate the coach's a_h
+    clipfracs = []  # 0-d tensors, read once at the end: no .item() per minibatch
     approx_kl = torch.tensor(0.0)
     for _ in range(cfg.update_epochs):
         inds = rng.permutation(n)
         for s0 in range(0, n, cfg.minibatch_size):
-            mb = torch.as_tensor(inds[s0 : s0 + cfg.minibatch_size])
+            mb_inds = inds[s0 : s0 + cfg.minibatch_size]
+            mb = torch.as_tensor(mb_inds)
             _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_act[mb])
             logratio = newlogprob - b_logp[mb]
             ratio = ppo_ratio(newlogprob, b_logp[mb], b_over[mb], cfg.old_prob_floor)
             with torch.no_grad():
                 approx_kl = ((torch.exp(logratio) - 1) - logratio).mean()
-                clipfracs.append(((ratio - 1.0).abs() > cfg.clip_coef).float().mean().item())
+                clipfracs.append(((ratio - 1.0).abs() > cfg.clip_coef).float().mean())
             mb_adv = b_adv[mb]
             if cfg.norm_adv:
                 mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
@@ -323,8 +333,7 @@ def update(agent: Agent, optimizer: optim.Optimizer, rollout: Rollout, advantage
             loss = pg_loss - cfg.ent_coef * entropy_loss + v_loss * cfg.vf_coef
             if not train_policy:
                 loss = v_loss * cfg.vf_coef
-            n_over = b_over[mb].sum()
-            if train_policy and cfg.override_bc_coef > 0 and n_over > 0:  # not in the paper: imitate the coach's a_h
+            if bc and over[mb_inds].any():
                 loss = loss - cfg.override_bc_coef * bc_log_likelihood(agent, b_obs[mb], b_act[mb], newlogprob,
                                                                        b_over[mb], b_cmd[mb], mb_adv, cfg)
             optimizer.zero_grad()
@@ -335,7 +344,7 @@ def update(agent: Agent, optimizer: optim.Optimizer, rollout: Rollout, advantage
             break
     return UpdateStats(value_loss=float(v_loss.item()), policy_loss=float(pg_loss.item()),
                        entropy=float(entropy_loss.item()), approx_kl=float(approx_kl.item()),
-                       clipfrac=float(np.mean(clipfracs)))
+                       clipfrac=float(np.mean(torch.stack(clipfracs).tolist())))
 
 
 def bc_log_likelihood(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, logprob: torch.Tensor,
@@ -347,7 +356,7 @@ def bc_log_likelihood(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, lo
     """
     lp = logprob
     if cfg.bc_components == "commanded":
-        lp = (agent.dist(obs).log_prob(actions) * commanded).sum(1)
+        lp = (agent.log_prob_components(obs, actions) * commanded).sum(1)
     w = overridden
     if cfg.bc_weighting == "advantage":
         w = w * torch.clamp(torch.exp(adv.detach() / cfg.bc_temperature), max=20.0)
@@ -395,11 +404,18 @@ def train(
 
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
+    box = {}
+    if cfg.action_dist == "tanh_gaussian":  # squashed onto the env's own action box
+        box = {"action_low": tuple(env.action_space.low.reshape(-1).tolist()),
+               "action_high": tuple(env.action_space.high.reshape(-1).tolist())}
     agent = Agent(AgentConfig(obs_dim=obs_dim, act_dim=act_dim, hidden_size=cfg.hidden_size,
-                              init_logstd=cfg.init_logstd, encoder=cfg.encoder))
-    optimizer = optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
+                              init_logstd=cfg.init_logstd, encoder=cfg.encoder, action_dist=cfg.action_dist, **box))
+    # foreach: one multi-tensor kernel per step instead of a Python loop over the parameters; on the CPU it is the
+    # same arithmetic in the same order as the default single-tensor loop (the same weights, bit for bit)
+    optimizer = optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5, foreach=True)
     N = cfg.num_steps
     ro = Rollout.empty(N, obs_dim, act_dim)
+    obs_t = torch.from_numpy(ro.obs)  # the rollout's observations as a tensor: step t's input is a view, no copy
 
     global_step = 0
     start = time.time()
@@ -420,16 +436,18 @@ def train(
             global_step += 1
             ro.obs[step] = next_obs
             ro.dones[step] = next_done
-            with torch.no_grad():
-                x = _tensor(next_obs)
-                action, logprob, value = agent.act(x)
-            a = action[0].numpy()
-            next_obs, reward, terminated, truncated, info = env.step(a)
+            x = obs_t[step : step + 1]
+            raw, logprob, value = agent.act(x)  # the distribution's raw sample; the env gets env_action(raw)
+            executed = agent.env_action(raw)
+            a_env = executed.numpy()[0]
+            next_obs, reward, terminated, truncated, info = env.step(a_env)
             coach = CoachStep.of(info)
             if coach.overridden:  # Algorithm 1 lines 8-10: a voice action replaced the sampled one -> learn from a_h
-                a = np.asarray(coach.human_action, dtype=np.float32)
+                a_h = torch.as_tensor(np.asarray(coach.human_action, dtype=np.float32)).unsqueeze(0)
+                raw = agent.raw_action(a_h, raw, executed)  # gaussian: a_h itself; tanh_gaussian: its pre-image
                 with torch.no_grad():
-                    logprob = agent.log_prob(x, torch.as_tensor(a).unsqueeze(0))
+                    logprob = agent.log_prob(x, raw)
+            a = a_env if raw is executed else raw.numpy()[0]
             ro.takeover[step] = 0.0
             if coach.overridden and step > 0 and not ro.overridden[step - 1] and not ro.dones[step] and (
                     not cfg.takeover_subtypes or coach.override_subtype in cfg.takeover_subtypes):
