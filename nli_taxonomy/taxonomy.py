@@ -18,7 +18,7 @@ DEFAULT_TAXONOMY_PATH = Path(__file__).with_name("taxonomy.toml")
 
 _TOP_KEYS = {"name", "version", "defaults", "types", "environments", "safety", "keys"}
 _TYPE_KEYS = {"id", "name", "description", "subtypes"}
-_SUBTYPE_KEYS = {"id", "name", "description", "examples", "spoken", "implementation"}
+_SUBTYPE_KEYS = {"id", "name", "description", "examples", "spoken", "implementation", "definition", "definition_examples"}
 _IMPL_KEYS = {"steer", "throttle_delta", "brake", "duration_s", "reward"}
 _ACTION_KEYS = {"steer", "throttle_delta", "brake"}
 _SAFETY_KEYS = {"min_confidence", "opposes", "max_opposing", "fallback", "heard_near_nats", "heard_at_least",
@@ -109,6 +109,11 @@ class Subtype:
     scores each against the audio (:mod:`corpus.speech.commands`), so a command the free decoding
     missed is still heard."""
     implementation: Implementation = field(default_factory=Implementation)
+    definition: str = ""
+    """The labelling rule for this subtype, where its boundary needs one (great vs good: corpus/DATA_CARD.md
+    rule 7); empty when ``description`` says it all."""
+    definition_examples: tuple[str, ...] = ()
+    """Utterances that show the ``definition`` (not Table 1's: those are ``examples``)."""
 
     @property
     def actionable(self) -> bool:
@@ -304,6 +309,7 @@ def parse_taxonomy(data: Mapping[str, Any], source: str = "<taxonomy>") -> Taxon
                     examples=tuple(rs.get("examples", ())),
                     spoken=_spoken(rs.get("spoken", []), swhere),
                     implementation=Implementation(**{k: float(v) for k, v in impl.items()}),
+                    **_definition(rs, swhere),
                 )
             )
         if not subs:
@@ -346,6 +352,22 @@ def _parse_keys(raw: Any, n_subtypes: int, source: str) -> KeySettings:
     if len(labels) < n_subtypes:
         raise TaxonomyError(f"{where}: {n_subtypes} subtypes but only {len(labels)} label keys")
     return KeySettings(labels, dict(commands))
+
+
+def _definition(rs: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """A subtype's ``definition`` (a non-empty string) and ``definition_examples`` (distinct non-empty
+    utterances, only with a definition)."""
+    text = rs.get("definition", "")
+    examples = rs.get("definition_examples", [])
+    if not isinstance(text, str) or ("definition" in rs and not text.strip()):
+        raise TaxonomyError(f"{where}.definition: expected a non-empty string, got {text!r}")
+    if not isinstance(examples, list) or any(not isinstance(e, str) or not e.strip() for e in examples):
+        raise TaxonomyError(f"{where}.definition_examples: expected a list of non-empty strings, got {examples!r}")
+    if examples and not text:
+        raise TaxonomyError(f"{where}.definition_examples: given without a 'definition'")
+    if len(set(examples)) != len(examples):
+        raise TaxonomyError(f"{where}.definition_examples: an example is listed twice")
+    return {"definition": " ".join(text.split()), "definition_examples": tuple(e.strip() for e in examples)}
 
 
 def _spoken(raw: Any, where: str) -> tuple[str, ...]:

@@ -52,6 +52,16 @@ def test_primary_label_is_the_actionable_one():
         tax.primary_label(["stopp"])
 
 
+def test_praise_levels_are_defined_next_to_their_subtypes():
+    """Rule 7 of corpus/DATA_CARD.md lives in the file: great is enthusiastic, good plain approval."""
+    tax = load_taxonomy()
+    great, good = tax.subtype("great"), tax.subtype("good")
+    assert "enthusiastic" in great.definition.lower() and "plain approval" in good.definition.lower()
+    assert 4 <= len(great.definition_examples) <= 6 and 4 <= len(good.definition_examples) <= 6
+    assert not set(great.definition_examples) & set(good.definition_examples)
+    assert tax.subtype("stop").definition == "" and tax.subtype("stop").definition_examples == ()
+
+
 def test_environment_profile_overrides_only_named_fields():
     tax = load_taxonomy(profile="racetrack")
     assert tax.subtype("turn_left").implementation.steer == -0.3
@@ -71,6 +81,11 @@ def test_environment_profile_overrides_only_named_fields():
         (lambda d: d["types"][0]["subtypes"][0].update(id="turn_left"), "duplicate subtype id"),
         (lambda d: d["types"][0]["subtypes"][0]["implementation"].update(sterr=0), r"unknown implementation key\(s\) \['sterr'\]"),
         (lambda d: d["environments"]["racetrack"].update(turn_up={"steer": 0}), "unknown subtype"),
+        (lambda d: d["types"][1]["subtypes"][0].update(definition=""), r"subtype 'great'.definition: expected a non-empty string"),
+        (lambda d: d["types"][1]["subtypes"][0].update(definition_examples="Wow!"), r"great'.definition_examples: expected a list"),
+        (lambda d: d["types"][1]["subtypes"][0].update(definition_examples=["Wow!", "Wow!"]), "listed twice"),
+        (lambda d: d["types"][1]["subtypes"][2].update(definition_examples=["Oops."]), "given without a 'definition'"),
+        (lambda d: d["types"][1]["subtypes"][0].update(definitions="typo"), r"unknown key\(s\) \['definitions'\]"),
     ],
 )
 def test_invalid_files_name_the_key_and_problem(raw, mutate, message):
