@@ -476,6 +476,25 @@ def test_a_compound_too_split_to_act_on_takes_its_first_clause(scripted):
     assert strict.interpret(text).is_noop
 
 
+def test_a_compound_that_reads_as_its_last_step_keeps_every_step(scripted):
+    """Issue 24: "turn left at the lights and then stop behind the van" read as stop alone, its first step lost."""
+    interp, script = scripted
+    text = "turn left at the lights and then stop behind the van"
+    script[text] = {"stop": 0.9}  # the whole leans to its last step
+    script["turn left at the lights"] = {"turn_left": 0.95}
+    script["stop behind the van"] = {"stop": 0.95}
+    ins = interp.interpret(text)
+    assert ins.subtype == "turn_left" and ins.command == command_for(TAX, "turn_left")
+    assert ins.then == (command_for(TAX, "stop"),)
+    assert "stop" in ins.labels  # the whole's reading is kept beside the first step
+    # a first clause that is no action ("good, then turn left") leaves the whole in charge
+    script["good, then turn left"] = {"turn_left": 0.9}
+    script["good"] = {"good": 0.95}
+    script["turn left"] = {"turn_left": 0.95}
+    ins = interp.interpret("good, then turn left")
+    assert ins.command == command_for(TAX, "turn_left") and ins.then == ()
+
+
 def test_later_clauses_obey_the_safety_rules(scripted):
     interp, script = scripted
     script["slow down, then speed up"] = {"slow_down": 0.9}
