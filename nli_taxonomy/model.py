@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
+from nli_taxonomy.threads import one_blas_thread
 from nli_taxonomy.encoder import BUNDLED_MINILM, DEFAULT_MAX_LENGTH, EncoderError, resolve_encoder
 from nli_taxonomy.taxonomy import Taxonomy
 from nli_taxonomy.atomic import atomic_path, atomic_write_json
@@ -217,6 +218,11 @@ def head_forward_numpy(
     Members run one after another as 2-D products: BLAS takes those directly (a batched 3-D
     matmul over transposed views was ~4x slower at batch 1).
     """
+    with one_blas_thread():  # small products: one BLAS thread is ~100x faster under load, and thread-count free
+        return _head_forward(w, x, normalize, blocks)
+
+
+def _head_forward(w: dict[str, np.ndarray], x: np.ndarray, normalize: bool, blocks: int) -> tuple[np.ndarray, np.ndarray]:
     x = x.astype(np.float32, copy=False)
     if normalize:
         xb = x.reshape(x.shape[0], blocks, -1)

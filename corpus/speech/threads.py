@@ -1,38 +1,6 @@
-"""The same float bits on every machine: numpy's BLAS pinned to one thread where speech features are made.
+"""numpy's BLAS on one thread where speech features are made: :func:`nli_taxonomy.threads.one_blas_thread`
+(it lives a floor down, where the classifier head uses it too)."""
 
-Whisper's log-mel features multiply by the mel filterbank through numpy's BLAS (OpenBLAS here), and a
-BLAS matrix product sums in another order on 2 threads than on 1: the features differ in the last bit
-(6e-8), and a beam decision or a score's third decimal can follow (issue 21: ``nli transcribe --ray``
-gave other rows than a local run, because Ray workers run with ``OMP_NUM_THREADS=1``). CTranslate2
-and ONNX Runtime are given their threads explicitly and give the same bits at 1 and 2 (measured), so
-pinning BLAS inside the code makes the rows independent of every thread variable, on every path.
+from nli_taxonomy.threads import one_blas_thread
 
->>> with one_blas_thread():       # doctest: +SKIP
-...     feats = extractor(audio)
-"""
-
-from __future__ import annotations
-
-import threading
-from contextlib import contextmanager
-from typing import Iterator
-
-_LOCK = threading.Lock()
-_CONTROLLER = None
-
-
-def _controller():
-    global _CONTROLLER
-    with _LOCK:
-        if _CONTROLLER is None:
-            from threadpoolctl import ThreadpoolController
-
-            _CONTROLLER = ThreadpoolController()
-        return _CONTROLLER
-
-
-@contextmanager
-def one_blas_thread() -> Iterator[None]:
-    """numpy's BLAS on one thread inside the block (about 10 us to enter, once the libraries are known)."""
-    with _controller().limit(limits=1, user_api="blas"):
-        yield
+__all__ = ["one_blas_thread"]
