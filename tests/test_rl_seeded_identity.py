@@ -25,28 +25,37 @@ from rl_eval.commands import InstructionQueue
 from rl_eval.config import ExperimentConfig
 from rl_eval.experiment import RunSpec, run_one
 
+TRAFFIC_COACH = {"channel": "oracle", "traffic": "anticipate", "pass_lane_change": True}
 CASES = {
     # the paper's method on the text channel: the shipped classifier reads every word
-    "text": (RunSpec("dyna_ppo_nli_text", "full_lap", 7), {}),
+    "text": (RunSpec("dyna_ppo_nli_text", "full_lap", 7), {}, {}),
     # traffic: the instructor coach (time to collision, near misses) that passes slower cars
-    "traffic": (RunSpec("dyna_ppo_nli_oracle", "avoidance", 3),
-                {"channel": "oracle", "traffic": "anticipate", "pass_lane_change": True}),
+    "traffic": (RunSpec("dyna_ppo_nli_oracle", "avoidance", 3), TRAFFIC_COACH, {}),
+    # the same two with the Gaussian policy of every result before issue 23 (the presets that reproduce them pin it)
+    "text_gaussian": (RunSpec("dyna_ppo_nli_text", "full_lap", 7), {}, {"action_dist": "gaussian"}),
+    "traffic_gaussian": (RunSpec("dyna_ppo_nli_oracle", "avoidance", 3), TRAFFIC_COACH, {"action_dist": "gaussian"}),
 }
 RECORDED = {
     "text": {"weights": "00ef7c17885e8116db6ff762ea42ba7ce9e1bbb1010bb57a7ae952d10426518f",
              "instructions": "4bd17d3fddad3e9d8f76bb8445048e99e4fe8ea5dc538577930c6d7667a97a67"},
     "traffic": {"weights": "f35052e4fb69f12087454b3a729853dc0006dd294c3a4995d3a40a9b55cc76e5",
                 "instructions": "be507a66b7f81c3adcd6ff9f71332640d31d29fad003f37b588f70903cbb6d03"},
+    "text_gaussian": {"weights": "00ef7c17885e8116db6ff762ea42ba7ce9e1bbb1010bb57a7ae952d10426518f",
+                      "instructions": "4bd17d3fddad3e9d8f76bb8445048e99e4fe8ea5dc538577930c6d7667a97a67"},
+    "traffic_gaussian": {"weights": "f35052e4fb69f12087454b3a729853dc0006dd294c3a4995d3a40a9b55cc76e5",
+                         "instructions": "be507a66b7f81c3adcd6ff9f71332640d31d29fad003f37b588f70903cbb6d03"},
 }
-"""sha256 of the saved agent's tensors and of the coach's instruction log, recorded before issue 22 (4)"""
+"""sha256 of the saved agent's tensors and of the coach's instruction log, recorded before issue 22 (4); the
+``*_gaussian`` cases keep those digests for ``ppo.action_dist = "gaussian"`` (issue 23's faster PPO gives the same
+bits)"""
 
 
-def _cfg(spec: RunSpec, **coach) -> ExperimentConfig:
+def _cfg(spec: RunSpec, ppo: dict | None = None, **coach) -> ExperimentConfig:
     """5 rollouts of 96 steps: coach off in epoch 0, on in 1-2, off in 3-4."""
     return ExperimentConfig(
         name="seeded-identity", methods=[spec.method], tasks=[spec.task], seeds=[spec.seed], total_timesteps=480,
         eval_episodes=1, lap_eval_episodes=1, curve_episodes=1, save_video=False,
-        ppo=PPOConfig(num_steps=96, num_minibatches=4, update_epochs=2),
+        ppo=PPOConfig(num_steps=96, num_minibatches=4, update_epochs=2, **(ppo or {})),
         coach=CoachConfig(**{"channel": "text", "start_epoch": 1, "stop_after_epochs": 2, "silence_prob": 0.0,
                              "min_gap_s": 1.0, **coach}),
     )
@@ -76,9 +85,9 @@ def seeded_run(request, tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setattr(InstructionQueue, "put", spy)
     try:
-        spec, coach = CASES[request.param]
+        spec, coach, ppo = CASES[request.param]
         root = tmp_path_factory.mktemp("seeded")
-        result = run_one(spec, _cfg(spec, **coach), root)
+        result = run_one(spec, _cfg(spec, ppo, **coach), root)
     finally:
         mp.undo()
     said = [{"subtype": it.instruction.subtype, "text": it.instruction.text, "source": it.source,
