@@ -128,14 +128,22 @@ def _finished_config(d: Path) -> dict[str, Any] | None:
         return {}
 
 
+CHANGED_DEFAULTS: dict[str, Any] = {"ppo": {"action_dist": "gaussian"}}
+"""settings added with a default other than the behaviour before them: a stored config.json without the key was
+made with this value (issue 23: every run before ``ppo.action_dist`` used the Gaussian, today's default is the
+tanh-squashed one)"""
+
+
 def with_new_defaults(old: dict[str, Any], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
     """``old`` (a stored experiment dict) with every key it lacks set to today's default.
 
     A setting added after a run was made is absent from its config.json; new settings default to the
-    behaviour before them, so the run was made with the default and stays reusable.
+    behaviour before them, so the run was made with the default and stays reusable. Where a new setting's
+    default is not that behaviour, :data:`CHANGED_DEFAULTS` gives the value the stored run was made with.
     """
     if defaults is None:
         defaults = ExperimentConfig().to_dict()
+        old = with_new_defaults(old, CHANGED_DEFAULTS)
     out = dict(old)
     for k, v in defaults.items():
         if k not in out:

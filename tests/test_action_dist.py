@@ -197,7 +197,8 @@ def test_agent_folders_record_the_distribution_and_old_ones_load_as_gaussian(tmp
 def test_configs_take_and_check_the_option():
     from rl_eval.config import ExperimentConfig
 
-    assert PPOConfig().action_dist == "gaussian" and AgentConfig(obs_dim=2).action_dist == "gaussian"
+    # the default since issue 23 (rl_eval/README.md); an agent folder without the key is still a Gaussian one
+    assert PPOConfig().action_dist == "tanh_gaussian" and AgentConfig(obs_dim=2).action_dist == "gaussian"
     with pytest.raises(ValueError, match="action_dist"):
         PPOConfig(action_dist="beta")
     with pytest.raises(ValueError, match="action_dist"):
@@ -205,3 +206,21 @@ def test_configs_take_and_check_the_option():
     cfg = ExperimentConfig.from_dict({"ppo": {"action_dist": "tanh_gaussian"}}) if hasattr(ExperimentConfig, "from_dict") \
         else ExperimentConfig(ppo=PPOConfig(action_dist="tanh_gaussian"))
     assert cfg.ppo.action_dist == "tanh_gaussian"
+
+
+def test_runs_stored_before_the_option_were_gaussian_and_old_presets_pin_it():
+    """A stored run's config.json without ppo.action_dist was made with the Gaussian: resuming compares it as such."""
+    from rl_eval.config import load_config
+    from rl_eval.experiment import with_new_defaults
+
+    stored = load_config("paper").to_dict()
+    del stored["ppo"]["action_dist"]
+    assert with_new_defaults(stored)["ppo"]["action_dist"] == "gaussian"
+    assert with_new_defaults({})["ppo"]["action_dist"] == "gaussian"
+    from rl_eval.ablation import load_ablation
+
+    for name in ("paper", "traffic", "full", "reference"):  # they reproduce earlier tables
+        assert load_config(name).ppo.action_dist == "gaussian", name
+    for name in ("traffic2", "ablation"):
+        assert {arm.config.ppo.action_dist for arm in load_ablation(name).arms} == {"gaussian"}, name
+    assert load_config("smoke").ppo.action_dist == "tanh_gaussian"

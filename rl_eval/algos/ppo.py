@@ -74,11 +74,12 @@ class PPOConfig(ConfigBase):
     """mlp (kinematic observation) or cnn (front-view image + speed: the paper's 5-layer residual CNN)"""
     init_logstd: float = -0.5
     """initial log standard deviation of the Gaussian policy"""
-    action_dist: str = "gaussian"
+    action_dist: str = "tanh_gaussian"
     """the policy's distribution over [steer, throttle, brake] (:class:`rl_eval.algos.agent.AgentConfig`):
-    ``gaussian`` (issue 23's default and every earlier result: the env clips the samples, the deterministic action
-    is the unclipped mean) or ``tanh_gaussian`` (squashed onto the env's action box: the deterministic action
-    tanh(mean) drives like the samples that trained)"""
+    ``tanh_gaussian`` (the default since issue 23: squashed onto the env's action box, so the deterministic action
+    tanh(mean) drives like the samples that trained; rl_eval/README.md, "The action distribution") or ``gaussian``
+    (every result before it, and the presets that reproduce them: the env clips the samples, the deterministic
+    action is the unclipped mean); a stored run without the key was made with ``gaussian``"""
     old_prob_floor: float = 0.05
     """the paper's floor on pi_old(a_h|s) for voice-overridden steps"""
     override_bc_coef: float = 0.0
