@@ -36,18 +36,19 @@ CASES = {
     "traffic_gaussian": (RunSpec("dyna_ppo_nli_oracle", "avoidance", 3), TRAFFIC_COACH, {"action_dist": "gaussian"}),
 }
 RECORDED = {
-    "text": {"weights": "00ef7c17885e8116db6ff762ea42ba7ce9e1bbb1010bb57a7ae952d10426518f",
-             "instructions": "4bd17d3fddad3e9d8f76bb8445048e99e4fe8ea5dc538577930c6d7667a97a67"},
-    "traffic": {"weights": "f35052e4fb69f12087454b3a729853dc0006dd294c3a4995d3a40a9b55cc76e5",
-                "instructions": "be507a66b7f81c3adcd6ff9f71332640d31d29fad003f37b588f70903cbb6d03"},
+    # the default since issue 23 (1), ppo.action_dist = "tanh_gaussian": recorded when the default changed
+    "text": {"weights": "ed190faa0267d1245f6ce29dac1db3ea6160ca5c70f73e81b87ad1ff9464aabd",
+             "instructions": "5a218678d33b4d21c069522df11a249ad5c08eead42d72c96789dd1a0153f1d6"},
+    "traffic": {"weights": "95e25fae115e17a861d674481b20ca683b361ed19b2771cdc3ecb12f72e529de",
+                "instructions": "f5ad8ea365857023dbe894dfa4459b6d8c6fb653b29981ce6d0d45119222a20b"},
     "text_gaussian": {"weights": "00ef7c17885e8116db6ff762ea42ba7ce9e1bbb1010bb57a7ae952d10426518f",
                       "instructions": "4bd17d3fddad3e9d8f76bb8445048e99e4fe8ea5dc538577930c6d7667a97a67"},
     "traffic_gaussian": {"weights": "f35052e4fb69f12087454b3a729853dc0006dd294c3a4995d3a40a9b55cc76e5",
                          "instructions": "be507a66b7f81c3adcd6ff9f71332640d31d29fad003f37b588f70903cbb6d03"},
 }
-"""sha256 of the saved agent's tensors and of the coach's instruction log, recorded before issue 22 (4); the
-``*_gaussian`` cases keep those digests for ``ppo.action_dist = "gaussian"`` (issue 23's faster PPO gives the same
-bits)"""
+"""sha256 of the saved agent's tensors and of the coach's instruction log. The ``*_gaussian`` cases keep the digests
+recorded before issue 22 (4), for ``ppo.action_dist = "gaussian"`` (issue 23's faster PPO gives the same bits); the
+default cases were re-recorded when the default became ``tanh_gaussian`` (issue 23 (1))"""
 
 
 def _cfg(spec: RunSpec, ppo: dict | None = None, **coach) -> ExperimentConfig:
