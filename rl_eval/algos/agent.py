@@ -143,12 +143,14 @@ class Agent(nn.Module):
         return F.linear(torch.tanh(F.linear(torch.tanh(F.linear(x, w1, b1)), w2, b2)), w3, b3)
 
     def _std_terms(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(std, 2 std^2) of the actor's current log-std, cached until the parameter changes (its version)."""
+        """(std, 2 var) of the actor's current log-std, cached until the parameter changes (its version); 2 var is
+        computed as the distribution's own log-density computes it (gaussian: 2 std^2; tanh_gaussian: 2 exp(2 logstd))."""
         version = self.actor_logstd._version
         if self._std_cache is None or self._std_cache[0] != version:
             with torch.no_grad():
                 std = torch.exp(self.actor_logstd)
-                self._std_cache = (version, std, 2 * std**2)
+                two_var = 2 * torch.exp(2 * self.actor_logstd) if self._squash else 2 * std**2
+                self._std_cache = (version, std, two_var)
         return self._std_cache[1], self._std_cache[2]
 
     def _squash_correction(self, u: torch.Tensor) -> torch.Tensor:
@@ -156,10 +158,13 @@ class Agent(nn.Module):
         ``2 (log 2 - u - softplus(-2u))`` (no cancellation for large |u|)."""
         return self._log_half + 2.0 * (LOG_2 - u - F.softplus(-2.0 * u))
 
-    def _log_prob_components_of(self, mean: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """The tanh_gaussian's per-component log density of ``env_action(u)`` (one formula for rollout and update)."""
+    def _log_prob_components_of(self, mean: torch.Tensor, u: torch.Tensor, two_var: torch.Tensor | None = None) -> torch.Tensor:
+        """The tanh_gaussian's per-component log density of ``env_action(u)`` (one formula for rollout and update;
+        the rollout passes its cached ``two_var``, the same bits)."""
         logstd = self.actor_logstd
-        normal = -((u - mean) ** 2) / (2 * torch.exp(2 * logstd)) - logstd - LOG_SQRT_2PI
+        if two_var is None:
+            two_var = 2 * torch.exp(2 * logstd)
+        normal = -((u - mean) ** 2) / two_var - logstd - LOG_SQRT_2PI
         return normal - self._squash_correction(u)
 
     def env_action(self, u: torch.Tensor) -> torch.Tensor:
@@ -203,8 +208,10 @@ class Agent(nn.Module):
             mean = self._mlp(self._actor_layers, self.actor_mean, x)
             std, two_var = self._std_terms()
             a = mean + std * torch.randn_like(mean)
-            if self._squash:
-                logp = self._log_prob_components_of(mean, a).sum(1)
+            if self._squash:  # _log_prob_components_of's operations in place: the same bits, fewer allocations
+                normal = (a - mean).pow_(2).neg_().div_(two_var).sub_(self.actor_logstd).sub_(LOG_SQRT_2PI)
+                corr = torch.rsub(a, LOG_2).sub_(F.softplus(a * -2.0)).mul_(2.0).add_(self._log_half)
+                logp = normal.sub_(corr).sum(1)
             else:
                 logp = (-((a - mean) ** 2) / two_var - self.actor_logstd - LOG_SQRT_2PI).sum(1)
             return a, logp, self._mlp(self._critic_layers, self.critic, x)
