@@ -14,6 +14,7 @@ import hashlib
 import json
 import time
 from collections import Counter
+from pathlib import Path
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from typing import Any
 
@@ -96,8 +97,16 @@ def run_families(args) -> dict:
     targs = TrainingArguments(ensemble=args.fold_ensemble, seed=args.seed)
     corpus_hash = _fingerprint({s: hashlib.sha256("\n".join(f"{i}\t{t}\t{l}" for i, t, l in zip(ex.ids, ex.texts, ex.label))
                                                   .encode()).hexdigest() for s, ex in splits.items()})
-    key = _fingerprint({"training": dataclasses.asdict(targs), "corpus": corpus_hash, "families": families,
-                        "folds": folds})
+    models_key = _fingerprint({"training": dataclasses.asdict(targs), "corpus": corpus_hash, "families": families,
+                               "folds": folds})
+    # the scores also depend on how the plug-in reads the model's outputs (clauses, safety rules, thresholds):
+    # a change there re-scores the saved fold models without training them again
+    import inspect
+
+    taxonomy_file = Path(tax.source)
+    reading = {"interpreter": hashlib.sha256(inspect.getsource(inspect.getmodule(Interpreter)).encode()).hexdigest(),
+               "taxonomy": hashlib.sha256(taxonomy_file.read_bytes()).hexdigest() if taxonomy_file.is_file() else ""}
+    key = _fingerprint({"models": models_key, "reading": reading})
 
     out = args.out / "families"
     out.mkdir(parents=True, exist_ok=True)
@@ -127,18 +136,32 @@ def run_families(args) -> dict:
         ex = splits[split]
         return ex.subset([i for i, f in enumerate(fam_of[split]) if keep(f)])
 
+    def fold_dir(fold: list[str]) -> Path:
+        return out / "models" / _fingerprint({"models": models_key, "fold": fold})
+
     def train_fold(fold: list[str]):
+        """The fold's model: trained (and saved under ``families/models/``), or loaded when saved already."""
         out_of = set(fold)
         tr, va = subset("train", lambda f: f not in out_of), subset("validation", lambda f: f not in out_of)
+        saved = fold_dir(fold)
+        if (saved / "stats.json").is_file():
+            from nli_taxonomy.model import InstructionClassifier
+
+            stats = json.loads((saved / "stats.json").read_text(encoding="utf-8"))
+            return fold, InstructionClassifier.from_pretrained(saved), stats, len(tr)
         t0 = time.perf_counter()
         clf, res = train_classifier(tr, va, tax, targs, embeddings=cache, on_epoch=lambda e: None, progress=False)
-        return fold, clf, res, time.perf_counter() - t0, len(tr)
+        stats = {"train_seconds": round(time.perf_counter() - t0, 1), "epochs": res.epochs_run}
+        clf.save_pretrained(saved)
+        atomic_write_json(saved / "stats.json", stats)
+        return fold, clf, stats, len(tr)
 
     t_start = time.perf_counter()
     with folds_path.open("a", encoding="utf-8") as fh, ThreadPoolExecutor(max(1, args.workers)) as pool:
         futures = [pool.submit(train_fold, f) for f in todo]
         for k, fut in enumerate(as_completed(futures), 1):
-            fold, clf, res, secs, n_train = fut.result()
+            fold, clf, stats, n_train = fut.result()
+            secs = stats["train_seconds"]
             it = Interpreter(_CachedClassifier(clf, cache), tax)
             for family in fold:
                 held = [(s, i) for s in splits for i, f in enumerate(fam_of[s]) if f == family]
@@ -146,15 +169,15 @@ def run_families(args) -> dict:
                 ins = it.interpret_batch(texts)
                 rows = [{"text": t, "label": splits[s].label[i], "split": s, "predicted": x.subtype or "none",
                          "noop": x.is_noop} for (s, i), t, x in zip(held, texts, ins)]
-                rec = {"key": key, "family": family, "fold": fold, "train_seconds": round(secs, 1),
-                       "epochs": res.epochs_run, "n_train": n_train, **_score(rows, tax), "rows": rows}
+                rec = {"key": key, "family": family, "fold": fold, "train_seconds": secs,
+                       "epochs": stats["epochs"], "n_train": n_train, **_score(rows, tax), "rows": rows}
                 fh.write(json.dumps(rec) + "\n")
                 fh.flush()
                 done[family] = rec
             left = (time.perf_counter() - t_start) / k * (len(todo) - k)
             print(f"  [{k}/{len(todo)}] held out {', '.join(fold)}: command accuracy "
                   + ", ".join(f"{f} {100 * done[f]['command_accuracy']:.1f}%" for f in fold)
-                  + f" ({secs:.0f} s, {res.epochs_run} epochs; ~{left / 60:.0f} min left)", flush=True)
+                  + f" ({secs:.0f} s, {stats['epochs']} epochs; ~{left / 60:.0f} min left)", flush=True)
 
     per = {f: {k: v for k, v in done[f].items() if k not in ("rows", "key")} for f in names}
     all_rows = [r for f in names for r in done[f]["rows"]]

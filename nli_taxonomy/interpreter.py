@@ -171,22 +171,22 @@ class Interpreter:
     def interpret_batch(self, texts: Sequence[Any], batch_size: int = 64) -> list[Instruction]:
         """Many utterances at once (faster per utterance); results in input order."""
         screened = [screen_input(t, self.max_chars, self._vocab) for t in texts]
-        clauses = [split_clauses(s.text) if s.text is not None else [] for s in screened]
+        parts = [_parts(s.text) if s.text is not None else ("", []) for s in screened]
         to_score = [s.text for s in screened if s.text is not None]
-        to_score += [c for cl in clauses if len(cl) > 1 for c in cl]
+        to_score += [c for _, cl in parts for c in cl]
         probs = self._probs(to_score, batch_size)
         out: list[Instruction] = []
         k, later = 0, len([s for s in screened if s.text is not None])
-        for raw, s, cl in zip(texts, screened, clauses):
+        for raw, s, (kind, cl) in zip(texts, screened, parts):
             if s.text is None:
                 out.append(Instruction(_as_text(raw), None, None, 0.0, NoOp(reason=s.reason or "rejected")))
                 continue
             ins = self._instruction(_as_text(raw), probs[k][0], probs[k][1])
             k += 1
-            if len(cl) > 1:
+            if cl:
                 steps = probs[later:later + len(cl)]
                 later += len(cl)
-                ins = self._with_sequence(ins, steps)
+                ins = self._with_sequence(ins, steps) if kind == "sequence" else self._with_correction(ins, steps)
             out.append(ins)
         return out
 
@@ -235,9 +235,10 @@ class Interpreter:
         ins = self._instruction(heard.text, fused / fused.sum(), multi)
         best = screened[0].text
         if best is not None:
-            cl = split_clauses(best)
-            if len(cl) > 1:
-                ins = self._with_sequence(ins, self._probs(cl, batch_size))
+            kind, cl = _parts(best)
+            if cl:
+                steps = self._probs(cl, batch_size)
+                ins = self._with_sequence(ins, steps) if kind == "sequence" else self._with_correction(ins, steps)
         names = self.taxonomy.label_names
         readings = [(names[int(np.argmax(scored[i][0]))], float(lps[i])) for i in look]
         return replace(self._heard_rules(ins, heard, readings, best_lp, fused / fused.sum()), heard=heard)
@@ -348,6 +349,23 @@ class Interpreter:
         scores = {n: float(p) for n, p in zip(names, probs)}
         return Instruction(text, self.taxonomy.type_of(subtype), subtype, conf, command, tuple(labels), scores)
 
+    def _with_correction(self, ins: Instruction, parts: list[tuple[np.ndarray, np.ndarray]]) -> Instruction:
+        """A remark and its correction ("nice, but a bit slower"): the correction is the command.
+
+        The whole often reads as its remark (praise), a no-op for the car, though the coach asked for an action.
+        When the whole is no action, the remark is none either, and the correction decides an action (through
+        the same safety rules), the correction is the instruction; the remark's label is kept beside it."""
+        if isinstance(ins.command, ActionOverride):
+            return ins
+        remark, _, remark_cmd = self.decide(parts[0][0])
+        if isinstance(remark_cmd, ActionOverride):
+            return ins
+        fix = self._instruction(ins.text, parts[1][0], parts[1][1])
+        if not isinstance(fix.command, ActionOverride):
+            return ins
+        extra = tuple(x for x in (remark, *ins.labels) if x not in fix.labels and x != "none")
+        return replace(fix, labels=fix.labels + extra, heard=ins.heard)
+
     def _with_sequence(self, ins: Instruction, clauses: list[tuple[np.ndarray, np.ndarray]]) -> Instruction:
         """A compound's clauses (scores of each, in order), each decided like an utterance.
 
@@ -384,6 +402,34 @@ that truck" is one command); "and once you're past X," is a step, a bare "once .
 
 
 _CONDITION = re.compile(r"\b(?:if|when|whenever|unless|once|as soon as|until)\b[^,.;!?]*$", re.IGNORECASE)
+
+
+_CORRECTION = re.compile(r"^(?P<first>[^,;.!?]{1,40}?)(?:\s*[,;.!]\s*|\s+)(?:and\s+)?(?:but|now|just)\s+(?P<rest>.*[^\W\d_].*)$",
+                         re.IGNORECASE)
+"""A short remark, then "but" / "now" / "just" and the rest: "nice, but a bit slower", "good, now speed up"."""
+
+
+def split_correction(text: str) -> list[str]:
+    """Split a remark followed by a correction ("nice, but a bit slower") into its two parts, else ``[]``.
+
+    >>> split_correction("Nice, but a bit slower.")
+    ['Nice', 'a bit slower.']
+    >>> split_correction("Good job")
+    []
+    """
+    m = _CORRECTION.match(text.strip())
+    if not m or not re.search(r"[^\W\d_]", m.group("first")):
+        return []
+    return [m.group("first").strip(), m.group("rest").strip()]
+
+
+def _parts(text: str) -> tuple[str, list[str]]:
+    """The parts the interpreter scores besides the whole: a sequence's clauses, or a remark and its correction."""
+    clauses = split_clauses(text)
+    if len(clauses) > 1:
+        return "sequence", clauses
+    correction = split_correction(text)
+    return ("correction", correction) if correction else ("", [])
 
 
 def split_clauses(text: str) -> list[str]:

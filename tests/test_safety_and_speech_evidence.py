@@ -495,6 +495,28 @@ def test_a_compound_that_reads_as_its_last_step_keeps_every_step(scripted):
     assert ins.command == command_for(TAX, "turn_left") and ins.then == ()
 
 
+def test_praise_with_a_correction_gives_the_correction(scripted):
+    """Issue 24: "nice, but a bit slower" read as praise, a no-op for the car."""
+    interp, script = scripted
+    script["nice, but a bit slower"] = {"good": 0.8}  # the whole reads as its praise
+    script["nice"] = {"good": 0.95}
+    script["a bit slower"] = {"slow_down": 0.95}
+    ins = interp.interpret("nice, but a bit slower")
+    assert ins.subtype == "slow_down" and ins.command == command_for(TAX, "slow_down")
+    assert "good" in ins.labels  # the praise is kept beside the command
+    assert interp.interpret_batch(["nice, but a bit slower"])[0] == ins
+    # a correction that fails the safety rules is no command ("good, now go" with a doubtful speed-up)
+    script["good, now faster"] = {"good": 0.8}
+    script["good"] = {"good": 0.95}
+    script["faster"] = {"speed_up": 0.6, "slow_down": 0.3}
+    assert interp.interpret("good, now faster").subtype == "good"
+    # a whole that already acts is left alone
+    script["fine, but stop"] = {"stop": 0.9}
+    script["fine"] = {"good": 0.9}
+    script["stop"] = {"stop": 0.95}
+    assert interp.interpret("fine, but stop").subtype == "stop"
+
+
 def test_later_clauses_obey_the_safety_rules(scripted):
     interp, script = scripted
     script["slow down, then speed up"] = {"slow_down": 0.9}
