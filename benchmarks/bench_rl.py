@@ -75,8 +75,11 @@ def bench_env(n: int = 3000) -> dict:
     return out
 
 
-def bench_training(steps: int = 8192, reps: int = 3) -> dict:
-    """Our PPO vs SB3 PPO, same env and budget; warm-up first, then alternating repetitions (median)."""
+def bench_training(steps: int = 8192, reps: int = 3, action_dist: str | None = None) -> dict:
+    """Our PPO vs SB3 PPO, same env and budget; warm-up first, then alternating repetitions (median).
+
+    ``action_dist``: our policy's distribution (default: PPOConfig's); SB3's MlpPolicy is its plain Gaussian.
+    """
     import torch
     from stable_baselines3 import PPO
 
@@ -84,11 +87,12 @@ def bench_training(steps: int = 8192, reps: int = 3) -> dict:
     from rl_eval.envs import make_env
 
     torch.set_num_threads(1)
+    dist = {"action_dist": action_dist} if action_dist else {}
 
     def ours(n):
         env = make_env("full_lap")
         t0 = time.perf_counter()
-        train(env, PPOConfig(total_timesteps=n, num_steps=1024, num_minibatches=8, update_epochs=8, seed=1))
+        train(env, PPOConfig(total_timesteps=n, num_steps=1024, num_minibatches=8, update_epochs=8, seed=1, **dist))
         return n / (time.perf_counter() - t0)
 
     def sb3(n):
@@ -104,6 +108,7 @@ def bench_training(steps: int = 8192, reps: int = 3) -> dict:
         b.append(sb3(steps))
     return {"ours_ppo_steps_per_s": float(np.median(a)), "sb3_ppo_steps_per_s": float(np.median(b)),
             "ratio": float(np.median(a) / np.median(b)), "ours_all": a, "sb3_all": b, "steps": steps,
+            "action_dist": action_dist or getattr(PPOConfig(), "action_dist", "gaussian"),
             "note": "same env (nli/FullLap-v0), rollout 1024, 8 epochs x 8 minibatches of 128, 1 torch thread, median of alternating reps"}
 
 
@@ -125,6 +130,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="a reduced run: 2048 training steps, 1 repetition, fewer env steps")
     ap.add_argument("--compare", default=None, help="also time `nli rl compare --config CONFIG`")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--action-dist", default=None, help="our PPO's action distribution (default: PPOConfig's)")
+    ap.add_argument("--training-only", action="store_true", help="only the PPO vs SB3 comparison (3.)")
     args = ap.parse_args()
     if args.quick:
         args.steps, args.reps = 2048, 1
@@ -138,11 +145,12 @@ def main() -> None:
     res = {"date": _t.strftime("%Y-%m-%d %H:%M:%S %z"), "commit": _commit(), "quick": args.quick,
            "python": platform.python_version(), "torch": torch.__version__, "machine": platform.machine(),
            "load_average": os.getloadavg(), "cpus": os.cpu_count()}
-    res["observation"] = bench_observation(500 if args.quick else 2000)
-    print("observation", res["observation"], flush=True)
-    res["env"] = bench_env(1000 if args.quick else 3000)
-    print("env", res["env"], flush=True)
-    res["training"] = bench_training(args.steps, args.reps)
+    if not args.training_only:
+        res["observation"] = bench_observation(500 if args.quick else 2000)
+        print("observation", res["observation"], flush=True)
+        res["env"] = bench_env(1000 if args.quick else 3000)
+        print("env", res["env"], flush=True)
+    res["training"] = bench_training(args.steps, args.reps, args.action_dist)
     print("training", res["training"], flush=True)
     if args.compare:
         from rl_eval.config import load_config
