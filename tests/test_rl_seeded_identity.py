@@ -37,18 +37,19 @@ CASES = {
 }
 RECORDED = {
     # the default since issue 23 (1), ppo.action_dist = "tanh_gaussian": recorded when the default changed
-    "text": {"weights": "ed190faa0267d1245f6ce29dac1db3ea6160ca5c70f73e81b87ad1ff9464aabd",
-             "instructions": "5a218678d33b4d21c069522df11a249ad5c08eead42d72c96789dd1a0153f1d6"},
+    "text": {"weights": "0e380edf87baacfcf5f646b197afaedd7ad65732c886c172fbb34c218e3f5357",
+             "instructions": "2c6dc14f3eca36ba53cf3fc594de0d8f72f8b0c4d47f3f72ded3f7b28ef2f569"},
     "traffic": {"weights": "95e25fae115e17a861d674481b20ca683b361ed19b2771cdc3ecb12f72e529de",
                 "instructions": "f5ad8ea365857023dbe894dfa4459b6d8c6fb653b29981ce6d0d45119222a20b"},
-    "text_gaussian": {"weights": "00ef7c17885e8116db6ff762ea42ba7ce9e1bbb1010bb57a7ae952d10426518f",
-                      "instructions": "4bd17d3fddad3e9d8f76bb8445048e99e4fe8ea5dc538577930c6d7667a97a67"},
+    "text_gaussian": {"weights": "9353e17093c9169efeef7a3179014327941281048b2509daeda75fc753c93415",
+                      "instructions": "0e214626063e0cafc7e6a851abda2d3beaa07a3f7b765502b7c340894a5a47ba"},
     "traffic_gaussian": {"weights": "f35052e4fb69f12087454b3a729853dc0006dd294c3a4995d3a40a9b55cc76e5",
                          "instructions": "be507a66b7f81c3adcd6ff9f71332640d31d29fad003f37b588f70903cbb6d03"},
 }
-"""sha256 of the saved agent's tensors and of the coach's instruction log. The ``*_gaussian`` cases keep the digests
+"""sha256 of the saved agent's tensors and of the coach's instruction log. ``traffic_gaussian`` keeps the digests
 recorded before issue 22 (4), for ``ppo.action_dist = "gaussian"`` (issue 23's faster PPO gives the same bits); the
-default cases were re-recorded when the default became ``tanh_gaussian`` (issue 23 (1))"""
+default cases were re-recorded when the default became ``tanh_gaussian`` (issue 23 (1)); the text cases again with
+corpus v4 and the model retrained on it (d8d8221: the coach's test-split sentences and their readings changed)"""
 
 
 def _cfg(spec: RunSpec, ppo: dict | None = None, **coach) -> ExperimentConfig:
