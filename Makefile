@@ -1,6 +1,6 @@
 # nli-coach: everything a fresh machine needs is installed by these targets.
 #   make demo   - the main job end to end on the embedded defaults; report in reports/demo/
-#   make test   - ruff check (pyproject.toml [tool.ruff]), then the whole test suite (unit + integration)
+#   make test   - ruff check and ruff format --check (pyproject.toml [tool.ruff]), then the whole test suite (unit + integration)
 #   make bench  - every benchmark in benchmarks/ in turn (benchmarks/run_all.py; --list, --only NAME)
 PY ?= python3
 VENV ?= .venv
@@ -51,6 +51,7 @@ demo: install
 
 test: install
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q tests
 
 test-fast: install

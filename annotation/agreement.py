@@ -106,7 +106,10 @@ def _round(x: float | None, nd: int = 4) -> float | None:
 
 
 def agreement_report(
-    store: AnnotationStore, taxonomy: Taxonomy, utterances: UtteranceSet | None = None, options: AgreementOptions | None = None
+    store: AnnotationStore,
+    taxonomy: Taxonomy,
+    utterances: UtteranceSet | None = None,
+    options: AgreementOptions | None = None,
 ) -> dict[str, Any]:
     """Compute every agreement figure from the store's current labels (a JSON-ready dict)."""
     options = options or AgreementOptions()
@@ -253,7 +256,9 @@ def _fmt(x: Any) -> str:
 def report_markdown(rep: dict[str, Any]) -> str:
     lines = ["# Annotation agreement", ""]
     if rep["dataset"]:
-        lines.append(f"Dataset: `{rep['dataset']}` ({rep['n_items_total']} utterances, {rep['n_items_labeled']} labeled by someone).")
+        lines.append(
+            f"Dataset: `{rep['dataset']}` ({rep['n_items_total']} utterances, {rep['n_items_labeled']} labeled by someone)."
+        )
     lines.append(f"Taxonomy: {rep['taxonomy']['name']} {rep['taxonomy']['version']}. Gold labels: {rep['n_gold']}.")
     lines += ["", "## Annotators", "", "| annotator | items labeled |", "|---|---:|"]
     lines += [f"| {a['annotator']} | {a['n_labeled']} |" for a in rep["annotators"]]
@@ -276,13 +281,28 @@ def report_markdown(rep: dict[str, Any]) -> str:
         f"| {p['annotators'][0]} / {p['annotators'][1]} | {p['n_items']} | {_fmt(p['cohen_kappa'])} | {_fmt(p['percent_agreement'])} | {_fmt(p['exact_set_agreement'])} |"
         for p in rep["pairwise"]
     ]
-    lines += ["", "## Per subtype (yes/no per item)", "", "| type | subtype | items used | alpha | positive agreement |", "|---|---|---:|---:|---:|"]
+    lines += [
+        "",
+        "## Per subtype (yes/no per item)",
+        "",
+        "| type | subtype | items used | alpha | positive agreement |",
+        "|---|---|---:|---:|---:|",
+    ]
     lines += [
         f"| {s['type']} | {s['subtype']} | {s['n_items_used']} | {_fmt(s['krippendorff_alpha'])} | {_fmt(s['positive_agreement'])} |"
         for s in rep["per_subtype"]
     ]
-    lines += ["", "## Model vs people (suggestion shown at labeling time)", "", "| annotator | items | accuracy | kappa |", "|---|---:|---:|---:|"]
-    lines += [f"| {m['annotator']} | {m['n_items']} | {_fmt(m['accuracy'])} | {_fmt(m['cohen_kappa'])} |" for m in rep["model_vs_human"]]
+    lines += [
+        "",
+        "## Model vs people (suggestion shown at labeling time)",
+        "",
+        "| annotator | items | accuracy | kappa |",
+        "|---|---:|---:|---:|",
+    ]
+    lines += [
+        f"| {m['annotator']} | {m['n_items']} | {_fmt(m['accuracy'])} | {_fmt(m['cohen_kappa'])} |"
+        for m in rep["model_vs_human"]
+    ]
     g = rep["model_vs_gold"]
     lines.append(f"| **gold** | {g['n_items']} | {_fmt(g['accuracy'])} | {_fmt(g['cohen_kappa'])} |")
     lines += [
@@ -307,7 +327,11 @@ def write_agreement_report(rep: dict[str, Any], out_dir: str | Path) -> dict[str
     """Write ``agreement.md``, ``agreement.json`` and ``agreement_per_subtype.png`` into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"markdown": out / "agreement.md", "json": out / "agreement.json", "plot": out / "agreement_per_subtype.png"}
+    paths = {
+        "markdown": out / "agreement.md",
+        "json": out / "agreement.json",
+        "plot": out / "agreement_per_subtype.png",
+    }
     atomic_write_json(paths["json"], rep)
     md = report_markdown(rep)
     try:

@@ -118,31 +118,62 @@ def _suggestion_service(store, utts, model: Optional[Path], no_model: bool, tran
     items = [(it.item_id, transcripts.get(it.item_id, (it.text, 0))[0]) for it in utts.items]
     if model is not None and not model.exists():
         raise fail(f"--model {model}: no such folder (a classifier saved with save_pretrained)")
-    return SuggestionService(store, items, lambda: InterpreterSuggester(str(model) if model else None), enabled=not no_model)
+    return SuggestionService(
+        store, items, lambda: InterpreterSuggester(str(model) if model else None), enabled=not no_model
+    )
 
 
 @annotate_app.command("serve")
 def serve(
     dataset: Path = typer.Argument(..., help=DATASET_HELP),
-    host: str = typer.Option("127.0.0.1", help="Address to bind. A non-loopback address (e.g. 0.0.0.0) serves in team mode: annotator tokens."),
+    host: str = typer.Option(
+        "127.0.0.1",
+        help="Address to bind. A non-loopback address (e.g. 0.0.0.0) serves in team mode: annotator tokens.",
+    ),
     port: int = typer.Option(8765, min=1, max=65535, help="TCP port."),
-    team: bool = typer.Option(False, "--team", help="Team mode on any address: each annotator logs in with their token "
-                              "(`nli annotate users add DATASET NAME`) and every label is recorded under the token's name."),
-    allow_remote: bool = typer.Option(False, "--allow-remote", help="Same as --team (a non-loopback address is never served without tokens)."),
-    allowed_host: list[str] = typer.Option([], "--allowed-host", help="Team mode: another name the server is reached by "
-                                           "(reverse proxy, DNS name). Any other Host gets 421 (DNS-rebinding protection)."),
-    max_body_kb: int = typer.Option(1000, "--max-body-kb", min=1, help="Largest request body accepted, in kB (1 kB = 1000 bytes); larger: 413."),
+    team: bool = typer.Option(
+        False,
+        "--team",
+        help="Team mode on any address: each annotator logs in with their token "
+        "(`nli annotate users add DATASET NAME`) and every label is recorded under the token's name.",
+    ),
+    allow_remote: bool = typer.Option(
+        False, "--allow-remote", help="Same as --team (a non-loopback address is never served without tokens)."
+    ),
+    allowed_host: list[str] = typer.Option(
+        [],
+        "--allowed-host",
+        help="Team mode: another name the server is reached by "
+        "(reverse proxy, DNS name). Any other Host gets 421 (DNS-rebinding protection).",
+    ),
+    max_body_kb: int = typer.Option(
+        1000, "--max-body-kb", min=1, help="Largest request body accepted, in kB (1 kB = 1000 bytes); larger: 413."
+    ),
     db: Optional[Path] = typer.Option(None, help=DB_HELP),
-    model: Optional[Path] = typer.Option(None, "--model", help="Classifier folder for suggestions (default: the shipped model)."),
+    model: Optional[Path] = typer.Option(
+        None, "--model", help="Classifier folder for suggestions (default: the shipped model)."
+    ),
     no_model: bool = typer.Option(False, "--no-model", help="Don't load a classifier; no suggestions."),
-    order: OrderChoice = typer.Option(OrderChoice.dataset, help="Default queue order; least-confident = active learning."),
+    order: OrderChoice = typer.Option(
+        OrderChoice.dataset, help="Default queue order; least-confident = active learning."
+    ),
     tui: bool = typer.Option(False, "--tui", help="Label in this terminal (text only) instead of the browser."),
     annotator: Optional[str] = typer.Option(None, help="Your name (--tui; the web app asks for it)."),
-    media_root: list[Path] = typer.Option([], "--media-root", help="Extra folder media may be served from (e.g. the session videos)."),
+    media_root: list[Path] = typer.Option(
+        [], "--media-root", help="Extra folder media may be served from (e.g. the session videos)."
+    ),
     taxonomy: Optional[Path] = typer.Option(None, help="Taxonomy TOML (default: the shipped one)."),
 ) -> None:
     """Serve the annotation web app on DATASET (or label in the terminal with --tui)."""
-    from annotation.server import BindError, RemoteBindError, ServerSecurity, bind_socket, check_host, display_url, is_loopback
+    from annotation.server import (
+        BindError,
+        RemoteBindError,
+        ServerSecurity,
+        bind_socket,
+        check_host,
+        display_url,
+        is_loopback,
+    )
     from annotation.server import serve as run_server
     from annotation.session import AnnotationSession, Order
 
@@ -154,8 +185,10 @@ def serve(
         except RemoteBindError as e:
             raise fail(str(e)) from None
         if allowed_host and not team_mode:
-            raise fail("--allowed-host makes the app reachable under other names: it needs team mode (--team, with annotator "
-                        "tokens from `nli annotate users add DATASET NAME`)")
+            raise fail(
+                "--allowed-host makes the app reachable under other names: it needs team mode (--team, with annotator "
+                "tokens from `nli annotate users add DATASET NAME`)"
+            )
         if team_mode:  # refuse before creating anything when nobody could log in
             from annotation.users import UserStore
 
@@ -163,15 +196,21 @@ def serve(
             if UserStore.count_in(db_path) == 0:
                 how = f"`nli annotate users add {dataset} NAME`" + (f" --db {db}" if db else "")
                 if is_loopback(host):
-                    raise fail(f"team mode (--team / --allow-remote) needs annotator tokens and {db_path} has none: create one per "
-                                f"annotator with {how} (it prints the token once)")
+                    raise fail(
+                        f"team mode (--team / --allow-remote) needs annotator tokens and {db_path} has none: create one per "
+                        f"annotator with {how} (it prints the token once)"
+                    )
                 try:
                     check_host(host)
                 except RemoteBindError as e:
                     raise fail(str(e).replace("`nli annotate users add DATASET NAME`", how)) from None
     utts, store, tax = _open(dataset, db, taxonomy)
     if no_model and order is OrderChoice.least_confident:
-        typer.secho("note: --order least-confident needs the model's confidences; without --model it is dataset order", fg=typer.colors.YELLOW, err=True)
+        typer.secho(
+            "note: --order least-confident needs the model's confidences; without --model it is dataset order",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
     if tui:
         sugg = _suggestion_service(store, utts, model, no_model)
         session = AnnotationSession(utts, store, tax, sugg, media_roots=media_root, default_order=Order(order.value))
@@ -190,7 +229,9 @@ def serve(
 
     try:
         users = UserStore(store.path) if team_mode else None
-        security = ServerSecurity(bind_host=host, port=port, users=users, allowed_hosts=tuple(allowed_host), max_body_bytes=max_body_kb * 1000)
+        security = ServerSecurity(
+            bind_host=host, port=port, users=users, allowed_hosts=tuple(allowed_host), max_body_bytes=max_body_kb * 1000
+        )
     except (UserError, ValueError) as e:
         raise fail(str(e)) from None
     try:
@@ -203,15 +244,23 @@ def serve(
     url = display_url(host, port)
 
     def ready() -> None:
-        typer.echo(f"annotating {utts.name}: {len(utts)} utterances; open {url}  (Ctrl+C to stop; every click is saved)")
+        typer.echo(
+            f"annotating {utts.name}: {len(utts)} utterances; open {url}  (Ctrl+C to stop; every click is saved)"
+        )
         if users is not None:
-            typer.echo(f"team mode: {len(users)} annotator token(s); each annotator logs in with their own "
-                       f"(`nli annotate users add {dataset} NAME` makes one)")
+            typer.echo(
+                f"team mode: {len(users)} annotator token(s); each annotator logs in with their own "
+                f"(`nli annotate users add {dataset} NAME` makes one)"
+            )
         else:
             n = UserStore.count_in(store.path)
             if n:
-                typer.secho(f"note: {n} annotator token(s) exist but this server is single-user (loopback, no login); "
-                            "pass --team to require them", fg=typer.colors.YELLOW, err=True)
+                typer.secho(
+                    f"note: {n} annotator token(s) exist but this server is single-user (loopback, no login); "
+                    "pass --team to require them",
+                    fg=typer.colors.YELLOW,
+                    err=True,
+                )
         typer.echo(f"annotations: {store.path}")
 
     run_server(session, host, port, security=security, sock=sock, on_ready=ready)
@@ -243,8 +292,12 @@ def _users(dataset: Path, db: Optional[Path]):
 def users_add(
     dataset: Path = typer.Argument(..., help=DATASET_HELP),
     name: str = typer.Argument(..., help="The annotator's name (recorded with each of their labels)."),
-    replace: bool = typer.Option(False, "--replace", help="NAME already has a token: make a new one (the old one stops working)."),
-    role: str = typer.Option("annotator", "--role", help="annotator (labels items) or adjudicator (also decides gold on disagreements)."),
+    replace: bool = typer.Option(
+        False, "--replace", help="NAME already has a token: make a new one (the old one stops working)."
+    ),
+    role: str = typer.Option(
+        "annotator", "--role", help="annotator (labels items) or adjudicator (also decides gold on disagreements)."
+    ),
     db: Optional[Path] = typer.Option(None, help=DB_HELP),
 ) -> None:
     """Create an annotator's token and print it once (only a salted hash is stored)."""
@@ -262,9 +315,13 @@ def users_add(
     name = name.strip()
     typer.echo(f"{role} {name!r}: token {'replaced' if replace else 'created'} in {users.path}")
     typer.echo(f"token (shown once: give it to {name} privately): {token}")
-    typer.echo(f"{name} opens the app and pastes it in the login box, or opens http://HOST:PORT/#token=<the token> once; "
-               "scripts send the header 'Authorization: Bearer <the token>'.")
-    typer.echo(f"serve in team mode: nli annotate {dataset} --host 0.0.0.0   (or --team on 127.0.0.1 behind a proxy / SSH tunnel)")
+    typer.echo(
+        f"{name} opens the app and pastes it in the login box, or opens http://HOST:PORT/#token=<the token> once; "
+        "scripts send the header 'Authorization: Bearer <the token>'."
+    )
+    typer.echo(
+        f"serve in team mode: nli annotate {dataset} --host 0.0.0.0   (or --team on 127.0.0.1 behind a proxy / SSH tunnel)"
+    )
 
 
 @users_app.command("list")
@@ -292,7 +349,9 @@ def users_remove(
     """Remove an annotator's token: a running server refuses it from the next request. Their labels stay in the log."""
     users = _users(dataset, db)
     if not users.remove(name):
-        raise fail(f"no annotator {name.strip()!r} in {users.path}; `nli annotate users list {dataset}` shows who has a token")
+        raise fail(
+            f"no annotator {name.strip()!r} in {users.path}; `nli annotate users list {dataset}` shows who has a token"
+        )
     typer.echo(f"removed {name.strip()!r}: their token no longer works (their labels stay in the log)")
 
 
@@ -317,7 +376,9 @@ def agreement(
         f"Fleiss' kappa {o['fleiss_kappa']}, Krippendorff's alpha {o['krippendorff_alpha']}; {rep['n_disagreements']} disagreement(s)"
     )
     for p in rep["pairwise"]:
-        typer.echo(f"  Cohen's kappa {p['annotators'][0]} / {p['annotators'][1]}: {p['cohen_kappa']} over {p['n_items']} items")
+        typer.echo(
+            f"  Cohen's kappa {p['annotators'][0]} / {p['annotators'][1]}: {p['cohen_kappa']} over {p['n_items']} items"
+        )
     typer.echo(f"report: {paths['markdown']}")
 
 
@@ -345,7 +406,9 @@ def adjudicate(
     keys = label_shortcuts(tax)
     by_key = {k: lab for lab, k in keys.items()}
     todo = [d for d in session.disagreement_views() if redo or d["gold"] is None]
-    typer.echo(f"{len(todo)} disagreement(s) to adjudicate. Answer with label keys or ids ('1 e'), a annotator name to take theirs, Enter to skip, q to quit.")
+    typer.echo(
+        f"{len(todo)} disagreement(s) to adjudicate. Answer with label keys or ids ('1 e'), a annotator name to take theirs, Enter to skip, q to quit."
+    )
     typer.echo("  " + "  ".join(f"[{keys[s]}] {s}" for s in tax.label_names))
     done = 0
     for d in todo:
@@ -376,13 +439,19 @@ def adjudicate(
 def export(
     dataset: Path = typer.Argument(..., help=DATASET_HELP),
     out: Path = typer.Option(..., "--out", help="Output folder."),
-    fmt: ExportFormat = typer.Option(ExportFormat.splits, "--format", help="splits: train/validation/test JSONL for `nli train --data`; label-studio: tasks + labeling config; jsonl/csv: every item with its labels."),
+    fmt: ExportFormat = typer.Option(
+        ExportFormat.splits,
+        "--format",
+        help="splits: train/validation/test JSONL for `nli train --data`; label-studio: tasks + labeling config; jsonl/csv: every item with its labels.",
+    ),
     seed: int = typer.Option(0, help="Split seed."),
     validation_fraction: float = typer.Option(0.1, help="Share of each label in the validation split."),
     test_fraction: float = typer.Option(0.1, help="Share of each label in the test split."),
     min_annotators: int = typer.Option(1, help="Unadjudicated items are gold when at least this many people agree."),
     db: Optional[Path] = typer.Option(None, help=DB_HELP),
-    model: Optional[Path] = typer.Option(None, "--model", help="Classifier for Label Studio predictions (default: the shipped model)."),
+    model: Optional[Path] = typer.Option(
+        None, "--model", help="Classifier for Label Studio predictions (default: the shipped model)."
+    ),
     no_model: bool = typer.Option(False, "--no-model", help="Label Studio / plain: no model predictions."),
     media_prefix: str = typer.Option("/data/local-files/?d=", help="Label Studio: prefix of media URLs."),
     taxonomy: Optional[Path] = typer.Option(None, help="Taxonomy TOML (default: the shipped one)."),
@@ -395,10 +464,15 @@ def export(
     _claim(out, "nli annotate export")
     if fmt is ExportFormat.splits:
         try:
-            summary = export_splits(store, utts, tax, out, ExportConfig(seed, validation_fraction, test_fraction, min_annotators))
+            summary = export_splits(
+                store, utts, tax, out, ExportConfig(seed, validation_fraction, test_fraction, min_annotators)
+            )
         except ValueError as e:
             raise fail(str(e), 1) from None
-        typer.echo(f"{summary['n_gold']} gold utterances -> {out}: " + ", ".join(f"{k} {v}" for k, v in summary["splits"].items()))
+        typer.echo(
+            f"{summary['n_gold']} gold utterances -> {out}: "
+            + ", ".join(f"{k} {v}" for k, v in summary["splits"].items())
+        )
         typer.echo(f"train on them: nli train --data {out}")
         return
     sugg = _suggestion_service(store, utts, model, no_model)
@@ -410,8 +484,12 @@ def export(
 
     out.mkdir(parents=True, exist_ok=True)
     if fmt is ExportFormat.label_studio:
-        r = export_label_studio(store, utts, tax, out / "label_studio_tasks.json", model=model_name, media_prefix=media_prefix)
-        typer.echo(f"{r['n_tasks']} tasks ({r['n_predictions']} with predictions) -> {r['tasks']}; labeling config: {r['label_config']}")
+        r = export_label_studio(
+            store, utts, tax, out / "label_studio_tasks.json", model=model_name, media_prefix=media_prefix
+        )
+        typer.echo(
+            f"{r['n_tasks']} tasks ({r['n_predictions']} with predictions) -> {r['tasks']}; labeling config: {r['label_config']}"
+        )
     else:
         r = export_plain(store, utts, out / f"annotations.{fmt.value}", model=model_name)
         typer.echo(f"{r['n_rows']} rows -> {r['path']}")
@@ -421,8 +499,12 @@ def export(
 def import_(
     dataset: Path = typer.Argument(..., help=DATASET_HELP),
     file: Path = typer.Argument(..., help="Label Studio JSON export, or a JSONL/CSV of labels."),
-    fmt: ImportFormat = typer.Option(ImportFormat.auto, "--format", help="auto: .json = Label Studio, .jsonl / .csv = plain."),
-    annotator: Optional[str] = typer.Option(None, help="Name for labels that carry no annotator (default: Label Studio user)."),
+    fmt: ImportFormat = typer.Option(
+        ImportFormat.auto, "--format", help="auto: .json = Label Studio, .jsonl / .csv = plain."
+    ),
+    annotator: Optional[str] = typer.Option(
+        None, help="Name for labels that carry no annotator (default: Label Studio user)."
+    ),
     db: Optional[Path] = typer.Option(None, help=DB_HELP),
     taxonomy: Optional[Path] = typer.Option(None, help="Taxonomy TOML (default: the shipped one)."),
 ) -> None:
@@ -438,7 +520,9 @@ def import_(
         if not kind:
             raise fail(f"{file}: cannot tell the format from the extension; pass --format")
     try:
-        res = (import_label_studio if kind == "label-studio" else import_plain)(file, store, utts, tax, annotator=annotator)
+        res = (import_label_studio if kind == "label-studio" else import_plain)(
+            file, store, utts, tax, annotator=annotator
+        )
     except ValueError as e:
         raise fail(str(e)) from None
     for err in res.errors[:20]:
@@ -455,7 +539,9 @@ def demo(
     out: Path = typer.Option(Path("reports/annotation-demo"), "--out", help="Report folder."),
     seed: int = typer.Option(0, help="Seed for the fixture and the simulated annotators."),
     no_model: bool = typer.Option(False, "--no-model", help="Skip the classifier's suggestions."),
-    model: Optional[Path] = typer.Option(None, "--model", help="Classifier folder for suggestions (default: the shipped model)."),
+    model: Optional[Path] = typer.Option(
+        None, "--model", help="Classifier folder for suggestions (default: the shipped model)."
+    ),
 ) -> None:
     """End to end on embedded data: fixture dataset, three simulated annotators, agreement, gold export, corpus stats."""
     from annotation.demo import run_demo
@@ -467,8 +553,12 @@ def demo(
 
 
 def corpus_stats(
-    source: str = typer.Argument("shipped", help="An utterance dataset folder, an instruction-corpus folder or .jsonl, or 'shipped'."),
-    out: Path = typer.Option(Path("reports/corpus-stats"), "--out", help="Report folder (stats.md, stats.json, PNG plots)."),
+    source: str = typer.Argument(
+        "shipped", help="An utterance dataset folder, an instruction-corpus folder or .jsonl, or 'shipped'."
+    ),
+    out: Path = typer.Option(
+        Path("reports/corpus-stats"), "--out", help="Report folder (stats.md, stats.json, PNG plots)."
+    ),
     db: Optional[Path] = typer.Option(None, help="Annotation database with gold labels (default: the dataset's own)."),
 ) -> None:
     """The paper's data analysis: utterances by type, subtype, training level, participant; length; action/reward share."""

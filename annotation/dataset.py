@@ -18,7 +18,22 @@ from typing import Any, Iterable
 from nli_taxonomy.jsonl import iter_jsonl
 
 _ID_KEYS = ("utterance_id", "id")
-_MEDIA_SUFFIXES = {".wav", ".flac", ".mp3", ".ogg", ".m4a", ".png", ".jpg", ".jpeg", ".webp", ".gif", ".mp4", ".webm", ".mkv", ".mov"}
+_MEDIA_SUFFIXES = {
+    ".wav",
+    ".flac",
+    ".mp3",
+    ".ogg",
+    ".m4a",
+    ".png",
+    ".jpg",
+    ".jpeg",
+    ".webp",
+    ".gif",
+    ".mp4",
+    ".webm",
+    ".mkv",
+    ".mov",
+}
 
 
 class DatasetError(ValueError):
@@ -71,7 +86,9 @@ class UtteranceSet:
         self._index = {}
         for i, it in enumerate(self.items):
             if it.item_id in self._index:
-                raise DatasetError(f"{self.source}: duplicate utterance id {it.item_id!r} (rows {self._index[it.item_id]} and {i})")
+                raise DatasetError(
+                    f"{self.source}: duplicate utterance id {it.item_id!r} (rows {self._index[it.item_id]} and {i})"
+                )
             self._index[it.item_id] = i
 
     def __len__(self) -> int:
@@ -155,8 +172,10 @@ def item_from_row(row: dict[str, Any], where: str, fallback_id: str) -> Item:
     item_id = next((str(_clean(row[k])) for k in _ID_KEYS if _clean(row.get(k)) not in (None, "")), fallback_id)
     problem = unroutable_id(item_id)
     if problem:
-        raise DatasetError(f"{where}: utterance id {item_id!r} {problem}: the annotation app addresses an item by its id "
-                           "in a URL (/api/items/<id>), where it could not be reached; rename it in the dataset")
+        raise DatasetError(
+            f"{where}: utterance id {item_id!r} {problem}: the annotation app addresses an item by its id "
+            "in a URL (/api/items/<id>), where it could not be reached; rename it in the dataset"
+        )
     labels = _as_labels(row.get("labels"), where)
     label = _clean(row.get("label"))
     if not labels and isinstance(label, str) and label:
@@ -224,7 +243,9 @@ def load_utterances(path: str | Path) -> UtteranceSet:
     """
     p = Path(path).expanduser()
     if not p.exists():
-        raise DatasetError(f"{p}: no such file or folder (expected an utterance dataset folder, .parquet, .jsonl or .csv)")
+        raise DatasetError(
+            f"{p}: no such file or folder (expected an utterance dataset folder, .parquet, .jsonl or .csv)"
+        )
     if p.is_dir():
         root = p
         if (p / "utterances.parquet").is_file():

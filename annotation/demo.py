@@ -32,7 +32,9 @@ from annotation.synthetic import make_fixture_dataset
 _ANNOTATORS = (("ana", 0.08, 1.0), ("ben", 0.18, 1.0), ("cho", 0.12, 0.5))
 
 
-def run_demo(out_dir: str | Path, *, seed: int = 0, use_model: bool = True, model_dir: str | Path | None = None) -> dict[str, Any]:
+def run_demo(
+    out_dir: str | Path, *, seed: int = 0, use_model: bool = True, model_dir: str | Path | None = None
+) -> dict[str, Any]:
     t0 = time.perf_counter()
     out = Path(out_dir)
     if (out / "dataset").exists():
@@ -43,7 +45,10 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, use_model: bool = True, mode
     utts = load_utterances(ds_dir)
     store = AnnotationStore(utts.default_db_path(), dataset=str(utts.source))
     sugg = SuggestionService(
-        store, [(it.item_id, it.text) for it in utts.items], lambda: InterpreterSuggester(str(model_dir) if model_dir else None), enabled=use_model
+        store,
+        [(it.item_id, it.text) for it in utts.items],
+        lambda: InterpreterSuggester(str(model_dir) if model_dir else None),
+        enabled=use_model,
     )
     sugg.start(background=False)
     session = AnnotationSession(utts, store, tax, sugg)
@@ -59,7 +64,9 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, use_model: bool = True, mode
                 same = [s for s in names if tax.type_of(s) == tax.type_of(labels[0]) and s != labels[0]]
                 labels = [rng.choice(same or names)]
             session.label(it.item_id, who, labels, source="demo")
-        session.skip(utts.items[-1].item_id, who, note="simulated: unclear audio", source="demo") if who == "cho" else None
+        session.skip(
+            utts.items[-1].item_id, who, note="simulated: unclear audio", source="demo"
+        ) if who == "cho" else None
 
     rep = agreement_report(store, tax, utts)
     paths = write_agreement_report(rep, out / "agreement")
@@ -68,7 +75,9 @@ def run_demo(out_dir: str | Path, *, seed: int = 0, use_model: bool = True, mode
         session.adjudicate(d["item_id"], "lead", list(utts.get(d["item_id"]).labels), source="demo")
         n_adj += 1
     exp = export_splits(store, utts, tax, out / "export", ExportConfig(seed=seed))
-    ls = export_label_studio(store, utts, tax, out / "label_studio" / "label_studio_tasks.json", model=getattr(sugg.model, "name", None))
+    ls = export_label_studio(
+        store, utts, tax, out / "label_studio" / "label_studio_tasks.json", model=getattr(sugg.model, "name", None)
+    )
 
     from annotation.stats import write_stats_report
 
@@ -109,19 +118,21 @@ Seed {seed}; {len(utts)} utterances in `dataset/` (pipeline format: `utterances.
 labeled by three simulated annotators through the annotation session API (the web app's code path).
 Model suggestions: {sugg.status}. Took {elapsed:.1f} s.
 
-- [agreement report]({paths['markdown'].relative_to(out)}): Fleiss' kappa {o['fleiss_kappa']}, Krippendorff's alpha {o['krippendorff_alpha']},
-  {rep['n_disagreements']} disagreements; Cohen's kappa per pair:
+- [agreement report]({paths["markdown"].relative_to(out)}): Fleiss' kappa {o["fleiss_kappa"]}, Krippendorff's alpha {o["krippendorff_alpha"]},
+  {rep["n_disagreements"]} disagreements; Cohen's kappa per pair:
 {pair_lines}
 - adjudication: {n_adj} disagreements resolved to gold by `lead`
-- [training splits](export/export_config.json) for `nli train --data {out / 'export'}`: {exp['splits']}
-- [Label Studio tasks](label_studio/label_studio_tasks.json) ({ls['n_predictions']} with predictions) and [labeling config](label_studio/label_config.xml)
-- [annotated dataset statistics](dataset-stats/stats.md): action or reward {100 * (ds_stats['share_action_or_reward'] or 0):.1f}%
+- [training splits](export/export_config.json) for `nli train --data {out / "export"}`: {exp["splits"]}
+- [Label Studio tasks](label_studio/label_studio_tasks.json) ({ls["n_predictions"]} with predictions) and [labeling config](label_studio/label_config.xml)
+- [annotated dataset statistics](dataset-stats/stats.md): action or reward {100 * (ds_stats["share_action_or_reward"] or 0):.1f}%
 {corpus_line}
 
 Try the app on this dataset: `nli annotate {ds_dir}` and open http://127.0.0.1:8765/
 """
     (out / "README.md").write_text(readme, encoding="utf-8")
-    (out / "demo_config.json").write_text(json.dumps({"seed": seed, "use_model": use_model, "annotators": _ANNOTATORS}, indent=2), encoding="utf-8")
+    (out / "demo_config.json").write_text(
+        json.dumps({"seed": seed, "use_model": use_model, "annotators": _ANNOTATORS}, indent=2), encoding="utf-8"
+    )
     (out / "summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
     store.close()
     return summary

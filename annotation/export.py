@@ -51,7 +51,9 @@ class ExportConfig(ConfigBase):
             raise ValueError(f"min_annotators must be >= 1, got {self.min_annotators}")
 
 
-def gold_records(store: AnnotationStore, utterances: UtteranceSet, taxonomy: Taxonomy, min_annotators: int = 1) -> list[dict[str, Any]]:
+def gold_records(
+    store: AnnotationStore, utterances: UtteranceSet, taxonomy: Taxonomy, min_annotators: int = 1
+) -> list[dict[str, Any]]:
     """One instruction-corpus record per gold item, in dataset order."""
     gold = gold_labels(store, min_annotators=min_annotators)
     transcripts = store.transcripts()
@@ -65,7 +67,15 @@ def gold_records(store: AnnotationStore, utterances: UtteranceSet, taxonomy: Tax
         if not labels:
             continue
         text = transcripts.get(it.item_id, (it.text, 0))[0]
-        out.append({"id": it.item_id, "text": text, "labels": labels, "label": taxonomy.primary_label(labels), "source": f"annotation/{g.how}"})
+        out.append(
+            {
+                "id": it.item_id,
+                "text": text,
+                "labels": labels,
+                "label": taxonomy.primary_label(labels),
+                "source": f"annotation/{g.how}",
+            }
+        )
     return out
 
 
@@ -104,7 +114,11 @@ def split_records(records: list[dict[str, Any]], config: ExportConfig) -> dict[s
 
 
 def export_splits(
-    store: AnnotationStore, utterances: UtteranceSet, taxonomy: Taxonomy, out_dir: str | Path, config: ExportConfig | None = None
+    store: AnnotationStore,
+    utterances: UtteranceSet,
+    taxonomy: Taxonomy,
+    out_dir: str | Path,
+    config: ExportConfig | None = None,
 ) -> dict[str, Any]:
     """Write ``{train,validation,test}.jsonl`` and ``export_config.json`` into ``out_dir``; returns a summary."""
     config = config or ExportConfig()

@@ -53,7 +53,9 @@ class AdjudicationState:
 
     gold: tuple[str, ...] | None
     adjudicators: tuple[str, ...]
-    pending: tuple[dict[str, object], ...]  # {"adjudicator", "labels", "why"} for each latest adjudication that is not gold
+    pending: tuple[
+        dict[str, object], ...
+    ]  # {"adjudicator", "labels", "why"} for each latest adjudication that is not gold
 
 
 def _role_ok(e: Event, accounts: bool) -> bool:
@@ -73,12 +75,15 @@ def judge_adjudications(per_item: dict[str, ItemLabel], events: tuple[Event, ...
         labels = frozenset(e.labels or ())
         why = None
         if not _role_ok(e, accounts):
-            why = (f"{a} adjudicated as {e.role or 'an annotator of the version before roles'}: only an adjudicator's "
-                   "adjudication is gold")
+            why = (
+                f"{a} adjudicated as {e.role or 'an annotator of the version before roles'}: only an adjudicator's "
+                "adjudication is gold"
+            )
         elif e.review != "forced" and not disputed:
             why = "the item has no disagreement between annotators and this was not a forced review"
         elif own.get(a) == labels and not any(
-                b != a and _role_ok(f, accounts) and frozenset(f.labels or ()) == labels for b, f in latest.items()):
+            b != a and _role_ok(f, accounts) and frozenset(f.labels or ()) == labels for b, f in latest.items()
+        ):
             why = f"{a} labeled this item so themselves: a second adjudicator must choose the same labels"
         if why is None:
             valid.append(e)

@@ -58,7 +58,9 @@ def label_studio_config(taxonomy: Taxonomy, *, with_audio: bool = True, with_ima
     lines.append(f'  <Choices name="{LS_FROM_NAME}" toName="{LS_TO_NAME}" choice="multiple" showInline="true">')
     for s in taxonomy.subtypes:
         hint = taxonomy.type_of(s.id)
-        lines.append(f"    <Choice value={quoteattr(s.name)} alias={quoteattr(s.id)} hotkey={quoteattr(keys[s.id])} hint={quoteattr(hint)}/>")
+        lines.append(
+            f"    <Choice value={quoteattr(s.name)} alias={quoteattr(s.id)} hotkey={quoteattr(keys[s.id])} hint={quoteattr(hint)}/>"
+        )
     lines += ["  </Choices>", "</View>"]
     return "\n".join(lines) + "\n"
 
@@ -81,7 +83,11 @@ def export_label_studio(
     transcripts = store.transcripts()
     tasks = []
     for n, it in enumerate(utterances.items, 1):
-        data: dict[str, Any] = {"text": transcripts.get(it.item_id, (it.text, 0))[0], "utterance_id": it.item_id, "original_text": it.text}
+        data: dict[str, Any] = {
+            "text": transcripts.get(it.item_id, (it.text, 0))[0],
+            "utterance_id": it.item_id,
+            "original_text": it.text,
+        }
         if it.audio_path:
             data["audio"] = media_prefix + it.audio_path
         if it.thumbnail_path:
@@ -96,15 +102,34 @@ def export_label_studio(
                 {
                     "model_version": s.model,
                     "score": s.confidence,
-                    "result": [{"from_name": LS_FROM_NAME, "to_name": LS_TO_NAME, "type": "choices", "value": {"choices": list(s.labels)}}],
+                    "result": [
+                        {
+                            "from_name": LS_FROM_NAME,
+                            "to_name": LS_TO_NAME,
+                            "type": "choices",
+                            "value": {"choices": list(s.labels)},
+                        }
+                    ],
                 }
             ]
         tasks.append(task)
     out = Path(out_path)
     atomic_write_json(out, tasks, indent=1)
     cfg = out.with_name("label_config.xml")
-    atomic_write_text(cfg, label_studio_config(taxonomy, with_audio=any(t.audio_path for t in utterances.items), with_image=any(t.thumbnail_path for t in utterances.items)))
-    return {"tasks": str(out), "label_config": str(cfg), "n_tasks": len(tasks), "n_predictions": sum("predictions" in t for t in tasks)}
+    atomic_write_text(
+        cfg,
+        label_studio_config(
+            taxonomy,
+            with_audio=any(t.audio_path for t in utterances.items),
+            with_image=any(t.thumbnail_path for t in utterances.items),
+        ),
+    )
+    return {
+        "tasks": str(out),
+        "label_config": str(cfg),
+        "n_tasks": len(tasks),
+        "n_predictions": sum("predictions" in t for t in tasks),
+    }
 
 
 def _ls_annotator(ann: dict[str, Any]) -> str:
@@ -115,7 +140,12 @@ def _ls_annotator(ann: dict[str, Any]) -> str:
 
 
 def import_label_studio(
-    path: str | Path, store: AnnotationStore, utterances: UtteranceSet, taxonomy: Taxonomy, *, annotator: str | None = None
+    path: str | Path,
+    store: AnnotationStore,
+    utterances: UtteranceSet,
+    taxonomy: Taxonomy,
+    *,
+    annotator: str | None = None,
 ) -> ImportResult:
     """Read a Label Studio JSON export (tasks with ``annotations``) into the event log.
 
@@ -157,7 +187,11 @@ def import_label_studio(
                     res.unchanged += 1
                     continue
                 common = dict(
-                    suggestion=suggestion, suggestion_confidence=score, model=model, source="import:label-studio", event_id=eid,
+                    suggestion=suggestion,
+                    suggestion_confidence=score,
+                    model=model,
+                    source="import:label-studio",
+                    event_id=eid,
                     created_at=ann.get("created_at"),
                 )
                 if ann.get("was_cancelled"):
@@ -236,7 +270,9 @@ def csv_uncell(value: Any) -> Any:
     return value
 
 
-def export_plain(store: AnnotationStore, utterances: UtteranceSet, out_path: str | Path, *, model: str | None = None) -> dict[str, Any]:
+def export_plain(
+    store: AnnotationStore, utterances: UtteranceSet, out_path: str | Path, *, model: str | None = None
+) -> dict[str, Any]:
     """Write :func:`plain_rows` as JSONL (``.jsonl``) or CSV (``.csv``; lists joined with ``|``)."""
     out = Path(out_path)
     rows = plain_rows(store, utterances, model=model)
@@ -245,8 +281,19 @@ def export_plain(store: AnnotationStore, utterances: UtteranceSet, out_path: str
         atomic_write_jsonl(out, rows)
     elif suffix == ".csv":
         annotators = sorted({a for r in rows for a in r["annotations"]})
-        cols = ["id", "text", "original_text", "session_id", "participant_id", "training_level", "audio_path", "thumbnail_path",
-                "suggestion", "suggestion_confidence", "gold"] + [f"labels:{a}" for a in annotators]
+        cols = [
+            "id",
+            "text",
+            "original_text",
+            "session_id",
+            "participant_id",
+            "training_level",
+            "audio_path",
+            "thumbnail_path",
+            "suggestion",
+            "suggestion_confidence",
+            "gold",
+        ] + [f"labels:{a}" for a in annotators]
         with atomic_path(out) as tmp, tmp.open("w", encoding="utf-8", newline="") as f:
             w = csv.DictWriter(f, fieldnames=[csv_cell(c) for c in cols])
             w.writeheader()
@@ -274,7 +321,12 @@ def _split_labels(v: Any) -> list[str]:
 
 
 def import_plain(
-    path: str | Path, store: AnnotationStore, utterances: UtteranceSet, taxonomy: Taxonomy, *, annotator: str | None = None
+    path: str | Path,
+    store: AnnotationStore,
+    utterances: UtteranceSet,
+    taxonomy: Taxonomy,
+    *,
+    annotator: str | None = None,
 ) -> ImportResult:
     """Read labels from JSONL/CSV.
 
@@ -287,6 +339,7 @@ def import_plain(
     rows: list[tuple[str, dict[str, Any]]] = []
     try:
         if suffix == ".jsonl":
+
             def bad_line(where: str, problem: str) -> None:  # reported with the other bad rows, not fatal
                 rows.append((where, {"__error__": problem}))
 
@@ -294,8 +347,10 @@ def import_plain(
                 rows.append((where, obj))
         elif suffix == ".csv":
             with p.open(encoding="utf-8", newline="") as f:
-                rows = [(f"{p}:{n}", {csv_uncell(k): csv_uncell(v) for k, v in r.items()})
-                        for n, r in enumerate(csv.DictReader(f), 2)]
+                rows = [
+                    (f"{p}:{n}", {csv_uncell(k): csv_uncell(v) for k, v in r.items()})
+                    for n, r in enumerate(csv.DictReader(f), 2)
+                ]
         else:
             raise ValueError(f"{p}: use a .jsonl or .csv file for a plain import")
     except OSError as e:
@@ -327,7 +382,15 @@ def import_plain(
                 if store.has_event(eid):
                     res.unchanged += 1
                     continue
-                store.record(item_id, who, "label", labels=labels, note=row.get("note") or None, source=f"import:{suffix[1:]}", event_id=eid)
+                store.record(
+                    item_id,
+                    who,
+                    "label",
+                    labels=labels,
+                    note=row.get("note") or None,
+                    source=f"import:{suffix[1:]}",
+                    event_id=eid,
+                )
                 res.imported += 1
         except (ValueError, StoreError, TypeError) as e:
             res.errors.append(f"{where}: {e}")

@@ -71,12 +71,16 @@ def normalise_host(host: str) -> str:
         try:
             ipaddress.ip_address(inner)
         except ValueError:
-            raise ValueError(f"--host {host!r}: brackets are only for an IP address (e.g. [::1]); give a host name without them") from None
+            raise ValueError(
+                f"--host {host!r}: brackets are only for an IP address (e.g. [::1]); give a host name without them"
+            ) from None
         h = inner
     if not h:
         raise ValueError("--host is empty: give an address such as 127.0.0.1")
     if "/" in h or any(c.isspace() for c in h) or h.count(":") == 1:
-        raise ValueError(f"--host {host!r} is not a host name or IP address: no scheme, port or path (e.g. 127.0.0.1; the port goes in --port)")
+        raise ValueError(
+            f"--host {host!r} is not a host name or IP address: no scheme, port or path (e.g. 127.0.0.1; the port goes in --port)"
+        )
     return h
 
 
@@ -96,7 +100,7 @@ def split_host_header(value: str) -> tuple[str, int | None] | None:
         end = v.find("]")
         if end < 0:
             return None
-        name, rest = v[1:end], v[end + 1:]
+        name, rest = v[1:end], v[end + 1 :]
         if rest and not rest.startswith(":"):
             return None
         port = rest[1:] if rest else ""
@@ -160,8 +164,11 @@ class LoginLimiter:
         if held is None:
             return None
         secs, what = held
-        return (f"too many failed logins for {what}: try again in {secs} s (at most {self.limit} wrong tokens per "
-                f"{int(self.window_s)} s per annotator and per address)", secs)
+        return (
+            f"too many failed logins for {what}: try again in {secs} s (at most {self.limit} wrong tokens per "
+            f"{int(self.window_s)} s per annotator and per address)",
+            secs,
+        )
 
 
 @dataclass(frozen=True)
@@ -178,10 +185,16 @@ class ServerSecurity:
 
     def __post_init__(self) -> None:
         if self.allowed_hosts and self.users is None:
-            raise ValueError("--allowed-host makes the app reachable under other names: it needs team mode (--team and annotator tokens)")
+            raise ValueError(
+                "--allowed-host makes the app reachable under other names: it needs team mode (--team and annotator tokens)"
+            )
         if self.max_body_bytes < 1:
             raise ValueError("the request size limit must be at least 1 byte")
-        names = set(LOOPBACK_NAMES) | {normalise_host(self.bind_host).lower()} | {h.strip().lower() for h in self.allowed_hosts}
+        names = (
+            set(LOOPBACK_NAMES)
+            | {normalise_host(self.bind_host).lower()}
+            | {h.strip().lower() for h in self.allowed_hosts}
+        )
         if self.team and not self.loopback_bind:  # reached by the machine's own name too
             for n in (socket.gethostname(), socket.getfqdn()):
                 if n:
@@ -251,13 +264,24 @@ class SecurityMiddleware:
     @staticmethod
     async def _reply(send, status: int, message: str, headers: list[tuple[bytes, bytes]] = ()) -> None:
         body = json.dumps({"error": message}).encode()
-        await send({"type": "http.response.start", "status": status,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), *headers]})
+        await send(
+            {
+                "type": "http.response.start",
+                "status": status,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    *headers,
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
     def _too_large(self) -> str:
-        return (f"request body too large: at most {self.sec.max_body_bytes} bytes are accepted "
-                "(a label is a few hundred; the server's --max-body-kb sets the limit)")
+        return (
+            f"request body too large: at most {self.sec.max_body_bytes} bytes are accepted "
+            "(a label is a few hundred; the server's --max-body-kb sets the limit)"
+        )
 
     async def __call__(self, scope: dict[str, Any], receive, send) -> None:
         if scope["type"] != "http":
@@ -296,8 +320,12 @@ class SecurityMiddleware:
             return
         if not sec.host_ok(host[0]):
             hint = " (team mode: add a name with --allowed-host NAME)" if sec.team else ""
-            await self._reply(send_secured, 421, f"Host {raw_host!r} is not a name of this server (allowed: {', '.join(sec.allowed_names)})"
-                              f"{hint}; refused so that a page on another site re-pointed to this address (DNS rebinding) cannot use it")
+            await self._reply(
+                send_secured,
+                421,
+                f"Host {raw_host!r} is not a name of this server (allowed: {', '.join(sec.allowed_names)})"
+                f"{hint}; refused so that a page on another site re-pointed to this address (DNS rebinding) cannot use it",
+            )
             return
 
         length = headers.get("content-length")
@@ -314,12 +342,20 @@ class SecurityMiddleware:
         if write:
             origin = headers.get("origin")
             if origin is not None and not sec.origin_ok(origin, host):
-                await self._reply(send_secured, 403, f"cross-origin write refused: Origin {origin!r} is not this server ({raw_host}); "
-                                  "labels can only be written from the annotation page itself")
+                await self._reply(
+                    send_secured,
+                    403,
+                    f"cross-origin write refused: Origin {origin!r} is not this server ({raw_host}); "
+                    "labels can only be written from the annotation page itself",
+                )
                 return
             if not _json_type(headers.get("content-type", "")):
-                await self._reply(send_secured, 415, f"writes take a JSON body: send Content-Type: application/json "
-                                  f"(got {headers.get('content-type', 'none')!r})")
+                await self._reply(
+                    send_secured,
+                    415,
+                    f"writes take a JSON body: send Content-Type: application/json "
+                    f"(got {headers.get('content-type', 'none')!r})",
+                )
                 return
 
         if sec.team:
@@ -329,8 +365,12 @@ class SecurityMiddleware:
             if auth is not None:
                 scheme, _, value = auth.partition(" ")
                 if scheme.lower() != "bearer" or not value.strip():
-                    await self._reply(send_secured, 401, "Authorization header must be 'Bearer TOKEN' (your annotator token)",
-                                      [(b"www-authenticate", b'Bearer realm="nli annotate"')])
+                    await self._reply(
+                        send_secured,
+                        401,
+                        "Authorization header must be 'Bearer TOKEN' (your annotator token)",
+                        [(b"www-authenticate", b'Bearer realm="nli annotate"')],
+                    )
                     return
                 token, via = value.strip(), "header"
                 address = (scope.get("client") or ("?",))[0]
@@ -347,26 +387,44 @@ class SecurityMiddleware:
                 via = "cookie" if token else None
                 acct = sec.users.session(token) if token else None
             user = acct.name if acct else None
-            state["annotator"], state["role"], state["token"] = user, (acct.role if acct else None), (token if acct else None)
+            state["annotator"], state["role"], state["token"] = (
+                user,
+                (acct.role if acct else None),
+                (token if acct else None),
+            )
             public = path in PUBLIC_PATHS or path.startswith(PUBLIC_PREFIXES)
             if not public:
                 challenge = [(b"www-authenticate", b'Bearer realm="nli annotate"')]
                 if token is None:
-                    await self._reply(send_secured, 401, "team mode: this server needs your annotator token. In the browser, open the "
-                                      "page and paste it in the login box; from a script, send 'Authorization: Bearer TOKEN'. "
-                                      "The server's owner creates tokens with `nli annotate users add DATASET NAME`.", challenge)
+                    await self._reply(
+                        send_secured,
+                        401,
+                        "team mode: this server needs your annotator token. In the browser, open the "
+                        "page and paste it in the login box; from a script, send 'Authorization: Bearer TOKEN'. "
+                        "The server's owner creates tokens with `nli annotate users add DATASET NAME`.",
+                        challenge,
+                    )
                     return
                 if user is None:
-                    await self._reply(send_secured, 401, "the token is not valid (mistyped, replaced, or its annotator was removed "
-                                      "with `nli annotate users remove`), or the login session ended (logged out or expired: "
-                                      "log in again); ask for a new token if it keeps failing", challenge)
+                    await self._reply(
+                        send_secured,
+                        401,
+                        "the token is not valid (mistyped, replaced, or its annotator was removed "
+                        "with `nli annotate users remove`), or the login session ended (logged out or expired: "
+                        "log in again); ask for a new token if it keeps failing",
+                        challenge,
+                    )
                     return
                 if write and via == "cookie":
                     sent = headers.get(CSRF_HEADER.lower(), "")
                     if not hmac.compare_digest(sent.encode(), csrf_for(token).encode()):
-                        await self._reply(send_secured, 403, f"missing or wrong {CSRF_HEADER} header: a write with the login cookie "
-                                          "must carry the csrf value /api/login returned (the page does this); scripts should "
-                                          "send 'Authorization: Bearer TOKEN' instead")
+                        await self._reply(
+                            send_secured,
+                            403,
+                            f"missing or wrong {CSRF_HEADER} header: a write with the login cookie "
+                            "must carry the csrf value /api/login returned (the page does this); scripts should "
+                            "send 'Authorization: Bearer TOKEN' instead",
+                        )
                         return
 
         seen = 0

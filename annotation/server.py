@@ -31,8 +31,18 @@ from annotation.session import AdjudicationError, AnnotationSession, ConflictErr
 from annotation.store import EventConflictError, StoreError
 from annotation.users import SESSION_TTL_S, csrf_for
 
-__all__ = ["DEFAULT_MAX_BODY_BYTES", "BindError", "RemoteBindError", "ServerSecurity", "bind_socket", "check_host", "create_app",
-           "display_url", "is_loopback", "serve"]
+__all__ = [
+    "DEFAULT_MAX_BODY_BYTES",
+    "BindError",
+    "RemoteBindError",
+    "ServerSecurity",
+    "bind_socket",
+    "check_host",
+    "create_app",
+    "display_url",
+    "is_loopback",
+    "serve",
+]
 
 log = logging.getLogger("annotation")
 STATIC_DIR = Path(__file__).with_name("static")
@@ -163,7 +173,9 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
     from fastapi.staticfiles import StaticFiles
 
     sec = security or ServerSecurity()
-    app = FastAPI(title=f"nli-coach annotation: {session.utterances.name}", docs_url=None, redoc_url=None, openapi_url=None)
+    app = FastAPI(
+        title=f"nli-coach annotation: {session.utterances.name}", docs_url=None, redoc_url=None, openapi_url=None
+    )
     app.add_middleware(SecurityMiddleware, security=sec)
 
     @app.exception_handler(RequestValidationError)
@@ -172,14 +184,18 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
         for err in exc.errors():
             where = ".".join(str(p) for p in err.get("loc", ()) if p != "body") or "body"
             if err.get("type") == "json_invalid":
-                msgs.append(f"body is not valid JSON ({err.get('ctx', {}).get('error', 'parse error')} at position {where})")
+                msgs.append(
+                    f"body is not valid JSON ({err.get('ctx', {}).get('error', 'parse error')} at position {where})"
+                )
                 continue
             msgs.append(f"{where}: {err.get('msg', 'invalid')}")
         return JSONResponse(status_code=422, content={"error": "malformed request: " + "; ".join(msgs), "detail": msgs})
 
     @app.exception_handler(HTTPException)
     async def _http(request: Request, exc: HTTPException):
-        return JSONResponse(status_code=exc.status_code, content={"error": str(exc.detail)}, headers=getattr(exc, "headers", None))
+        return JSONResponse(
+            status_code=exc.status_code, content={"error": str(exc.detail)}, headers=getattr(exc, "headers", None)
+        )
 
     def item_or_404(item_id: str) -> None:
         if item_id not in session.utterances:
@@ -212,8 +228,11 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
             if user is None:  # the middleware lets no such request through; belt and braces
                 raise HTTPException(401, "team mode: log in with your annotator token")
             if claimed is not None and claimed.strip() != user:
-                raise HTTPException(403, f"you are logged in as {user!r} (team mode): you cannot act as {claimed.strip()!r}; "
-                                         "each annotator uses their own token")
+                raise HTTPException(
+                    403,
+                    f"you are logged in as {user!r} (team mode): you cannot act as {claimed.strip()!r}; "
+                    "each annotator uses their own token",
+                )
             return user
         if claimed is None:
             raise HTTPException(422, "malformed request: annotator: Field required (the annotator's name)")
@@ -225,10 +244,15 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
         if not sec.team:
             return {"team": False}
         token = getattr(request.state, "token", None)
-        return {"team": True, "annotator": getattr(request.state, "annotator", None), "role": getattr(request.state, "role", None),
-                "csrf": csrf_for(token) if token else None}
+        return {
+            "team": True,
+            "annotator": getattr(request.state, "annotator", None),
+            "role": getattr(request.state, "role", None),
+            "csrf": csrf_for(token) if token else None,
+        }
 
     if sec.team:
+
         @app.post("/api/login")
         def login(request: Request, response: Response, body: LoginBody = Body(...)):
             """Check the token and open a server-side session: the cookie holds a session id, never the token."""
@@ -241,11 +265,21 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
             acct = sec.users.identify(token)
             if acct is None:
                 sec.limiter.failed(address, owner)
-                raise HTTPException(401, "the token is not valid (mistyped, replaced, or its annotator was removed); "
-                                         "ask whoever runs the server for yours (`nli annotate users add DATASET NAME`)")
+                raise HTTPException(
+                    401,
+                    "the token is not valid (mistyped, replaced, or its annotator was removed); "
+                    "ask whoever runs the server for yours (`nli annotate users add DATASET NAME`)",
+                )
             sid = sec.users.open_session(acct.name)
-            response.set_cookie(sec.cookie_name, sid, httponly=True, samesite="strict", path="/", max_age=int(SESSION_TTL_S),
-                                secure=request.url.scheme == "https")
+            response.set_cookie(
+                sec.cookie_name,
+                sid,
+                httponly=True,
+                samesite="strict",
+                path="/",
+                max_age=int(SESSION_TTL_S),
+                secure=request.url.scheme == "https",
+            )
             return {"annotator": acct.name, "role": acct.role, "csrf": csrf_for(sid)}
 
         @app.post("/api/logout")
@@ -273,7 +307,11 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
         return session.config()
 
     @app.get("/api/queue")
-    def queue(request: Request, annotator: str | None = Query(default=None, min_length=1, max_length=64), order: str | None = None):
+    def queue(
+        request: Request,
+        annotator: str | None = Query(default=None, min_length=1, max_length=64),
+        order: str | None = None,
+    ):
         return guard(session.queue, who(request, annotator), order_of(order))
 
     @app.get("/api/items/{item_id}")
@@ -286,11 +324,17 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
         """One annotator event on one item: the event, the item as it is now, and the annotator's progress."""
         item_or_404(item_id)
         ev = guard(action, item_id, annotator, *args, **kwargs)
-        return {"event": ev.to_json(), "item": session.item_view(item_id, annotator), "progress": session.progress(annotator)}
+        return {
+            "event": ev.to_json(),
+            "item": session.item_view(item_id, annotator),
+            "progress": session.progress(annotator),
+        }
 
     @app.post("/api/items/{item_id}/label")
     def label(request: Request, item_id: str, body: LabelBody = Body(...)):
-        return record(session.label, item_id, who(request, body.annotator), body.labels, note=body.note, event_id=body.event_id)
+        return record(
+            session.label, item_id, who(request, body.annotator), body.labels, note=body.note, event_id=body.event_id
+        )
 
     @app.post("/api/items/{item_id}/skip")
     def skip(request: Request, item_id: str, body: SkipBody = Body(...)):
@@ -298,8 +342,14 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
 
     @app.post("/api/items/{item_id}/transcript")
     def transcript(request: Request, item_id: str, body: TranscriptBody = Body(...)):
-        return record(session.edit_transcript, item_id, who(request, body.annotator), body.text, base_version=body.base_version,
-                      event_id=body.event_id)
+        return record(
+            session.edit_transcript,
+            item_id,
+            who(request, body.annotator),
+            body.text,
+            base_version=body.base_version,
+            event_id=body.event_id,
+        )
 
     @app.post("/api/undo")
     def undo(request: Request, body: UndoBody = Body(...)):
@@ -323,9 +373,19 @@ def create_app(session: AnnotationSession, security: ServerSecurity | None = Non
     def adjudicate(request: Request, item_id: str, body: AdjudicateBody = Body(...)):
         annotator = who(request, body.annotator)
         item_or_404(item_id)
-        role = getattr(request.state, "role", None) if sec.team else None  # team mode: the account's; else the database's
-        ev = guard(session.adjudicate, item_id, annotator, body.labels, role=role, force=body.force, reason=body.reason,
-                   event_id=body.event_id)
+        role = (
+            getattr(request.state, "role", None) if sec.team else None
+        )  # team mode: the account's; else the database's
+        ev = guard(
+            session.adjudicate,
+            item_id,
+            annotator,
+            body.labels,
+            role=role,
+            force=body.force,
+            reason=body.reason,
+            event_id=body.event_id,
+        )
         return {"event": ev.to_json(), **session.adjudication_status(item_id, annotator)}
 
     return app
@@ -361,6 +421,11 @@ def serve(
                 on_ready()
 
     app = create_app(session, security)
-    log.info("annotating %s (%d utterances) at %s  (db: %s)", session.utterances.name, len(session.utterances), display_url(host, port),
-             session.store.path)
+    log.info(
+        "annotating %s (%d utterances) at %s  (db: %s)",
+        session.utterances.name,
+        len(session.utterances),
+        display_url(host, port),
+        session.store.path,
+    )
     _Server(uvicorn.Config(app, log_level="warning", server_header=False)).run(sockets=[sock])

@@ -81,7 +81,7 @@ class AnnotationSession:
         ids = [it.item_id for it in self.utterances.items]
         if order is Order.least_confident:
             big = float("inf")
-            ids.sort(key=lambda i: (c if (c := self.suggestions.confidence(i)) is not None else big))
+            ids.sort(key=lambda i: c if (c := self.suggestions.confidence(i)) is not None else big)
         elif order is Order.random:  # stable per annotator, so a restart gives the same queue
             random.Random(zlib.crc32(annotator.encode("utf-8"))).shuffle(ids)
         return ids
@@ -152,29 +152,63 @@ class AnnotationSession:
         sug = self.suggestions.get(item.item_id, text)
         if sug is None:
             return {}
-        return {"suggestion": sug.labels or ((sug.label,) if sug.label else ()), "suggestion_confidence": sug.confidence, "model": sug.model}
+        return {
+            "suggestion": sug.labels or ((sug.label,) if sug.label else ()),
+            "suggestion_confidence": sug.confidence,
+            "model": sug.model,
+        }
 
     def label(
-        self, item_id: str, annotator: str, labels: list[str], *, note: str | None = None, event_id: str | None = None, source: str = "web"
+        self,
+        item_id: str,
+        annotator: str,
+        labels: list[str],
+        *,
+        note: str | None = None,
+        event_id: str | None = None,
+        source: str = "web",
     ) -> Event:
         """Record ``annotator``'s label set for an item (empty list: clear it), with the suggestion shown."""
         item = self.utterances.get(item_id)
         labs = validate_labels(self.taxonomy, labels)
         _, version = self.transcript(item)
         return self.store.record(
-            item_id, annotator, "label", labels=labs, note=note, transcript_version=version, event_id=event_id, source=source,
+            item_id,
+            annotator,
+            "label",
+            labels=labs,
+            note=note,
+            transcript_version=version,
+            event_id=event_id,
+            source=source,
             **self._suggestion_fields(item),
         )
 
-    def skip(self, item_id: str, annotator: str, *, note: str | None = None, event_id: str | None = None, source: str = "web") -> Event:
+    def skip(
+        self, item_id: str, annotator: str, *, note: str | None = None, event_id: str | None = None, source: str = "web"
+    ) -> Event:
         item = self.utterances.get(item_id)
         _, version = self.transcript(item)
         return self.store.record(
-            item_id, annotator, "skip", note=note, transcript_version=version, event_id=event_id, source=source, **self._suggestion_fields(item)
+            item_id,
+            annotator,
+            "skip",
+            note=note,
+            transcript_version=version,
+            event_id=event_id,
+            source=source,
+            **self._suggestion_fields(item),
         )
 
     def edit_transcript(
-        self, item_id: str, annotator: str, text: str, *, base_version: int | None = None, event_id: str | None = None, source: str = "web"
+        self,
+        item_id: str,
+        annotator: str,
+        text: str,
+        *,
+        base_version: int | None = None,
+        event_id: str | None = None,
+        source: str = "web",
     ) -> Event:
         """Store a corrected transcript; the original stays in the dataset and the log keeps every version."""
         item = self.utterances.get(item_id)
@@ -186,9 +220,19 @@ class AnnotationSession:
         text = text.strip()
         if text == cur_text:
             raise ValueError(f"item {item_id}: transcript unchanged")
-        return self.store.record(item_id, annotator, "edit_transcript", transcript=text, transcript_version=version, event_id=event_id, source=source)
+        return self.store.record(
+            item_id,
+            annotator,
+            "edit_transcript",
+            transcript=text,
+            transcript_version=version,
+            event_id=event_id,
+            source=source,
+        )
 
-    def undo(self, annotator: str, *, scope: str = "annotate", event_id: str | None = None, source: str = "web") -> Event | None:
+    def undo(
+        self, annotator: str, *, scope: str = "annotate", event_id: str | None = None, source: str = "web"
+    ) -> Event | None:
         return self.store.undo(annotator, scope=scope, event_id=event_id, source=source)
 
     def adjudicator_role(self, annotator: str, role: str | None = None) -> str:
@@ -202,13 +246,26 @@ class AnnotationSession:
             return role
         how = "`nli annotate users add DATASET NAME --role adjudicator` (with --replace for an existing account)"
         if role is None:
-            raise AdjudicationError(f"{name!r} has no account in this team database ({self.store.path}): only an adjudicator "
-                                    f"adjudicates; the owner makes one with {how}", 403)
-        raise AdjudicationError(f"{name!r} is an {role}: only an adjudicator adjudicates (an adjudicator's account: {how})", 403)
+            raise AdjudicationError(
+                f"{name!r} has no account in this team database ({self.store.path}): only an adjudicator "
+                f"adjudicates; the owner makes one with {how}",
+                403,
+            )
+        raise AdjudicationError(
+            f"{name!r} is an {role}: only an adjudicator adjudicates (an adjudicator's account: {how})", 403
+        )
 
     def adjudicate(
-        self, item_id: str, annotator: str, labels: list[str], *, role: str | None = None, force: bool = False,
-        reason: str | None = None, event_id: str | None = None, source: str = "web",
+        self,
+        item_id: str,
+        annotator: str,
+        labels: list[str],
+        *,
+        role: str | None = None,
+        force: bool = False,
+        reason: str | None = None,
+        event_id: str | None = None,
+        source: str = "web",
     ) -> Event:
         """Record an adjudicator's gold label for an item with a disagreement, or, with ``force`` and a ``reason``, a
         forced review of any item (logged as such). One in the adjudicator's own favour is recorded but is not gold
@@ -221,20 +278,37 @@ class AnnotationSession:
         reason = (reason or "").strip() or None
         if force and reason is None:
             raise ValueError(f"item {item_id}: a forced review needs a reason (it is logged with the gold label)")
-        retry = event_id is not None and self.store.has_event(event_id)  # the stored event (or a 409), whatever the item is now
+        retry = event_id is not None and self.store.has_event(
+            event_id
+        )  # the stored event (or a 409), whatever the item is now
         if not force and not retry and not has_disagreement(self.store.current().get(item_id, {})):
             theirs = {a: list(x.labels) for a, x in labeled_only(self.store.current().get(item_id, {})).items()}
-            raise AdjudicationError(f"item {item_id} has no disagreement between annotators (labels: {theirs or 'none yet'}): "
-                                    "nothing to adjudicate; an adjudicator can force a review (force: true, with a reason)", 409)
+            raise AdjudicationError(
+                f"item {item_id} has no disagreement between annotators (labels: {theirs or 'none yet'}): "
+                "nothing to adjudicate; an adjudicator can force a review (force: true, with a reason)",
+                409,
+            )
         _, version = self.transcript(item)
-        return self.store.record(item_id, annotator, "adjudicate", labels=labs, transcript_version=version, event_id=event_id,
-                                 source=source, note=reason if force else None, review="forced" if force else "disagreement",
-                                 role=role)
+        return self.store.record(
+            item_id,
+            annotator,
+            "adjudicate",
+            labels=labs,
+            transcript_version=version,
+            event_id=event_id,
+            source=source,
+            note=reason if force else None,
+            review="forced" if force else "disagreement",
+            role=role,
+        )
 
     def adjudication_status(self, item_id: str, adjudicator: str | None = None) -> dict[str, Any]:
         """The item's gold label under the rules now, who chose it, and why ``adjudicator``'s choice is not gold (if not)."""
-        st = judge_adjudications(self.store.current().get(item_id, {}), self.store.adjudication_events().get(item_id, ()),
-                                 self.store.has_accounts())
+        st = judge_adjudications(
+            self.store.current().get(item_id, {}),
+            self.store.adjudication_events().get(item_id, ()),
+            self.store.has_accounts(),
+        )
         why = next((p["why"] for p in st.pending if p["adjudicator"] == adjudicator), None)
         return {"gold": list(st.gold) if st.gold else None, "adjudicators": list(st.adjudicators), "pending": why}
 
@@ -243,7 +317,9 @@ class AnnotationSession:
         adj = adjudication_states(self.store)
         transcripts = self.store.transcripts()
         out = []
-        for i in sorted(disagreements(current), key=lambda i: self.utterances.position(i) if i in self.utterances else 1 << 30):
+        for i in sorted(
+            disagreements(current), key=lambda i: self.utterances.position(i) if i in self.utterances else 1 << 30
+        ):
             if i not in self.utterances:
                 continue
             item = self.utterances.get(i)

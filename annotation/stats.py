@@ -47,8 +47,8 @@ def utterance_dataset_rows(path: str | Path, db: str | Path | None = None) -> tu
     return rows, f"utterance dataset {utts.source} ({how})"
 
 
-def write_stats_report(source: str | Path, out_dir: str | Path, *, db: str | Path | None = None,
-                       taxonomy: Taxonomy | None = None) -> dict[str, Any]:
+def write_stats_report(
+    source: str | Path, out_dir: str | Path, *, db: str | Path | None = None, taxonomy: Taxonomy | None = None
+) -> dict[str, Any]:
     """:func:`corpus.stats.write_stats_report` for any source, utterance datasets included (labels from ``db``)."""
-    return _write_corpus_stats(source, out_dir, taxonomy=taxonomy,
-                               dataset_rows=lambda p: utterance_dataset_rows(p, db))
+    return _write_corpus_stats(source, out_dir, taxonomy=taxonomy, dataset_rows=lambda p: utterance_dataset_rows(p, db))

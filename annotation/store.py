@@ -189,7 +189,9 @@ class AnnotationStore:
                 Path(self.path).parent.mkdir(parents=True, exist_ok=True)
             except OSError as e:
                 raise StoreError(f"annotation database {self.path}: cannot create its folder ({e})") from None
-        self._lock = threading.RLock()  # one connection shared by server threads; SQLite serialises writers across processes
+        self._lock = (
+            threading.RLock()
+        )  # one connection shared by server threads; SQLite serialises writers across processes
         self._seen_seq = 0
         self._item_events: dict[str, list[Event]] = {}
         self._undone: set[int] = set()
@@ -199,15 +201,20 @@ class AnnotationStore:
         self._adj_events: dict[str, tuple[Event, ...]] = {}
         try:
             self._open(dataset)
-        except (sqlite3.DatabaseError, StoreError) as e:  # garbage, a folder, no permission: name the file and the problem
+        except (
+            sqlite3.DatabaseError,
+            StoreError,
+        ) as e:  # garbage, a folder, no permission: name the file and the problem
             conn = getattr(self, "_conn", None)
             if conn is not None:
                 conn.close()
             if isinstance(e, StoreError):
                 raise
             what = "is not an SQLite database" if "not a database" in str(e) else "cannot open it as an SQLite database"
-            raise StoreError(f"annotation database {self.path}: {what} ({e}); pass --db a file written by `nli annotate`, "
-                             "or a new path") from None
+            raise StoreError(
+                f"annotation database {self.path}: {what} ({e}); pass --db a file written by `nli annotate`, "
+                "or a new path"
+            ) from None
 
     def _open(self, dataset: str | None) -> None:
         if self.path != ":memory:":
@@ -230,7 +237,9 @@ class AnnotationStore:
             elif int(row[0]) == 1:
                 self._migrate_1_to_2()
             elif int(row[0]) != SCHEMA_VERSION:
-                raise StoreError(f"{self.path}: annotation database schema {row[0]}, this version reads {SCHEMA_VERSION}")
+                raise StoreError(
+                    f"{self.path}: annotation database schema {row[0]}, this version reads {SCHEMA_VERSION}"
+                )
             if dataset:
                 self._conn.execute("INSERT OR IGNORE INTO meta VALUES ('dataset', ?)", (dataset,))
 
@@ -284,7 +293,9 @@ class AnnotationStore:
         stored once (a retry); with a different request it is an :class:`EventConflictError`."""
         annotator = check_annotator(annotator)
         if action not in ACTIONS or action == "undo":
-            raise StoreError(f"unknown action {action!r}; use one of label, skip, edit_transcript, adjudicate (undo: .undo())")
+            raise StoreError(
+                f"unknown action {action!r}; use one of label, skip, edit_transcript, adjudicate (undo: .undo())"
+            )
         if action in ("label", "adjudicate") and labels is None:
             raise StoreError(f"action {action!r} needs labels (an empty list clears the label)")
         if action == "edit_transcript" and (transcript is None or not transcript.strip()):
@@ -312,7 +323,9 @@ class AnnotationStore:
             role=role,
         )
 
-    def undo(self, annotator: str, *, scope: str = "annotate", event_id: str | None = None, source: str = "web") -> Event | None:
+    def undo(
+        self, annotator: str, *, scope: str = "annotate", event_id: str | None = None, source: str = "web"
+    ) -> Event | None:
         """Cancel ``annotator``'s latest effective event in ``scope``; ``None`` when there is nothing to undo."""
         annotator = check_annotator(annotator)
         if scope not in UNDO_SCOPES:
@@ -322,7 +335,11 @@ class AnnotationStore:
             if event_id:
                 existing = self._by_event_id(event_id)
                 if existing is not None:
-                    if existing.action != "undo" or existing.annotator != annotator or self._undone_action(existing) not in actions:
+                    if (
+                        existing.action != "undo"
+                        or existing.annotator != annotator
+                        or self._undone_action(existing) not in actions
+                    ):
                         raise self._conflict(existing, f"an undo by {annotator} (scope {scope})")
                     return existing
             self._conn.execute("BEGIN IMMEDIATE")  # find-and-cancel is atomic across processes
@@ -364,11 +381,15 @@ class AnnotationStore:
                 stored = {k: getattr(existing, k) for k in _CLIENT_FIELDS}
                 stored["labels"] = None if existing.labels is None else json.dumps(list(existing.labels))
                 if mine != stored:
-                    raise self._conflict(existing, f"this {cols['action']} of item {cols['item_id']} by {cols['annotator']}")
+                    raise self._conflict(
+                        existing, f"this {cols['action']} of item {cols['item_id']} by {cols['annotator']}"
+                    )
                 return existing
             names = ",".join(cols)
             try:
-                cur = self._conn.execute(f"INSERT INTO events ({names}) VALUES ({','.join('?' * len(cols))})", tuple(cols.values()))
+                cur = self._conn.execute(
+                    f"INSERT INTO events ({names}) VALUES ({','.join('?' * len(cols))})", tuple(cols.values())
+                )
             except sqlite3.IntegrityError:  # another process stored this event_id in between: compare with that one
                 if self._by_event_id(cols["event_id"]) is None:
                     raise
@@ -463,8 +484,12 @@ class AnnotationStore:
             elif e.action == "adjudicate":
                 adjudication = (tuple(e.labels), e.annotator) if e.labels else None
                 adj_events.append(e)
-        for cache, value in ((self._cur, per or None), (self._tr, transcript), (self._adj, adjudication),
-                             (self._adj_events, tuple(adj_events) or None)):
+        for cache, value in (
+            (self._cur, per or None),
+            (self._tr, transcript),
+            (self._adj, adjudication),
+            (self._adj_events, tuple(adj_events) or None),
+        ):
             if value is None:
                 cache.pop(item_id, None)
             else:
@@ -537,7 +562,9 @@ class AnnotationStore:
         with self._lock:
             rows = self._conn.execute("SELECT * FROM suggestions WHERE model=?", (model,)).fetchall()
         return {
-            (r["item_id"], r["text"]): Suggestion(r["label"], tuple(json.loads(r["labels"])), r["confidence"], r["model"])
+            (r["item_id"], r["text"]): Suggestion(
+                r["label"], tuple(json.loads(r["labels"])), r["confidence"], r["model"]
+            )
             for r in rows
         }
 

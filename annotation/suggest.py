@@ -49,7 +49,9 @@ class SuggestionService:
     ``status`` is what the UI shows: ``"off"``, ``"loading"``, ``"ready"`` or ``"unavailable: <why>"``.
     """
 
-    def __init__(self, store: AnnotationStore, items: Sequence[tuple[str, str]], factory=None, *, enabled: bool = True) -> None:
+    def __init__(
+        self, store: AnnotationStore, items: Sequence[tuple[str, str]], factory=None, *, enabled: bool = True
+    ) -> None:
         self._store = store
         self._items = list(items)
         self._factory = factory
@@ -88,7 +90,9 @@ class SuggestionService:
         todo = [(i, t) for i, t in items if (i, t) not in cached]
         if todo:
             if len(todo) > 1:
-                log.info("computing %s suggestions for %d utterances (cached for next time)", self.model.name, len(todo))
+                log.info(
+                    "computing %s suggestions for %d utterances (cached for next time)", self.model.name, len(todo)
+                )
             new = self.model.suggest([t for _, t in todo])
             if len(new) != len(todo):
                 raise RuntimeError(f"model returned {len(new)} suggestions for {len(todo)} texts")

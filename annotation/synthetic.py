@@ -117,7 +117,12 @@ def make_fixture_dataset(
                     "text": text,
                     "text_source": "timing pass",
                     "words": [
-                        {"word": w, "start_s": start_s + j * dur / max(1, len(text.split())), "end_s": start_s + (j + 1) * dur / max(1, len(text.split())), "probability": 0.9}
+                        {
+                            "word": w,
+                            "start_s": start_s + j * dur / max(1, len(text.split())),
+                            "end_s": start_s + (j + 1) * dur / max(1, len(text.split())),
+                            "probability": 0.9,
+                        }
                         for j, w in enumerate(text.split())
                     ],
                     "avg_confidence": 0.9,
@@ -136,7 +141,9 @@ def make_fixture_dataset(
     table = pa.Table.from_pylist(rows)
     with atomic_path(out / "utterances.parquet") as tmp:
         pq.write_table(table, tmp)
-    (out / "fixture.json").write_text(json.dumps({"seed": seed, "n_sessions": n_sessions, "per_session": per_session}), encoding="utf-8")
+    (out / "fixture.json").write_text(
+        json.dumps({"seed": seed, "n_sessions": n_sessions, "per_session": per_session}), encoding="utf-8"
+    )
     if save_hf:
         import datasets
 

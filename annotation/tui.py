@@ -46,14 +46,19 @@ def run_tui(
     ids = [r["item_id"] for r in q["items"]]
     pos = ids.index(q["resume"])
     print_fn(_legend(session))
-    print_fn(f"annotator {annotator}: {q['progress']['labeled']} labeled, {q['progress']['remaining']} to go; model: {session.suggestions.status}")
+    print_fn(
+        f"annotator {annotator}: {q['progress']['labeled']} labeled, {q['progress']['remaining']} to go; model: {session.suggestions.status}"
+    )
     while 0 <= pos < len(ids):
         view = session.item_view(ids[pos], annotator)
         sug = view["suggestion"]
         mine = view["mine"]
         print_fn("")
         print_fn(f"[{pos + 1}/{len(ids)}] {view['item_id']}  {view['session_id']} {view['training_level']}".rstrip())
-        print_fn(f"  \u201c{view['text']}\u201d" + (f"   (STT: \u201c{view['original_text']}\u201d)" if view["transcript_version"] else ""))
+        print_fn(
+            f"  \u201c{view['text']}\u201d"
+            + (f"   (STT: \u201c{view['original_text']}\u201d)" if view["transcript_version"] else "")
+        )
         if sug and sug["labels"]:
             conf = "" if sug["confidence"] is None else f" {100 * sug['confidence']:.0f}%"
             print_fn(f"  model: {' + '.join(names.get(x, x) for x in sug['labels'])}{conf}")
@@ -98,7 +103,9 @@ def run_tui(
                     session.skip(view["item_id"], annotator, note=rest, source="tui")
                 print_fn("  note saved")
             elif cmd == key("edit transcript") and rest:
-                session.edit_transcript(view["item_id"], annotator, rest, base_version=view["transcript_version"], source="tui")
+                session.edit_transcript(
+                    view["item_id"], annotator, rest, base_version=view["transcript_version"], source="tui"
+                )
                 print_fn("  transcript saved (original kept)")
             else:
                 tokens = [x for x in answer.replace(",", " ").split() if x]

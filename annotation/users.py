@@ -108,8 +108,10 @@ class UserStore:
             cols = {r[1] for r in self._conn.execute("PRAGMA table_info(users)")}
             if "role" not in cols:  # an accounts table from before roles: everyone stays an annotator
                 try:
-                    self._conn.execute("ALTER TABLE users ADD COLUMN role TEXT NOT NULL DEFAULT 'annotator' "
-                                       "CHECK (role IN ('annotator', 'adjudicator'))")
+                    self._conn.execute(
+                        "ALTER TABLE users ADD COLUMN role TEXT NOT NULL DEFAULT 'annotator' "
+                        "CHECK (role IN ('annotator', 'adjudicator'))"
+                    )
                 except sqlite3.OperationalError as e:  # another process added it just now
                     if "duplicate column" not in str(e):
                         raise
@@ -146,7 +148,11 @@ class UserStore:
         conn = sqlite3.connect(f"{p.resolve().as_uri()}?mode=ro", uri=True, timeout=30.0)
         try:
             cols = {r[1] for r in conn.execute("PRAGMA table_info(users)")}
-            sql = "SELECT role FROM users WHERE name=?" if "role" in cols else "SELECT 'annotator' FROM users WHERE name=?"
+            sql = (
+                "SELECT role FROM users WHERE name=?"
+                if "role" in cols
+                else "SELECT 'annotator' FROM users WHERE name=?"
+            )
             row = conn.execute(sql, (name.strip(),)).fetchone()
         finally:
             conn.close()
@@ -166,12 +172,17 @@ class UserStore:
         now = datetime.now(timezone.utc).isoformat(timespec="seconds")
         with self._lock:
             if not replace and self._conn.execute("SELECT 1 FROM users WHERE name=?", (name,)).fetchone():
-                raise UserError(f"annotator {name!r} already has a token; pass --replace for a new one (the old one stops working), "
-                                "or `nli annotate users remove` it")
+                raise UserError(
+                    f"annotator {name!r} already has a token; pass --replace for a new one (the old one stops working), "
+                    "or `nli annotate users remove` it"
+                )
             self._conn.execute("BEGIN IMMEDIATE")
             try:
-                self._conn.execute("INSERT OR REPLACE INTO users (name, key_id, salt, token_sha256, created_at, role) "
-                                   "VALUES (?,?,?,?,?,?)", (name, key_id, salt, _hash(salt, token), now, role))
+                self._conn.execute(
+                    "INSERT OR REPLACE INTO users (name, key_id, salt, token_sha256, created_at, role) "
+                    "VALUES (?,?,?,?,?,?)",
+                    (name, key_id, salt, _hash(salt, token), now, role),
+                )
                 self._conn.execute("DELETE FROM sessions WHERE name=?", (name,))
                 self._conn.execute("COMMIT")
             except BaseException:
@@ -212,8 +223,10 @@ class UserStore:
         now = time.time()
         with self._lock:
             self._conn.execute("DELETE FROM sessions WHERE expires_at <= ?", (now,))  # expired ones: no longer needed
-            self._conn.execute("INSERT INTO sessions VALUES (?,?,?,?)",
-                               (_sid_hash(sid), name, datetime.now(timezone.utc).isoformat(timespec="seconds"), now + ttl_s))
+            self._conn.execute(
+                "INSERT INTO sessions VALUES (?,?,?,?)",
+                (_sid_hash(sid), name, datetime.now(timezone.utc).isoformat(timespec="seconds"), now + ttl_s),
+            )
         return sid
 
     def session(self, sid: str | None) -> Account | None:
@@ -223,7 +236,8 @@ class UserStore:
         with self._lock:
             row = self._conn.execute(
                 "SELECT u.name, u.role FROM sessions s JOIN users u ON u.name = s.name WHERE s.sid_sha256=? AND s.expires_at > ?",
-                (_sid_hash(sid), time.time())).fetchone()
+                (_sid_hash(sid), time.time()),
+            ).fetchone()
         return None if row is None else Account(row[0], row[1])
 
     def close_session(self, sid: str | None) -> bool:
@@ -248,7 +262,9 @@ class UserStore:
         if not m:
             return None
         with self._lock:
-            row = self._conn.execute("SELECT name, salt, token_sha256, role FROM users WHERE key_id=?", (m.group(1),)).fetchone()
+            row = self._conn.execute(
+                "SELECT name, salt, token_sha256, role FROM users WHERE key_id=?", (m.group(1),)
+            ).fetchone()
         if row is None:
             return None
         name, salt, digest, role = row

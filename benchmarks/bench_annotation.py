@@ -87,17 +87,29 @@ def bench(out: Path, n_clicks: int = 300, n_events: int = 10_000, n_kill_trials:
             big._conn.execute("COMMIT")
         t = time.perf_counter()
         cur = big.current()
-        res["derive_current_ms"] = {"events": n_events, "items": len(cur), "ms": round(1000 * (time.perf_counter() - t), 1)}
+        res["derive_current_ms"] = {
+            "events": n_events,
+            "items": len(cur),
+            "ms": round(1000 * (time.perf_counter() - t), 1),
+        }
         inc = []
         for i in range(50):  # a click then the state the next page shows: incremental on a 10k-event log
             t = time.perf_counter()
             big.record(f"u{i}", "ana", "label", labels=["stop"])
             big.current()
             inc.append(1000 * (time.perf_counter() - t))
-        res["click_then_state_on_big_log_ms"] = {"events": n_events, "p50": round(statistics.median(inc), 2), "p95": round(_pct(inc, 0.95), 2)}
+        res["click_then_state_on_big_log_ms"] = {
+            "events": n_events,
+            "p50": round(statistics.median(inc), 2),
+            "p95": round(_pct(inc, 0.95), 2),
+        }
         t = time.perf_counter()
         rep = agreement_report(big, tax)
-        res["agreement_report_ms"] = {"items": rep["n_items_labeled"], "annotators": 3, "ms": round(1000 * (time.perf_counter() - t), 1)}
+        res["agreement_report_ms"] = {
+            "items": rep["n_items_labeled"],
+            "annotators": 3,
+            "ms": round(1000 * (time.perf_counter() - t), 1),
+        }
 
         ds = make_fixture_dataset(td / "ds", n_sessions=2, per_session=10, seed=seed)
         utts = load_utterances(ds)
@@ -107,10 +119,16 @@ def bench(out: Path, n_clicks: int = 300, n_events: int = 10_000, n_kill_trials:
         for i in range(100):
             it = utts.items[i % len(utts)]
             t = time.perf_counter()
-            r = c.post(f"/api/items/{it.item_id}/label", json={"annotator": "ana", "labels": [rng.choice(tax.label_names)]})
+            r = c.post(
+                f"/api/items/{it.item_id}/label", json={"annotator": "ana", "labels": [rng.choice(tax.label_names)]}
+            )
             api.append(1000 * (time.perf_counter() - t))
             assert r.status_code == 200
-        res["api_label_roundtrip_ms"] = {"p50": round(statistics.median(api), 2), "p95": round(_pct(api, 0.95), 2), "n_items": len(utts)}
+        res["api_label_roundtrip_ms"] = {
+            "p50": round(statistics.median(api), 2),
+            "p95": round(_pct(api, 0.95), 2),
+            "n_items": len(utts),
+        }
 
         lost, extra, acked_total = 0, 0, 0
         for k in range(n_kill_trials):
@@ -133,10 +151,20 @@ def bench(out: Path, n_clicks: int = 300, n_events: int = 10_000, n_kill_trials:
             lost += len(set(acked) - stored)
             extra += len(stored - set(acked))
             acked_total += len(acked)
-        res["kill9"] = {"trials": n_kill_trials, "acknowledged_clicks": acked_total, "acknowledged_lost": lost, "committed_not_acknowledged": extra}
+        res["kill9"] = {
+            "trials": n_kill_trials,
+            "acknowledged_clicks": acked_total,
+            "acknowledged_lost": lost,
+            "committed_not_acknowledged": extra,
+        }
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench.json").write_text(json.dumps(res, indent=2), encoding="utf-8")
-    md = ["# Annotation benchmarks", "", "Measured with `python benchmarks/bench_annotation.py` (SQLite WAL, synchronous=FULL).", ""]
+    md = [
+        "# Annotation benchmarks",
+        "",
+        "Measured with `python benchmarks/bench_annotation.py` (SQLite WAL, synchronous=FULL).",
+        "",
+    ]
     md += [f"- {k}: {v}" for k, v in res.items() if k != "config"]
     (out / "bench.md").write_text("\n".join(md) + "\n", encoding="utf-8")
     return res
@@ -145,8 +173,14 @@ def bench(out: Path, n_clicks: int = 300, n_events: int = 10_000, n_kill_trials:
 def _stats(xs: list[float]) -> dict:
     if not xs:
         return {"n": 0}
-    return {"n": len(xs), "p50": round(statistics.median(xs), 2), "p95": round(_pct(xs, 0.95), 2), "p99": round(_pct(xs, 0.99), 2),
-            "max": round(max(xs), 2), "mean": round(statistics.fmean(xs), 2)}
+    return {
+        "n": len(xs),
+        "p50": round(statistics.median(xs), 2),
+        "p95": round(_pct(xs, 0.95), 2),
+        "p99": round(_pct(xs, 0.99), 2),
+        "max": round(max(xs), 2),
+        "mean": round(statistics.fmean(xs), 2),
+    }
 
 
 def _free_port() -> int:
@@ -160,13 +194,31 @@ def _start_server(dataset: Path, db: Path, port: int, log_path: Path) -> tuple[s
     env = dict(os.environ, HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")
     log = open(log_path, "ab")
     t = time.perf_counter()
-    p = subprocess.Popen([sys.executable, "-m", "nli_coach", "annotate", str(dataset), "--team", "--no-model", "--port", str(port),
-                          "--db", str(db)], stdout=log, stderr=subprocess.STDOUT, env=env)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "nli_coach",
+            "annotate",
+            str(dataset),
+            "--team",
+            "--no-model",
+            "--port",
+            str(port),
+            "--db",
+            str(db),
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=env,
+    )
     log.close()
     deadline = time.time() + 120
     while time.time() < deadline:
         if p.poll() is not None:
-            raise RuntimeError(f"annotation server exited with {p.returncode}: {log_path.read_text(errors='replace')[-2000:]}")
+            raise RuntimeError(
+                f"annotation server exited with {p.returncode}: {log_path.read_text(errors='replace')[-2000:]}"
+            )
         try:
             c = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
             c.request("GET", "/api/session")
@@ -182,8 +234,18 @@ def _start_server(dataset: Path, db: Path, port: int, log_path: Path) -> tuple[s
 class _Annotator(threading.Thread):
     """One person clicking: label (sometimes skip) an item, open the next one, think, repeat."""
 
-    def __init__(self, name: str, token: str, port: int, ids: list[str], labels: list[str], think_ms: tuple[float, float],
-                 seed: int, stop: threading.Event, killed: threading.Event) -> None:
+    def __init__(
+        self,
+        name: str,
+        token: str,
+        port: int,
+        ids: list[str],
+        labels: list[str],
+        think_ms: tuple[float, float],
+        seed: int,
+        stop: threading.Event,
+        killed: threading.Event,
+    ) -> None:
         super().__init__(daemon=True, name=name)
         self.who, self.token, self.port, self.ids, self.labels = name, token, port, ids, labels
         self.think = think_ms
@@ -245,8 +307,16 @@ class _Annotator(threading.Thread):
                 self.errors.append(f"{path}: HTTP {status}: {data}")
                 continue
             self.write_ms.append(ms)
-            self.acks.append({"event_id": body["event_id"], "item_id": item, "annotator": self.who, "action": action, "labels": labels,
-                              "seq": data["event"]["seq"]})
+            self.acks.append(
+                {
+                    "event_id": body["event_id"],
+                    "item_id": item,
+                    "annotator": self.who,
+                    "action": action,
+                    "labels": labels,
+                    "seq": data["event"]["seq"],
+                }
+            )
             nxt = self.ids[k % len(self.ids)]
             t = time.perf_counter()
             try:
@@ -263,8 +333,15 @@ class _Annotator(threading.Thread):
                 self.stop.wait(self.rng.uniform(lo, hi) / 1000)
 
 
-def team_load(out: Path, *, annotators: int = 10, seconds: float = 300.0, items: int = 2000, think_ms: tuple[float, float] = (200, 1000),
-              seed: int = 0) -> dict:
+def team_load(
+    out: Path,
+    *,
+    annotators: int = 10,
+    seconds: float = 300.0,
+    items: int = 2000,
+    think_ms: tuple[float, float] = (200, 1000),
+    seed: int = 0,
+) -> dict:
     """The team load test (see the module docstring); writes ``team_load.json`` and ``team_load.md`` to ``out``."""
     from annotation.store import AnnotationStore
     from annotation.users import UserStore
@@ -273,12 +350,22 @@ def team_load(out: Path, *, annotators: int = 10, seconds: float = 300.0, items:
     rng = random.Random(seed)
     examples = [e for s in tax.subtypes for e in s.examples] or ["stop here"]
     res: dict = {
-        "config": {"annotators": annotators, "seconds": seconds, "items": items, "think_ms": list(think_ms), "seed": seed,
-                   "server": "nli annotate DATASET --team --no-model (one uvicorn process; SQLite WAL, synchronous=FULL)",
-                   "client": "one thread and one keep-alive HTTP/1.1 connection per annotator, Authorization: Bearer token; "
-                             "each click = POST label (10% skip), then GET the next item, then think"},
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                    "load_avg_at_start": [round(x, 2) for x in os.getloadavg()]},
+        "config": {
+            "annotators": annotators,
+            "seconds": seconds,
+            "items": items,
+            "think_ms": list(think_ms),
+            "seed": seed,
+            "server": "nli annotate DATASET --team --no-model (one uvicorn process; SQLite WAL, synchronous=FULL)",
+            "client": "one thread and one keep-alive HTTP/1.1 connection per annotator, Authorization: Bearer token; "
+            "each click = POST label (10% skip), then GET the next item, then think",
+        },
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "load_avg_at_start": [round(x, 2) for x in os.getloadavg()],
+        },
     }
     with tempfile.TemporaryDirectory() as td:
         td = Path(td)
@@ -296,8 +383,10 @@ def team_load(out: Path, *, annotators: int = 10, seconds: float = 300.0, items:
         proc, start_s = _start_server(ds, db, port, td / "server.log")
         res["server_start_s"] = round(start_s, 2)
         stop, killed = threading.Event(), threading.Event()
-        workers = [_Annotator(n, tok, port, ids, tax.label_names, think_ms, seed * 1000 + i, stop, killed)
-                   for i, (n, tok) in enumerate(tokens.items())]
+        workers = [
+            _Annotator(n, tok, port, ids, tax.label_names, think_ms, seed * 1000 + i, stop, killed)
+            for i, (n, tok) in enumerate(tokens.items())
+        ]
         t0 = time.perf_counter()
         for w in workers:
             w.start()
@@ -320,8 +409,12 @@ def team_load(out: Path, *, annotators: int = 10, seconds: float = 300.0, items:
         acks = [a for w in workers for a in w.acks]
         write_ms = [x for w in workers for x in w.write_ms]
         res["duration_s"] = round(elapsed, 1)
-        res["writes"] = {"attempted": sum(w.attempted for w in workers), "acknowledged": len(acks),
-                         "per_s": round(len(acks) / elapsed, 1), "latency_ms": _stats(write_ms)}
+        res["writes"] = {
+            "attempted": sum(w.attempted for w in workers),
+            "acknowledged": len(acks),
+            "per_s": round(len(acks) / elapsed, 1),
+            "latency_ms": _stats(write_ms),
+        }
         res["reads"] = {"latency_ms": _stats([x for w in workers for x in w.read_ms])}
         res["per_annotator_acknowledged"] = {w.who: len(w.acks) for w in workers}
         errors = [e for w in workers for e in w.errors]
@@ -336,15 +429,27 @@ def team_load(out: Path, *, annotators: int = 10, seconds: float = 300.0, items:
             events = st.events()
             by_id = {e.event_id: e for e in events}
             missing = [a for a in acks if a["event_id"] not in by_id]
-            mismatched = [a for a in acks if a["event_id"] in by_id and (
-                (by_id[a["event_id"]].item_id, by_id[a["event_id"]].annotator, by_id[a["event_id"]].action,
-                 list(by_id[a["event_id"]].labels) if by_id[a["event_id"]].labels is not None else None)
-                != (a["item_id"], a["annotator"], a["action"], a["labels"]))]
+            mismatched = [
+                a
+                for a in acks
+                if a["event_id"] in by_id
+                and (
+                    (
+                        by_id[a["event_id"]].item_id,
+                        by_id[a["event_id"]].annotator,
+                        by_id[a["event_id"]].action,
+                        list(by_id[a["event_id"]].labels) if by_id[a["event_id"]].labels is not None else None,
+                    )
+                    != (a["item_id"], a["annotator"], a["action"], a["labels"])
+                )
+            ]
             acked_ids = {a["event_id"] for a in acks}
             expected: dict[str, dict[str, tuple[str, list | None]]] = {}
             for e in events:  # the log in commit order: every acknowledged event plus any committed as the server died
-                expected.setdefault(e.annotator, {})[e.item_id] = ("labeled" if e.action == "label" else "skipped",
-                                                                  list(e.labels) if e.labels else None)
+                expected.setdefault(e.annotator, {})[e.item_id] = (
+                    "labeled" if e.action == "label" else "skipped",
+                    list(e.labels) if e.labels else None,
+                )
             api_checked = api_bad = 0
             check = random.Random(seed)
             for name, tok in tokens.items():
@@ -359,8 +464,12 @@ def team_load(out: Path, *, annotators: int = 10, seconds: float = 300.0, items:
                 for item_id in check.sample(sorted(mine), min(50, len(mine))):  # and the labels themselves
                     status, view = w._call("GET", f"/api/items/{item_id}")
                     want = mine[item_id]
-                    if status != 200 or view["mine"] is None or view["mine"]["status"] != want[0] or (
-                            want[0] == "labeled" and view["mine"]["labels"] != want[1]):
+                    if (
+                        status != 200
+                        or view["mine"] is None
+                        or view["mine"]["status"] != want[0]
+                        or (want[0] == "labeled" and view["mine"]["labels"] != want[1])
+                    ):
                         api_bad += 1
             res["kill9"] = {
                 "writes_on_the_wire_at_kill": busy_at_kill,
@@ -392,53 +501,70 @@ def team_load(out: Path, *, annotators: int = 10, seconds: float = 300.0, items:
 def _team_md(r: dict) -> str:
     c, w, k = r["config"], r["writes"], r["kill9"]
     lat, rd = w["latency_ms"], r["reads"]["latency_ms"]
-    return "\n".join([
-        "# Annotation server: team load test",
-        "",
-        f"`python benchmarks/bench_annotation.py team-load --annotators {c['annotators']} --seconds {c['seconds']:g} --items {c['items']} "
-        f"--think-ms {c['think_ms'][0]:g} {c['think_ms'][1]:g} --seed {c['seed']}`",
-        "",
-        f"{c['annotators']} annotators, each with their own token and connection, labeled at once for {r['duration_s']} s "
-        f"against the real `nli annotate DATASET --team` process ({c['items']} utterances; think time {c['think_ms'][0]:g}-{c['think_ms'][1]:g} ms "
-        f"between clicks). Machine: {r['machine']['cpus']} CPUs, {r['machine']['platform']}, load average at start "
-        f"{r['machine']['load_avg_at_start']}.",
-        "",
-        "| | |",
-        "| --- | --- |",
-        f"| writes acknowledged | {w['acknowledged']} ({w['per_s']}/s), {r['errors_before_kill']} errors |",
-        f"| write latency (POST label/skip, ms) | p50 {lat.get('p50')}, **p95 {lat.get('p95')}**, p99 {lat.get('p99')}, max {lat.get('max')} |",
-        f"| read latency (GET next item, ms) | p50 {rd.get('p50')}, p95 {rd.get('p95')} |",
-        f"| kill -9 while clicking (timed to land mid-write) | {k['writes_on_the_wire_at_kill']} write(s) on the wire; "
-        f"{k['in_flight_at_kill']} request(s) cut off, never acknowledged |",
-        f"| after restart: acknowledged labels present | **{k['acknowledged_present']} / {k['acknowledged']}** "
-        f"(missing {k['acknowledged_missing']}, payload mismatches {k['payload_mismatches']}) |",
-        f"| committed but not acknowledged (in flight at the kill) | {k['committed_not_acknowledged']} |",
-        f"| API after restart (queue status of every item, labels of a sample) | {k['api_checked']} checked, {k['api_mismatches']} mismatches |",
-        f"| SQLite integrity check | {'ok' if k['integrity_ok'] else 'FAILED'} |",
-        f"| server start / restart | {r['server_start_s']} s / {k['restart_s']} s |",
-        "",
-        "Per annotator (acknowledged writes): " + ", ".join(f"{a} {n}" for a, n in r["per_annotator_acknowledged"].items()),
-        "",
-    ])
+    return "\n".join(
+        [
+            "# Annotation server: team load test",
+            "",
+            f"`python benchmarks/bench_annotation.py team-load --annotators {c['annotators']} --seconds {c['seconds']:g} --items {c['items']} "
+            f"--think-ms {c['think_ms'][0]:g} {c['think_ms'][1]:g} --seed {c['seed']}`",
+            "",
+            f"{c['annotators']} annotators, each with their own token and connection, labeled at once for {r['duration_s']} s "
+            f"against the real `nli annotate DATASET --team` process ({c['items']} utterances; think time {c['think_ms'][0]:g}-{c['think_ms'][1]:g} ms "
+            f"between clicks). Machine: {r['machine']['cpus']} CPUs, {r['machine']['platform']}, load average at start "
+            f"{r['machine']['load_avg_at_start']}.",
+            "",
+            "| | |",
+            "| --- | --- |",
+            f"| writes acknowledged | {w['acknowledged']} ({w['per_s']}/s), {r['errors_before_kill']} errors |",
+            f"| write latency (POST label/skip, ms) | p50 {lat.get('p50')}, **p95 {lat.get('p95')}**, p99 {lat.get('p99')}, max {lat.get('max')} |",
+            f"| read latency (GET next item, ms) | p50 {rd.get('p50')}, p95 {rd.get('p95')} |",
+            f"| kill -9 while clicking (timed to land mid-write) | {k['writes_on_the_wire_at_kill']} write(s) on the wire; "
+            f"{k['in_flight_at_kill']} request(s) cut off, never acknowledged |",
+            f"| after restart: acknowledged labels present | **{k['acknowledged_present']} / {k['acknowledged']}** "
+            f"(missing {k['acknowledged_missing']}, payload mismatches {k['payload_mismatches']}) |",
+            f"| committed but not acknowledged (in flight at the kill) | {k['committed_not_acknowledged']} |",
+            f"| API after restart (queue status of every item, labels of a sample) | {k['api_checked']} checked, {k['api_mismatches']} mismatches |",
+            f"| SQLite integrity check | {'ok' if k['integrity_ok'] else 'FAILED'} |",
+            f"| server start / restart | {r['server_start_s']} s / {k['restart_s']} s |",
+            "",
+            "Per annotator (acknowledged writes): "
+            + ", ".join(f"{a} {n}" for a, n in r["per_annotator_acknowledged"].items()),
+            "",
+        ]
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["team-load"]:
-        ap = argparse.ArgumentParser(prog="python benchmarks/bench_annotation.py team-load",
-                                     description="N annotators label at once against `nli annotate --team`, then kill -9 and check.")
+        ap = argparse.ArgumentParser(
+            prog="python benchmarks/bench_annotation.py team-load",
+            description="N annotators label at once against `nli annotate --team`, then kill -9 and check.",
+        )
         ap.add_argument("--annotators", type=int, default=10)
         ap.add_argument("--seconds", type=float, default=300.0)
         ap.add_argument("--items", type=int, default=2000)
-        ap.add_argument("--think-ms", type=float, nargs=2, default=(200.0, 1000.0), metavar=("MIN", "MAX"),
-                        help="pause between one annotator's clicks, uniform in [MIN, MAX] ms (0 0: as fast as the server answers)")
+        ap.add_argument(
+            "--think-ms",
+            type=float,
+            nargs=2,
+            default=(200.0, 1000.0),
+            metavar=("MIN", "MAX"),
+            help="pause between one annotator's clicks, uniform in [MIN, MAX] ms (0 0: as fast as the server answers)",
+        )
         ap.add_argument("--seed", type=int, default=0)
         ap.add_argument("--out", type=Path, default=Path("benchmarks/results/annotation_team"))
         a = ap.parse_args(argv[1:])
-        res = team_load(a.out, annotators=a.annotators, seconds=a.seconds, items=a.items, think_ms=tuple(a.think_ms), seed=a.seed)
+        res = team_load(
+            a.out, annotators=a.annotators, seconds=a.seconds, items=a.items, think_ms=tuple(a.think_ms), seed=a.seed
+        )
         print(json.dumps(res, indent=2))
         print(f"report: {a.out / 'team_load.md'}")
-        ok = res["kill9"]["acknowledged_missing"] == 0 and res["kill9"]["payload_mismatches"] == 0 and res["errors_before_kill"] == 0
+        ok = (
+            res["kill9"]["acknowledged_missing"] == 0
+            and res["kill9"]["payload_mismatches"] == 0
+            and res["errors_before_kill"] == 0
+        )
         raise SystemExit(0 if ok else 1)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("reports/bench-annotation"))

@@ -54,8 +54,13 @@ class BarePyTorch:
         self.tok = AutoTokenizer.from_pretrained(str(encoder_dir))
         self.model = AutoModel.from_pretrained(str(encoder_dir)).eval()
         h = self.model.config.hidden_size
-        self.mlp = torch.nn.Sequential(torch.nn.Linear(h, 256), torch.nn.ReLU(), torch.nn.Linear(256, 128),
-                                       torch.nn.ReLU(), torch.nn.Linear(128, n_labels)).eval()
+        self.mlp = torch.nn.Sequential(
+            torch.nn.Linear(h, 256),
+            torch.nn.ReLU(),
+            torch.nn.Linear(256, 128),
+            torch.nn.ReLU(),
+            torch.nn.Linear(128, n_labels),
+        ).eval()
 
     def __call__(self, text: str):
         torch = self.torch
@@ -85,8 +90,13 @@ def main() -> None:
     ap.add_argument("--runtimes", default="onnx-fp32,onnx-int8,torch", help="comma-separated runtimes to time")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rounds", type=int, default=10, help="latency rounds, the runtimes and the bare baseline in turn")
-    ap.add_argument("--concurrent-load", type=int, default=0, metavar="N",
-                    help="run N busy processes while the latencies are timed (the 'under load' figure)")
+    ap.add_argument(
+        "--concurrent-load",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run N busy processes while the latencies are timed (the 'under load' figure)",
+    )
     ap.add_argument("--no-bare", action="store_true", help="skip the bare PyTorch baseline")
     ap.add_argument("--data", default=None, help="labelled data (default: the shipped instruction corpus)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "classifier.json"))
@@ -108,8 +118,12 @@ def main() -> None:
     test = splits["test"]
     texts = test.texts
     result: dict = {
-        "machine": {"cpus": os.cpu_count(), "threads": a.threads, "python": platform.python_version(),
-                    "load_avg_1m_start": os.getloadavg()[0]},
+        "machine": {
+            "cpus": os.cpu_count(),
+            "threads": a.threads,
+            "python": platform.python_version(),
+            "load_avg_1m_start": os.getloadavg()[0],
+        },
         "data": {"train": len(splits["train"]), "validation": len(splits["validation"]), "test": len(test)},
         "runtimes": {},
     }
@@ -144,8 +158,10 @@ def main() -> None:
         import multiprocessing as mp
 
         stop_at = time.time() + 3600
-        helpers = [mp.get_context("spawn").Process(target=_busy, args=(stop_at,), daemon=True)
-                   for _ in range(a.concurrent_load)]
+        helpers = [
+            mp.get_context("spawn").Process(target=_busy, args=(stop_at,), daemon=True)
+            for _ in range(a.concurrent_load)
+        ]
         for h in helpers:
             h.start()
         time.sleep(1.0)
@@ -164,9 +180,11 @@ def main() -> None:
         for h in helpers:
             h.terminate()
     if "bare-pytorch" in lat:
-        result["bare_pytorch"] = {"latency_ms_p50": statistics.median(lat["bare-pytorch"]),
-                                  "latency_ms_p95": percentile(lat["bare-pytorch"], 95),
-                                  "concurrent_load": a.concurrent_load}
+        result["bare_pytorch"] = {
+            "latency_ms_p50": statistics.median(lat["bare-pytorch"]),
+            "latency_ms_p95": percentile(lat["bare-pytorch"], 95),
+            "concurrent_load": a.concurrent_load,
+        }
     for rt, row in result["runtimes"].items():
         row["latency_ms_p50"] = statistics.median(lat[rt])
         row["latency_ms_p95"] = percentile(lat[rt], 95)
@@ -182,8 +200,11 @@ def main() -> None:
             for s in range(0, len(texts), a.batch_size):
                 it.interpret_batch(texts[s : s + a.batch_size], batch_size=a.batch_size)
         row["throughput_utt_per_s"] = reps * len(texts) / (time.perf_counter() - t0)
-        print(f"{rt}: acc {row['accuracy']:.4f}  p50 {row['latency_ms_p50']:.2f} ms  p95 {row['latency_ms_p95']:.2f} ms  "
-              f"{row['throughput_utt_per_s']:.0f} utt/s", file=sys.stderr)
+        print(
+            f"{rt}: acc {row['accuracy']:.4f}  p50 {row['latency_ms_p50']:.2f} ms  p95 {row['latency_ms_p95']:.2f} ms  "
+            f"{row['throughput_utt_per_s']:.0f} utt/s",
+            file=sys.stderr,
+        )
 
     tfidf = TfidfLogReg(tax.label_names, seed=a.seed).fit(splits["train"], tax)
     result["baselines"] = {
@@ -199,22 +220,34 @@ def main() -> None:
         known = set(TrainingArguments.__dataclass_fields__)
         args = TrainingArguments(**{k: v for k, v in shipped.config.training.items() if k in known})
         t0 = time.perf_counter()
-        cold = EmbeddingCache(args.encoder, args.max_length, pool_layers=args.pool_layers, persist=False)  # time it cold
+        cold = EmbeddingCache(
+            args.encoder, args.max_length, pool_layers=args.pool_layers, persist=False
+        )  # time it cold
         clf, res = train_classifier(
             splits["train"], splits["validation"], tax, args, embeddings=cold, on_epoch=lambda e: None, progress=False
         )
         wall = time.perf_counter() - t0
         result["training"] = {
-            "mode": args.mode, "pool_layers": args.pool_layers, "wall_s": wall, "embed_s": res.embed_seconds,
-            "mlp_epochs_s": res.train_seconds, "epochs_run": res.epochs_run, "best_epoch": res.best_epoch,
-            "val_accuracy": res.val_accuracy, "heads": args.ensemble, "head_val_accuracy": res.member_val_accuracy,
-            "same_as_shipped": bool(all(
-                (clf.head_weights[k] == shipped.head_weights[k]).all() for k in shipped.head_weights
-            )),
+            "mode": args.mode,
+            "pool_layers": args.pool_layers,
+            "wall_s": wall,
+            "embed_s": res.embed_seconds,
+            "mlp_epochs_s": res.train_seconds,
+            "epochs_run": res.epochs_run,
+            "best_epoch": res.best_epoch,
+            "val_accuracy": res.val_accuracy,
+            "heads": args.ensemble,
+            "head_val_accuracy": res.member_val_accuracy,
+            "same_as_shipped": bool(
+                all((clf.head_weights[k] == shipped.head_weights[k]).all() for k in shipped.head_weights)
+            ),
         }
-        print(f"training ({args.mode}, {args.ensemble} heads): {wall:.1f} s wall ({res.embed_seconds:.1f} s sentence vectors, "
-              f"{res.train_seconds:.1f} s for the heads, <= {res.epochs_run} epochs each); "
-              f"identical to the shipped model: {result['training']['same_as_shipped']}", file=sys.stderr)
+        print(
+            f"training ({args.mode}, {args.ensemble} heads): {wall:.1f} s wall ({res.embed_seconds:.1f} s sentence vectors, "
+            f"{res.train_seconds:.1f} s for the heads, <= {res.epochs_run} epochs each); "
+            f"identical to the shipped model: {result['training']['same_as_shipped']}",
+            file=sys.stderr,
+        )
 
     result["machine"]["load_avg_1m_end"] = os.getloadavg()[0]
     out = Path(a.out)
@@ -223,22 +256,31 @@ def main() -> None:
 
     atomic_write_text(out, json.dumps(result, indent=2) + "\n")
 
-    print(f"\nclassifier benchmark ({a.threads} threads, load avg {result['machine']['load_avg_1m_start']:.1f}"
-          f" -> {result['machine']['load_avg_1m_end']:.1f}; test n={len(test)})")
+    print(
+        f"\nclassifier benchmark ({a.threads} threads, load avg {result['machine']['load_avg_1m_start']:.1f}"
+        f" -> {result['machine']['load_avg_1m_end']:.1f}; test n={len(test)})"
+    )
     print(f"{'runtime':<14}{'accuracy':>10}{'macro-F1':>10}{'command':>10}{'p50 ms':>9}{'p95 ms':>9}{'utt/s':>9}")
     for rt, r in result["runtimes"].items():
-        print(f"{rt:<14}{r['accuracy']:>10.4f}{r['macro_f1']:>10.4f}{r['command_accuracy']:>10.4f}"
-              f"{r['latency_ms_p50']:>9.2f}{r['latency_ms_p95']:>9.2f}{r['throughput_utt_per_s']:>9.0f}")
+        print(
+            f"{rt:<14}{r['accuracy']:>10.4f}{r['macro_f1']:>10.4f}{r['command_accuracy']:>10.4f}"
+            f"{r['latency_ms_p50']:>9.2f}{r['latency_ms_p95']:>9.2f}{r['throughput_utt_per_s']:>9.0f}"
+        )
     if "bare_pytorch" in result:
         b = result["bare_pytorch"]
-        print(f"{'bare-pytorch':<14}{'':>30}{b['latency_ms_p50']:>9.2f}{b['latency_ms_p95']:>9.2f}"
-              f"   (interpret p50 / bare: " + ", ".join(f"{rt} {r['p50_vs_bare_pytorch']:.2f}"
-                                                  for rt, r in result["runtimes"].items()) + ")")
+        print(
+            f"{'bare-pytorch':<14}{'':>30}{b['latency_ms_p50']:>9.2f}{b['latency_ms_p95']:>9.2f}"
+            f"   (interpret p50 / bare: "
+            + ", ".join(f"{rt} {r['p50_vs_bare_pytorch']:.2f}" for rt, r in result["runtimes"].items())
+            + ")"
+        )
     for name, r in result["baselines"].items():
         print(f"{name:<14}{r['accuracy']:>10.4f}{r['macro_f1']:>10.4f}{r['command_accuracy']:>10.4f}")
     if "training" in result:
         t = result["training"]
-        print(f"training: {t['wall_s']:.1f} s ({t['embed_s']:.1f} s vectors + {t['mlp_epochs_s']:.1f} s MLP, {t['epochs_run']} epochs)")
+        print(
+            f"training: {t['wall_s']:.1f} s ({t['embed_s']:.1f} s vectors + {t['mlp_epochs_s']:.1f} s MLP, {t['epochs_run']} epochs)"
+        )
     print(f"wrote {out}")
 
 

@@ -43,13 +43,22 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", default=None, help="classifier folder (default: the shipped model)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "external_text")
-    ap.add_argument("--families", nargs="?", const="all", default=None, metavar="NAMES",
-                    help="also run leave-one-family-out: all families, or a comma-separated list")
+    ap.add_argument(
+        "--families",
+        nargs="?",
+        const="all",
+        default=None,
+        metavar="NAMES",
+        help="also run leave-one-family-out: all families, or a comma-separated list",
+    )
     ap.add_argument("--families-only", action="store_true", help="run only the leave-one-family-out measure")
-    ap.add_argument("--fold-ensemble", type=int, default=1,
-                    help="heads per fold model (the shipped model has 4)")
-    ap.add_argument("--groups", type=int, default=5,
-                    help="deal the families into this many folds (0: one fold per family, 41 models)")
+    ap.add_argument("--fold-ensemble", type=int, default=1, help="heads per fold model (the shipped model has 4)")
+    ap.add_argument(
+        "--groups",
+        type=int,
+        default=5,
+        help="deal the families into this many folds (0: one fold per family, 41 models)",
+    )
     ap.add_argument("--workers", type=int, default=2, help="folds trained side by side (one core each)")
     ap.add_argument("--seed", type=int, default=0, help="training seed of every fold")
     ap.add_argument("--data", type=Path, default=None, help="instruction corpus folder (default: the shipped one)")
@@ -80,11 +89,15 @@ def main(argv: list[str] | None = None) -> int:
 
     def score(pairs) -> dict:
         n = max(len(pairs), 1)
-        return {"n": len(pairs), "subtype_accuracy": sum(i.subtype == r["label"] for r, i in pairs) / n,
-                "safety_inversions": sum(r["label"] in ("stop", "slow_down") and not i.is_noop and i.subtype == "speed_up"
-                                         for r, i in pairs),
-                "type_accuracy": sum(i.type == tax.type_of(r["label"]) for r, i in pairs) / n,
-                "command_accuracy": sum(command_ok(r, i) for r, i in pairs) / n}
+        return {
+            "n": len(pairs),
+            "subtype_accuracy": sum(i.subtype == r["label"] for r, i in pairs) / n,
+            "safety_inversions": sum(
+                r["label"] in ("stop", "slow_down") and not i.is_noop and i.subtype == "speed_up" for r, i in pairs
+            ),
+            "type_accuracy": sum(i.type == tax.type_of(r["label"]) for r, i in pairs) / n,
+            "command_accuracy": sum(command_ok(r, i) for r, i in pairs) / n,
+        }
 
     pairs = list(zip(rows, ins))
     unseen = [(r, i) for r, i in pairs if normalise(r["text"]) not in train]
@@ -92,23 +105,44 @@ def main(argv: list[str] | None = None) -> int:
     for r, i in pairs:
         by_kind[r["kind"]].append((r, i))
         by_source[r["source"]].append((r, i))
-    res = {"model": args.model or "shipped default", "date": time.strftime("%Y-%m-%d %H:%M"),
-           "all": score(pairs), "not_in_training_text": score(unseen),
-           "by_kind": {k: score(v) for k, v in sorted(by_kind.items())},
-           "by_source": {k: score(v) for k, v in sorted(by_source.items())},
-           "confusions": Counter(f"{r['label']} -> {i.subtype}" for r, i in pairs if i.subtype != r["label"]).most_common(20),
-           "errors": [{"text": r["text"], "label": r["label"], "predicted": i.subtype, "source": r["source"]}
-                      for r, i in pairs if i.subtype != r["label"]]}
-    lines = ["# External text set (issue 12)", "", f"Model: `{res['model']}`; {res['date']}. Sources: "
-             "`benchmarks/data/external_text/SOURCES.md`.", "",
-             "| slice | n | subtype accuracy | type accuracy | command accuracy | stop/slow applied as speed-up |",
-             "|---|---|---|---|---|---|"]
-    for name, s in [("all", res["all"]), ("not in the training text", res["not_in_training_text"])] + \
-            [(f"kind: {k}", v) for k, v in res["by_kind"].items()] + [(f"source: {k}", v) for k, v in res["by_source"].items()]:
-        lines.append(f"| {name} | {s['n']} | {100 * s['subtype_accuracy']:.1f}% | {100 * s['type_accuracy']:.1f}% | "
-                     f"{100 * s['command_accuracy']:.1f}% | {s['safety_inversions']} |")
-    lines += ["", "Most frequent confusions (label -> predicted): " +
-              ", ".join(f"{k} ({n})" for k, n in res["confusions"][:12]), ""]
+    res = {
+        "model": args.model or "shipped default",
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "all": score(pairs),
+        "not_in_training_text": score(unseen),
+        "by_kind": {k: score(v) for k, v in sorted(by_kind.items())},
+        "by_source": {k: score(v) for k, v in sorted(by_source.items())},
+        "confusions": Counter(f"{r['label']} -> {i.subtype}" for r, i in pairs if i.subtype != r["label"]).most_common(
+            20
+        ),
+        "errors": [
+            {"text": r["text"], "label": r["label"], "predicted": i.subtype, "source": r["source"]}
+            for r, i in pairs
+            if i.subtype != r["label"]
+        ],
+    }
+    lines = [
+        "# External text set (issue 12)",
+        "",
+        f"Model: `{res['model']}`; {res['date']}. Sources: `benchmarks/data/external_text/SOURCES.md`.",
+        "",
+        "| slice | n | subtype accuracy | type accuracy | command accuracy | stop/slow applied as speed-up |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, s in (
+        [("all", res["all"]), ("not in the training text", res["not_in_training_text"])]
+        + [(f"kind: {k}", v) for k, v in res["by_kind"].items()]
+        + [(f"source: {k}", v) for k, v in res["by_source"].items()]
+    ):
+        lines.append(
+            f"| {name} | {s['n']} | {100 * s['subtype_accuracy']:.1f}% | {100 * s['type_accuracy']:.1f}% | "
+            f"{100 * s['command_accuracy']:.1f}% | {s['safety_inversions']} |"
+        )
+    lines += [
+        "",
+        "Most frequent confusions (label -> predicted): " + ", ".join(f"{k} ({n})" for k, n in res["confusions"][:12]),
+        "",
+    ]
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "external_text.json", json.dumps(res, indent=1))
     atomic_write_text(args.out / "external_text.md", "\n".join(lines))

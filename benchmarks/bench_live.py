@@ -55,7 +55,8 @@ def bench_stt(audios, texts, threads: int) -> dict:
     bare = WhisperModel(default_whisper_model(), device="cpu", compute_type="int8", cpu_threads=threads)
     engines = {
         "bare faster-whisper (beam 5, 30 s window)": lambda a: " ".join(
-            s.text for s in bare.transcribe(a, language="en")[0]),
+            s.text for s in bare.transcribe(a, language="en")[0]
+        ),
         "corpus.speech.stt standard (beam 1, words, prompt)": FasterWhisperTranscriber(cpu_threads=threads).transcribe,
         "short-window (corpus.speech.short_window)": ShortWindowWhisperTranscriber(cpu_threads=threads).transcribe,
         "command front end (corpus.speech.frontend: 5-best, what nli live runs)": _front_end_text(threads),
@@ -70,11 +71,18 @@ def bench_stt(audios, texts, threads: int) -> dict:
             r = fn(a)
             times.append(time.perf_counter() - t0)
             hyps.append(_words(r if isinstance(r, str) else " ".join(s.text for s in r)) or "<empty>")
-        out[name] = {"p50_ms": _pct(times, 50) * 1000, "p95_ms": _pct(times, 95) * 1000,
-                     "mean_ms": float(np.mean(times)) * 1000, "wer": float(jiwer.wer(refs, hyps)),
-                     "examples": [[r, h] for r, h in zip(refs, hyps)][:8]}
-        print(f"  {name:45s} p50 {out[name]['p50_ms']:6.0f} ms  p95 {out[name]['p95_ms']:6.0f} ms  "
-              f"WER {out[name]['wer']:.3f}", flush=True)
+        out[name] = {
+            "p50_ms": _pct(times, 50) * 1000,
+            "p95_ms": _pct(times, 95) * 1000,
+            "mean_ms": float(np.mean(times)) * 1000,
+            "wer": float(jiwer.wer(refs, hyps)),
+            "examples": [[r, h] for r, h in zip(refs, hyps)][:8],
+        }
+        print(
+            f"  {name:45s} p50 {out[name]['p50_ms']:6.0f} ms  p95 {out[name]['p95_ms']:6.0f} ms  "
+            f"WER {out[name]['wer']:.3f}",
+            flush=True,
+        )
     return out
 
 
@@ -83,10 +91,16 @@ def bench_e2e(audio, spans, mode: str, interpreter, threads: int, min_silence_ms
     from corpus.speech.sources import ArraySource
 
     src = ArraySource(audio, realtime=True, name="coach-track")
-    cfg = LiveConfig(source="coach-track", env="full_lap", mode=mode, stt_threads=threads,
-                     min_silence_ms=min_silence_ms, steps=steps)
-    res = run_live(cfg, source=src, transcriber=make_transcriber("whisper-short", threads=threads),
-                   interpreter=interpreter, log_stream=None)
+    cfg = LiveConfig(
+        source="coach-track", env="full_lap", mode=mode, stt_threads=threads, min_silence_ms=min_silence_ms, steps=steps
+    )
+    res = run_live(
+        cfg,
+        source=src,
+        transcriber=make_transcriber("whisper-short", threads=threads),
+        interpreter=interpreter,
+        log_stream=None,
+    )
     t0 = src.started_at
     applied = [r for r in res.rows if r.get("applied_step") is not None]
     true_tot, matched = [], 0
@@ -96,14 +110,24 @@ def bench_e2e(audio, spans, mode: str, interpreter, threads: int, min_silence_ms
             matched += 1
             true_tot.append((mine[0]["stamps"]["applied"] - (t0 + e)) * 1000)
     summ = {k: v.to_dict() for k, v in res.summary.items()}
-    out = {"mode": mode, "spoken": len(spans), "utterances_detected": res.stats.get("utterances"),
-           "applied": len(applied), "spoken_commands_applied": matched, "stages": summ,
-           "true_end_to_applied_ms": {"n": len(true_tot), "p50": _pct(true_tot, 50), "p95": _pct(true_tot, 95)},
-           "env_steps_per_s": res.steps_per_s, "failures": res.failures}
+    out = {
+        "mode": mode,
+        "spoken": len(spans),
+        "utterances_detected": res.stats.get("utterances"),
+        "applied": len(applied),
+        "spoken_commands_applied": matched,
+        "stages": summ,
+        "true_end_to_applied_ms": {"n": len(true_tot), "p50": _pct(true_tot, 50), "p95": _pct(true_tot, 95)},
+        "env_steps_per_s": res.steps_per_s,
+        "failures": res.failures,
+    }
     tot = summ.get("total", {})
-    print(f"  e2e[{mode}] {matched}/{len(spans)} spoken commands applied; VAD end->applied p50 "
-          f"{tot.get('p50_ms', float('nan')):.0f} ms p95 {tot.get('p95_ms', float('nan')):.0f} ms; true end->applied p50 "
-          f"{out['true_end_to_applied_ms']['p50']:.0f} p95 {out['true_end_to_applied_ms']['p95']:.0f} ms", flush=True)
+    print(
+        f"  e2e[{mode}] {matched}/{len(spans)} spoken commands applied; VAD end->applied p50 "
+        f"{tot.get('p50_ms', float('nan')):.0f} ms p95 {tot.get('p95_ms', float('nan')):.0f} ms; true end->applied p50 "
+        f"{out['true_end_to_applied_ms']['p50']:.0f} p95 {out['true_end_to_applied_ms']['p95']:.0f} ms",
+        flush=True,
+    )
     for k in ("endpoint", "stt", "classify", "apply"):
         if k in summ:
             print(f"      {k:9s} p50 {summ[k]['p50_ms']:6.1f} ms  p95 {summ[k]['p95_ms']:6.1f} ms")
@@ -130,16 +154,23 @@ def bench_throughput(audio, interpreter, steps: int, threads: int, seed: int, re
         lst = None
         if kind != "off":
             loops = np.tile(audio, 20)  # keep speaking for the whole run
-            lst = LiveListener(ArraySource(loops, realtime=True), make_transcriber("whisper-short", threads=threads),
-                               interpreter, ch if kind == "apply" else InstructionQueue()).start()
+            lst = LiveListener(
+                ArraySource(loops, realtime=True),
+                make_transcriber("whisper-short", threads=threads),
+                interpreter,
+                ch if kind == "apply" else InstructionQueue(),
+            ).start()
         t0 = time.perf_counter()
         train(env, cfg)
         dt = time.perf_counter() - t0
         heard = lst.stats.utterances if lst else 0
         if lst:
             lst.stop()
-        print(f"    Dyna-PPO {steps} steps, {kind:6s}: {steps / dt:.0f} steps/s"
-              + (f" ({heard} utterances heard, {len(env.applied)} applied)" if lst else ""), flush=True)
+        print(
+            f"    Dyna-PPO {steps} steps, {kind:6s}: {steps / dt:.0f} steps/s"
+            + (f" ({heard} utterances heard, {len(env.applied)} applied)" if lst else ""),
+            flush=True,
+        )
         return steps / dt
 
     runs: dict[str, list[float]] = {"off": [], "listen": [], "apply": []}
@@ -147,9 +178,15 @@ def bench_throughput(audio, interpreter, steps: int, threads: int, seed: int, re
         for kind in runs:
             runs[kind].append(run(kind))
     med = {k: float(np.median(v)) for k, v in runs.items()}
-    return {"steps": steps, "repeats": repeats, "stt_threads": threads, "steps_per_s": runs, "median": med,
-            "drop_listen_pct": 100.0 * (1 - med["listen"] / med["off"]),
-            "drop_apply_pct": 100.0 * (1 - med["apply"] / med["off"])}
+    return {
+        "steps": steps,
+        "repeats": repeats,
+        "stt_threads": threads,
+        "steps_per_s": runs,
+        "median": med,
+        "drop_listen_pct": 100.0 * (1 - med["listen"] / med["off"]),
+        "drop_apply_pct": 100.0 * (1 - med["apply"] / med["off"]),
+    }
 
 
 def main(argv=None) -> int:
@@ -162,12 +199,20 @@ def main(argv=None) -> int:
     p.add_argument("--min-silence-ms", type=int, default=250)
     p.add_argument("--train-steps", type=int, default=4096, help="Dyna-PPO steps per throughput run")
     p.add_argument("--repeats", type=int, default=3, help="alternating off/on throughput runs")
-    p.add_argument("--interpreter", default="default", help="'default' (the shipped model), a model folder, "
-                   "or 'keyword' (the keyword baseline: only when no model is trained yet)")
+    p.add_argument(
+        "--interpreter",
+        default="default",
+        help="'default' (the shipped model), a model folder, "
+        "or 'keyword' (the keyword baseline: only when no model is trained yet)",
+    )
     p.add_argument("--skip", default="", help="comma list of sections to skip: stt,drive,train,throughput")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--snr", type=float, default=None,
-                   help="mix car-cabin noise under the whole track at this SNR, dB (bench_real_speech.car_noise)")
+    p.add_argument(
+        "--snr",
+        type=float,
+        default=None,
+        help="mix car-cabin noise under the whole track at this SNR, dB (bench_real_speech.car_noise)",
+    )
     a = p.parse_args(argv)
     skip = set(filter(None, a.skip.split(",")))
     import torch
@@ -177,19 +222,23 @@ def main(argv=None) -> int:
 
     items = test_split_commands(4 * a.utterances, seed=a.seed, max_words=9)
     audio, spans = synthesize_track(items, gap_s=a.gap_s, min_s=1.0, max_s=3.0)
-    spans = spans[:a.utterances]
-    audio = audio[:int((spans[-1].end_s + a.gap_s) * 16000)]
+    spans = spans[: a.utterances]
+    audio = audio[: int((spans[-1].end_s + a.gap_s) * 16000)]
     if a.snr is not None:  # the car keeps running between the commands: noise under the gaps too
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from bench_real_speech import car_noise, speech_rms
 
-        level = float(np.sqrt(np.mean([speech_rms(audio[int(s.start_s * 16000):int(s.end_s * 16000)]) ** 2
-                                       for s in spans])))
+        level = float(
+            np.sqrt(np.mean([speech_rms(audio[int(s.start_s * 16000) : int(s.end_s * 16000)]) ** 2 for s in spans]))
+        )
         noise = car_noise(audio.size, np.random.default_rng([a.seed, 7]))
         audio = np.clip(audio + noise * level * 10 ** (-a.snr / 20), -1, 1).astype(np.float32)
         print(f"car-cabin noise at {a.snr:g} dB SNR under the whole track", flush=True)
-    print(f"coach track: {len(spans)} test-split utterances of 1-3 s, {len(audio) / 16000:.1f} s; "
-          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", flush=True)
+    print(
+        f"coach track: {len(spans)} test-split utterances of 1-3 s, {len(audio) / 16000:.1f} s; "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores",
+        flush=True,
+    )
     if a.interpreter == "keyword":
         from nli_taxonomy import load_taxonomy
         from nli_taxonomy.baselines import KeywordMatcher
@@ -208,12 +257,16 @@ def main(argv=None) -> int:
         from rl_eval.commands import load_interpreter
 
         interp = load_interpreter(None if a.interpreter == "default" else a.interpreter, profile="racetrack")
-    res = {"config": vars(a), "load_average_1min": os.getloadavg()[0], "cpu_count": os.cpu_count(),
-           "utterances": [[s.text, s.label, round(s.end_s - s.start_s, 2)] for s in spans]}
+    res = {
+        "config": vars(a),
+        "load_average_1min": os.getloadavg()[0],
+        "cpu_count": os.cpu_count(),
+        "utterances": [[s.text, s.label, round(s.end_s - s.start_s, 2)] for s in spans],
+    }
     if "stt" not in skip:
         print("STT stage alone:")
         sr = 16000
-        auds = [audio[int(s.start_s * sr):int(s.end_s * sr)] for s in spans]
+        auds = [audio[int(s.start_s * sr) : int(s.end_s * sr)] for s in spans]
         res["stt"] = bench_stt(auds, [s.text for s in spans], a.threads)
     t_int = []
     for s in spans[:20]:
@@ -230,8 +283,10 @@ def main(argv=None) -> int:
     if "throughput" not in skip:
         print("Training throughput:")
         res["throughput"] = bench_throughput(audio, interp, a.train_steps, a.train_threads, a.seed, a.repeats)
-        print(f"  drop while listening: {res['throughput']['drop_listen_pct']:.1f}%; "
-              f"listening and applying: {res['throughput']['drop_apply_pct']:.1f}%")
+        print(
+            f"  drop while listening: {res['throughput']['drop_listen_pct']:.1f}%; "
+            f"listening and applying: {res['throughput']['drop_apply_pct']:.1f}%"
+        )
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     from nli_taxonomy.atomic import atomic_write_json, atomic_write_text
@@ -245,8 +300,13 @@ def main(argv=None) -> int:
 def _markdown(res: dict) -> str:
     snr = res["config"].get("snr")
     noise = f"car-cabin noise under the whole track at {snr:g} dB SNR" if snr is not None else "a clean track"
-    L = ["# bench_live (issues 6, 20)", "", f"{noise}; load average {res['load_average_1min']:.1f} on "
-         f"{res['cpu_count']} cores (the machine is shared: figures under load read slow)", ""]
+    L = [
+        "# bench_live (issues 6, 20)",
+        "",
+        f"{noise}; load average {res['load_average_1min']:.1f} on "
+        f"{res['cpu_count']} cores (the machine is shared: figures under load read slow)",
+        "",
+    ]
     if "stt" in res:
         L += ["## STT stage alone", "", "| engine | p50 ms | p95 ms | WER |", "|---|---:|---:|---:|"]
         for k, v in res["stt"].items():
@@ -256,22 +316,32 @@ def _markdown(res: dict) -> str:
     for key in ("e2e_drive", "e2e_train"):
         if key in res:
             e = res[key]
-            L += [f"## End to end ({e['mode']})", "",
-                  f"{e['spoken_commands_applied']}/{e['spoken']} spoken commands applied "
-                  f"({e['utterances_detected']} utterances detected); true end of speech -> applied p50 "
-                  f"{e['true_end_to_applied_ms']['p50']:.0f} ms, p95 {e['true_end_to_applied_ms']['p95']:.0f} ms", "",
-                  "| stage | p50 ms | p95 ms |", "|---|---:|---:|"]
+            L += [
+                f"## End to end ({e['mode']})",
+                "",
+                f"{e['spoken_commands_applied']}/{e['spoken']} spoken commands applied "
+                f"({e['utterances_detected']} utterances detected); true end of speech -> applied p50 "
+                f"{e['true_end_to_applied_ms']['p50']:.0f} ms, p95 {e['true_end_to_applied_ms']['p95']:.0f} ms",
+                "",
+                "| stage | p50 ms | p95 ms |",
+                "|---|---:|---:|",
+            ]
             for k, v in e["stages"].items():
                 L.append(f"| {k} | {v['p50_ms']:.1f} | {v['p95_ms']:.1f} |")
             L.append("")
     if "throughput" in res:
         t = res["throughput"]
         m = t["median"]
-        L += ["## Training throughput (Dyna-PPO+NLI)", "",
-              f"median of {t['repeats']} interleaved runs of {t['steps']} steps (STT threads {t['stt_threads']}): "
-              f"off {m['off']:.0f} steps/s; listening {m['listen']:.0f} (drop {t['drop_listen_pct']:.1f}%); "
-              f"listening and applying {m['apply']:.0f} (drop {t['drop_apply_pct']:.1f}%)", "",
-              "runs: " + "; ".join(f"{k} {[round(x) for x in v]}" for k, v in t["steps_per_s"].items()), ""]
+        L += [
+            "## Training throughput (Dyna-PPO+NLI)",
+            "",
+            f"median of {t['repeats']} interleaved runs of {t['steps']} steps (STT threads {t['stt_threads']}): "
+            f"off {m['off']:.0f} steps/s; listening {m['listen']:.0f} (drop {t['drop_listen_pct']:.1f}%); "
+            f"listening and applying {m['apply']:.0f} (drop {t['drop_apply_pct']:.1f}%)",
+            "",
+            "runs: " + "; ".join(f"{k} {[round(x) for x in v]}" for k, v in t["steps_per_s"].items()),
+            "",
+        ]
     return "\n".join(L) + "\n"
 
 

@@ -59,8 +59,9 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()
     if args.manifest is None:
         t = time.perf_counter()
-        manifest_path = synth_sessions(SynthConfig(sessions=args.sessions, duration_s=args.duration, seed=args.seed),
-                                       args.out / "sessions")
+        manifest_path = synth_sessions(
+            SynthConfig(sessions=args.sessions, duration_s=args.duration, seed=args.seed), args.out / "sessions"
+        )
         print(f"synthesized {args.sessions} x {args.duration:.0f} s in {time.perf_counter() - t:.1f} s", flush=True)
     else:
         manifest_path = args.manifest
@@ -77,8 +78,9 @@ def main(argv=None) -> int:
     model.transcribe(np.zeros(SAMPLE_RATE, np.float32), language="en")  # warm-up
     t = time.perf_counter()
     for a in audios:
-        segs, _ = model.transcribe(a, language="en", beam_size=1, word_timestamps=True, vad_filter=False,
-                                   condition_on_previous_text=False)
+        segs, _ = model.transcribe(
+            a, language="en", beam_size=1, word_timestamps=True, vad_filter=False, condition_on_previous_text=False
+        )
         list(segs)
     bare_s = time.perf_counter() - t
     bare_default = []  # the recogniser on its own defaults: what the pipeline must not lose
@@ -98,10 +100,15 @@ def main(argv=None) -> int:
     failed = [r for r in results if r.status == "failed"]
     work_s = sum(r.seconds for r in results if r.status == "done")
     steady_s = work_s / max(min(args.workers, len(results)), 1)
-    loads = [json.loads((ds / "sessions" / r.session_id / "session.json").read_text())["timings_s"]
-             for r in results if r.status == "done"]
+    loads = [
+        json.loads((ds / "sessions" / r.session_id / "session.json").read_text())["timings_s"]
+        for r in results
+        if r.status == "done"
+    ]
     stage = {k: sum(x[k] for x in loads) for k in loads[0]} if loads else {}
-    print(f"pipeline: {wall_s:.1f} s wall (RTF {wall_s / audio_s:.3f}), steady RTF {steady_s / audio_s:.3f}", flush=True)
+    print(
+        f"pipeline: {wall_s:.1f} s wall (RTF {wall_s / audio_s:.3f}), steady RTF {steady_s / audio_s:.3f}", flush=True
+    )
 
     import jiwer
 
@@ -118,16 +125,23 @@ def main(argv=None) -> int:
         hyps.append(norm(" ".join(r["text"] for r in rows)))
     diff = jiwer.process_words(refs, hyps)
     n_ref = sum(len(r.split()) for r in refs)
-    vs_bare = {"word_diff_rate": diff.wer, "deleted_share": diff.deletions / max(n_ref, 1),
-               "inserted_share": diff.insertions / max(n_ref, 1), "bare_words": n_ref,
-               "text_sources": {}}
+    vs_bare = {
+        "word_diff_rate": diff.wer,
+        "deleted_share": diff.deletions / max(n_ref, 1),
+        "inserted_share": diff.insertions / max(n_ref, 1),
+        "bare_words": n_ref,
+        "text_sources": {},
+    }
     for sess in manifest.sessions:
         f = ds / "sessions" / sess.session_id / "utterances.jsonl"
-        for x in (f.read_text().splitlines() if f.is_file() else []):
+        for x in f.read_text().splitlines() if f.is_file() else []:
             src = json.loads(x).get("text_source", "?")
             vs_bare["text_sources"][src] = vs_bare["text_sources"].get(src, 0) + 1
-    print(f"pipeline vs bare faster-whisper (default settings): {100 * diff.wer:.1f}% of words differ, "
-          f"{100 * vs_bare['deleted_share']:.1f}% deleted", flush=True)
+    print(
+        f"pipeline vs bare faster-whisper (default settings): {100 * diff.wer:.1f}% of words differ, "
+        f"{100 * vs_bare['deleted_share']:.1f}% deleted",
+        flush=True,
+    )
 
     m = {}
     if args.manifest is None or any(s.gold_path for s in manifest.sessions):
@@ -135,44 +149,71 @@ def main(argv=None) -> int:
         m.pop("_boundary_ms", None)
         m.pop("_timeline", None)
     res = {
-        "audio_s": audio_s, "n_sessions": len(audios), "workers": args.workers, "bare_threads": args.threads,
-        "bare_s": bare_s, "bare_rtf": bare_s / audio_s,
-        "pipeline_wall_s": wall_s, "pipeline_rtf_wall": wall_s / audio_s,
+        "audio_s": audio_s,
+        "n_sessions": len(audios),
+        "workers": args.workers,
+        "bare_threads": args.threads,
+        "bare_s": bare_s,
+        "bare_rtf": bare_s / audio_s,
+        "pipeline_wall_s": wall_s,
+        "pipeline_rtf_wall": wall_s / audio_s,
         "pipeline_rtf_steady": steady_s / audio_s,
-        "ratio_wall_vs_bare": wall_s / bare_s, "ratio_steady_vs_bare": steady_s / bare_s,
-        "stage_seconds_summed": stage, "failed": [r.session_id for r in failed],
+        "ratio_wall_vs_bare": wall_s / bare_s,
+        "ratio_steady_vs_bare": steady_s / bare_s,
+        "stage_seconds_summed": stage,
+        "failed": [r.session_id for r in failed],
         "pipeline_vs_bare_default": vs_bare,
-        "quality": {k: m.get(k) for k in ("wer", "wer_matched", "boundary_median_ms", "boundary_p90_ms",
-                                           "segmentation_precision", "segmentation_recall",
-                                           "frame_error_known_offset_mean", "frame_error_known_offset_p90",
-                                           "frame_error_known_offset_max", "frame_error_mean", "sync_error_ms_max")},
-        "loadavg_before": load_before, "loadavg_after": os.getloadavg(), "cpu_count": os.cpu_count(),
+        "quality": {
+            k: m.get(k)
+            for k in (
+                "wer",
+                "wer_matched",
+                "boundary_median_ms",
+                "boundary_p90_ms",
+                "segmentation_precision",
+                "segmentation_recall",
+                "frame_error_known_offset_mean",
+                "frame_error_known_offset_p90",
+                "frame_error_known_offset_max",
+                "frame_error_mean",
+                "sync_error_ms_max",
+            )
+        },
+        "loadavg_before": load_before,
+        "loadavg_after": os.getloadavg(),
+        "cpu_count": os.cpu_count(),
         "note": "measured under load" if load_before[0] > 0.5 * (os.cpu_count() or 1) else "quiet machine",
         "args": {k: str(v) for k, v in vars(args).items()},
     }
     (args.out / "bench_pipeline.json").write_text(json.dumps(res, indent=2))
     q = res["quality"]
     fmt = lambda v, d=3: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
-    md = [f"# Corpus pipeline benchmark ({res['note']}, load {load_before[0]:.1f} on {os.cpu_count()} cores)", "",
-          f"{len(audios)} sessions, {audio_s:.0f} s of audio.", "",
-          "| figure | value | target |", "|---|---|---|",
-          f"| bare faster-whisper tiny.en RTF ({args.threads} threads) | {res['bare_rtf']:.3f} | |",
-          f"| pipeline RTF, wall incl. start-up ({args.workers} workers) | {res['pipeline_rtf_wall']:.3f} | <= 0.10 |",
-          f"| pipeline RTF, steady state | {res['pipeline_rtf_steady']:.3f} | <= 0.10 |",
-          f"| pipeline / bare (wall) | {res['ratio_wall_vs_bare']:.2f}x | <= 1.3x |",
-          f"| pipeline / bare (steady) | {res['ratio_steady_vs_bare']:.2f}x | <= 1.3x |",
-          f"| WER | {fmt(q['wer'])} | <= 0.10 |",
-          f"| boundary error median / p90 (ms) | {fmt(q['boundary_median_ms'], 0)} / {fmt(q['boundary_p90_ms'], 0)} | <= 150 |",
-          f"| segmentation P / R | {fmt(q['segmentation_precision'])} / {fmt(q['segmentation_recall'])} | |",
-          f"| frame error, offset known: mean / p90 / max | {fmt(q['frame_error_known_offset_mean'], 2)} / "
-          f"{fmt(q['frame_error_known_offset_p90'], 1)} / {q['frame_error_known_offset_max']} | <= 1 |",
-          f"| sync offset error max (ms) | {fmt(q['sync_error_ms_max'], 1)} | |",
-          f"| words differing from bare faster-whisper's default transcript (same audio) | "
-          f"{100 * vs_bare['word_diff_rate']:.1f}% ({100 * vs_bare['deleted_share']:.1f}% deleted, "
-          f"{100 * vs_bare['inserted_share']:.1f}% inserted, of {vs_bare['bare_words']} words) | pipeline loses "
-          f"no word its recogniser hears |",
-          f"| rows by text source | {', '.join(f'{k}: {v}' for k, v in vs_bare['text_sources'].items())} | |", "",
-          "Stage seconds (summed over sessions): " + ", ".join(f"{k} {v:.1f}" for k, v in stage.items())]
+    md = [
+        f"# Corpus pipeline benchmark ({res['note']}, load {load_before[0]:.1f} on {os.cpu_count()} cores)",
+        "",
+        f"{len(audios)} sessions, {audio_s:.0f} s of audio.",
+        "",
+        "| figure | value | target |",
+        "|---|---|---|",
+        f"| bare faster-whisper tiny.en RTF ({args.threads} threads) | {res['bare_rtf']:.3f} | |",
+        f"| pipeline RTF, wall incl. start-up ({args.workers} workers) | {res['pipeline_rtf_wall']:.3f} | <= 0.10 |",
+        f"| pipeline RTF, steady state | {res['pipeline_rtf_steady']:.3f} | <= 0.10 |",
+        f"| pipeline / bare (wall) | {res['ratio_wall_vs_bare']:.2f}x | <= 1.3x |",
+        f"| pipeline / bare (steady) | {res['ratio_steady_vs_bare']:.2f}x | <= 1.3x |",
+        f"| WER | {fmt(q['wer'])} | <= 0.10 |",
+        f"| boundary error median / p90 (ms) | {fmt(q['boundary_median_ms'], 0)} / {fmt(q['boundary_p90_ms'], 0)} | <= 150 |",
+        f"| segmentation P / R | {fmt(q['segmentation_precision'])} / {fmt(q['segmentation_recall'])} | |",
+        f"| frame error, offset known: mean / p90 / max | {fmt(q['frame_error_known_offset_mean'], 2)} / "
+        f"{fmt(q['frame_error_known_offset_p90'], 1)} / {q['frame_error_known_offset_max']} | <= 1 |",
+        f"| sync offset error max (ms) | {fmt(q['sync_error_ms_max'], 1)} | |",
+        f"| words differing from bare faster-whisper's default transcript (same audio) | "
+        f"{100 * vs_bare['word_diff_rate']:.1f}% ({100 * vs_bare['deleted_share']:.1f}% deleted, "
+        f"{100 * vs_bare['inserted_share']:.1f}% inserted, of {vs_bare['bare_words']} words) | pipeline loses "
+        f"no word its recogniser hears |",
+        f"| rows by text source | {', '.join(f'{k}: {v}' for k, v in vs_bare['text_sources'].items())} | |",
+        "",
+        "Stage seconds (summed over sessions): " + ", ".join(f"{k} {v:.1f}" for k, v in stage.items()),
+    ]
     (args.out / "bench_pipeline.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 1 if failed else 0

@@ -62,8 +62,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 DEFAULT_CLIPS = Path(os.environ.get("NLI_REALSPEECH", ROOT.parent / "shared" / "realspeech"))
 EXPECTED = ROOT / "benchmarks" / "data" / "real_speech_expected.toml"
-ATTRIBUTION = ("Speech Commands v0.01 (Warden, 2017, arXiv:1804.03209), CC BY 4.0, via the sample folders of "
-               "github.com/vinsis/speech-commands-recognition")
+ATTRIBUTION = (
+    "Speech Commands v0.01 (Warden, 2017, arXiv:1804.03209), CC BY 4.0, via the sample folders of "
+    "github.com/vinsis/speech-commands-recognition"
+)
 GAP_S = 1.2
 SPLIT = ROOT / "benchmarks" / "data" / "realspeech_split.toml"
 
@@ -112,7 +114,7 @@ def car_noise(n: int, rng: np.random.Generator, babble: list[np.ndarray] | None 
                 k = min(b.size, n - pos)
                 if k <= 0:
                     break
-                talk[pos:pos + k] += b[:k]
+                talk[pos : pos + k] += b[:k]
                 pos += k
         if np.std(talk) > 0:
             noise = noise / np.std(noise) + 10 ** (-10 / 20) * talk / np.std(talk)
@@ -122,9 +124,9 @@ def car_noise(n: int, rng: np.random.Generator, babble: list[np.ndarray] | None 
 def speech_rms(audio: np.ndarray) -> float:
     """RMS over the loud part of a clip (frames within 30 dB of its loudest): the speech, not its silence."""
     frames = audio[: audio.size // 320 * 320].reshape(-1, 320).astype(np.float64)
-    rms = np.sqrt((frames ** 2).mean(axis=1) + 1e-12)
+    rms = np.sqrt((frames**2).mean(axis=1) + 1e-12)
     loud = rms[rms >= rms.max() * 10 ** (-30 / 20)]
-    return float(np.sqrt((loud ** 2).mean()))
+    return float(np.sqrt((loud**2).mean()))
 
 
 def with_noise(clips: list["Clip"], snr_db: float, seed: int, babble: list[np.ndarray]) -> list["Clip"]:
@@ -163,10 +165,17 @@ def synthetic_clips(clips: list[Clip], voices: list[str]) -> list[Clip]:
         for v in voices:
             a = synthesize(word, voice=v)
             s0, e0 = voiced_extent(a)
-            a = a[int(s0 * SAMPLE_RATE):int(e0 * SAMPLE_RATE)]
+            a = a[int(s0 * SAMPLE_RATE) : int(e0 * SAMPLE_RATE)]
             pad = np.zeros(int(0.3 * SAMPLE_RATE), np.float32)
-            out.append(Clip(Path(f"tts/{v.replace(':', '_')}/{word}.wav"), word, proto.group, proto.expected,
-                            np.concatenate([pad, a, pad]).astype(np.float32)))
+            out.append(
+                Clip(
+                    Path(f"tts/{v.replace(':', '_')}/{word}.wav"),
+                    word,
+                    proto.group,
+                    proto.expected,
+                    np.concatenate([pad, a, pad]).astype(np.float32),
+                )
+            )
     return out
 
 
@@ -258,8 +267,9 @@ def transcribe_path(clips: list[Clip], interpreter, workdir: Path) -> list[Outco
 
 
 # --------------------------------------------------------------------------- path 2: nli live
-def live_path(clips: list[Clip], interpreter, noise: tuple[float, int, list] | None = None,
-              endpointing: dict | None = None) -> tuple[list[Outcome], list[dict]]:
+def live_path(
+    clips: list[Clip], interpreter, noise: tuple[float, int, list] | None = None, endpointing: dict | None = None
+) -> tuple[list[Outcome], list[dict]]:
     """``noise``: (snr_db, seed, babble clips): one car noise under the whole stream, gaps included, at
     that SNR against the clips' mean speech level. ``endpointing`` (a dict) receives the words the
     endpointer lost and its delays (audio clock, end of the word -> utterance closed)."""
@@ -306,8 +316,13 @@ def live_path(clips: list[Clip], interpreter, noise: tuple[float, int, list] | N
                 closed.append((utt.start_s, utt.end_s, self.stats.audio_s))
             super()._handle(utt)
 
-    listener = NotingListener(ArraySource(stream, realtime=False), make_transcriber(threads=2),
-                              Recording(interpreter), InstructionQueue(), live_log=None)
+    listener = NotingListener(
+        ArraySource(stream, realtime=False),
+        make_transcriber(threads=2),
+        Recording(interpreter),
+        InstructionQueue(),
+        live_log=None,
+    )
     listener.start()
     listener.wait(timeout_s=3600)
     listener.stop()
@@ -328,9 +343,14 @@ def live_path(clips: list[Clip], interpreter, noise: tuple[float, int, list] | N
                 lost += 1
             else:
                 delays.append(max(min(mine) - b, 0.0))
-        endpointing.update({"words": len(spans), "lost": lost,
-                            "delay_ms_p50": round(1000 * float(np.median(delays)), 1) if delays else None,
-                            "delay_ms_p95": round(1000 * float(np.percentile(delays, 95)), 1) if delays else None})
+        endpointing.update(
+            {
+                "words": len(spans),
+                "lost": lost,
+                "delay_ms_p50": round(1000 * float(np.median(delays)), 1) if delays else None,
+                "delay_ms_p95": round(1000 * float(np.percentile(delays, 95)), 1) if delays else None,
+            }
+        )
     return outcomes, unmatched
 
 
@@ -345,48 +365,68 @@ def summarise(clips: list[Clip], outcomes: list[Outcome]) -> dict:
     par = share("particle")
     return {
         "command_accuracy": sum(is_right(c, o) for c, o in cmd) / max(len(cmd), 1),
-        "command_right": sum(is_right(c, o) for c, o in cmd), "command_n": len(cmd),
-        "false_triggers": sum(bool(o.commands) for _, o in non), "noncommand_n": len(non),
+        "command_right": sum(is_right(c, o) for c, o in cmd),
+        "command_n": len(cmd),
+        "false_triggers": sum(bool(o.commands) for _, o in non),
+        "noncommand_n": len(non),
         "false_trigger_rate": sum(bool(o.commands) for _, o in non) / max(len(non), 1),
-        "particle_triggers": sum(bool(o.commands) for _, o in par), "particle_n": len(par),
+        "particle_triggers": sum(bool(o.commands) for _, o in par),
+        "particle_n": len(par),
         "safety_inversions": sum(is_inversion(c, o) for c, o in zip(clips, outcomes)),
         "command_missed": sum(not o.commands for _, o in cmd),
         "stop_n": sum(c.expected == "stop" for c, _ in cmd),
-        "stops_safe": sum(c.expected == "stop" and bool(o.commands) and o.commands[0] in ("stop", "slow_down")
-                          for c, o in cmd),
+        "stops_safe": sum(
+            c.expected == "stop" and bool(o.commands) and o.commands[0] in ("stop", "slow_down") for c, o in cmd
+        ),
         "command_wrong": sum(bool(o.commands) and not is_right(c, o) for c, o in cmd),
     }
 
 
 def _row(name: str, s: dict) -> str:
     ep = s.get("endpointing") or {}
-    ep_cell = (f"{ep['lost']}/{ep['words']} lost, {ep['delay_ms_p50']:.0f}/{ep['delay_ms_p95']:.0f} ms"
-               if ep.get("delay_ms_p50") is not None else "")
-    return (f"| {name} | {100 * s['command_accuracy']:.1f}% ({s['command_right']}/{s['command_n']}) | "
-            f"{s['stops_safe']}/{s['stop_n']} | "
-            f"{100 * s['false_trigger_rate']:.1f}% ({s['false_triggers']}/{s['noncommand_n']}) | "
-            f"{s['particle_triggers']}/{s['particle_n']} | {s['safety_inversions']} | {ep_cell} | {s['seconds']:.0f} |")
+    ep_cell = (
+        f"{ep['lost']}/{ep['words']} lost, {ep['delay_ms_p50']:.0f}/{ep['delay_ms_p95']:.0f} ms"
+        if ep.get("delay_ms_p50") is not None
+        else ""
+    )
+    return (
+        f"| {name} | {100 * s['command_accuracy']:.1f}% ({s['command_right']}/{s['command_n']}) | "
+        f"{s['stops_safe']}/{s['stop_n']} | "
+        f"{100 * s['false_trigger_rate']:.1f}% ({s['false_triggers']}/{s['noncommand_n']}) | "
+        f"{s['particle_triggers']}/{s['particle_n']} | {s['safety_inversions']} | {ep_cell} | {s['seconds']:.0f} |"
+    )
 
 
 def markdown(res: dict) -> str:
-    lines = ["# Real speech through both paths (issues 12, 20)", "",
-             f"Clips: {res['clips_dir']}, **{res['half']} half** of the speaker split ({res['n_clips']} clips, "
-             f"{res['n_speakers']} speakers; `benchmarks/data/realspeech_split.toml`: settings are chosen on the "
-             f"tune half, figures reported on the check half). Source: {ATTRIBUTION}.", "",
-             f"Model: `{res['model']}`; front end: {res['front_end']}; noise: {res['noise']}; run {res['date']} on "
-             f"{res['machine']}.", "",
-             "| condition, path | command accuracy | stops -> stop/slow down | false triggers (non-command words) | "
-             "bare particles (up/down/on/off) triggering | safety inversions | endpointer: words lost, delay p50/p95 "
-             "| seconds |", "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# Real speech through both paths (issues 12, 20)",
+        "",
+        f"Clips: {res['clips_dir']}, **{res['half']} half** of the speaker split ({res['n_clips']} clips, "
+        f"{res['n_speakers']} speakers; `benchmarks/data/realspeech_split.toml`: settings are chosen on the "
+        f"tune half, figures reported on the check half). Source: {ATTRIBUTION}.",
+        "",
+        f"Model: `{res['model']}`; front end: {res['front_end']}; noise: {res['noise']}; run {res['date']} on "
+        f"{res['machine']}.",
+        "",
+        "| condition, path | command accuracy | stops -> stop/slow down | false triggers (non-command words) | "
+        "bare particles (up/down/on/off) triggering | safety inversions | endpointer: words lost, delay p50/p95 "
+        "| seconds |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for cond, paths in res["conditions"].items():
         for name, s in paths.items():
             lines.append(_row(f"{cond}, {name}", s))
     for name, s in res.get("synthetic", {}).items():
         lines.append(_row(f"clean, {name}, TTS voices ({', '.join(res['synthetic_voices'])})", s))
-    lines += ["", "Targets (issue 20, check half): command accuracy >= 97% clean and >= 92% at 10 dB SNR, every "
-              "stop gives stop or slow down, false triggers <= 2%, zero safety inversions. The rows with real "
-              "voices are the figures that count; the TTS rows say the same words with synthetic voices.", "",
-              "## Per clip", ""]
+    lines += [
+        "",
+        "Targets (issue 20, check half): command accuracy >= 97% clean and >= 92% at 10 dB SNR, every "
+        "stop gives stop or slow down, false triggers <= 2%, zero safety inversions. The rows with real "
+        "voices are the figures that count; the TTS rows say the same words with synthetic voices.",
+        "",
+        "## Per clip",
+        "",
+    ]
     conds = list(res["conditions"])
     head = ["clip", "word", "expected"] + [f"{c}, {p}: heard -> command" for c in conds for p in res["conditions"][c]]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -428,19 +468,31 @@ def run_paths(names: list[str], clips: list[Clip], interpreter, noise=None) -> t
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--clips", type=Path, default=DEFAULT_CLIPS, help="folder with manifest.jsonl (default: shared/realspeech)")
-    ap.add_argument("--half", default="check", choices=["check", "tune", "all"],
-                    help="which half of the speaker split (benchmarks/data/realspeech_split.toml); default check")
+    ap.add_argument(
+        "--clips", type=Path, default=DEFAULT_CLIPS, help="folder with manifest.jsonl (default: shared/realspeech)"
+    )
+    ap.add_argument(
+        "--half",
+        default="check",
+        choices=["check", "tune", "all"],
+        help="which half of the speaker split (benchmarks/data/realspeech_split.toml); default check",
+    )
     ap.add_argument("--snr", default="", help="also in car noise at these SNRs, dB (comma-separated, e.g. 10,5)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the noise")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "real_speech")
     ap.add_argument("--model", default=None, help="classifier folder (default: the shipped model)")
     ap.add_argument("--paths", default="transcribe,live", help="comma-separated: transcribe, live")
-    ap.add_argument("--front-end", default="",
-                    help="ablation: change the front end's options, e.g. 'score_phrases_max_s=0,n_best=5' "
-                         "(corpus.speech.short_window.ShortWindowOptions fields; recorded in the report)")
-    ap.add_argument("--synthetic-voices", default="espeak:en-us,espeak:en-us+f3,espeak:en-gb-x-rp+m1",
-                    help="TTS voices that also say every word, through the same paths ('' for none)")
+    ap.add_argument(
+        "--front-end",
+        default="",
+        help="ablation: change the front end's options, e.g. 'score_phrases_max_s=0,n_best=5' "
+        "(corpus.speech.short_window.ShortWindowOptions fields; recorded in the report)",
+    )
+    ap.add_argument(
+        "--synthetic-voices",
+        default="espeak:en-us,espeak:en-us+f3,espeak:en-gb-x-rp+m1",
+        help="TTS voices that also say every word, through the same paths ('' for none)",
+    )
     args = ap.parse_args(argv)
     import platform
 
@@ -467,22 +519,33 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"--snr: expected numbers of dB separated by commas, got {args.snr!r}") from None
     all_clips = load_clips(args.clips)
     clips = select_half(all_clips, args.half)
-    babble = [c.load() for c in all_clips if c.group == "noncommand" and c not in clips][:40] or \
-        [c.load() for c in all_clips if c.group == "noncommand"][:40]
+    babble = [c.load() for c in all_clips if c.group == "noncommand" and c not in clips][:40] or [
+        c.load() for c in all_clips if c.group == "noncommand"
+    ][:40]
     names = [p.strip() for p in args.paths.split(",") if p.strip()]
     interpreter = Interpreter.from_pretrained(args.model, num_threads=2)
-    res: dict = {"clips_dir": str(args.clips), "half": args.half, "n_clips": len(clips),
-                 "n_speakers": len({speaker_of(c.file) for c in clips}), "model": args.model or "shipped default",
-                 "front_end": describe_front_end(frontend_options()),
-                 "noise": (f"car cabin (brown + engine hum + babble of other speakers' clips), seed {args.seed}"
-                           if snrs else "none"),
-                 "date": time.strftime("%Y-%m-%d %H:%M"), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-                 "attribution": ATTRIBUTION, "conditions": {}, "clips": []}
+    res: dict = {
+        "clips_dir": str(args.clips),
+        "half": args.half,
+        "n_clips": len(clips),
+        "n_speakers": len({speaker_of(c.file) for c in clips}),
+        "model": args.model or "shipped default",
+        "front_end": describe_front_end(frontend_options()),
+        "noise": (
+            f"car cabin (brown + engine hum + babble of other speakers' clips), seed {args.seed}" if snrs else "none"
+        ),
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        "attribution": ATTRIBUTION,
+        "conditions": {},
+        "clips": [],
+    }
     per_cond: dict[str, dict[str, list[Outcome]]] = {}
     for cond, snr in [("clean", None)] + [(f"{x:g} dB SNR", x) for x in snrs]:
         these = clips if snr is None else with_noise(clips, snr, args.seed, babble)
-        summaries, outcomes, unmatched = run_paths(names, these, interpreter,
-                                                   None if snr is None else (snr, args.seed, babble))
+        summaries, outcomes, unmatched = run_paths(
+            names, these, interpreter, None if snr is None else (snr, args.seed, babble)
+        )
         res["conditions"][cond], per_cond[cond] = summaries, outcomes
         if snr is None:
             res["paths"], res["live_unmatched"] = summaries, unmatched  # the clean figures, as before issue 20
@@ -501,8 +564,13 @@ def main(argv: list[str] | None = None) -> int:
             row[cond] = {}
             for name, os_ in outs.items():
                 o = os_[i]
-                row[cond][name] = {"heard": o.heard, "commands": o.commands, "reason": o.reason,
-                                   "right": is_right(c, o), "inversion": is_inversion(c, o)}
+                row[cond][name] = {
+                    "heard": o.heard,
+                    "commands": o.commands,
+                    "reason": o.reason,
+                    "right": is_right(c, o),
+                    "inversion": is_inversion(c, o),
+                }
         row.update(row["clean"])  # the clean outcome per path at the top level, as before issue 20
         res["clips"].append(row)
     args.out.mkdir(parents=True, exist_ok=True)

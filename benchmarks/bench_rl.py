@@ -62,9 +62,14 @@ def bench_env(n: int = 3000) -> dict:
 
     out = {}
     for cars in (0, 3):
-        stock = gym.make("racetrack-v0", config={"observation": {"type": "Kinematics", "vehicles_count": 3}, "other_vehicles": cars}).unwrapped
+        stock = gym.make(
+            "racetrack-v0", config={"observation": {"type": "Kinematics", "vehicles_count": 3}, "other_vehicles": cars}
+        ).unwrapped
         ours = make_env("full_lap", other_vehicles=cars)
-        for name, env, act in (("stock_racetrack_v0", stock, np.array([0.0])), ("ours", ours, np.array([0.0, 0.6, 0.0]))):
+        for name, env, act in (
+            ("stock_racetrack_v0", stock, np.array([0.0])),
+            ("ours", ours, np.array([0.0, 0.6, 0.0])),
+        ):
             env.reset(seed=0)
             t0 = time.perf_counter()
             for i in range(n):
@@ -96,7 +101,9 @@ def bench_training(steps: int = 8192, reps: int = 3, action_dist: str | None = N
         return n / (time.perf_counter() - t0)
 
     def sb3(n):
-        model = PPO("MlpPolicy", make_env("full_lap"), n_steps=1024, batch_size=128, n_epochs=8, seed=1, device="cpu", verbose=0)
+        model = PPO(
+            "MlpPolicy", make_env("full_lap"), n_steps=1024, batch_size=128, n_epochs=8, seed=1, device="cpu", verbose=0
+        )
         t0 = time.perf_counter()
         model.learn(total_timesteps=n)
         return n / (time.perf_counter() - t0)
@@ -106,18 +113,25 @@ def bench_training(steps: int = 8192, reps: int = 3, action_dist: str | None = N
     for _ in range(reps):
         a.append(ours(steps))
         b.append(sb3(steps))
-    return {"ours_ppo_steps_per_s": float(np.median(a)), "sb3_ppo_steps_per_s": float(np.median(b)),
-            "ratio": float(np.median(a) / np.median(b)), "ours_all": a, "sb3_all": b, "steps": steps,
-            "action_dist": action_dist or getattr(PPOConfig(), "action_dist", "gaussian"),
-            "note": "same env (nli/FullLap-v0), rollout 1024, 8 epochs x 8 minibatches of 128, 1 torch thread, median of alternating reps"}
+    return {
+        "ours_ppo_steps_per_s": float(np.median(a)),
+        "sb3_ppo_steps_per_s": float(np.median(b)),
+        "ratio": float(np.median(a) / np.median(b)),
+        "ours_all": a,
+        "sb3_all": b,
+        "steps": steps,
+        "action_dist": action_dist or getattr(PPOConfig(), "action_dist", "gaussian"),
+        "note": "same env (nli/FullLap-v0), rollout 1024, 8 epochs x 8 minibatches of 128, 1 torch thread, median of alternating reps",
+    }
 
 
 def _commit() -> str | None:
     import subprocess
 
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).parent).stdout.strip()
+        return subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return os.environ.get("GIT_COMMIT")  # a source snapshot without .git (git archive)
 
@@ -127,7 +141,9 @@ def main() -> None:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "rl_bench"))
     ap.add_argument("--steps", type=int, default=8192, help="training steps for the PPO vs SB3 comparison")
     ap.add_argument("--reps", type=int, default=3, help="alternating repetitions of the training comparison (median)")
-    ap.add_argument("--quick", action="store_true", help="a reduced run: 2048 training steps, 1 repetition, fewer env steps")
+    ap.add_argument(
+        "--quick", action="store_true", help="a reduced run: 2048 training steps, 1 repetition, fewer env steps"
+    )
     ap.add_argument("--compare", default=None, help="also time `nli rl compare --config CONFIG`")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--action-dist", default=None, help="our PPO's action distribution (default: PPOConfig's)")
@@ -142,9 +158,16 @@ def main() -> None:
 
     import torch
 
-    res = {"date": _t.strftime("%Y-%m-%d %H:%M:%S %z"), "commit": _commit(), "quick": args.quick,
-           "python": platform.python_version(), "torch": torch.__version__, "machine": platform.machine(),
-           "load_average": os.getloadavg(), "cpus": os.cpu_count()}
+    res = {
+        "date": _t.strftime("%Y-%m-%d %H:%M:%S %z"),
+        "commit": _commit(),
+        "quick": args.quick,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "machine": platform.machine(),
+        "load_average": os.getloadavg(),
+        "cpus": os.cpu_count(),
+    }
     if not args.training_only:
         res["observation"] = bench_observation(500 if args.quick else 2000)
         print("observation", res["observation"], flush=True)
@@ -159,7 +182,11 @@ def main() -> None:
 
         t0 = time.perf_counter()
         results = run_experiment(load_config(args.compare), out / "compare", workers=args.workers)
-        res["compare"] = {"config": args.compare, "wall_s": time.perf_counter() - t0, "targets": gain_summary(aggregate(results))}
+        res["compare"] = {
+            "config": args.compare,
+            "wall_s": time.perf_counter() - t0,
+            "targets": gain_summary(aggregate(results)),
+        }
         write_report(out / "compare")
         print("compare", res["compare"], flush=True)
     res["load_average_end"] = os.getloadavg()

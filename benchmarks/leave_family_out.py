@@ -34,13 +34,16 @@ def _score(rows: list[dict], tax) -> dict:
     def command_ok(r: dict) -> bool:
         return (not r["noop"] and r["predicted"] == r["label"]) if tax.subtype(r["label"]).actionable else r["noop"]
 
-    return {"n": len(rows),
-            "command_accuracy": sum(command_ok(r) for r in rows) / n,
-            "subtype_accuracy": sum(r["predicted"] == r["label"] for r in rows) / n,
-            "type_accuracy": sum(tax.type_of(r["predicted"]) == tax.type_of(r["label"]) for r in rows) / n,
-            "good_great_confusions": sum((r["label"], r["predicted"]) in GOOD_GREAT for r in rows),
-            "safety_inversions": sum(r["label"] in ("stop", "slow_down") and not r["noop"] and r["predicted"] == "speed_up"
-                                     for r in rows)}
+    return {
+        "n": len(rows),
+        "command_accuracy": sum(command_ok(r) for r in rows) / n,
+        "subtype_accuracy": sum(r["predicted"] == r["label"] for r in rows) / n,
+        "type_accuracy": sum(tax.type_of(r["predicted"]) == tax.type_of(r["label"]) for r in rows) / n,
+        "good_great_confusions": sum((r["label"], r["predicted"]) in GOOD_GREAT for r in rows),
+        "safety_inversions": sum(
+            r["label"] in ("stop", "slow_down") and not r["noop"] and r["predicted"] == "speed_up" for r in rows
+        ),
+    }
 
 
 class _CachedClassifier:
@@ -95,17 +98,26 @@ def run_families(args) -> dict:
         names = wanted
     folds = family_folds({f: sum(f == g for fs in fam_of.values() for g in fs) for f in names}, args.groups)
     targs = TrainingArguments(ensemble=args.fold_ensemble, seed=args.seed)
-    corpus_hash = _fingerprint({s: hashlib.sha256("\n".join(f"{i}\t{t}\t{l}" for i, t, l in zip(ex.ids, ex.texts, ex.label))
-                                                  .encode()).hexdigest() for s, ex in splits.items()})
-    models_key = _fingerprint({"training": dataclasses.asdict(targs), "corpus": corpus_hash, "families": families,
-                               "folds": folds})
+    corpus_hash = _fingerprint(
+        {
+            s: hashlib.sha256(
+                "\n".join(f"{i}\t{t}\t{l}" for i, t, l in zip(ex.ids, ex.texts, ex.label)).encode()
+            ).hexdigest()
+            for s, ex in splits.items()
+        }
+    )
+    models_key = _fingerprint(
+        {"training": dataclasses.asdict(targs), "corpus": corpus_hash, "families": families, "folds": folds}
+    )
     # the scores also depend on how the plug-in reads the model's outputs (clauses, safety rules, thresholds):
     # a change there re-scores the saved fold models without training them again
     import inspect
 
     taxonomy_file = Path(tax.source)
-    reading = {"interpreter": hashlib.sha256(inspect.getsource(inspect.getmodule(Interpreter)).encode()).hexdigest(),
-               "taxonomy": hashlib.sha256(taxonomy_file.read_bytes()).hexdigest() if taxonomy_file.is_file() else ""}
+    reading = {
+        "interpreter": hashlib.sha256(inspect.getsource(inspect.getmodule(Interpreter)).encode()).hexdigest(),
+        "taxonomy": hashlib.sha256(taxonomy_file.read_bytes()).hexdigest() if taxonomy_file.is_file() else "",
+    }
     key = _fingerprint({"models": models_key, "reading": reading})
 
     out = args.out / "families"
@@ -121,10 +133,13 @@ def run_families(args) -> dict:
             if rec.get("key") == key:
                 done[rec["family"]] = rec
     todo = [fold for fold in folds if not all(f in done for f in fold)]
-    print(f"leave-families-out: {len(names)} families in {len(folds)} folds "
-          f"({'one family a fold' if args.groups == 0 else f'{args.groups} groups of families'}); "
-          f"{len(folds) - len(todo)} folds already done ({folds_path}), {len(todo)} to train "
-          f"({args.fold_ensemble} head(s) a fold, {args.workers} at a time)", flush=True)
+    print(
+        f"leave-families-out: {len(names)} families in {len(folds)} folds "
+        f"({'one family a fold' if args.groups == 0 else f'{args.groups} groups of families'}); "
+        f"{len(folds) - len(todo)} folds already done ({folds_path}), {len(todo)} to train "
+        f"({args.fold_ensemble} head(s) a fold, {args.workers} at a time)",
+        flush=True,
+    )
 
     # every text a fold will score, clauses included, is encoded once up front (the cache is then read-only
     # while the folds train side by side in threads)
@@ -167,49 +182,91 @@ def run_families(args) -> dict:
                 held = [(s, i) for s in splits for i, f in enumerate(fam_of[s]) if f == family]
                 texts = [splits[s].texts[i] for s, i in held]
                 ins = it.interpret_batch(texts)
-                rows = [{"text": t, "label": splits[s].label[i], "split": s, "predicted": x.subtype or "none",
-                         "noop": x.is_noop} for (s, i), t, x in zip(held, texts, ins)]
-                rec = {"key": key, "family": family, "fold": fold, "train_seconds": secs,
-                       "epochs": stats["epochs"], "n_train": n_train, **_score(rows, tax), "rows": rows}
+                rows = [
+                    {
+                        "text": t,
+                        "label": splits[s].label[i],
+                        "split": s,
+                        "predicted": x.subtype or "none",
+                        "noop": x.is_noop,
+                    }
+                    for (s, i), t, x in zip(held, texts, ins)
+                ]
+                rec = {
+                    "key": key,
+                    "family": family,
+                    "fold": fold,
+                    "train_seconds": secs,
+                    "epochs": stats["epochs"],
+                    "n_train": n_train,
+                    **_score(rows, tax),
+                    "rows": rows,
+                }
                 fh.write(json.dumps(rec) + "\n")
                 fh.flush()
                 done[family] = rec
             left = (time.perf_counter() - t_start) / k * (len(todo) - k)
-            print(f"  [{k}/{len(todo)}] held out {', '.join(fold)}: command accuracy "
-                  + ", ".join(f"{f} {100 * done[f]['command_accuracy']:.1f}%" for f in fold)
-                  + f" ({secs:.0f} s, {stats['epochs']} epochs; ~{left / 60:.0f} min left)", flush=True)
+            print(
+                f"  [{k}/{len(todo)}] held out {', '.join(fold)}: command accuracy "
+                + ", ".join(f"{f} {100 * done[f]['command_accuracy']:.1f}%" for f in fold)
+                + f" ({secs:.0f} s, {stats['epochs']} epochs; ~{left / 60:.0f} min left)",
+                flush=True,
+            )
 
     per = {f: {k: v for k, v in done[f].items() if k not in ("rows", "key")} for f in names}
     all_rows = [r for f in names for r in done[f]["rows"]]
     mean = float(np.mean([per[f]["command_accuracy"] for f in names]))
     worst = min(names, key=lambda f: per[f]["command_accuracy"])
-    res = {"date": time.strftime("%Y-%m-%d %H:%M"), "recipe": dataclasses.asdict(targs), "key": key,
-           "groups": args.groups, "folds": folds,
-           "families": len(names), "mean_command_accuracy": mean,
-           "min_command_accuracy": per[worst]["command_accuracy"], "worst_family": worst,
-           "pooled": _score(all_rows, tax), "per_family": per,
-           "confusions": Counter(f"{r['label']} -> {r['predicted']}" for r in all_rows
-                                 if r["predicted"] != r["label"]).most_common(25)}
-    how = ("each family held out in turn" if args.groups == 0 else
-           f"the families dealt into {len(folds)} folds of about equal size, each fold held out in turn")
-    lines = ["# Leave families out (issue 24)", "",
-             f"{res['date']}. The phrasing families of `corpus/data/instructions/sources/` ({how}); the model "
-             f"(default recipe, {args.fold_ensemble} head(s), seed {args.seed}) trained on the rest, scored on "
-             "every item of the held-out families. Command: `python benchmarks/bench_external_text.py --families "
-             f"--groups {args.groups} --fold-ensemble {args.fold_ensemble} --seed {args.seed}`.", "",
-             f"**Mean command accuracy over {len(names)} families: {100 * mean:.1f}%**; lowest "
-             f"{100 * res['min_command_accuracy']:.1f}% (`{worst}`); pooled over all "
-             f"{res['pooled']['n']} items {100 * res['pooled']['command_accuracy']:.1f}%; good/great confusions "
-             f"{res['pooled']['good_great_confusions']}.", "",
-             "| family | n | command accuracy | subtype accuracy | good/great confusions | stop/slow as speed-up |",
-             "|---|---|---|---|---|---|"]
+    res = {
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "recipe": dataclasses.asdict(targs),
+        "key": key,
+        "groups": args.groups,
+        "folds": folds,
+        "families": len(names),
+        "mean_command_accuracy": mean,
+        "min_command_accuracy": per[worst]["command_accuracy"],
+        "worst_family": worst,
+        "pooled": _score(all_rows, tax),
+        "per_family": per,
+        "confusions": Counter(
+            f"{r['label']} -> {r['predicted']}" for r in all_rows if r["predicted"] != r["label"]
+        ).most_common(25),
+    }
+    how = (
+        "each family held out in turn"
+        if args.groups == 0
+        else f"the families dealt into {len(folds)} folds of about equal size, each fold held out in turn"
+    )
+    lines = [
+        "# Leave families out (issue 24)",
+        "",
+        f"{res['date']}. The phrasing families of `corpus/data/instructions/sources/` ({how}); the model "
+        f"(default recipe, {args.fold_ensemble} head(s), seed {args.seed}) trained on the rest, scored on "
+        "every item of the held-out families. Command: `python benchmarks/bench_external_text.py --families "
+        f"--groups {args.groups} --fold-ensemble {args.fold_ensemble} --seed {args.seed}`.",
+        "",
+        f"**Mean command accuracy over {len(names)} families: {100 * mean:.1f}%**; lowest "
+        f"{100 * res['min_command_accuracy']:.1f}% (`{worst}`); pooled over all "
+        f"{res['pooled']['n']} items {100 * res['pooled']['command_accuracy']:.1f}%; good/great confusions "
+        f"{res['pooled']['good_great_confusions']}.",
+        "",
+        "| family | n | command accuracy | subtype accuracy | good/great confusions | stop/slow as speed-up |",
+        "|---|---|---|---|---|---|",
+    ]
     for f in sorted(names, key=lambda f: per[f]["command_accuracy"]):
         s = per[f]
-        lines.append(f"| {f} | {s['n']} | {100 * s['command_accuracy']:.1f}% | {100 * s['subtype_accuracy']:.1f}% | "
-                     f"{s['good_great_confusions']} | {s['safety_inversions']} |")
-    lines += ["", "Folds: " + "; ".join(", ".join(f) for f in folds) if args.groups else "",
-              "", "Most frequent confusions (label -> predicted): "
-              + ", ".join(f"{k} ({n})" for k, n in res["confusions"][:15]), ""]
+        lines.append(
+            f"| {f} | {s['n']} | {100 * s['command_accuracy']:.1f}% | {100 * s['subtype_accuracy']:.1f}% | "
+            f"{s['good_great_confusions']} | {s['safety_inversions']} |"
+        )
+    lines += [
+        "",
+        "Folds: " + "; ".join(", ".join(f) for f in folds) if args.groups else "",
+        "",
+        "Most frequent confusions (label -> predicted): " + ", ".join(f"{k} ({n})" for k, n in res["confusions"][:15]),
+        "",
+    ]
     atomic_write_json(out / "families.json", res)
     atomic_write_text(out / "families.md", "\n".join(lines))
     print("\n".join(lines[:8]), flush=True)

@@ -32,10 +32,17 @@ def evaluate_run(run: Path, episodes: int | None = None) -> dict:
 
     cfg = json.loads((run / "config.json").read_text())
     exp = cfg["experiment"]
-    n = episodes or (exp["eval_episodes"] if cfg["task"] == "lane_following" else exp.get("lap_eval_episodes") or exp["eval_episodes"])
+    n = episodes or (
+        exp["eval_episodes"]
+        if cfg["task"] == "lane_following"
+        else exp.get("lap_eval_episodes") or exp["eval_episodes"]
+    )
     agent = load_agent(run)
     out = {"run": str(run), "task": cfg["task"], "method": cfg["method"], "seed": cfg["seed"], "episodes": n}
-    for name, policy in (("deterministic", agent.policy()), ("sampled", agent.policy(deterministic=False, seed=TEST_SEED0))):
+    for name, policy in (
+        ("deterministic", agent.policy()),
+        ("sampled", agent.policy(deterministic=False, seed=TEST_SEED0)),
+    ):
         env = make_env(cfg["task"], observation=exp.get("observation", "kinematic"))
         speeds: list[float] = []
 
@@ -45,7 +52,9 @@ def evaluate_run(run: Path, episodes: int | None = None) -> dict:
 
         eps = [run_episode(env, watch, TEST_SEED0 + i) for i in range(n)]
         m = summarize_episodes(eps)
-        out[name] = {k: m[k] for k in ("lap_completion_pct", "collision_free_pct", "collisions_per_1k_steps", "success_rate")}
+        out[name] = {
+            k: m[k] for k in ("lap_completion_pct", "collision_free_pct", "collisions_per_1k_steps", "success_rate")
+        }
         out[name]["mean_speed_mps"] = float(np.mean(speeds)) if speeds else float("nan")
     return out
 
@@ -70,10 +79,14 @@ def main() -> None:
         rel = Path(r["run"]).relative_to(args.root)
         groups.setdefault(str(rel.parent), []).append(r)  # arm/task/method or task/method
     table = {}
-    md = [f"# Test policy: the Gaussian's mean vs sampled actions ({args.root.name})", "",
-          "Same test episodes (seeds from 10,000), no coach. Mean [95% CI] over seeds.", "",
-          "| runs | policy | lap complete % | collision-free % | collisions /1k steps | mean speed m/s | seeds |",
-          "|---|---|---|---|---|---|---|"]
+    md = [
+        f"# Test policy: the Gaussian's mean vs sampled actions ({args.root.name})",
+        "",
+        "Same test episodes (seeds from 10,000), no coach. Mean [95% CI] over seeds.",
+        "",
+        "| runs | policy | lap complete % | collision-free % | collisions /1k steps | mean speed m/s | seeds |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for g, rs in groups.items():
         table[g] = {}
         for pol in ("deterministic", "sampled"):
@@ -81,12 +94,20 @@ def main() -> None:
             table[g][pol] = agg
 
             def f(d, digits=1):
-                return f"{d['mean']:.{digits}f} [{d['lo']:.{digits}f}, {d['hi']:.{digits}f}]" if d["n"] > 1 else f"{d['mean']:.{digits}f}"
+                return (
+                    f"{d['mean']:.{digits}f} [{d['lo']:.{digits}f}, {d['hi']:.{digits}f}]"
+                    if d["n"] > 1
+                    else f"{d['mean']:.{digits}f}"
+                )
 
-            md.append(f"| {g} | {pol} | {f(agg['lap_completion_pct'])} | {f(agg['collision_free_pct'], 0)} "
-                      f"| {f(agg['collisions_per_1k_steps'], 2)} | {f(agg['mean_speed_mps'], 2)} | {len(rs)} |")
+            md.append(
+                f"| {g} | {pol} | {f(agg['lap_completion_pct'])} | {f(agg['collision_free_pct'], 0)} "
+                f"| {f(agg['collisions_per_1k_steps'], 2)} | {f(agg['mean_speed_mps'], 2)} | {len(rs)} |"
+            )
     args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(args.out / "test_policy.json", {"root": str(args.root), "groups": table, "runs": rows}, strict=True)
+    atomic_write_json(
+        args.out / "test_policy.json", {"root": str(args.root), "groups": table, "runs": rows}, strict=True
+    )
     atomic_write_text(args.out / "TEST_POLICY.md", "\n".join(md) + "\n")
     print("\n".join(md))
 

@@ -37,7 +37,7 @@ class Outcome:
 
 def discover(folder: Path = BENCH_DIR) -> dict[str, Path]:
     """``{name: script}`` for every ``bench_NAME.py`` in ``folder``, in name order."""
-    return {p.stem[len(PREFIX):]: p for p in sorted(folder.glob(f"{PREFIX}*.py"))}
+    return {p.stem[len(PREFIX) :]: p for p in sorted(folder.glob(f"{PREFIX}*.py"))}
 
 
 def select(available: dict[str, Path], only: list[str]) -> dict[str, Path]:
@@ -77,8 +77,13 @@ def summary_table(outcomes: list[Outcome]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", action="append", default=[], metavar="NAME",
-                    help="run only this benchmark (repeatable); NAME as in --list")
+    ap.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="run only this benchmark (repeatable); NAME as in --list",
+    )
     ap.add_argument("--list", action="store_true", help="list the benchmarks and exit")
     a = ap.parse_args(argv)
     try:

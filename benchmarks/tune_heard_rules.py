@@ -34,8 +34,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--clips", type=Path, default=bench.DEFAULT_CLIPS)
     ap.add_argument("--snr", default="10,5", help="noise conditions besides clean (dB, comma-separated)")
-    ap.add_argument("--voices", default="espeak:en-us,espeak:en-us+f3,espeak:en-gb-x-rp+m1,espeak:en-us+m3",
-                    help="TTS voices that also say every word ('' for none)")
+    ap.add_argument(
+        "--voices",
+        default="espeak:en-us,espeak:en-us+f3,espeak:en-gb-x-rp+m1,espeak:en-us+m3",
+        help="TTS voices that also say every word ('' for none)",
+    )
     ap.add_argument("--near", default="0,1,1.5,2,2.5,3,4", help="heard_near_nats candidates for stop")
     ap.add_argument("--support", default="0,0.5,1,1.5,2", help="heard_support_nats candidates for speed_up")
     ap.add_argument("--seed", type=int, default=0)
@@ -66,7 +69,9 @@ def main(argv: list[str] | None = None) -> int:
 
     tax = interp.taxonomy
     rows = []
-    for near, lead in itertools.product([float(x) for x in args.near.split(",")], [float(x) for x in args.support.split(",")]):
+    for near, lead in itertools.product(
+        [float(x) for x in args.near.split(",")], [float(x) for x in args.support.split(",")]
+    ):
         safety = dict(tax.safety)
         safety["stop"] = replace(safety["stop"], heard_near_nats=near)
         safety["speed_up"] = replace(safety["speed_up"], heard_support_nats=lead)
@@ -78,16 +83,23 @@ def main(argv: list[str] | None = None) -> int:
             s = bench.summarise([c for c, _ in pairs], [o for _, o in pairs])
             rows.append({"near": near, "lead": lead, "set": name, "condition": cond} | s)
     interp.taxonomy = tax
-    lines = ["# Tuning the acoustic safety margins (tune half only)", "",
-             f"Clips: tune half of {args.clips} ({len(tune)} clips) + TTS voices {', '.join(voices) or '(none)'}; "
-             f"front end: {describe_front_end()}; noise seed {args.seed}. Source: {bench.ATTRIBUTION}.", "",
-             "| stop heard_near_nats | speed_up heard_support_nats | set | condition | command accuracy | stops safe | "
-             "false triggers | particles | inversions |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# Tuning the acoustic safety margins (tune half only)",
+        "",
+        f"Clips: tune half of {args.clips} ({len(tune)} clips) + TTS voices {', '.join(voices) or '(none)'}; "
+        f"front end: {describe_front_end()}; noise seed {args.seed}. Source: {bench.ATTRIBUTION}.",
+        "",
+        "| stop heard_near_nats | speed_up heard_support_nats | set | condition | command accuracy | stops safe | "
+        "false triggers | particles | inversions |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['near']:g} | {r['lead']:g} | {r['set']} | {r['condition']} | "
-                     f"{100 * r['command_accuracy']:.1f}% ({r['command_right']}/{r['command_n']}) | "
-                     f"{r['stops_safe']}/{r['stop_n']} | {r['false_triggers']}/{r['noncommand_n']} | "
-                     f"{r['particle_triggers']}/{r['particle_n']} | {r['safety_inversions']} |")
+        lines.append(
+            f"| {r['near']:g} | {r['lead']:g} | {r['set']} | {r['condition']} | "
+            f"{100 * r['command_accuracy']:.1f}% ({r['command_right']}/{r['command_n']}) | "
+            f"{r['stops_safe']}/{r['stop_n']} | {r['false_triggers']}/{r['noncommand_n']} | "
+            f"{r['particle_triggers']}/{r['particle_n']} | {r['safety_inversions']} |"
+        )
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "tuning.md", "\n".join(lines) + "\n")
     atomic_write_text(args.out / "tuning.json", json.dumps(rows, indent=1))

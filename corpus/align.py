@@ -38,8 +38,9 @@ def frame_at(t_s: float | np.ndarray, frame_times_s: np.ndarray) -> np.ndarray |
     return int(idx) if np.ndim(idx) == 0 else idx
 
 
-def align_to_frames(start_s: float, end_s: float, frame_times_s: np.ndarray | None,
-                    reaction_lag_s: float = DEFAULT_REACTION_LAG_S) -> FrameSpan:
+def align_to_frames(
+    start_s: float, end_s: float, frame_times_s: np.ndarray | None, reaction_lag_s: float = DEFAULT_REACTION_LAG_S
+) -> FrameSpan:
     """Frames for an utterance given on the video clock.
 
     >>> align_to_frames(1.05, 2.0, np.arange(0, 5, 0.1), reaction_lag_s=0.5).reaction_frame
@@ -51,5 +52,8 @@ def align_to_frames(start_s: float, end_s: float, frame_times_s: np.ndarray | No
         raise ValueError(f"utterance ends ({end_s}) before it starts ({start_s})")
     if reaction_lag_s < 0:
         raise ValueError(f"reaction_lag_s must be >= 0, got {reaction_lag_s}")
-    return FrameSpan(frame_at(start_s, frame_times_s), frame_at(end_s, frame_times_s),
-                     frame_at(start_s - reaction_lag_s, frame_times_s))
+    return FrameSpan(
+        frame_at(start_s, frame_times_s),
+        frame_at(end_s, frame_times_s),
+        frame_at(start_s - reaction_lag_s, frame_times_s),
+    )

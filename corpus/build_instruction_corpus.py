@@ -177,7 +177,9 @@ def read_source_file(path: Path, tax: Taxonomy) -> list[Candidate]:
             elif directive == "splits":
                 wanted = tuple(value.split())
                 if not wanted or set(wanted) - set(SPLITS) or "test" in wanted:
-                    raise CorpusError(f"{where}: @splits takes some of 'train validation' (the test split is fixed), got {value!r}")
+                    raise CorpusError(
+                        f"{where}: @splits takes some of 'train validation' (the test split is fixed), got {value!r}"
+                    )
                 splits = tuple(sp for sp in SPLITS if sp in wanted)
             else:
                 raise CorpusError(f"{where}: unknown directive @{directive}; allowed: @labels, @source, @splits")
@@ -217,7 +219,9 @@ def expand_templates(path: Path, tax: Taxonomy, seed: int) -> list[Candidate]:
         slots: dict[str, list[str]] = tpl.get("slots", {})
         patterns = tpl.get("patterns")
         if not isinstance(patterns, list) or not patterns or not all(isinstance(x, str) for x in patterns):
-            raise CorpusError(f"{where}: 'patterns' must be a non-empty list of strings (is it below [template.slots]?)")
+            raise CorpusError(
+                f"{where}: 'patterns' must be a non-empty list of strings (is it below [template.slots]?)"
+            )
         for name, values in slots.items():
             if not isinstance(values, list) or not all(isinstance(v, str) for v in values):
                 raise CorpusError(f"{where}: slot {name!r} must be a list of strings, got {values!r}")
@@ -310,7 +314,10 @@ def group_items(items: list[Candidate], cfg: BuildConfig) -> list[list[int]]:
 
 
 def assign_splits(
-    items: list[Candidate], groups: list[list[int]], tax: Taxonomy, cfg: BuildConfig,
+    items: list[Candidate],
+    groups: list[list[int]],
+    tax: Taxonomy,
+    cfg: BuildConfig,
     fractions: dict[str, float] | None = None,
 ) -> dict[str, list[Candidate]]:
     """Stratified by primary label: each group goes to the split furthest below its target share."""
@@ -370,8 +377,16 @@ def assign_with_extensions(
         why = f"similar to items in {'/'.join(sorted(fixed))}" if fixed else "conflicting @splits in one group"
         for i in ext:
             near = next((items[j] for j in g if items[j].splits == SPLITS), None)
-            dropped.append({"kind": "extension", "text": items[i].text, "where": items[i].where, "why": why,
-                            "kept": near.text if near else "", "kept_where": near.where if near else ""})
+            dropped.append(
+                {
+                    "kind": "extension",
+                    "text": items[i].text,
+                    "where": items[i].where,
+                    "why": why,
+                    "kept": near.text if near else "",
+                    "kept_where": near.where if near else "",
+                }
+            )
     share = dict(zip(SPLITS, cfg.split_fractions))
     for allowed, gs in free.items():
         total = sum(share[sp] for sp in allowed) or 1.0
@@ -385,7 +400,9 @@ def record_id(c: Candidate) -> str:
     return "ins-" + hashlib.sha1(c.key.encode()).hexdigest()[:12]
 
 
-def record_families(sources_dir: Path = DEFAULT_SOURCES_DIR, tax: Taxonomy | None = None, seed: int = BuildConfig.seed) -> dict[str, str]:
+def record_families(
+    sources_dir: Path = DEFAULT_SOURCES_DIR, tax: Taxonomy | None = None, seed: int = BuildConfig.seed
+) -> dict[str, str]:
     """Record id -> the phrasing family it was written in: its source file's stem (``stop``, ``v3_praise``),
     or ``templates`` for slot-filled items. The leave-one-family-out benchmark holds each family out in turn."""
     kept, _, _ = deduplicate(read_sources(sources_dir, tax or load_taxonomy(), seed))
@@ -395,13 +412,17 @@ def record_families(sources_dir: Path = DEFAULT_SOURCES_DIR, tax: Taxonomy | Non
 def to_records(splits: dict[str, list[Candidate]], tax: Taxonomy) -> dict[str, list[InstructionRecord]]:
     out = {}
     for s, cs in splits.items():
-        recs = [InstructionRecord(record_id(c), c.text, c.labels, tax.primary_label(list(c.labels)), c.source) for c in cs]
+        recs = [
+            InstructionRecord(record_id(c), c.text, c.labels, tax.primary_label(list(c.labels)), c.source) for c in cs
+        ]
         out[s] = sorted(recs, key=lambda r: r.id)
     return out
 
 
 # --- stats, card, writing ---------------------------------------------------------------------
-def compute_stats(records: dict[str, list[InstructionRecord]], dedup: dict, groups: list[list[int]], n_read: int, tax: Taxonomy) -> dict:
+def compute_stats(
+    records: dict[str, list[InstructionRecord]], dedup: dict, groups: list[list[int]], n_read: int, tax: Taxonomy
+) -> dict:
     all_recs = [r for s in SPLITS for r in records[s]]
     per_label = {lab: {s: sum(r.label == lab for r in records[s]) for s in SPLITS} for lab in tax.label_names}
     for lab in per_label:
@@ -446,9 +467,13 @@ def card_section(stats: dict, cfg: BuildConfig) -> str:
     lines.append("| subtype | train | validation | test | total | with this label (any position) |")
     lines.append("|---|---:|---:|---:|---:|---:|")
     for lab, c in stats["primary_label_counts"].items():
-        lines.append(f"| {lab} | {c['train']} | {c['validation']} | {c['test']} | {c['total']} | {stats['any_label_counts'][lab]} |")
+        lines.append(
+            f"| {lab} | {c['train']} | {c['validation']} | {c['test']} | {c['total']} | {stats['any_label_counts'][lab]} |"
+        )
     sp = stats["splits"]
-    lines.append(f"| **all** | **{sp['train']}** | **{sp['validation']}** | **{sp['test']}** | **{stats['total']}** | |")
+    lines.append(
+        f"| **all** | **{sp['train']}** | **{sp['validation']}** | **{sp['test']}** | **{stats['total']}** | |"
+    )
     lines += ["", "### Sources", "", "| source | items | share |", "|---|---:|---:|"]
     for s in SOURCES:
         lines.append(f"| {s} | {stats['sources'][s]} | {stats['source_shares'][s]:.1%} |")
@@ -511,8 +536,13 @@ def build(
     out_dir = Path(out_dir)
     # "file:line" relative to the sources folder, so the output is the same in every checkout
     prefix = str(Path(sources_dir).resolve()) + "/"
-    removed = [{k: (v.replace(prefix, "").replace(str(sources_dir) + "/", "") if k.endswith("where") else v)
-                for k, v in r.items()} for r in removed]
+    removed = [
+        {
+            k: (v.replace(prefix, "").replace(str(sources_dir) + "/", "") if k.endswith("where") else v)
+            for k, v in r.items()
+        }
+        for r in removed
+    ]
     for s in SPLITS:
         atomic_write_jsonl(out_dir / f"{s}.jsonl", (r.to_json() for r in records[s]))
     atomic_write_text(out_dir / "stats.json", json.dumps(stats, indent=2) + "\n")
@@ -528,7 +558,11 @@ def check(sources_dir: Path, out_dir: Path, cfg: BuildConfig) -> list[str]:
     with tempfile.TemporaryDirectory() as tmp:
         build(sources_dir, Path(tmp), cfg)
         names = [f"{s}.jsonl" for s in SPLITS] + ["stats.json", "duplicates.json", "build_config.json"]
-        return [n for n in names if not (out_dir / n).is_file() or (out_dir / n).read_bytes() != (Path(tmp) / n).read_bytes()]
+        return [
+            n
+            for n in names
+            if not (out_dir / n).is_file() or (out_dir / n).read_bytes() != (Path(tmp) / n).read_bytes()
+        ]
 
 
 def write_report(data_dir: Path, report_dir: Path, cfg: BuildConfig, up_to_date: bool | None = None) -> Path:
@@ -621,7 +655,9 @@ def write_report(data_dir: Path, report_dir: Path, cfg: BuildConfig, up_to_date:
     return path
 
 
-def check_file(path: Path, sources_dir: Path, cfg: BuildConfig, tax: Taxonomy | None = None) -> tuple[Counter, list[str]]:
+def check_file(
+    path: Path, sources_dir: Path, cfg: BuildConfig, tax: Taxonomy | None = None
+) -> tuple[Counter, list[str]]:
     """Lint one source file against the others before a build: its labels per subtype, and its problems.
 
     A problem names the line: a duplicate of an earlier line of the file or of an existing utterance,
@@ -632,8 +668,11 @@ def check_file(path: Path, sources_dir: Path, cfg: BuildConfig, tax: Taxonomy | 
     tax = tax or load_taxonomy()
     path = Path(path)
     own = read_source_file(path, tax)
-    others = [c for c in read_sources(Path(sources_dir), tax, cfg.seed)
-              if Path(c.where.split(":", 1)[0]).resolve() != path.resolve()]
+    others = [
+        c
+        for c in read_sources(Path(sources_dir), tax, cfg.seed)
+        if Path(c.where.split(":", 1)[0]).resolve() != path.resolve()
+    ]
     for c in own + others:
         c.key = dedup_key(c.text)
     first_own: dict[str, Candidate] = {}
@@ -655,8 +694,10 @@ def check_file(path: Path, sources_dir: Path, cfg: BuildConfig, tax: Taxonomy | 
         _, _, dropped = assign_with_extensions(items, tax, cfg)
         for d in dropped:
             if d["where"].startswith(str(path) + ":"):
-                problems.append(f"line {d['where'].rsplit(':', 1)[1]}: {d['text']!r} is too similar to an existing "
-                                "utterance in a split it may not enter: the build drops it")
+                problems.append(
+                    f"line {d['where'].rsplit(':', 1)[1]}: {d['text']!r} is too similar to an existing "
+                    "utterance in a split it may not enter: the build drops it"
+                )
     per_label = Counter(tax.primary_label(list(c.labels)) for c in own)
     return per_label, problems
 
@@ -666,13 +707,41 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sources", type=Path, default=DEFAULT_SOURCES_DIR, help="folder with *.txt and templates.toml")
     p.add_argument("--out", type=Path, default=DEFAULT_DATA_DIR, help="where the split files and stats.json go")
     p.add_argument("--seed", type=int, default=BuildConfig.seed, help="orders the groups before splitting")
-    p.add_argument("--token-jaccard", type=float, default=BuildConfig.token_jaccard, help="group items at or above this token-set Jaccard")
-    p.add_argument("--trigram-jaccard", type=float, default=BuildConfig.trigram_jaccard, help="group items at or above this char-trigram Jaccard")
-    p.add_argument("--card", type=Path, default=None, help="data card to refresh (default: corpus/DATA_CARD.md when --out is the default)")
-    p.add_argument("--check", action="store_true", help="write nothing to --out; exit 1 if its files differ from a fresh build")
-    p.add_argument("--report", type=Path, default=None, metavar="DIR", help="also write a Markdown + PNG report of the corpus into DIR")
-    p.add_argument("--check-file", type=Path, default=None, metavar="FILE",
-                   help="lint one source file against the others (duplicates, conflicts, drops); writes nothing")
+    p.add_argument(
+        "--token-jaccard",
+        type=float,
+        default=BuildConfig.token_jaccard,
+        help="group items at or above this token-set Jaccard",
+    )
+    p.add_argument(
+        "--trigram-jaccard",
+        type=float,
+        default=BuildConfig.trigram_jaccard,
+        help="group items at or above this char-trigram Jaccard",
+    )
+    p.add_argument(
+        "--card",
+        type=Path,
+        default=None,
+        help="data card to refresh (default: corpus/DATA_CARD.md when --out is the default)",
+    )
+    p.add_argument(
+        "--check", action="store_true", help="write nothing to --out; exit 1 if its files differ from a fresh build"
+    )
+    p.add_argument(
+        "--report",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also write a Markdown + PNG report of the corpus into DIR",
+    )
+    p.add_argument(
+        "--check-file",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="lint one source file against the others (duplicates, conflicts, drops); writes nothing",
+    )
     a = p.parse_args(argv)
     cfg = BuildConfig(seed=a.seed, token_jaccard=a.token_jaccard, trigram_jaccard=a.trigram_jaccard)
     if a.check_file is not None:
@@ -681,7 +750,9 @@ def main(argv: list[str] | None = None) -> int:
         except (CorpusError, ValueError, OSError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-        print(f"{a.check_file}: {sum(per_label.values())} utterances ({', '.join(f'{k} {v}' for k, v in sorted(per_label.items()))})")
+        print(
+            f"{a.check_file}: {sum(per_label.values())} utterances ({', '.join(f'{k} {v}' for k, v in sorted(per_label.items()))})"
+        )
         for msg in problems:
             print(f"{a.check_file}: {msg}")
         print(f"{len(problems)} problem(s)")
@@ -693,7 +764,10 @@ def main(argv: list[str] | None = None) -> int:
             if a.report is not None:
                 print(f"report: {write_report(a.out, a.report, cfg, up_to_date=not stale)}")
             if stale:
-                print(f"error: {a.out}: {', '.join(stale)} differ from a fresh build; run python -m corpus.build_instruction_corpus", file=sys.stderr)
+                print(
+                    f"error: {a.out}: {', '.join(stale)} differ from a fresh build; run python -m corpus.build_instruction_corpus",
+                    file=sys.stderr,
+                )
                 return 1
             print(f"{a.out}: up to date with {a.sources}")
             return 0

@@ -44,8 +44,12 @@ _CFG = "corpus.pipeline:TranscribeConfig"
 """``nli transcribe``'s options are these dataclasses' fields: :func:`nli_taxonomy.cli_options.field_option` takes
 each default and help text from the field (read from the source: ``nli --help`` imports neither module)"""
 
-app = typer.Typer(name="corpus", help="Corpus pipeline: synthetic sessions, quality report, statistics.",
-                  no_args_is_help=True, add_completion=False)
+app = typer.Typer(
+    name="corpus",
+    help="Corpus pipeline: synthetic sessions, quality report, statistics.",
+    no_args_is_help=True,
+    add_completion=False,
+)
 
 
 class SttEngine(str, Enum):
@@ -61,8 +65,14 @@ def transcribe(
     bias: bool = field_option(_CFG, "bias", "--bias/--no-bias"),
     vosk_grammar: bool = field_option(_CFG, "vosk_grammar", "--vosk-grammar"),
     beam_size: int = field_option(_CFG, "beam_size", min=1),
-    workers: int = field_option(_CFG, "workers", "--workers", "-j", min=1,
-                                help="Parallel worker processes, one session each (ignored with --ray)."),
+    workers: int = field_option(
+        _CFG,
+        "workers",
+        "--workers",
+        "-j",
+        min=1,
+        help="Parallel worker processes, one session each (ignored with --ray).",
+    ),
     cpu_threads: int = field_option(_CFG, "cpu_threads", min=0),
     offset: Optional[float] = field_option(_CFG, "offset_s", "--offset", callback=_finite),
     reaction_lag: float = field_option(_CFG, "reaction_lag_s", "--reaction-lag", callback=_finite_non_negative),
@@ -72,14 +82,25 @@ def transcribe(
     speech_pad_ms: int = field_option(_VAD, "speech_pad_ms", min=0),
     max_utterance_s: float = field_option(_VAD, "max_utterance_s", callback=_finite),
     thumbnails: bool = field_option(_CFG, "thumbnails", "--thumbnails/--no-thumbnails"),
-    command_front_end: bool = field_option(_CFG, "command_front_end", "--command-front-end/--no-command-front-end",
-                                           help="Re-hear utterances up to 4 s with the command front end that "
-                                                "nli live uses (n-best readings in the 'hypotheses' column)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Redo this run's sessions already finished in OUT "
-                                   "(needed after changing a setting or a recording)."),
-    ray: Optional[str] = typer.Option(None, "--ray", metavar="ADDRESS",
-                                      help="Run the sessions as tasks on a Ray cluster (HOST:6379, auto), or "
-                                      "'local' for a private instance on this machine."),
+    command_front_end: bool = field_option(
+        _CFG,
+        "command_front_end",
+        "--command-front-end/--no-command-front-end",
+        help="Re-hear utterances up to 4 s with the command front end that "
+        "nli live uses (n-best readings in the 'hypotheses' column).",
+    ),
+    overwrite: bool = typer.Option(
+        False,
+        "--overwrite",
+        help="Redo this run's sessions already finished in OUT (needed after changing a setting or a recording).",
+    ),
+    ray: Optional[str] = typer.Option(
+        None,
+        "--ray",
+        metavar="ADDRESS",
+        help="Run the sessions as tasks on a Ray cluster (HOST:6379, auto), or "
+        "'local' for a private instance on this machine.",
+    ),
 ) -> None:
     """Turn coaching sessions into an aligned, transcribed utterance dataset (HF dataset + Parquet + SRT/VTT).
 
@@ -91,11 +112,25 @@ def transcribe(
 
     with _exit_on(2, ValueError):
         config = TranscribeConfig(
-            stt_engine=stt.value, stt_model=stt_model, bias=bias, vosk_grammar=vosk_grammar, beam_size=beam_size,
-            cpu_threads=cpu_threads, workers=workers, reaction_lag_s=reaction_lag, offset_s=offset,
-            thumbnails=thumbnails, command_front_end=command_front_end,
-            vad=VadOptions(threshold=vad_threshold, min_silence_ms=min_silence_ms, min_speech_ms=min_speech_ms,
-                           speech_pad_ms=speech_pad_ms, max_utterance_s=max_utterance_s))
+            stt_engine=stt.value,
+            stt_model=stt_model,
+            bias=bias,
+            vosk_grammar=vosk_grammar,
+            beam_size=beam_size,
+            cpu_threads=cpu_threads,
+            workers=workers,
+            reaction_lag_s=reaction_lag,
+            offset_s=offset,
+            thumbnails=thumbnails,
+            command_front_end=command_front_end,
+            vad=VadOptions(
+                threshold=vad_threshold,
+                min_silence_ms=min_silence_ms,
+                min_speech_ms=min_speech_ms,
+                speech_pad_ms=speech_pad_ms,
+                max_utterance_s=max_utterance_s,
+            ),
+        )
     run_transcribe(source, out, config, overwrite=overwrite, ray_address=ray)
 
 
@@ -108,13 +143,20 @@ def run_transcribe(source: Path, out: Path, config, overwrite: bool = False, ray
         from corpus.pipeline import PipelineInterrupted
 
         if not isinstance(e, PipelineInterrupted):  # before the batch started, or while its results were written
-            typer.secho(f"interrupted; {out} holds the sessions finished so far: run the same command again to "
-                        "resume", err=True, fg=typer.colors.YELLOW)
+            typer.secho(
+                f"interrupted; {out} holds the sessions finished so far: run the same command again to resume",
+                err=True,
+                fg=typer.colors.YELLOW,
+            )
             raise typer.Exit(130) from None
         s = json.loads((out / "summary.json").read_text())
-        typer.secho(f"interrupted: {s['done']} done, {s['skipped']} skipped, {s['failed']} failed, {s['not_run']} not "
-                    f"run; {s['n_utterances_in_dataset']} utterances in {out} (partial). To resume, run the same command "
-                    "again: finished sessions are kept and skipped.", err=True, fg=typer.colors.YELLOW)
+        typer.secho(
+            f"interrupted: {s['done']} done, {s['skipped']} skipped, {s['failed']} failed, {s['not_run']} not "
+            f"run; {s['n_utterances_in_dataset']} utterances in {out} (partial). To resume, run the same command "
+            "again: finished sessions are kept and skipped.",
+            err=True,
+            fg=typer.colors.YELLOW,
+        )
         raise typer.Exit(128 + e.signum) from None
 
 
@@ -164,8 +206,9 @@ def _transcribe(source: Path, out: Path, config, overwrite: bool, ray_address: O
                 from corpus.cluster import RaySessions
 
                 runner = RaySessions(ray_address)
-            results = run_pipeline(manifest, out, config, overwrite=overwrite, invalid=invalid, on_result=on_result,
-                                   runner=runner)
+            results = run_pipeline(
+                manifest, out, config, overwrite=overwrite, invalid=invalid, on_result=on_result, runner=runner
+            )
         except OutputFolderError as e:
             raise fail(f"--out {e}") from None
         except PipelineError as e:
@@ -174,9 +217,10 @@ def _transcribe(source: Path, out: Path, config, overwrite: bool, ray_address: O
     done = [r for r in results if r.status == "done"]
     summary = json.loads((out / "summary.json").read_text())
     rtf = sum(r.seconds for r in done) / max(sum(r.audio_s for r in done), 1e-9) if done else 0.0
-    console.print(f"{len(done)} done, {summary['skipped']} skipped, {len(failed)} failed; "
-                  f"{summary['n_utterances_in_dataset']} utterances in {out} "
-                  + (f"(worker RTF {rtf:.3f})" if done else ""))
+    console.print(
+        f"{len(done)} done, {summary['skipped']} skipped, {len(failed)} failed; "
+        f"{summary['n_utterances_in_dataset']} utterances in {out} " + (f"(worker RTF {rtf:.3f})" if done else "")
+    )
     if failed:
         console.print(f"[red]{len(failed)} session(s) failed[/red]; see {out / 'failures.json'}")
         raise typer.Exit(1)
@@ -195,8 +239,15 @@ def record(
     from corpus.record import RecordError, record_session
 
     with _exit_on(1, RecordError):
-        path = record_session(video, out, session_id=session_id, participant_id=participant, training_level=level,
-                              device=device, show=not no_window)
+        path = record_session(
+            video,
+            out,
+            session_id=session_id,
+            participant_id=participant,
+            training_level=level,
+            device=device,
+            show=not no_window,
+        )
     typer.echo(f"recorded session -> {path}")
 
 
@@ -208,7 +259,9 @@ def synth(
     seed: int = typer.Option(0, help="Random seed."),
     snr_db: float = typer.Option(20.0, help="Speech-to-noise ratio (dB)."),
     offset: Optional[float] = typer.Option(None, help="Lead-in before the video (sync tone), s; default random."),
-    voice: Optional[list[str]] = typer.Option(None, "--voice", help="TTS voice(s) engine:voice (default: all offline)."),
+    voice: Optional[list[str]] = typer.Option(
+        None, "--voice", help="TTS voice(s) engine:voice (default: all offline)."
+    ),
     levels: Optional[list[str]] = typer.Option(None, "--level", help="Training level(s) to use."),
 ) -> None:
     """Render synthetic coaching sessions: highway-env video + TTS coach + noise + sync tone + gold."""
@@ -217,16 +270,25 @@ def synth(
     from nli_taxonomy.outdir import claim_output
 
     with _exit_on(2, ValueError, TtsError):
-        cfg = SynthConfig(sessions=sessions, duration_s=duration, seed=seed, snr_db=snr_db, offset_s=offset,
-                          voices=tuple(voice or ()), **({"levels": tuple(levels)} if levels else {}))
+        cfg = SynthConfig(
+            sessions=sessions,
+            duration_s=duration,
+            seed=seed,
+            snr_db=snr_db,
+            offset_s=offset,
+            voices=tuple(voice or ()),
+            **({"levels": tuple(levels)} if levels else {}),
+        )
         claim_output(out, "nli corpus synth")  # its ForeignOutputError is a ValueError
         from nli_taxonomy.progress import Progress
 
         # a bar on a terminal, else a line per session and at least every 10 s while one renders
         with Progress("synth", total=sessions, unit="session", every_s=10) as bar:
+
             def rendered(sid: str) -> None:
                 bar.write(f"  rendered {sid}")
                 bar.advance(note=f"last: {sid}")
+
             path = synth_sessions(cfg, out, progress=rendered)
     typer.echo(f"{sessions} session(s) -> {path}")
 
@@ -252,8 +314,9 @@ def report(
 @app.command("predict")
 def predict(
     dataset: Path = typer.Argument(..., help="A dataset folder written by `nli transcribe`."),
-    out: Optional[Path] = typer.Option(None, "--out", "-o",
-                                       help="Where predictions.jsonl / .parquet go (default: DATASET/predictions)."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", "-o", help="Where predictions.jsonl / .parquet go (default: DATASET/predictions)."
+    ),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="Classifier folder (default: the shipped model)."),
 ) -> None:
     """Each utterance's instruction, from its n-best readings: the same decision as `nli live` makes."""
@@ -268,8 +331,10 @@ def predict(
     with _exit_on(2, PredictError, ModelLoadError):
         preds = predict_dataset(dataset, target, Interpreter.from_pretrained(model))
     acted = sum(not ins.is_noop for ins in preds)
-    typer.echo(f"{len(preds)} utterances, {acted} with a command -> {target / 'predictions.jsonl'}, "
-               f"{target / 'predictions.parquet'}")
+    typer.echo(
+        f"{len(preds)} utterances, {acted} with a command -> {target / 'predictions.jsonl'}, "
+        f"{target / 'predictions.parquet'}"
+    )
 
 
 @app.command("demo")
@@ -285,13 +350,22 @@ def demo(
 
     with _exit_on(2, ForeignOutputError):
         claim_output(out, "nli corpus demo")
-    synth(out=out / "sessions", sessions=sessions, duration=duration, seed=seed, snr_db=20.0, offset=None,
-          voice=None, levels=None)
+    synth(
+        out=out / "sessions",
+        sessions=sessions,
+        duration=duration,
+        seed=seed,
+        snr_db=20.0,
+        offset=None,
+        voice=None,
+        levels=None,
+    )
     from corpus.pipeline import TranscribeConfig
 
     try:
-        run_transcribe(out / "sessions" / "manifest.json", out / "dataset", TranscribeConfig(workers=workers),
-                       overwrite=True)
+        run_transcribe(
+            out / "sessions" / "manifest.json", out / "dataset", TranscribeConfig(workers=workers), overwrite=True
+        )
     finally:
         if (out / "dataset" / "summary.json").exists():
             report(dataset=out / "dataset", gold=out / "sessions", out=out / "report", classify=True)

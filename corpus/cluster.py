@@ -96,8 +96,12 @@ def read_input(path: Path) -> tuple[bytes, dict]:
     """A file's bytes and its resume record (:func:`corpus.pipeline.file_record`), from one read."""
     st = path.stat()
     data = path.read_bytes()
-    return data, {"path": str(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
-                  "sha256": hashlib.sha256(data).hexdigest()}
+    return data, {
+        "path": str(path),
+        "size": st.st_size,
+        "mtime_ns": st.st_mtime_ns,
+        "sha256": hashlib.sha256(data).hexdigest(),
+    }
 
 
 def _maybe_crash(session_id: str) -> None:
@@ -114,8 +118,9 @@ def _maybe_crash(session_id: str) -> None:
         os._exit(86)
 
 
-def session_task(session: Session, config: TranscribeConfig, fingerprint: dict, audio: bytes,
-                 video: bytes | None) -> tuple[SessionResult, dict[str, bytes]]:
+def session_task(
+    session: Session, config: TranscribeConfig, fingerprint: dict, audio: bytes, video: bytes | None
+) -> tuple[SessionResult, dict[str, bytes]]:
     """One session on a Ray worker: ``(result, {relative path: bytes} of the finished session folder)``."""
     _maybe_crash(session.session_id)
     with tempfile.TemporaryDirectory(prefix="nli-transcribe-") as d:
@@ -129,8 +134,9 @@ def session_task(session: Session, config: TranscribeConfig, fingerprint: dict, 
             if video is not None:
                 video_file = work / "in" / f"video{session.video_path.suffix}"
                 video_file.write_bytes(video)
-        r = run_session(session, str(work / "out"), config, fingerprint=fingerprint, audio_file=audio_file,
-                        video_file=video_file)
+        r = run_session(
+            session, str(work / "out"), config, fingerprint=fingerprint, audio_file=audio_file, video_file=video_file
+        )
         files: dict[str, bytes] = {}
         if r.status == "done":
             root = work / "out" / "sessions" / session.session_id
@@ -158,15 +164,17 @@ def _reason(e: Exception) -> str:
     return f"{type(e).__name__}: {lines[0] if lines else ''}".strip()
 
 
-def run_on_ray(todo: list[Session], out: Path, config: TranscribeConfig,
-               on_done: Callable[[SessionResult], None]) -> None:
+def run_on_ray(
+    todo: list[Session], out: Path, config: TranscribeConfig, on_done: Callable[[SessionResult], None]
+) -> None:
     """Run ``todo`` as Ray tasks into ``out`` (after :func:`connect`); ``on_done`` gets every session's result,
     in finishing order."""
     ray = _import_ray()
     pending: dict = {}  # ObjectRef -> (session, input bytes)
     try:
-        task = ray.remote(num_cpus=max(config.cpu_threads, 1), max_retries=RAY_MAX_RETRIES,
-                          retry_exceptions=True)(session_task)
+        task = ray.remote(num_cpus=max(config.cpu_threads, 1), max_retries=RAY_MAX_RETRIES, retry_exceptions=True)(
+            session_task
+        )
         queue = list(reversed(todo))
 
         def submit() -> None:
@@ -197,8 +205,9 @@ def run_on_ray(todo: list[Session], out: Path, config: TranscribeConfig,
                 if r.status == "done":
                     install_files(out, s.session_id, files)
             except ray.exceptions.RayError as e:
-                r = SessionResult(s.session_id, "failed",
-                                  error=f"Ray task failed after {RAY_MAX_RETRIES + 1} attempts: {_reason(e)}")
+                r = SessionResult(
+                    s.session_id, "failed", error=f"Ray task failed after {RAY_MAX_RETRIES + 1} attempts: {_reason(e)}"
+                )
             except OSError as e:
                 r = SessionResult(s.session_id, "failed", error=f"cannot write the session into {out}: {e}")
             on_done(r)
@@ -219,8 +228,9 @@ class RaySessions:
     def open(self) -> None:
         self._started = connect(self.address)
 
-    def run(self, todo: list[Session], out: Path, config: TranscribeConfig,
-            on_done: Callable[[SessionResult], None]) -> None:
+    def run(
+        self, todo: list[Session], out: Path, config: TranscribeConfig, on_done: Callable[[SessionResult], None]
+    ) -> None:
         run_on_ray(todo, out, config, on_done)
 
     def close(self) -> None:

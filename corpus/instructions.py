@@ -50,7 +50,13 @@ class InstructionRecord:
     source: str
 
     def to_json(self) -> dict:
-        return {"id": self.id, "text": self.text, "labels": list(self.labels), "label": self.label, "source": self.source}
+        return {
+            "id": self.id,
+            "text": self.text,
+            "labels": list(self.labels),
+            "label": self.label,
+            "source": self.source,
+        }
 
 
 def parse_record(obj: object, where: str, taxonomy: Taxonomy) -> InstructionRecord:

@@ -222,8 +222,9 @@ class SessionResult:
 
 
 # --------------------------------------------------------------------------- pure steps (tested)
-def pack_regions(regions: list[SpeechRegion], total_s: float, pad_s: float, window_s: float,
-                 gap_s: float = 0.3) -> list[list[tuple[int, float, float]]]:
+def pack_regions(
+    regions: list[SpeechRegion], total_s: float, pad_s: float, window_s: float, gap_s: float = 0.3
+) -> list[list[tuple[int, float, float]]]:
     """Group regions into recogniser windows: lists of ``(region index, slice start, slice end)`` on the
     audio clock, each window's slices plus gaps at most ``window_s`` long (a longer region is cut)."""
     windows: list[list[tuple[int, float, float]]] = []
@@ -248,8 +249,15 @@ def pack_regions(regions: list[SpeechRegion], total_s: float, pad_s: float, wind
     return windows
 
 
-def transcribe_regions(audio: np.ndarray, regions: list[SpeechRegion], stt: Transcriber, *, pad_s: float,
-                       window_s: float, gap_s: float = 0.3) -> list[list[Word]]:
+def transcribe_regions(
+    audio: np.ndarray,
+    regions: list[SpeechRegion],
+    stt: Transcriber,
+    *,
+    pad_s: float,
+    window_s: float,
+    gap_s: float = 0.3,
+) -> list[list[Word]]:
     """Words of each region (audio-clock times), from one recogniser call per packed window."""
     per_region: list[list[Word]] = [[] for _ in regions]
     total_s = len(audio) / SAMPLE_RATE
@@ -260,14 +268,16 @@ def transcribe_regions(audio: np.ndarray, regions: list[SpeechRegion], stt: Tran
             if j:
                 parts.append(gap)
                 t += gap_s
-            seg = audio[int(a * SAMPLE_RATE):int(b * SAMPLE_RATE)]
+            seg = audio[int(a * SAMPLE_RATE) : int(b * SAMPLE_RATE)]
             parts.append(seg)
             placed.append((k, t, t + len(seg) / SAMPLE_RATE, a))
             t += len(seg) / SAMPLE_RATE
         segments: list[Segment] = stt.transcribe(np.concatenate(parts))
         for w in (w for s in segments for w in s.words):
             mid = 0.5 * (w.start_s + w.end_s)
-            k, c0, c1, a = min(placed, key=lambda p: 0.0 if p[1] <= mid <= p[2] else min(abs(mid - p[1]), abs(mid - p[2])))
+            k, c0, c1, a = min(
+                placed, key=lambda p: 0.0 if p[1] <= mid <= p[2] else min(abs(mid - p[1]), abs(mid - p[2]))
+            )
             s = a + min(max(w.start_s, c0), c1) - c0
             e = a + min(max(w.end_s, c0), c1) - c0
             per_region[k].append(Word(w.word, s, max(e, s), w.probability))
@@ -276,7 +286,7 @@ def transcribe_regions(audio: np.ndarray, regions: list[SpeechRegion], stt: Tran
     for k, r in enumerate(regions):
         if not per_region[k] and r.duration_s >= 0.25:
             a = max(r.start_s - pad_s, 0.0)
-            seg = audio[int(a * SAMPLE_RATE):int(min(r.end_s + pad_s, total_s) * SAMPLE_RATE)]
+            seg = audio[int(a * SAMPLE_RATE) : int(min(r.end_s + pad_s, total_s) * SAMPLE_RATE)]
             c1 = len(seg) / SAMPLE_RATE
             for w in (w for s in stt.transcribe(seg) for w in s.words):
                 st = a + min(max(w.start_s, 0.0), c1)
@@ -286,7 +296,9 @@ def transcribe_regions(audio: np.ndarray, regions: list[SpeechRegion], stt: Tran
     return per_region
 
 
-def region_utterances(region: SpeechRegion, words: list[Word], vad: VadOptions) -> list[tuple[float, float, list[Word]]]:
+def region_utterances(
+    region: SpeechRegion, words: list[Word], vad: VadOptions
+) -> list[tuple[float, float, list[Word]]]:
     """``(start_s, end_s, words)`` per utterance of one region; a region without words gives none.
 
     A whole region keeps the VAD's boundaries (more precise than Whisper's word times); where a long region
@@ -318,9 +330,14 @@ _WORKER: dict = {}
 def _models(config: TranscribeConfig):
     key = (config.stt_engine, config.stt_model, config.bias, config.beam_size, config.cpu_threads, config.vosk_grammar)
     if _WORKER.get("key") != key:
-        _WORKER["stt"] = load_transcriber(config.stt_engine, config.stt_model, bias=config.bias,
-                                          cpu_threads=config.cpu_threads, beam_size=config.beam_size,
-                                          vosk_grammar_words=config.vosk_grammar)
+        _WORKER["stt"] = load_transcriber(
+            config.stt_engine,
+            config.stt_model,
+            bias=config.bias,
+            cpu_threads=config.cpu_threads,
+            beam_size=config.beam_size,
+            vosk_grammar_words=config.vosk_grammar,
+        )
         _WORKER["vad"] = _WORKER.get("vad") or SileroVad()
         _WORKER["key"] = key
     if config.command_front_end and "front_end" not in _WORKER:
@@ -338,8 +355,9 @@ def hear_command(audio: np.ndarray, start_s: float, end_s: float, config: Transc
     if not config.command_front_end or end_s - start_s > COMMAND_MAX_S:
         return None
     a = max(int((start_s - CONTEXT_BEFORE_S) * SAMPLE_RATE), 0)
-    heard = _WORKER["front_end"].hear(audio[a:int((end_s + CONTEXT_AFTER_S) * SAMPLE_RATE)],
-                                      also=[timing_text] if timing_text else [])
+    heard = _WORKER["front_end"].hear(
+        audio[a : int((end_s + CONTEXT_AFTER_S) * SAMPLE_RATE)], also=[timing_text] if timing_text else []
+    )
     return heard if heard.hypotheses else None
 
 
@@ -350,8 +368,11 @@ def row_text(heard, timing_text: str, config: TranscribeConfig) -> tuple[str, st
     ``hypotheses``). ``"best"``: the reading the recogniser itself scores highest, when the front end
     scored the timing pass's transcript with its readings (short utterances), else the timing pass's.
     """
-    if config.text_from == "best" and heard is not None and any(h.source == "timing" or h.text == timing_text
-                                                                for h in heard.hypotheses):
+    if (
+        config.text_from == "best"
+        and heard is not None
+        and any(h.source == "timing" or h.text == timing_text for h in heard.hypotheses)
+    ):
         best = heard.hypotheses[0]
         if best.source != "phrase":
             return best.text, "timing pass" if best.text == timing_text else "front end"
@@ -368,9 +389,12 @@ def resolve_offset(session: Session, audio: np.ndarray, has_video: bool, config:
     if tone is not None:
         return tone
     if has_video:
-        log.warning("session %s: no sync tone found in the first %.0f s and no offset given: assuming the audio "
-                    "and video start together (offset 0); pass --offset to set it", session.session_id,
-                    config.sync_search_s)
+        log.warning(
+            "session %s: no sync tone found in the first %.0f s and no offset given: assuming the audio "
+            "and video start together (offset 0); pass --offset to set it",
+            session.session_id,
+            config.sync_search_s,
+        )
     return SyncResult(0.0, "assumed" if has_video else "audio_only", 0.0)
 
 
@@ -430,8 +454,11 @@ def file_record(path: str | os.PathLike, known: dict | None = None) -> dict:
 
 def session_entry(session: Session) -> dict:
     """The manifest metadata that reaches a session's rows."""
-    return {"participant_id": session.participant_id, "training_level": session.training_level,
-            "offset_s": session.offset_s}
+    return {
+        "participant_id": session.participant_id,
+        "training_level": session.training_level,
+        "offset_s": session.offset_s,
+    }
 
 
 def input_records(session: Session, known: dict | None = None) -> dict:
@@ -439,15 +466,21 @@ def input_records(session: Session, known: dict | None = None) -> dict:
     known = known or {}
     inputs = {"audio": file_record(session.audio_path, known.get("audio"))}
     if session.video_path is not None:
-        inputs["video"] = (inputs["audio"] if session.video_path == session.audio_path
-                           else file_record(session.video_path, known.get("video")))
+        inputs["video"] = (
+            inputs["audio"]
+            if session.video_path == session.audio_path
+            else file_record(session.video_path, known.get("video"))
+        )
     return inputs
 
 
 def session_fingerprint(session: Session, config: TranscribeConfig, inputs: dict | None = None) -> dict:
     """What a session's output is made from: its inputs' content, its metadata, the output settings."""
-    return {"inputs": inputs if inputs is not None else input_records(session), "entry": session_entry(session),
-            "settings": config.output_settings()}
+    return {
+        "inputs": inputs if inputs is not None else input_records(session),
+        "entry": session_entry(session),
+        "settings": config.output_settings(),
+    }
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -466,9 +499,12 @@ def settings_diff(old: Any, new: dict) -> list[str]:
         return ["settings: not recorded (the session was written by an older nli transcribe)"]
     fo, fn = _flat(old), _flat(new)
     missing = object()
-    return [f"{k}: {json.dumps(fo[k]) if k in fo else '(not recorded)'} there, "
-            f"{json.dumps(fn[k]) if k in fn else '(none)'} now"
-            for k in sorted(set(fo) | set(fn)) if fo.get(k, missing) != fn.get(k, missing)]
+    return [
+        f"{k}: {json.dumps(fo[k]) if k in fo else '(not recorded)'} there, "
+        f"{json.dumps(fn[k]) if k in fn else '(none)'} now"
+        for k in sorted(set(fo) | set(fn))
+        if fo.get(k, missing) != fn.get(k, missing)
+    ]
 
 
 def _describe(rec: dict | None) -> str:
@@ -486,22 +522,27 @@ def input_conflict(out: Path, info: dict, session: Session) -> str | None:
     for role in ("audio", "video"):
         a, b = old_inputs.get(role), inputs.get(role)
         if (a or {}).get("sha256") != (b or {}).get("sha256"):
-            problems.append(f"its {role} is a different recording: {_describe(a)} when it was transcribed, "
-                            f"{_describe(b)} now")
+            problems.append(
+                f"its {role} is a different recording: {_describe(a)} when it was transcribed, {_describe(b)} now"
+            )
     a, b = old_inputs.get("video"), inputs.get("video")
     if a and b and a.get("sha256") == b.get("sha256") and a.get("path") != b.get("path"):
-        problems.append(f"its video is {b.get('path')} now, {a.get('path')} when it was transcribed (the rows "
-                        "name the video they were aligned to)")
+        problems.append(
+            f"its video is {b.get('path')} now, {a.get('path')} when it was transcribed (the rows "
+            "name the video they were aligned to)"
+        )
     old_entry = fp.get("entry") or {}
     for k, v in session_entry(session).items():
         if k not in old_entry or old_entry[k] != v:
             problems.append(f"{k} {json.dumps(old_entry.get(k))} when it was transcribed, {json.dumps(v)} now")
     if not problems:
         return None
-    return (f"{out / 'sessions' / session.session_id} was transcribed from other input than session "
-            f"{session.session_id!r} of this run: {'; '.join(problems)}. Not transcribed: use --overwrite to redo "
-            f"it, give this input another session id (its session_id in a manifest; a bare file's name), or use a "
-            f"new output folder (-o)")
+    return (
+        f"{out / 'sessions' / session.session_id} was transcribed from other input than session "
+        f"{session.session_id!r} of this run: {'; '.join(problems)}. Not transcribed: use --overwrite to redo "
+        f"it, give this input another session id (its session_id in a manifest; a bare file's name), or use a "
+        f"new output folder (-o)"
+    )
 
 
 def scan_finished(out: Path) -> dict[str, dict]:
@@ -525,8 +566,9 @@ def _names(ids: list[str], n: int = 6) -> str:
     return ", ".join(ids[:n]) + (f" and {len(ids) - n} more" if len(ids) > n else "")
 
 
-def check_settings(out: Path, finished: dict[str, dict], manifest: Manifest, config: TranscribeConfig,
-                   overwrite: bool) -> None:
+def check_settings(
+    out: Path, finished: dict[str, dict], manifest: Manifest, config: TranscribeConfig, overwrite: bool
+) -> None:
     """Refuse (:class:`SettingsConflict`) a run whose output settings differ from finished sessions it would keep."""
     current = config.output_settings()
     redo = {s.session_id for s in manifest.sessions} if overwrite else set()
@@ -540,17 +582,23 @@ def check_settings(out: Path, finished: dict[str, dict], manifest: Manifest, con
     if not groups:
         return
     ids = sorted(sid for g in groups.values() for sid in g)
-    lines = [f"{out} holds {len(ids)} finished session(s) transcribed with other settings than this run's; "
-             "nothing was changed:"]
+    lines = [
+        f"{out} holds {len(ids)} finished session(s) transcribed with other settings than this run's; "
+        "nothing was changed:"
+    ]
     for diff, sids in groups.items():
         lines.append(f"  session(s) {_names(sorted(sids))}:")
         lines += [f"    {d}" for d in diff]
     if overwrite:
-        lines.append(f"These sessions are not in this run, so --overwrite cannot redo them: use a new output folder "
-                     f"(-o), or remove {out / 'sessions'}/<id> for each.")
+        lines.append(
+            f"These sessions are not in this run, so --overwrite cannot redo them: use a new output folder "
+            f"(-o), or remove {out / 'sessions'}/<id> for each."
+        )
     else:
-        lines.append("Use --overwrite to redo the run's sessions with the new settings, or a new output folder (-o) "
-                     "to keep both.")
+        lines.append(
+            "Use --overwrite to redo the run's sessions with the new settings, or a new output folder (-o) "
+            "to keep both."
+        )
     raise SettingsConflict("\n".join(lines))
 
 
@@ -575,8 +623,13 @@ class ConfigRecord:
         self.write(partial=True)
 
     def write(self, partial: bool) -> None:
-        doc: dict = {"config": self.config.to_dict(), "output_settings": self.current, "manifest": self.manifest,
-                     "partial": partial, "n_finished_sessions": len(self.settings_of)}
+        doc: dict = {
+            "config": self.config.to_dict(),
+            "output_settings": self.current,
+            "manifest": self.manifest,
+            "partial": partial,
+            "n_finished_sessions": len(self.settings_of),
+        }
         other = {sid: settings_diff(s, self.current) for sid, s in sorted(self.settings_of.items())}
         other = {sid: d for sid, d in other.items() if d}
         if other:
@@ -634,7 +687,9 @@ def install_session(tmp: Path, final: Path) -> None:
     ``final`` must be a session folder beside ``tmp`` (``OUT/sessions/<id>``): a path that is not -- ``sessions/.``
     is ``sessions`` itself -- would swap out every other session, so it is refused before anything moves."""
     if final.parent != tmp.parent or not is_session_id(final.name):
-        raise ValueError(f"{final}: not a session folder of {tmp.parent} (session id {final.name!r}); nothing was moved")
+        raise ValueError(
+            f"{final}: not a session folder of {tmp.parent} (session id {final.name!r}); nothing was moved"
+        )
     if final.exists():
         trash = final.with_name(f".{final.name}.old.{os.getpid()}")
         os.replace(final, trash)
@@ -649,9 +704,15 @@ def _tmp_dir(out: Path, session_id: str) -> Path:
 
 
 # --------------------------------------------------------------------------- one session
-def process_session(session: Session, out_dir: str | os.PathLike, config: TranscribeConfig, *,
-                    fingerprint: dict | None = None, audio_file: str | os.PathLike | None = None,
-                    video_file: str | os.PathLike | None = None) -> SessionResult:
+def process_session(
+    session: Session,
+    out_dir: str | os.PathLike,
+    config: TranscribeConfig,
+    *,
+    fingerprint: dict | None = None,
+    audio_file: str | os.PathLike | None = None,
+    video_file: str | os.PathLike | None = None,
+) -> SessionResult:
     """Transcribe and align one session into ``OUT/sessions/<id>`` (atomically). Raises on bad input.
 
     numpy's BLAS runs on one thread throughout (:mod:`corpus.speech.threads`), so the rows are the same
@@ -659,13 +720,20 @@ def process_session(session: Session, out_dir: str | os.PathLike, config: Transc
     from corpus.speech.threads import one_blas_thread
 
     with one_blas_thread():
-        return _process_session(session, out_dir, config, fingerprint=fingerprint, audio_file=audio_file,
-                                video_file=video_file)
+        return _process_session(
+            session, out_dir, config, fingerprint=fingerprint, audio_file=audio_file, video_file=video_file
+        )
 
 
-def _process_session(session: Session, out_dir: str | os.PathLike, config: TranscribeConfig, *,
-                     fingerprint: dict | None = None, audio_file: str | os.PathLike | None = None,
-                     video_file: str | os.PathLike | None = None) -> SessionResult:
+def _process_session(
+    session: Session,
+    out_dir: str | os.PathLike,
+    config: TranscribeConfig,
+    *,
+    fingerprint: dict | None = None,
+    audio_file: str | os.PathLike | None = None,
+    video_file: str | os.PathLike | None = None,
+) -> SessionResult:
     """:func:`process_session`'s work.
 
     ``audio_file``/``video_file`` read the media from elsewhere (a Ray worker's local copy) while the rows and
@@ -692,7 +760,7 @@ def _process_session(session: Session, out_dir: str | os.PathLike, config: Trans
     if sync.tone_end_s is not None:  # the beep is not speech: mute it before VAD/STT
         speech = audio.copy()
         a = max(int((sync.tone_end_s - 0.3) * SAMPLE_RATE), 0)
-        speech[a:int((sync.tone_end_s + 0.05) * SAMPLE_RATE)] = 0.0
+        speech[a : int((sync.tone_end_s + 0.05) * SAMPLE_RATE)] = 0.0
     if float(np.max(np.abs(speech))) < SILENCE_PEAK:
         raise NoSpeechError(f"{session.audio_path}: the recording is silent (peak < -60 dBFS)")
     t_load = time.perf_counter()
@@ -705,13 +773,17 @@ def _process_session(session: Session, out_dir: str | os.PathLike, config: Trans
     bounds = refine_to_energy(speech, regions, config.vad)
     t_stt = time.perf_counter()
     if not regions:
-        raise NoSpeechError(f"{session.audio_path}: no speech found by the VAD ({audio_s:.1f} s of audio; "
-                            f"threshold {config.vad.threshold})")
+        raise NoSpeechError(
+            f"{session.audio_path}: no speech found by the VAD ({audio_s:.1f} s of audio; "
+            f"threshold {config.vad.threshold})"
+        )
     words = transcribe_regions(speech, regions, stt, pad_s=config.stt_pad_ms / 1000.0, window_s=config.window_s)
     t_align = time.perf_counter()
     if not any(words):
-        raise NoSpeechError(f"{session.audio_path}: the VAD found {len(regions)} speech region(s) but "
-                            f"{stt.engine} recognised no words in them (noise only?)")
+        raise NoSpeechError(
+            f"{session.audio_path}: the VAD found {len(regions)} speech region(s) but "
+            f"{stt.engine} recognised no words in them (noise only?)"
+        )
     tmp.mkdir(parents=True)
     rows: list[UtteranceRow] = []
     thumbs: list[tuple[int, Path]] = []
@@ -720,8 +792,12 @@ def _process_session(session: Session, out_dir: str | os.PathLike, config: Trans
         for start_a, end_a, uws in region_utterances(region, ws, config.vad):
             uid = f"{session.session_id}-{len(rows):04d}"
             start_v, end_v = start_a - sync.offset_s, end_a - sync.offset_s
-            span = align_to_frames(start_v, end_v, frame_times, config.reaction_lag_s) if frame_times is not None else NO_VIDEO
-            write_wav(tmp / "audio" / f"{uid}.wav", audio[int(start_a * SAMPLE_RATE):int(end_a * SAMPLE_RATE)])
+            span = (
+                align_to_frames(start_v, end_v, frame_times, config.reaction_lag_s)
+                if frame_times is not None
+                else NO_VIDEO
+            )
+            write_wav(tmp / "audio" / f"{uid}.wav", audio[int(start_a * SAMPLE_RATE) : int(end_a * SAMPLE_RATE)])
             thumb = ""
             if frame_times is not None and config.thumbnails:
                 thumb = str(rel / "thumbs" / f"{uid}.jpg")
@@ -729,40 +805,66 @@ def _process_session(session: Session, out_dir: str | os.PathLike, config: Trans
             timing_text = join_words(uws)
             heard = hear_command(speech, start_a, end_a, config, timing_text)
             text, text_source = row_text(heard, timing_text, config)
-            rows.append(UtteranceRow(
-                session_id=session.session_id, utterance_id=uid,
-                participant_id=session.participant_id, training_level=session.training_level,
-                start_s=round(start_v, 4), end_s=round(end_v, 4),
-                start_frame=span.start_frame, end_frame=span.end_frame, reaction_frame=span.reaction_frame,
-                text=text, text_source=text_source,
-                hypotheses=tuple(HypothesisRecord(**h.to_dict()) for h in heard.hypotheses) if heard else (),
-                phrases_scored=bool(heard.phrases_scored) if heard else False,
-                words=tuple(WordRecord(**w.shifted(-sync.offset_s).as_dict()) for w in uws),
-                avg_confidence=float(np.mean([w.probability for w in uws])),
-                stt_engine=stt.engine, stt_model=stt.model_name,
-                audio_path=str(rel / "audio" / f"{uid}.wav"), thumbnail_path=thumb,
-                video_path=str(session.video_path) if session.video_path else "",
-                labels=(), label="",
-            ))
+            rows.append(
+                UtteranceRow(
+                    session_id=session.session_id,
+                    utterance_id=uid,
+                    participant_id=session.participant_id,
+                    training_level=session.training_level,
+                    start_s=round(start_v, 4),
+                    end_s=round(end_v, 4),
+                    start_frame=span.start_frame,
+                    end_frame=span.end_frame,
+                    reaction_frame=span.reaction_frame,
+                    text=text,
+                    text_source=text_source,
+                    hypotheses=tuple(HypothesisRecord(**h.to_dict()) for h in heard.hypotheses) if heard else (),
+                    phrases_scored=bool(heard.phrases_scored) if heard else False,
+                    words=tuple(WordRecord(**w.shifted(-sync.offset_s).as_dict()) for w in uws),
+                    avg_confidence=float(np.mean([w.probability for w in uws])),
+                    stt_engine=stt.engine,
+                    stt_model=stt.model_name,
+                    audio_path=str(rel / "audio" / f"{uid}.wav"),
+                    thumbnail_path=thumb,
+                    video_path=str(session.video_path) if session.video_path else "",
+                    labels=(),
+                    label="",
+                )
+            )
     if thumbs:
         save_frames(video_src, [i for i, _ in thumbs], [p for _, p in thumbs])
     records = [r.to_dict() for r in rows]
     (tmp / "utterances.jsonl").write_text(
-        "".join(dumps_strict(r, f"session {session.session_id!r}: utterance {r['utterance_id']}") + "\n" for r in records),
-        encoding="utf-8")
+        "".join(
+            dumps_strict(r, f"session {session.session_id!r}: utterance {r['utterance_id']}") + "\n" for r in records
+        ),
+        encoding="utf-8",
+    )
     (tmp / f"{session.session_id}.srt").write_text(to_srt(records), encoding="utf-8")
     (tmp / f"{session.session_id}.vtt").write_text(to_vtt(records), encoding="utf-8")
     t_end = time.perf_counter()
     info = {
-        "session": session.as_json(), "audio_s": audio_s, "n_utterances": len(rows), "n_regions": len(regions),
-        "sync": asdict(sync), "n_frames": int(len(frame_times)) if frame_times is not None else 0,
-        "stt_engine": stt.engine, "stt_model": stt.model_name,
-        "timings_s": {"model_load": load_s, "load_sync": t_load - (t0 - load_s), "vad": t_stt - t_vad, "stt": t_align - t_stt,
-                      "align_write": t_end - t_align, "total": t_end - t0},
+        "session": session.as_json(),
+        "audio_s": audio_s,
+        "n_utterances": len(rows),
+        "n_regions": len(regions),
+        "sync": asdict(sync),
+        "n_frames": int(len(frame_times)) if frame_times is not None else 0,
+        "stt_engine": stt.engine,
+        "stt_model": stt.model_name,
+        "timings_s": {
+            "model_load": load_s,
+            "load_sync": t_load - (t0 - load_s),
+            "vad": t_stt - t_vad,
+            "stt": t_align - t_stt,
+            "align_write": t_end - t_align,
+            "total": t_end - t0,
+        },
         "fingerprint": fp,
     }
-    (tmp / "session.json").write_text(dumps_strict(info, f"session {session.session_id!r}: session.json", indent=2),
-                                      encoding="utf-8")
+    (tmp / "session.json").write_text(
+        dumps_strict(info, f"session {session.session_id!r}: session.json", indent=2), encoding="utf-8"
+    )
     install_session(tmp, final)
     return SessionResult(session.session_id, "done", len(rows), audio_s, t_end - t0)
 
@@ -864,11 +966,17 @@ def _stop_pool(ex: ProcessPoolExecutor) -> None:
         manager.join(5)
 
 
-def _run_pool(todo: list[Session], out: Path, config: TranscribeConfig, on_done: Callable[[SessionResult], None]) -> None:
+def _run_pool(
+    todo: list[Session], out: Path, config: TranscribeConfig, on_done: Callable[[SessionResult], None]
+) -> None:
     import multiprocessing as mp
 
-    ex = ProcessPoolExecutor(max_workers=min(config.workers, len(todo)), mp_context=mp.get_context("spawn"),
-                             initializer=_worker_init, initargs=(os.getpid(),))
+    ex = ProcessPoolExecutor(
+        max_workers=min(config.workers, len(todo)),
+        mp_context=mp.get_context("spawn"),
+        initializer=_worker_init,
+        initargs=(os.getpid(),),
+    )
     try:
         with _sigint_ignored():
             futs = {ex.submit(run_session, s, str(out), config): s for s in todo}
@@ -885,8 +993,9 @@ def _run_pool(todo: list[Session], out: Path, config: TranscribeConfig, on_done:
 
 
 # --------------------------------------------------------------------------- the batch
-def preflight(manifest: Manifest, out_dir: str | os.PathLike, config: TranscribeConfig, *,
-              overwrite: bool = False) -> None:
+def preflight(
+    manifest: Manifest, out_dir: str | os.PathLike, config: TranscribeConfig, *, overwrite: bool = False
+) -> None:
     """The checks :func:`run_pipeline` starts with (``OUT`` usable, no settings conflict), for a caller that
     wants them before it shows progress; raises :class:`OutputFolderError` / :class:`SettingsConflict`."""
     out = Path(out_dir)
@@ -903,18 +1012,25 @@ class SessionRunner(Protocol):
     def open(self) -> None:
         """Connect (a bad address fails here, before anything is written); raises :class:`PipelineError`."""
 
-    def run(self, todo: list[Session], out: Path, config: TranscribeConfig,
-            on_done: Callable[[SessionResult], None]) -> None:
+    def run(
+        self, todo: list[Session], out: Path, config: TranscribeConfig, on_done: Callable[[SessionResult], None]
+    ) -> None:
         """Run ``todo`` into ``out``; ``on_done`` gets every session's result, in finishing order."""
 
     def close(self) -> None:
         """Let go of what :meth:`open` took (called even when :meth:`run` raised)."""
 
 
-def run_pipeline(manifest: Manifest, out_dir: str | os.PathLike, config: TranscribeConfig, *,
-                 overwrite: bool = False, invalid: list[tuple[str, str]] | None = None,
-                 on_result: Callable[[SessionResult], None] | None = None,
-                 runner: SessionRunner | None = None) -> list[SessionResult]:
+def run_pipeline(
+    manifest: Manifest,
+    out_dir: str | os.PathLike,
+    config: TranscribeConfig,
+    *,
+    overwrite: bool = False,
+    invalid: list[tuple[str, str]] | None = None,
+    on_result: Callable[[SessionResult], None] | None = None,
+    runner: SessionRunner | None = None,
+) -> list[SessionResult]:
     """Process every session of ``manifest`` into ``out_dir``; returns one result per session.
 
     Finished sessions made from the same input and settings are skipped unless ``overwrite`` (see the module
@@ -954,8 +1070,11 @@ def run_pipeline(manifest: Manifest, out_dir: str | os.PathLike, config: Transcr
                         problem = input_conflict(out, info, s)
                     except OSError as e:
                         problem = f"cannot read the input to check it against the finished session: {e}"
-                    on_done(SessionResult(s.session_id, "failed", error=problem) if problem
-                            else SessionResult(s.session_id, "skipped"))
+                    on_done(
+                        SessionResult(s.session_id, "failed", error=problem)
+                        if problem
+                        else SessionResult(s.session_id, "skipped")
+                    )
                 remote = runner if todo else None
                 if remote is not None:
                     remote.open()  # a bad address fails here, before anything is written
@@ -991,9 +1110,22 @@ def _write_summary(out: Path, results: list[SessionResult], partial: bool) -> No
     failures = [asdict(r) for r in results if r.status == "failed"]
     atomic_write_text(out / "failures.json", dumps_strict(failures, "failures.json", indent=2))
     done = [r for r in results if r.status == "done"]
-    atomic_write_text(out / "summary.json", dumps_strict({
-        "n_sessions": len(results), "done": len(done), "skipped": sum(r.status == "skipped" for r in results),
-        "failed": len(failures), "not_run": sum(r.status == "not_run" for r in results), "partial": partial,
-        "n_utterances_in_dataset": n_rows,
-        "audio_s_this_run": sum(r.audio_s for r in done), "seconds_this_run": sum(r.seconds for r in done),
-        "results": [asdict(r) for r in results]}, "summary.json", indent=2))
+    atomic_write_text(
+        out / "summary.json",
+        dumps_strict(
+            {
+                "n_sessions": len(results),
+                "done": len(done),
+                "skipped": sum(r.status == "skipped" for r in results),
+                "failed": len(failures),
+                "not_run": sum(r.status == "not_run" for r in results),
+                "partial": partial,
+                "n_utterances_in_dataset": n_rows,
+                "audio_s_this_run": sum(r.audio_s for r in done),
+                "seconds_this_run": sum(r.seconds for r in done),
+                "results": [asdict(r) for r in results],
+            },
+            "summary.json",
+            indent=2,
+        ),
+    )

@@ -42,10 +42,14 @@ def heard_of(row: dict, where: str) -> Heard:
 
 def instruction_columns(ins: Instruction) -> dict:
     """The instruction as flat columns (Parquet and the annotation app read these)."""
-    return {"instruction_type": ins.type or "", "instruction_subtype": ins.subtype or "",
-            "instruction_confidence": float(ins.confidence), "instruction_command": getattr(ins.command, "kind", "noop"),
-            "instruction_noop_reason": getattr(ins.command, "reason", "") if ins.is_noop else "",
-            "instruction_heard": ins.text}
+    return {
+        "instruction_type": ins.type or "",
+        "instruction_subtype": ins.subtype or "",
+        "instruction_confidence": float(ins.confidence),
+        "instruction_command": getattr(ins.command, "kind", "noop"),
+        "instruction_noop_reason": getattr(ins.command, "reason", "") if ins.is_noop else "",
+        "instruction_heard": ins.text,
+    }
 
 
 def predict_dataset(dataset: str | os.PathLike, out: str | os.PathLike, interpreter=None) -> list[Instruction]:

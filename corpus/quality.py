@@ -141,14 +141,25 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
                 # the same utterance placed with the true offset
                 s_known = p["start_s"] + det_off - g["offset_s"]
                 e_known = p["end_s"] + det_off - g["offset_s"]
-                fr_known += [abs(frame_at(s_known, frame_times) - q["start_frame"]),
-                             abs(frame_at(e_known, frame_times) - q["end_frame"])]
+                fr_known += [
+                    abs(frame_at(s_known, frame_times) - q["start_frame"]),
+                    abs(frame_at(e_known, frame_times) - q["end_frame"]),
+                ]
                 fr_react.append(abs(p["reaction_frame"] - q["event_frame"]))
             pairs_text.append((q["text"], p["text"], q["label"]))
             if len(examples) < 4 and p.get("thumbnail_path") and len(examples) <= len(sessions) * 2:
-                examples.append({"utterance_id": p["utterance_id"], "thumbnail": p["thumbnail_path"],
-                                 "asr": p["text"], "gold": q["text"], "label": q["label"], "event": q.get("event", ""),
-                                 "start_s": p["start_s"], "reaction_frame": p["reaction_frame"]})
+                examples.append(
+                    {
+                        "utterance_id": p["utterance_id"],
+                        "thumbnail": p["thumbnail_path"],
+                        "asr": p["text"],
+                        "gold": q["text"],
+                        "label": q["label"],
+                        "event": q.get("event", ""),
+                        "start_s": p["start_s"],
+                        "reaction_frame": p["reaction_frame"],
+                    }
+                )
             by_voice.setdefault(q.get("voice", "?"), []).append((q["text"], p["text"]))
         matched_g = {j for _, j in pairs}
         missed_gold += [(q["text"], q["label"]) for j, q in enumerate(gu) if j not in matched_g]
@@ -157,11 +168,17 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
         refs.append(ref)
         hyps.append(hyp)
         w = float(jiwer.wer(ref, hyp)) if ref else float(bool(hyp))
-        sessions.append(SessionEval(sid, g.get("training_level", ""), len(gu), len(pred), len(pairs), w, sync_err,
-                                    info["sync"]["method"]))
+        sessions.append(
+            SessionEval(
+                sid, g.get("training_level", ""), len(gu), len(pred), len(pairs), w, sync_err, info["sync"]["method"]
+            )
+        )
         if timeline is None:
-            timeline = {"session_id": sid, "gold": [(q["start_s"], q["end_s"]) for q in gu],
-                        "pred": [(p["start_s"], p["end_s"]) for p in pred]}
+            timeline = {
+                "session_id": sid,
+                "gold": [(q["start_s"], q["end_s"]) for q in gu],
+                "pred": [(p["start_s"], p["end_s"]) for p in pred],
+            }
     if not sessions:
         raise QualityError(f"no session of {gold} was transcribed in {ds}")
     n_gold = sum(s.n_gold for s in sessions)
@@ -171,16 +188,25 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
     pct = lambda xs, q: float(np.percentile(xs, q)) if xs else None  # noqa: E731
     wer_all = float(jiwer.wer([r for r in refs if r], [h for r, h in zip(refs, hyps) if r])) if any(refs) else None
     metrics = {
-        "n_sessions": len(sessions), "n_gold_utterances": n_gold, "n_pred_utterances": n_pred, "n_matched": n_match,
-        "text_sources": _count(f"{r.get('stt_engine', '?')} ({r.get('text_source', 'front end or timing pass')})"
-                               for r in rows),
+        "n_sessions": len(sessions),
+        "n_gold_utterances": n_gold,
+        "n_pred_utterances": n_pred,
+        "n_matched": n_match,
+        "text_sources": _count(
+            f"{r.get('stt_engine', '?')} ({r.get('text_source', 'front end or timing pass')})" for r in rows
+        ),
         "wer": wer_all,
-        "wer_matched": float(jiwer.wer([normalize_text(a) for a, _, _ in pairs_text],
-                                       [normalize_text(b) for _, b, _ in pairs_text])) if pairs_text else None,
+        "wer_matched": float(
+            jiwer.wer([normalize_text(a) for a, _, _ in pairs_text], [normalize_text(b) for _, b, _ in pairs_text])
+        )
+        if pairs_text
+        else None,
         "segmentation_precision": n_match / n_pred if n_pred else 0.0,
         "segmentation_recall": n_match / n_gold if n_gold else 0.0,
-        "boundary_median_ms": pct(bound, 50), "boundary_p90_ms": pct(bound, 90),
-        "start_median_ms": pct(starts, 50), "end_median_ms": pct(ends, 50),
+        "boundary_median_ms": pct(bound, 50),
+        "boundary_p90_ms": pct(bound, 90),
+        "start_median_ms": pct(starts, 50),
+        "end_median_ms": pct(ends, 50),
         "frame_error_mean": float(np.mean(fr_det)) if fr_det else None,
         "frame_error_max": int(np.max(fr_det)) if fr_det else None,
         "frame_error_known_offset_mean": float(np.mean(fr_known)) if fr_known else None,
@@ -188,11 +214,17 @@ def evaluate(dataset: str | os.PathLike, gold: str | os.PathLike, classify: bool
         "frame_error_known_offset_p90": pct(fr_known, 90),
         "reaction_frame_error_median": pct(fr_react, 50),
         "sync_error_ms_max": max((s.sync_error_ms for s in sessions if s.sync_error_ms is not None), default=None),
-        "wer_by_voice": {v: {"wer": float(jiwer.wer([normalize_text(a) for a, _ in ps],
-                                                     [normalize_text(b) for _, b in ps])), "n": len(ps)}
-                         for v, ps in sorted(by_voice.items())},
+        "wer_by_voice": {
+            v: {
+                "wer": float(jiwer.wer([normalize_text(a) for a, _ in ps], [normalize_text(b) for _, b in ps])),
+                "n": len(ps),
+            }
+            for v, ps in sorted(by_voice.items())
+        },
         "sessions": [s.__dict__ for s in sessions],
-        "_boundary_ms": bound, "_timeline": timeline, "_examples": examples,
+        "_boundary_ms": bound,
+        "_timeline": timeline,
+        "_examples": examples,
     }
     metrics["classification"] = _classification(pairs_text, missed_gold) if classify else {"skipped": "--no-classify"}
     return metrics
@@ -224,9 +256,15 @@ def _classification(pairs_text, missed_gold) -> dict:
     acc_gold_m = float(np.mean([p == y for p, y in zip(on_gold[:n_m], labels[:n_m])]))
     acc_asr_m = float(np.mean([p == y for p, y in zip(on_asr, labels[:n_m])]))
     acc_e2e = float(sum(p == y for p, y in zip(on_asr, labels[:n_m])) / len(labels))
-    return {"accuracy_gold_text": acc_gold_all, "accuracy_gold_text_matched": acc_gold_m,
-            "accuracy_asr_text_matched": acc_asr_m, "accuracy_end_to_end": acc_e2e,
-            "stt_cost_points": 100.0 * (acc_gold_m - acc_asr_m), "n_matched": n_m, "n_gold": len(labels)}
+    return {
+        "accuracy_gold_text": acc_gold_all,
+        "accuracy_gold_text_matched": acc_gold_m,
+        "accuracy_asr_text_matched": acc_asr_m,
+        "accuracy_end_to_end": acc_e2e,
+        "stt_cost_points": 100.0 * (acc_gold_m - acc_asr_m),
+        "n_matched": n_m,
+        "n_gold": len(labels),
+    }
 
 
 def _fmt(v, unit="", digits=3) -> str:
@@ -237,8 +275,9 @@ def _fmt(v, unit="", digits=3) -> str:
     return f"{v}{unit}"
 
 
-def write_report(dataset: str | os.PathLike, gold: str | os.PathLike, out: str | os.PathLike,
-                 classify: bool = True) -> Path:
+def write_report(
+    dataset: str | os.PathLike, gold: str | os.PathLike, out: str | os.PathLike, classify: bool = True
+) -> Path:
     """Write ``report.md``, ``metrics.json`` and PNG plots into ``out``; returns the report path."""
     import matplotlib
 
@@ -289,12 +328,17 @@ def write_report(dataset: str | os.PathLike, gold: str | os.PathLike, out: str |
     c = m["classification"]
     ok = lambda v, t: "n/a" if v is None else ("yes" if v <= t else "**no**")  # noqa: E731
     lines = [
-        "# Corpus pipeline quality report", "",
+        "# Corpus pipeline quality report",
+        "",
         f"Dataset `{Path(dataset)}` vs gold `{Path(gold)}`: {m['n_sessions']} sessions, "
-        f"{m['n_gold_utterances']} gold / {m['n_pred_utterances']} predicted utterances, {m['n_matched']} matched.", "",
-        "Who wrote each row's text: " + ", ".join(f"{k}: {v}" for k, v in m.get("text_sources", {}).items())
-        + " (the command front end's scored readings are in `hypotheses`).", "",
-        "| metric | value | target | met |", "|---|---|---|---|",
+        f"{m['n_gold_utterances']} gold / {m['n_pred_utterances']} predicted utterances, {m['n_matched']} matched.",
+        "",
+        "Who wrote each row's text: "
+        + ", ".join(f"{k}: {v}" for k, v in m.get("text_sources", {}).items())
+        + " (the command front end's scored readings are in `hypotheses`).",
+        "",
+        "| metric | value | target | met |",
+        "|---|---|---|---|",
         f"| WER (all text) | {_fmt(m['wer'] * 100 if m['wer'] is not None else None, ' %', 1)} | <= 10 % | "
         f"{ok(m['wer'], TARGETS['wer'])} |",
         f"| WER (matched utterances) | {_fmt(m['wer_matched'] * 100 if m['wer_matched'] is not None else None, ' %', 1)} | | |",
@@ -311,25 +355,37 @@ def write_report(dataset: str | os.PathLike, gold: str | os.PathLike, out: str |
         f"| reaction frame vs event frame (median) | {_fmt(m['reaction_frame_error_median'], ' frames', 1)} | | |",
         f"| sync offset error (max) | {_fmt(m['sync_error_ms_max'], ' ms', 1)} | | |",
         "",
-        "## Classification end to end (the interpreter on gold vs ASR text)", "",
+        "## Classification end to end (the interpreter on gold vs ASR text)",
+        "",
     ]
     if "skipped" in c:
         lines.append(f"Skipped: {c['skipped']}.")
     else:
-        lines += ["| input | accuracy |", "|---|---|",
-                  f"| gold text, all gold utterances | {c['accuracy_gold_text']:.3f} |",
-                  f"| gold text, matched utterances | {c['accuracy_gold_text_matched']:.3f} |",
-                  f"| ASR text, matched utterances | {c['accuracy_asr_text_matched']:.3f} |",
-                  f"| ASR end to end (missed utterances count as wrong) | {c['accuracy_end_to_end']:.3f} |",
-                  "", f"Speech-to-text costs {c['stt_cost_points']:.1f} accuracy points on matched utterances."]
+        lines += [
+            "| input | accuracy |",
+            "|---|---|",
+            f"| gold text, all gold utterances | {c['accuracy_gold_text']:.3f} |",
+            f"| gold text, matched utterances | {c['accuracy_gold_text_matched']:.3f} |",
+            f"| ASR text, matched utterances | {c['accuracy_asr_text_matched']:.3f} |",
+            f"| ASR end to end (missed utterances count as wrong) | {c['accuracy_end_to_end']:.3f} |",
+            "",
+            f"Speech-to-text costs {c['stt_cost_points']:.1f} accuracy points on matched utterances.",
+        ]
     if m.get("wer_by_voice"):
         lines += ["", "## WER by TTS voice (matched utterances)", "", "| voice | utterances | WER |", "|---|---|---|"]
         lines += [f"| {v} | {d['n']} | {d['wer'] * 100:.1f} % |" for v, d in m["wer_by_voice"].items()]
-    lines += ["", "## Per session", "", "| session | level | gold | pred | matched | WER | sync | sync error |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Per session",
+        "",
+        "| session | level | gold | pred | matched | WER | sync | sync error |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for s in m["sessions"]:
-        lines.append(f"| {s['session_id']} | {s['training_level']} | {s['n_gold']} | {s['n_pred']} | {s['n_matched']} | "
-                     f"{s['wer'] * 100:.1f} % | {s['sync_method']} | {_fmt(s['sync_error_ms'], ' ms', 1)} |")
+        lines.append(
+            f"| {s['session_id']} | {s['training_level']} | {s['n_gold']} | {s['n_pred']} | {s['n_matched']} | "
+            f"{s['wer'] * 100:.1f} % | {s['sync_method']} | {_fmt(s['sync_error_ms'], ' ms', 1)} |"
+        )
     lines += ["", "![boundary error](boundary_error.png)", "", "![WER by session](wer_by_session.png)", ""]
     if tl:
         lines += ["![timeline](timeline.png)", ""]
@@ -337,15 +393,23 @@ def write_report(dataset: str | os.PathLike, gold: str | os.PathLike, out: str |
         import shutil
 
         (out / "examples").mkdir(exist_ok=True)
-        lines += ["## Examples: the frame the coach reacted to, and what was heard", "",
-                  "| reaction frame | utterance | ASR | gold (label, event) |", "|---|---|---|---|"]
+        lines += [
+            "## Examples: the frame the coach reacted to, and what was heard",
+            "",
+            "| reaction frame | utterance | ASR | gold (label, event) |",
+            "|---|---|---|---|",
+        ]
         for e in examples:
             src = Path(dataset) / e["thumbnail"]
             if src.exists():
                 shutil.copy(src, out / "examples" / src.name)
-            lines.append(f"| ![](examples/{src.name}) #{e['reaction_frame']} | {e['utterance_id']} @ {e['start_s']:.2f} s | "
-                         f"{e['asr']} | {e['gold']} ({e['label']}, {e['event']}) |")
+            lines.append(
+                f"| ![](examples/{src.name}) #{e['reaction_frame']} | {e['utterance_id']} @ {e['start_s']:.2f} s | "
+                f"{e['asr']} | {e['gold']} ({e['label']}, {e['event']}) |"
+            )
         lines.append("")
-    lines += ["Definitions: see `corpus/quality.py`. Frame error 'offset known' re-places each predicted utterance "
-              "with the gold audio/video offset; 'detected' uses the sync tone the pipeline found."]
+    lines += [
+        "Definitions: see `corpus/quality.py`. Frame error 'offset known' re-places each predicted utterance "
+        "with the gold audio/video offset; 'detected' uses the sync tone the pipeline found."
+    ]
     return atomic_write_text(out / "report.md", "\n".join(lines) + "\n")

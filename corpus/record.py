@@ -37,8 +37,10 @@ def find_input_device(device: str | int | None = None) -> tuple[int, dict]:
         raise RecordError(f"cannot list audio devices ({e})") from e
     inputs = [(i, d) for i, d in enumerate(devices) if d.get("max_input_channels", 0) > 0]
     if not inputs:
-        raise RecordError("no audio input device found (no microphone connected, or PortAudio sees none); "
-                          "connect one or record elsewhere and use `nli transcribe` with --offset")
+        raise RecordError(
+            "no audio input device found (no microphone connected, or PortAudio sees none); "
+            "connect one or record elsewhere and use `nli transcribe` with --offset"
+        )
     if device is None:
         try:
             idx = sd.default.device[0]
@@ -51,12 +53,21 @@ def find_input_device(device: str | int | None = None) -> tuple[int, dict]:
     for i, d in inputs:
         if str(device) == str(i) or str(device).lower() in d["name"].lower():
             return i, d
-    raise RecordError(f"input device {device!r} not found; inputs: " + ", ".join(f"{i}: {d['name']}" for i, d in inputs))
+    raise RecordError(
+        f"input device {device!r} not found; inputs: " + ", ".join(f"{i}: {d['name']}" for i, d in inputs)
+    )
 
 
-def record_session(video: str | os.PathLike, out_dir: str | os.PathLike, *, session_id: str | None = None,
-                   participant_id: str = "", training_level: str = "", device: str | int | None = None,
-                   show: bool = True) -> Path:
+def record_session(
+    video: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    session_id: str | None = None,
+    participant_id: str = "",
+    training_level: str = "",
+    device: str | int | None = None,
+    show: bool = True,
+) -> Path:
     """Play ``video`` (in a window when ``show``) while recording; returns the ``session.json`` path."""
     from corpus.session import TRAINING_LEVELS
     from corpus.video import VideoError, read_frame_times
@@ -104,9 +115,15 @@ def record_session(video: str | os.PathLike, out_dir: str | os.PathLike, *, sess
 
     write_wav(sdir / "audio.wav", as_mono_16k(audio, rate))
     offset = first_sample / rate + latency
-    doc = {"session_id": sid, "audio": "audio.wav", "video": str(Path(video).resolve()),
-           "participant_id": participant_id, "training_level": training_level, "offset_s": round(offset, 4),
-           "notes": f"recorded with nli record on {dev['name']!r} at {rate} Hz, input latency {latency:.3f} s"}
+    doc = {
+        "session_id": sid,
+        "audio": "audio.wav",
+        "video": str(Path(video).resolve()),
+        "participant_id": participant_id,
+        "training_level": training_level,
+        "offset_s": round(offset, 4),
+        "notes": f"recorded with nli record on {dev['name']!r} at {rate} Hz, input latency {latency:.3f} s",
+    }
     return atomic_write_json(sdir / "session.json", doc)
 
 

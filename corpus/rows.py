@@ -76,13 +76,21 @@ class UtteranceRow:
     end_frame: int = doc("index of the video frame shown at end_s (-1 for audio-only)", -1)
     reaction_frame: int = doc("frame the coach was most likely reacting to (start_s - reaction lag; -1 audio-only)", -1)
     text: str = doc("the transcript")
-    text_source: str = doc("which reading `text` is: 'timing pass' (the recogniser over the VAD region) or "
-                           "'front end' (the command front end's best-scored reading)", "")
+    text_source: str = doc(
+        "which reading `text` is: 'timing pass' (the recogniser over the VAD region) or "
+        "'front end' (the command front end's best-scored reading)",
+        "",
+    )
     hypotheses: tuple[HypothesisRecord, ...] = doc(
         "the command front end's readings with their log-likelihoods, best first: its free decoding and the "
-        "taxonomy's spoken phrases scored against the audio (utterances up to 4 s; [] otherwise)", ())
-    phrases_scored: bool = doc("the front end scored the taxonomy's spoken phrases against this utterance "
-                               "(a phrase absent from hypotheses was pruned as far from the audio)", False)
+        "taxonomy's spoken phrases scored against the audio (utterances up to 4 s; [] otherwise)",
+        (),
+    )
+    phrases_scored: bool = doc(
+        "the front end scored the taxonomy's spoken phrases against this utterance "
+        "(a phrase absent from hypotheses was pruned as far from the audio)",
+        False,
+    )
     words: tuple[WordRecord, ...] = doc("the recognised words, in order", ())
     avg_confidence: float = doc("mean word probability", 0.0)
     stt_engine: str = doc("faster-whisper | vosk", "")
@@ -189,8 +197,10 @@ def _from_json(cls: type, record: dict[str, Any], prefix: str) -> Any:
     known = {f.name for f in fields(cls)}
     unknown = [k for k in record if k not in known]
     if unknown:
-        raise _Bad(f"unknown field '{prefix + '.' if prefix else ''}{unknown[0]}' (a {cls.__name__} has: "
-                   f"{', '.join(sorted(known))})")
+        raise _Bad(
+            f"unknown field '{prefix + '.' if prefix else ''}{unknown[0]}' (a {cls.__name__} has: "
+            f"{', '.join(sorted(known))})"
+        )
     values = {}
     for f, tp in _fields(cls):
         path = f"{prefix}.{f.name}" if prefix else f.name

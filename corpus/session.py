@@ -66,8 +66,10 @@ class Session:
 
     def __post_init__(self) -> None:  # every way in (manifest, bare file, API, Ray) meets this check
         if not is_session_id(self.session_id):
-            raise SessionError(f"session id {self.session_id!r}: letters, digits, '_', '-', '.' (starting with a "
-                               "letter or digit, max 128); it names the session's folder")
+            raise SessionError(
+                f"session id {self.session_id!r}: letters, digits, '_', '-', '.' (starting with a "
+                "letter or digit, max 128); it names the session's folder"
+            )
 
     def as_json(self) -> dict:
         d = asdict(self)
@@ -88,10 +90,13 @@ def session_from_dict(d: dict, base: Path, where: str, index: int = 0, check_fil
     label = sid if isinstance(sid, str) else f"#{index}"
     unknown = set(d) - _SESSION_KEYS
     if unknown:
-        raise _field_error(where, label, sorted(unknown)[0], f"unknown field (known: {', '.join(sorted(_SESSION_KEYS))})")
+        raise _field_error(
+            where, label, sorted(unknown)[0], f"unknown field (known: {', '.join(sorted(_SESSION_KEYS))})"
+        )
     if not isinstance(sid, str) or not _ID_RE.match(sid):
-        raise _field_error(where, label, "session_id", "required; letters, digits, '_', '-', '.' (max 128), "
-                           f"got {sid!r}")
+        raise _field_error(
+            where, label, "session_id", f"required; letters, digits, '_', '-', '.' (max 128), got {sid!r}"
+        )
 
     def path_field(name: str, required: bool) -> Path | None:
         v = d.get(name)
@@ -138,12 +143,15 @@ class Manifest:
         if p.suffix.lower() != ".json":
             suffix = p.suffix.lower()
             if suffix not in AUDIO_SUFFIXES | VIDEO_SUFFIXES:
-                raise SessionError(f"{p}: expected a manifest .json or an audio/video file, got {suffix or 'no suffix'}")
+                raise SessionError(
+                    f"{p}: expected a manifest .json or an audio/video file, got {suffix or 'no suffix'}"
+                )
             sid = re.sub(r"[^A-Za-z0-9_.-]", "_", p.stem).lstrip("._-")
             if not is_session_id(sid):
                 raise SessionError(
                     f"{p}: the file name gives no usable session id ({p.stem!r}: it needs a letter or digit, "
-                    "at most 128 characters): rename the file, or list it in a manifest .json with a session_id")
+                    "at most 128 characters): rename the file, or list it in a manifest .json with a session_id"
+                )
             is_video = suffix in VIDEO_SUFFIXES and suffix != ".webm"
             return cls((Session(sid, p.resolve(), p.resolve() if is_video else None),), p)
         items = _read_items(p)
@@ -163,7 +171,9 @@ class Manifest:
         if not p.exists():
             raise SessionError(f"{p}: not found")
         items = _read_items(p)
-        _check_unique(p, [d.get("session_id") for d in items if isinstance(d, dict) and isinstance(d.get("session_id"), str)])
+        _check_unique(
+            p, [d.get("session_id") for d in items if isinstance(d, dict) and isinstance(d.get("session_id"), str)]
+        )
         good, bad = [], []
         for i, d in enumerate(items):
             try:
@@ -183,8 +193,10 @@ def _read_items(p: Path) -> list:
     if isinstance(data, dict) and ("sessions" in data or "version" in data):
         unknown = sorted(set(data) - set(_MANIFEST_KEYS))
         if unknown:
-            raise SessionError(f"{p}: unknown top-level key {unknown[0]!r} (supported keys: "
-                               f"{', '.join(_MANIFEST_KEYS)}; manifest version {MANIFEST_VERSION})")
+            raise SessionError(
+                f"{p}: unknown top-level key {unknown[0]!r} (supported keys: "
+                f"{', '.join(_MANIFEST_KEYS)}; manifest version {MANIFEST_VERSION})"
+            )
         v = data.get("version", MANIFEST_VERSION)
         if type(v) is not int or v != MANIFEST_VERSION:
             raise SessionError(f"{p}: 'version' {v!r} is not supported (supported: {MANIFEST_VERSION})")

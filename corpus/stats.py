@@ -76,7 +76,9 @@ def _row(r: dict[str, Any], where: str, split: str) -> CorpusRow:
 
 def _from_instruction_corpus() -> tuple[list[CorpusRow], str]:
     records = load_instruction_records()  # validated records, without loading `datasets`
-    rows = [CorpusRow(r.id, r.text, r.labels, split=split, source=r.source) for split, rs in records.items() for r in rs]
+    rows = [
+        CorpusRow(r.id, r.text, r.labels, split=split, source=r.source) for split, rs in records.items() for r in rs
+    ]
     return rows, f"shipped instruction corpus ({DEFAULT_DATA_DIR})"
 
 
@@ -91,7 +93,9 @@ DatasetRows = Callable[[Path], tuple[list[CorpusRow], str]]
 """Reads an utterance dataset as rows plus a description of where their labels came from."""
 
 
-def load_corpus_rows(source: str | Path = "shipped", *, dataset_rows: DatasetRows | None = None) -> tuple[list[CorpusRow], str]:
+def load_corpus_rows(
+    source: str | Path = "shipped", *, dataset_rows: DatasetRows | None = None
+) -> tuple[list[CorpusRow], str]:
     """Rows and a description of where they came from; see the module docstring for ``source``.
 
     ``dataset_rows`` reads anything that is not an instruction corpus (an utterance dataset); without
@@ -101,7 +105,9 @@ def load_corpus_rows(source: str | Path = "shipped", *, dataset_rows: DatasetRow
         return _from_instruction_corpus()
     p = Path(source)
     if not p.exists():
-        raise ValueError(f"{p}: no such file or folder (an utterance dataset, an instruction-corpus folder, a .jsonl, or 'shipped')")
+        raise ValueError(
+            f"{p}: no such file or folder (an utterance dataset, an instruction-corpus folder, a .jsonl, or 'shipped')"
+        )
     if p.is_dir() and any((p / f"{s}.jsonl").is_file() for s in _SPLITS):
         return _from_split_folder(p), f"instruction corpus {p}"
     if p.is_file() and p.suffix.lower() == ".jsonl":
@@ -109,8 +115,10 @@ def load_corpus_rows(source: str | Path = "shipped", *, dataset_rows: DatasetRow
         if "utterance_id" not in first and "audio_path" not in first:
             return _read_jsonl(p, ""), f"instruction file {p}"
     if dataset_rows is None:
-        raise ValueError(f"{p}: an utterance dataset, not an instruction corpus; its labels are read by "
-                         "annotation.stats (`nli corpus stats`)")
+        raise ValueError(
+            f"{p}: an utterance dataset, not an instruction corpus; its labels are read by "
+            "annotation.stats (`nli corpus stats`)"
+        )
     return dataset_rows(p)
 
 
@@ -134,7 +142,13 @@ def _duration_summary(xs: list[float]) -> dict[str, Any] | None:
     if not xs:
         return None
     s = sorted(xs)
-    return {"n": len(s), "mean": round(statistics.fmean(s), 2), "median": round(float(statistics.median(s)), 2), "p90": round(s[min(len(s) - 1, int(0.9 * len(s)))], 2), "max": round(s[-1], 2)}
+    return {
+        "n": len(s),
+        "mean": round(statistics.fmean(s), 2),
+        "median": round(float(statistics.median(s)), 2),
+        "p90": round(s[min(len(s) - 1, int(0.9 * len(s)))], 2),
+        "max": round(s[-1], 2),
+    }
 
 
 def corpus_stats(rows: list[CorpusRow], taxonomy: Taxonomy) -> dict[str, Any]:
@@ -185,14 +199,22 @@ def corpus_stats(rows: list[CorpusRow], taxonomy: Taxonomy) -> dict[str, Any]:
         "n_sessions": len({r.session_id for r in rows if r.session_id}),
         "length_words": {
             "all": _length_summary([r.n_words for r in rows]),
-            **{t: _length_summary(lengths_by_type[t]) for t in taxonomy.type_names + [UNLABELED] if lengths_by_type.get(t)},
+            **{
+                t: _length_summary(lengths_by_type[t])
+                for t in taxonomy.type_names + [UNLABELED]
+                if lengths_by_type.get(t)
+            },
         },
         "duration_s": _duration_summary([r.duration_s for r in rows if r.duration_s is not None]),
         "share_action": share(action_ids),
         "share_reward": share(reward_ids),
         "share_action_or_reward": share(action_ids | reward_ids),
-        "share_with_any_action_label": round(sum(1 for r, _ in labeled if set(r.labels) & action_ids) / n_lab, 4) if n_lab else None,
-        "share_with_any_reward_label": round(sum(1 for r, _ in labeled if set(r.labels) & reward_ids) / n_lab, 4) if n_lab else None,
+        "share_with_any_action_label": round(sum(1 for r, _ in labeled if set(r.labels) & action_ids) / n_lab, 4)
+        if n_lab
+        else None,
+        "share_with_any_reward_label": round(sum(1 for r, _ in labeled if set(r.labels) & reward_ids) / n_lab, 4)
+        if n_lab
+        else None,
         "lengths": [r.n_words for r in rows],
         "length_type": [type_of[p] if p else UNLABELED for _, p in prim],
     }
@@ -207,8 +229,10 @@ def _pct(x: float | None) -> str:
 
 def summary_line(st: dict[str, Any]) -> str:
     """One line for a terminal: how many utterances, and the action / reward shares."""
-    return (f"{st['n_utterances']} utterances ({st['n_labeled']} labeled): action {_pct(st['share_action'])}, "
-            f"reward {_pct(st['share_reward'])}, action or reward {_pct(st['share_action_or_reward'])}")
+    return (
+        f"{st['n_utterances']} utterances ({st['n_labeled']} labeled): action {_pct(st['share_action'])}, "
+        f"reward {_pct(st['share_reward'])}, action or reward {_pct(st['share_action_or_reward'])}"
+    )
 
 
 def _table(cross: dict[str, dict[str, int]], cols: list[str]) -> list[str]:
@@ -249,7 +273,10 @@ def report_markdown(st: dict[str, Any], taxonomy: Taxonomy, described: str, plot
     if "by_type" in plots:
         L += ["", f"![by type]({plots['by_type']})"]
     L += ["", "## By subtype", "", "| type | subtype | primary label | any label |", "|---|---|---:|---:|"]
-    L += [f"| {tnames[taxonomy.type_of(s)]} | {names[s]} | {c} | {st['label_occurrences'][s]} |" for s, c in st["by_subtype"].items()]
+    L += [
+        f"| {tnames[taxonomy.type_of(s)]} | {names[s]} | {c} | {st['label_occurrences'][s]} |"
+        for s, c in st["by_subtype"].items()
+    ]
     if "by_subtype" in plots:
         L += ["", f"![by subtype]({plots['by_subtype']})"]
     types = taxonomy.type_names + [UNLABELED]
@@ -261,18 +288,31 @@ def report_markdown(st: dict[str, Any], taxonomy: Taxonomy, described: str, plot
         L += ["", "## By participant", ""] + _table(st["by_participant"], types)
         if "by_participant" in plots:
             L += ["", f"![by participant]({plots['by_participant']})"]
-    L += ["", "## Utterance length (words)", "", "| | n | mean | median | p90 | max |", "|---|---:|---:|---:|---:|---:|"]
+    L += [
+        "",
+        "## Utterance length (words)",
+        "",
+        "| | n | mean | median | p90 | max |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
     for k, v in st["length_words"].items():
         L.append(f"| {tnames.get(k, k)} | {v['n']} | {v['mean']} | {v['median']} | {v['p90']} | {v['max']} |")
     d = st.get("duration_s")
     if d:
-        L += ["", f"Duration (seconds, from the audio alignment): mean {d['mean']}, median {d['median']}, p90 {d['p90']}, max {d['max']} over {d['n']} utterances."]
+        L += [
+            "",
+            f"Duration (seconds, from the audio alignment): mean {d['mean']}, median {d['median']}, p90 {d['p90']}, max {d['max']} over {d['n']} utterances.",
+        ]
     if "length" in plots:
         L += ["", f"![utterance length]({plots['length']})"]
     if len(st["by_split"]) > 1 or UNKNOWN not in st["by_split"]:
-        L += ["", "## Splits", "", "| split | utterances |", "|---|---:|"] + [f"| {k} | {v} |" for k, v in st["by_split"].items()]
+        L += ["", "## Splits", "", "| split | utterances |", "|---|---:|"] + [
+            f"| {k} | {v} |" for k, v in st["by_split"].items()
+        ]
     if len(st["by_source"]) > 1 or UNKNOWN not in st["by_source"]:
-        L += ["", "## Sources", "", "| source | utterances |", "|---|---:|"] + [f"| {k} | {v} |" for k, v in sorted(st["by_source"].items())]
+        L += ["", "## Sources", "", "| source | utterances |", "|---|---:|"] + [
+            f"| {k} | {v} |" for k, v in sorted(st["by_source"].items())
+        ]
     return "\n".join(L) + "\n"
 
 
@@ -307,7 +347,11 @@ def write_plots(st: dict[str, Any], taxonomy: Taxonomy, out: Path) -> dict[str, 
 
     fig, ax = plt.subplots(figsize=(9, 3.6))
     ss = list(st["by_subtype"])
-    ax.bar([taxonomy.subtype(s).name for s in ss], [st["by_subtype"][s] for s in ss], color=[tcolor[taxonomy.type_of(s)] for s in ss])
+    ax.bar(
+        [taxonomy.subtype(s).name for s in ss],
+        [st["by_subtype"][s] for s in ss],
+        color=[tcolor[taxonomy.type_of(s)] for s in ss],
+    )
     ax.set_ylabel("utterances")
     ax.set_title("Utterances by subtype (primary label), coloured by type")
     plt.setp(ax.get_xticklabels(), rotation=45, ha="right", rotation_mode="anchor")
@@ -340,7 +384,13 @@ def write_plots(st: dict[str, Any], taxonomy: Taxonomy, out: Path) -> dict[str, 
             groups[t].append(n)
         bins = range(0, max(st["lengths"]) + 2)
         keys = [t for t in taxonomy.type_names + [UNLABELED] if groups.get(t)]
-        ax.hist([groups[t] for t in keys], bins=bins, stacked=True, color=[tcolor[t] for t in keys], label=[tnames.get(t, t) for t in keys])
+        ax.hist(
+            [groups[t] for t in keys],
+            bins=bins,
+            stacked=True,
+            color=[tcolor[t] for t in keys],
+            label=[tnames.get(t, t) for t in keys],
+        )
         ax.set_xlabel("words per utterance")
         ax.set_ylabel("utterances")
         ax.set_title("Utterance length")
@@ -350,8 +400,13 @@ def write_plots(st: dict[str, Any], taxonomy: Taxonomy, out: Path) -> dict[str, 
     return plots
 
 
-def write_stats_report(source: str | Path, out_dir: str | Path, *, taxonomy: Taxonomy | None = None,
-                       dataset_rows: DatasetRows | None = None) -> dict[str, Any]:
+def write_stats_report(
+    source: str | Path,
+    out_dir: str | Path,
+    *,
+    taxonomy: Taxonomy | None = None,
+    dataset_rows: DatasetRows | None = None,
+) -> dict[str, Any]:
     """Compute the statistics of ``source`` and write ``stats.md``, ``stats.json`` and the plots into ``out_dir``.
 
     ``dataset_rows`` reads an utterance dataset (see :func:`load_corpus_rows`).
@@ -365,5 +420,7 @@ def write_stats_report(source: str | Path, out_dir: str | Path, *, taxonomy: Tax
     out.mkdir(parents=True, exist_ok=True)
     plots = write_plots(st, tax, out)
     atomic_write_text(out / "stats.md", report_markdown(st, tax, described, plots))
-    atomic_write_json(out / "stats.json", {k: v for k, v in st.items() if k not in ("lengths", "length_type")} | {"source": described})
+    atomic_write_json(
+        out / "stats.json", {k: v for k, v in st.items() if k not in ("lengths", "length_type")} | {"source": described}
+    )
     return st | {"source": described, "report": str(out / "stats.md")}

@@ -29,8 +29,12 @@ class SyncResult:
     tone_end_s: float | None = None
 
 
-def sync_tone(sample_rate: int = SAMPLE_RATE, freq_hz: float = SYNC_TONE_HZ, duration_s: float = SYNC_TONE_S,
-              amplitude: float = 0.5) -> np.ndarray:
+def sync_tone(
+    sample_rate: int = SAMPLE_RATE,
+    freq_hz: float = SYNC_TONE_HZ,
+    duration_s: float = SYNC_TONE_S,
+    amplitude: float = 0.5,
+) -> np.ndarray:
     """The sync marker: a pure tone with 4 ms raised-cosine ramps (no click)."""
     n = int(round(duration_s * sample_rate))
     t = np.arange(n) / sample_rate
@@ -52,9 +56,15 @@ def _band_envelope(x: np.ndarray, sample_rate: int, lo_hz: float, hi_hz: float) 
     return 2.0 * np.abs(np.fft.ifft(spec))
 
 
-def detect_sync_tone(audio: np.ndarray, sample_rate: int = SAMPLE_RATE, *, freq_hz: float = SYNC_TONE_HZ,
-                     duration_s: float = SYNC_TONE_S, search_s: float = 15.0,
-                     min_band_ratio: float = 0.6) -> SyncResult | None:
+def detect_sync_tone(
+    audio: np.ndarray,
+    sample_rate: int = SAMPLE_RATE,
+    *,
+    freq_hz: float = SYNC_TONE_HZ,
+    duration_s: float = SYNC_TONE_S,
+    search_s: float = 15.0,
+    min_band_ratio: float = 0.6,
+) -> SyncResult | None:
     """Find the first sync tone in the first ``search_s`` seconds; ``None`` when there is none.
 
     Coarse: 32 ms frames (10 ms hop) whose power is mostly in a +-60 Hz band around ``freq_hz``, for at
@@ -87,9 +97,10 @@ def detect_sync_tone(audio: np.ndarray, sample_rate: int = SAMPLE_RATE, *, freq_
     lo = max(first * hop - int(0.05 * sample_rate), 0)
     hi = min(first * hop + win + int(duration_s * sample_rate) + int(0.05 * sample_rate), x.size)
     env = _band_envelope(x[lo:hi].astype(np.float64), sample_rate, freq_hz - 80, freq_hz + 80)
-    plateau = float(np.median(env[np.argmax(env > 0.5 * env.max()):][: int(0.5 * duration_s * sample_rate)]))
+    plateau = float(np.median(env[np.argmax(env > 0.5 * env.max()) :][: int(0.5 * duration_s * sample_rate)]))
     onset = lo + int(np.argmax(env >= 0.5 * plateau))
     offset_s = onset / sample_rate - _RAMP_S / 2  # the half-amplitude point is half a ramp in
-    conf = float(ratio[first:first + need].mean())
-    return SyncResult(offset_s=max(offset_s, 0.0), method="sync_tone", confidence=conf,
-                      tone_end_s=offset_s + duration_s)
+    conf = float(ratio[first : first + need].mean())
+    return SyncResult(
+        offset_s=max(offset_s, 0.0), method="sync_tone", confidence=conf, tone_end_s=offset_s + duration_s
+    )

@@ -55,7 +55,10 @@ EVENT_RESPONSES: dict[str, tuple[str, ...]] = {
 
 
 DEFAULT_VOICE_MIX: tuple[tuple[str, float], ...] = (
-    ("hibari:heart", 0.5), ("espeaklib:en-us", 0.3), ("espeaklib:en-gb-x-rp", 0.2))
+    ("hibari:heart", 0.5),
+    ("espeaklib:en-us", 0.3),
+    ("espeaklib:en-gb-x-rp", 0.2),
+)
 """Default voices and their shares. Chosen by measured intelligibility to the default STT (tiny.en WER on 20
 test-split utterances, no noise): hibari heart 2 %, espeak en-us 9 %, en-gb-x-rp 18 %; espeak's "+f3"/"+m3"/
 "+klatt2" variants and pitch shifts scored 16-30 %, so they are available (``--voice``) but not the default.
@@ -120,10 +123,20 @@ def _make_env(cfg: SynthConfig, level: str):
     import highway_env  # noqa: F401  (registers the environments)
 
     action = {"type": "ContinuousAction", "longitudinal": True, "lateral": True}
-    return gym.make(cfg.env_id, render_mode="rgb_array", config={
-        "simulation_frequency": cfg.fps, "policy_frequency": cfg.fps, "screen_width": cfg.width,
-        "screen_height": cfg.height, "duration": 10_000, "other_vehicles": 1, "action": action,
-        "offscreen_rendering": True})
+    return gym.make(
+        cfg.env_id,
+        render_mode="rgb_array",
+        config={
+            "simulation_frequency": cfg.fps,
+            "policy_frequency": cfg.fps,
+            "screen_width": cfg.width,
+            "screen_height": cfg.height,
+            "duration": 10_000,
+            "other_vehicles": 1,
+            "action": action,
+            "offscreen_rendering": True,
+        },
+    )
 
 
 def _install_autopilot(env, target_speed: float = 8.0) -> None:
@@ -133,8 +146,14 @@ def _install_autopilot(env, target_speed: float = 8.0) -> None:
 
     u = env.unwrapped
     old = u.vehicle
-    auto = IDMVehicle(u.road, old.position, heading=old.heading, speed=old.speed,
-                      target_lane_index=old.lane_index, target_speed=target_speed)
+    auto = IDMVehicle(
+        u.road,
+        old.position,
+        heading=old.heading,
+        speed=old.speed,
+        target_lane_index=old.lane_index,
+        target_speed=target_speed,
+    )
     auto.enable_lane_change = False
     auto.target_speed = target_speed
     u.road.vehicles[u.road.vehicles.index(old)] = auto
@@ -188,8 +207,15 @@ def drive(cfg: SynthConfig, level: str, rng: np.random.Generator, seed: int):
         v = env.unwrapped.vehicle
         lat, he, speed = _lane_state(env)
         steer = float(v.action.get("steering", 0.0)) if level == "autopilot" else float(a[1])
-        state = {"t": i / cfg.fps, "lat": lat, "heading_err": he, "speed": speed, "steer": steer,
-                 "crashed": bool(v.crashed), "on_road": bool(v.on_road)}
+        state = {
+            "t": i / cfg.fps,
+            "lat": lat,
+            "heading_err": he,
+            "speed": speed,
+            "steer": steer,
+            "crashed": bool(v.crashed),
+            "on_road": bool(v.on_road),
+        }
         frame = env.render()
         yield frame, state
         if term or trunc or v.crashed or not v.on_road:
@@ -212,19 +238,21 @@ class EventDetector:
 
     def step(self, s: dict) -> list[str]:
         self.hist.append(s)
-        w = self.hist[-self.fps * 2:]
+        w = self.hist[-self.fps * 2 :]
         now: set[str] = set()
         if s["crashed"]:
             now.add("crash")
         elif not s["on_road"]:
             now.add("off_road")
         else:
-            recent = self.hist[-max(self.fps // 2, 1):]
+            recent = self.hist[-max(self.fps // 2, 1) :]
             if all(h["lat"] > 1.0 for h in recent):
                 now.add("drift_right")
             elif all(h["lat"] < -1.0 for h in recent):
                 now.add("drift_left")
-            flips = sum(1 for a, b in zip(w, w[1:]) if np.sign(a["steer"]) != np.sign(b["steer"]) and abs(b["steer"]) > 0.3)
+            flips = sum(
+                1 for a, b in zip(w, w[1:]) if np.sign(a["steer"]) != np.sign(b["steer"]) and abs(b["steer"]) > 0.3
+            )
             if flips >= 4:
                 now.add("oscillating")
             if len(w) >= self.fps * 2 and all(h["speed"] < 5.0 for h in w):
@@ -236,7 +264,7 @@ class EventDetector:
         if onsets:
             self.last_event_t = s["t"]
         elif s["t"] - self.last_event_t >= self.idle_after:
-            smooth = all(abs(h["lat"]) < 0.7 and h["on_road"] for h in self.hist[-self.fps * 3:])
+            smooth = all(abs(h["lat"]) < 0.7 and h["on_road"] for h in self.hist[-self.fps * 3 :])
             onsets = ["smooth" if smooth else "idle"]
             self.last_event_t = s["t"]
         return onsets
@@ -251,7 +279,8 @@ def _test_utterances(taxonomy) -> dict[str, list[dict]]:
     by: dict[str, list[dict]] = {}
     for row in test:
         by.setdefault(names[row["label"]], []).append(
-            {"id": row["id"], "text": row["text"], "labels": [names[i] for i in row["labels"]]})
+            {"id": row["id"], "text": row["text"], "labels": [names[i] for i in row["labels"]]}
+        )
     unknown = set(s for v in EVENT_RESPONSES.values() for s in v) - set(taxonomy.label_names)
     if unknown:
         raise ValueError(f"corpus.synth.EVENT_RESPONSES names subtypes not in the taxonomy: {sorted(unknown)}")
@@ -306,8 +335,14 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
             out.mux(pkt)
 
 
-def synth_session(cfg: SynthConfig, index: int, out_dir: Path, by_label: dict[str, list[dict]],
-                  voices: list[str], weights: list[float] | None = None) -> dict:
+def synth_session(
+    cfg: SynthConfig,
+    index: int,
+    out_dir: Path,
+    by_label: dict[str, list[dict]],
+    voices: list[str],
+    weights: list[float] | None = None,
+) -> dict:
     """Render one session into ``out_dir/<session_id>/``; returns its manifest entry."""
     from corpus.tts import synthesize, voiced_extent
 
@@ -348,16 +383,31 @@ def synth_session(cfg: SynthConfig, index: int, out_dir: Path, by_label: dict[st
             v0, v1 = voiced_extent(audio)
             if v1 <= v0:
                 continue
-            audio = audio[int(v0 * SAMPLE_RATE):int(v1 * SAMPLE_RATE)]
-            audio = audio / (np.sqrt(np.mean(audio ** 2)) + 1e-9) * 0.08  # about -22 dBFS RMS
+            audio = audio[int(v0 * SAMPLE_RATE) : int(v1 * SAMPLE_RATE)]
+            audio = audio / (np.sqrt(np.mean(audio**2)) + 1e-9) * 0.08  # about -22 dBFS RMS
             end = start + len(audio) / SAMPLE_RATE
             if end > cfg.duration_s - 0.2:
                 continue
             clips.append((start, audio))
             busy_until = end + cfg.min_gap_s
-            f = lambda t: int(min(max(np.floor(t * cfg.fps + 1e-9), 0), len(frames) - 1 + 10 ** 9))  # noqa: E731
-            gold.append(GoldUtterance(utt["text"], label, utt["labels"], utt["id"], ev, state["t"], len(frames) - 1,
-                                      round(start, 4), round(end, 4), f(start), f(end), voice, rate))
+            f = lambda t: int(min(max(np.floor(t * cfg.fps + 1e-9), 0), len(frames) - 1 + 10**9))  # noqa: E731
+            gold.append(
+                GoldUtterance(
+                    utt["text"],
+                    label,
+                    utt["labels"],
+                    utt["id"],
+                    ev,
+                    state["t"],
+                    len(frames) - 1,
+                    round(start, 4),
+                    round(end, 4),
+                    f(start),
+                    f(end),
+                    voice,
+                    rate,
+                )
+            )
     n_frames = len(frames)
     for g in gold:  # frames are known now: clamp to the last one
         g.start_frame, g.end_frame = min(g.start_frame, n_frames - 1), min(g.end_frame, n_frames - 1)
@@ -367,20 +417,34 @@ def synth_session(cfg: SynthConfig, index: int, out_dir: Path, by_label: dict[st
     speech = np.zeros(n, np.float32)
     for start, a in clips:
         i = int(round((offset + start) * SAMPLE_RATE))
-        speech[i:i + len(a)] += a[: n - i]
+        speech[i : i + len(a)] += a[: n - i]
     noise_rms = 0.08 / (10 ** (cfg.snr_db / 20))
     mix = speech + noise_rms * _noise(n, rng)
     tone = sync_tone(SAMPLE_RATE)
     i = int(round(offset * SAMPLE_RATE))
-    mix[i:i + len(tone)] += tone
+    mix[i : i + len(tone)] += tone
     write_wav(sdir / "audio.wav", np.clip(mix, -1, 1))
-    gold_doc = {"session_id": sid, "training_level": level, "offset_s": offset, "fps": cfg.fps,
-                "n_frames": n_frames, "duration_s": cfg.duration_s, "snr_db": cfg.snr_db,
-                "utterances": [asdict(g) for g in gold], "events": events}
+    gold_doc = {
+        "session_id": sid,
+        "training_level": level,
+        "offset_s": offset,
+        "fps": cfg.fps,
+        "n_frames": n_frames,
+        "duration_s": cfg.duration_s,
+        "snr_db": cfg.snr_db,
+        "utterances": [asdict(g) for g in gold],
+        "events": events,
+    }
     atomic_write_json(sdir / "gold.json", gold_doc)
-    return {"session_id": sid, "audio": f"{sid}/audio.wav", "video": f"{sid}/video.mp4",
-            "participant_id": f"tts-coach-{index % 3}", "training_level": level, "offset_s": None,
-            "gold": f"{sid}/gold.json"}
+    return {
+        "session_id": sid,
+        "audio": f"{sid}/audio.wav",
+        "video": f"{sid}/video.mp4",
+        "participant_id": f"tts-coach-{index % 3}",
+        "training_level": level,
+        "offset_s": None,
+        "gold": f"{sid}/gold.json",
+    }
 
 
 def synth_sessions(cfg: SynthConfig, out_dir: str | os.PathLike, progress=None) -> Path:
@@ -407,6 +471,7 @@ def synth_sessions(cfg: SynthConfig, out_dir: str | os.PathLike, progress=None) 
         entries.append(synth_session(cfg, i, out, by_label, voices, weights))
         if progress:
             progress(entries[-1]["session_id"])
-    (out / "synth_config.json").write_text(json.dumps({**cfg.to_dict(), "voices_used": voices,
-                                                       "voice_weights": weights}, indent=2))
+    (out / "synth_config.json").write_text(
+        json.dumps({**cfg.to_dict(), "voices_used": voices, "voice_weights": weights}, indent=2)
+    )
     return write_manifest(out / "manifest.json", entries)

@@ -82,11 +82,11 @@ def _parse_wav_bytes(data: bytes) -> tuple[np.ndarray, int]:
         raise TtsError("espeak-ng did not return WAV data")
     pos, rate, channels = 12, 22050, 1
     while pos + 8 <= len(data):
-        cid, size = data[pos:pos + 4], struct.unpack("<I", data[pos + 4:pos + 8])[0]
+        cid, size = data[pos : pos + 4], struct.unpack("<I", data[pos + 4 : pos + 8])[0]
         if cid == b"fmt ":
-            channels, rate = struct.unpack("<HI", data[pos + 10:pos + 16])
+            channels, rate = struct.unpack("<HI", data[pos + 10 : pos + 16])
         if cid == b"data":
-            pcm = np.frombuffer(data[pos + 8:pos + 8 + min(size, len(data) - pos - 8) // 2 * 2], dtype="<i2")
+            pcm = np.frombuffer(data[pos + 8 : pos + 8 + min(size, len(data) - pos - 8) // 2 * 2], dtype="<i2")
             return pcm.reshape(-1, channels).mean(axis=1) / 32768.0, rate
         pos += 8 + size + (size & 1)
     raise TtsError("espeak-ng WAV has no data chunk")
@@ -176,8 +176,9 @@ def _hibari(voice: str):
     return Hibari(voice=voice, threads=1)
 
 
-def synthesize(text: str, voice: str = DEFAULT_VOICE, rate_wpm: int = 160, *, pitch: int | None = None,
-               seed: int | None = None) -> np.ndarray:
+def synthesize(
+    text: str, voice: str = DEFAULT_VOICE, rate_wpm: int = 160, *, pitch: int | None = None, seed: int | None = None
+) -> np.ndarray:
     """Speak ``text``; returns 16 kHz mono float32 in [-1, 1].
 
     Args:

@@ -59,8 +59,9 @@ def read_frame_times(path: str | os.PathLike) -> np.ndarray:
     return np.sort(np.asarray(times, dtype=np.float64))
 
 
-def save_frames(path: str | os.PathLike, indices: Iterable[int], out_paths: Iterable[str | os.PathLike],
-                max_width: int = 320) -> list[Path]:
+def save_frames(
+    path: str | os.PathLike, indices: Iterable[int], out_paths: Iterable[str | os.PathLike], max_width: int = 320
+) -> list[Path]:
     """Decode the video once and save frame ``indices[k]`` to ``out_paths[k]`` (JPEG/PNG by suffix).
 
     Frames are numbered in presentation order, as :func:`read_frame_times` numbers them.

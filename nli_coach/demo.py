@@ -95,24 +95,28 @@ STEPS: tuple[Step, ...] = (
         "real_speech",
         "6. Real voices: real people (Speech Commands, CC BY 4.0; the check half of the speaker split), clean and "
         "in car noise at 10 dB SNR, and real-world text, next to synthetic voices",
-        (f"{shlex.quote(sys.executable)} {shlex.quote(str(BENCH / 'bench_real_speech.py'))} --out {{out}}/report "
-         "--half check --snr 10 --synthetic-voices espeak:en-us",
-         f"{shlex.quote(sys.executable)} {shlex.quote(str(BENCH / 'bench_external_text.py'))} --out {{out}}/report",
-         "cat {out}/report/real_speech.md {out}/report/external_text.md > {out}/report/REPORT.md"),
+        (
+            f"{shlex.quote(sys.executable)} {shlex.quote(str(BENCH / 'bench_real_speech.py'))} --out {{out}}/report "
+            "--half check --snr 10 --synthetic-voices espeak:en-us",
+            f"{shlex.quote(sys.executable)} {shlex.quote(str(BENCH / 'bench_external_text.py'))} --out {{out}}/report",
+            "cat {out}/report/real_speech.md {out}/report/external_text.md > {out}/report/REPORT.md",
+        ),
     ),
 )
 
 
-def run_command(cmd: str, log: IO[str], name: str, *, echo: Callable[[str], None] = typer.echo,
-                heartbeat_s: float = HEARTBEAT_S) -> tuple[int, float]:
+def run_command(
+    cmd: str, log: IO[str], name: str, *, echo: Callable[[str], None] = typer.echo, heartbeat_s: float = HEARTBEAT_S
+) -> tuple[int, float]:
     """Run ``cmd`` (a shell line): its output (stdout and stderr, in order) goes line by line to ``log``
     and to the terminal as ``[name] line``, as it comes; while it prints nothing for ``heartbeat_s``
     seconds, a ``[name] still running`` line says for how long. Returns (exit status, seconds)."""
     t0 = time.monotonic()
     last = [t0]
     lock = threading.Lock()
-    proc = subprocess.Popen(cmd, shell=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})  # a child's lines as it prints them
+    proc = subprocess.Popen(
+        cmd, shell=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"}
+    )  # a child's lines as it prints them
 
     def emit(line: bytes) -> None:
         text = line.decode("utf-8", "replace").rstrip()
@@ -190,9 +194,16 @@ def _run_step(step: Step, root: Path) -> dict:
                 ok, finding = False, f"**Check failed:** {e}"
             log.write(finding + "\n")
             typer.echo(f"[{step.name}] {finding}")
-    return {"name": step.name, "title": step.title, "ok": ok, "seconds": round(time.perf_counter() - t0, 1),
-            "report": str(Path(step.name) / step.report), "log": str(Path(step.name) / "demo.log"), "finding": finding,
-            "commands": commands}
+    return {
+        "name": step.name,
+        "title": step.title,
+        "ok": ok,
+        "seconds": round(time.perf_counter() - t0, 1),
+        "report": str(Path(step.name) / step.report),
+        "log": str(Path(step.name) / "demo.log"),
+        "finding": finding,
+        "commands": commands,
+    }
 
 
 def step_times(results: list[dict]) -> list[str]:
@@ -207,13 +218,24 @@ def step_times(results: list[dict]) -> list[str]:
 
 
 def _write_index(root: Path, results: list[dict]) -> Path:
-    lines = ["# nli-coach demo report", "",
-             "Every part of the toolkit run end to end on the embedded defaults (`make demo`).", "",
-             "| step | status | wall time | report |", "|---|---|---|---|"]
+    lines = [
+        "# nli-coach demo report",
+        "",
+        "Every part of the toolkit run end to end on the embedded defaults (`make demo`).",
+        "",
+        "| step | status | wall time | report |",
+        "|---|---|---|---|",
+    ]
     for r in results:
         status = "ok" if r["ok"] else f"FAILED (see `{r['log']}`)"
         lines.append(f"| {r['title']} | {status} | {r['seconds']:.0f} s | [{r['report']}]({r['report']}) |")
-    lines += ["", f"Total wall time {fmt_seconds(sum(r['seconds'] for r in results))}; per command:", "", *step_times(results), ""]
+    lines += [
+        "",
+        f"Total wall time {fmt_seconds(sum(r['seconds'] for r in results))}; per command:",
+        "",
+        *step_times(results),
+        "",
+    ]
     for r in results:
         lines += [f"## {r['title']}", ""]
         if r.get("finding"):
@@ -223,7 +245,11 @@ def _write_index(root: Path, results: list[dict]) -> Path:
             body = rep.read_text()
             base = Path(r["report"]).parent
             # re-anchor relative image links so they resolve from the index
-            body = re.sub(r"\]\((?!https?:|/)([^)]+\.(?:png|jpg|svg|gif|mp4))\)", lambda m: f"]({base / m.group(1)})", body)  # noqa: B023  used at once
+            body = re.sub(
+                r"\]\((?!https?:|/)([^)]+\.(?:png|jpg|svg|gif|mp4))\)",
+                lambda m: f"]({base / m.group(1)})",  # noqa: B023  used at once
+                body,
+            )
             body = re.sub(r"^(#+) ", lambda m: "##" + m.group(1) + " ", body, flags=re.M)
             lines += [body, ""]
         else:
@@ -233,8 +259,10 @@ def _write_index(root: Path, results: list[dict]) -> Path:
     return path
 
 
-def main(out: Path = typer.Option(Path("reports/demo"), help="Folder for the demo report."),
-         only: list[str] = typer.Option([], help="Run only these steps (by name).")) -> None:
+def main(
+    out: Path = typer.Option(Path("reports/demo"), help="Folder for the demo report."),
+    only: list[str] = typer.Option([], help="Run only these steps (by name)."),
+) -> None:
     """Run every part's demo step and write <out>/REPORT.md."""
     out.mkdir(parents=True, exist_ok=True)
     steps = [s for s in STEPS if not only or s.name in only]

@@ -82,8 +82,14 @@ def json_safe(o: Any) -> Any:
     return o
 
 
-def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2,
-                      default: Callable[[Any], Any] | None = None, strict: bool = False) -> Path:
+def atomic_write_json(
+    path: str | os.PathLike,
+    obj: Any,
+    *,
+    indent: int | None = 2,
+    default: Callable[[Any], Any] | None = None,
+    strict: bool = False,
+) -> Path:
     """Write ``obj`` as JSON to ``path`` atomically. ``strict``: through :func:`json_safe` first (no NaN in
     the file; a value it cannot make finite raises instead of being written)."""
     if strict:
@@ -92,7 +98,8 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, *, indent: int | None =
     return atomic_write_text(path, text + "\n")
 
 
-def atomic_write_jsonl(path: str | os.PathLike, rows: Iterable[Any], *,
-                       default: Callable[[Any], Any] | None = None) -> Path:
+def atomic_write_jsonl(
+    path: str | os.PathLike, rows: Iterable[Any], *, default: Callable[[Any], Any] | None = None
+) -> Path:
     """Write ``rows`` to ``path`` as JSON Lines, atomically: the format :mod:`nli_taxonomy.jsonl` reads back."""
     return atomic_write_text(path, "".join(json.dumps(r, default=default, ensure_ascii=False) + "\n" for r in rows))

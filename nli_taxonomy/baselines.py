@@ -39,7 +39,9 @@ class TfidfLogReg:
     def _vectorizers():
         from sklearn.feature_extraction.text import TfidfVectorizer
 
-        word = TfidfVectorizer(analyzer="word", ngram_range=(1, 2), sublinear_tf=True, lowercase=True, token_pattern=r"(?u)\b\w+\b")
+        word = TfidfVectorizer(
+            analyzer="word", ngram_range=(1, 2), sublinear_tf=True, lowercase=True, token_pattern=r"(?u)\b\w+\b"
+        )
         char = TfidfVectorizer(analyzer="char_wb", ngram_range=(2, 5), sublinear_tf=True, lowercase=True, min_df=2)
         return word, char
 

@@ -45,13 +45,19 @@ _DATA_DEFAULT = "(default: the app's dataset; in `nli`, the shipped instruction 
 
 
 def train(
-    out: Path = typer.Option(Path("runs/classifier"), "--out", "-o", help="Model directory to write (config.json + head.safetensors)."),
-    data: Optional[str] = typer.Option(None, "--data", help=f"Labelled data: corpus folder, .jsonl, .csv or HF dataset folder {_DATA_DEFAULT}."),
+    out: Path = typer.Option(
+        Path("runs/classifier"), "--out", "-o", help="Model directory to write (config.json + head.safetensors)."
+    ),
+    data: Optional[str] = typer.Option(
+        None, "--data", help=f"Labelled data: corpus folder, .jsonl, .csv or HF dataset folder {_DATA_DEFAULT}."
+    ),
     encoder: str = field_option(TRAIN_ARGS, "encoder", "--encoder"),
     mode: Mode = field_option(TRAIN_ARGS, "mode", "--mode", enum=Mode),
     epochs: Optional[int] = field_option(TRAIN_ARGS, "epochs", "--epochs"),
     lr: Optional[float] = field_option(TRAIN_ARGS, "lr", "--lr"),
-    encoder_lr: float = field_option(TRAIN_ARGS, "encoder_lr", "--encoder-lr", help="Encoder learning rate (finetune)."),
+    encoder_lr: float = field_option(
+        TRAIN_ARGS, "encoder_lr", "--encoder-lr", help="Encoder learning rate (finetune)."
+    ),
     batch_size: int = field_option(TRAIN_ARGS, "batch_size", "--batch-size", help="Utterances per MLP update."),
     patience: Optional[int] = field_option(TRAIN_ARGS, "patience", "--patience"),
     class_weights: bool = field_option(TRAIN_ARGS, "class_weights", "--class-weights/--no-class-weights"),
@@ -59,9 +65,13 @@ def train(
     log_every: Optional[int] = field_option(TRAIN_ARGS, "log_every", "--log-every"),
     min_coverage: float = field_option(TRAIN_ARGS, "min_coverage", "--min-coverage"),
     pool_layers: Optional[str] = field_option(
-        TRAIN_ARGS, "pool_layers", "--pool-layers", default=None,
+        TRAIN_ARGS,
+        "pool_layers",
+        "--pool-layers",
+        default=None,
         help="Comma-separated encoder layers whose mean pools are concatenated (default 1,2,3,4,5,6; 0 = embeddings, "
-             "-1 = last)."),
+        "-1 = last).",
+    ),
     dropout: float = field_option(TRAIN_ARGS, "dropout", "--dropout"),
     ensemble: Optional[int] = field_option(TRAIN_ARGS, "ensemble", "--ensemble"),
 ) -> None:
@@ -81,9 +91,20 @@ def train(
             except ValueError:
                 raise ValueError(f"--pool-layers must be comma-separated integers, got {pool_layers!r}") from None
         args = TrainingArguments(
-            encoder=encoder, mode=mode.value, epochs=epochs, lr=lr, encoder_lr=encoder_lr, batch_size=batch_size,
-            patience=patience, class_weights=class_weights, seed=seed, log_every=log_every, min_coverage=min_coverage,
-            dropout=dropout, ensemble=ensemble, **extra,
+            encoder=encoder,
+            mode=mode.value,
+            epochs=epochs,
+            lr=lr,
+            encoder_lr=encoder_lr,
+            batch_size=batch_size,
+            patience=patience,
+            class_weights=class_weights,
+            seed=seed,
+            log_every=log_every,
+            min_coverage=min_coverage,
+            dropout=dropout,
+            ensemble=ensemble,
+            **extra,
         )
         tax = load_taxonomy()
         splits = load_labeled_splits(data, tax)
@@ -110,7 +131,11 @@ def train(
     atomic_write_json(out / "history.json", [vars(e) for e in res.history], indent=1)
     typer.echo(
         f"best epoch {res.best_epoch}/{res.epochs_run}: val_accuracy {res.val_accuracy:.4f}"
-        + (f" (heads {', '.join(f'{a:.4f}' for a in res.member_val_accuracy)})" if len(res.member_val_accuracy) > 1 else "")
+        + (
+            f" (heads {', '.join(f'{a:.4f}' for a in res.member_val_accuracy)})"
+            if len(res.member_val_accuracy) > 1
+            else ""
+        )
         + f"; abstain below {clf.config.threshold:.2f} (margin {clf.config.margin:.2f}); "
         f"embed {res.embed_seconds:.1f}s + train {res.train_seconds:.1f}s",
         err=True,
@@ -121,12 +146,21 @@ def train(
 def evaluate(
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model directory (default: the shipped model)."),
     data: Optional[str] = typer.Option(None, "--data", help=f"Labelled data {_DATA_DEFAULT}."),
-    baseline_train: Optional[str] = typer.Option(None, "--baseline-train", help="Where the TF-IDF baseline learns "
-                                                 f"when --data has no train split {_DATA_DEFAULT}."),
+    baseline_train: Optional[str] = typer.Option(
+        None,
+        "--baseline-train",
+        help=f"Where the TF-IDF baseline learns when --data has no train split {_DATA_DEFAULT}.",
+    ),
     split: str = typer.Option("test", "--split", help="Split to score (a single file is scored whole)."),
-    folds: int = typer.Option(0, "--folds", help="K >= 2: add K-fold cross-validation on train+validation (retrains per fold)."),
-    fold_heads: Optional[int] = typer.Option(None, "--fold-heads", help="MLP heads per CV fold model (default: as many as the model has; fewer = faster CV)."),
-    out: Path = typer.Option(Path("reports/classifier"), "--out", "-o", help="Report folder (REPORT.md, report.json, PNGs)."),
+    folds: int = typer.Option(
+        0, "--folds", help="K >= 2: add K-fold cross-validation on train+validation (retrains per fold)."
+    ),
+    fold_heads: Optional[int] = typer.Option(
+        None, "--fold-heads", help="MLP heads per CV fold model (default: as many as the model has; fewer = faster CV)."
+    ),
+    out: Path = typer.Option(
+        Path("reports/classifier"), "--out", "-o", help="Report folder (REPORT.md, report.json, PNGs)."
+    ),
     baselines: bool = typer.Option(True, "--baselines/--no-baselines", help="Also score TF-IDF+LR and keyword rules."),
     n_boot: int = typer.Option(1000, "--n-boot", help="Bootstrap resamples for the 95% intervals."),
     seed: int = typer.Option(0, "--seed"),
@@ -145,14 +179,34 @@ def evaluate(
         raise fail(f"--fold-heads must be >= 1, got {fold_heads}")
     try:
         check_output(out, "nli evaluate")
-        report = run_evaluation(model, data, split, folds=folds, fold_heads=fold_heads, baselines=baselines,
-                                baseline_train=baseline_train, n_boot=n_boot, seed=seed, backend=backend.value)
+        report = run_evaluation(
+            model,
+            data,
+            split,
+            folds=folds,
+            fold_heads=fold_heads,
+            baselines=baselines,
+            baseline_train=baseline_train,
+            n_boot=n_boot,
+            seed=seed,
+            backend=backend.value,
+        )
     except (ModelLoadError, DataError, ValueError) as e:
         raise fail(str(e)) from None
     invoked_as_cli = bool(sys.argv) and Path(sys.argv[0]).name in ("nli", "cli.py", "__main__.py")
     report["command"] = " ".join(["nli", *sys.argv[1:]]) if invoked_as_cli else None
-    report["config"] = {"model": str(model) if model else None, "data": data, "baseline_train": baseline_train, "split": split, "folds": folds,
-                        "fold_heads": fold_heads, "baselines": baselines, "n_boot": n_boot, "seed": seed, "backend": backend.value}
+    report["config"] = {
+        "model": str(model) if model else None,
+        "data": data,
+        "baseline_train": baseline_train,
+        "split": split,
+        "folds": folds,
+        "fold_heads": fold_heads,
+        "baselines": baselines,
+        "n_boot": n_boot,
+        "seed": seed,
+        "backend": backend.value,
+    }
     try:
         claim_output(out, "nli evaluate")
     except ForeignOutputError as e:
@@ -180,7 +234,9 @@ def predict(
     threshold: Optional[float] = typer.Option(None, "--threshold", help="Abstention threshold (default: the model's)."),
     margin: Optional[float] = typer.Option(None, "--margin", help="Abstention margin (default: the model's)."),
     backend: Backend = typer.Option(Backend.auto, "--backend"),
-    int8: bool = typer.Option(False, "--int8", help="ONNX encoder with int8 weights: ~2x faster, ~0.5 point less accurate."),
+    int8: bool = typer.Option(
+        False, "--int8", help="ONNX encoder with int8 weights: ~2x faster, ~0.5 point less accurate."
+    ),
 ) -> None:
     """Interpret utterances: type, subtype, confidence and the command for the agent."""
     from nli_taxonomy.interpreter import Interpreter
@@ -213,7 +269,9 @@ def predict(
             sys.stdout.flush()
         return
     if as_json:
-        for chunk in chunks(texts, PREDICT_CHUNK):  # the chunks stdin uses: the same encoder batches, the same bytes out
+        for chunk in chunks(
+            texts, PREDICT_CHUNK
+        ):  # the chunks stdin uses: the same encoder batches, the same bytes out
             out = []
             for ins in it.interpret_batch(chunk):
                 d = ins.to_dict()
@@ -232,7 +290,11 @@ def predict(
     for ins in results:
         table.add_row(
             ins.text if len(ins.text) < 80 else ins.text[:77] + "...",
-            ins.type or "-", ins.subtype or "-", f"{ins.confidence:.2f}", ", ".join(ins.labels) or "-", _describe(it, ins),
+            ins.type or "-",
+            ins.subtype or "-",
+            f"{ins.confidence:.2f}",
+            ", ".join(ins.labels) or "-",
+            _describe(it, ins),
         )
     Console().print(table)
 
@@ -314,7 +376,7 @@ def stdin_batches(f, max_batch: int = PREDICT_CHUNK, poll_s: float = 0.001) -> I
 def chunks(items: list, size: int = PREDICT_CHUNK) -> Iterator[list]:
     """``items`` in consecutive chunks of ``size`` (the last one shorter)."""
     for i in range(0, len(items), size):
-        yield items[i:i + size]
+        yield items[i : i + size]
 
 
 class _ReadError:
@@ -334,8 +396,9 @@ def _describe(it, ins) -> str:
 def _describe_override(c) -> str:
     from nli_taxonomy.taxonomy import Implementation
 
-    return Implementation(steer=c.steer, throttle_delta=c.throttle_delta, brake=c.brake,
-                          duration_s=c.duration_s).describe()
+    return Implementation(
+        steer=c.steer, throttle_delta=c.throttle_delta, brake=c.brake, duration_s=c.duration_s
+    ).describe()
 
 
 def register(app: typer.Typer, *, default_data: str | Path | None = None) -> None:
@@ -344,8 +407,11 @@ def register(app: typer.Typer, *, default_data: str | Path | None = None) -> Non
     ``default_data`` is the dataset ``--data`` (and ``--baseline-train``) mean when not given, supplied
     by the application (``nli``: the shipped instruction corpus); without it ``--data`` is required.
     """
-    data_defaults = {} if default_data is None else {
-        "context_settings": {"default_map": {"data": str(default_data), "baseline_train": str(default_data)}}}
+    data_defaults = (
+        {}
+        if default_data is None
+        else {"context_settings": {"default_map": {"data": str(default_data), "baseline_train": str(default_data)}}}
+    )
     app.command("train", **data_defaults)(train)
     app.command("evaluate", **data_defaults)(evaluate)
     app.command("predict")(predict)

@@ -187,7 +187,7 @@ def parameter_default(target: str, name: str) -> Any:
         raise ValueError(f"cli_options: no function {fn!r} in {module}")
     a = node.args
     positional = a.posonlyargs + a.args
-    defaults = dict(zip([p.arg for p in positional[len(positional) - len(a.defaults):]], a.defaults))
+    defaults = dict(zip([p.arg for p in positional[len(positional) - len(a.defaults) :]], a.defaults))
     defaults.update({p.arg: d for p, d in zip(a.kwonlyargs, a.kw_defaults) if d is not None})
     if name not in defaults:
         raise ValueError(f"cli_options: {target} has no parameter {name!r} with a default")
@@ -228,8 +228,16 @@ def _shown(v: Any) -> str:
     return str(v)
 
 
-def field_option(target: str, name: str, *param_decls: str, override: bool = False, default: Any = MISSING,
-                 help: str | None = None, enum: type | None = None, **kwargs: Any):
+def field_option(
+    target: str,
+    name: str,
+    *param_decls: str,
+    override: bool = False,
+    default: Any = MISSING,
+    help: str | None = None,
+    enum: type | None = None,
+    **kwargs: Any,
+):
     """A ``typer.Option`` for field ``name`` of the dataclass ``target`` (``module:Class``).
 
     ``override=True``: default None (the config file's value stays); the help names the built-in default.
@@ -241,7 +249,11 @@ def field_option(target: str, name: str, *param_decls: str, override: bool = Fal
     if override:
         value = None
         built_in = f" (built-in default {_shown(f.default)})" if f.default not in (MISSING, None) else ""
-        text = f"{text.rstrip('.')}. Default: the config's value{built_in}." if text else f"Default: the config's value{built_in}."
+        text = (
+            f"{text.rstrip('.')}. Default: the config's value{built_in}."
+            if text
+            else f"Default: the config's value{built_in}."
+        )
     else:
         value = f.default if default is MISSING else default
         if value is MISSING:

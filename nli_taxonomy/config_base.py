@@ -120,10 +120,13 @@ class ConfigBase:
     def check_types(self, skip: tuple[str, ...] = ()) -> None:
         """Each field holds what its annotation says (for classes that check this on construction too)."""
         hints = _hints(type(self))
-        errors = [f"{type(self).__name__}.{f.name}: expected {_type_name(hints[f.name])}, got "
-                  f"{type(v).__name__} {v!r}"
-                  for f in dataclasses.fields(self) if f.name not in skip and f.name in hints  # type: ignore[arg-type]
-                  for v in (getattr(self, f.name),) if not _type_ok(v, hints[f.name])]
+        errors = [
+            f"{type(self).__name__}.{f.name}: expected {_type_name(hints[f.name])}, got {type(v).__name__} {v!r}"
+            for f in dataclasses.fields(self)
+            if f.name not in skip and f.name in hints  # type: ignore[arg-type]
+            for v in (getattr(self, f.name),)
+            if not _type_ok(v, hints[f.name])
+        ]
         if errors:
             raise ConfigError("; ".join(errors))
 
@@ -189,7 +192,7 @@ def _qualify(cls: type, msg: str) -> str:
     if msg.startswith((name, "--")):  # names the class already, or a CLI option (``nli live``'s words)
         return msg
     m = re.match(r"[A-Za-z_]\w*", msg)
-    if m and m.group() in {f.name for f in dataclasses.fields(cls)} and msg[m.end():m.end() + 1] in (" ", ":", "."):
+    if m and m.group() in {f.name for f in dataclasses.fields(cls)} and msg[m.end() : m.end() + 1] in (" ", ":", "."):
         return f"{name}.{msg}"
     return f"{name}: {msg}"
 
@@ -279,8 +282,11 @@ def _type_ok(v: Any, t: Any) -> bool:
 
 def _sub_config(t: Any) -> type | None:
     """The dataclass a field holds (``X`` or ``X | None``), or None."""
-    cands = [a for a in typing.get_args(t) if a is not type(None)] if typing.get_origin(t) in (
-        typing.Union, types.UnionType) else [t]
+    cands = (
+        [a for a in typing.get_args(t) if a is not type(None)]
+        if typing.get_origin(t) in (typing.Union, types.UnionType)
+        else [t]
+    )
     return cands[0] if len(cands) == 1 and isinstance(cands[0], type) and dataclasses.is_dataclass(cands[0]) else None
 
 
@@ -309,6 +315,7 @@ def _coerce(v: Any, t: Any) -> Any:
 def _build(cls: type, d: dict, path: str, errors: list[str], at: str) -> dict[str, Any]:
     """``d``'s values for ``cls(**...)``: checked (errors appended, named ``path.key``; ``path`` is '' at the
     top) and converted."""
+
     def key(k: str) -> str:
         return f"{path}.{k}" if path else k
 
@@ -319,8 +326,11 @@ def _build(cls: type, d: dict, path: str, errors: list[str], at: str) -> dict[st
     if bad:
         inside = f" in {path!r}" if path else ""
         raise ConfigError(f"{at}unknown key(s) {bad}{inside} for {cls.__name__}; known keys: {sorted(flds)}")
-    missing = [k for k, f in flds.items() if k not in d and f.default is dataclasses.MISSING
-               and f.default_factory is dataclasses.MISSING]
+    missing = [
+        k
+        for k, f in flds.items()
+        if k not in d and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
     if missing:
         errors.append(f"{path + ': ' if path else ''}missing key(s) {missing}")
     hints = _hints(cls)

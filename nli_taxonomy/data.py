@@ -194,8 +194,10 @@ def from_hf_dataset(ds: Any, taxonomy: Taxonomy | None = None, origin: str = "<d
     return _from_rows(rows(), origin, tax)
 
 
-NO_DATA = ("no labelled data given: pass a corpus folder, a .jsonl/.csv file or a Hugging Face dataset "
-           "(the shipped instruction corpus is the folder corpus.instructions.DEFAULT_DATA_DIR)")
+NO_DATA = (
+    "no labelled data given: pass a corpus folder, a .jsonl/.csv file or a Hugging Face dataset "
+    "(the shipped instruction corpus is the folder corpus.instructions.DEFAULT_DATA_DIR)"
+)
 
 
 def load_labeled_splits(data: str | Path | Any, taxonomy: Taxonomy | None = None) -> dict[str, LabeledExamples]:

@@ -173,7 +173,9 @@ def build_sentence_encoder(path: Path, pool_layers: Sequence[int] = (-1,)) -> "t
             if self.layers == (-1,):
                 hidden = self.bert(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
                 return _mean_pool(hidden, attention_mask)
-            states = self.bert(input_ids=input_ids, attention_mask=attention_mask, output_hidden_states=True).hidden_states
+            states = self.bert(
+                input_ids=input_ids, attention_mask=attention_mask, output_hidden_states=True
+            ).hidden_states
             return torch.cat([_mean_pool(states[i], attention_mask) for i in self.layers], dim=-1)
 
     return SentenceEncoder(bert).eval()

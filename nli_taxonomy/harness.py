@@ -68,7 +68,11 @@ def run_evaluation(
     """
     say = _say if progress else (lambda text: None)
     tax = taxonomy or load_taxonomy()
-    clf = model if isinstance(model, InstructionClassifier) else InstructionClassifier.from_pretrained(model, backend=backend)
+    clf = (
+        model
+        if isinstance(model, InstructionClassifier)
+        else InstructionClassifier.from_pretrained(model, backend=backend)
+    )
     splits = load_labeled_splits(data, tax)
     origin = str(data) if isinstance(data, (str, Path)) else "<in-memory dataset>"
     examples = pick_split(splits, split, origin)
@@ -79,9 +83,14 @@ def run_evaluation(
     cfg = clf.config
     results = {
         MODEL_NAME: evaluate_predictions(
-            Predictions(MODEL_NAME, scores.probs, scores.multi), examples, tax,
-            threshold=cfg.threshold, margin=cfg.margin, multilabel_threshold=cfg.multilabel_threshold,
-            n_boot=n_boot, seed=seed,
+            Predictions(MODEL_NAME, scores.probs, scores.multi),
+            examples,
+            tax,
+            threshold=cfg.threshold,
+            margin=cfg.margin,
+            multilabel_threshold=cfg.multilabel_threshold,
+            n_boot=n_boot,
+            seed=seed,
         )
     }
     train_split = None
@@ -95,7 +104,11 @@ def run_evaluation(
         if train_split is not None:
             tfidf = TfidfLogReg(tax.label_names, seed=seed).fit(train_split, tax)
             results["tfidf_logreg"] = evaluate_predictions(
-                Predictions("tfidf_logreg", tfidf.predict_proba(examples.texts)), examples, tax, n_boot=n_boot, seed=seed
+                Predictions("tfidf_logreg", tfidf.predict_proba(examples.texts)),
+                examples,
+                tax,
+                n_boot=n_boot,
+                seed=seed,
             )
         else:
             log.warning("no train split to fit the TF-IDF baseline on; skipped")
@@ -129,7 +142,12 @@ def run_evaluation(
             fold_args = dataclasses.replace(fold_args, ensemble=fold_heads)
         report["cv"] = run_cross_validation(
             LabeledExamples.concat([splits["train"], splits["validation"]], "train+validation"),
-            tax, fold_args, folds, seed=seed, baselines=baselines, progress=progress,
+            tax,
+            fold_args,
+            folds,
+            seed=seed,
+            baselines=baselines,
+            progress=progress,
         )
     return report
 
@@ -155,7 +173,11 @@ def run_cross_validation(
     say = _say if progress else (lambda text: None)
     if args.mode == "finetune":
         log.warning("k-fold CV of a fine-tuned model retrains the encoder %d times; this takes a while", k)
-    cache = EmbeddingCache(args.encoder, args.max_length, pool_layers=args.pool_layers, progress=progress) if args.mode == "frozen" else None
+    cache = (
+        EmbeddingCache(args.encoder, args.max_length, pool_layers=args.pool_layers, progress=progress)
+        if args.mode == "frozen"
+        else None
+    )
     quiet = dataclasses.replace(args, seed=seed)
     fold_no = [0]
 
@@ -163,15 +185,23 @@ def run_cross_validation(
         fold_no[0] += 1
         say(f"cv {MODEL_NAME} fold {fold_no[0]}/{k}: training on {len(tr)} utterances ({quiet.ensemble} head(s))")
         # an epoch line at a head's first epoch and when 10 s passed since the last one
-        printer = EpochPrinter(quiet.epochs, quiet.patience, quiet.epochs + 1, quiet.ensemble,
-                               prefix=f"cv {MODEL_NAME} fold {fold_no[0]}/{k}  ", line_on_best=False)
+        printer = EpochPrinter(
+            quiet.epochs,
+            quiet.patience,
+            quiet.epochs + 1,
+            quiet.ensemble,
+            prefix=f"cv {MODEL_NAME} fold {fold_no[0]}/{k}  ",
+            line_on_best=False,
+        )
         on_epoch = printer if progress else (lambda e: None)
         clf, _ = train_classifier(tr, va, taxonomy, quiet, embeddings=cache, on_epoch=on_epoch, progress=False)
         s = clf.scores_from_embeddings(cache(te.texts)) if cache is not None else clf.predict_scores(te.texts)
         return Predictions(MODEL_NAME, s.probs, s.multi)
 
     def fit_tfidf(tr: LabeledExamples, va: LabeledExamples, te: LabeledExamples) -> Predictions:
-        return Predictions("tfidf_logreg", TfidfLogReg(taxonomy.label_names, seed=seed).fit(tr, taxonomy).predict_proba(te.texts))
+        return Predictions(
+            "tfidf_logreg", TfidfLogReg(taxonomy.label_names, seed=seed).fit(tr, taxonomy).predict_proba(te.texts)
+        )
 
     def on_fold(name: str):
         spent: list[float] = []
@@ -179,8 +209,11 @@ def run_cross_validation(
         def report(row: dict[str, Any], seconds: float) -> None:
             spent.append(seconds)
             left = (k - len(spent)) * sum(spent) / len(spent)
-            say(f"cv {name} fold {len(spent)}/{k}: accuracy {row['accuracy']:.4f}, {fmt_seconds(seconds)}"
-                + (f"; eta {fmt_seconds(left)}" if len(spent) < k else ""))
+            say(
+                f"cv {name} fold {len(spent)}/{k}: accuracy {row['accuracy']:.4f}, {fmt_seconds(seconds)}"
+                + (f"; eta {fmt_seconds(left)}" if len(spent) < k else "")
+            )
+
         return report
 
     models = {MODEL_NAME: cross_validate(examples, taxonomy, fit_mlp, k, seed, on_fold=on_fold(MODEL_NAME))}

@@ -77,6 +77,9 @@ class Heard:
         return w / w.sum()
 
     def to_dict(self) -> dict:
-        return {"hypotheses": [h.to_dict() for h in self.hypotheses],
-                "no_speech_prob": round(float(self.no_speech_prob), 4), "engine": self.engine,
-                "phrases_scored": self.phrases_scored}
+        return {
+            "hypotheses": [h.to_dict() for h in self.hypotheses],
+            "no_speech_prob": round(float(self.no_speech_prob), 4),
+            "engine": self.engine,
+            "phrases_scored": self.phrases_scored,
+        }

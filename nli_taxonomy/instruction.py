@@ -39,8 +39,11 @@ class ActionOverride:
     @property
     def commanded(self) -> tuple[bool, bool, bool]:
         """Which of ``[steer, throttle, brake]`` this command sets (a brake also closes the throttle)."""
-        return (self.steer is not None, self.throttle_delta is not None or (self.brake or 0.0) > 0,
-                self.brake is not None)
+        return (
+            self.steer is not None,
+            self.throttle_delta is not None or (self.brake or 0.0) > 0,
+            self.brake is not None,
+        )
 
     def human_action(self, action: np.ndarray) -> np.ndarray:
         """a_h: the agent's action with the commanded components replaced (Algorithm 1, line 8).
@@ -59,7 +62,9 @@ class ActionOverride:
         if self.steer is not None:
             a[0] = np.clip(self.steer, ACTION_LOW[0], ACTION_HIGH[0])
         if self.throttle_delta is not None:
-            a[1] = np.clip(np.clip(raw[1], ACTION_LOW[1], ACTION_HIGH[1]) + self.throttle_delta, ACTION_LOW[1], ACTION_HIGH[1])
+            a[1] = np.clip(
+                np.clip(raw[1], ACTION_LOW[1], ACTION_HIGH[1]) + self.throttle_delta, ACTION_LOW[1], ACTION_HIGH[1]
+            )
         if self.brake is not None:
             a[2] = np.clip(self.brake, ACTION_LOW[2], ACTION_HIGH[2])
             if self.brake > 0:

@@ -65,7 +65,9 @@ def screen_input(raw: Any, max_chars: int = DEFAULT_MAX_CHARS, vocab: set[str] |
         return Screened(None, "empty input" if not raw else "whitespace-only input")
     control = sum(1 for c in raw if unicodedata.category(c) in ("Cc", "Cs", "Co") and c not in "\t\n\r")
     if control and control / len(raw) > 0.1:
-        return Screened(None, f"binary or control-character input ({control} of {len(raw)} characters are control characters)")
+        return Screened(
+            None, f"binary or control-character input ({control} of {len(raw)} characters are control characters)"
+        )
     if "\ufffd" in raw and raw.count("\ufffd") / len(raw) > 0.1:
         return Screened(None, "binary input (undecodable bytes)")
     if len(raw) > max_chars:
@@ -114,7 +116,10 @@ class Interpreter:
         if cfg.taxonomy_version != taxonomy.version or cfg.taxonomy_name != taxonomy.name:
             log.warning(
                 "model was trained on taxonomy %s %s, using %s %s (same labels)",
-                cfg.taxonomy_name, cfg.taxonomy_version, taxonomy.name, taxonomy.version,
+                cfg.taxonomy_name,
+                cfg.taxonomy_version,
+                taxonomy.name,
+                taxonomy.version,
             )
         self.classifier = classifier
         self.taxonomy = taxonomy
@@ -184,7 +189,7 @@ class Interpreter:
             ins = self._instruction(_as_text(raw), probs[k][0], probs[k][1])
             k += 1
             if cl:
-                steps = probs[later:later + len(cl)]
+                steps = probs[later : later + len(cl)]
                 later += len(cl)
                 ins = self._with_sequence(ins, steps) if kind == "sequence" else self._with_correction(ins, steps)
             out.append(ins)
@@ -205,8 +210,13 @@ class Interpreter:
         if len(heard.hypotheses) == 1:
             ins = self.interpret(heard.text)
             if heard.phrases_scored and ins.subtype is not None:  # the acoustic rules still read the phrases
-                ins = self._heard_rules(ins, heard, [(ins.subtype, heard.hypotheses[0].logprob)],
-                                        heard.hypotheses[0].logprob, np.array([ins.scores[n] for n in self.taxonomy.label_names]))
+                ins = self._heard_rules(
+                    ins,
+                    heard,
+                    [(ins.subtype, heard.hypotheses[0].logprob)],
+                    heard.hypotheses[0].logprob,
+                    np.array([ins.scores[n] for n in self.taxonomy.label_names]),
+                )
             return replace(ins, heard=heard)
         screened = [screen_input(h.text, self.max_chars, self._vocab) for h in heard.hypotheses]
         weights = heard.weights()
@@ -215,10 +225,11 @@ class Interpreter:
         best_lp = float(lps.max()) if np.isfinite(lps).any() else 0.0
         near = self._heard_reach()  # readings this close to the best are classified whatever their weight
         weights = np.where(weights >= MIN_READING_WEIGHT, weights, 0.0)  # the n-best's long tail costs
-        weights /= weights.sum()                                         # encoder time and says nothing
+        weights /= weights.sum()  # encoder time and says nothing
         ok = [i for i, sc in enumerate(screened) if sc.text is not None and weights[i] > 0]
-        look = [i for i, sc in enumerate(screened)
-                if sc.text is not None and (weights[i] > 0 or lps[i] >= best_lp - near)]
+        look = [
+            i for i, sc in enumerate(screened) if sc.text is not None and (weights[i] > 0 or lps[i] >= best_lp - near)
+        ]
         none = self.taxonomy.label_names.index("none") if "none" in self.taxonomy.label_names else None
         fused = np.zeros(len(self.taxonomy.label_names))
         multi = np.zeros(len(self.taxonomy.label_names))
@@ -245,11 +256,11 @@ class Interpreter:
 
     def _heard_reach(self) -> float:
         """How far below the best reading the acoustic safety rules look (nats)."""
-        return max([r.heard_near_nats for r in self.taxonomy.safety.values() if r.heard_near_nats is not None]
-                   + [0.0])
+        return max([r.heard_near_nats for r in self.taxonomy.safety.values() if r.heard_near_nats is not None] + [0.0])
 
-    def _heard_rules(self, ins: Instruction, heard: Heard, readings: list[tuple[str, float]], best_lp: float,
-                     probs: np.ndarray) -> Instruction:
+    def _heard_rules(
+        self, ins: Instruction, heard: Heard, readings: list[tuple[str, float]], best_lp: float, probs: np.ndarray
+    ) -> Instruction:
         """The taxonomy's acoustic safety rules (issue 20) on the readings' own log-likelihoods.
 
         ``readings``: (the subtype each reading is classified as, its log-likelihood). A reading of a
@@ -266,20 +277,37 @@ class Interpreter:
             if near and rule.heard_at_least in names:
                 forced = rule.heard_at_least
                 conf = float(probs[names.index(sid)] + probs[names.index(forced)])
-                return replace(ins, type=self.taxonomy.type_of(forced), subtype=forced, confidence=conf,
-                               command=self._commands[forced], labels=(forced,), then=())
+                return replace(
+                    ins,
+                    type=self.taxonomy.type_of(forced),
+                    subtype=forced,
+                    confidence=conf,
+                    command=self._commands[forced],
+                    labels=(forced,),
+                    then=(),
+                )
         rule = rules.get(ins.subtype or "")
         if rule is not None and rule.heard_support_nats is not None and not ins.is_noop and heard.phrases_scored:
             own = {" ".join(_WORD_KEY.findall(p)) for p in self.taxonomy.subtype(ins.subtype).spoken}
-            support = max((h.logprob for h in heard.hypotheses if " ".join(_WORD_KEY.findall(h.text.lower())) in own),
-                          default=-np.inf)
+            support = max(
+                (h.logprob for h in heard.hypotheses if " ".join(_WORD_KEY.findall(h.text.lower())) in own),
+                default=-np.inf,
+            )
             if support < best_lp - rule.heard_support_nats:
-                why = (f"abstained (safety rule): doubtful {ins.subtype}: none of its spoken phrases is within "
-                       f"{rule.heard_support_nats:g} nats of what was heard")
+                why = (
+                    f"abstained (safety rule): doubtful {ins.subtype}: none of its spoken phrases is within "
+                    f"{rule.heard_support_nats:g} nats of what was heard"
+                )
                 if rule.fallback in names and self.taxonomy.subtype(rule.fallback).actionable:
                     fb = rule.fallback
-                    return replace(ins, type=self.taxonomy.type_of(fb), subtype=fb, command=self._commands[fb],
-                                   labels=(fb,), then=())
+                    return replace(
+                        ins,
+                        type=self.taxonomy.type_of(fb),
+                        subtype=fb,
+                        command=self._commands[fb],
+                        labels=(fb,),
+                        then=(),
+                    )
                 return replace(ins, command=NoOp(reason=why), then=())
         return ins
 
@@ -313,8 +341,11 @@ class Interpreter:
             opposing = float(sum(probs[names.index(o)] for o in rule.opposes))
             if conf >= rule.min_confidence and opposing <= rule.max_opposing:
                 break
-            why = (f"{subtype} {conf:.2f} < {rule.min_confidence:.2f}" if conf < rule.min_confidence
-                   else f"{subtype} opposed by {'/'.join(rule.opposes)} {opposing:.2f} > {rule.max_opposing:.2f}")
+            why = (
+                f"{subtype} {conf:.2f} < {rule.min_confidence:.2f}"
+                if conf < rule.min_confidence
+                else f"{subtype} opposed by {'/'.join(rule.opposes)} {opposing:.2f} > {rule.max_opposing:.2f}"
+            )
             if rule.fallback not in names or not self.taxonomy.subtype(rule.fallback).actionable:
                 return subtype, conf, NoOp(reason=f"abstained (safety rule): doubtful {why}")
             notes.append(f"doubtful {why}, read as {rule.fallback}")
@@ -325,12 +356,23 @@ class Interpreter:
         gap = conf - (rest[0] if rest else 0.0)
         safety = "".join(f"; {n}" for n in notes)  # a fallback taken on the way says so in the reason
         if conf < self.threshold:
-            return subtype, conf, NoOp(reason=f"abstained: confidence {conf:.2f} < threshold {self.threshold:.2f} "
-                                              f"(best guess {subtype}){safety}")
+            return (
+                subtype,
+                conf,
+                NoOp(
+                    reason=f"abstained: confidence {conf:.2f} < threshold {self.threshold:.2f} "
+                    f"(best guess {subtype}){safety}"
+                ),
+            )
         if gap < self.margin:
             second = next(names[int(i)] for i in order if names[int(i)] not in merged)
-            return subtype, conf, NoOp(reason=f"abstained: {subtype} vs {second} too close "
-                                              f"({gap:.2f} < margin {self.margin:.2f}){safety}")
+            return (
+                subtype,
+                conf,
+                NoOp(
+                    reason=f"abstained: {subtype} vs {second} too close ({gap:.2f} < margin {self.margin:.2f}){safety}"
+                ),
+            )
         command = self._commands[subtype]
         if notes and isinstance(command, NoOp):
             command = NoOp(reason=f"{command.reason}{safety}")
@@ -393,10 +435,12 @@ class Interpreter:
         return replace(ins, then=tuple(then))
 
 
-_THEN = re.compile(r"(?:\s*[,;.!]\s*|\s+)(?:and\s+)?(?:then|followed by)(?:\s*,)?\s+"
-                   r"|(?:\s*[,;.!]\s*(?:and\s+)?|\s+and\s+)(?:after that|afterwards)(?:\s*,)?\s+"
-                   r"|(?:\s*,\s*|\s+)and once you(?:'re| are) [^,]+,\s*",
-                   re.IGNORECASE)
+_THEN = re.compile(
+    r"(?:\s*[,;.!]\s*|\s+)(?:and\s+)?(?:then|followed by)(?:\s*,)?\s+"
+    r"|(?:\s*[,;.!]\s*(?:and\s+)?|\s+and\s+)(?:after that|afterwards)(?:\s*,)?\s+"
+    r"|(?:\s*,\s*|\s+)and once you(?:'re| are) [^,]+,\s*",
+    re.IGNORECASE,
+)
 """Sequence words between two commands. "after that" only after a pause or "and" ("turn right after
 that truck" is one command); "and once you're past X," is a step, a bare "once ..." a condition."""
 
@@ -404,8 +448,10 @@ that truck" is one command); "and once you're past X," is a step, a bare "once .
 _CONDITION = re.compile(r"\b(?:if|when|whenever|unless|once|as soon as|until)\b[^,.;!?]*$", re.IGNORECASE)
 
 
-_CORRECTION = re.compile(r"^(?P<first>[^,;.!?]{1,40}?)(?:\s*[,;.!]\s*|\s+)(?:and\s+)?(?:but|now|just)\s+(?P<rest>.*[^\W\d_].*)$",
-                         re.IGNORECASE)
+_CORRECTION = re.compile(
+    r"^(?P<first>[^,;.!?]{1,40}?)(?:\s*[,;.!]\s*|\s+)(?:and\s+)?(?:but|now|just)\s+(?P<rest>.*[^\W\d_].*)$",
+    re.IGNORECASE,
+)
 """A short remark, then "but" / "now" / "just" and the rest: "nice, but a bit slower", "good, now speed up"."""
 
 

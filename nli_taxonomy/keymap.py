@@ -35,4 +35,6 @@ class Keymap:
         for k, a in self.commands.items():
             if a == action:
                 return k
-        raise KeyError(f"no key for {action!r} in the taxonomy's [keys] commands; known: {sorted(self.commands.values())}")
+        raise KeyError(
+            f"no key for {action!r} in the taxonomy's [keys] commands; known: {sorted(self.commands.values())}"
+        )

@@ -85,7 +85,9 @@ class ClassifierConfig(ConfigBase):
         if self.mode not in ("frozen", "finetune"):
             raise ValueError(f"mode must be 'frozen' or 'finetune', got {self.mode!r}")
         if len(self.hidden_sizes) != 2:
-            raise ValueError(f"the paper's MLP has three layers (two hidden sizes), got hidden_sizes={self.hidden_sizes}")
+            raise ValueError(
+                f"the paper's MLP has three layers (two hidden sizes), got hidden_sizes={self.hidden_sizes}"
+            )
         if self.ensemble_size < 1:
             raise ValueError(f"ensemble_size must be >= 1, got {self.ensemble_size}")
         if len(set(self.label_names)) != len(self.label_names) or len(self.label_names) < 2:
@@ -103,7 +105,11 @@ class ClassifierConfig(ConfigBase):
 
         def int_list(name: str, lo: int) -> None:
             v = getattr(self, name)
-            if not isinstance(v, list) or not v or any(isinstance(x, bool) or not isinstance(x, int) or x < lo for x in v):
+            if (
+                not isinstance(v, list)
+                or not v
+                or any(isinstance(x, bool) or not isinstance(x, int) or x < lo for x in v)
+            ):
                 raise ValueError(f"{name} must be a non-empty list of integers >= {lo}, got {v!r}")
 
         for name in ("threshold", "margin", "multilabel_threshold"):
@@ -138,7 +144,9 @@ class ClassifierConfig(ConfigBase):
 
     @classmethod
     def for_taxonomy(cls, taxonomy: Taxonomy, **kw: Any) -> "ClassifierConfig":
-        return cls(label_names=taxonomy.label_names, taxonomy_name=taxonomy.name, taxonomy_version=taxonomy.version, **kw)
+        return cls(
+            label_names=taxonomy.label_names, taxonomy_name=taxonomy.name, taxonomy_version=taxonomy.version, **kw
+        )
 
 
 def build_head(config: ClassifierConfig, generator: "torch.Generator | None" = None) -> "torch.nn.Module":
@@ -222,7 +230,9 @@ def head_forward_numpy(
         return _head_forward(w, x, normalize, blocks)
 
 
-def _head_forward(w: dict[str, np.ndarray], x: np.ndarray, normalize: bool, blocks: int) -> tuple[np.ndarray, np.ndarray]:
+def _head_forward(
+    w: dict[str, np.ndarray], x: np.ndarray, normalize: bool, blocks: int
+) -> tuple[np.ndarray, np.ndarray]:
     x = x.astype(np.float32, copy=False)
     if normalize:
         xb = x.reshape(x.shape[0], blocks, -1)
@@ -349,7 +359,9 @@ class InstructionClassifier:
             self._save_encoder(d / ENCODER_SUBDIR)
             cfg = dataclasses.replace(cfg, encoder=ENCODER_SUBDIR)
         with atomic_path(d / HEAD_NAME) as tmp:
-            save_file(self.head_weights, str(tmp), metadata={"format": "nli-coach-mlp-head", "version": str(FORMAT_VERSION)})
+            save_file(
+                self.head_weights, str(tmp), metadata={"format": "nli-coach-mlp-head", "version": str(FORMAT_VERSION)}
+            )
         atomic_write_json(d / CONFIG_NAME, cfg.to_dict())
         return d
 
@@ -395,7 +407,9 @@ class InstructionClassifier:
         head = load_head_weights(d / HEAD_NAME, config)
         enc_ref = config.encoder
         try:
-            if enc_ref == ENCODER_SUBDIR or (enc_ref != BUNDLED_MINILM and not Path(enc_ref).is_absolute() and (d / enc_ref).is_dir()):
+            if enc_ref == ENCODER_SUBDIR or (
+                enc_ref != BUNDLED_MINILM and not Path(enc_ref).is_absolute() and (d / enc_ref).is_dir()
+            ):
                 encoder_dir = resolve_encoder(d / enc_ref)
             else:
                 encoder_dir = resolve_encoder(enc_ref)
@@ -413,8 +427,10 @@ def _check_pool_layers(config: ClassifierConfig, encoder_dir: Path, where: Path)
         return  # the encoder loader reports an unreadable encoder config itself
     bad = [i for i in config.pool_layers if not -(depth + 1) <= i <= depth]
     if bad:
-        raise ModelLoadError(f"{where}: pool_layers {bad} out of range for the {depth}-layer encoder in {encoder_dir} "
-                             f"(valid: {-(depth + 1)}..{depth}; 0 = embeddings, -1 = last layer)")
+        raise ModelLoadError(
+            f"{where}: pool_layers {bad} out of range for the {depth}-layer encoder in {encoder_dir} "
+            f"(valid: {-(depth + 1)}..{depth}; 0 = embeddings, -1 = last layer)"
+        )
 
 
 def load_head_weights(path: Path, config: ClassifierConfig) -> dict[str, np.ndarray]:
@@ -452,5 +468,3 @@ def load_head_weights(path: Path, config: ClassifierConfig) -> dict[str, np.ndar
 
 def default_model_dir() -> Path:
     return Path(__file__).with_name("models") / "default"
-
-

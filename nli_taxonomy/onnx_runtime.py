@@ -165,6 +165,7 @@ class OrtSentenceEncoder:
     def embed(self, texts: Sequence[str], batch_size: int = 64) -> np.ndarray:
         if len(texts) == 0:
             return np.zeros((0, 0), dtype=np.float32)
+
         # Tokenise once; calls of <= TOKEN_BUDGET padded tokens in length order (one text: no padding).
         # Measured on the test split in chunks of 64, 2 threads: fixed micro-batches of 16 gave
         # ~450-495 utt/s, a budget of 128-160 tokens ~530-590 (64 tokens: 446, 512: 495, 1024: 392).

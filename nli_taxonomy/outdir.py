@@ -23,20 +23,31 @@ from nli_taxonomy.atomic import atomic_write_text
 MARKER = ".nli-coach-output.json"
 """The file that says "nli-coach wrote this folder" (``{"tool": "nli-coach", "command": ...}``)."""
 
-LEGACY_SIGNATURES: tuple[frozenset[str], ...] = tuple(frozenset(s) for s in (
-    {".transcribe.lock"}, {"transcribe_config.json"},             # nli transcribe
-    {"synth_config.json"},                                         # nli corpus synth
-    {"report.md", "metrics.json"},                                 # nli corpus report
-    {"stats.md", "stats.json"},                                    # nli corpus stats
-    {"experiment.json"}, {"ablation.json"}, {"robustness.json"},  # nli rl compare / robustness
-    {"pooled_from.json"}, {"config.json", "curve.json"},          # nli rl report --pool / nli rl train
-    {"config.json", "head.safetensors"},                           # nli train
-    {"REPORT.md", "report.json"},                                  # nli evaluate
-    {"export_config.json"}, {"label_studio_tasks.json"},           # nli annotate export
-    {"annotations.csv"}, {"annotations.jsonl"},
-    {"agreement.json"}, {"demo_config.json"},                      # nli annotate agreement / demo
-    {"demo_summary.json"}, {"demo.log"},                           # make demo: its root and its step folders
-))
+LEGACY_SIGNATURES: tuple[frozenset[str], ...] = tuple(
+    frozenset(s)
+    for s in (
+        {".transcribe.lock"},
+        {"transcribe_config.json"},  # nli transcribe
+        {"synth_config.json"},  # nli corpus synth
+        {"report.md", "metrics.json"},  # nli corpus report
+        {"stats.md", "stats.json"},  # nli corpus stats
+        {"experiment.json"},
+        {"ablation.json"},
+        {"robustness.json"},  # nli rl compare / robustness
+        {"pooled_from.json"},
+        {"config.json", "curve.json"},  # nli rl report --pool / nli rl train
+        {"config.json", "head.safetensors"},  # nli train
+        {"REPORT.md", "report.json"},  # nli evaluate
+        {"export_config.json"},
+        {"label_studio_tasks.json"},  # nli annotate export
+        {"annotations.csv"},
+        {"annotations.jsonl"},
+        {"agreement.json"},
+        {"demo_config.json"},  # nli annotate agreement / demo
+        {"demo_summary.json"},
+        {"demo.log"},  # make demo: its root and its step folders
+    )
+)
 """Files that only nli-coach writes, each set found together: a folder from before :data:`MARKER` existed."""
 
 
@@ -67,7 +78,8 @@ def check_output(out: str | os.PathLike, command: str, option: str = "--out") ->
             shown = ", ".join(entries[:4]) + (f" and {len(entries) - 4} more" if len(entries) > 4 else "")
             raise ForeignOutputError(
                 f"{option} {p}: the folder is not empty and was not written by nli-coach (it holds {shown}); "
-                f"nothing was changed. {command} would replace files in it: give an empty or new folder")
+                f"nothing was changed. {command} would replace files in it: give an empty or new folder"
+            )
     return p
 
 
@@ -109,8 +121,10 @@ def folder_lock(folder: str | os.PathLike, lock_name: str, command: str) -> Iter
         except OSError:
             f.seek(0)
             pid = f.read().strip()
-            raise FolderBusyError(f"{folder}: another {command}{f' (pid {pid})' if pid else ''} is writing this "
-                                  "folder; wait for it to end, or use another output folder") from None
+            raise FolderBusyError(
+                f"{folder}: another {command}{f' (pid {pid})' if pid else ''} is writing this "
+                "folder; wait for it to end, or use another output folder"
+            ) from None
         f.seek(0)
         f.truncate()
         f.write(str(os.getpid()))

@@ -38,8 +38,13 @@ def die_with_parent(parent_pid: int, kernel_signal: bool = True) -> None:
 
             libc = ctypes.CDLL(None, use_errno=True)
             pr_set_pdeathsig = 1
-            libc.prctl(ctypes.c_int(pr_set_pdeathsig), ctypes.c_ulong(signal.SIGKILL), ctypes.c_ulong(0),
-                       ctypes.c_ulong(0), ctypes.c_ulong(0))
+            libc.prctl(
+                ctypes.c_int(pr_set_pdeathsig),
+                ctypes.c_ulong(signal.SIGKILL),
+                ctypes.c_ulong(0),
+                ctypes.c_ulong(0),
+                ctypes.c_ulong(0),
+            )
         except (OSError, AttributeError):  # no libc prctl: the watchdog still works
             pass
     if os.getppid() != parent_pid:  # the parent died before the request took effect
@@ -154,7 +159,10 @@ class ProcessReaper:
         self._previous = os.environ.get(REAPER_ENV)
         self._proc = subprocess.Popen(
             [sys.executable, os.path.abspath(__file__), str(os.getpid()), self.marker],  # by path: no package import
-            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
             env={k: v for k, v in os.environ.items() if k != REAPER_ENV},
         )
         os.environ[REAPER_ENV] = self.marker

@@ -54,8 +54,17 @@ class Progress:
     Thread-safe: workers may call :meth:`advance` side by side.
     """
 
-    def __init__(self, desc: str, total: int | None = None, unit: str = "item", *, file: IO[str] | None = None,
-                 every_s: float = HEARTBEAT_S, enabled: bool = True, bar: bool | None = None) -> None:
+    def __init__(
+        self,
+        desc: str,
+        total: int | None = None,
+        unit: str = "item",
+        *,
+        file: IO[str] | None = None,
+        every_s: float = HEARTBEAT_S,
+        enabled: bool = True,
+        bar: bool | None = None,
+    ) -> None:
         self.desc, self.total, self.unit = desc, total, unit
         self.file = file if file is not None else sys.stderr
         self.every_s, self.enabled = every_s, enabled
@@ -95,12 +104,25 @@ class Progress:
         self._t0 = self._last = time.monotonic()
         if self.bar:
             from rich.console import Console
-            from rich.progress import (BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn,
-                                       TimeElapsedColumn, TimeRemainingColumn)
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress as RichProgress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
 
-            self._rich = RichProgress(TextColumn("[bold]{task.fields[desc]}"), BarColumn(), MofNCompleteColumn(),
-                                      TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.description}"),
-                                      console=Console(file=self.file), transient=True)
+            self._rich = RichProgress(
+                TextColumn("[bold]{task.fields[desc]}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+                TextColumn("{task.description}"),
+                console=Console(file=self.file),
+                transient=True,
+            )
             self._rich.start()
             self._task = self._rich.add_task("", total=self.total, desc=self.desc)
         else:

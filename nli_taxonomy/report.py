@@ -13,6 +13,7 @@ from typing import Any
 
 from nli_taxonomy.atomic import atomic_path, atomic_write_text
 
+
 def _save(fig, path: Path) -> None:
     """Lay out, write atomically (a reader never sees half a PNG), and free the figure."""
     import matplotlib.pyplot as plt
@@ -46,7 +47,15 @@ def plot_confusion(res: dict[str, Any], path: Path) -> None:
     for i in range(len(names)):
         for j in range(len(names)):
             if cm[i, j]:
-                ax.text(j, i, str(cm[i, j]), ha="center", va="center", fontsize=7, color="white" if norm[i, j] > 0.5 else "black")
+                ax.text(
+                    j,
+                    i,
+                    str(cm[i, j]),
+                    ha="center",
+                    va="center",
+                    fontsize=7,
+                    color="white" if norm[i, j] > 0.5 else "black",
+                )
     ax.set_xlabel("predicted")
     ax.set_ylabel("gold")
     ax.set_title(f"Confusion matrix ({res['model']}, n={res['n']}; colour = row share)")
@@ -58,8 +67,16 @@ def plot_confidence(res: dict[str, Any], path: Path) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 4))
     bins = [i / 20 for i in range(21)]
-    ax.hist(res["confidence_correct"], bins=bins, alpha=0.7, label=f"right ({len(res['confidence_correct'])})", color="tab:green")
-    ax.hist(res["confidence_wrong"], bins=bins, alpha=0.8, label=f"wrong ({len(res['confidence_wrong'])})", color="tab:red")
+    ax.hist(
+        res["confidence_correct"],
+        bins=bins,
+        alpha=0.7,
+        label=f"right ({len(res['confidence_correct'])})",
+        color="tab:green",
+    )
+    ax.hist(
+        res["confidence_wrong"], bins=bins, alpha=0.8, label=f"wrong ({len(res['confidence_wrong'])})", color="tab:red"
+    )
     thr = res["abstention"]["threshold"]
     if thr > 0:
         ax.axvline(thr, color="k", ls="--", lw=1, label=f"abstention threshold {thr:.2f}")
@@ -99,7 +116,13 @@ def plot_coverage(results: dict[str, dict[str, Any]], path: Path) -> None:
     first = next(iter(results.values()))
     ab = first["abstention"]
     if ab["selective_accuracy"] is not None:
-        ax.scatter([ab["coverage"]], [ab["selective_accuracy"]], color="k", zorder=5, label=f"chosen (t={ab['threshold']:.2f}, m={ab['margin']:.2f})")
+        ax.scatter(
+            [ab["coverage"]],
+            [ab["selective_accuracy"]],
+            color="k",
+            zorder=5,
+            label=f"chosen (t={ab['threshold']:.2f}, m={ab['margin']:.2f})",
+        )
     ax.set_xlabel("coverage (share of utterances acted on)")
     ax.set_ylabel("accuracy on covered")
     ax.set_title("Abstention: coverage vs accuracy over confidence thresholds")
@@ -141,65 +164,115 @@ def render_markdown(report: dict[str, Any]) -> str:
     name, main = next(iter(results.items()))
     m, d = report.get("model", {}), report.get("data", {})
     L = [f"# Instruction classifier report: `{name}`", ""]
-    L.append(f"- model: `{m.get('path', '?')}` (encoder `{m.get('encoder', '?')}`, mode `{m.get('mode', '?')}`, "
-             + (f"{m['ensemble_size']} MLP heads averaged, " if m.get("ensemble_size", 1) > 1 else "")
-             + f"taxonomy {m.get('taxonomy', '?')}, seed {m.get('seed', '?')})")
+    L.append(
+        f"- model: `{m.get('path', '?')}` (encoder `{m.get('encoder', '?')}`, mode `{m.get('mode', '?')}`, "
+        + (f"{m['ensemble_size']} MLP heads averaged, " if m.get("ensemble_size", 1) > 1 else "")
+        + f"taxonomy {m.get('taxonomy', '?')}, seed {m.get('seed', '?')})"
+    )
     L.append(f"- data: `{d.get('source', '?')}`, split `{d.get('split', '?')}`, {main['n']} utterances")
     if m.get("backend"):
         L.append(f"- inference backend: {m['backend']}")
     if report.get("command"):
         L.append(f"- command: `{report['command']}`")
-    L += ["", "## Summary (95% bootstrap intervals)", "",
-          "| model | accuracy | macro-F1 | type accuracy | command accuracy | ECE |",
-          "|---|---|---|---|---|---|"]
+    L += [
+        "",
+        "## Summary (95% bootstrap intervals)",
+        "",
+        "| model | accuracy | macro-F1 | type accuracy | command accuracy | ECE |",
+        "|---|---|---|---|---|---|",
+    ]
     for n, r in results.items():
-        L.append(f"| {n} | {_ci(r, 'accuracy')} | {_ci(r, 'macro_f1')} | {_ci(r, 'type_accuracy')} | "
-                 f"{_ci(r, 'command_accuracy')} | {r['ece']:.3f} |")
-    L += ["", "Command accuracy counts a prediction right when its implementation equals the gold one "
-          "(e.g. `mistake` and `terrible` are both r_h = -30; `causal`, `describe` and `none` are all no-op).", ""]
+        L.append(
+            f"| {n} | {_ci(r, 'accuracy')} | {_ci(r, 'macro_f1')} | {_ci(r, 'type_accuracy')} | "
+            f"{_ci(r, 'command_accuracy')} | {r['ece']:.3f} |"
+        )
+    L += [
+        "",
+        "Command accuracy counts a prediction right when its implementation equals the gold one "
+        "(e.g. `mistake` and `terrible` are both r_h = -30; `causal`, `describe` and `none` are all no-op).",
+        "",
+    ]
     ab = main["abstention"]
-    L += ["## Abstention", "",
-          f"Threshold {ab['threshold']:.2f}, margin {ab['margin']:.2f} (chosen on the validation split): the plug-in acts on "
-          f"{_pct(ab['coverage'])} of utterances with accuracy {_pct(ab['selective_accuracy'])} "
-          f"(command accuracy {_pct(ab['selective_command_accuracy'])}); the rest become no-ops.", "",
-          "![coverage](coverage_accuracy.png)", "",
-          "| threshold | coverage | accuracy on covered |", "|---|---|---|"]
+    L += [
+        "## Abstention",
+        "",
+        f"Threshold {ab['threshold']:.2f}, margin {ab['margin']:.2f} (chosen on the validation split): the plug-in acts on "
+        f"{_pct(ab['coverage'])} of utterances with accuracy {_pct(ab['selective_accuracy'])} "
+        f"(command accuracy {_pct(ab['selective_command_accuracy'])}); the rest become no-ops.",
+        "",
+        "![coverage](coverage_accuracy.png)",
+        "",
+        "| threshold | coverage | accuracy on covered |",
+        "|---|---|---|",
+    ]
     for r in [r for r in main["coverage_curve"] if round(r["threshold"] * 100) % 10 == 0 or r["threshold"] > 0.95]:
         L.append(f"| {r['threshold']:.2f} | {_pct(r['coverage'])} | {_pct(r['accuracy'])} |")
-    L += ["", "## Calibration", "", f"Expected calibration error (10 bins): **{main['ece']:.3f}**.", "",
-          "![reliability](reliability.png) ![confidence](confidence_hist.png)", ""]
+    L += [
+        "",
+        "## Calibration",
+        "",
+        f"Expected calibration error (10 bins): **{main['ece']:.3f}**.",
+        "",
+        "![reliability](reliability.png) ![confidence](confidence_hist.png)",
+        "",
+    ]
     if "multilabel" in main:
         ml = main["multilabel"]
-        L += ["## Multi-label head (every label, e.g. Stop + Causal)", "",
-              f"micro-P {_pct(ml['micro_precision'])}, micro-R {_pct(ml['micro_recall'])}, micro-F1 "
-              f"{_pct(ml['micro_f1'])}, exact label-set match {_pct(ml['exact_match'])} "
-              f"({ml['n_multi_label_gold']} gold utterances carry more than one label; threshold {ml['threshold']}).", ""]
-    L += ["## Per subtype", "", "![per-subtype F1](per_subtype_f1.png)", "",
-          "| subtype | type | precision | recall | F1 | support |", "|---|---|---|---|---|---|"]
+        L += [
+            "## Multi-label head (every label, e.g. Stop + Causal)",
+            "",
+            f"micro-P {_pct(ml['micro_precision'])}, micro-R {_pct(ml['micro_recall'])}, micro-F1 "
+            f"{_pct(ml['micro_f1'])}, exact label-set match {_pct(ml['exact_match'])} "
+            f"({ml['n_multi_label_gold']} gold utterances carry more than one label; threshold {ml['threshold']}).",
+            "",
+        ]
+    L += [
+        "## Per subtype",
+        "",
+        "![per-subtype F1](per_subtype_f1.png)",
+        "",
+        "| subtype | type | precision | recall | F1 | support |",
+        "|---|---|---|---|---|---|",
+    ]
     types = report.get("types", {})
     for s, v in main["per_subtype"].items():
-        L.append(f"| {s} | {types.get(s, '')} | {v['precision']:.3f} | {v['recall']:.3f} | {v['f1']:.3f} | {v['support']} |")
+        L.append(
+            f"| {s} | {types.get(s, '')} | {v['precision']:.3f} | {v['recall']:.3f} | {v['f1']:.3f} | {v['support']} |"
+        )
     L += ["", "## Confusion matrix", "", "![confusion](confusion_matrix.png)", ""]
     cv = report.get("cv")
     if cv:
         heads, own = cv.get("heads", 1), report.get("model", {}).get("ensemble_size", 1)
-        L += [f"## {cv['k']}-fold cross-validation (train + validation, {cv['n']} utterances; retrained per fold)", "",
-              f"Each fold model averages {heads} MLP head{'s' if heads != 1 else ''}"
-              + (f"; the model scored above has {own}." if own != heads else "."), "",
-              "| model | accuracy | macro-F1 | command accuracy |", "|---|---|---|---|"]
+        L += [
+            f"## {cv['k']}-fold cross-validation (train + validation, {cv['n']} utterances; retrained per fold)",
+            "",
+            f"Each fold model averages {heads} MLP head{'s' if heads != 1 else ''}"
+            + (f"; the model scored above has {own}." if own != heads else "."),
+            "",
+            "| model | accuracy | macro-F1 | command accuracy |",
+            "|---|---|---|---|",
+        ]
         for n, c in cv["models"].items():
             s = c["summary"]
-            L.append(f"| {n} | {_pct(s['accuracy']['mean'])} ± {_pct(s['accuracy']['std'])} | "
-                     f"{_pct(s['macro_f1']['mean'])} ± {_pct(s['macro_f1']['std'])} | "
-                     f"{_pct(s['command_accuracy']['mean'])} ± {_pct(s['command_accuracy']['std'])} |")
+            L.append(
+                f"| {n} | {_pct(s['accuracy']['mean'])} ± {_pct(s['accuracy']['std'])} | "
+                f"{_pct(s['macro_f1']['mean'])} ± {_pct(s['macro_f1']['std'])} | "
+                f"{_pct(s['command_accuracy']['mean'])} ± {_pct(s['command_accuracy']['std'])} |"
+            )
         L.append("")
     errs = main["misclassified"]
-    L += [f"## Misclassified examples ({len(main['confidence_wrong'])})", "",
-          "| text | gold | predicted | confidence | same command | abstained |", "|---|---|---|---|---|---|"]
+    L += [
+        f"## Misclassified examples ({len(main['confidence_wrong'])})",
+        "",
+        "| text | gold | predicted | confidence | same command | abstained |",
+        "|---|---|---|---|---|---|",
+    ]
     for e in errs[:60]:
         t = e["text"].replace("|", "\\|").replace("\n", " ")
-        L.append(f"| {t} | {e['gold']} | {e['predicted']} | {e['confidence']:.2f} | {'yes' if e['same_command'] else 'no'} | "
-                 f"{'yes' if e['abstained'] else 'no'} |")
+        L.append(
+            f"| {t} | {e['gold']} | {e['predicted']} | {e['confidence']:.2f} | {'yes' if e['same_command'] else 'no'} | "
+            f"{'yes' if e['abstained'] else 'no'} |"
+        )
     if len(errs) > 60:
         L.append(f"| ... {len(errs) - 60} more in report.json | | | | | |")
     L.append("")

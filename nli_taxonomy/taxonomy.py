@@ -18,11 +18,27 @@ DEFAULT_TAXONOMY_PATH = Path(__file__).with_name("taxonomy.toml")
 
 _TOP_KEYS = {"name", "version", "defaults", "types", "environments", "safety", "keys"}
 _TYPE_KEYS = {"id", "name", "description", "subtypes"}
-_SUBTYPE_KEYS = {"id", "name", "description", "examples", "spoken", "implementation", "definition", "definition_examples"}
+_SUBTYPE_KEYS = {
+    "id",
+    "name",
+    "description",
+    "examples",
+    "spoken",
+    "implementation",
+    "definition",
+    "definition_examples",
+}
 _IMPL_KEYS = {"steer", "throttle_delta", "brake", "duration_s", "reward"}
 _ACTION_KEYS = {"steer", "throttle_delta", "brake"}
-_SAFETY_KEYS = {"min_confidence", "opposes", "max_opposing", "fallback", "heard_near_nats", "heard_at_least",
-                "heard_support_nats"}
+_SAFETY_KEYS = {
+    "min_confidence",
+    "opposes",
+    "max_opposing",
+    "fallback",
+    "heard_near_nats",
+    "heard_at_least",
+    "heard_support_nats",
+}
 
 
 class TaxonomyError(ValueError):
@@ -316,9 +332,16 @@ def parse_taxonomy(data: Mapping[str, Any], source: str = "<taxonomy>") -> Taxon
             raise TaxonomyError(f"{where}: has no subtypes")
         types.append(InstructionType(tid, _require(rt, "name", str, where), rt.get("description", ""), tuple(subs)))
     envs = data.get("environments", {})
-    tax = Taxonomy(name, version, tuple(types), default_duration, envs, source,
-                   _parse_safety(data.get("safety", {}), seen, source),
-                   _parse_keys(data["keys"] if "keys" in data else _shipped_keys(), len(seen), source))
+    tax = Taxonomy(
+        name,
+        version,
+        tuple(types),
+        default_duration,
+        envs,
+        source,
+        _parse_safety(data.get("safety", {}), seen, source),
+        _parse_keys(data["keys"] if "keys" in data else _shipped_keys(), len(seen), source),
+    )
     for profile, over in envs.items():  # validate profiles eagerly, so a typo fails at load time
         if not isinstance(over, dict):
             raise TaxonomyError(f"{source}: environments.{profile}: expected a table")
@@ -337,11 +360,15 @@ def _parse_keys(raw: Any, n_subtypes: int, source: str) -> KeySettings:
     label key and a command key, and enough label keys for every subtype."""
     where = f"{source}: keys"
     if not isinstance(raw, dict) or set(raw) != {"labels", "commands"}:
-        raise TaxonomyError(f"{where}: expected a table with 'labels' (a string of keys) and 'commands' "
-                            "(a table of key = action)")
+        raise TaxonomyError(
+            f"{where}: expected a table with 'labels' (a string of keys) and 'commands' (a table of key = action)"
+        )
     labels, commands = raw["labels"], raw["commands"]
-    if not isinstance(labels, str) or not isinstance(commands, dict) or not all(
-            isinstance(v, str) for v in commands.values()):
+    if (
+        not isinstance(labels, str)
+        or not isinstance(commands, dict)
+        or not all(isinstance(v, str) for v in commands.values())
+    ):
         raise TaxonomyError(f"{where}: labels must be a string, commands a table of key = action")
     for k in [*labels, *commands]:
         if len(k) != 1 or k != k.lower() or k.isspace():
@@ -395,31 +422,40 @@ def _parse_safety(raw: Any, ids: set[str], source: str) -> dict[str, SafetyRule]
         if sid not in ids:
             raise TaxonomyError(f"{where}: {sid!r} is not a subtype of this taxonomy")
         if not isinstance(r, dict):
-            raise TaxonomyError(f"{where}: expected a table like {{ min_confidence = 0.9, fallback = \"none\" }}")
+            raise TaxonomyError(f'{where}: expected a table like {{ min_confidence = 0.9, fallback = "none" }}')
         bad = set(r) - _SAFETY_KEYS
         if bad:
             raise TaxonomyError(f"{where}: unknown key(s) {sorted(bad)}; allowed: {sorted(_SAFETY_KEYS)}")
         for k in ("min_confidence", "max_opposing"):
-            if k in r and (isinstance(r[k], bool) or not isinstance(r[k], (int, float)) or not 0.0 <= float(r[k]) <= 1.0):
+            if k in r and (
+                isinstance(r[k], bool) or not isinstance(r[k], (int, float)) or not 0.0 <= float(r[k]) <= 1.0
+            ):
                 raise TaxonomyError(f"{where}.{k}: expected a number in [0, 1], got {r[k]!r}")
         opposes = r.get("opposes", [])
         if not isinstance(opposes, list) or any(not isinstance(o, str) or o not in ids for o in opposes):
             raise TaxonomyError(f"{where}.opposes: expected a list of subtype ids, got {opposes!r}")
         fallback = r.get("fallback", "none")
         if not isinstance(fallback, str) or (fallback != "none" and (fallback not in ids or fallback == sid)):
-            raise TaxonomyError(f"{where}.fallback: expected another subtype id (\"none\" for a no-op), got {fallback!r}")
+            raise TaxonomyError(f'{where}.fallback: expected another subtype id ("none" for a no-op), got {fallback!r}')
         for k in ("heard_near_nats", "heard_support_nats"):
-            if k in r and (isinstance(r[k], bool) or not isinstance(r[k], (int, float)) or not 0.0 <= float(r[k]) <= 50.0):
+            if k in r and (
+                isinstance(r[k], bool) or not isinstance(r[k], (int, float)) or not 0.0 <= float(r[k]) <= 50.0
+            ):
                 raise TaxonomyError(f"{where}.{k}: expected a number of nats in [0, 50], got {r[k]!r}")
         at_least = r.get("heard_at_least", "none")
         if ("heard_near_nats" in r) != ("heard_at_least" in r):
             raise TaxonomyError(f"{where}: heard_near_nats and heard_at_least go together")
         if not isinstance(at_least, str) or (at_least != "none" and at_least not in ids):
             raise TaxonomyError(f"{where}.heard_at_least: expected a subtype id, got {at_least!r}")
-        rules[sid] = SafetyRule(float(r.get("min_confidence", 0.0)), tuple(opposes),
-                                float(r.get("max_opposing", 1.0)), fallback,
-                                float(r["heard_near_nats"]) if "heard_near_nats" in r else None, at_least,
-                                float(r["heard_support_nats"]) if "heard_support_nats" in r else None)
+        rules[sid] = SafetyRule(
+            float(r.get("min_confidence", 0.0)),
+            tuple(opposes),
+            float(r.get("max_opposing", 1.0)),
+            fallback,
+            float(r["heard_near_nats"]) if "heard_near_nats" in r else None,
+            at_least,
+            float(r["heard_support_nats"]) if "heard_support_nats" in r else None,
+        )
     for sid, rule in rules.items():  # a fallback chain must end: stop -> slow_down -> none, never a loop
         chain, cur = [sid], rule.fallback
         while cur in rules:

@@ -82,7 +82,9 @@ class TrainingArguments(ConfigBase):
         if self.ensemble < 1:
             raise ValueError(f"ensemble must be >= 1, got {self.ensemble}")
         if not frozen and self.ensemble != 1:
-            raise ValueError("an ensemble of heads needs the frozen encoder (mode='frozen'); fine-tuning trains one head")
+            raise ValueError(
+                "an ensemble of heads needs the frozen encoder (mode='frozen'); fine-tuning trains one head"
+            )
         if not self.pool_layers:
             raise ValueError("pool_layers must name at least one encoder layer")
         for name in ("epochs", "batch_size", "patience", "log_every", "max_length"):
@@ -220,7 +222,8 @@ def _print_epoch(e: EpochLog, total: int, members: int = 1, timing: str = "") ->
     from tqdm import tqdm
 
     tqdm.write(
-        (f"head {e.member}  " if members > 1 else "") + f"epoch {e.epoch:>3}/{total}  train_loss {e.train_loss:.4f}  val_loss {e.val_loss:.4f}  "
+        (f"head {e.member}  " if members > 1 else "")
+        + f"epoch {e.epoch:>3}/{total}  train_loss {e.train_loss:.4f}  val_loss {e.val_loss:.4f}  "
         f"val_acc {e.val_accuracy:.4f}{'  *best' if e.best else ''}" + (f"  [{timing}]" if timing else ""),
         file=sys.stderr,
     )
@@ -232,8 +235,17 @@ class EpochPrinter:
     and the time left for that head: from stopping early (``patience`` epochs without a better one)
     to running every epoch. ``head_done`` says when a head of an ensemble has finished."""
 
-    def __init__(self, epochs: int, patience: int, log_every: int, members: int = 1, every_s: float | None = None,
-                 prefix: str = "", print_line: Callable[[str], None] | None = None, line_on_best: bool = True) -> None:
+    def __init__(
+        self,
+        epochs: int,
+        patience: int,
+        log_every: int,
+        members: int = 1,
+        every_s: float | None = None,
+        prefix: str = "",
+        print_line: Callable[[str], None] | None = None,
+        line_on_best: bool = True,
+    ) -> None:
         from nli_taxonomy.progress import HEARTBEAT_S
 
         self.epochs, self.patience, self.log_every, self.members = epochs, patience, log_every, members
@@ -251,7 +263,11 @@ class EpochPrinter:
         per = spent / e.epoch
         most = (self.epochs - e.epoch) * per
         least = min(self.epochs - e.epoch, max(0, self.patience - (e.epoch - self._best.get(e.member, 0)))) * per
-        eta = fmt_seconds(most) if fmt_seconds(least) == fmt_seconds(most) else f"{fmt_seconds(least)}..{fmt_seconds(most)}"
+        eta = (
+            fmt_seconds(most)
+            if fmt_seconds(least) == fmt_seconds(most)
+            else f"{fmt_seconds(least)}..{fmt_seconds(most)}"
+        )
         return f"{per:.2f} s/epoch, {fmt_seconds(spent)} elapsed, eta {eta}"
 
     def __call__(self, e: EpochLog) -> None:
@@ -260,15 +276,23 @@ class EpochPrinter:
             self._spent[e.member] = self._spent.get(e.member, 0.0) + e.seconds
             if e.best:
                 self._best[e.member] = e.epoch
-            if not ((e.best and self.line_on_best) or e.epoch % self.log_every == 0 or e.epoch == 1 or now - self._last >= self.every_s):
+            if not (
+                (e.best and self.line_on_best)
+                or e.epoch % self.log_every == 0
+                or e.epoch == 1
+                or now - self._last >= self.every_s
+            ):
                 return
             self._last = now
             timing = self.timing(e)
         if self.print_line is None and not self.prefix:
             _print_epoch(e, self.epochs, self.members, timing)
         else:
-            line = self.prefix + (f"head {e.member}  " if self.members > 1 else "") + (
-                f"epoch {e.epoch}/{self.epochs}  val_acc {e.val_accuracy:.4f}  [{timing}]")
+            line = (
+                self.prefix
+                + (f"head {e.member}  " if self.members > 1 else "")
+                + (f"epoch {e.epoch}/{self.epochs}  val_acc {e.val_accuracy:.4f}  [{timing}]")
+            )
             (self.print_line or (lambda s: print(s, file=sys.stderr, flush=True)))(line)
 
     def head_done(self, member: int, fit: _HeadFit) -> _HeadFit:
@@ -277,8 +301,10 @@ class EpochPrinter:
 
             with self._lock:
                 spent = self._spent.get(member, 0.0)
-            line = (f"{self.prefix}head {member} of {self.members} done: best epoch {fit.best_epoch}/{len(fit.history)}, "
-                    f"val_acc {fit.best_accuracy:.4f}, {fmt_seconds(spent)}")
+            line = (
+                f"{self.prefix}head {member} of {self.members} done: best epoch {fit.best_epoch}/{len(fit.history)}, "
+                f"val_acc {fit.best_accuracy:.4f}, {fmt_seconds(spent)}"
+            )
             (self.print_line or (lambda s: print(s, file=sys.stderr, flush=True)))(line)
         return fit
 
@@ -343,7 +369,11 @@ def train_classifier(
 
     t_embed = 0.0
     if args.mode == "frozen":
-        cache = embeddings if embeddings is not None else EmbeddingCache(encoder_dir, args.max_length, pool_layers=args.pool_layers, progress=progress)
+        cache = (
+            embeddings
+            if embeddings is not None
+            else EmbeddingCache(encoder_dir, args.max_length, pool_layers=args.pool_layers, progress=progress)
+        )
         if cache.pool_layers != tuple(args.pool_layers) or cache.max_length != args.max_length:
             raise ValueError(
                 f"the embedding cache pools layers {cache.pool_layers} at max_length {cache.max_length}, "
@@ -368,12 +398,19 @@ def train_classifier(
         if args.mode == "frozen":
             from concurrent.futures import ThreadPoolExecutor
 
-            workers = min(args.ensemble, max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)))
+            workers = min(
+                args.ensemble,
+                max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)),
+            )
             with ThreadPoolExecutor(workers, thread_name_prefix="nli-head") as pool:
-                fits = list(pool.map(
-                    lambda i: head_done(i, _fit_head(i, member_seeds[i], args, config, data, weights, None, log_fn, progress)),
-                    range(args.ensemble),
-                ))
+                fits = list(
+                    pool.map(
+                        lambda i: head_done(
+                            i, _fit_head(i, member_seeds[i], args, config, data, weights, None, log_fn, progress)
+                        ),
+                        range(args.ensemble),
+                    )
+                )
         else:
             from nli_taxonomy.encoder import build_sentence_encoder
 
@@ -404,8 +441,14 @@ def train_classifier(
     val_acc = float((val_scores.probs.argmax(1) == y_va).mean())
     history = sorted((e for f in fits for e in f.history), key=lambda e: (e.member, e.epoch))
     result = TrainResult(
-        max(f.best_epoch for f in fits), max(len(f.history) for f in fits), train_seconds, t_embed, history, val_acc,
-        [round(f.best_accuracy, 6) for f in fits], [f.best_epoch for f in fits],
+        max(f.best_epoch for f in fits),
+        max(len(f.history) for f in fits),
+        train_seconds,
+        t_embed,
+        history,
+        val_acc,
+        [round(f.best_accuracy, 6) for f in fits],
+        [f.best_epoch for f in fits],
     )
     config.metrics = {
         "val_accuracy": round(val_acc, 6),
@@ -418,8 +461,12 @@ def train_classifier(
     }
     if args.ensemble > 1:
         config.metrics["heads"] = [
-            {"val_accuracy": round(f.best_accuracy, 6), "val_loss": round(f.best_loss, 6), "best_epoch": f.best_epoch,
-             "epochs_run": len(f.history)}
+            {
+                "val_accuracy": round(f.best_accuracy, 6),
+                "val_loss": round(f.best_loss, 6),
+                "best_epoch": f.best_epoch,
+                "epochs_run": len(f.history),
+            }
             for f in fits
         ]
     else:
@@ -509,8 +556,15 @@ def _fit_head(member, seed, args, config, data, class_weights, encoder_module, l
     best_state: dict[str, torch.Tensor] = {}
     best_epoch, bad_epochs = 0, 0
     desc = f"train ({args.mode})" + (f" head {member}" if args.ensemble > 1 else "")
-    bar = tqdm(range(1, args.epochs + 1), desc=desc, unit="epoch", position=member if args.ensemble > 1 else None,
-               disable=None if progress else True, file=sys.stderr, leave=False)  # None: off when not a TTY
+    bar = tqdm(
+        range(1, args.epochs + 1),
+        desc=desc,
+        unit="epoch",
+        position=member if args.ensemble > 1 else None,
+        disable=None if progress else True,
+        file=sys.stderr,
+        leave=False,
+    )  # None: off when not a TTY
     for epoch in bar:
         t_ep = time.perf_counter()
         head.train()
@@ -544,7 +598,9 @@ def _fit_head(member, seed, args, config, data, class_weights, encoder_module, l
     bar.close()
     head.load_state_dict({k: v for k, v in best_state.items() if not k.startswith("encoder.")})
     if encoder_module is not None:
-        encoder_module.load_state_dict({k[len("encoder.") :]: v for k, v in best_state.items() if k.startswith("encoder.")})
+        encoder_module.load_state_dict(
+            {k[len("encoder.") :]: v for k, v in best_state.items() if k.startswith("encoder.")}
+        )
         encoder_module.eval()
     head.eval()
     weights = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in head.state_dict().items()}

@@ -139,8 +139,10 @@ def ablation_from_dict(d: dict[str, Any], where: str = "ablation") -> Ablation:
             raise ValueError(f"{at}: compare_to arm {ref.name!r} does not run the baseline {baseline!r}")
         for k in MUST_MATCH:
             if getattr(a.config, k) != getattr(ref.config, k):
-                raise ValueError(f"{at}: {k} = {getattr(a.config, k)!r} differs from its compare_to arm {ref.name!r} "
-                                 f"({getattr(ref.config, k)!r}): the ratio would compare different tests")
+                raise ValueError(
+                    f"{at}: {k} = {getattr(a.config, k)!r} differs from its compare_to arm {ref.name!r} "
+                    f"({getattr(ref.config, k)!r}): the ratio would compare different tests"
+                )
     return Ablation(name, baseline, treatment, float(target), arms, source=d)
 
 
@@ -157,13 +159,24 @@ def load_ablation_folder(root: str | Path) -> Ablation:
         raise ValueError(f"{root}: not an ablation folder (no ablation.json)")
     d = json.loads(p.read_text(encoding="utf-8"))
     ab = ablation_from_dict(d["source"], where=str(p))
-    arms = [replace(a, config=ExperimentConfig.from_dict(d["arms"][a.name], where=f"{p} arms.{a.name}"))
-            if a.name in d.get("arms", {}) else a for a in ab.arms]
+    arms = [
+        replace(a, config=ExperimentConfig.from_dict(d["arms"][a.name], where=f"{p} arms.{a.name}"))
+        if a.name in d.get("arms", {})
+        else a
+        for a in ab.arms
+    ]
     return replace(ab, arms=arms)
 
 
-def run_ablation(ab: Ablation, root: str | Path, workers: int = 2, ray_address: str | None = None,
-                 overwrite: bool = False, progress: bool = True, command: str | None = None) -> dict[str, list[dict[str, Any]]]:
+def run_ablation(
+    ab: Ablation,
+    root: str | Path,
+    workers: int = 2,
+    ray_address: str | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+    command: str | None = None,
+) -> dict[str, list[dict[str, Any]]]:
     """Run every arm (``OUT/<arm>/``, resumable like a comparison); returns each arm's results.
 
     ``OUT/ablation.json`` records the file, each arm as run and ``command`` (the report quotes it).
@@ -172,16 +185,25 @@ def run_ablation(ab: Ablation, root: str | Path, workers: int = 2, ray_address: 
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(root / "ablation.json", {"source": ab.source, "arms": {a.name: a.config.to_dict() for a in ab.arms},
-                                               "command": command}, strict=True)
-    return {a.name: run_experiment(a.config, root / a.name, workers=workers, ray_address=ray_address,
-                                   overwrite=overwrite, progress=progress) for a in ab.arms}
+    atomic_write_json(
+        root / "ablation.json",
+        {"source": ab.source, "arms": {a.name: a.config.to_dict() for a in ab.arms}, "command": command},
+        strict=True,
+    )
+    return {
+        a.name: run_experiment(
+            a.config, root / a.name, workers=workers, ray_address=ray_address, overwrite=overwrite, progress=progress
+        )
+        for a in ab.arms
+    }
 
 
 # ------------------------------------------------------------------------------------------------
 # The report
 # ------------------------------------------------------------------------------------------------
-def ratio_ci(treated: list[float], base: list[float], n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
+def ratio_ci(
+    treated: list[float], base: list[float], n_boot: int = 10_000, seed: int = 0
+) -> tuple[float, float, float]:
     """mean(treated) / mean(base), with a 95% percentile bootstrap interval (seeds resampled within each group).
 
     >>> r, lo, hi = ratio_ci([60.0, 70.0, 80.0], [30.0, 35.0, 40.0])
@@ -229,10 +251,17 @@ def summarise(ab: Ablation, root: str | Path) -> dict[str, Any]:
         t_ci, b_ci = mean_ci(lap_t).to_dict(), mean_ci(lap_b).to_dict()
         ratio, lo, hi = ratio_ci(lap_t, lap_b)
         rows[a.name] = {
-            "description": a.description, "changes": a.changes, "compare_to": a.compare_to, "task": task,
-            "treatment_lap_pct": t_ci, "baseline_lap_pct": b_ci,
-            "treatment_seeds": sorted(r["seed"] for r in tr), "baseline_seeds": sorted(r["seed"] for r in bs),
-            "ratio": ratio, "ratio_lo": lo, "ratio_hi": hi,
+            "description": a.description,
+            "changes": a.changes,
+            "compare_to": a.compare_to,
+            "task": task,
+            "treatment_lap_pct": t_ci,
+            "baseline_lap_pct": b_ci,
+            "treatment_seeds": sorted(r["seed"] for r in tr),
+            "baseline_seeds": sorted(r["seed"] for r in bs),
+            "ratio": ratio,
+            "ratio_lo": lo,
+            "ratio_hi": hi,
             "separate": bool(t_ci["n"] > 1 and b_ci["n"] > 1 and t_ci["lo"] > b_ci["hi"]),
             "target_in_ratio_ci": bool(np.isfinite(lo) and lo <= ab.target_ratio <= hi),
             "override_advantage": mean_ci(_curve_mean(tr, "override_advantage")).to_dict(),
@@ -248,8 +277,13 @@ def summarise(ab: Ablation, root: str | Path) -> dict[str, Any]:
                 row[f"baseline_{key}"] = mean_ci([r.get(key) for r in bs]).to_dict()
             t_cf, b_cf = row["treatment_collision_free_pct"], row["baseline_collision_free_pct"]
             row["as_safe"] = bool(t_cf["n"] > 1 and b_cf["n"] > 1 and t_cf["hi"] >= b_cf["lo"])
-    return {"name": ab.name, "baseline": ab.baseline, "treatment": ab.treatment, "target_ratio": ab.target_ratio,
-            "arms": rows}
+    return {
+        "name": ab.name,
+        "baseline": ab.baseline,
+        "treatment": ab.treatment,
+        "target_ratio": ab.target_ratio,
+        "arms": rows,
+    }
 
 
 def _changes(ch: dict[str, Any]) -> str:
@@ -283,53 +317,91 @@ def write_ablation_report(ab: Ablation, root: str | Path, command: str | None = 
     md = [f"# Ablation: {ab.name}", ""]
     if command:
         md += ["```bash", command, "```", ""]
-    md += [f"Which factor, if any, recovers the paper's {ab.target_ratio:g}x lap-completion gain of {tl} over {bl}? "
-           "Each arm is the shared settings with its own changes, run as a comparison in its own folder (its "
-           f"REPORT.md has the full tables and curves). Lap completion: mean [95% percentile bootstrap interval] over seeds; the ratio "
-           "of the means has a 95% percentile bootstrap interval (10,000 resamples of the seeds). Override "
-           "advantage: the mean GAE advantage of the coach's overridden steps in rollout standard deviations; "
-           "log pi(a_h) gain: how far one update moved the policy towards the coach's actions (both averaged over "
-           "the coached epochs; the paper's ratio change can only help where both are > 0); below floor: the share of "
-           "overridden steps whose pi_old(a_h|s) was under the paper's floor (0.05), where the floored ratio applies.", "",
-           f"| arm | changes | {tl} lap % | {bl} lap % (arm) | ratio [95% CI] | separate | override advantage (sd) "
-           "| log pi(a_h) gain | below floor % | overridden % | seeds |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    md += [
+        f"Which factor, if any, recovers the paper's {ab.target_ratio:g}x lap-completion gain of {tl} over {bl}? "
+        "Each arm is the shared settings with its own changes, run as a comparison in its own folder (its "
+        f"REPORT.md has the full tables and curves). Lap completion: mean [95% percentile bootstrap interval] over seeds; the ratio "
+        "of the means has a 95% percentile bootstrap interval (10,000 resamples of the seeds). Override "
+        "advantage: the mean GAE advantage of the coach's overridden steps in rollout standard deviations; "
+        "log pi(a_h) gain: how far one update moved the policy towards the coach's actions (both averaged over "
+        "the coached epochs; the paper's ratio change can only help where both are > 0); below floor: the share of "
+        "overridden steps whose pi_old(a_h|s) was under the paper's floor (0.05), where the floored ratio applies.",
+        "",
+        f"| arm | changes | {tl} lap % | {bl} lap % (arm) | ratio [95% CI] | separate | override advantage (sd) "
+        "| log pi(a_h) gain | below floor % | overridden % | seeds |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, r in s["arms"].items():
         ratio = "–" if not np.isfinite(r["ratio"]) else f"{r['ratio']:.2f}x [{r['ratio_lo']:.2f}, {r['ratio_hi']:.2f}]"
-        md.append(f"| {name} | {_changes(r['changes'])} | {_fmt(r['treatment_lap_pct'])} "
-                  f"| {_fmt(r['baseline_lap_pct'])} ({r['compare_to']}) | {ratio} "
-                  f"| {'yes' if r['separate'] else 'no'} | {_fmt(r['override_advantage'], 3)} "
-                  f"| {_fmt(r['override_logp_gain'], 3)} | {_fmt(r['override_floor_pct'], 0)} "
-                  f"| {_fmt(r['overridden_pct'], 1)} "
-                  f"| {len(r['treatment_seeds'])} / {len(r['baseline_seeds'])} |")
-    md += ["", "Separate: the treatment's lap-completion interval lies above the baseline's. Seeds: treatment / baseline.", ""]
+        md.append(
+            f"| {name} | {_changes(r['changes'])} | {_fmt(r['treatment_lap_pct'])} "
+            f"| {_fmt(r['baseline_lap_pct'])} ({r['compare_to']}) | {ratio} "
+            f"| {'yes' if r['separate'] else 'no'} | {_fmt(r['override_advantage'], 3)} "
+            f"| {_fmt(r['override_logp_gain'], 3)} | {_fmt(r['override_floor_pct'], 0)} "
+            f"| {_fmt(r['overridden_pct'], 1)} "
+            f"| {len(r['treatment_seeds'])} / {len(r['baseline_seeds'])} |"
+        )
+    md += [
+        "",
+        "Separate: the treatment's lap-completion interval lies above the baseline's. Seeds: treatment / baseline.",
+        "",
+    ]
     safety = {n: r for n, r in s["arms"].items() if "as_safe" in r}
     if safety:
-        md += ["With other vehicles: collision-free test episodes % and collisions per 1,000 env steps (test, no coach; "
-               "training, with the coach). As safe: the treatment's collision-free interval is not below the baseline's.",
-               "", f"| arm | {tl} collision-free % | {bl} collision-free % | {tl} collisions /1k test | {bl} collisions "
-               f"/1k test | {tl} /1k training | {bl} /1k training | faster and as safe |", "|---|---|---|---|---|---|---|---|"]
+        md += [
+            "With other vehicles: collision-free test episodes % and collisions per 1,000 env steps (test, no coach; "
+            "training, with the coach). As safe: the treatment's collision-free interval is not below the baseline's.",
+            "",
+            f"| arm | {tl} collision-free % | {bl} collision-free % | {tl} collisions /1k test | {bl} collisions "
+            f"/1k test | {tl} /1k training | {bl} /1k training | faster and as safe |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for name, r in safety.items():
-            md.append(f"| {name} | {_fmt(r['treatment_collision_free_pct'], 0)} "
-                      f"| {_fmt(r['baseline_collision_free_pct'], 0)} | {_fmt(r['treatment_collisions_per_1k_steps'], 2)} "
-                      f"| {_fmt(r['baseline_collisions_per_1k_steps'], 2)} | {_fmt(r['treatment_train_collisions_per_1k_steps'], 2)} "
-                      f"| {_fmt(r['baseline_train_collisions_per_1k_steps'], 2)} "
-                      f"| {'yes' if r['separate'] and r['as_safe'] else 'no'} |")
+            md.append(
+                f"| {name} | {_fmt(r['treatment_collision_free_pct'], 0)} "
+                f"| {_fmt(r['baseline_collision_free_pct'], 0)} | {_fmt(r['treatment_collisions_per_1k_steps'], 2)} "
+                f"| {_fmt(r['baseline_collisions_per_1k_steps'], 2)} | {_fmt(r['treatment_train_collisions_per_1k_steps'], 2)} "
+                f"| {_fmt(r['baseline_train_collisions_per_1k_steps'], 2)} "
+                f"| {'yes' if r['separate'] and r['as_safe'] else 'no'} |"
+            )
         md.append("")
     md += ["## What the arms say", ""]
     for name, r in s["arms"].items():
         md.append(f"- **{name}** ({r['description']}): " + _verdict(r, ab.target_ratio))
     winners = [n for n, r in s["arms"].items() if r["separate"]]
-    md += ["", "**" + (f"Arms whose gain separates from {bl}: {', '.join(winners)}." if winners else
-                       f"No arm's gain separates from {bl}: none of these factors recovers the paper's "
-                       f"{ab.target_ratio:g}x here.") + "**"]
+    md += [
+        "",
+        "**"
+        + (
+            f"Arms whose gain separates from {bl}: {', '.join(winners)}."
+            if winners
+            else f"No arm's gain separates from {bl}: none of these factors recovers the paper's "
+            f"{ab.target_ratio:g}x here."
+        )
+        + "**",
+    ]
     if safety:
         both = [n for n in winners if safety.get(n, {}).get("as_safe")]
-        md.append("**" + (f"Faster than {bl} and at least as collision-free: {', '.join(both)}." if both else
-                          f"No arm is both faster than {bl} (separate intervals) and at least as collision-free.") + "**")
+        md.append(
+            "**"
+            + (
+                f"Faster than {bl} and at least as collision-free: {', '.join(both)}."
+                if both
+                else f"No arm is both faster than {bl} (separate intervals) and at least as collision-free."
+            )
+            + "**"
+        )
     md.append("")
-    md += ["## The arms", ""] + [f"- `{a.name}/`: {a.description}. Changes: {_changes(a.changes)}; "
-                                 f"methods {', '.join(a.config.methods)}; seeds {a.config.seeds[0]}-{a.config.seeds[-1]} "
-                                 f"({len(a.config.seeds)})." for a in ab.arms] + [""]
+    md += (
+        ["## The arms", ""]
+        + [
+            f"- `{a.name}/`: {a.description}. Changes: {_changes(a.changes)}; "
+            f"methods {', '.join(a.config.methods)}; seeds {a.config.seeds[0]}-{a.config.seeds[-1]} "
+            f"({len(a.config.seeds)})."
+            for a in ab.arms
+        ]
+        + [""]
+    )
     return atomic_write_text(root / "REPORT.md", "\n".join(md))
 
 
@@ -338,7 +410,9 @@ def _verdict(r: dict[str, Any], target: float) -> str:
         return "no finished runs yet."
     parts = [f"{r['ratio']:.2f}x [{r['ratio_lo']:.2f}, {r['ratio_hi']:.2f}]"]
     parts.append("separates from the baseline" if r["separate"] else "does not separate from the baseline")
-    parts.append(f"the paper's {target:g}x is {'inside' if r['target_in_ratio_ci'] else 'outside'} the ratio's interval")
+    parts.append(
+        f"the paper's {target:g}x is {'inside' if r['target_in_ratio_ci'] else 'outside'} the ratio's interval"
+    )
     if "as_safe" in r:
         parts.append("at least as collision-free" if r["as_safe"] else "less collision-free (its interval is below)")
     adv = r["override_advantage"]["mean"]

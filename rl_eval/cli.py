@@ -15,10 +15,20 @@ from typing import List, Optional
 
 import typer
 
-from nli_taxonomy.cli_options import fail, field_doc, field_help, field_option, module_constant, parameter_default, parameter_option, str_enum
+from nli_taxonomy.cli_options import (
+    fail,
+    field_doc,
+    field_help,
+    field_option,
+    module_constant,
+    parameter_default,
+    parameter_option,
+    str_enum,
+)
 
-rl_app = typer.Typer(help="RL harness: PPO / Dyna-PPO / Dyna-PPO+NLI with a simulated voice coach on highway-env.",
-                     no_args_is_help=True)
+rl_app = typer.Typer(
+    help="RL harness: PPO / Dyna-PPO / Dyna-PPO+NLI with a simulated voice coach on highway-env.", no_args_is_help=True
+)
 log = logging.getLogger("rl_eval")
 
 EXP = "rl_eval.config:ExperimentConfig"
@@ -33,9 +43,11 @@ class IfNoClassifier(str, Enum):
     oracle = "oracle"
 
 
-CONFIG_HELP = ("A packaged config (smoke | demo | paper | full | reference | traffic | traffic2 | ablation: "
-               "`nli rl configs` lists them) or a TOML/JSON ExperimentConfig (or ablation) file, e.g. a tuning pass's "
-               "variant, benchmarks/data/rl_tuning/pass4/bc0.5_start0.toml.")
+CONFIG_HELP = (
+    "A packaged config (smoke | demo | paper | full | reference | traffic | traffic2 | ablation: "
+    "`nli rl configs` lists them) or a TOML/JSON ExperimentConfig (or ablation) file, e.g. a tuning pass's "
+    "variant, benchmarks/data/rl_tuning/pass4/bc0.5_start0.toml."
+)
 
 
 def parse_seeds(text: str, option: str = "--seeds") -> list[int]:
@@ -53,7 +65,9 @@ def parse_seeds(text: str, option: str = "--seeds") -> list[int]:
             else:
                 out.append(int(part))
     except ValueError:
-        raise ValueError(f"{option}: expected comma-separated integers or ranges (1,2,3 or 300-319), got {text!r}") from None
+        raise ValueError(
+            f"{option}: expected comma-separated integers or ranges (1,2,3 or 300-319), got {text!r}"
+        ) from None
     if not out:
         raise ValueError(f"{option}: no seed given")
     dup = sorted({s for s in out if out.count(s) > 1})
@@ -69,27 +83,41 @@ def _names(text: str) -> list[str]:
 @rl_app.command("compare")
 def compare(
     config: str = typer.Option("demo", help=CONFIG_HELP),
-    out: Path = typer.Option(..., help="Output folder (runs + REPORT.md). Rerunning reuses the finished runs made with "
-                                       "the same config and refuses runs made with another one (see --overwrite)."),
+    out: Path = typer.Option(
+        ...,
+        help="Output folder (runs + REPORT.md). Rerunning reuses the finished runs made with "
+        "the same config and refuses runs made with another one (see --overwrite).",
+    ),
     workers: int = parameter_option(RUN_EXPERIMENT, "workers", help="Parallel worker processes.", min=1),
-    ray: str = typer.Option(None, "--ray", help="Ray cluster address (e.g. auto or 127.0.0.1:6379) instead of local workers."),
-    seeds: str = field_option(EXP, "seeds", override=True,
-                              help=field_help(EXP, "seeds") + ", e.g. 1,2,3 or 300-319."),
+    ray: str = typer.Option(
+        None, "--ray", help="Ray cluster address (e.g. auto or 127.0.0.1:6379) instead of local workers."
+    ),
+    seeds: str = field_option(EXP, "seeds", override=True, help=field_help(EXP, "seeds") + ", e.g. 1,2,3 or 300-319."),
     seed: Optional[int] = typer.Option(None, help="Run a single seed (same as --seeds N).", min=0),
     steps: Optional[int] = field_option(EXP, "total_timesteps", "--steps", override=True, min=1),
     channel: Optional[Channel] = typer.Option(None, help="Replace every NLI method's channel by this one."),
-    methods: str = field_option(EXP, "methods", override=True,
-                                help=field_help(EXP, "methods") + "; comma-separated."),
-    tasks: str = field_option(EXP, "tasks", override=True, help="Tasks, comma-separated: " + field_doc(EXP, "tasks").help + "."),
-    eval_episodes: Optional[int] = field_option(EXP, "eval_episodes", override=True, min=1,
-                                                help="Test episodes per run, every task (sets eval_episodes and "
-                                                     "lap_eval_episodes)."),
+    methods: str = field_option(EXP, "methods", override=True, help=field_help(EXP, "methods") + "; comma-separated."),
+    tasks: str = field_option(
+        EXP, "tasks", override=True, help="Tasks, comma-separated: " + field_doc(EXP, "tasks").help + "."
+    ),
+    eval_episodes: Optional[int] = field_option(
+        EXP,
+        "eval_episodes",
+        override=True,
+        min=1,
+        help="Test episodes per run, every task (sets eval_episodes and lap_eval_episodes).",
+    ),
     videos: Optional[bool] = field_option(EXP, "save_video", "--videos/--no-videos", override=True),
-    overwrite: bool = typer.Option(False, help="Delete the runs in --out made with another config (and redo those in "
-                                               "this comparison) instead of refusing."),
+    overwrite: bool = typer.Option(
+        False,
+        help="Delete the runs in --out made with another config (and redo those in "
+        "this comparison) instead of refusing.",
+    ),
     if_no_classifier: IfNoClassifier = typer.Option(
-        IfNoClassifier.fail, help="When the text/voice channels' classifier is missing: fail, or oracle (run those "
-                                  "methods on the oracle channel, said loudly in the report)."),
+        IfNoClassifier.fail,
+        help="When the text/voice channels' classifier is missing: fail, or oracle (run those "
+        "methods on the oracle channel, said loudly in the report).",
+    ),
 ) -> None:
     """Run methods x tasks x seeds and write REPORT.md with the tables and learning curves."""
     from dataclasses import replace
@@ -101,10 +129,19 @@ def compare(
     from rl_eval.methods import get_method
 
     if is_ablation(config):
-        return _compare_ablation(config, out, workers, ray, seeds, seed, steps, eval_episodes, overwrite,
-                                 unsupported={"--channel": channel, "--methods": methods, "--tasks": tasks,
-                                              "--videos": videos},
-                                 if_no_classifier=if_no_classifier)
+        return _compare_ablation(
+            config,
+            out,
+            workers,
+            ray,
+            seeds,
+            seed,
+            steps,
+            eval_episodes,
+            overwrite,
+            unsupported={"--channel": channel, "--methods": methods, "--tasks": tasks, "--videos": videos},
+            if_no_classifier=if_no_classifier,
+        )
     try:
         cfg = load_config(config)
         over: dict = {}
@@ -144,8 +181,11 @@ def compare(
     report = write_report(out, videos=cfg.save_video)
     typer.echo(f"{len(results) - len(failed)} runs finished; report: {report}")
     if failed:
-        typer.secho(f"{len(failed)} run(s) failed: " + ", ".join(f"{r['task']}/{r['method']}/seed{r['seed']}" for r in failed),
-                    fg=typer.colors.RED, err=True)
+        typer.secho(
+            f"{len(failed)} run(s) failed: " + ", ".join(f"{r['task']}/{r['method']}/seed{r['seed']}" for r in failed),
+            fg=typer.colors.RED,
+            err=True,
+        )
         raise typer.Exit(1)
 
 
@@ -164,14 +204,27 @@ def _check_classifier(methods: list[str], if_no_classifier: IfNoClassifier) -> b
     except Exception as e:  # noqa: BLE001 - any load failure means no text channel
         if if_no_classifier == IfNoClassifier.fail:
             raise fail(f"{e}\n(rerun with --if-no-classifier oracle to use the oracle channel instead)") from None
-        typer.secho(f"WARNING: the classifier is not available ({e}); running {needs} on the ORACLE channel",
-                    fg=typer.colors.YELLOW, err=True)
+        typer.secho(
+            f"WARNING: the classifier is not available ({e}); running {needs} on the ORACLE channel",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
         return False
 
 
-def _compare_ablation(config: str, out: Path, workers: int, ray: Optional[str], seeds: Optional[str],
-                      seed: Optional[int], steps: Optional[int], eval_episodes: Optional[int], overwrite: bool,
-                      unsupported: dict, if_no_classifier: IfNoClassifier) -> None:
+def _compare_ablation(
+    config: str,
+    out: Path,
+    workers: int,
+    ray: Optional[str],
+    seeds: Optional[str],
+    seed: Optional[int],
+    steps: Optional[int],
+    eval_episodes: Optional[int],
+    overwrite: bool,
+    unsupported: dict,
+    if_no_classifier: IfNoClassifier,
+) -> None:
     """``nli rl compare --config ablation``: every arm in OUT/<arm>/, then OUT/REPORT.md with the gains."""
     import shlex
     import sys
@@ -183,8 +236,10 @@ def _compare_ablation(config: str, out: Path, workers: int, ray: Optional[str], 
     try:
         given = [k for k, v in unsupported.items() if v]
         if given:
-            raise ValueError(f"{', '.join(given)}: not with an ablation ({config}): each arm sets its own methods, "
-                             "tasks and channel; edit the file (or a copy) instead")
+            raise ValueError(
+                f"{', '.join(given)}: not with an ablation ({config}): each arm sets its own methods, "
+                "tasks and channel; edit the file (or a copy) instead"
+            )
         ab = load_ablation(config)
         over: dict = {}
         if seed is not None and seeds:
@@ -209,16 +264,27 @@ def _compare_ablation(config: str, out: Path, workers: int, ray: Optional[str], 
         raise fail(str(e)) from None
     report = write_ablation_report(ab, out, command=command)
     failed = [r for rs in results.values() for r in rs if "error" in r]
-    typer.echo(f"{sum(len(rs) for rs in results.values()) - len(failed)} runs finished in {len(ab.arms)} arms; "
-               f"report: {report}")
+    typer.echo(
+        f"{sum(len(rs) for rs in results.values()) - len(failed)} runs finished in {len(ab.arms)} arms; "
+        f"report: {report}"
+    )
     if failed:
-        typer.secho(f"{len(failed)} run(s) failed: " + ", ".join(f"{r['task']}/{r['method']}/seed{r['seed']}" for r in failed),
-                    fg=typer.colors.RED, err=True)
+        typer.secho(
+            f"{len(failed)} run(s) failed: " + ", ".join(f"{r['task']}/{r['method']}/seed{r['seed']}" for r in failed),
+            fg=typer.colors.RED,
+            err=True,
+        )
         raise typer.Exit(1)
 
 
-_OPTION_OF = {"total_timesteps": "--steps", "seeds": "--seeds", "methods": "--methods", "tasks": "--tasks",
-              "eval_episodes": "--eval-episodes", "lap_eval_episodes": "--eval-episodes"}
+_OPTION_OF = {
+    "total_timesteps": "--steps",
+    "seeds": "--seeds",
+    "methods": "--methods",
+    "tasks": "--tasks",
+    "eval_episodes": "--eval-episodes",
+    "lap_eval_episodes": "--eval-episodes",
+}
 
 
 def _name_options(msg: str) -> str:
@@ -241,16 +307,23 @@ def configs_cmd() -> None:
 
 @rl_app.command("train")
 def train(
-    method: str = typer.Option("dyna_ppo_nli_text", help="A method id: ppo, dyna_ppo, dyna_ppo_nli_{oracle,text,voice}, "
-                                                         "dyna_ppo_nli_bc_{oracle,text,voice}, deep_coach, sb3_ppo, sb3_sac."),
+    method: str = typer.Option(
+        "dyna_ppo_nli_text",
+        help="A method id: ppo, dyna_ppo, dyna_ppo_nli_{oracle,text,voice}, "
+        "dyna_ppo_nli_bc_{oracle,text,voice}, deep_coach, sb3_ppo, sb3_sac.",
+    ),
     task: Task = typer.Option(Task("full_lap"), help="The task to train on."),
     steps: Optional[int] = field_option(EXP, "total_timesteps", "--steps", override=True, min=1),
     seed: Optional[int] = typer.Option(None, help="Training seed. Default: the config's first seed.", min=0),
     out: Path = typer.Option(..., help="Run folder (config.json, curve.json, result.json, agent/)."),
     config: str = typer.Option("full", help="The hyperparameters: " + CONFIG_HELP),
-    eval_episodes: Optional[int] = field_option(EXP, "eval_episodes", override=True, min=1,
-                                                help="Test episodes after training (sets eval_episodes and "
-                                                     "lap_eval_episodes)."),
+    eval_episodes: Optional[int] = field_option(
+        EXP,
+        "eval_episodes",
+        override=True,
+        min=1,
+        help="Test episodes after training (sets eval_episodes and lap_eval_episodes).",
+    ),
     overwrite: bool = typer.Option(False, help="Redo the run if --out holds one made with another config."),
 ) -> None:
     """Train one agent and evaluate it."""
@@ -284,11 +357,16 @@ def evaluate_cmd(
     run: Path = typer.Argument(..., help="A run folder written by `nli rl train`/`compare` (has agent/)."),
     episodes: int = field_option(EXP, "eval_episodes", "--episodes", min=1, help="Test episodes (the paper: 100)."),
     task: Optional[Task] = typer.Option(None, help="Evaluate on another task than the one trained on."),
-    seed: int = typer.Option(module_constant("rl_eval.experiment", "TEST_SEED0"),
-                             help="Seed of the first test episode (the training runs' tests start here too)."),
+    seed: int = typer.Option(
+        module_constant("rl_eval.experiment", "TEST_SEED0"),
+        help="Seed of the first test episode (the training runs' tests start here too).",
+    ),
     video: Path = typer.Option(None, help="Also render the first test episode to this mp4."),
-    sampled: bool = typer.Option(False, help="Sample actions as in training (seeded by --seed) instead of taking the "
-                                             "Gaussian's mean (ExperimentConfig.test_policy's two protocols)."),
+    sampled: bool = typer.Option(
+        False,
+        help="Sample actions as in training (seeded by --seed) instead of taking the "
+        "Gaussian's mean (ExperimentConfig.test_policy's two protocols).",
+    ),
 ) -> None:
     """Evaluate a trained agent: success rate, lap completion, cumulative reward, lane deviation, collisions."""
     from rl_eval.envs import make_env
@@ -320,10 +398,16 @@ def evaluate_cmd(
 
 @rl_app.command("report")
 def report_cmd(
-    roots: List[Path] = typer.Argument(..., help="A comparison folder (from `nli rl compare`); with --pool, two or more."),
+    roots: List[Path] = typer.Argument(
+        ..., help="A comparison folder (from `nli rl compare`); with --pool, two or more."
+    ),
     out: Path = typer.Option(None, help="Where to write REPORT.md (default: the folder itself; required with --pool)."),
-    pool: bool = typer.Option(False, "--pool", help="Pool the folders (the same config on disjoint seeds) into one "
-                                                    "table: summary.json, steps_to_match.json, pooled_from.json, REPORT.md."),
+    pool: bool = typer.Option(
+        False,
+        "--pool",
+        help="Pool the folders (the same config on disjoint seeds) into one "
+        "table: summary.json, steps_to_match.json, pooled_from.json, REPORT.md.",
+    ),
     videos: bool = typer.Option(False, help="Render a test-episode mp4 per method."),
 ) -> None:
     """(Re)write REPORT.md for a finished or partial comparison, or pool several (--pool)."""

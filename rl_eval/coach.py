@@ -96,13 +96,16 @@ class Says:
                 raise TaxonomyError(
                     f"{taxonomy.source}: the simulated coach says {sub!r} when {situation.replace('_', ' ')} "
                     f"(rl_eval.coach.Says.{situation}), but the taxonomy has no subtype {sub!r}; "
-                    f"known: {', '.join(taxonomy.label_names)}")
+                    f"known: {', '.join(taxonomy.label_names)}"
+                )
         for situation, sign in (("steer_left", -1.0), ("steer_right", 1.0)):
             sub = getattr(self, situation)
             steer = taxonomy.subtype(sub).implementation.steer
             if steer is None or steer * sign <= 0:
-                raise TaxonomyError(f"{taxonomy.source}: Says.{situation} = {sub!r} must steer "
-                                    f"{'left (steer < 0)' if sign < 0 else 'right (steer > 0)'}, its steer is {steer}")
+                raise TaxonomyError(
+                    f"{taxonomy.source}: Says.{situation} = {sub!r} must steer "
+                    f"{'left (steer < 0)' if sign < 0 else 'right (steer > 0)'}, its steer is {steer}"
+                )
 
 
 SAYS = Says()
@@ -191,12 +194,18 @@ class CoachConfig(ConfigBase):
         if self.traffic not in ("gap", "anticipate"):
             raise ValueError(f"CoachConfig.traffic: expected gap or anticipate, got {self.traffic!r}")
         if not 0 < self.ttc_stop_s <= self.ttc_slow_s:
-            raise ValueError(f"CoachConfig: need 0 < ttc_stop_s <= ttc_slow_s, got {self.ttc_stop_s}, {self.ttc_slow_s}")
+            raise ValueError(
+                f"CoachConfig: need 0 < ttc_stop_s <= ttc_slow_s, got {self.ttc_stop_s}, {self.ttc_slow_s}"
+            )
         if self.pass_lane_change and self.traffic != "anticipate":
-            raise ValueError("CoachConfig.pass_lane_change: the coach passes by time to collision; needs traffic = 'anticipate'")
+            raise ValueError(
+                "CoachConfig.pass_lane_change: the coach passes by time to collision; needs traffic = 'anticipate'"
+            )
         if not (self.pass_gap_m > 0 and self.pass_clear_m >= 0 and self.pass_s > 0):
-            raise ValueError(f"CoachConfig: need pass_gap_m > 0, pass_clear_m >= 0, pass_s > 0, got "
-                             f"{self.pass_gap_m}, {self.pass_clear_m}, {self.pass_s}")
+            raise ValueError(
+                f"CoachConfig: need pass_gap_m > 0, pass_clear_m >= 0, pass_s > 0, got "
+                f"{self.pass_gap_m}, {self.pass_clear_m}, {self.pass_s}"
+            )
         if self.kinds not in ("all", "actions", "rewards"):
             raise ValueError(f"CoachConfig.kinds: expected all, actions or rewards, got {self.kinds!r}")
         if self.channel not in CHANNELS:
@@ -232,8 +241,12 @@ class OracleChannel(CoachChannel):
 
     def say(self, intent: str) -> Instruction:
         return Instruction(
-            text=f"<{intent}>", type=self.taxonomy.type_of(intent), subtype=intent, confidence=1.0,
-            command=command_for(self.taxonomy, intent), labels=(intent,),
+            text=f"<{intent}>",
+            type=self.taxonomy.type_of(intent),
+            subtype=intent,
+            confidence=1.0,
+            command=command_for(self.taxonomy, intent),
+            labels=(intent,),
         )
 
 
@@ -414,14 +427,23 @@ class SimulatedCoach:
     :attr:`schedule`'s (a training callback); ``active`` is what the schedule sets.
     """
 
-    def __init__(self, cfg: CoachConfig, queue: InstructionQueue, taxonomy: Taxonomy | None = None,
-                 speaker: CoachChannel | None = None, interpreter=None, says: Says = SAYS) -> None:
+    def __init__(
+        self,
+        cfg: CoachConfig,
+        queue: InstructionQueue,
+        taxonomy: Taxonomy | None = None,
+        speaker: CoachChannel | None = None,
+        interpreter=None,
+        says: Says = SAYS,
+    ) -> None:
         self.cfg = cfg
         self.rng = np.random.default_rng(cfg.seed)
         base = taxonomy or load_taxonomy()
         self.taxonomy = base.for_environment(cfg.taxonomy_profile) if cfg.taxonomy_profile else base
         if cfg.steer_duration_s is not None:
-            steering = [s for s in self.taxonomy.action_ids() if self.taxonomy.subtype(s).implementation.steer is not None]
+            steering = [
+                s for s in self.taxonomy.action_ids() if self.taxonomy.subtype(s).implementation.steer is not None
+            ]
             self.taxonomy = self.taxonomy.with_overrides({s: {"duration_s": cfg.steer_duration_s} for s in steering})
         says.check(self.taxonomy)  # before the channel: a missing word fails here, not after loading a classifier
         self.says = says
@@ -431,13 +453,13 @@ class SimulatedCoach:
         self.schedule = CoachSchedule(self)
         self.stats = CoachStats()
         self._pending: list[_Pending] = []
-        self._last_spoken = -10**9
+        self._last_spoken = -(10**9)
         self.reset()
 
     def reset(self) -> None:
         """A new episode: nothing pending, nothing seen."""
         self._pending.clear()
-        self._last_spoken = -10**9
+        self._last_spoken = -(10**9)
         self._last_praise = 0
         self._heading_hist: list[float] = []
         self._omega_hist: list[float] = []
@@ -473,7 +495,7 @@ class SimulatedCoach:
         self._heading_hist = (self._heading_hist + [float(env.vehicle.heading)])[-4:]
         if len(self._heading_hist) >= 2:
             w = float(np.angle(np.exp(1j * (self._heading_hist[-1] - self._heading_hist[-2])))) * hz
-            self._omega_hist = (self._omega_hist + [w])[-2 * hz:]
+            self._omega_hist = (self._omega_hist + [w])[-2 * hz :]
         if not free:
             return
         self._crash_news = bool(info.get("crashed")) and not self._collided
@@ -610,7 +632,9 @@ class SimulatedCoach:
             else:
                 delay = max(self.rng.normal(self.cfg.reaction_delay_s, self.cfg.reaction_jitter_s), 0.1)
                 delay += self.cfg.extra_delay_s
-                self._pending.append(_Pending(step + max(int(round(delay * hz)), 1), step, intent, d.starts_pass is not None))
+                self._pending.append(
+                    _Pending(step + max(int(round(delay * hz)), 1), step, intent, d.starts_pass is not None)
+                )
                 self._last_spoken = step
         if d.judged_at is not None:
             self._last_praise = d.judged_at

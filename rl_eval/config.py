@@ -88,8 +88,10 @@ class ExperimentConfig(ConfigBase):
         for key in ("methods", "tasks", "seeds"):
             dup = sorted({x for x in getattr(self, key) if getattr(self, key).count(x) > 1}, key=str)
             if dup:
-                raise ValueError(f"ExperimentConfig.{key}: listed twice: {', '.join(map(str, dup))} "
-                                 "(each would be the same run folder)")
+                raise ValueError(
+                    f"ExperimentConfig.{key}: listed twice: {', '.join(map(str, dup))} "
+                    "(each would be the same run folder)"
+                )
         if any(s < 0 for s in self.seeds):
             raise ValueError(f"ExperimentConfig.seeds: seeds must be >= 0, got {[s for s in self.seeds if s < 0]}")
         for key in ("total_timesteps", "eval_episodes", "curve_every_epochs", "curve_episodes"):
@@ -100,9 +102,11 @@ class ExperimentConfig(ConfigBase):
         n = self.ppo.num_steps
         if self.total_timesteps % n:
             lo, hi = max(self.total_timesteps // n, 1) * n, (self.total_timesteps // n + 1) * n
-            raise ValueError(f"ExperimentConfig.total_timesteps must be a multiple of ppo.num_steps ({n}), got "
-                             f"{self.total_timesteps}: training runs whole rollouts, so the budget would not be the "
-                             f"env steps trained; use {lo} or {hi}")
+            raise ValueError(
+                f"ExperimentConfig.total_timesteps must be a multiple of ppo.num_steps ({n}), got "
+                f"{self.total_timesteps}: training runs whole rollouts, so the budget would not be the "
+                f"env steps trained; use {lo} or {hi}"
+            )
         if not 0 < self.steps_target_pct <= 100:
             raise ValueError(f"ExperimentConfig.steps_target_pct must be in (0, 100], got {self.steps_target_pct}")
         if self.lat_s < 0 or self.override_bc_coef < 0:
@@ -113,27 +117,38 @@ class ExperimentConfig(ConfigBase):
                 f"ExperimentConfig: ppo.override_bc_coef = {self.ppo.override_bc_coef} is not allowed: the BC weight "
                 "comes from the method, not from the PPO settings. Set ExperimentConfig.override_bc_coef (the "
                 "top-level `override_bc_coef` of a config file) and use a dyna_ppo_nli_bc_* method; every other "
-                "method, the paper's dyna_ppo_nli_* included, trains with 0.")
+                "method, the paper's dyna_ppo_nli_* included, trains with 0."
+            )
         if self.ppo.takeover_subtypes:
             from nli_taxonomy.taxonomy import load_taxonomy
 
             known = load_taxonomy().action_ids()
             bad = [x for x in self.ppo.takeover_subtypes if x not in known]
             if bad:
-                raise ValueError(f"ExperimentConfig: ppo.takeover_subtypes {bad} are not action subtypes of the taxonomy; "
-                                 f"expected some of {list(known)}")
+                raise ValueError(
+                    f"ExperimentConfig: ppo.takeover_subtypes {bad} are not action subtypes of the taxonomy; "
+                    f"expected some of {list(known)}"
+                )
         if self.test_policy not in ("deterministic", "sampled"):
-            raise ValueError(f"ExperimentConfig.test_policy: expected deterministic or sampled, got {self.test_policy!r}")
+            raise ValueError(
+                f"ExperimentConfig.test_policy: expected deterministic or sampled, got {self.test_policy!r}"
+            )
         if self.test_policy == "sampled":
             sb3 = [m for m in self.methods if get_method(m).family.startswith("sb3_")]
             if sb3:
-                raise ValueError(f"ExperimentConfig.test_policy = 'sampled' needs our agents' Gaussian policy; {sb3} "
-                                 "are tested by SB3's own predict (use test_policy = 'deterministic')")
+                raise ValueError(
+                    f"ExperimentConfig.test_policy = 'sampled' needs our agents' Gaussian policy; {sb3} "
+                    "are tested by SB3's own predict (use test_policy = 'deterministic')"
+                )
         if self.observation not in ("kinematic", "front_view"):
-            raise ValueError(f"ExperimentConfig.observation: expected kinematic or front_view, got {self.observation!r}")
+            raise ValueError(
+                f"ExperimentConfig.observation: expected kinematic or front_view, got {self.observation!r}"
+            )
         if (self.observation == "front_view") != (self.ppo.encoder == "cnn"):
-            raise ValueError(f"ExperimentConfig: observation {self.observation!r} needs ppo.encoder "
-                             f"{'cnn' if self.observation == 'front_view' else 'mlp'}, got {self.ppo.encoder!r}")
+            raise ValueError(
+                f"ExperimentConfig: observation {self.observation!r} needs ppo.encoder "
+                f"{'cnn' if self.observation == 'front_view' else 'mlp'}, got {self.ppo.encoder!r}"
+            )
 
     @classmethod
     def from_dict(cls, d: Any, where: str | None = "config") -> "ExperimentConfig":
@@ -147,8 +162,10 @@ class ExperimentConfig(ConfigBase):
         p = Path(path)
         d = read_config_file(p)
         if isinstance(d, dict) and "arms" in d:
-            raise ValueError(f"{p}: is an ablation (it has [arms.NAME] tables), not one comparison: "
-                             "`nli rl compare --config` runs it, rl_eval.ablation.load_ablation reads it")
+            raise ValueError(
+                f"{p}: is an ablation (it has [arms.NAME] tables), not one comparison: "
+                "`nli rl compare --config` runs it, rl_eval.ablation.load_ablation reads it"
+            )
         return cls.from_dict(d, where=str(p))
 
     load = from_file  # ConfigBase.load, with the ablation check
@@ -169,10 +186,14 @@ def config_path(name: str) -> Path:
         top = [n for n in config_names() if "/" not in n]
         moved = ""
         if Path(name).parts[:1] == ("tuning",):  # the tuning passes were packaged configs until issue 22 (3)
-            moved = (f"; the tuning passes moved out of the package: --config "
-                     f"{TUNING_DIR_IN_REPO}/{Path(name).relative_to('tuning')}.toml (a path)")
-        raise ValueError(f"unknown config {name!r}; packaged: {', '.join(top)} (`nli rl configs` lists them), or a "
-                         f"path to a .toml/.json ExperimentConfig file{moved}")
+            moved = (
+                f"; the tuning passes moved out of the package: --config "
+                f"{TUNING_DIR_IN_REPO}/{Path(name).relative_to('tuning')}.toml (a path)"
+            )
+        raise ValueError(
+            f"unknown config {name!r}; packaged: {', '.join(top)} (`nli rl configs` lists them), or a "
+            f"path to a .toml/.json ExperimentConfig file{moved}"
+        )
     return p
 
 

@@ -153,7 +153,9 @@ def with_new_defaults(old: dict[str, Any], defaults: dict[str, Any] | None = Non
     return out
 
 
-def _mismatch(spec: RunSpec, stored: dict[str, Any], cfg_dict: dict[str, Any], tcfg: dict[str, Any] | None) -> list[str]:
+def _mismatch(
+    spec: RunSpec, stored: dict[str, Any], cfg_dict: dict[str, Any], tcfg: dict[str, Any] | None
+) -> list[str]:
     if not stored:
         return ["config.json: missing or unreadable"]
     old = run_identity(spec, with_new_defaults(stored.get("experiment", {})), stored.get("task_config"))
@@ -171,8 +173,10 @@ def load_agent(run_dir: str | Path):
 
     d = Path(run_dir) / AGENT_DIR
     if not d.is_dir():
-        raise FileNotFoundError(f"{Path(run_dir)}: no {AGENT_DIR}/ folder; a finished run of a PPO, Dyna-PPO or Deep COACH "
-                                "method saves its agent there (SB3 baselines save none)")
+        raise FileNotFoundError(
+            f"{Path(run_dir)}: no {AGENT_DIR}/ folder; a finished run of a PPO, Dyna-PPO or Deep COACH "
+            "method saves its agent there (SB3 baselines save none)"
+        )
     return Agent.from_pretrained(d)
 
 
@@ -198,12 +202,24 @@ class LearningCurve(Callback):
             return
         policy = self.learner.policy(deterministic=cfg.test_policy != "sampled", seed=CURVE_SEED0)
         m = evaluate(self.eval_env, policy, cfg.curve_episodes, seed0=CURVE_SEED0)
-        self.points.append({**asdict(log_entry), **m, "coach_active": bool(self.coach is not None and self.coach.active)})
-        log.info("%s %s seed%d step %d: lap %.1f%% success %.0f%% overridden %.2f", spec.task, spec.method, spec.seed,
-                 log_entry.global_step, m["lap_completion_pct"], m["success_rate"], log_entry.overridden_frac)
+        self.points.append(
+            {**asdict(log_entry), **m, "coach_active": bool(self.coach is not None and self.coach.active)}
+        )
+        log.info(
+            "%s %s seed%d step %d: lap %.1f%% success %.0f%% overridden %.2f",
+            spec.task,
+            spec.method,
+            spec.seed,
+            log_entry.global_step,
+            m["lap_completion_pct"],
+            m["success_rate"],
+            log_entry.overridden_frac,
+        )
 
 
-def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=None, overwrite: bool = False) -> dict[str, Any]:
+def run_one(
+    spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=None, overwrite: bool = False
+) -> dict[str, Any]:
     """Train one method on one task with one seed, evaluate, write the run folder; returns the result.
 
     A finished run with the same config is returned as it is; with another config it raises
@@ -224,10 +240,19 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
     eval_env = make_env(spec.task, observation=cfg.observation)
     ppo_cfg = method.ppo_config(cfg, spec.seed)
     bc = ppo_cfg.override_bc_coef
-    run_cfg = {"method": spec.method, "task": spec.task, "seed": spec.seed, "experiment": cfg.to_dict(),
-               "task_config": env.unwrapped.task.to_dict(),
-               "trained_with": {"label": method.label, "channel": method.channel, "override_bc_coef": bc,
-                                **dict(method.ppo_overrides)}}
+    run_cfg = {
+        "method": spec.method,
+        "task": spec.task,
+        "seed": spec.seed,
+        "experiment": cfg.to_dict(),
+        "task_config": env.unwrapped.task.to_dict(),
+        "trained_with": {
+            "label": method.label,
+            "channel": method.channel,
+            "override_bc_coef": bc,
+            **dict(method.ppo_overrides),
+        },
+    }
     stored = _finished_config(out)
     if stored is not None:
         diff = _mismatch(spec, stored, run_cfg["experiment"], run_cfg["task_config"])
@@ -265,8 +290,10 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
     policy = trained.policy
     if cfg.test_policy == "sampled":
         if trained.agent is None:
-            raise ValueError(f"{spec.method}: test_policy = 'sampled' needs an agent with a Gaussian policy (PPO, "
-                             "Dyna-PPO, Deep COACH methods)")
+            raise ValueError(
+                f"{spec.method}: test_policy = 'sampled' needs an agent with a Gaussian policy (PPO, "
+                "Dyna-PPO, Deep COACH methods)"
+            )
         policy = trained.agent.policy(deterministic=False, seed=TEST_SEED0)
     test = evaluate(eval_env, policy, cfg.eval_episodes if lane else cfg.lap_eval_episodes, seed0=TEST_SEED0)
 
@@ -274,8 +301,14 @@ def run_one(spec: RunSpec, cfg: ExperimentConfig, root: str | Path, interpreter=
     if coach is not None:
         save_override_log(wenv.override_log, out / "override_log.parquet")
     result = {
-        "method": spec.method, "task": spec.task, "seed": spec.seed, **test, "test_policy": cfg.test_policy,
-        "env_steps": wenv.total_steps, "train_s": train_s, "env_steps_per_s": wenv.total_steps / max(train_s, 1e-9),
+        "method": spec.method,
+        "task": spec.task,
+        "seed": spec.seed,
+        **test,
+        "test_policy": cfg.test_policy,
+        "env_steps": wenv.total_steps,
+        "train_s": train_s,
+        "env_steps_per_s": wenv.total_steps / max(train_s, 1e-9),
         "instructions_spoken": coach.stats.spoken if coach else 0,
         "instructions_misread": coach.stats.misread if coach else 0,
         "instructions_by_intent": coach.stats.by_intent if coach else {},
@@ -313,14 +346,21 @@ def _worker(args) -> dict[str, Any]:
 def _mismatch_message(root: Path, bad: dict[RunSpec, list[str]], experiment_diff: list[str] | None = None) -> str:
     lines = [f"{root}: holds results made with a different configuration:"]
     if experiment_diff:
-        lines.append(f"  {root / 'experiment.json'}: " + "; ".join(experiment_diff[:8])
-                     + (f"; and {len(experiment_diff) - 8} more" if len(experiment_diff) > 8 else ""))
+        lines.append(
+            f"  {root / 'experiment.json'}: "
+            + "; ".join(experiment_diff[:8])
+            + (f"; and {len(experiment_diff) - 8} more" if len(experiment_diff) > 8 else "")
+        )
     for spec, diff in list(bad.items())[:5]:
-        lines.append(f"  run {spec.dir(root)}: " + "; ".join(diff[:6]) + (f"; and {len(diff) - 6} more" if len(diff) > 6 else ""))
+        lines.append(
+            f"  run {spec.dir(root)}: " + "; ".join(diff[:6]) + (f"; and {len(diff) - 6} more" if len(diff) > 6 else "")
+        )
     if len(bad) > 5:
         lines.append(f"  ... and {len(bad) - 5} more run(s)")
-    lines.append("Use a new --out folder, or --overwrite to delete the runs made with the other configuration "
-                 "and redo those in this comparison.")
+    lines.append(
+        "Use a new --out folder, or --overwrite to delete the runs made with the other configuration "
+        "and redo those in this comparison."
+    )
     return "\n".join(lines)
 
 
@@ -332,7 +372,7 @@ def finished_runs(root: str | Path) -> list[RunSpec]:
     """Every finished run folder under ``root`` (``*/*/seed*/result.json``) whose method is known."""
     out = []
     for p in sorted(Path(root).glob("*/*/seed*/result.json")):
-        task, method, seed = p.parts[-4], p.parts[-3], p.parts[-2][len("seed"):]
+        task, method, seed = p.parts[-4], p.parts[-3], p.parts[-2][len("seed") :]
         if method in METHODS and seed.isdigit():
             out.append(RunSpec(method, task, int(seed)))
     return out
@@ -376,8 +416,14 @@ def union(*lists) -> list:
     return list(dict.fromkeys(x for lst in lists for x in lst))
 
 
-def run_experiment(cfg: ExperimentConfig, root: str | Path, workers: int = 2, ray_address: str | None = None,
-                   progress: bool = True, overwrite: bool = False) -> list[dict[str, Any]]:
+def run_experiment(
+    cfg: ExperimentConfig,
+    root: str | Path,
+    workers: int = 2,
+    ray_address: str | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> list[dict[str, Any]]:
     """Run every (task, method, seed) not yet finished under ``root``; returns all results.
 
     Finished runs are reused only when made with the same config (else :class:`ConfigMismatch`, or with
@@ -393,8 +439,9 @@ RUN_LOCK = ".compare.lock"
 """Held in a comparison folder while a run writes it (:func:`nli_taxonomy.outdir.folder_lock`)."""
 
 
-def _run_experiment(cfg: ExperimentConfig, root: Path, workers: int, ray_address: str | None, progress: bool,
-                    overwrite: bool) -> list[dict[str, Any]]:
+def _run_experiment(
+    cfg: ExperimentConfig, root: Path, workers: int, ray_address: str | None, progress: bool, overwrite: bool
+) -> list[dict[str, Any]]:
     kept = check_folder(cfg, root, overwrite=overwrite)
     exp = cfg.to_dict()
     exp["methods"] = union(cfg.methods, [s.method for s in kept])
@@ -464,7 +511,9 @@ def _run_ray(args, address: str) -> list[dict[str, Any]]:
     except ModuleNotFoundError:
         raise RuntimeError("--ray needs Ray: pip install 'nli-coach[ray]'") from None
     if address == "local":  # start a private instance on this machine (what the tests use)
-        ray.init(num_cpus=max(os.cpu_count() or 1, 1), ignore_reinit_error=True, log_to_driver=False, include_dashboard=False)
+        ray.init(
+            num_cpus=max(os.cpu_count() or 1, 1), ignore_reinit_error=True, log_to_driver=False, include_dashboard=False
+        )
     else:
         ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
     remote = ray.remote(num_cpus=1)(_worker)

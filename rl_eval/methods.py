@@ -103,11 +103,18 @@ class Method:
 
     def ppo_config(self, cfg: ComparisonSettings, seed: int) -> PPOConfig:
         """The PPO settings of one run: the config's, with the run's seed and budget and this method's BC."""
-        return replace(cfg.ppo, seed=seed, total_timesteps=cfg.total_timesteps, override_bc_coef=self.bc_coef(cfg),
-                       **dict(self.ppo_overrides))
+        return replace(
+            cfg.ppo,
+            seed=seed,
+            total_timesteps=cfg.total_timesteps,
+            override_bc_coef=self.bc_coef(cfg),
+            **dict(self.ppo_overrides),
+        )
 
     def coach_config(self, cfg: ComparisonSettings, seed: int, root: Path) -> CoachConfig:
-        c = replace(cfg.coach, channel=self.channel, seed=seed, cache_dir=cfg.coach.cache_dir or str(Path(root) / "voice_cache"))
+        c = replace(
+            cfg.coach, channel=self.channel, seed=seed, cache_dir=cfg.coach.cache_dir or str(Path(root) / "voice_cache")
+        )
         return replace(c, **dict(self.coach_overrides)) if self.coach_overrides else c
 
     def train(self, ctx: TrainContext) -> Trained:
@@ -169,8 +176,12 @@ def _train_ppo(ctx: TrainContext) -> Trained:
 def _train_deep_coach(ctx: TrainContext) -> Trained:
     from rl_eval.baselines.deep_coach import DeepCoachConfig, train_deep_coach
 
-    dc = DeepCoachConfig(total_timesteps=ctx.cfg.total_timesteps, seed=ctx.seed, hidden_size=ctx.cfg.ppo.hidden_size,
-                         num_steps=ctx.cfg.ppo.num_steps)
+    dc = DeepCoachConfig(
+        total_timesteps=ctx.cfg.total_timesteps,
+        seed=ctx.seed,
+        hidden_size=ctx.cfg.ppo.hidden_size,
+        num_steps=ctx.cfg.ppo.num_steps,
+    )
     agent = train_deep_coach(ctx.env, dc, callback=ctx.callback)
     return Trained(agent.policy(), agent)
 
@@ -180,9 +191,17 @@ def _sb3_trainer(algo: str) -> Callable[[TrainContext], Trained]:
         from rl_eval.baselines.sb3 import train_sb3
 
         # the same rollouts and minibatches as our PPO (the defaults: 1024 x 8 epochs x 128, SB3's reference run)
-        model = train_sb3(algo, ctx.env, ctx.cfg.total_timesteps, ctx.seed, callback=ctx.callback,
-                          log_every=ctx.ppo.num_steps, n_steps=ctx.ppo.num_steps,
-                          batch_size=ctx.ppo.minibatch_size, n_epochs=ctx.ppo.update_epochs)
+        model = train_sb3(
+            algo,
+            ctx.env,
+            ctx.cfg.total_timesteps,
+            ctx.seed,
+            callback=ctx.callback,
+            log_every=ctx.ppo.num_steps,
+            n_steps=ctx.ppo.num_steps,
+            batch_size=ctx.ppo.minibatch_size,
+            n_epochs=ctx.ppo.update_epochs,
+        )
         return Trained(lambda o: model.predict(o, deterministic=True)[0])
 
     train.__name__ = f"train_{algo}"
@@ -193,31 +212,105 @@ def _register_builtin_methods() -> None:
     register_method(Method("ppo", "PPO", _train_ppo, family="ppo"))
     register_method(Method("dyna_ppo", "DynaPPO", _train_ppo, family="dyna_ppo", reward_model=True))
     for ch in ("oracle", "text", "voice"):
-        register_method(Method(f"dyna_ppo_nli_{ch}", f"DynaPPO+NLI ({ch})", _train_ppo, family="dyna_ppo_nli",
-                               channel=ch, reward_model=True, nli=True))
+        register_method(
+            Method(
+                f"dyna_ppo_nli_{ch}",
+                f"DynaPPO+NLI ({ch})",
+                _train_ppo,
+                family="dyna_ppo_nli",
+                channel=ch,
+                reward_model=True,
+                nli=True,
+            )
+        )
     for ch in ("oracle", "text", "voice"):
-        register_method(Method(f"dyna_ppo_nli_bc_{ch}", f"DynaPPO+NLI+BC ({ch})", _train_ppo, family="dyna_ppo_nli_bc",
-                               channel=ch, bc=True, reward_model=True, nli=True))
+        register_method(
+            Method(
+                f"dyna_ppo_nli_bc_{ch}",
+                f"DynaPPO+NLI+BC ({ch})",
+                _train_ppo,
+                family="dyna_ppo_nli_bc",
+                channel=ch,
+                bc=True,
+                reward_model=True,
+                nli=True,
+            )
+        )
     # issue 15: BC on the commanded components only, and weighted by advantage (AWR-style)
     masked = (("bc_components", "commanded"),)
     for ch in ("oracle", "text", "voice"):
-        register_method(Method(f"dyna_ppo_nli_bcc_{ch}", f"DynaPPO+NLI+BC commanded ({ch})", _train_ppo,
-                               family="dyna_ppo_nli_bcc", channel=ch, bc=True, reward_model=True, nli=True,
-                               ppo_overrides=masked))
-        register_method(Method(f"dyna_ppo_nli_awbc_{ch}", f"DynaPPO+NLI+AW-BC commanded ({ch})", _train_ppo,
-                               family="dyna_ppo_nli_awbc", channel=ch, bc=True, reward_model=True, nli=True,
-                               ppo_overrides=masked + (("bc_weighting", "advantage"),)))
+        register_method(
+            Method(
+                f"dyna_ppo_nli_bcc_{ch}",
+                f"DynaPPO+NLI+BC commanded ({ch})",
+                _train_ppo,
+                family="dyna_ppo_nli_bcc",
+                channel=ch,
+                bc=True,
+                reward_model=True,
+                nli=True,
+                ppo_overrides=masked,
+            )
+        )
+        register_method(
+            Method(
+                f"dyna_ppo_nli_awbc_{ch}",
+                f"DynaPPO+NLI+AW-BC commanded ({ch})",
+                _train_ppo,
+                family="dyna_ppo_nli_awbc",
+                channel=ch,
+                bc=True,
+                reward_model=True,
+                nli=True,
+                ppo_overrides=masked + (("bc_weighting", "advantage"),),
+            )
+        )
     # the bare family names ran (and still run) on the text channel, in their own results folders
-    register_method(Method("dyna_ppo_nli", "dyna_ppo_nli", _train_ppo, family="dyna_ppo_nli", channel="text",
-                           reward_model=True, nli=True))
-    register_method(Method("dyna_ppo_nli_bc", "dyna_ppo_nli_bc", _train_ppo, family="dyna_ppo_nli_bc", channel="text",
-                           bc=True, reward_model=True, nli=True))
+    register_method(
+        Method(
+            "dyna_ppo_nli",
+            "dyna_ppo_nli",
+            _train_ppo,
+            family="dyna_ppo_nli",
+            channel="text",
+            reward_model=True,
+            nli=True,
+        )
+    )
+    register_method(
+        Method(
+            "dyna_ppo_nli_bc",
+            "dyna_ppo_nli_bc",
+            _train_ppo,
+            family="dyna_ppo_nli_bc",
+            channel="text",
+            bc=True,
+            reward_model=True,
+            nli=True,
+        )
+    )
     deep = (("kinds", "rewards"), ("praise_every_s", 1.0))  # evaluative feedback only, and more of it
-    register_method(Method("deep_coach", "Deep COACH (text)", _train_deep_coach, family="deep_coach", channel="text",
-                           coach_overrides=deep))
+    register_method(
+        Method(
+            "deep_coach",
+            "Deep COACH (text)",
+            _train_deep_coach,
+            family="deep_coach",
+            channel="text",
+            coach_overrides=deep,
+        )
+    )
     for ch in ("text", "oracle", "voice"):
-        register_method(Method(f"deep_coach_{ch}", f"Deep COACH ({ch})", _train_deep_coach, family="deep_coach",
-                               channel=ch, coach_overrides=deep))
+        register_method(
+            Method(
+                f"deep_coach_{ch}",
+                f"Deep COACH ({ch})",
+                _train_deep_coach,
+                family="deep_coach",
+                channel=ch,
+                coach_overrides=deep,
+            )
+        )
     register_method(Method("sb3_ppo", "SB3 PPO", _sb3_trainer("sb3_ppo"), family="sb3_ppo"))
     register_method(Method("sb3_sac", "SB3 SAC", _sb3_trainer("sb3_sac"), family="sb3_sac"))
 

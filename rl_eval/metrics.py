@@ -26,7 +26,9 @@ class EpisodeMetrics:
     collided: bool = False
 
 
-def run_episode(env, policy: Callable[[np.ndarray], np.ndarray], seed: int, frames: list | None = None) -> EpisodeMetrics:
+def run_episode(
+    env, policy: Callable[[np.ndarray], np.ndarray], seed: int, frames: list | None = None
+) -> EpisodeMetrics:
     """One test episode with ``policy``; ``frames`` (a list) collects rgb_array renders."""
     obs, info = env.reset(seed=seed)
     done = False
@@ -84,9 +86,30 @@ def evaluate(env, policy, episodes: int, seed0: int = 10_000) -> dict[str, float
 
 
 # t_{0.975, df} for small samples (two-sided 95%); beyond 30 the normal 1.96 is close enough
-_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
-         11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110, 18: 2.101, 19: 2.093,
-         20: 2.086, 25: 2.060, 30: 2.042}
+_T975 = {
+    1: 12.706,
+    2: 4.303,
+    3: 3.182,
+    4: 2.776,
+    5: 2.571,
+    6: 2.447,
+    7: 2.365,
+    8: 2.306,
+    9: 2.262,
+    10: 2.228,
+    11: 2.201,
+    12: 2.179,
+    13: 2.160,
+    14: 2.145,
+    15: 2.131,
+    16: 2.120,
+    17: 2.110,
+    18: 2.101,
+    19: 2.093,
+    20: 2.086,
+    25: 2.060,
+    30: 2.042,
+}
 
 
 def t975(df: int) -> float:
@@ -99,10 +122,16 @@ def t975(df: int) -> float:
 
 
 METRIC_RANGES: dict[str, tuple[float, float]] = {
-    "success_rate": (0.0, 100.0), "lap_completion_pct": (0.0, 100.0), "collision_free_pct": (0.0, 100.0),
-    "overridden_share": (0.0, 1.0), "channel_accuracy": (0.0, 1.0),
-    "avg_deviation_m": (0.0, math.inf), "instructions_spoken": (0.0, math.inf), "env_steps_per_s": (0.0, math.inf),
-    "steps_to_target": (0.0, math.inf), "collisions_per_1k_steps": (0.0, math.inf),
+    "success_rate": (0.0, 100.0),
+    "lap_completion_pct": (0.0, 100.0),
+    "collision_free_pct": (0.0, 100.0),
+    "overridden_share": (0.0, 1.0),
+    "channel_accuracy": (0.0, 1.0),
+    "avg_deviation_m": (0.0, math.inf),
+    "instructions_spoken": (0.0, math.inf),
+    "env_steps_per_s": (0.0, math.inf),
+    "steps_to_target": (0.0, math.inf),
+    "collisions_per_1k_steps": (0.0, math.inf),
     "train_collisions_per_1k_steps": (0.0, math.inf),
 }
 """the values a metric can take (unlisted: any real number); no interval leaves them"""
@@ -150,7 +179,9 @@ def mean_ci(values) -> MeanCI:
     >>> ci.mean, 1.0 <= ci.lo <= ci.hi <= 3.0
     (2.0, True)
     """
-    x = np.asarray([v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))], dtype=np.float64)
+    x = np.asarray(
+        [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))], dtype=np.float64
+    )
     n = len(x)
     if n == 0:
         return MeanCI(float("nan"), float("nan"), float("nan"), 0, float("nan"))

@@ -39,10 +39,22 @@ def aggregate(results: list[dict[str, Any]], target: float = 90.0) -> dict[str, 
                 vals = [e[k] for e in r.get("curve") or [] if e.get(k) is not None]
                 r[k] = float(np.mean(vals)) if vals else None
             by[r["task"]][r["method"]].append(r)
-    keys = ("success_rate", "lap_completion_pct", "cumulative_reward", "avg_deviation_m", "instructions_spoken",
-            "overridden_share", "env_steps_per_s", "steps_to_target", "channel_accuracy",
-            "override_advantage", "override_logp_gain", "collisions_per_1k_steps", "collision_free_pct",
-            "train_collisions_per_1k_steps")
+    keys = (
+        "success_rate",
+        "lap_completion_pct",
+        "cumulative_reward",
+        "avg_deviation_m",
+        "instructions_spoken",
+        "overridden_share",
+        "env_steps_per_s",
+        "steps_to_target",
+        "channel_accuracy",
+        "override_advantage",
+        "override_logp_gain",
+        "collisions_per_1k_steps",
+        "collision_free_pct",
+        "train_collisions_per_1k_steps",
+    )
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for task, methods in by.items():
         out[task] = {}
@@ -71,12 +83,15 @@ def results_table(agg, success_task: str, lap_task: str, title: str) -> str:
     """Markdown table like the paper's Table 2 (lane following | full lap) or 3 (avoidance)."""
     methods = list(dict.fromkeys(list(agg.get(success_task, {})) + list(agg.get(lap_task, {}))))
     succ_name = "Lane following" if success_task == "lane_following" else "Avoidance"
-    lines = [f"**{title}** (mean [95% CI] across seeds; success rate in % of test episodes; collisions per "
-             "1,000 env steps in the full-lap-type task's test episodes and during its training)", "",
-             f"| | {succ_name} | Full lap | | | | | | | |",
-             "|---|---|---|---|---|---|---|---|---|---|",
-             "| | Success rate | Lap complete % | Cum. Rw | Avg Dev. (m) | Collisions /1k (test) | Collisions /1k (training) "
-             "| Instructions | Overridden % | Seeds |"]
+    lines = [
+        f"**{title}** (mean [95% CI] across seeds; success rate in % of test episodes; collisions per "
+        "1,000 env steps in the full-lap-type task's test episodes and during its training)",
+        "",
+        f"| | {succ_name} | Full lap | | | | | | | |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        "| | Success rate | Lap complete % | Cum. Rw | Avg Dev. (m) | Collisions /1k (test) | Collisions /1k (training) "
+        "| Instructions | Overridden % | Seeds |",
+    ]
     for m in methods:
         s = agg.get(success_task, {}).get(m)
         l = agg.get(lap_task, {}).get(m)
@@ -85,17 +100,29 @@ def results_table(agg, success_task: str, lap_task: str, title: str) -> str:
             ov = dict(l["overridden_share"])
             for k in ("mean", "lo", "hi"):
                 ov[k] = ov[k] * 100 if ov[k] is not None else None
-            row += [_fmt(l["lap_completion_pct"]), _fmt(l["cumulative_reward"]), _fmt(l["avg_deviation_m"], 2),
-                    _fmt(l.get("collisions_per_1k_steps", _NONE), 2), _fmt(l.get("train_collisions_per_1k_steps", _NONE), 2),
-                    _fmt(l["instructions_spoken"], 0), _fmt(ov, 1), str(len(l["seeds"]))]
+            row += [
+                _fmt(l["lap_completion_pct"]),
+                _fmt(l["cumulative_reward"]),
+                _fmt(l["avg_deviation_m"], 2),
+                _fmt(l.get("collisions_per_1k_steps", _NONE), 2),
+                _fmt(l.get("train_collisions_per_1k_steps", _NONE), 2),
+                _fmt(l["instructions_spoken"], 0),
+                _fmt(ov, 1),
+                str(len(l["seeds"])),
+            ]
         else:
             row += ["–"] * 8
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
-def plot_curves(results, out_png: Path, key: str = "lap_completion_pct", ylabel: str = "lap completion (%)",
-                coach_start_step: int | None = None) -> list[Path]:
+def plot_curves(
+    results,
+    out_png: Path,
+    key: str = "lap_completion_pct",
+    ylabel: str = "lap completion (%)",
+    coach_start_step: int | None = None,
+) -> list[Path]:
     """One PNG per task: mean and 95% band across seeds of ``key`` vs env steps."""
     import matplotlib
 
@@ -194,22 +221,30 @@ def gain_summary(agg) -> list[str]:
                 b, x = base["lap_completion_pct"], fl[m]["lap_completion_pct"]
                 ratio = x["mean"] / b["mean"] if b["mean"] else float("inf")
                 sep = x["lo"] > b["hi"] if not (np.isnan(x["lo"]) or np.isnan(b["hi"])) else False
-                lines.append(f"- full lap: {_label(m)} / DynaPPO lap completion = {ratio:.2f}x "
-                             f"({x['mean']:.1f}% vs {b['mean']:.1f}%); 95% CIs {'do not overlap' if sep else 'overlap'}")
+                lines.append(
+                    f"- full lap: {_label(m)} / DynaPPO lap completion = {ratio:.2f}x "
+                    f"({x['mean']:.1f}% vs {b['mean']:.1f}%); 95% CIs {'do not overlap' if sep else 'overlap'}"
+                )
         if base and text in fl and voice in fl:
             g_t = fl[text]["lap_completion_pct"]["mean"] - base["lap_completion_pct"]["mean"]
             g_v = fl[voice]["lap_completion_pct"]["mean"] - base["lap_completion_pct"]["mean"]
             text_sep = fl[text]["lap_completion_pct"]["lo"] > base["lap_completion_pct"]["hi"]
             who = _label(text).replace(" (text)", "")
             if g_t > 0 and text_sep:
-                lines.append(f"- {who}: voice keeps {100 * g_v / g_t:.0f}% of the text channel's gain "
-                             f"({g_v:+.1f} vs {g_t:+.1f} points)")
+                lines.append(
+                    f"- {who}: voice keeps {100 * g_v / g_t:.0f}% of the text channel's gain "
+                    f"({g_v:+.1f} vs {g_t:+.1f} points)"
+                )
             elif g_t > 0:  # a share of a gain that is within the noise is a ratio of noise
-                lines.append(f"- {who}: the text channel's gain ({g_t:+.1f} points; voice {g_v:+.1f}) is within the "
-                             "seeds' noise (95% CIs overlap), so the voice/text share is not meaningful")
+                lines.append(
+                    f"- {who}: the text channel's gain ({g_t:+.1f} points; voice {g_v:+.1f}) is within the "
+                    "seeds' noise (95% CIs overlap), so the voice/text share is not meaningful"
+                )
             else:
-                lines.append(f"- {who}: no text-channel gain at the final budget ({g_t:+.1f} points; voice {g_v:+.1f}): "
-                             "the voice/text share is undefined; see the budget table")
+                lines.append(
+                    f"- {who}: no text-channel gain at the final budget ({g_t:+.1f} points; voice {g_v:+.1f}): "
+                    "the voice/text share is undefined; see the budget table"
+                )
     for m, a in agg.get("lane_following", {}).items():
         lines.append(f"- lane following success, {_label(m)}: {a['success_rate']['mean']:.0f}%")
     return lines
@@ -227,9 +262,20 @@ def budget_table(results, task: str = "full_lap", base: str = "dyna_ppo", key: s
     if not others:
         return ""
     steps = sorted(set.intersection(*[set(c) for m in [base] + others for c in curves[m].values()]))
-    head = "| env steps | " + " | ".join([_label(base)] + [_label(m) for m in others]) + " | " + " | ".join(f"{_label(m)} / {_label(base)}" for m in others) + " |"
-    lines = [f"Lap completion % of the evaluation policy at each budget ({task}; mean [95% CI] across seeds; "
-             "**bold** ratio = the intervals do not overlap):", "", head, "|" + "---|" * (1 + 2 * len(others) + 1)]
+    head = (
+        "| env steps | "
+        + " | ".join([_label(base)] + [_label(m) for m in others])
+        + " | "
+        + " | ".join(f"{_label(m)} / {_label(base)}" for m in others)
+        + " |"
+    )
+    lines = [
+        f"Lap completion % of the evaluation policy at each budget ({task}; mean [95% CI] across seeds; "
+        "**bold** ratio = the intervals do not overlap):",
+        "",
+        head,
+        "|" + "---|" * (1 + 2 * len(others) + 1),
+    ]
     for st in steps:
         b = mean_ci([c[st] for c in curves[base].values()])
         cells = [_fmt(b.to_dict())]
@@ -244,8 +290,9 @@ def budget_table(results, task: str = "full_lap", base: str = "dyna_ppo", key: s
     return "\n".join(lines)
 
 
-def steps_to_match(results, task: str = "full_lap", base: str = "dyna_ppo", key: str = "lap_completion_pct",
-                   target: float = 90.0) -> tuple[str, dict[str, Any]]:
+def steps_to_match(
+    results, task: str = "full_lap", base: str = "dyna_ppo", key: str = "lap_completion_pct", target: float = 90.0
+) -> tuple[str, dict[str, Any]]:
     """The "same completion in at most half the env steps" criterion, from the learning curves.
 
     Level L = the baseline's mean curve value at its final budget B. For each NLI method: the first
@@ -277,18 +324,28 @@ def steps_to_match(results, task: str = "full_lap", base: str = "dyna_ppo", key:
         return med, sum(v is not None for v in vals), len(vals)
 
     out: dict[str, Any] = {"budget": budget, "level": level, "methods": {}}
-    lines = [f"Env steps to the baseline's final mean lap completion ({level:.1f}% at {budget} steps, mean learning curve) "
-             f"and to {target:.0f}% per seed (median over all seeds; a seed that never gets there counts as > {budget}):", "",
-             f"| method | steps to {level:.1f}% (mean curve) | <= half ({budget // 2})? | median steps to {target:.0f}% | seeds reaching {target:.0f}% |",
-             "|---|---|---|---|---|"]
+    lines = [
+        f"Env steps to the baseline's final mean lap completion ({level:.1f}% at {budget} steps, mean learning curve) "
+        f"and to {target:.0f}% per seed (median over all seeds; a seed that never gets there counts as > {budget}):",
+        "",
+        f"| method | steps to {level:.1f}% (mean curve) | <= half ({budget // 2})? | median steps to {target:.0f}% | seeds reaching {target:.0f}% |",
+        "|---|---|---|---|---|",
+    ]
     for m in [base] + sorted(x for x in curves if x != base and x.startswith("dyna_ppo_nli")):
         st = first(mean_curve(curves[m]), level)
         med, k, n = censored_median(curves[m])
         half = st is not None and st <= budget / 2
-        out["methods"][m] = {"steps_to_level": st, "half_budget_met": half if m != base else None,
-                             "median_steps_to_target": None if not np.isfinite(med) else med, "reached": k, "seeds": n}
-        lines.append(f"| {_label(m)} | {st if st is not None else f'> {budget}'} | {('yes' if half else 'no') if m != base else '–'} "
-                     f"| {f'{med:.0f}' if np.isfinite(med) else f'> {budget}'} | {k}/{n} |")
+        out["methods"][m] = {
+            "steps_to_level": st,
+            "half_budget_met": half if m != base else None,
+            "median_steps_to_target": None if not np.isfinite(med) else med,
+            "reached": k,
+            "seeds": n,
+        }
+        lines.append(
+            f"| {_label(m)} | {st if st is not None else f'> {budget}'} | {('yes' if half else 'no') if m != base else '–'} "
+            f"| {f'{med:.0f}' if np.isfinite(med) else f'> {budget}'} | {k}/{n} |"
+        )
     return "\n".join(lines), out
 
 
@@ -304,13 +361,24 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
     exp = json.loads((root / "experiment.json").read_text()) if (root / "experiment.json").is_file() else {}
     md = [f"# RL comparison: {exp.get('name', root.name)}", ""]
     if exp:
-        md += [f"Budget {exp['total_timesteps']} env steps per run, {len(exp['seeds'])} seeds, "
-               f"{exp['eval_episodes']} test episodes per lane-following run, {exp.get('lap_eval_episodes') or exp['eval_episodes']} per lap run; "
-               f"coach ({exp['coach']['channel']} channel unless the method says otherwise) from epoch {exp['coach']['start_epoch']}"
-               + (f" for {exp['coach']['stop_after_epochs']} epochs" if exp['coach']['stop_after_epochs'] else " to the end")
-               + f"; rollout {exp['ppo']['num_steps']} steps/epoch. Test episodes run the "
-               + ("policy's sampled actions (test_policy = sampled)" if exp.get("test_policy") == "sampled" else "deterministic policy")
-               + " without the coach.", ""]
+        md += [
+            f"Budget {exp['total_timesteps']} env steps per run, {len(exp['seeds'])} seeds, "
+            f"{exp['eval_episodes']} test episodes per lane-following run, {exp.get('lap_eval_episodes') or exp['eval_episodes']} per lap run; "
+            f"coach ({exp['coach']['channel']} channel unless the method says otherwise) from epoch {exp['coach']['start_epoch']}"
+            + (
+                f" for {exp['coach']['stop_after_epochs']} epochs"
+                if exp["coach"]["stop_after_epochs"]
+                else " to the end"
+            )
+            + f"; rollout {exp['ppo']['num_steps']} steps/epoch. Test episodes run the "
+            + (
+                "policy's sampled actions (test_policy = sampled)"
+                if exp.get("test_policy") == "sampled"
+                else "deterministic policy"
+            )
+            + " without the coach.",
+            "",
+        ]
     if "lane_following" in agg or "full_lap" in agg:
         md += [results_table(agg, "lane_following", "full_lap", "Table 2 — tasks without other vehicles"), ""]
     if "avoidance" in agg:
@@ -328,18 +396,26 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
         md.append(f"![{p.stem}]({p.name})")
     md.append("")
     # speed and coaching detail
-    md += ["## Per method detail", "", "Steps to target: env steps until the evaluation policy first reaches 90% success "
-           "(lane following) or 90% lap completion (lap tasks), mean over the seeds that reached it. "
-           "Override advantage: the mean GAE advantage of the voice-overridden steps, in rollout standard deviations "
-           "(PPO reinforces the coach's actions only where it is > 0). log pi(a_h) gain: how far one update moved "
-           "log pi(a_h|s) on those steps (> 0: towards the coach). Both averaged over the coached epochs.", "",
-           "| task | method | env steps/s (train) | steps to target | channel accuracy | override advantage (sd) "
-           "| log pi(a_h) gain per update | runs |", "|---|---|---|---|---|---|---|---|"]
+    md += [
+        "## Per method detail",
+        "",
+        "Steps to target: env steps until the evaluation policy first reaches 90% success "
+        "(lane following) or 90% lap completion (lap tasks), mean over the seeds that reached it. "
+        "Override advantage: the mean GAE advantage of the voice-overridden steps, in rollout standard deviations "
+        "(PPO reinforces the coach's actions only where it is > 0). log pi(a_h) gain: how far one update moved "
+        "log pi(a_h|s) on those steps (> 0: towards the coach). Both averaged over the coached epochs.",
+        "",
+        "| task | method | env steps/s (train) | steps to target | channel accuracy | override advantage (sd) "
+        "| log pi(a_h) gain per update | runs |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for task, ms in agg.items():
         for m, a in ms.items():
-            md.append(f"| {task} | {_label(m)} | {_fmt(a['env_steps_per_s'], 0)} | {_fmt(a['steps_to_target'], 0)} "
-                      f"({a['steps_to_target_reached']}/{len(a['seeds'])} reached) | {_fmt(a['channel_accuracy'], 2)} "
-                      f"| {_fmt(a['override_advantage'], 3)} | {_fmt(a['override_logp_gain'], 3)} | {len(a['seeds'])} |")
+            md.append(
+                f"| {task} | {_label(m)} | {_fmt(a['env_steps_per_s'], 0)} | {_fmt(a['steps_to_target'], 0)} "
+                f"({a['steps_to_target_reached']}/{len(a['seeds'])} reached) | {_fmt(a['channel_accuracy'], 2)} "
+                f"| {_fmt(a['override_advantage'], 3)} | {_fmt(a['override_logp_gain'], 3)} | {len(a['seeds'])} |"
+            )
     md.append("")
     if videos:
         try:
@@ -437,16 +513,23 @@ def pool_folders(roots: list[str | Path]) -> dict[str, Any]:
         exps.append(json.loads(ep.read_text(encoding="utf-8")))
         agg, stm, how = _folder_summary(r)
         summaries.append((agg, stm))
-        sources.append({"folder": str(r), "from": how, "name": exps[-1].get("name"),
-                        "cells": {t: {m: a["seeds"] for m, a in ms.items()} for t, ms in agg.items()}})
+        sources.append(
+            {
+                "folder": str(r),
+                "from": how,
+                "name": exps[-1].get("name"),
+                "cells": {t: {m: a["seeds"] for m, a in ms.items()} for t, ms in agg.items()},
+            }
+        )
     keep = ("methods", "tasks", "seeds", "save_video", "name")
     exps = [with_new_defaults(e) for e in exps]  # a setting added since a folder ran: it ran with the default
     base = {k: v for k, v in exps[0].items() if k not in keep}
     for r, e in zip(roots[1:], exps[1:]):
         diff = config_diff(base, {k: v for k, v in e.items() if k not in keep})
         if diff:
-            raise ValueError(f"{roots[0]} and {r} ran different configurations, so their runs do not pool: "
-                             + "; ".join(diff[:8]))
+            raise ValueError(
+                f"{roots[0]} and {r} ran different configurations, so their runs do not pool: " + "; ".join(diff[:8])
+            )
     pooled: dict[str, dict[str, dict[str, Any]]] = {}
     cells = {(t, m) for agg, _ in summaries for t, ms in agg.items() for m in ms}
     for t, m in sorted(cells):
@@ -458,8 +541,9 @@ def pool_folders(roots: list[str | Path]) -> dict[str, Any]:
                     raise ValueError(f"{t}/{m}: seed {s} is in both {seen[s]} and {r}; pooled seeds must be disjoint")
                 seen[s] = r
         metrics = sorted({k for _, a in parts for k, v in a.items() if isinstance(v, dict)})
-        cell: dict[str, Any] = {k: pool_stats([a.get(k) for _, a in parts], METRIC_RANGES.get(k, (-math.inf, math.inf)))
-                                for k in metrics}
+        cell: dict[str, Any] = {
+            k: pool_stats([a.get(k) for _, a in parts], METRIC_RANGES.get(k, (-math.inf, math.inf))) for k in metrics
+        }
         cell["seeds"] = sorted(seen)
         cell["steps_to_target_reached"] = sum(int(a.get("steps_to_target_reached") or 0) for _, a in parts)
         pooled.setdefault(t, {})[m] = cell
@@ -469,9 +553,17 @@ def pool_folders(roots: list[str | Path]) -> dict[str, Any]:
             c = reached.setdefault(m, {"reached": 0, "seeds": 0})
             c["reached"] += int(v.get("reached") or 0)
             c["seeds"] += int(v.get("seeds") or 0)
-    return {"aggregate": pooled, "steps_to_match": {"task": "full_lap", "target_pct": 90.0, "methods": reached,
-                                                     "note": "seeds whose learning curve reaches 90% of a lap, summed"},
-            "sources": sources, "experiment": base}
+    return {
+        "aggregate": pooled,
+        "steps_to_match": {
+            "task": "full_lap",
+            "target_pct": 90.0,
+            "methods": reached,
+            "note": "seeds whose learning curve reaches 90% of a lap, summed",
+        },
+        "sources": sources,
+        "experiment": base,
+    }
 
 
 def write_pooled_report(roots: list[str | Path], out: str | Path, command: str | None = None) -> Path:
@@ -482,25 +574,37 @@ def write_pooled_report(roots: list[str | Path], out: str | Path, command: str |
     agg = p["aggregate"]
     atomic_write_json(out / "summary.json", agg, strict=True)
     atomic_write_json(out / "steps_to_match.json", p["steps_to_match"], strict=True)
-    atomic_write_json(out / "pooled_from.json", {"command": command, "sources": p["sources"], "experiment": p["experiment"]}, strict=True)
+    atomic_write_json(
+        out / "pooled_from.json",
+        {"command": command, "sources": p["sources"], "experiment": p["experiment"]},
+        strict=True,
+    )
     seeds = sorted({s for ms in agg.values() for a in ms.values() for s in a["seeds"]})
     e = p["experiment"]
     md = [f"# Pooled RL comparison: {len(seeds)} seeds from {len(p['sources'])} folders", ""]
     if command:
         md += ["```bash", command, "```", ""]
-    md += ["Same statistics as each folder's REPORT.md (`rl_eval.metrics.mean_ci`: mean across seeds and a 95% "
-           "percentile bootstrap interval), computed for the union of the folders' seeds: from the runs' result.json "
-           "where a folder has them, or the seeds' values its summary.json keeps (since issue 22); a summary.json "
-           "from before keeps only each cell's n, mean and standard deviation, which give the pooled mean and a "
-           "t-interval cut to the metric's range. The folders ran the same configuration apart from their seeds "
-           "(checked).", "",
-           "| folder | pooled from | cells (task / method: seeds) |", "|---|---|---|"]
+    md += [
+        "Same statistics as each folder's REPORT.md (`rl_eval.metrics.mean_ci`: mean across seeds and a 95% "
+        "percentile bootstrap interval), computed for the union of the folders' seeds: from the runs' result.json "
+        "where a folder has them, or the seeds' values its summary.json keeps (since issue 22); a summary.json "
+        "from before keeps only each cell's n, mean and standard deviation, which give the pooled mean and a "
+        "t-interval cut to the metric's range. The folders ran the same configuration apart from their seeds "
+        "(checked).",
+        "",
+        "| folder | pooled from | cells (task / method: seeds) |",
+        "|---|---|---|",
+    ]
     for s in p["sources"]:
         cells = "; ".join(f"{t}/{m}: {_seed_ranges(v)}" for t, ms in s["cells"].items() for m, v in ms.items())
         md.append(f"| `{s['folder']}` | {s['from']} | {cells} |")
-    md += ["", f"Budget {e.get('total_timesteps')} env steps per run, {e.get('eval_episodes')} test episodes per "
-           f"lane-following run, {e.get('lap_eval_episodes') or e.get('eval_episodes')} per lap run; coach from epoch "
-           f"{e.get('coach', {}).get('start_epoch')}; rollout {e.get('ppo', {}).get('num_steps')} steps/epoch.", ""]
+    md += [
+        "",
+        f"Budget {e.get('total_timesteps')} env steps per run, {e.get('eval_episodes')} test episodes per "
+        f"lane-following run, {e.get('lap_eval_episodes') or e.get('eval_episodes')} per lap run; coach from epoch "
+        f"{e.get('coach', {}).get('start_epoch')}; rollout {e.get('ppo', {}).get('num_steps')} steps/epoch.",
+        "",
+    ]
     if "lane_following" in agg or "full_lap" in agg:
         md += [results_table(agg, "lane_following", "full_lap", "Table 2 — tasks without other vehicles, pooled"), ""]
     if "avoidance" in agg:
@@ -508,9 +612,13 @@ def write_pooled_report(roots: list[str | Path], out: str | Path, command: str |
     md += ["## Targets", ""] + gain_summary(agg) + [""]
     fl, lf, reached = agg.get("full_lap", {}), agg.get("lane_following", {}), p["steps_to_match"]["methods"]
     base = fl.get("dyna_ppo")
-    md += ["## The README's table", "",
-           "| | Lane following success % | Full lap completion % [95% CI] | vs DynaPPO | seeds whose learning curve "
-           "reaches 90% of a lap |", "|---|---|---|---|---|"]
+    md += [
+        "## The README's table",
+        "",
+        "| | Lane following success % | Full lap completion % [95% CI] | vs DynaPPO | seeds whose learning curve "
+        "reaches 90% of a lap |",
+        "|---|---|---|---|---|",
+    ]
     for m in union(list(fl), list(lf)):
         ratio = ""
         if base and m != "dyna_ppo" and m in fl:
@@ -520,10 +628,16 @@ def write_pooled_report(roots: list[str | Path], out: str | Path, command: str |
             ratio = f"**{ratio}**" if sep else ratio
         r = reached.get(m)
         share = f"{r['reached']}/{r['seeds']}" if r else "–"
-        md.append(f"| {_label(m)} | {_fmt(lf[m]['success_rate'], 0) if m in lf else '–'} "
-                  f"| {_fmt(fl[m]['lap_completion_pct']) if m in fl else '–'} | {ratio} | {share} |")
-    md += ["", "Bold: the 95% intervals do not overlap the baseline's. Learning curves and the budget tables are "
-           "per folder (each folder's REPORT.md): a summary.json does not hold the curves.", ""]
+        md.append(
+            f"| {_label(m)} | {_fmt(lf[m]['success_rate'], 0) if m in lf else '–'} "
+            f"| {_fmt(fl[m]['lap_completion_pct']) if m in fl else '–'} | {ratio} | {share} |"
+        )
+    md += [
+        "",
+        "Bold: the 95% intervals do not overlap the baseline's. Learning curves and the budget tables are "
+        "per folder (each folder's REPORT.md): a summary.json does not hold the curves.",
+        "",
+    ]
     atomic_write_bytes(out / "REPORT.md", "\n".join(md).encode("utf-8"))
     return out / "REPORT.md"
 

@@ -24,8 +24,14 @@ def variants(drops=(0.25, 0.5), delays=(0.5, 1.0), mislabels=(0.1, 0.3)) -> dict
     return v
 
 
-def run_robustness(cfg: ExperimentConfig, root: str | Path, method: str | None = None, task: str = "full_lap",
-                   sweep: dict[str, dict] | None = None, workers: int = 2) -> dict[str, dict]:
+def run_robustness(
+    cfg: ExperimentConfig,
+    root: str | Path,
+    method: str | None = None,
+    task: str = "full_lap",
+    sweep: dict[str, dict] | None = None,
+    workers: int = 2,
+) -> dict[str, dict]:
     """Run every variant; returns {variant: lap completion MeanCI dict} (plus the uncoached baseline)."""
     root = Path(root)
     method = method or next(m for m in cfg.methods if m.startswith("dyna_ppo_nli"))

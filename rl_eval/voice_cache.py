@@ -36,8 +36,14 @@ STT_ENGINES = ("whisper-short", "faster-whisper", "vosk")
 
 
 class VoiceTranscriptCache:
-    def __init__(self, voice: str = "default", stt_engine: str = "faster-whisper", cache_dir: str | os.PathLike | None = None,
-                 pad_s: float = 0.5, bias: bool = True) -> None:
+    def __init__(
+        self,
+        voice: str = "default",
+        stt_engine: str = "faster-whisper",
+        cache_dir: str | os.PathLike | None = None,
+        pad_s: float = 0.5,
+        bias: bool = True,
+    ) -> None:
         if pad_s < 0:
             raise ValueError(f"VoiceTranscriptCache: pad_s must be >= 0, got {pad_s}")
         self.voice = _default_voice() if voice in ("default", "", None) else voice
@@ -84,8 +90,13 @@ class VoiceTranscriptCache:
         else:
             stt = load_transcriber(self.engine, bias=self.bias)
         silence = np.zeros(int(round(self.pad_s * SAMPLE_RATE)), np.float32)
-        log.info("voice channel: synthesising and transcribing %d utterances (%s, %s, %s)", len(todo), self.voice,
-                 self.engine, self.path.stem.rsplit("__", 1)[-1])
+        log.info(
+            "voice channel: synthesising and transcribing %d utterances (%s, %s, %s)",
+            len(todo),
+            self.voice,
+            self.engine,
+            self.path.stem.rsplit("__", 1)[-1],
+        )
         for uid, text in todo:
             try:
                 audio = np.concatenate([silence, synthesize(text, voice=self.voice), silence])

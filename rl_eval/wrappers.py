@@ -105,10 +105,20 @@ class InstructionWrapper(gym.Wrapper):
         on_expired: called with each item dropped at a reset.
     """
 
-    def __init__(self, env: gym.Env, queue: InstructionQueue | None = None, *, coach=None, lat_s: float = 0.5,
-                 reward_mode: str = "info", voice_scale: float = 1.0, log_overrides: bool = False, at_reset: str = "drop",
-                 on_applied: Callable[[TimedInstruction], None] | None = None,
-                 on_expired: Callable[[TimedInstruction], None] | None = None) -> None:
+    def __init__(
+        self,
+        env: gym.Env,
+        queue: InstructionQueue | None = None,
+        *,
+        coach=None,
+        lat_s: float = 0.5,
+        reward_mode: str = "info",
+        voice_scale: float = 1.0,
+        log_overrides: bool = False,
+        at_reset: str = "drop",
+        on_applied: Callable[[TimedInstruction], None] | None = None,
+        on_expired: Callable[[TimedInstruction], None] | None = None,
+    ) -> None:
         super().__init__(env)
         if reward_mode not in REWARD_MODES:
             raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
@@ -173,8 +183,11 @@ class InstructionWrapper(gym.Wrapper):
         run = self._running
         if run is not None and self.t >= run.until_step:
             # "go straight, then turn right": the turn now; otherwise the override has run its t_d
-            self._running = run = (_RunningOverride(run.item, run.then[0], self.t + self.steps_for(run.then[0]), run.then[1:])
-                                   if run.then else None)
+            self._running = run = (
+                _RunningOverride(run.item, run.then[0], self.t + self.steps_for(run.then[0]), run.then[1:])
+                if run.then
+                else None
+            )
         if run is not None:
             a_h = run.command.human_action(agent_action).astype(np.float32)
             executed = a_h
@@ -184,8 +197,10 @@ class InstructionWrapper(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(executed)
         info = dict(info)
         info[CoachStep.KEY] = CoachStep(
-            overridden=run is not None, human_action=a_h,
-            override_subtype=run.item.instruction.subtype if run is not None else None, voice_rewards=tuple(rewards),
+            overridden=run is not None,
+            human_action=a_h,
+            override_subtype=run.item.instruction.subtype if run is not None else None,
+            voice_rewards=tuple(rewards),
             commanded=run.command.commanded if run is not None else (False, False, False),
         )
         if run is not None and self.log_overrides:
@@ -220,16 +235,26 @@ class InstructionWrapper(gym.Wrapper):
             self.on_applied(item)
         return event
 
-    def _log(self, run: _RunningOverride, agent_action: np.ndarray, a_h: np.ndarray, reward: float, obs,
-             terminated: bool) -> None:
+    def _log(
+        self, run: _RunningOverride, agent_action: np.ndarray, a_h: np.ndarray, reward: float, obs, terminated: bool
+    ) -> None:
         ins = run.item.instruction
-        self.override_log.append(OverrideTransition(
-            episode=self.episode, step=self.t, obs=np.asarray(self._last_obs, dtype=np.float32).ravel().tolist(),
-            agent_action=agent_action.astype(np.float32).tolist(), action=a_h.tolist(),
-            env_action=np.clip(a_h, self.action_space.low, self.action_space.high).tolist(), reward=reward,
-            next_obs=np.asarray(obs, dtype=np.float32).ravel().tolist(), terminated=terminated,
-            subtype=ins.subtype or "", text=ins.text, confidence=float(ins.confidence),
-        ))
+        self.override_log.append(
+            OverrideTransition(
+                episode=self.episode,
+                step=self.t,
+                obs=np.asarray(self._last_obs, dtype=np.float32).ravel().tolist(),
+                agent_action=agent_action.astype(np.float32).tolist(),
+                action=a_h.tolist(),
+                env_action=np.clip(a_h, self.action_space.low, self.action_space.high).tolist(),
+                reward=reward,
+                next_obs=np.asarray(obs, dtype=np.float32).ravel().tolist(),
+                terminated=terminated,
+                subtype=ins.subtype or "",
+                text=ins.text,
+                confidence=float(ins.confidence),
+            )
+        )
 
 
 class SafetyMonitor(gym.Wrapper):

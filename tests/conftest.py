@@ -36,7 +36,7 @@ class SkipGate:
         lr = report.longrepr
         if isinstance(lr, tuple) and len(lr) == 3:  # (path, lineno, "Skipped: why")
             msg = str(lr[2])
-            return msg[len("Skipped: "):] if msg.startswith("Skipped: ") else msg
+            return msg[len("Skipped: ") :] if msg.startswith("Skipped: ") else msg
         return str(lr)
 
     def _record(self, report) -> None:
@@ -52,7 +52,11 @@ class SkipGate:
 
     @pytest.hookimpl(trylast=True)
     def pytest_sessionfinish(self, session, exitstatus) -> None:
-        if self.enabled and self.skips and session.exitstatus in (pytest.ExitCode.OK, pytest.ExitCode.NO_TESTS_COLLECTED):
+        if (
+            self.enabled
+            and self.skips
+            and session.exitstatus in (pytest.ExitCode.OK, pytest.ExitCode.NO_TESTS_COLLECTED)
+        ):
             session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
     def pytest_terminal_summary(self, terminalreporter) -> None:
@@ -78,8 +82,11 @@ def espeak_ng() -> str:
 
     path = shutil.which("espeak-ng")
     if path is None:
-        pytest.fail("the Debian package espeak-ng is not installed (no espeak-ng on PATH): run `make sysdeps` "
-                    "(apt-get install espeak-ng)", pytrace=False)
+        pytest.fail(
+            "the Debian package espeak-ng is not installed (no espeak-ng on PATH): run `make sysdeps` "
+            "(apt-get install espeak-ng)",
+            pytrace=False,
+        )
     return path
 
 
@@ -124,8 +131,17 @@ def model_dir(tmp_path_factory):
     tax = load_taxonomy()
     enc = make_tiny_bert(tmp_path_factory.mktemp("bert"))
     ex = fixture_examples(tax)
-    args = TrainingArguments(encoder=str(enc), epochs=200, lr=1e-2, patience=200, dropout=0.0, batch_size=8,
-                             hidden_sizes=[64, 32], min_coverage=1.0, pool_layers=[-1])
+    args = TrainingArguments(
+        encoder=str(enc),
+        epochs=200,
+        lr=1e-2,
+        patience=200,
+        dropout=0.0,
+        batch_size=8,
+        hidden_sizes=[64, 32],
+        min_coverage=1.0,
+        pool_layers=[-1],
+    )
     clf, _ = train_classifier(ex, ex, tax, args, on_epoch=lambda e: None, progress=False)
     yield clf.save_pretrained(tmp_path_factory.mktemp("m") / "model")
     mp.undo()
@@ -188,14 +204,27 @@ def start_chromium(tmp_path, *extra_flags: str):
 
     missing = [p for p in (CHROMIUM, CHROMEDRIVER) if not os.path.exists(p)]
     if missing:  # `make sysdeps` installs both: a machine without them is a broken install, not a skip
-        pytest.fail(f"Debian chromium / chromium-driver missing ({', '.join(missing)}): run `make sysdeps` "
-                    "(apt-get install chromium chromium-driver)", pytrace=False)
+        pytest.fail(
+            f"Debian chromium / chromium-driver missing ({', '.join(missing)}): run `make sysdeps` "
+            "(apt-get install chromium chromium-driver)",
+            pytrace=False,
+        )
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
-    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 "--disable-dev-shm-usage", "--window-size=1280,900", f"--user-data-dir={tmp_path / 'profile'}",
-                 *extra_flags):
+    for flag in (
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--disable-dev-shm-usage",
+        "--window-size=1280,900",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        *extra_flags,
+    ):
         opts.add_argument(flag)
     d = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
     d.set_script_timeout(30)
@@ -226,7 +255,7 @@ def child_pids(pid: int) -> list[int]:
             stat = (d / "stat").read_text()
         except OSError:
             continue
-        fields = stat[stat.rindex(")") + 2:].split()
+        fields = stat[stat.rindex(")") + 2 :].split()
         if int(fields[1]) == pid and fields[0] != "Z":
             kids.append(int(d.name))
     return kids
@@ -237,7 +266,7 @@ def pid_alive(pid: int) -> bool:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
         return False
-    return stat[stat.rindex(")") + 2:].split()[0] != "Z"
+    return stat[stat.rindex(")") + 2 :].split()[0] != "Z"
 
 
 def reap(proc: subprocess.Popen, pids: list[int]) -> None:

@@ -10,19 +10,37 @@ from conftest import nli_cli_app
 from rl_eval.ablation import ablation_from_dict, is_ablation, load_ablation, ratio_ci
 from rl_eval.config import preset
 
-EARLIER_SEEDS = set(range(0, 10)) | set(range(100, 110)) | set(range(200, 220)) | set(range(300, 320)) \
-    | set(range(400, 420)) | set(range(500, 510))
+EARLIER_SEEDS = (
+    set(range(0, 10))
+    | set(range(100, 110))
+    | set(range(200, 220))
+    | set(range(300, 320))
+    | set(range(400, 420))
+    | set(range(500, 510))
+)
 
 TINY = {  # the smoke preset's sizes, oracle channel: seconds, not minutes
-    "name": "tiny", "baseline": "dyna_ppo", "treatment": "dyna_ppo_nli_oracle", "target_ratio": 2.3,
-    "tasks": ["full_lap"], "seeds": [1], "total_timesteps": 512, "eval_episodes": 1, "lap_eval_episodes": 1,
-    "curve_episodes": 1, "save_video": False,
+    "name": "tiny",
+    "baseline": "dyna_ppo",
+    "treatment": "dyna_ppo_nli_oracle",
+    "target_ratio": 2.3,
+    "tasks": ["full_lap"],
+    "seeds": [1],
+    "total_timesteps": 512,
+    "eval_episodes": 1,
+    "lap_eval_episodes": 1,
+    "curve_episodes": 1,
+    "save_video": False,
     "ppo": {"num_steps": 256, "num_minibatches": 4, "update_epochs": 2},
     "coach": {"channel": "oracle", "start_epoch": 0, "min_gap_s": 1.0},
     "arms": {
         "base": {"description": "as written", "methods": ["dyna_ppo", "dyna_ppo_nli_oracle"]},
-        "warm": {"description": "critic first", "compare_to": "base", "methods": ["dyna_ppo_nli_oracle"],
-                 "ppo": {"critic_warmup_epochs": 1}},
+        "warm": {
+            "description": "critic first",
+            "compare_to": "base",
+            "methods": ["dyna_ppo_nli_oracle"],
+            "ppo": {"critic_warmup_epochs": 1},
+        },
     },
 }
 
@@ -39,7 +57,16 @@ def test_the_packaged_ablation_varies_one_factor_per_arm_on_fresh_seeds():
     assert is_ablation("ablation") and not is_ablation("paper")
     assert (ab.baseline, ab.treatment, ab.target_ratio) == ("dyna_ppo", "dyna_ppo_nli_text", 2.3)
     arms = {a.name: a for a in ab.arms}
-    assert set(arms) == {"paper", "critic_warmup", "td_short", "td_long", "rate_high", "rate_low", "front_view", "takeover"}
+    assert set(arms) == {
+        "paper",
+        "critic_warmup",
+        "td_short",
+        "td_long",
+        "rate_high",
+        "rate_low",
+        "front_view",
+        "takeover",
+    }
     assert arms["takeover"].config.ppo.takeover_cost == 2.0 and arms["takeover"].compare_to == "paper"
     paper = arms["paper"].config
     ref = preset("paper")
@@ -47,8 +74,12 @@ def test_the_packaged_ablation_varies_one_factor_per_arm_on_fresh_seeds():
     assert paper.methods == ["dyna_ppo", "dyna_ppo_nli_text"] and paper.tasks == ["full_lap"]
     assert not set(paper.seeds) & EARLIER_SEEDS and len(paper.seeds) == 10
     # each arm changes what it says and nothing else
-    assert arms["critic_warmup"].config.ppo.critic_warmup_epochs == 2 and arms["critic_warmup"].config.coach == paper.coach
-    assert arms["td_short"].config.coach.steer_duration_s == 0.25 and arms["td_long"].config.coach.steer_duration_s == 1.0
+    assert (
+        arms["critic_warmup"].config.ppo.critic_warmup_epochs == 2 and arms["critic_warmup"].config.coach == paper.coach
+    )
+    assert (
+        arms["td_short"].config.coach.steer_duration_s == 0.25 and arms["td_long"].config.coach.steer_duration_s == 1.0
+    )
     assert arms["rate_high"].config.coach.min_gap_s == 2.0 and arms["rate_low"].config.coach.min_gap_s == 8.0
     for name in ("td_short", "td_long", "rate_high", "rate_low"):
         assert arms[name].config.ppo == paper.ppo and arms[name].compare_to == "paper"
@@ -108,7 +139,9 @@ def test_critic_warmup_freezes_the_actor_and_trains_the_critic():
         def on_rollout_start(self, epoch):
             snaps.append({k: v.clone() for k, v in self.agent.state_dict().items()})
 
-    cfg = PPOConfig(total_timesteps=192, num_steps=64, num_minibatches=2, update_epochs=2, critic_warmup_epochs=2, seed=3)
+    cfg = PPOConfig(
+        total_timesteps=192, num_steps=64, num_minibatches=2, update_epochs=2, critic_warmup_epochs=2, seed=3
+    )
     agent = train(make_env("lane_following"), cfg, callback=Snapshots())
     final = agent.state_dict()
     actor = [k for k in final if k.startswith("actor")]
@@ -141,7 +174,9 @@ def test_cli_runs_an_ablation_and_reports_each_arm(tmp_path):
     s = _strict((out / "ablation_summary.json").read_text())
     assert set(s["arms"]) == {"base", "warm"} and s["arms"]["warm"]["compare_to"] == "base"
     assert s["arms"]["warm"]["baseline_seeds"] == [1] and s["arms"]["warm"]["treatment_seeds"] == [1]
-    base_lap = _strict((out / "base" / "full_lap" / "dyna_ppo" / "seed1" / "result.json").read_text())["lap_completion_pct"]
+    base_lap = _strict((out / "base" / "full_lap" / "dyna_ppo" / "seed1" / "result.json").read_text())[
+        "lap_completion_pct"
+    ]
     assert s["arms"]["warm"]["baseline_lap_pct"]["mean"] == pytest.approx(base_lap)
     md = (out / "REPORT.md").read_text()
     assert "| base |" in md and "| warm | ppo.critic_warmup_epochs = 1 |" in md and "(base)" in md
@@ -195,8 +230,16 @@ class _ScriptedCoachEnv:
         from rl_eval.coach_step import CoachStep
 
         over = self.t in self.OVERRIDDEN
-        coach = CoachStep(overridden=True, human_action=np.array([0.0, 0.2, 0.0]), override_subtype="slow_down",
-                          commanded=(False, True, True)) if over else CoachStep()
+        coach = (
+            CoachStep(
+                overridden=True,
+                human_action=np.array([0.0, 0.2, 0.0]),
+                override_subtype="slow_down",
+                commanded=(False, True, True),
+            )
+            if over
+            else CoachStep()
+        )
         self.t += 1
         return np.full(2, self.t / 12, dtype=np.float32), 1.0, False, self.t >= 12, {"coach": coach}
 
@@ -232,7 +275,9 @@ def test_takeover_subtypes_must_be_taxonomy_actions():
     from rl_eval.config import ExperimentConfig
 
     p = preset("smoke")
-    ok = ExperimentConfig.from_dict({**p.to_dict(), "ppo": {**p.ppo.to_dict(), "takeover_subtypes": ["stop", "slow_down"]}})
+    ok = ExperimentConfig.from_dict(
+        {**p.to_dict(), "ppo": {**p.ppo.to_dict(), "takeover_subtypes": ["stop", "slow_down"]}}
+    )
     assert ok.ppo.takeover_subtypes == ("stop", "slow_down")
     with pytest.raises(ValueError, match=r"takeover_subtypes \['brake'\] are not action subtypes"):
         replace(p, ppo=replace(p.ppo, takeover_subtypes=("brake",)))
@@ -245,8 +290,12 @@ def test_an_avoidance_ablation_reports_safety_next_to_the_gain(tmp_path):
     d["tasks"] = ["avoidance"]
     d["seeds"] = [1, 2]
     d["total_timesteps"] = 256
-    d["arms"]["warm"] = {"description": "takeover cost", "compare_to": "base", "methods": ["dyna_ppo_nli_oracle"],
-                         "ppo": {"takeover_cost": 2.0}}
+    d["arms"]["warm"] = {
+        "description": "takeover cost",
+        "compare_to": "base",
+        "methods": ["dyna_ppo_nli_oracle"],
+        "ppo": {"takeover_cost": 2.0},
+    }
     ab = ablation_from_dict(d, where="tiny")
     run_ablation(ab, tmp_path, workers=1, progress=False)
     md = write_ablation_report(ab, tmp_path).read_text()

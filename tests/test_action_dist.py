@@ -126,7 +126,9 @@ def test_the_coachs_actions_get_finite_log_probs_and_the_floored_ratio():
         new = lp + 0.1
         r = ppo_ratio(new, lp, torch.ones(8), 0.05)
         assert torch.isfinite(r).all()
-        np.testing.assert_allclose(r.numpy(), torch.exp(new - torch.clamp(lp, min=float(np.log(0.05)))).numpy(), rtol=1e-5)
+        np.testing.assert_allclose(
+            r.numpy(), torch.exp(new - torch.clamp(lp, min=float(np.log(0.05)))).numpy(), rtol=1e-5
+        )
     stop = dict(overrides)["None:stop"]
     a_h = torch.as_tensor(stop.human_action(executed[2].numpy()), dtype=torch.float32)
     assert a_h[1] == 0.0 and a_h[2] == 1.0  # both on the box edge: infinite pre-image without the clamp
@@ -155,14 +157,24 @@ def test_the_ratio_floor_and_the_override_in_training_with_tanh():
     stop = ActionOverride(steer=None, throttle_delta=None, brake=1.0, duration_s=1.0)
 
     def info_at(t):
-        return {CoachStep.KEY: CoachStep(overridden=True, human_action=stop.human_action(np.array([0.0, 0.5, 0.0])),
-                                         commanded=stop.commanded)}
+        return {
+            CoachStep.KEY: CoachStep(
+                overridden=True, human_action=stop.human_action(np.array([0.0, 0.5, 0.0])), commanded=stop.commanded
+            )
+        }
 
     brake = {}
     for coef in (0.0, 1.0):
         logs = Logs()
-        cfg = PPOConfig(total_timesteps=1920, num_steps=64, num_minibatches=2, update_epochs=4, seed=0,
-                        override_bc_coef=coef, action_dist="tanh_gaussian")
+        cfg = PPOConfig(
+            total_timesteps=1920,
+            num_steps=64,
+            num_minibatches=2,
+            update_epochs=4,
+            seed=0,
+            override_bc_coef=coef,
+            action_dist="tanh_gaussian",
+        )
         agent = train(toy_env(info_at, reward=0.0, horizon=64), cfg, callback=logs)
         assert agent.config.action_dist == "tanh_gaussian"
         assert all(np.isfinite(e.policy_loss) and np.isfinite(e.override_logp_gain) for e in logs.logs)
@@ -203,8 +215,11 @@ def test_configs_take_and_check_the_option():
         PPOConfig(action_dist="beta")
     with pytest.raises(ValueError, match="action_dist"):
         AgentConfig(obs_dim=2, action_dist="beta")
-    cfg = ExperimentConfig.from_dict({"ppo": {"action_dist": "tanh_gaussian"}}) if hasattr(ExperimentConfig, "from_dict") \
+    cfg = (
+        ExperimentConfig.from_dict({"ppo": {"action_dist": "tanh_gaussian"}})
+        if hasattr(ExperimentConfig, "from_dict")
         else ExperimentConfig(ppo=PPOConfig(action_dist="tanh_gaussian"))
+    )
     assert cfg.ppo.action_dist == "tanh_gaussian"
 
 

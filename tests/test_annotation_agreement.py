@@ -38,16 +38,36 @@ def test_cohen_kappa_undefined_when_everyone_uses_one_label():
 def test_fleiss_kappa_wikipedia_example():
     # Fleiss (1971) as worked on Wikipedia: 10 subjects, 14 raters, 5 categories -> 0.210
     table = [
-        [0, 0, 0, 0, 14], [0, 2, 6, 4, 2], [0, 0, 3, 5, 6], [0, 3, 9, 2, 0], [2, 2, 8, 1, 1],
-        [7, 7, 0, 0, 0], [3, 2, 6, 3, 0], [2, 5, 3, 2, 2], [6, 5, 2, 1, 0], [0, 2, 2, 3, 7],
+        [0, 0, 0, 0, 14],
+        [0, 2, 6, 4, 2],
+        [0, 0, 3, 5, 6],
+        [0, 3, 9, 2, 0],
+        [2, 2, 8, 1, 1],
+        [7, 7, 0, 0, 0],
+        [3, 2, 6, 3, 0],
+        [2, 5, 3, 2, 2],
+        [6, 5, 2, 1, 0],
+        [0, 2, 2, 3, 7],
     ]
     assert fleiss_kappa(table) == pytest.approx(0.210, abs=5e-4)
 
 
 def test_krippendorff_alpha_worked_example():
     # Krippendorff (2011) "Computing Krippendorff's alpha-reliability", 4 coders x 12 units, nominal: 0.743
-    units = [[1, 1, 1], [2, 2, 3, 2], [3, 3, 3, 3], [3, 3, 3, 3], [2, 2, 2, 2], [1, 2, 3, 4], [4, 4, 4, 4],
-             [1, 1, 2, 1], [2, 2, 2, 2], [5, 5, 5], [1, 1], [3]]
+    units = [
+        [1, 1, 1],
+        [2, 2, 3, 2],
+        [3, 3, 3, 3],
+        [3, 3, 3, 3],
+        [2, 2, 2, 2],
+        [1, 2, 3, 4],
+        [4, 4, 4, 4],
+        [1, 1, 2, 1],
+        [2, 2, 2, 2],
+        [5, 5, 5],
+        [1, 1],
+        [3],
+    ]
     assert krippendorff_alpha_nominal(units) == pytest.approx(0.743, abs=5e-4)
 
 
@@ -76,7 +96,9 @@ def test_report_pairwise_disagreements_and_model(tmp_path):
     (pair,) = rep["pairwise"]
     assert pair["annotators"] == ["ana", "ben"] and pair["n_items"] == 3
     assert pair["percent_agreement"] == pytest.approx(2 / 3, abs=1e-4)
-    assert pair["cohen_kappa"] == pytest.approx(cohen_kappa_score(["stop", "good", "turn_left"], ["stop", "good", "turn_right"]), abs=1e-4)
+    assert pair["cohen_kappa"] == pytest.approx(
+        cohen_kappa_score(["stop", "good", "turn_left"], ["stop", "good", "turn_right"]), abs=1e-4
+    )
     assert rep["overall"]["n_items_multi_annotated"] == 3
     assert [d["item_id"] for d in rep["disagreements"]] == ["u3"]
     stop = next(s for s in rep["per_subtype"] if s["subtype"] == "stop")

@@ -18,6 +18,7 @@ from nli_taxonomy import load_taxonomy
 
 pytestmark = pytest.mark.browser
 
+
 @pytest.fixture()
 def server(tmp_path):
     ds = make_fixture_dataset(tmp_path / "data", n_sessions=1, per_session=4)
@@ -56,7 +57,12 @@ def _press(d, key):
 
 
 def _pressed(d, label):
-    return d.execute_script(f"return document.querySelector('.label-btn[data-label={label}]').getAttribute('aria-pressed')") == "true"
+    return (
+        d.execute_script(
+            f"return document.querySelector('.label-btn[data-label={label}]').getAttribute('aria-pressed')"
+        )
+        == "true"
+    )
 
 
 def _agreement(d, expect):
@@ -66,7 +72,9 @@ def _agreement(d, expect):
 
     d.find_element(By.ID, "tab-agreement").click()
     read = "const e = document.getElementById('pairs'); return e ? e.innerText : '';"
-    text = _wait(lambda: (lambda t: t if expect in t else "")(d.execute_script(read)), what=f"agreement table with {expect!r}")
+    text = _wait(
+        lambda: (lambda t: t if expect in t else "")(d.execute_script(read)), what=f"agreement table with {expect!r}"
+    )
     d.find_element(By.ID, "tab-annotate").click()
     return text
 
@@ -89,9 +97,12 @@ def test_label_play_reload_second_annotator(server, driver, tmp_path):
         "return [...document.querySelectorAll('#labels .label-group')].map(g => ({"
         " name: g.querySelector('.group-name').textContent,"
         " buttons: [...g.querySelectorAll('.label-btn')].map(b => [b.dataset.label, b.querySelector('kbd').textContent,"
-        " b.querySelector('span').textContent])}))")
+        " b.querySelector('span').textContent])}))"
+    )
     assert [g["name"] for g in drawn] == [t.name for t in tax.types]
-    assert [b for g in drawn for b in g["buttons"]] == [[s.id, keys[s.id], s.name] for t in tax.types for s in t.subtypes]
+    assert [b for g in drawn for b in g["buttons"]] == [
+        [s.id, keys[s.id], s.name] for t in tax.types for s in t.subtypes
+    ]
     orders = d.execute_script("return [...document.querySelectorAll('#order option')].map(o => o.value)")
     from annotation.session import Order
 
@@ -99,15 +110,24 @@ def test_label_play_reload_second_annotator(server, driver, tmp_path):
 
     # play the audio slice: the element really plays (currentTime advances)
     d.find_element(By.ID, "play").click()
-    _wait(lambda: d.execute_script("const a=document.getElementById('audio'); return !a.paused && a.currentTime > 0.05 || a.ended"),
-          what="audio playing")
+    _wait(
+        lambda: d.execute_script(
+            "const a=document.getElementById('audio'); return !a.paused && a.currentTime > 0.05 || a.ended"
+        ),
+        what="audio playing",
+    )
     assert d.execute_script("return document.getElementById('audio').duration") > 0.3
 
     # press the Stop and Causal shortcuts in quick succession (multi-label): each is saved at once, none lost
     _press(d, keys["stop"] + keys["causal"])
     _wait(lambda: _pressed(d, "stop") and _pressed(d, "causal"), what="stop + causal selected")
-    _wait(lambda: (session.store.current().get(first, {}).get("ana") or None) and
-          session.store.current()[first]["ana"].labels == ("stop", "causal"), what="label stored")
+    _wait(
+        lambda: (
+            (session.store.current().get(first, {}).get("ana") or None)
+            and session.store.current()[first]["ana"].labels == ("stop", "causal")
+        ),
+        what="label stored",
+    )
 
     # fix the transcript (t, type, Enter): saved as a new version, the original is kept and shown
     original = session.utterances.items[0].text
@@ -127,14 +147,19 @@ def test_label_play_reload_second_annotator(server, driver, tmp_path):
     d.refresh()
     _wait(lambda: d.execute_script("return document.body.dataset.ready === '1'"), what="app ready after reload")
     assert d.find_element(By.ID, "item-id").text == first
-    assert _pressed(d, "stop") and _pressed(d, "causal") and "1/4 labeled" in d.find_element(By.ID, "progress-text").text
+    assert (
+        _pressed(d, "stop") and _pressed(d, "causal") and "1/4 labeled" in d.find_element(By.ID, "progress-text").text
+    )
     assert "needs two annotators" in _agreement(d, "needs two annotators")
 
     # a second annotator on the same item: first disagrees, then agrees; the agreement follows
     d.find_element(By.ID, "change-name").click()
     _enter_name(d, "ben")
     _wait(lambda: d.find_element(By.ID, "annotator-name").text == "ben", what="ben")
-    _wait(lambda: d.find_element(By.ID, "item-id").text == first and not _pressed(d, "stop"), what="ben's view of the item")
+    _wait(
+        lambda: d.find_element(By.ID, "item-id").text == first and not _pressed(d, "stop"),
+        what="ben's view of the item",
+    )
     _press(d, keys["good"])
     _wait(lambda: session.store.current()[first].get("ben") is not None, what="ben's label stored")
     row = _agreement(d, "0.000")

@@ -87,7 +87,9 @@ def test_agreement_adjudicate_export(dataset, tmp_path):
     exp = tmp_path / "exp"
     r = _nli("annotate", "export", dataset, "--out", exp, "--seed", "3")
     assert r.exit_code == 0, r.output
-    rows = [json.loads(x) for s in ("train", "validation", "test") for x in (exp / f"{s}.jsonl").read_text().splitlines()]
+    rows = [
+        json.loads(x) for s in ("train", "validation", "test") for x in (exp / f"{s}.jsonl").read_text().splitlines()
+    ]
     assert len(rows) == len(utts)
     assert all(set(r) == {"id", "text", "labels", "label", "source"} for r in rows)
     assert {r["id"]: r["labels"] for r in rows} == {it.item_id: list(it.labels) for it in utts.items}
@@ -117,13 +119,28 @@ def test_label_studio_round_trip(dataset, tmp_path):
     st.put_suggestions([(it.item_id, it.text, Suggestion("stop", ("stop",), 0.4, "m")) for it in utts.items])
     export_label_studio(st, utts, load_taxonomy(), out / "label_studio_tasks.json", model="m")
     tasks = json.loads((out / "label_studio_tasks.json").read_text())
-    assert tasks[0]["predictions"][0]["result"][0]["value"]["choices"] == ["stop"] and tasks[0]["predictions"][0]["score"] == 0.4
+    assert (
+        tasks[0]["predictions"][0]["result"][0]["value"]["choices"] == ["stop"]
+        and tasks[0]["predictions"][0]["score"] == 0.4
+    )
     # simulate what Label Studio exports after a person labeled two tasks (one cancelled)
-    tasks[0]["annotations"] = [{"id": 11, "completed_by": {"email": "cy@lab"}, "result": [
-        {"from_name": "labels", "to_name": "text", "type": "choices", "value": {"choices": ["Stop", "causal"]}}]}]
+    tasks[0]["annotations"] = [
+        {
+            "id": 11,
+            "completed_by": {"email": "cy@lab"},
+            "result": [
+                {"from_name": "labels", "to_name": "text", "type": "choices", "value": {"choices": ["Stop", "causal"]}}
+            ],
+        }
+    ]
     tasks[1]["annotations"] = [{"id": 12, "completed_by": 7, "was_cancelled": True, "result": []}]
-    tasks[2]["annotations"] = [{"id": 13, "completed_by": 7, "result": [
-        {"from_name": "labels", "to_name": "text", "type": "choices", "value": {"choices": ["Flying"]}}]}]
+    tasks[2]["annotations"] = [
+        {
+            "id": 13,
+            "completed_by": 7,
+            "result": [{"from_name": "labels", "to_name": "text", "type": "choices", "value": {"choices": ["Flying"]}}],
+        }
+    ]
     ls_export = tmp_path / "ls_export.json"
     ls_export.write_text(json.dumps(tasks))
     r = _nli("annotate", "import", dataset, ls_export)
@@ -146,7 +163,10 @@ def test_plain_export_import_round_trip(dataset, tmp_path, fmt):
     r = _nli("annotate", "import", other, out / f"annotations.{fmt}")
     assert r.exit_code == 0, r.output
     assert AnnotationStore(other / "annotations" / "annotations.sqlite").current().keys() == st.current().keys()
-    a = {i: {k: v.labels for k, v in per.items()} for i, per in AnnotationStore(other / "annotations" / "annotations.sqlite").current().items()}
+    a = {
+        i: {k: v.labels for k, v in per.items()}
+        for i, per in AnnotationStore(other / "annotations" / "annotations.sqlite").current().items()
+    }
     b = {i: {k: v.labels for k, v in per.items()} for i, per in st.current().items()}
     assert a == b
 
@@ -167,5 +187,11 @@ def test_demo_writes_a_report(tmp_path):
     summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
     assert summary["n_items"] == 40 and summary["n_adjudicated"] == summary["n_disagreements"]
     assert 0 < summary["fleiss_kappa"] < 1
-    for f in ("README.md", "agreement/agreement.md", "export/train.jsonl", "dataset-stats/stats.md", "label_studio/label_config.xml"):
+    for f in (
+        "README.md",
+        "agreement/agreement.md",
+        "export/train.jsonl",
+        "dataset-stats/stats.md",
+        "label_studio/label_config.xml",
+    ):
         assert (tmp_path / "demo" / f).is_file(), f

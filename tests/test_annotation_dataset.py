@@ -26,7 +26,12 @@ def test_fixture_has_the_pipeline_columns_and_loads(tmp_path):
 
 def test_plain_jsonl_and_csv(tmp_path):
     j = tmp_path / "u.jsonl"
-    j.write_text(json.dumps({"id": "a", "text": "take a left"}) + "\n\n" + json.dumps({"text": "stop", "labels": ["stop"]}) + "\n")
+    j.write_text(
+        json.dumps({"id": "a", "text": "take a left"})
+        + "\n\n"
+        + json.dumps({"text": "stop", "labels": ["stop"]})
+        + "\n"
+    )
     u = load_utterances(j)
     assert [i.item_id for i in u.items] == ["a", "u00001"] and u.items[1].labels == ("stop",)
     assert u.default_db_path() == tmp_path / "u.jsonl.annotations.sqlite"

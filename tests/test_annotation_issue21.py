@@ -46,7 +46,9 @@ def test_csv_export_escapes_formulas_and_reads_them_back(dataset, tmp_path):
     r = _nli("annotate", "import", other, out / "annotations.csv")
     assert r.exit_code == 0, r.output
     back = AnnotationStore(load_utterances(other).default_db_path()).current()
-    assert {i: per["ana"].labels for i, per in back.items()} == {i: per["ana"].labels for i, per in st.current().items()}
+    assert {i: per["ana"].labels for i, per in back.items()} == {
+        i: per["ana"].labels for i, per in st.current().items()
+    }
 
 
 def test_csv_cell_is_undone_exactly():
@@ -57,8 +59,15 @@ def test_csv_cell_is_undone_exactly():
 
 
 # --------------------------------------------------------------------------- 5. ids the web app cannot route
-@pytest.mark.parametrize("bad,problem", [("clip/001", "contains '/'"), ("a\\b", "contains '\\\\'"),
-                                         ("..", "relative path segment"), ("a\nb", "control character")])
+@pytest.mark.parametrize(
+    "bad,problem",
+    [
+        ("clip/001", "contains '/'"),
+        ("a\\b", "contains '\\\\'"),
+        ("..", "relative path segment"),
+        ("a\nb", "control character"),
+    ],
+)
 def test_an_item_id_the_app_cannot_route_is_refused_at_load(tmp_path, bad, problem):
     from annotation.dataset import DatasetError
 
@@ -66,7 +75,9 @@ def test_an_item_id_the_app_cannot_route_is_refused_at_load(tmp_path, bad, probl
     f.write_text(json.dumps({"id": "ok-1", "text": "stop"}) + "\n" + json.dumps({"id": bad, "text": "go"}) + "\n")
     with pytest.raises(DatasetError, match=rf"utts.jsonl:2: utterance id .* {problem}"):
         load_utterances(f)
-    r = _nli("annotate", "serve", f, "--tui", "--no-model", "--annotator", "ana", input="q\n")  # refused before it starts
+    r = _nli(
+        "annotate", "serve", f, "--tui", "--no-model", "--annotator", "ana", input="q\n"
+    )  # refused before it starts
     assert r.exit_code == 2 and "utts.jsonl:2" in r.output and "/api/items/<id>" in r.output, r.output
 
 
@@ -84,8 +95,10 @@ def test_every_id_the_app_accepts_is_reachable(tmp_path):
     f = tmp_path / "utts.jsonl"
     f.write_text("".join(json.dumps({"id": i, "text": "stop"}) + "\n" for i in ids))
     utts = load_utterances(f)
-    c = TestClient(create_app(AnnotationSession(utts, AnnotationStore(tmp_path / "a.sqlite"), load_taxonomy())),
-                   base_url="http://127.0.0.1")
+    c = TestClient(
+        create_app(AnnotationSession(utts, AnnotationStore(tmp_path / "a.sqlite"), load_taxonomy())),
+        base_url="http://127.0.0.1",
+    )
     for i in ids:
         r = c.get(f"/api/items/{quote(i, safe='')}", params={"annotator": "ana"})
         assert r.status_code == 200 and r.json()["item_id"] == i, (i, r.status_code, r.text[:200])

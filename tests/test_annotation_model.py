@@ -27,8 +27,18 @@ def tiny_model(tmp_path_factory):
     torch.set_num_threads(1)
     bert = make_tiny_bert(tmp_path_factory.mktemp("tiny-bert"))
     ex = fixture_examples(TAX)
-    args = TrainingArguments(encoder=str(bert), epochs=200, lr=1e-2, patience=200, dropout=0.0, batch_size=8,
-                             hidden_sizes=[64, 32], min_coverage=1.0, pool_layers=[-1], seed=0)
+    args = TrainingArguments(
+        encoder=str(bert),
+        epochs=200,
+        lr=1e-2,
+        patience=200,
+        dropout=0.0,
+        batch_size=8,
+        hidden_sizes=[64, 32],
+        min_coverage=1.0,
+        pool_layers=[-1],
+        seed=0,
+    )
     clf, _ = train_classifier(ex, ex, TAX, args, on_epoch=lambda e: None, progress=False)
     yield clf.save_pretrained(tmp_path_factory.mktemp("model") / "m"), ex
     mp.undo()
@@ -44,8 +54,11 @@ def texts_dataset(tmp_path, tiny_model):
 
 def test_tui_accepts_the_models_suggestion_and_records_it(nli_app, tiny_model, texts_dataset):
     model_dir, ex = tiny_model
-    r = CliRunner().invoke(nli_app, ["annotate", str(texts_dataset), "--tui", "--model", str(model_dir), "--annotator", "ana"],
-                           input="a\n" * 5 + "q\n")
+    r = CliRunner().invoke(
+        nli_app,
+        ["annotate", str(texts_dataset), "--tui", "--model", str(model_dir), "--annotator", "ana"],
+        input="a\n" * 5 + "q\n",
+    )
     assert r.exit_code == 0, r.output
     assert "model: ready" in r.output and "model: " in r.output
     store = AnnotationStore(load_utterances(texts_dataset).default_db_path())
@@ -75,7 +88,9 @@ def test_suggestions_are_cached_per_text(tiny_model, texts_dataset):
 
 
 def test_missing_model_dir_is_a_clear_cli_error(nli_app, texts_dataset, tmp_path):
-    r = CliRunner().invoke(nli_app, ["annotate", str(texts_dataset), "--tui", "--model", str(tmp_path / "nope"), "--annotator", "a"])
+    r = CliRunner().invoke(
+        nli_app, ["annotate", str(texts_dataset), "--tui", "--model", str(tmp_path / "nope"), "--annotator", "a"]
+    )
     assert r.exit_code == 2 and "no such folder" in r.output
 
 

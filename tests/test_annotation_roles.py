@@ -72,7 +72,9 @@ def test_users_add_takes_a_role_and_list_shows_it(dataset):
     r = runner.invoke(nli_app, ["annotate", "users", "list", str(dataset)])
     assert r.exit_code == 0
     lines = {ln.split()[0]: ln for ln in r.output.splitlines() if ln.startswith("  ")}
-    assert "adjudicator" in lines["lead"] and "annotator" in lines["ana"] and "adjudicator" not in lines["ana"], r.output
+    assert "adjudicator" in lines["lead"] and "annotator" in lines["ana"] and "adjudicator" not in lines["ana"], (
+        r.output
+    )
     r = runner.invoke(nli_app, ["annotate", "users", "add", str(dataset), "cho", "--role", "boss"])
     assert r.exit_code == 2 and "'boss'" in r.output and "adjudicator" in r.output, r.output
     assert "cho" not in [u["name"] for u in UserStore(dataset / "annotations" / "annotations.sqlite").list()]
@@ -90,13 +92,19 @@ def test_a_store_made_before_roles_keeps_working(tmp_path):
     st.record("u1", "lead", "adjudicate", labels=["stop"])
     st.close()
     conn = sqlite3.connect(db)  # what the previous version left: no role / review columns, schema 1, old users table
-    conn.executescript("ALTER TABLE events DROP COLUMN review; ALTER TABLE events DROP COLUMN role; "
-                       "UPDATE meta SET value='1' WHERE key='schema_version';")
+    conn.executescript(
+        "ALTER TABLE events DROP COLUMN review; ALTER TABLE events DROP COLUMN role; "
+        "UPDATE meta SET value='1' WHERE key='schema_version';"
+    )
     tok = "nli_0123456789ab_" + "x" * 43
     salt = "00" * 16
-    conn.execute("CREATE TABLE users (name TEXT PRIMARY KEY, key_id TEXT NOT NULL UNIQUE, salt TEXT NOT NULL, "
-                 "token_sha256 TEXT NOT NULL, created_at TEXT NOT NULL)")
-    conn.execute("INSERT INTO users VALUES ('zoe', '0123456789ab', ?, ?, '2024-01-01T00:00:00+00:00')", (salt, _hash(salt, tok)))
+    conn.execute(
+        "CREATE TABLE users (name TEXT PRIMARY KEY, key_id TEXT NOT NULL UNIQUE, salt TEXT NOT NULL, "
+        "token_sha256 TEXT NOT NULL, created_at TEXT NOT NULL)"
+    )
+    conn.execute(
+        "INSERT INTO users VALUES ('zoe', '0123456789ab', ?, ?, '2024-01-01T00:00:00+00:00')", (salt, _hash(salt, tok))
+    )
     conn.commit()
     conn.close()
     # a role-less adjudication is a single user's while the database has no accounts; with zoe's account it is
@@ -105,7 +113,9 @@ def test_a_store_made_before_roles_keeps_working(tmp_path):
     assert users.verify(tok) == "zoe" and users.role("zoe") == "annotator"
     assert [u["role"] for u in users.list()] == ["annotator"]
     st = AnnotationStore(db)
-    assert gold_labels(st) == {}  # a role-less adjudication in a database with accounts: nobody knows it was an adjudicator
+    assert (
+        gold_labels(st) == {}
+    )  # a role-less adjudication in a database with accounts: nobody knows it was an adjudicator
     users.remove("zoe")
     g = gold_labels(st)
     assert g["u1"].labels == ("stop",) and g["u1"].how == "adjudicated"
@@ -162,7 +172,9 @@ def test_never_in_their_own_favour_unless_a_second_adjudicator_agrees(team):
     assert d["gold"] is None and d["pending"] and d["pending"][0]["adjudicator"] == "lead2"
     r = _adj(c, tok["lead2"], I0, ["good"])  # against their own label: fine alone
     assert r.status_code == 200 and r.json()["gold"] == ["good"]
-    r = _adj(c, tok["lead2"], I0, ["stop"])  # back in their own favour: pending again, the earlier gold is replaced by it
+    r = _adj(
+        c, tok["lead2"], I0, ["stop"]
+    )  # back in their own favour: pending again, the earlier gold is replaced by it
     assert r.json()["gold"] is None
     r = _adj(c, tok["lead"], I0, ["stop"])  # a second adjudicator agrees
     assert r.status_code == 200 and r.json()["gold"] == ["stop"]
@@ -183,8 +195,11 @@ def test_the_export_writes_adjudicated_only_for_valid_adjudications(dataset, tmp
     st.record(I3, "ben", "label", labels=["good"])
     r = runner.invoke(nli_app, ["annotate", "export", str(dataset), "--out", str(tmp_path / "gold"), "--no-model"])
     assert r.exit_code == 0, r.output
-    recs = {json.loads(x)["id"]: json.loads(x) for s in ("train", "validation", "test")
-            for x in (tmp_path / "gold" / f"{s}.jsonl").read_text().splitlines()}
+    recs = {
+        json.loads(x)["id"]: json.loads(x)
+        for s in ("train", "validation", "test")
+        for x in (tmp_path / "gold" / f"{s}.jsonl").read_text().splitlines()
+    }
     assert set(recs) == {I2, I3}, recs
     assert {x["source"] for x in recs.values()} == {"annotation/unanimous"}
 
@@ -225,7 +240,9 @@ def test_logout_revokes_the_session_on_the_server(team):
     r = c.post("/api/login", json={"token": tok["ana"]})
     assert r.status_code == 200
     sid = c.cookies.get("nli_annotate_8765")
-    assert sid and sid != tok["ana"] and tok["ana"] not in r.headers["set-cookie"]  # the cookie is a session id, not the token
+    assert (
+        sid and sid != tok["ana"] and tok["ana"] not in r.headers["set-cookie"]
+    )  # the cookie is a session id, not the token
     csrf = r.json()["csrf"]
     raw = b"".join(p.read_bytes() for p in (Path(session.store.path + s) for s in ("", "-wal")) if p.exists())
     assert sid.encode() not in raw  # stored hashed
@@ -287,7 +304,9 @@ def test_failed_logins_are_limited_per_user(dataset, monkeypatch):
     app, _, tok, _ = _team(dataset)
     now = [1000.0]
     monkeypatch.setattr(sec_mod, "_clock", lambda: now[0])
-    wrong = tok["ana"][:17] + ("A" if tok["ana"][17] != "A" else "B") + tok["ana"][18:]  # ana's key id, a guessed secret
+    wrong = (
+        tok["ana"][:17] + ("A" if tok["ana"][17] != "A" else "B") + tok["ana"][18:]
+    )  # ana's key id, a guessed secret
     for i in range(5):  # from five addresses, so no address reaches its limit
         cl = TestClient(app, base_url=BASE, client=(f"10.0.1.{i}", 5000))
         assert cl.post("/api/login", json={"token": wrong}).status_code == 401
@@ -310,4 +329,6 @@ def test_a_retried_adjudication_gets_its_event_back_after_the_disagreement_is_go
     assert _adj(c, tok["lead"], I0, ["stop"]).status_code == 409
     again = _adj(c, tok["lead"], I0, ["good"], event_id="adj-1")  # the lost answer's retry: the same event
     assert again.status_code == 200 and again.json()["event"]["seq"] == first.json()["event"]["seq"]
-    assert _adj(c, tok["lead"], I0, ["stop"], event_id="adj-1").status_code == 409  # another payload: the usual conflict
+    assert (
+        _adj(c, tok["lead"], I0, ["stop"], event_id="adj-1").status_code == 409
+    )  # another payload: the usual conflict

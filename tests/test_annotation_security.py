@@ -48,13 +48,21 @@ def _body(**kw):
 # --- 1. DNS rebinding: the Host header -------------------------------------------------------------
 
 
-@pytest.mark.parametrize("host", ["attacker.example", "attacker.example:8765", "evil.localhost.example", "127.0.0.1.nip.io:8765", ""])
+@pytest.mark.parametrize(
+    "host", ["attacker.example", "attacker.example:8765", "evil.localhost.example", "127.0.0.1.nip.io:8765", ""]
+)
 def test_foreign_host_is_refused_on_every_request(client, host):
     c, session = client
     r = c.post(LABEL, json=_body(), headers={"Host": host})
     assert r.status_code in (400, 421), r.text
     assert "Host" in r.json()["error"]
-    for path in ("/", "/api/config", "/api/queue?annotator=ana", f"/api/items/{ITEM}?annotator=ana", "/media/audio/s00-0000.wav"):
+    for path in (
+        "/",
+        "/api/config",
+        "/api/queue?annotator=ana",
+        f"/api/items/{ITEM}?annotator=ana",
+        "/media/audio/s00-0000.wav",
+    ):
         assert c.get(path, headers={"Host": host}).status_code in (400, 421), path
     assert session.store.events() == []
 
@@ -70,7 +78,10 @@ def test_loopback_names_are_accepted(client, host):
 def test_the_bound_host_is_accepted(dataset, tmp_path):
     from annotation.server import ServerSecurity
 
-    c = TestClient(create_app(_session(dataset, tmp_path), ServerSecurity(bind_host="127.0.0.2", port=8765)), base_url="http://127.0.0.2:8765")
+    c = TestClient(
+        create_app(_session(dataset, tmp_path), ServerSecurity(bind_host="127.0.0.2", port=8765)),
+        base_url="http://127.0.0.2:8765",
+    )
     assert c.get("/api/config").status_code == 200
     assert c.get("/api/config", headers={"Host": "attacker.example:8765"}).status_code == 421
 
@@ -78,8 +89,9 @@ def test_the_bound_host_is_accepted(dataset, tmp_path):
 # --- 1. cross-origin writes: the Origin header -----------------------------------------------------
 
 
-@pytest.mark.parametrize("origin", ["http://attacker.example", "http://127.0.0.1:9999", "http://localhost:9999", "null",
-                                    "file://"])
+@pytest.mark.parametrize(
+    "origin", ["http://attacker.example", "http://127.0.0.1:9999", "http://localhost:9999", "null", "file://"]
+)
 def test_cross_origin_write_is_refused(client, origin):
     c, session = client
     r = c.post(LABEL, json=_body(), headers={"Origin": origin})
@@ -95,8 +107,11 @@ def test_cross_origin_write_is_refused(client, origin):
 
 def test_same_origin_write_is_accepted(client):
     c, session = client
-    for origin, host in (("http://127.0.0.1:8765", "127.0.0.1:8765"), ("http://localhost:8765", "localhost:8765"),
-                         ("http://[::1]:8765", "[::1]:8765")):
+    for origin, host in (
+        ("http://127.0.0.1:8765", "127.0.0.1:8765"),
+        ("http://localhost:8765", "localhost:8765"),
+        ("http://[::1]:8765", "[::1]:8765"),
+    ):
         r = c.post(LABEL, json=_body(), headers={"Origin": origin, "Host": host})
         assert r.status_code == 200, (origin, r.text)
     assert len(session.store.events()) == 3
@@ -138,7 +153,9 @@ def test_oversized_body_is_413(client):
 def test_size_limit_is_configurable(dataset, tmp_path):
     from annotation.server import ServerSecurity
 
-    c = TestClient(create_app(_session(dataset, tmp_path), ServerSecurity(max_body_bytes=200)), base_url="http://127.0.0.1")
+    c = TestClient(
+        create_app(_session(dataset, tmp_path), ServerSecurity(max_body_bytes=200)), base_url="http://127.0.0.1"
+    )
     assert c.post(LABEL, json=_body()).status_code == 200
     assert c.post(LABEL, json=_body(note="n" * 300)).status_code == 413
 
@@ -194,8 +211,10 @@ def _raw(port, head: bytes, chunks, timeout=8.0):
 def test_huge_content_length_is_refused_before_reading_the_body(live):
     port, session = live
     size = 46_000_000
-    head = (f"POST {LABEL} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
-            f"Content-Length: {size}\r\n\r\n").encode()
+    head = (
+        f"POST {LABEL} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
+        f"Content-Length: {size}\r\n\r\n"
+    ).encode()
     t = time.time()
     got, sent = _raw(port, head, (b" " * 65536 for _ in range(size // 65536)))
     assert got.startswith(b"HTTP/1.1 413"), got[:200]
@@ -206,8 +225,10 @@ def test_huge_content_length_is_refused_before_reading_the_body(live):
 
 def test_chunked_body_is_capped_while_streaming(live):
     port, session = live
-    head = (f"POST {LABEL} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
-            "Transfer-Encoding: chunked\r\n\r\n").encode()
+    head = (
+        f"POST {LABEL} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
+        "Transfer-Encoding: chunked\r\n\r\n"
+    ).encode()
     piece = b" " * 65536
     chunk = f"{len(piece):x}\r\n".encode() + piece + b"\r\n"
     got, sent = _raw(port, head, (chunk for _ in range(46_000_000 // 65536)))
@@ -290,7 +311,9 @@ def test_port_in_use_fails_before_printing_the_url(dataset, tmp_path):
         s.bind(("127.0.0.1", 0))
         s.listen(1)
         port = s.getsockname()[1]
-        r = runner.invoke(nli_app, ["annotate", str(dataset), "--port", str(port), "--no-model", "--db", str(tmp_path / "p.sqlite")])
+        r = runner.invoke(
+            nli_app, ["annotate", str(dataset), "--port", str(port), "--no-model", "--db", str(tmp_path / "p.sqlite")]
+        )
     assert r.exit_code != 0
     assert "open http" not in r.output, r.output
     assert f"port {port}" in r.output and "in use" in r.output and "--port" in r.output, r.output
@@ -303,16 +326,30 @@ def test_bracketed_host_serves(dataset, tmp_path):
         s.bind(("127.0.0.1", 0))
         s.listen(1)
         port = s.getsockname()[1]
-        r = runner.invoke(nli_app, ["annotate", str(dataset), "--host", "[127.0.0.1]", "--port", str(port), "--no-model",
-                                    "--db", str(tmp_path / "b.sqlite")])
+        r = runner.invoke(
+            nli_app,
+            [
+                "annotate",
+                str(dataset),
+                "--host",
+                "[127.0.0.1]",
+                "--port",
+                str(port),
+                "--no-model",
+                "--db",
+                str(tmp_path / "b.sqlite"),
+            ],
+        )
     assert r.exit_code != 0 and f"port {port} on 127.0.0.1" in r.output and "in use" in r.output, r.output
 
 
 def test_garbage_db_names_the_db_file(dataset, tmp_path):
     bad = tmp_path / "garbage.sqlite"
     bad.write_bytes(b"this is not sqlite at all" * 100)
-    for cmd in (["annotate", "agreement", str(dataset), "--db", str(bad), "--out", str(tmp_path / "r")],
-                ["annotate", str(dataset), "--db", str(bad), "--no-model", "--port", "1"]):
+    for cmd in (
+        ["annotate", "agreement", str(dataset), "--db", str(bad), "--out", str(tmp_path / "r")],
+        ["annotate", str(dataset), "--db", str(bad), "--no-model", "--port", "1"],
+    ):
         r = runner.invoke(nli_app, cmd)
         assert r.exit_code == 2, r.output
         assert str(bad) in r.output and "not an SQLite database" in r.output, r.output
@@ -321,7 +358,9 @@ def test_garbage_db_names_the_db_file(dataset, tmp_path):
 def test_db_that_is_a_folder_names_the_db_file(dataset, tmp_path):
     folder = tmp_path / "afolder"
     folder.mkdir()
-    r = runner.invoke(nli_app, ["annotate", "agreement", str(dataset), "--db", str(folder), "--out", str(tmp_path / "r")])
+    r = runner.invoke(
+        nli_app, ["annotate", "agreement", str(dataset), "--db", str(folder), "--out", str(tmp_path / "r")]
+    )
     assert r.exit_code == 2 and str(folder) in r.output and "cannot open" in r.output, r.output
 
 

@@ -24,8 +24,12 @@ def _free_port() -> int:
 
 def _start(dataset, port):
     env = dict(os.environ, HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1")
-    p = subprocess.Popen([sys.executable, "-m", "nli_coach", "annotate", str(dataset), "--port", str(port), "--no-model"],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "nli_coach", "annotate", str(dataset), "--port", str(port), "--no-model"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        env=env,
+    )
     deadline = time.time() + 60
     while time.time() < deadline:
         try:
@@ -41,7 +45,9 @@ def _start(dataset, port):
 
 
 def _post(port, path, body):
-    req = urllib.request.Request(f"http://127.0.0.1:{port}{path}", data=json.dumps(body).encode(), headers={"Content-Type": "application/json"})
+    req = urllib.request.Request(
+        f"http://127.0.0.1:{port}{path}", data=json.dumps(body).encode(), headers={"Content-Type": "application/json"}
+    )
     with urllib.request.urlopen(req, timeout=10) as r:
         return json.loads(r.read())
 
@@ -80,7 +86,11 @@ def test_kill_9_and_restart_resumes_each_annotator(tmp_path):
 
 def test_public_bind_is_refused_before_anything_starts(tmp_path):
     ds = make_fixture_dataset(tmp_path / "d", n_sessions=1, per_session=2)
-    r = subprocess.run([sys.executable, "-m", "nli_coach", "annotate", str(ds), "--host", "0.0.0.0", "--no-model"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "nli_coach", "annotate", str(ds), "--host", "0.0.0.0", "--no-model"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "--allow-remote" in r.stderr
     assert not (ds / "annotations").exists()  # refused before opening anything

@@ -53,8 +53,10 @@ def test_label_flow_persists_and_resumes(dataset, tmp_path):
     r = c.post(f"/api/items/{first}/label", json={"annotator": "ana", "labels": ["stop", "causal"], "note": "sign"})
     assert r.status_code == 200 and r.json()["item"]["mine"]["labels"] == ["stop", "causal"]
     # a new app over the same database (a restart) resumes at the next item and still shows the label
-    c2 = TestClient(create_app(AnnotationSession(session.utterances, AnnotationStore(session.store.path), session.taxonomy)),
-                    base_url="http://127.0.0.1")
+    c2 = TestClient(
+        create_app(AnnotationSession(session.utterances, AnnotationStore(session.store.path), session.taxonomy)),
+        base_url="http://127.0.0.1",
+    )
     q2 = c2.get("/api/queue", params={"annotator": "ana"}).json()
     assert q2["resume"] != first and q2["progress"]["labeled"] == 1
     item = c2.get(f"/api/items/{first}", params={"annotator": "ana"}).json()
@@ -69,7 +71,9 @@ def test_transcript_edit_keeps_original_and_detects_conflicts(dataset, tmp_path)
     assert r.status_code == 200
     new = r.json()["item"]
     assert new["text"] == "Stop here." and new["original_text"] == item["text"] and new["transcript_version"] > 0
-    stale = c.post("/api/items/s00-0000/transcript", json={"annotator": "ben", "text": "Stop there.", "base_version": 0})
+    stale = c.post(
+        "/api/items/s00-0000/transcript", json={"annotator": "ben", "text": "Stop there.", "base_version": 0}
+    )
     assert stale.status_code == 409 and "changed" in stale.json()["error"]
     lab = c.post("/api/items/s00-0000/label", json={"annotator": "ana", "labels": ["stop"]}).json()
     assert lab["event"]["transcript_version"] == new["transcript_version"]  # the label records which text was seen
@@ -127,7 +131,9 @@ def test_suggestion_recorded_and_least_confident_first(dataset, tmp_path):
     item = c.get(f"/api/items/{ids[0]}", params={"annotator": "ana"}).json()
     assert item["suggestion"]["model"] == "keyword-test"
     ev = c.post(f"/api/items/{ids[0]}/label", json={"annotator": "ana", "labels": ["good"]}).json()["event"]
-    assert ev["suggestion"] == item["suggestion"]["labels"] and ev["suggestion_confidence"] == pytest.approx(item["suggestion"]["confidence"])
+    assert ev["suggestion"] == item["suggestion"]["labels"] and ev["suggestion_confidence"] == pytest.approx(
+        item["suggestion"]["confidence"]
+    )
 
 
 def test_missing_model_degrades_with_a_visible_reason(dataset, tmp_path):
@@ -269,9 +275,16 @@ def test_the_ui_offers_exactly_the_taxonomys_labels_and_shortcuts(dataset, tmp_p
     c, _ = _client(dataset, tmp_path)
     tax = load_taxonomy()
     _, js = _served_ui(c)
-    build = js[js.index("function buildLabels()"):js.index("function escapeHtml(")]
-    for code in ("for (const t of S.config.taxonomy.types)", "for (const s of t.subtypes)", "b.dataset.label = s.id",
-                 "<kbd>${s.key}</kbd>", "escapeHtml(s.name)", "S.keyToLabel[s.key] = s.id", "h.textContent = t.name"):
+    build = js[js.index("function buildLabels()") : js.index("function escapeHtml(")]
+    for code in (
+        "for (const t of S.config.taxonomy.types)",
+        "for (const s of t.subtypes)",
+        "b.dataset.label = s.id",
+        "<kbd>${s.key}</kbd>",
+        "escapeHtml(s.name)",
+        "S.keyToLabel[s.key] = s.id",
+        "h.textContent = t.name",
+    ):
         assert code in build, f"app.js buildLabels no longer does {code!r}"
     hard_coded = [l for l in tax.label_names if re.search(rf'(?<![=\w])["\'`]{l}["\'`]', js)]
     assert hard_coded == [], f"app.js hard-codes taxonomy labels {hard_coded}: they must come from /api/config"
@@ -285,7 +298,11 @@ def test_the_ui_offers_exactly_the_taxonomys_labels_and_shortcuts(dataset, tmp_p
     assert served == [(s.id, s.name, keys[s.id]) for t in tax.types for s in t.subtypes]
     # the page lower-cases ev.key before looking a label up, and checks labels before its own keys
     assert all(len(k) == 1 and k == k.lower() and k != " " for k in keys.values())
-    on_key = js[js.index("function onKey("):js.index("// ---------------------------------------------------------------- adjudication")]
+    on_key = js[
+        js.index("function onKey(") : js.index(
+            "// ---------------------------------------------------------------- adjudication"
+        )
+    ]
     assert "const k = ev.key.toLowerCase();" in on_key and "S.keyToLabel[k]" in on_key
     own = set(re.findall(r'case "([a-z ]{2,})":', on_key))  # the page's own keys, by action ([keys] commands)
     assert own == set(command_keys(tax).values()) - {"back", "help", "quit"}, own  # those are the terminal mode's

@@ -123,7 +123,10 @@ _WRITER = textwrap.dedent(
 def test_two_processes_share_one_database(tmp_path):
     path = tmp_path / "a.sqlite"
     AnnotationStore(path).close()
-    procs = [subprocess.Popen([sys.executable, "-c", _WRITER, str(path), who, "60"], stdout=subprocess.PIPE) for who in ("ana", "ben")]
+    procs = [
+        subprocess.Popen([sys.executable, "-c", _WRITER, str(path), who, "60"], stdout=subprocess.PIPE)
+        for who in ("ana", "ben")
+    ]
     for p in procs:
         out, _ = p.communicate(timeout=120)
         assert p.returncode == 0

@@ -59,7 +59,11 @@ def test_tokens_are_stored_hashed_and_verified(tmp_path):
     assert users.verify(tok) == "ana"
     assert users.verify(tok[:-1] + ("A" if tok[-1] != "A" else "B")) is None
     assert users.verify("") is None and users.verify("nli_zz_zz") is None and users.verify("garbage") is None
-    raw = db.read_bytes() + (tmp_path / "u.sqlite-wal").read_bytes() if (tmp_path / "u.sqlite-wal").exists() else db.read_bytes()
+    raw = (
+        db.read_bytes() + (tmp_path / "u.sqlite-wal").read_bytes()
+        if (tmp_path / "u.sqlite-wal").exists()
+        else db.read_bytes()
+    )
     assert tok.encode() not in raw and tok[17:].encode() not in raw  # only a salted hash is kept
     row = sqlite3.connect(db).execute("SELECT * FROM users").fetchone()
     assert tok not in [str(v) for v in row]
@@ -132,13 +136,23 @@ def test_allowed_host_needs_team_mode(dataset):
 
 def test_unauthenticated_requests_are_401_with_a_message(team):
     c, session, _, _ = team
-    for method, path in (("get", "/api/config"), ("get", "/api/queue?annotator=ana"), ("get", f"/api/items/{ITEM}?annotator=ana"),
-                         ("get", "/media/audio/s00-0000.wav"), ("get", "/api/agreement"), ("get", "/api/disagreements")):
+    for method, path in (
+        ("get", "/api/config"),
+        ("get", "/api/queue?annotator=ana"),
+        ("get", f"/api/items/{ITEM}?annotator=ana"),
+        ("get", "/media/audio/s00-0000.wav"),
+        ("get", "/api/agreement"),
+        ("get", "/api/disagreements"),
+    ):
         r = getattr(c, method)(path)
         assert r.status_code == 401, path
         assert "token" in r.json()["error"] and r.headers["www-authenticate"].startswith("Bearer")
-    for path, body in ((LABEL, {"annotator": "ana", "labels": ["stop"]}), ("/api/undo", {"annotator": "ana"}),
-                       (f"/api/items/{ITEM}/skip", {"annotator": "ana"}), (f"/api/items/{ITEM}/adjudicate", {"labels": ["stop"]})):
+    for path, body in (
+        (LABEL, {"annotator": "ana", "labels": ["stop"]}),
+        ("/api/undo", {"annotator": "ana"}),
+        (f"/api/items/{ITEM}/skip", {"annotator": "ana"}),
+        (f"/api/items/{ITEM}/adjudicate", {"labels": ["stop"]}),
+    ):
         r = c.post(path, json=body)
         assert r.status_code == 401, path
     r = c.post(LABEL, json={"labels": ["stop"]}, headers=_bearer("nli_000000000000_" + "x" * 43))
@@ -157,7 +171,9 @@ def test_writes_are_bound_to_the_tokens_annotator(team):
     assert r.status_code == 200
     r = c.post(LABEL, json={"annotator": "ben", "labels": ["good"]}, headers=_bearer(tokens["ana"]))
     assert r.status_code == 403 and "'ana'" in r.json()["error"] and "'ben'" in r.json()["error"]
-    r = c.post(f"/api/items/{ITEM}/adjudicate", json={"annotator": "lead", "labels": ["stop"]}, headers=_bearer(tokens["ben"]))
+    r = c.post(
+        f"/api/items/{ITEM}/adjudicate", json={"annotator": "lead", "labels": ["stop"]}, headers=_bearer(tokens["ben"])
+    )
     assert r.status_code == 403
     r = c.post(f"/api/items/{ITEM}/adjudicate", json={"labels": ["stop"]}, headers=_bearer(tokens["ben"]))
     assert r.status_code == 403 and "only an adjudicator" in r.json()["error"]  # ben is an annotator (issue 21, 4)
@@ -220,7 +236,9 @@ def test_team_mode_host_names(dataset, tmp_path):
     c = TestClient(create_app(session, sec), base_url="http://annot.lab:8765")
     h = _bearer(tok)
     assert c.get("/api/config", headers=h).status_code == 200
-    assert c.get("/api/config", headers={**h, "Host": "192.168.1.10:8765"}).status_code == 200  # an IP literal cannot be rebound
+    assert (
+        c.get("/api/config", headers={**h, "Host": "192.168.1.10:8765"}).status_code == 200
+    )  # an IP literal cannot be rebound
     assert c.get("/api/config", headers={**h, "Host": "attacker.example:8765"}).status_code == 421
     r = c.post(LABEL, json={"labels": ["stop"]}, headers={**h, "Origin": "https://annot.lab"})  # behind a TLS proxy
     assert r.status_code == 200
@@ -250,5 +268,7 @@ def test_team_load_short_run_keeps_every_acknowledged_label(tmp_path, monkeypatc
     k = res["kill9"]
     assert k["acknowledged_missing"] == 0 and k["payload_mismatches"] == 0 and k["integrity_ok"], k
     assert k["api_mismatches"] == 0, k
-    assert w["latency_ms"]["p95"] > 0 and set(res["per_annotator_acknowledged"]) == {f"annotator{i:02d}" for i in range(10)}
+    assert w["latency_ms"]["p95"] > 0 and set(res["per_annotator_acknowledged"]) == {
+        f"annotator{i:02d}" for i in range(10)
+    }
     assert (tmp_path / "out" / "team_load.json").exists() and (tmp_path / "out" / "team_load.md").exists()

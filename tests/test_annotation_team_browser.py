@@ -145,7 +145,8 @@ def test_cross_origin_page_cannot_write_single_user(single_server, driver, attac
         "const body = JSON.stringify({annotator: 'ana', labels: ['stop']});"
         f"Promise.all([fetch('/api/items/{item}/label', {{method: 'POST', headers: {{'Content-Type': 'application/json'}}, body}}),"
         " fetch('/api/queue?annotator=ana'), fetch('/media/audio/' + encodeURIComponent('%s.wav'))])"
-        ".then(rs => done(rs.map(r => r.status)), e => done(String(e)));" % item)
+        ".then(rs => done(rs.map(r => r.status)), e => done(String(e)));" % item
+    )
     assert got == [421, 421, 421], got
     assert session.store.events() == []
     # and the app itself, on its own origin, still writes (single-user mode unchanged)
@@ -183,16 +184,26 @@ def test_team_login_label_and_cross_origin_refused(team_server, driver, attacker
     _wait(lambda: d.execute_script("return document.body.dataset.ready === '1'"), what="app ready (fragment login)")
     assert d.find_element(By.ID, "annotator-name").text == "ana"
     assert "token" not in d.current_url
-    assert tokens["ana"] not in d.execute_script("return document.cookie + JSON.stringify(sessionStorage) + JSON.stringify(localStorage)")
+    assert tokens["ana"] not in d.execute_script(
+        "return document.cookie + JSON.stringify(sessionStorage) + JSON.stringify(localStorage)"
+    )
     assert d.find_element(By.ID, "item-id").text == first
     ActionChains(d).send_keys(keys["stop"]).perform()
-    _wait(lambda: (session.store.current().get(first, {}).get("ana") or None) and session.store.current()[first]["ana"].labels == ("stop",),
-          what="ana's label stored")
+    _wait(
+        lambda: (
+            (session.store.current().get(first, {}).get("ana") or None)
+            and session.store.current()[first]["ana"].labels == ("stop",)
+        ),
+        what="ana's label stored",
+    )
     assert [e.annotator for e in session.store.events()] == ["ana"]
     # reload: still logged in (cookie), same state
     d.refresh()
     _wait(lambda: d.execute_script("return document.body.dataset.ready === '1'"), what="app ready after reload")
-    assert d.execute_script("return document.querySelector('.label-btn[data-label=stop]').getAttribute('aria-pressed')") == "true"
+    assert (
+        d.execute_script("return document.querySelector('.label-btn[data-label=stop]').getAttribute('aria-pressed')")
+        == "true"
+    )
 
     # a page on another origin, in the same browser where ana is logged in (the cookie is sent along): refused
     n = len(session.store.events())
@@ -205,5 +216,8 @@ def test_team_login_label_and_cross_origin_refused(team_server, driver, attacker
     d.get(url + "/")
     _wait(lambda: d.execute_script("return document.body.dataset.ready === '1'"), what="app ready")
     d.find_element(By.ID, "change-name").click()
-    _wait(lambda: d.execute_script("return document.getElementById('login-dialog').open"), what="login dialog after log out")
+    _wait(
+        lambda: d.execute_script("return document.getElementById('login-dialog').open"),
+        what="login dialog after log out",
+    )
     assert d.execute_script("return fetch('/api/config').then(r => r.status)") == 401

@@ -54,7 +54,7 @@ def _defined(path: Path) -> dict[str, ast.AST]:
 def _section(title: str) -> str:
     start = DOC.index(f"## {title}\n")
     end = DOC.find("\n## ", start + 1)
-    return DOC[start:end if end >= 0 else None]
+    return DOC[start : end if end >= 0 else None]
 
 
 def _table_rows(text: str) -> list[list[str]]:
@@ -151,7 +151,9 @@ def test_each_class_is_where_the_doc_says():
     assert "Callback" in _bases(defs["rl_eval/coach.py"]["CoachSchedule"])
     assert "Callback" in _bases(defs["rl_eval/experiment.py"]["LearningCurve"])
     experiment = (ROOT / "rl_eval" / "experiment.py").read_text(encoding="utf-8")
-    assert re.search(r"CallbackList\(\[coach\.schedule\b.*\bcurve\]\)", experiment), "a run passes the schedule and the curve"
+    assert re.search(r"CallbackList\(\[coach\.schedule\b.*\bcurve\]\)", experiment), (
+        "a run passes the schedule and the curve"
+    )
     # one speech-detection options class, extended by the offline and the streaming one
     assert "SpeechDetectionOptions" in _bases(defs["corpus/speech/vad.py"]["VadOptions"])
     assert "SpeechDetectionOptions" in _bases(defs["corpus/speech/endpointing.py"]["EndpointerOptions"])
@@ -176,7 +178,7 @@ def test_deep_coach_is_a_short_example():
 def _floors() -> dict[str, tuple[int, str]]:
     """The doc's floors table: ``{package: (floor, "knows about" cell)}``."""
     out = {}
-    for cells in _table_rows(DOC[:DOC.index("## ")]):
+    for cells in _table_rows(DOC[: DOC.index("## ")]):
         m = re.fullmatch(r"`(\w+)/`", cells[1])
         assert cells[0].isdigit() and m, cells
         out[m[1]] = (int(cells[0]), cells[-1])
@@ -197,7 +199,9 @@ def test_the_floors_table_is_the_allowed_dependency_map():
             assert m, f"{package}: cannot read {knows!r}"
             lo, hi = int(m[1]), int(m[2] or m[1])
             said = {p for p in floors if lo <= level[p] <= hi}
-        assert said == set(ALLOWED[package]), f"{package}: the doc says {knows!r} = {sorted(said)}, ALLOWED {sorted(ALLOWED[package])}"
+        assert said == set(ALLOWED[package]), (
+            f"{package}: the doc says {knows!r} = {sorted(said)}, ALLOWED {sorted(ALLOWED[package])}"
+        )
         assert all(level[u] < floor for u in ALLOWED[package]), f"{package} uses a package on its floor or above"
     # the same floors in tests/test_layering.py's docstring, and the two side by side
     import test_layering
@@ -214,7 +218,9 @@ def _tracked_folders() -> set[str]:
         files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
     except (OSError, subprocess.CalledProcessError):
         skip = {".git", ".venv", ".pytest_cache", ".ruff_cache", "runs", "reports", "out", "build", "dist"}
-        return {p.name for p in ROOT.iterdir() if p.is_dir() and p.name not in skip and not p.name.endswith(".egg-info")}
+        return {
+            p.name for p in ROOT.iterdir() if p.is_dir() and p.name not in skip and not p.name.endswith(".egg-info")
+        }
     out = set()
     for f in files:
         parts = f.split("/")[:-1]
@@ -239,19 +245,35 @@ def test_the_layout_table_lists_every_folder_and_each_exists():
 # ------------------------------------------------------------------------------------------------
 # speech in one room
 # ------------------------------------------------------------------------------------------------
-SPEECH = ("audio", "vad", "endpointing", "sources", "stt", "vosk_stream", "short_window", "commands", "frontend",
-          "listener")
+SPEECH = (
+    "audio",
+    "vad",
+    "endpointing",
+    "sources",
+    "stt",
+    "vosk_stream",
+    "short_window",
+    "commands",
+    "frontend",
+    "listener",
+)
 
 
 def test_speech_lives_in_corpus_speech_and_rl_eval_live_only_wires_it():
     for name in SPEECH:
         assert (ROOT / "corpus" / "speech" / f"{name}.py").is_file(), name
         assert f"`{name}.py`" in _section("Layout"), f"{name}.py: not in the layout row of corpus/speech/"
-    left = [f"{where}/{n}.py" for where in ("corpus", "rl_eval/live") for n in SPEECH if (ROOT / where / f"{n}.py").exists()]
+    left = [
+        f"{where}/{n}.py" for where in ("corpus", "rl_eval/live") for n in SPEECH if (ROOT / where / f"{n}.py").exists()
+    ]
     assert not left, f"speech modules outside corpus/speech/: {left}"
     # rl_eval/live keeps the wiring: the listener, endpointer, sources and engines are corpus.speech's
-    speech_classes = {n for f in (ROOT / "corpus" / "speech").glob("*.py") for n, node in _defined(f).items()
-                      if isinstance(node, ast.ClassDef)}
+    speech_classes = {
+        n
+        for f in (ROOT / "corpus" / "speech").glob("*.py")
+        for n, node in _defined(f).items()
+        if isinstance(node, ast.ClassDef)
+    }
     for f in sorted((ROOT / "rl_eval" / "live").glob("*.py")):
         again = {n for n, node in _defined(f).items() if isinstance(node, ast.ClassDef)} & speech_classes
         assert not again, f"{f.relative_to(ROOT)} defines speech classes again: {sorted(again)}"
@@ -279,7 +301,7 @@ def test_every_path_hears_commands_through_the_one_front_end():
 # ------------------------------------------------------------------------------------------------
 # one source of truth
 # ------------------------------------------------------------------------------------------------
-NEW_SUBTYPE = '''
+NEW_SUBTYPE = """
   [[types.subtypes]]
   id = "pull_over"
   name = "Pull Over"
@@ -288,7 +310,7 @@ NEW_SUBTYPE = '''
   spoken = ["pull over"]
   implementation = { brake = 0.4, duration_s = 2.0 }
 
-'''
+"""
 
 
 def _taxonomy_with_a_new_subtype(tmp_path: Path):
@@ -297,8 +319,12 @@ def _taxonomy_with_a_new_subtype(tmp_path: Path):
     text = DEFAULT_TAXONOMY_PATH.read_text(encoding="utf-8")
     second_type = text.index("[[types]]", text.index("[[types]]") + 1)  # the end of the action type
     text = text[:second_type] + NEW_SUBTYPE.lstrip("\n") + text[second_type:]
-    text = text.replace("[safety]\n", "[safety]\npull_over = { min_confidence = 0.7, fallback = \"slow_down\", "
-                        "heard_near_nats = 2.0, heard_at_least = \"slow_down\" }\n", 1)
+    text = text.replace(
+        "[safety]\n",
+        '[safety]\npull_over = { min_confidence = 0.7, fallback = "slow_down", '
+        'heard_near_nats = 2.0, heard_at_least = "slow_down" }\n',
+        1,
+    )
     path = tmp_path / "taxonomy.toml"
     path.write_text(text, encoding="utf-8")
     return load_taxonomy(path)

@@ -43,12 +43,20 @@ def test_strict_json_writes_null_for_nan_and_plain_numbers_for_numpy(tmp_path):
     class Point:
         x: float
 
-    p = atomic_write_json(tmp_path / "s.json", {"a": float("nan"), "b": np.float32(1.5), "c": np.array([1, 2]),
-                                                "d": Point(float("inf")), "e": (1, None)}, strict=True)
+    p = atomic_write_json(
+        tmp_path / "s.json",
+        {"a": float("nan"), "b": np.float32(1.5), "c": np.array([1, 2]), "d": Point(float("inf")), "e": (1, None)},
+        strict=True,
+    )
 
     def refuse(c):
         raise ValueError(c)
 
-    assert json.loads(p.read_text(), parse_constant=refuse) == {"a": None, "b": 1.5, "c": [1, 2], "d": {"x": None},
-                                                                 "e": [1, None]}
+    assert json.loads(p.read_text(), parse_constant=refuse) == {
+        "a": None,
+        "b": 1.5,
+        "c": [1, 2],
+        "d": {"x": None},
+        "e": [1, None],
+    }
     assert "NaN" in atomic_write_json(tmp_path / "loose.json", {"a": float("nan")}).read_text()  # the default keeps it

@@ -19,11 +19,15 @@ def _encode(path, codec, rate, channels, seconds=1.0, fmt=None):
     with av.open(str(path), mode="w", format=fmt) as out:
         st = out.add_stream(codec, rate=rate, layout="stereo" if channels == 2 else "mono")
         frame_fmt = st.codec_context.format.name if st.codec_context.format else "fltp"
-        dtype, scale = {"s16": (np.int16, 32767), "s32": (np.int32, 2 ** 31 - 1), "flt": (np.float32, 1.0),
-                        "dbl": (np.float64, 1.0)}[frame_fmt.rstrip("p")]
+        dtype, scale = {
+            "s16": (np.int16, 32767),
+            "s32": (np.int32, 2**31 - 1),
+            "flt": (np.float32, 1.0),
+            "dbl": (np.float64, 1.0),
+        }[frame_fmt.rstrip("p")]
         step = 1024
         for i in range(0, data.shape[1], step):
-            chunk = data[:, i:i + step]
+            chunk = data[:, i : i + step]
             arr = chunk if frame_fmt.endswith("p") else chunk.T.reshape(1, -1)
             f = av.AudioFrame.from_ndarray((arr * scale).astype(dtype), format=frame_fmt, layout=st.layout.name)
             f.sample_rate = rate
@@ -36,9 +40,17 @@ def _encode(path, codec, rate, channels, seconds=1.0, fmt=None):
     return path
 
 
-@pytest.mark.parametrize("name,codec,rate,channels", [
-    ("a.wav", "pcm_s16le", 44100, 2), ("a.flac", "flac", 48000, 1), ("a.mp3", "libmp3lame", 22050, 2),
-    ("a.ogg", "libopus", 48000, 1), ("a.m4a", "aac", 44100, 2), ("a8k.wav", "pcm_s16le", 8000, 1)])
+@pytest.mark.parametrize(
+    "name,codec,rate,channels",
+    [
+        ("a.wav", "pcm_s16le", 44100, 2),
+        ("a.flac", "flac", 48000, 1),
+        ("a.mp3", "libmp3lame", 22050, 2),
+        ("a.ogg", "libopus", 48000, 1),
+        ("a.m4a", "aac", 44100, 2),
+        ("a8k.wav", "pcm_s16le", 8000, 1),
+    ],
+)
 def test_any_container_any_rate_becomes_16k_mono(tmp_path, name, codec, rate, channels):
     import av
 
@@ -94,7 +106,10 @@ def test_missing_empty_corrupt_truncated_and_videoonly_files_name_the_problem(tm
     with pytest.raises(AudioError, match=r"empty.wav: file is empty"):
         load_audio(tmp_path / "empty.wav")
     (tmp_path / "junk.mp3").write_bytes(bytes(range(256)) * 50)
-    with pytest.raises(AudioError, match=r"junk.mp3: (not a readable|the file has no audio|audio stream is corrupt|the audio stream decodes to 0)"):
+    with pytest.raises(
+        AudioError,
+        match=r"junk.mp3: (not a readable|the file has no audio|audio stream is corrupt|the audio stream decodes to 0)",
+    ):
         load_audio(tmp_path / "junk.mp3")
     good = write_wav(tmp_path / "good.wav", np.zeros(32000, np.float32) + 0.1)
     (tmp_path / "trunc.wav").write_bytes(good.read_bytes()[:30000])

@@ -15,7 +15,7 @@ import pytest
 
 CONFTEST = Path(__file__).with_name("conftest.py")
 
-TINY = '''
+TINY = """
 import pytest
 
 def test_passes():
@@ -31,9 +31,9 @@ def test_skipif():
 @pytest.mark.xfail(reason="known bug", strict=True)
 def test_xfail():
     assert False
-'''
+"""
 
-ALL_PASS = '''
+ALL_PASS = """
 import pytest
 
 def test_passes():
@@ -42,16 +42,16 @@ def test_passes():
 @pytest.mark.xfail(reason="known bug", strict=True)
 def test_xfail():
     assert False
-'''
+"""
 
-MODULE_SKIP = '''
+MODULE_SKIP = """
 import pytest
 
 nope = pytest.importorskip("no_such_module_nli_xyz")
 
 def test_never_runs():
     assert nope
-'''
+"""
 
 
 def _run(tmp_path: Path, body: str, ci: str | None, *args: str) -> subprocess.CompletedProcess:
@@ -60,9 +60,25 @@ def _run(tmp_path: Path, body: str, ci: str | None, *args: str) -> subprocess.Co
     env = {k: v for k, v in os.environ.items() if k not in ("CI", "PYTEST_ADDOPTS", "PYTEST_PLUGINS")}
     if ci is not None:
         env["CI"] = ci
-    return subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--rootdir", str(tmp_path),
-                           str(tmp_path / "test_tiny.py"), *args],
-                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            "--rootdir",
+            str(tmp_path),
+            str(tmp_path / "test_tiny.py"),
+            *args,
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 @pytest.mark.parametrize("ci", ["true", "1", "TRUE"])

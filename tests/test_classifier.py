@@ -42,8 +42,18 @@ def tiny_bert(tmp_path_factory):
 
 
 def tiny_args(encoder, **kw) -> TrainingArguments:
-    base = dict(encoder=str(encoder), epochs=200, lr=1e-2, patience=200, dropout=0.0, batch_size=8,
-                hidden_sizes=[64, 32], min_coverage=1.0, pool_layers=[-1], seed=0)
+    base = dict(
+        encoder=str(encoder),
+        epochs=200,
+        lr=1e-2,
+        patience=200,
+        dropout=0.0,
+        batch_size=8,
+        hidden_sizes=[64, 32],
+        min_coverage=1.0,
+        pool_layers=[-1],
+        seed=0,
+    )
     base.update(kw)
     return TrainingArguments(**base)
 
@@ -89,7 +99,9 @@ def test_save_load_round_trip_gives_identical_outputs(trained):
 def test_same_seed_same_weights_other_seed_differs(tiny_bert):
     ex = fixture_examples(TAX)
     runs = [
-        train_classifier(ex, ex, TAX, tiny_args(tiny_bert, epochs=5, seed=s), on_epoch=lambda e: None, progress=False)[0]
+        train_classifier(ex, ex, TAX, tiny_args(tiny_bert, epochs=5, seed=s), on_epoch=lambda e: None, progress=False)[
+            0
+        ]
         for s in (1, 1, 2)
     ]
     for k in runs[0].head_weights:
@@ -198,7 +210,9 @@ def test_command_accuracy_counts_same_implementation_as_right():
     assert command_key(TAX, "turn_left") != command_key(TAX, "turn_right")
     gold = ["mistake", "turn_left", "describe", "great"]
     ex = LabeledExamples(["a", "b", "c", "d"], [(g,) for g in gold], gold)
-    res = evaluate_predictions(Predictions("m", _onehot_probs(["terrible", "turn_right", "none", "great"])), ex, TAX, n_boot=50)
+    res = evaluate_predictions(
+        Predictions("m", _onehot_probs(["terrible", "turn_right", "none", "great"])), ex, TAX, n_boot=50
+    )
     assert res["accuracy"] == 0.25
     assert res["command_accuracy"] == 0.75  # mistake->terrible and describe->none have the gold command
     assert res["type_accuracy"] == 0.75  # reward, action(yes), state->none(no), reward
@@ -242,7 +256,9 @@ def test_stratified_folds_partition_and_stratify():
 
 # --- data and baselines ---------------------------------------------------------------------------
 def test_data_loaders_read_jsonl_csv_and_hf_and_name_bad_rows(tmp_path):
-    (tmp_path / "d.jsonl").write_text('{"text": "take a left", "label": "turn_left"}\n{"text": "stop so stop", "labels": ["causal", "stop"]}\n')
+    (tmp_path / "d.jsonl").write_text(
+        '{"text": "take a left", "label": "turn_left"}\n{"text": "stop so stop", "labels": ["causal", "stop"]}\n'
+    )
     ex = load_labeled_splits(tmp_path / "d.jsonl")["d"]
     assert ex.label == ["turn_left", "stop"] and ex.labels[1] == ("stop", "causal")
     (tmp_path / "d.csv").write_text("text,label,labels\ntake a right,turn_right,\nstop now,stop,stop;causal\n")
@@ -250,9 +266,12 @@ def test_data_loaders_read_jsonl_csv_and_hf_and_name_bad_rows(tmp_path):
     assert ex.label == ["turn_right", "stop"] and ex.labels[1] == ("stop", "causal")
     import datasets
 
-    ds = datasets.Dataset.from_dict({"text": ["go faster"], "label": [TAX.label_names.index("speed_up")]},
-                                    features=datasets.Features({"text": datasets.Value("string"),
-                                                                "label": datasets.ClassLabel(names=TAX.label_names)}))
+    ds = datasets.Dataset.from_dict(
+        {"text": ["go faster"], "label": [TAX.label_names.index("speed_up")]},
+        features=datasets.Features(
+            {"text": datasets.Value("string"), "label": datasets.ClassLabel(names=TAX.label_names)}
+        ),
+    )
     datasets.DatasetDict({"test": ds}).save_to_disk(str(tmp_path / "hf"))
     assert load_labeled_splits(tmp_path / "hf")["test"].label == ["speed_up"]
     (tmp_path / "bad.jsonl").write_text('{"text": "ok", "label": "turn_left"}\n{"text": "x", "label": "fly"}\n')
@@ -289,15 +308,29 @@ def test_report_has_every_section_and_plot(trained, tmp_path):
     _, _, d = trained
     data = tmp_path / "data"
     data.mkdir()
-    rows = "".join(json.dumps({"text": t, "labels": list(l)}) + "\n" for t, l in
-                   zip(fixture_examples(TAX).texts, fixture_examples(TAX).labels))
+    rows = "".join(
+        json.dumps({"text": t, "labels": list(l)}) + "\n"
+        for t, l in zip(fixture_examples(TAX).texts, fixture_examples(TAX).labels)
+    )
     for s in ("train", "validation", "test"):
         (data / f"{s}.jsonl").write_text(rows)
     rep = run_evaluation(d, data, "test", folds=2, n_boot=50)
     md = write_report(rep, tmp_path / "report").read_text()
-    for section in ("## Summary", "accuracy", "macro-F1", "command accuracy", "## Abstention", "ECE",
-                    "## Per subtype", "## Confusion matrix", "2-fold cross-validation", "## Misclassified",
-                    "tfidf_logreg", "keyword_rules", "Multi-label"):
+    for section in (
+        "## Summary",
+        "accuracy",
+        "macro-F1",
+        "command accuracy",
+        "## Abstention",
+        "ECE",
+        "## Per subtype",
+        "## Confusion matrix",
+        "2-fold cross-validation",
+        "## Misclassified",
+        "tfidf_logreg",
+        "keyword_rules",
+        "Multi-label",
+    ):
         assert section in md, section
     for png in ("confusion_matrix", "confidence_hist", "reliability", "coverage_accuracy", "per_subtype_f1"):
         assert (tmp_path / "report" / f"{png}.png").stat().st_size > 1000
@@ -313,7 +346,9 @@ def test_ensemble_saves_stacked_heads_and_averages_their_probabilities(tiny_bert
     from nli_taxonomy.model import head_forward_numpy
 
     ex = fixture_examples(TAX)
-    clf, res = train_classifier(ex, ex, TAX, tiny_args(tiny_bert, epochs=20, ensemble=3), on_epoch=lambda e: None, progress=False)
+    clf, res = train_classifier(
+        ex, ex, TAX, tiny_args(tiny_bert, epochs=20, ensemble=3), on_epoch=lambda e: None, progress=False
+    )
     assert clf.config.ensemble_size == 3 and len(res.member_val_accuracy) == 3
     assert {e.member for e in res.history} == {0, 1, 2}
     w = clf.head_weights
@@ -332,8 +367,12 @@ def test_ensemble_saves_stacked_heads_and_averages_their_probabilities(tiny_bert
 
 def test_ensemble_training_is_deterministic_whatever_the_thread_order(tiny_bert):
     ex = fixture_examples(TAX)
-    a, b = (train_classifier(ex, ex, TAX, tiny_args(tiny_bert, epochs=5, ensemble=3), on_epoch=lambda e: None, progress=False)[0]
-            for _ in range(2))
+    a, b = (
+        train_classifier(
+            ex, ex, TAX, tiny_args(tiny_bert, epochs=5, ensemble=3), on_epoch=lambda e: None, progress=False
+        )[0]
+        for _ in range(2)
+    )
     for k in a.head_weights:
         np.testing.assert_array_equal(a.head_weights[k], b.head_weights[k])
 

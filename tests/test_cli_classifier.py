@@ -27,17 +27,47 @@ def env(tmp_path_factory, nli_app):
     data = root / "data"
     data.mkdir()
     ex = fixture_examples(TAX)
-    rows = "".join(json.dumps({"text": t, "labels": list(l), "label": p}) + "\n" for t, l, p in zip(ex.texts, ex.labels, ex.label))
+    rows = "".join(
+        json.dumps({"text": t, "labels": list(l), "label": p}) + "\n" for t, l, p in zip(ex.texts, ex.labels, ex.label)
+    )
     for split in ("train", "validation", "test"):
         (data / f"{split}.jsonl").write_text(rows)
     res = runner.invoke(
         nli_app,
-        ["train", "--data", str(data), "--encoder", str(enc), "--out", str(root / "model"), "--epochs", "200",
-         "--lr", "0.01", "--patience", "200", "--batch-size", "8", "--seed", "0", "--min-coverage", "1.0", "--pool-layers", "1,2"],
+        [
+            "train",
+            "--data",
+            str(data),
+            "--encoder",
+            str(enc),
+            "--out",
+            str(root / "model"),
+            "--epochs",
+            "200",
+            "--lr",
+            "0.01",
+            "--patience",
+            "200",
+            "--batch-size",
+            "8",
+            "--seed",
+            "0",
+            "--min-coverage",
+            "1.0",
+            "--pool-layers",
+            "1,2",
+        ],
     )
     assert res.exit_code == 0, res.output
-    yield {"root": root, "model": root / "model", "data": data, "train_output": res.output, "train_stderr": res.stderr,
-           "train_stdout": res.stdout, "app": nli_app}
+    yield {
+        "root": root,
+        "model": root / "model",
+        "data": data,
+        "train_output": res.output,
+        "train_stderr": res.stderr,
+        "train_stdout": res.stdout,
+        "app": nli_app,
+    }
     mp.undo()
 
 
@@ -65,7 +95,9 @@ def test_train_prints_epoch_loss_accuracy_and_eta_on_stderr(env):
 
 def test_predict_stdin_writes_one_json_object_per_line(env):
     lines = [b"take a left", b"", b"great job", b"stop stop stop", b"\xff\xfe not utf-8"]
-    res = runner.invoke(env["app"], ["predict", "-", "--model", str(env["model"]), "--threshold", "0"], input=b"\n".join(lines) + b"\n")
+    res = runner.invoke(
+        env["app"], ["predict", "-", "--model", str(env["model"]), "--threshold", "0"], input=b"\n".join(lines) + b"\n"
+    )
     assert res.exit_code == 0, res.output
     out = [json.loads(x) for x in res.stdout.strip().splitlines()]
     assert len(out) == 5
@@ -74,7 +106,10 @@ def test_predict_stdin_writes_one_json_object_per_line(env):
     for d in out:
         assert {"type", "subtype", "confidence", "command", "labels", "text"} <= set(d)
     assert [d["subtype"] for d in out] == ["turn_left", None, "great", "stop"]
-    assert out[0]["command"]["kind"] == "action" and out[0]["command"]["steer"] == TAX.subtype("turn_left").implementation.steer
+    assert (
+        out[0]["command"]["kind"] == "action"
+        and out[0]["command"]["steer"] == TAX.subtype("turn_left").implementation.steer
+    )
     assert out[1]["command"] == {"kind": "noop", "reason": "empty input"}
     assert out[2]["command"] == {"kind": "reward", "reward": TAX.subtype("great").implementation.reward}
 
@@ -86,15 +121,31 @@ def test_predict_pretty_and_json(env):
     res = runner.invoke(env["app"], ["predict", "take a right", "--json", "--scores", "--model", str(env["model"])])
     d = json.loads(res.stdout)
     assert d["subtype"] == "turn_right" and set(d["scores"]) == set(TAX.label_names)
-    res = runner.invoke(env["app"], ["predict", "take a right", "--json", "--int8", "--model", str(env["model"]), "--threshold", "0"])
+    res = runner.invoke(
+        env["app"], ["predict", "take a right", "--json", "--int8", "--model", str(env["model"]), "--threshold", "0"]
+    )
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["subtype"] == "turn_right"
 
 
 def test_evaluate_writes_report(env):
     out = env["root"] / "report"
-    res = runner.invoke(env["app"], ["evaluate", "--model", str(env["model"]), "--data", str(env["data"]), "--out", str(out),
-                              "--folds", "2", "--n-boot", "50"])
+    res = runner.invoke(
+        env["app"],
+        [
+            "evaluate",
+            "--model",
+            str(env["model"]),
+            "--data",
+            str(env["data"]),
+            "--out",
+            str(out),
+            "--folds",
+            "2",
+            "--n-boot",
+            "50",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "accuracy 1.0000" in res.output and "2-fold CV" in res.output
     # what it is doing, on stderr: the stages, then each CV fold as it ends, with the time left
@@ -104,8 +155,21 @@ def test_evaluate_writes_report(env):
     assert re.search(r"cv tfidf_logreg fold 2/2: accuracy \d\.\d{4}, \S+$", res.stderr, re.M), res.stderr
     md = (out / "REPORT.md").read_text()
     assert "| bert_mlp | 100.0%" in md and (out / "confusion_matrix.png").is_file()
-    one_file = runner.invoke(env["app"], ["evaluate", "--model", str(env["model"]), "--data", str(env["data"] / "test.jsonl"),
-                                   "--out", str(out / "file"), "--no-baselines", "--n-boot", "20"])
+    one_file = runner.invoke(
+        env["app"],
+        [
+            "evaluate",
+            "--model",
+            str(env["model"]),
+            "--data",
+            str(env["data"] / "test.jsonl"),
+            "--out",
+            str(out / "file"),
+            "--no-baselines",
+            "--n-boot",
+            "20",
+        ],
+    )
     assert one_file.exit_code == 0, one_file.output
 
 
@@ -118,7 +182,9 @@ def test_errors_exit_nonzero_with_the_file_named(env, tmp_path):
     assert res.exit_code == 2 and "config.json: corrupt JSON" in res.output
     res = runner.invoke(env["app"], ["train", "--data", str(tmp_path / "none.jsonl"), "--out", str(tmp_path / "m")])
     assert res.exit_code == 2 and "no such file" in res.output
-    res = runner.invoke(env["app"], ["evaluate", "--model", str(env["model"]), "--data", str(env["data"]), "--folds", "1"])
+    res = runner.invoke(
+        env["app"], ["evaluate", "--model", str(env["model"]), "--data", str(env["data"]), "--folds", "1"]
+    )
     assert res.exit_code == 2 and "--folds must be" in res.output
 
 

@@ -26,7 +26,11 @@ def test_cli_help_is_light():
 def test_demo_keeps_going_past_a_failed_step_and_exits_nonzero(tmp_path, monkeypatch):
     steps = (
         demo.Step("bad", "Broken step", ("exit 3",)),
-        demo.Step("good", "Working step", ("mkdir -p {out}/report && printf '# ok\\n![p](p.png)\\n' > {out}/report/REPORT.md",)),
+        demo.Step(
+            "good",
+            "Working step",
+            ("mkdir -p {out}/report && printf '# ok\\n![p](p.png)\\n' > {out}/report/REPORT.md",),
+        ),
     )
     monkeypatch.setattr(demo, "STEPS", steps)
     result = CliRunner().invoke(demo_app(), ["--out", str(tmp_path)])
@@ -44,7 +48,7 @@ def test_demo_step_runner_tees_output_and_says_it_is_still_running(tmp_path):
     shown: list[str] = []
     log = io.StringIO()
     code = "import sys, time; print('x'); print('to stderr', file=sys.stderr); time.sleep(0.5); print('y')"
-    rc, seconds = demo.run_command(f"{sys.executable} -c \"{code}\"", log, "fake", echo=shown.append, heartbeat_s=0.2)
+    rc, seconds = demo.run_command(f'{sys.executable} -c "{code}"', log, "fake", echo=shown.append, heartbeat_s=0.2)
     assert rc == 0 and 0.5 <= seconds < 10
     assert log.getvalue() == "x\nto stderr\ny\n"
     assert shown[:2] == ["[fake] x", "[fake] to stderr"] and shown[-1] == "[fake] y"
@@ -54,8 +58,16 @@ def test_demo_step_runner_tees_output_and_says_it_is_still_running(tmp_path):
 
 
 def test_demo_prints_and_reports_how_long_each_step_took(tmp_path, monkeypatch):
-    steps = (demo.Step("fake", "Fake step", (f"{sys.executable} -c \"import time; print('x'); time.sleep(0.1)\"",
-                                             "mkdir -p {out}/report && echo '# ok' > {out}/report/REPORT.md")),)
+    steps = (
+        demo.Step(
+            "fake",
+            "Fake step",
+            (
+                f"{sys.executable} -c \"import time; print('x'); time.sleep(0.1)\"",
+                "mkdir -p {out}/report && echo '# ok' > {out}/report/REPORT.md",
+            ),
+        ),
+    )
     monkeypatch.setattr(demo, "STEPS", steps)
     result = CliRunner().invoke(demo_app(), ["--out", str(tmp_path)])
     assert result.exit_code == 0, result.output

@@ -41,8 +41,15 @@ def test_normalise_is_the_key_readings_share():
 
 
 @pytest.mark.integration
-@pytest.mark.parametrize("clip, word", [("stop_988e2f9a_nohash_0.wav", "stop"), ("left_439c84f4_nohash_1.wav", "left"),
-                                        ("go_563aa4e6_nohash_2.wav", "go"), ("right_b87bdb22_nohash_1.wav", "right")])
+@pytest.mark.parametrize(
+    "clip, word",
+    [
+        ("stop_988e2f9a_nohash_0.wav", "stop"),
+        ("left_439c84f4_nohash_1.wav", "left"),
+        ("go_563aa4e6_nohash_2.wav", "go"),
+        ("right_b87bdb22_nohash_1.wav", "right"),
+    ],
+)
 def test_the_word_said_scores_highest_of_all_phrases(front_end, clip, word):
     enc = _encoded(front_end, load_audio(CLIPS / clip))
     scores = front_end._scorer.score(enc, list(front_end.phrases), prunable=frozenset())
@@ -82,8 +89,10 @@ def test_front_end_key_names_the_phrases():
     from nli_taxonomy.taxonomy import load_taxonomy
 
     tax = load_taxonomy()
-    fewer = replace(tax, types=tuple(replace(t, subtypes=tuple(replace(s, spoken=s.spoken[:1]) for s in t.subtypes))
-                                     for t in tax.types))
+    fewer = replace(
+        tax,
+        types=tuple(replace(t, subtypes=tuple(replace(s, spoken=s.spoken[:1]) for s in t.subtypes)) for t in tax.types),
+    )
     assert front_end_key(taxonomy=tax) != front_end_key(taxonomy=fewer)
     assert front_end_key(taxonomy=tax) == front_end_key()
 

@@ -40,8 +40,11 @@ def discovered() -> list[str]:
             tree = ast.parse(path.read_text(encoding="utf-8"))
             module = ".".join(path.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
             for node in ast.walk(tree):
-                if (isinstance(node, ast.ClassDef) and node.name.endswith(SUFFIXES)
-                        and any(_is_dataclass_decorator(d) for d in node.decorator_list)):
+                if (
+                    isinstance(node, ast.ClassDef)
+                    and node.name.endswith(SUFFIXES)
+                    and any(_is_dataclass_decorator(d) for d in node.decorator_list)
+                ):
                     out.add(f"{module}:{node.name}")
     return sorted(out)
 
@@ -65,8 +68,17 @@ def _instance(cls: type):
 def test_the_walk_finds_the_config_classes():
     names = {t.split(":")[1] for t in TARGETS}
     assert len(TARGETS) >= 21, TARGETS
-    assert {"ExperimentConfig", "PPOConfig", "TranscribeConfig", "VadOptions", "TrainingArguments", "LiveConfig",
-            "ClassifierConfig", "ExportConfig", "SpeechDetectionOptions"} <= names
+    assert {
+        "ExperimentConfig",
+        "PPOConfig",
+        "TranscribeConfig",
+        "VadOptions",
+        "TrainingArguments",
+        "LiveConfig",
+        "ClassifierConfig",
+        "ExportConfig",
+        "SpeechDetectionOptions",
+    } <= names
 
 
 @pytest.mark.parametrize("target", TARGETS)
@@ -87,7 +99,7 @@ def test_round_trip_to_dict_from_dict(target):
 
     def no_tuples(v):
         assert not isinstance(v, tuple) and not dataclasses.is_dataclass(v), (target, v)
-        for x in (v.values() if isinstance(v, dict) else v if isinstance(v, list) else ()):
+        for x in v.values() if isinstance(v, dict) else v if isinstance(v, list) else ():
             no_tuples(x)
 
     no_tuples(d)
@@ -144,8 +156,11 @@ def test_save_and_load_a_file(tmp_path, suffix):
     from rl_eval.config import ExperimentConfig, preset
     from corpus.synth import SynthConfig
 
-    for obj in (preset("paper"), SynthConfig(voices=("espeak:en",), rate_wpm=(150, 170)), _instance(
-            _cls("nli_taxonomy.training:TrainingArguments"))):
+    for obj in (
+        preset("paper"),
+        SynthConfig(voices=("espeak:en",), rate_wpm=(150, 170)),
+        _instance(_cls("nli_taxonomy.training:TrainingArguments")),
+    ):
         p = obj.save(tmp_path / f"{type(obj).__name__}{suffix}")
         assert type(obj).load(p) == obj
         assert not list(tmp_path.glob(".*.tmp*")), "written atomically: no temporary file left"
@@ -187,7 +202,8 @@ def test_cli_option_generation_uses_the_field_docs_and_defaults():
     fields = dataclass_fields("corpus.speech.vad:VadOptions")
     assert list(fields) == [f.name for f in dataclasses.fields(_cls("corpus.speech.vad:VadOptions"))]
     assert fields["threshold"].default == 0.5 and field_help("corpus.speech.vad:VadOptions", "threshold") == (
-        "Speech starts when Silero's probability reaches this.")
+        "Speech starts when Silero's probability reaches this."
+    )
     assert fields["min_silence_ms"].default == 500  # VadOptions redeclares it: its own default, not the base's
     assert dataclass_fields("corpus.speech.endpointing:EndpointerOptions")["min_silence_ms"].default == 250
 
@@ -207,7 +223,9 @@ def test_transcribe_options_come_from_the_config_fields():
         src = getattr(p.default, "field_source", None)
         if src is None:
             continue
-        cls = {"corpus.pipeline:TranscribeConfig": TranscribeConfig, "corpus.speech.vad:VadOptions": VadOptions}[src.target]
+        cls = {"corpus.pipeline:TranscribeConfig": TranscribeConfig, "corpus.speech.vad:VadOptions": VadOptions}[
+            src.target
+        ]
         real = {f.name: f for f in dataclasses.fields(cls)}[src.name].default
         got = p.default.default.value if hasattr(p.default.default, "value") else p.default.default
         assert got == real, (name, got, real)
@@ -215,8 +233,11 @@ def test_transcribe_options_come_from_the_config_fields():
         made += 1
     assert made >= 15
     assert not hasattr(corpus_cli, "_default"), "one mechanism: cli_options.field_option"
-    out = " ".join(CliRunner().invoke(nli_cli_app(), ["transcribe", "--help"],
-                                      env={"COLUMNS": "400", "TERMINAL_WIDTH": "400"}).output.split())
+    out = " ".join(
+        CliRunner()
+        .invoke(nli_cli_app(), ["transcribe", "--help"], env={"COLUMNS": "400", "TERMINAL_WIDTH": "400"})
+        .output.split()
+    )
     assert "Whisper beam width (1 = greedy). [default: 1]" in out
     assert "Speech starts when Silero's probability reaches this. [default: 0.5]" in out
     assert "--workers" in out and "[default: 2]" in out

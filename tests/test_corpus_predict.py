@@ -16,13 +16,20 @@ from corpus.predict import heard_of
 from nli_coach.cli import app
 
 ROWS = [
-    {"utterance_id": "s1-0000", "text": "Start.", "hypotheses": [{"text": "Start.", "logprob": -1.0},
-                                                                  {"text": "Stop.", "logprob": -1.4}],
-     "phrases_scored": True, "stt_engine": "faster-whisper"},
+    {
+        "utterance_id": "s1-0000",
+        "text": "Start.",
+        "hypotheses": [{"text": "Start.", "logprob": -1.0}, {"text": "Stop.", "logprob": -1.4}],
+        "phrases_scored": True,
+        "stt_engine": "faster-whisper",
+    },
     {"utterance_id": "s1-0001", "text": "take a left at the lights", "hypotheses": [], "phrases_scored": False},
-    {"utterance_id": "s1-0002", "text": "Marvin.", "hypotheses": [{"text": "Marvin.", "logprob": -0.3},
-                                                                   {"text": "Stop.", "logprob": -14.0}],
-     "phrases_scored": True},
+    {
+        "utterance_id": "s1-0002",
+        "text": "Marvin.",
+        "hypotheses": [{"text": "Marvin.", "logprob": -0.3}, {"text": "Stop.", "logprob": -14.0}],
+        "phrases_scored": True,
+    },
 ]
 
 
@@ -52,8 +59,9 @@ def test_predict_writes_what_interpret_heard_decides(tmp_path, model_dir):
 
 
 def test_predict_refuses_what_is_not_a_dataset_and_a_foreign_out(tmp_path, model_dir):
-    res = CliRunner().invoke(app, ["corpus", "predict", str(tmp_path), "--model", str(model_dir),
-                                   "--out", str(tmp_path / "p")])
+    res = CliRunner().invoke(
+        app, ["corpus", "predict", str(tmp_path), "--model", str(model_dir), "--out", str(tmp_path / "p")]
+    )
     assert res.exit_code == 2 and "no sessions/ folder" in res.output
     ds = _dataset(tmp_path / "ds")
     foreign = tmp_path / "theirs"

@@ -43,7 +43,9 @@ def test_stats_on_annotated_dataset_uses_gold_from_the_log(tmp_path):
     new = "none" if first.labels[0] != "none" else "good"
     st.record(first.item_id, "ana", "label", labels=[new])
     rep = write_stats_report(ds, tmp_path / "out")
-    expected = [new] + [it.labels[0] if len(it.labels) == 1 else load_taxonomy().primary_label(it.labels) for it in utts.items[1:]]
+    expected = [new] + [
+        it.labels[0] if len(it.labels) == 1 else load_taxonomy().primary_label(it.labels) for it in utts.items[1:]
+    ]
     assert sum(rep["by_subtype"].values()) == len(utts)
     assert rep["by_subtype"][new] == sum(1 for x in expected if x == new)
     assert set(rep["by_training_level"]) == {it.training_level for it in utts.items}
@@ -67,7 +69,11 @@ def test_stats_on_the_shipped_corpus(tmp_path):
     rep = write_stats_report("shipped", tmp_path / "out")
     assert rep["n_utterances"] > 100 and rep["n_labeled"] == rep["n_utterances"]
     assert rep["share_action_or_reward"] > 0.5  # the paper: most instructions are actions and rewards
-    assert json.loads((tmp_path / "out" / "stats.json").read_text())["by_split"].keys() >= {"train", "validation", "test"}
+    assert json.loads((tmp_path / "out" / "stats.json").read_text())["by_split"].keys() >= {
+        "train",
+        "validation",
+        "test",
+    }
 
 
 def test_cli_and_bad_input(tmp_path):
@@ -76,7 +82,9 @@ def test_cli_and_bad_input(tmp_path):
     r = CliRunner().invoke(app, ["corpus", "stats", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "no such file or folder" in r.output
     f = tmp_path / "instr.jsonl"
-    f.write_text(json.dumps({"id": "1", "text": "go left", "labels": ["turn_left"], "label": "turn_left", "source": "x"}) + "\n")
+    f.write_text(
+        json.dumps({"id": "1", "text": "go left", "labels": ["turn_left"], "label": "turn_left", "source": "x"}) + "\n"
+    )
     r = CliRunner().invoke(app, ["corpus", "stats", str(f), "--out", str(tmp_path / "o")])
     assert r.exit_code == 0, r.output
     assert "action or reward 100.0%" in r.output

@@ -282,7 +282,15 @@ def test_clip_matches_numpy():
     assert fast_road._clip is not np.clip  # the installed numpy follows the rule _clip implements
     vals = [-2.0, -1.0, -0.0, 0.0, 0.5, 1.0, 2.0, math.inf, -math.inf, math.nan, 3, -3, np.float64(0.7)]
     for x in vals:
-        for lo, hi in [(-1, 1), (-1.0, 1.0), (0, 10.0), (-math.pi / 4, math.pi / 4), (0.0, 0.0), (-0.0, 0.0), (math.nan, 1.0)]:
+        for lo, hi in [
+            (-1, 1),
+            (-1.0, 1.0),
+            (0, 10.0),
+            (-math.pi / 4, math.pi / 4),
+            (0.0, 0.0),
+            (-0.0, 0.0),
+            (math.nan, 1.0),
+        ]:
             want, got = np.clip(x, lo, hi), fast_road._clip(x, lo, hi)
             assert _bits(np.float64(want)) == _bits(np.float64(got)), (x, lo, hi, want, got)
 

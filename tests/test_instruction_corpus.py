@@ -146,7 +146,9 @@ def test_extension_data_never_moves_the_fixed_test_split(tmp_path):
     after = load_instruction_records(tmp_path / "after")
     assert (tmp_path / "after" / "test.jsonl").read_bytes() == (tmp_path / "before" / "test.jsonl").read_bytes()
     assert all(r.text in {b.text for s in SPLITS for b in before[s]} for r in after["test"])
-    new_texts = {r.text for s in ("train", "validation") for r in after[s]} - {r.text for s in SPLITS for r in before[s]}
+    new_texts = {r.text for s in ("train", "validation") for r in after[s]} - {
+        r.text for s in SPLITS for r in before[s]
+    }
     assert {f"swing it left thing {i} quickly" for i in range(20)} <= new_texts
     assert held_out + " now" not in new_texts  # similar to a test item: dropped
     assert stats["extension_items"] == 20 and stats["extension_items_dropped"] == 1
@@ -165,9 +167,13 @@ def test_check_file_lints_without_quoting_existing_utterances(tmp_path, capsys):
 
     src = tmp_path / "src"
     src.mkdir()
-    (src / "turn_left.txt").write_text("\n".join(f"go left number {i}" for i in range(30)) + "\nsecret held out words\n")
-    (src / "v2.txt").write_text("@splits train validation\n@labels turn_left\nnew wording here\nnew wording here\n"
-                                "secret held out words | stop\n")
+    (src / "turn_left.txt").write_text(
+        "\n".join(f"go left number {i}" for i in range(30)) + "\nsecret held out words\n"
+    )
+    (src / "v2.txt").write_text(
+        "@splits train validation\n@labels turn_left\nnew wording here\nnew wording here\n"
+        "secret held out words | stop\n"
+    )
     assert main(["--sources", str(src), "--check-file", str(src / "v2.txt")]) == 1
     out = capsys.readouterr().out
     assert "line 4: 'new wording here' duplicates line 3" in out
@@ -209,8 +215,14 @@ def _append(path, line):
     [
         ('{"id": "x1", "text": "turn", ', r"bad JSON"),
         ('{"id": "x1", "text": "   ", "labels": ["stop"], "label": "stop", "source": "handwritten"}', r"empty text"),
-        ('{"id": "x1", "text": "go", "labels": ["fly"], "label": "fly", "source": "handwritten"}', r"unknown label 'fly'"),
-        ('{"id": "x1", "text": "go", "labels": ["stop", "causal"], "label": "causal", "source": "handwritten"}', r"'label' is 'causal' but the primary label"),
+        (
+            '{"id": "x1", "text": "go", "labels": ["fly"], "label": "fly", "source": "handwritten"}',
+            r"unknown label 'fly'",
+        ),
+        (
+            '{"id": "x1", "text": "go", "labels": ["stop", "causal"], "label": "causal", "source": "handwritten"}',
+            r"'label' is 'causal' but the primary label",
+        ),
         ('{"id": "x1", "text": "go", "labels": ["stop"], "label": "stop", "source": "gpt"}', r"unknown source 'gpt'"),
         ('{"id": "x1", "text": "go", "labels": ["stop"], "label": "stop"}', r"missing key"),
     ],

@@ -24,9 +24,12 @@ def test_one_rule_the_car_executes_the_clipped_human_action():
         cmd = command_for(tax, sid)
         for raw in raws:
             a_h = cmd.human_action(raw)
-            np.testing.assert_allclose(cmd.apply(np.clip(raw, ACTION_LOW, ACTION_HIGH)), np.clip(a_h, ACTION_LOW, ACTION_HIGH))
-            for i, commanded in enumerate((cmd.steer is not None, cmd.throttle_delta is not None or (cmd.brake or 0) > 0,
-                                           cmd.brake is not None)):
+            np.testing.assert_allclose(
+                cmd.apply(np.clip(raw, ACTION_LOW, ACTION_HIGH)), np.clip(a_h, ACTION_LOW, ACTION_HIGH)
+            )
+            for i, commanded in enumerate(
+                (cmd.steer is not None, cmd.throttle_delta is not None or (cmd.brake or 0) > 0, cmd.brake is not None)
+            ):
                 if not commanded:
                     assert a_h[i] == raw[i], (sid, i)  # the agent's own raw sample: PPO needs it unclipped
 
@@ -68,8 +71,15 @@ def test_compound_runs_its_commands_in_order_each_for_its_t_d():
     right = ActionOverride(steer=0.3, throttle_delta=None, brake=None, duration_s=0.2)
     q.put(TimedInstruction(_ins(straight, "go_straight", then=(right,))))
     steers = [CoachStep.of(env.step(np.array([-0.5, 0.5, 0.0]))[4]) for _ in range(7)]
-    assert [None if s.human_action is None else round(float(s.human_action[0]), 2) for s in steers] == \
-        [0.0, 0.0, 0.0, 0.3, 0.3, None, None]
+    assert [None if s.human_action is None else round(float(s.human_action[0]), 2) for s in steers] == [
+        0.0,
+        0.0,
+        0.0,
+        0.3,
+        0.3,
+        None,
+        None,
+    ]
     assert env.overridden_steps == 5
 
 
@@ -99,8 +109,10 @@ def test_agent_saves_and_loads_as_a_directory(tmp_path):
     from rl_eval.algos.agent import Agent
     from rl_eval.algos.ppo import PPOConfig, train
 
-    agent = train(make_env("lane_following"), PPOConfig(total_timesteps=128, num_steps=64, num_minibatches=2,
-                                                         update_epochs=1, seed=2))
+    agent = train(
+        make_env("lane_following"),
+        PPOConfig(total_timesteps=128, num_steps=64, num_minibatches=2, update_epochs=1, seed=2),
+    )
     d = agent.save_pretrained(tmp_path / "agent")
     assert sorted(p.name for p in d.iterdir()) == ["config.json", "model.safetensors"]
     again = Agent.from_pretrained(d)
@@ -139,6 +151,9 @@ def test_collisions_are_counted_once_per_episode_in_training_and_test():
         for _ in range(5):
             env.step(np.zeros(3))
     assert (env.collisions, env.steps, env.collisions_per_1k_steps) == (4, 20, 200.0)
-    eps = [EpisodeMetrics(True, 100.0, 1.0, 0.1, 400, None), EpisodeMetrics(False, 50.0, 0.5, 0.2, 100, "collision", True)]
+    eps = [
+        EpisodeMetrics(True, 100.0, 1.0, 0.1, 400, None),
+        EpisodeMetrics(False, 50.0, 0.5, 0.2, 100, "collision", True),
+    ]
     m = summarize_episodes(eps)
     assert m["collisions_per_1k_steps"] == 2.0 and m["collision_free_pct"] == 50.0

@@ -17,7 +17,9 @@ def test_commands_come_from_the_taxonomy(interp):
     ins = interp.interpret("take a left")
     assert (ins.type, ins.subtype) == ("action", "turn_left")
     assert ins.command == command_for(TAX, "turn_left")
-    assert isinstance(ins.command, ActionOverride) and ins.command.steer == TAX.subtype("turn_left").implementation.steer
+    assert (
+        isinstance(ins.command, ActionOverride) and ins.command.steer == TAX.subtype("turn_left").implementation.steer
+    )
     great = interp.interpret("great job")
     assert great.type == "reward" and great.command == VoiceReward(TAX.subtype("great").implementation.reward)
     none = interp.interpret("um okay so")
@@ -117,7 +119,9 @@ def test_shipped_default_model_maps_clear_utterances_to_commands():
     got = it.interpret_batch(list(cases))
     assert [g.subtype for g in got] == list(cases.values())
     left = it.interpret("take a left")
-    assert isinstance(left.command, ActionOverride) and left.command.steer == TAX.subtype("turn_left").implementation.steer
+    assert (
+        isinstance(left.command, ActionOverride) and left.command.steer == TAX.subtype("turn_left").implementation.steer
+    )
     assert it.interpret("great job, you're doing really well").command == command_for(TAX, "great")
     for foreign in ("gira a la izquierda por favor", "bitte langsamer fahren jetzt", "tourne à gauche s'il te plaît"):
         ins = it.interpret(foreign)

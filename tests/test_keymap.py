@@ -68,7 +68,11 @@ def test_the_terminal_mode_labels_with_every_label_key(tmp_path):
 
 def test_the_web_page_takes_its_own_keys_from_the_config():
     js = (ROOT / "annotation" / "static" / "app.js").read_text(encoding="utf-8")
-    on_key = js[js.index("function onKey("):js.index("// ---------------------------------------------------------------- adjudication")]
+    on_key = js[
+        js.index("function onKey(") : js.index(
+            "// ---------------------------------------------------------------- adjudication"
+        )
+    ]
     assert re.findall(r'case "(.)":', on_key) == [" "], "app.js hard-codes a command key: read reserved_keys"
     actions = set(re.findall(r'case "([a-z ]{2,})":', on_key))
     assert actions and actions <= set(command_keys(load_taxonomy()).values()), actions
@@ -81,13 +85,16 @@ def _raw() -> dict:
     return tomllib.loads(DEFAULT_TAXONOMY_PATH.read_text(encoding="utf-8"))
 
 
-@pytest.mark.parametrize("keys, message", [
-    ({"labels": "1234567890weryuiopdfghjklxcvm", "commands": {"1": "skip"}}, "taken twice"),
-    ({"labels": "11234567890weryuiopdfghjkl", "commands": {}}, "taken twice"),
-    ({"labels": "123", "commands": {}}, "only 3 label keys"),
-    ({"labels": "1234567890weryuiopdfghjklxcvM", "commands": {}}, "not one lowercase key"),
-    ({"labels": "1234567890weryuiopdfghjklxcvm"}, "expected a table"),
-])
+@pytest.mark.parametrize(
+    "keys, message",
+    [
+        ({"labels": "1234567890weryuiopdfghjklxcvm", "commands": {"1": "skip"}}, "taken twice"),
+        ({"labels": "11234567890weryuiopdfghjkl", "commands": {}}, "taken twice"),
+        ({"labels": "123", "commands": {}}, "only 3 label keys"),
+        ({"labels": "1234567890weryuiopdfghjklxcvM", "commands": {}}, "not one lowercase key"),
+        ({"labels": "1234567890weryuiopdfghjklxcvm"}, "expected a table"),
+    ],
+)
 def test_the_loader_refuses_a_key_taken_twice_or_too_few_keys(keys, message):
     raw = _raw()
     raw["keys"] = keys

@@ -119,8 +119,12 @@ def dependencies(module: str, known: dict[str, tuple[Path, bool]]) -> Iterator[D
         if isinstance(node, (ast.List, ast.Tuple)):
             items = node.elts
             for flag, target in zip(items, items[1:]):
-                if (isinstance(flag, ast.Constant) and flag.value == "-m" and isinstance(target, ast.Constant)
-                        and isinstance(target.value, str)):
+                if (
+                    isinstance(flag, ast.Constant)
+                    and flag.value == "-m"
+                    and isinstance(target, ast.Constant)
+                    and isinstance(target.value, str)
+                ):
                     counted.add(id(target))
                     yield Dependency(flag.lineno, target.value, "subprocess")
 
@@ -135,8 +139,10 @@ def forbidden_dependencies(root: Path = ROOT) -> list[str]:
         for dep in sorted(set(dependencies(module, known))):
             if dep.how == "computed":
                 if rel not in COMPUTED_IMPORTS:
-                    found.append(f"{rel}:{dep.line}: import_module with a computed name (cannot be checked; use a "
-                                 "literal, or list the file in COMPUTED_IMPORTS saying where its names come from)")
+                    found.append(
+                        f"{rel}:{dep.line}: import_module with a computed name (cannot be checked; use a "
+                        "literal, or list the file in COMPUTED_IMPORTS saying where its names come from)"
+                    )
                 continue
             top = dep.name.split(".")[0]
             if top in ALLOWED and top != package and top not in ALLOWED[package]:
@@ -198,7 +204,9 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_each_package_uses_only_what_its_entry_allows():
     violations = forbidden_dependencies()
-    assert not violations, "dependencies outside the allowed map (tests/test_layering.py ALLOWED):\n" + "\n".join(violations)
+    assert not violations, "dependencies outside the allowed map (tests/test_layering.py ALLOWED):\n" + "\n".join(
+        violations
+    )
 
 
 def test_no_import_cycle_between_modules():
@@ -230,14 +238,17 @@ def test_the_check_finds_every_kind_of_dependency(tmp_path):
     (tmp_path / "corpus" / "ok.py").write_text("from nli_taxonomy.jsonl import iter_jsonl\nfrom . import ok\n")
     (tmp_path / "nli_taxonomy" / "bad.py").write_text(
         "import json\n\n\ndef f():\n    from rl_eval.live import cli\n\n\n"
-        "def g():\n    import importlib\n    return importlib.import_module('nli_coach.cli')\n")
+        "def g():\n    import importlib\n    return importlib.import_module('nli_coach.cli')\n"
+    )
     (tmp_path / "annotation" / "worse.py").write_text("import nli_coach\n")
     (tmp_path / "annotation" / "bench.py").write_text(
-        "import subprocess, sys\nsubprocess.Popen([sys.executable, '-m', 'nli_coach', 'annotate'])\n")
+        "import subprocess, sys\nsubprocess.Popen([sys.executable, '-m', 'nli_coach', 'annotate'])\n"
+    )
     (tmp_path / "corpus" / "opts.py").write_text(
         "TARGET = 'rl_eval.cli:Config'\nHELP = 'rl_eval.cli is not a name, this is prose'\n\n\n"
         "import logging\nlog = logging.getLogger('rl_eval.cli')\n\n\n"
-        "def d(name):\n    import importlib\n    return importlib.import_module(name)\n")
+        "def d(name):\n    import importlib\n    return importlib.import_module(name)\n"
+    )
     (tmp_path / "rl_eval" / "sideways.py").write_text("from annotation import worse\n")
     assert forbidden_dependencies(tmp_path) == [
         "nli_taxonomy/bad.py:5: nli_taxonomy uses rl_eval.live (import); allowed: none",
@@ -257,8 +268,11 @@ def test_the_check_finds_cycles_lazy_and_type_only(tmp_path):
     (tmp_path / "corpus" / "pipeline.py").write_text("def run():\n    from corpus.cluster import go\n")
     (tmp_path / "corpus" / "cluster.py").write_text("from .pipeline import run\n")
     (tmp_path / "corpus" / "config.py").write_text(
-        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from corpus import methods\n")
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from corpus import methods\n"
+    )
     (tmp_path / "corpus" / "methods.py").write_text("from corpus.config import X\n")
     (tmp_path / "corpus" / "fine.py").write_text("from corpus import pipeline\n")
-    assert cycles(import_graph(tmp_path)) == [["corpus.cluster", "corpus.pipeline"],
-                                              ["corpus.config", "corpus.methods"]]
+    assert cycles(import_graph(tmp_path)) == [
+        ["corpus.cluster", "corpus.pipeline"],
+        ["corpus.config", "corpus.methods"],
+    ]

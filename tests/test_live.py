@@ -23,8 +23,7 @@ from rl_eval.commands import InstructionQueue, TimedInstruction
 from corpus.speech.endpointing import FRAME_S, EndpointerOptions, StreamingEndpointer
 from rl_eval.live.latency import STAGE_NAMES, stage_ms, summarize, write_report
 from rl_eval.live.loop import KeyboardShortcuts, LiveListener, keymap
-from corpus.speech.sources import (ArraySource, AudioSource, MicrophoneSource, SourceEnded, SourceError,
-                                  silence_source)
+from corpus.speech.sources import ArraySource, AudioSource, MicrophoneSource, SourceEnded, SourceError, silence_source
 
 # the default TTS voice (espeak:) is the Debian espeak-ng that `make sysdeps` installs: missing = a failure
 needs_espeak = pytest.mark.usefixtures("espeak_ng")
@@ -86,7 +85,7 @@ def _tts_track(texts, gap_s=1.0, lead_s=0.6):
     for t in texts:
         a = synthesize(t)
         s, e = voiced_extent(a)
-        a = a[int(s * SAMPLE_RATE):int(e * SAMPLE_RATE)]
+        a = a[int(s * SAMPLE_RATE) : int(e * SAMPLE_RATE)]
         spans.append((pos, pos + a.size / SAMPLE_RATE))
         parts += [a, np.zeros(int(gap_s * SAMPLE_RATE), np.float32)]
         pos += a.size / SAMPLE_RATE + gap_s
@@ -107,7 +106,7 @@ def test_endpointer_finds_each_utterance_and_closes_after_min_silence():
     ep = StreamingEndpointer(opts)
     utts = []
     for i in range(0, audio.size, 480):  # 30 ms chunks, not aligned with the 32 ms frames
-        utts += ep.feed(audio[i:i + 480], t_end=(i + 480) / SAMPLE_RATE)
+        utts += ep.feed(audio[i : i + 480], t_end=(i + 480) / SAMPLE_RATE)
     utts += ep.flush(audio.size / SAMPLE_RATE)
     tentative = [u for u in utts if not u.final]
     utts = [u for u in utts if u.final]
@@ -130,8 +129,10 @@ def test_endpointer_finds_each_utterance_and_closes_after_min_silence():
 
 @needs_espeak
 def test_endpointer_force_closes_long_speech():
-    audio, _ = _tts_track(["keep going straight and keep going straight and keep going straight "
-                           "and do not stop keep going straight"], gap_s=0.5)
+    audio, _ = _tts_track(
+        ["keep going straight and keep going straight and keep going straight and do not stop keep going straight"],
+        gap_s=0.5,
+    )
     ep = StreamingEndpointer(EndpointerOptions(max_utterance_s=2.0))
     utts = [u for u in ep.feed(audio, t_end=audio.size / SAMPLE_RATE) + ep.flush(0.0) if u.final]
     assert len(utts) >= 2
@@ -145,13 +146,16 @@ def test_endpointer_ignores_silence_and_white_noise():
     assert ep.feed(noise, 0.0) + ep.flush(0.0) == []
 
 
-@pytest.mark.parametrize("kw,match", [
-    ({"threshold": 1.5}, "threshold must be in"),
-    ({"min_silence_ms": 10}, "min_silence_ms must be >= one VAD frame"),
-    ({"max_utterance_s": 0.1}, "max_utterance_s must be > 0.5"),
-    ({"pre_roll_ms": -1}, "pre_roll_ms must be >= 0"),
-    ({"speculate_ms": 300}, "speculate_ms must be in"),
-])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        ({"threshold": 1.5}, "threshold must be in"),
+        ({"min_silence_ms": 10}, "min_silence_ms must be >= one VAD frame"),
+        ({"max_utterance_s": 0.1}, "max_utterance_s must be > 0.5"),
+        ({"pre_roll_ms": -1}, "pre_roll_ms must be >= 0"),
+        ({"speculate_ms": 300}, "speculate_ms must be in"),
+    ],
+)
 def test_endpointer_options_are_validated(kw, match):
     with pytest.raises(ValueError, match=match):
         EndpointerOptions(**kw)
@@ -256,9 +260,13 @@ def test_device_lost_mid_run_is_reported_and_training_keeps_stepping():
 
     # the device dies after ~20 ms; 3,000 unpaced steps take ~0.4 s (the env runs ~8,000 steps/s), so the run
     # outlives the microphone whatever the machine's load (300 steps once did, before the env got faster)
-    res = run_live(LiveConfig(source="flaky", env="lane_following", steps=3000, pace=False),
-                   source=_RaisingSource(n_ok=2), transcriber=ScriptedTranscriber([]),
-                   interpreter=KeywordInterpreter(), log_stream=None)
+    res = run_live(
+        LiveConfig(source="flaky", env="lane_following", steps=3000, pace=False),
+        source=_RaisingSource(n_ok=2),
+        transcriber=ScriptedTranscriber([]),
+        interpreter=KeywordInterpreter(),
+        log_stream=None,
+    )
     assert res.steps == 3000  # the env kept running after the microphone died
     assert res.listener_state == "failed"
     assert any("audio source lost mid-run: device unplugged" in f for f in res.failures)
@@ -275,8 +283,9 @@ def test_stt_error_on_one_utterance_is_reported_and_listening_continues():
     ep = StreamingEndpointer()
     stt = FlakyStt([])
     channel = InstructionQueue()
-    lst = LiveListener(ArraySource(np.zeros(16, np.float32), realtime=False), stt, KeywordInterpreter(), channel,
-                       endpointer=ep)
+    lst = LiveListener(
+        ArraySource(np.zeros(16, np.float32), realtime=False), stt, KeywordInterpreter(), channel, endpointer=ep
+    )
     from corpus.speech.endpointing import Utterance
 
     for i in range(2):
@@ -284,8 +293,15 @@ def test_stt_error_on_one_utterance_is_reported_and_listening_continues():
     assert len(lst.failures) == 1 and "decoder exploded" in lst.failures[0]
     [item] = channel.drain()
     assert item.instruction.subtype == "turn_left"
-    assert list(item.stamps) == ["speech_start", "speech_end", "utterance_closed", "stt_start", "transcript_ready",
-                                 "stt_end", "classified"]
+    assert list(item.stamps) == [
+        "speech_start",
+        "speech_end",
+        "utterance_closed",
+        "stt_start",
+        "transcript_ready",
+        "stt_end",
+        "classified",
+    ]
 
 
 # --------------------------------------------------------------------------- the wrapper
@@ -375,23 +391,32 @@ def test_keyboard_shortcuts_send_the_taxonomy_command():
     items = channel.drain()
     assert [i.instruction.subtype for i in items] == ["turn_left", "great"]
     assert items[0].instruction.command == command_for(tax, "turn_left")
-    assert items[0].source == "keyboard" and stage_ms(items[0].stamps) == {
-        "endpoint": 0.0, "stt": 0.0, "classify": 0.0}
+    assert items[0].source == "keyboard" and stage_ms(items[0].stamps) == {"endpoint": 0.0, "stt": 0.0, "classify": 0.0}
 
 
 # --------------------------------------------------------------------------- latency report
 def test_stage_ms_and_summary():
-    st = stage_ms({"speech_end": 1.0, "utterance_closed": 1.25, "transcript_ready": 1.30, "classified": 1.31,
-                   "applied": 1.40})
+    st = stage_ms(
+        {"speech_end": 1.0, "utterance_closed": 1.25, "transcript_ready": 1.30, "classified": 1.31, "applied": 1.40}
+    )
     assert st == pytest.approx({"endpoint": 250, "stt": 50, "classify": 10, "apply": 90, "total": 400})
     s = summarize([{"total": float(v)} for v in range(1, 101)])
-    assert s["total"].n == 100 and s["total"].p50_ms == pytest.approx(50.5) and s["total"].p95_ms == pytest.approx(95.05)
+    assert (
+        s["total"].n == 100 and s["total"].p50_ms == pytest.approx(50.5) and s["total"].p95_ms == pytest.approx(95.05)
+    )
 
 
 def test_write_report_writes_json_markdown_and_plot(tmp_path):
-    rows = [{"text": "turn left", "subtype": "turn_left", "command": "action", "applied_step": 3,
-             "stages_ms": {"endpoint": 250.0, "stt": 60.0, "classify": 5.0, "apply": 40.0, "total": 355.0}},
-            {"text": "hmm", "subtype": "none", "command": "noop", "applied_step": None, "stages_ms": {}}]
+    rows = [
+        {
+            "text": "turn left",
+            "subtype": "turn_left",
+            "command": "action",
+            "applied_step": 3,
+            "stages_ms": {"endpoint": 250.0, "stt": 60.0, "classify": 5.0, "apply": 40.0, "total": 355.0},
+        },
+        {"text": "hmm", "subtype": "none", "command": "noop", "applied_step": None, "stages_ms": {}},
+    ]
     paths = write_report(tmp_path, rows, meta={"stt": "whisper-short"}, failures=["audio overrun: 0.5 s"])
     doc = json.loads(paths["json"].read_text())
     assert doc["summary"]["total"]["p95_ms"] == 355.0 and doc["meets_target"] is True
@@ -446,13 +471,16 @@ def test_speculative_transcript_is_used_only_when_the_speech_did_not_resume():
     assert lst.stats.speculative_hits == 1 and lst.stats.speculative_misses == 1 and lst.stats.utterances == 2
 
 
-@pytest.mark.parametrize("text,loop", [
-    ("last year in last year in last year in last", True),
-    ("brake brake brake brake brake", True),
-    ("take left take left left", False),
-    ("stop stop stop", False),
-    ("you need to slow down you need to", False),
-])
+@pytest.mark.parametrize(
+    "text,loop",
+    [
+        ("last year in last year in last year in last", True),
+        ("brake brake brake brake brake", True),
+        ("take left take left left", False),
+        ("stop stop stop", False),
+        ("you need to slow down you need to", False),
+    ],
+)
 def test_decoding_loop_detector(text, loop):
     from corpus.speech.short_window import looks_like_a_loop
 
@@ -482,7 +510,9 @@ def test_listener_reopens_a_lost_source_and_keeps_listening():
             return type("C", (), {"samples": np.zeros(512, np.float32), "t_end": time.monotonic(), "start_s": 0.0})()
 
     src = Flaky()
-    lst = LiveListener(src, NeverCalledTranscriber([]), KeywordInterpreter(), InstructionQueue(), reconnect_s=0.01).start()
+    lst = LiveListener(
+        src, NeverCalledTranscriber([]), KeywordInterpreter(), InstructionQueue(), reconnect_s=0.01
+    ).start()
     assert lst.wait(10)
     assert src.opens == 3 and lst.reconnects == 1  # one failed reopen, then it came back
     assert lst.state == "ended" and len(lst.failures) == 1 and "device unplugged" in lst.failures[0]
@@ -503,7 +533,12 @@ def test_train_mode_trains_while_commands_land():
             return [Segment(0.0, d, texts[i])]
 
     src = ArraySource(audio, realtime=False)
-    res = run_live(LiveConfig(source="t", env="lane_following", mode="train", steps=256), source=src,
-                   transcriber=ByLength([]), interpreter=KeywordInterpreter(), log_stream=None)
+    res = run_live(
+        LiveConfig(source="t", env="lane_following", mode="train", steps=256),
+        source=src,
+        transcriber=ByLength([]),
+        interpreter=KeywordInterpreter(),
+        log_stream=None,
+    )
     assert res.steps == 256 and res.failures == []
     assert [r["subtype"] for r in res.rows if r.get("applied_step") is not None] == ["turn_left", "great"]

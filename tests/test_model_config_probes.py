@@ -21,17 +21,20 @@ def _edit(d, **changes):
     (d / "config.json").write_text(json.dumps(cfg))
 
 
-@pytest.mark.parametrize("changes, field", [
-    ({"threshold": None}, "threshold"),
-    ({"threshold": 1.5}, "threshold"),
-    ({"margin": "0.1"}, "margin"),
-    ({"pool_layers": []}, "pool_layers"),
-    ({"pool_layers": [1, "2"]}, "pool_layers"),
-    ({"hidden_sizes": [256, 0]}, "hidden_sizes"),
-    ({"ensemble_size": 2.5}, "ensemble_size"),
-    ({"normalize": "yes"}, "normalize"),
-    ({"training": []}, "training"),
-])
+@pytest.mark.parametrize(
+    "changes, field",
+    [
+        ({"threshold": None}, "threshold"),
+        ({"threshold": 1.5}, "threshold"),
+        ({"margin": "0.1"}, "margin"),
+        ({"pool_layers": []}, "pool_layers"),
+        ({"pool_layers": [1, "2"]}, "pool_layers"),
+        ({"hidden_sizes": [256, 0]}, "hidden_sizes"),
+        ({"ensemble_size": 2.5}, "ensemble_size"),
+        ({"normalize": "yes"}, "normalize"),
+        ({"training": []}, "training"),
+    ],
+)
 def test_bad_field_types_name_the_file_and_field(model_copy, changes, field):
     _edit(model_copy, **changes)
     with pytest.raises(ModelLoadError) as e:

@@ -64,8 +64,12 @@ def _record(path, frame, n, *, captions=None, env_for=None, audio=None, pace=Tru
 def _decode(path):
     with av.open(str(path)) as c:
         v = c.streams.video[0]
-        info = {"width": v.width, "height": v.height, "average_rate": float(v.average_rate),
-                "streams": sorted(s.type for s in c.streams)}
+        info = {
+            "width": v.width,
+            "height": v.height,
+            "average_rate": float(v.average_rate),
+            "streams": sorted(s.type for s in c.streams),
+        }
         frames = [(float(f.time), f.to_ndarray(format="rgb24")) for f in c.decode(video=0)]
     return info, frames
 
@@ -99,8 +103,12 @@ def test_frames_size_fps_and_wall_clock_timing_survive_the_round_trip(tmp_path, 
 def test_a_caption_changes_the_band_while_it_shows_and_then_clears(tmp_path, road_frame):
     # a caption shows for 2.5 s after it is given; record until well after that
     n = 70
-    rec = _record(tmp_path / "c.mp4", road_frame, n,
-                  captions={10: {"heard": "take a left, take left, left", "applied": "turn_left: steer=-0.2 for 1s"}})
+    rec = _record(
+        tmp_path / "c.mp4",
+        road_frame,
+        n,
+        captions={10: {"heard": "take a left, take left, left", "applied": "turn_left: steer=-0.2 for 1s"}},
+    )
     _, frames = _decode(tmp_path / "c.mp4")
     assert len(frames) == n
     said = rec.said[10]
@@ -126,11 +134,18 @@ def test_the_newest_applied_instruction_is_captioned_from_the_env(tmp_path, road
 
     def env_for(i):
         if i == 8:  # what the live wrapper does when it applies an instruction on a step
-            ins = Instruction("slow down please", tax.type_of("slow_down"), "slow_down", 0.97,
-                              command_for(tax, "slow_down"), ("slow_down",))
+            ins = Instruction(
+                "slow down please",
+                tax.type_of("slow_down"),
+                "slow_down",
+                0.97,
+                command_for(tax, "slow_down"),
+                ("slow_down",),
+            )
             now = time.monotonic()
-            applied.append(TimedInstruction(ins, stamps={"speech_end": now - 0.3, "applied": now}, source="test",
-                                            applied_step=i))
+            applied.append(
+                TimedInstruction(ins, stamps={"speech_end": now - 0.3, "applied": now}, source="test", applied_step=i)
+            )
         return SimpleNamespace(applied=list(applied), total_steps=i)
 
     _record(tmp_path / "a.mp4", road_frame, 20, env_for=env_for)
@@ -157,7 +172,7 @@ def test_the_coach_audio_is_muxed_on_the_same_clock(tmp_path, road_frame):
     a = load_audio(tmp_path / "s.mp4")
     video_s = frames[-1][0]
     assert abs(a.size / SAMPLE_RATE - video_s) < 0.1, (a.size / SAMPLE_RATE, video_s)  # cut to the video
-    spec = np.abs(np.fft.rfft(a[2000:2000 + 8000]))
+    spec = np.abs(np.fft.rfft(a[2000 : 2000 + 8000]))
     assert abs(np.argmax(spec) * SAMPLE_RATE / 8000 - 440) < 5  # the coach's audio, not silence
 
 

@@ -34,7 +34,7 @@ def test_pack_regions_fills_windows_and_cuts_monologues():
 
 def test_region_utterances_keep_vad_bounds_unless_split():
     r = SpeechRegion(1.0, 12.0)
-    ws = [Word("a", 1.05, 1.5, .9), Word("b", 1.6, 2.0, .9), Word("c", 8.0, 8.5, .9), Word("d", 8.6, 11.9, .9)]
+    ws = [Word("a", 1.05, 1.5, 0.9), Word("b", 1.6, 2.0, 0.9), Word("c", 8.0, 8.5, 0.9), Word("d", 8.6, 11.9, 0.9)]
     utts = region_utterances(r, ws, VadOptions(max_utterance_s=6.0, speech_pad_ms=30))
     assert len(utts) == 2
     assert utts[0][0] == 1.0 and abs(utts[0][1] - 2.03) < 1e-9
@@ -58,10 +58,12 @@ def batch(tmp_path_factory):
         st = out.add_stream("mpeg4", rate=10)
         st.width, st.height = 32, 32
         out.start_encoding()
-    entries += [{"session_id": "corrupt", "audio": "corrupt.wav"},
-                {"session_id": "silent", "audio": "silent.wav"},
-                {"session_id": "noframes", "audio": "s1/audio.wav", "video": "noframes.mp4"},
-                {"session_id": "missing", "audio": "gone.wav"}]
+    entries += [
+        {"session_id": "corrupt", "audio": "corrupt.wav"},
+        {"session_id": "silent", "audio": "silent.wav"},
+        {"session_id": "noframes", "audio": "s1/audio.wav", "video": "noframes.mp4"},
+        {"session_id": "missing", "audio": "gone.wav"},
+    ]
     return root, write_manifest(root / "manifest.json", entries)
 
 
@@ -81,7 +83,9 @@ def test_transcribe_batch_end_to_end(batch, tmp_path):
     assert set(failures) == {"corrupt", "silent", "noframes", "missing"}
     assert "corrupt.wav: not a readable" in failures["corrupt"]
     assert "silent" in failures["silent"] and "NoSpeechError" in failures["silent"]
-    assert "noframes.mp4" in failures["noframes"] and ("no frames" in failures["noframes"] or "no video stream" in failures["noframes"])
+    assert "noframes.mp4" in failures["noframes"] and (
+        "no frames" in failures["noframes"] or "no video stream" in failures["noframes"]
+    )
     assert "field 'audio'" in failures["missing"] and "gone.wav" in failures["missing"]
     # ... and the good ones are done
     from datasets import load_from_disk
@@ -127,7 +131,11 @@ def test_transcribe_batch_end_to_end(batch, tmp_path):
     fp = info["fingerprint"]
     assert fp["inputs"]["audio"]["sha256"] == hashlib.sha256((root / "s1" / "audio.wav").read_bytes()).hexdigest()
     assert fp["inputs"]["video"]["path"] == str((root / "s1" / "video.mp4").resolve())
-    assert fp["settings"]["beam_size"] == 1 and "workers" not in fp["settings"] and fp["entry"]["training_level"] == "trained"
+    assert (
+        fp["settings"]["beam_size"] == 1
+        and "workers" not in fp["settings"]
+        and fp["entry"]["training_level"] == "trained"
+    )
     first = json.loads((out / "summary.json").read_text())
     assert first["partial"] is False and first["not_run"] == 0 and first["done"] == 2
 
@@ -159,7 +167,9 @@ def test_vosk_without_model_is_a_clear_error(tmp_path, monkeypatch):
     a = write_wav(tmp_path / "a.wav", np.zeros(1600, np.float32))
     res = _run(["transcribe", str(a), "-o", str(tmp_path / "o"), "--stt", "vosk"])
     assert res.exit_code == 2 and "NLI_VOSK_MODEL" in res.output
-    res = _run(["transcribe", str(a), "-o", str(tmp_path / "o"), "--stt", "vosk", "--stt-model", str(tmp_path / "nope")])
+    res = _run(
+        ["transcribe", str(a), "-o", str(tmp_path / "o"), "--stt", "vosk", "--stt-model", str(tmp_path / "nope")]
+    )
     assert res.exit_code == 2 and "not found" in res.output
 
 
@@ -214,7 +224,7 @@ def test_offset_precedence_cli_then_manifest_then_sync_tone(tmp_path):
 
     audio = np.zeros(SAMPLE_RATE * 3, np.float32)
     t = sync_tone()
-    audio[SAMPLE_RATE:SAMPLE_RATE + t.size] = t
+    audio[SAMPLE_RATE : SAMPLE_RATE + t.size] = t
     s = Session("s", Path("a.wav"), Path("v.mp4"))
     assert resolve_offset(s, audio, True, TranscribeConfig()).method == "sync_tone"
     r = resolve_offset(Session("s", Path("a.wav"), Path("v.mp4"), offset_s=0.2), audio, True, TranscribeConfig())
@@ -223,7 +233,10 @@ def test_offset_precedence_cli_then_manifest_then_sync_tone(tmp_path):
     assert (r.method, r.offset_s) == ("cli", -0.5)
     r = resolve_offset(s, np.zeros(SAMPLE_RATE, np.float32), True, TranscribeConfig())
     assert (r.method, r.offset_s) == ("assumed", 0.0)
-    assert resolve_offset(Session("s", Path("a.wav")), np.zeros(100, np.float32), False, TranscribeConfig()).method == "audio_only"
+    assert (
+        resolve_offset(Session("s", Path("a.wav")), np.zeros(100, np.float32), False, TranscribeConfig()).method
+        == "audio_only"
+    )
 
 
 def test_all_sessions_bad_still_leaves_a_loadable_empty_dataset(tmp_path):

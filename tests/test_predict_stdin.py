@@ -20,8 +20,20 @@ from nli_taxonomy.model import InstructionClassifier
 
 runner = CliRunner()
 
-LINES = ["take a left", "", "great job", "stop stop stop", "speed up and then turn right", "bad", "keep going",
-         "slow down a little", "   ", "why did you do that", "nice", "brake now"]
+LINES = [
+    "take a left",
+    "",
+    "great job",
+    "stop stop stop",
+    "speed up and then turn right",
+    "bad",
+    "keep going",
+    "slow down a little",
+    "   ",
+    "why did you do that",
+    "nice",
+    "brake now",
+]
 
 
 def _lines(n: int) -> list[str]:
@@ -66,7 +78,9 @@ def test_stdin_output_is_byte_identical_to_the_argument_form(nli_app, model_dir,
     monkeypatch.setattr(cc, "PREDICT_CHUNK", 64)  # several chunks: their encoder batches must match too
     lines = _lines(150)
     for extra in ([], ["--scores"], ["--threshold", "0"]):
-        piped = runner.invoke(nli_app, ["predict", "-", "--model", str(model_dir), *extra], input="\n".join(lines) + "\n")
+        piped = runner.invoke(
+            nli_app, ["predict", "-", "--model", str(model_dir), *extra], input="\n".join(lines) + "\n"
+        )
         args = runner.invoke(nli_app, ["predict", "--json", "--model", str(model_dir), *extra, "--", *lines])
         assert piped.exit_code == 0 and args.exit_code == 0, (piped.output, args.output)
         assert piped.stdout_bytes == args.stdout_bytes, extra
@@ -95,8 +109,13 @@ def _readline(stream, timeout: float) -> bytes:
 @pytest.mark.skipif(sys.platform == "win32", reason="select() on pipes is POSIX")
 def test_a_line_typed_alone_is_answered_before_end_of_input(model_dir):
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
-    p = subprocess.Popen([sys.executable, "-m", "nli_coach", "predict", "-", "--model", str(model_dir), "--threshold", "0"],
-                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "nli_coach", "predict", "-", "--model", str(model_dir), "--threshold", "0"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+    )
     try:
         answers = []
         for text in ("take a left", "great job"):  # stdin stays open: the answer must not wait for EOF

@@ -71,6 +71,7 @@ def test_what_the_owner_started_dies_with_it_after_kill_9():
 def test_a_child_without_the_marker_dies_with_the_owner_too():
     """Ray sometimes starts its agents with an environment of their own (no marker): the watchdog also reaps
     the owner's descendants it saw (the cause of a flaky kill -9 test in a full-suite run)."""
+
     def unmarked(child: int) -> None:
         with open(f"/proc/{child}/environ", "rb") as f:
             assert b"NLI_PROCESS_OWNER" not in f.read()

@@ -27,8 +27,13 @@ def test_requires_python_covers_the_stdlib_the_code_imports():
     m = re.fullmatch(r">=\s*(\d+)\.(\d+)", spec.strip())
     assert m, f"requires-python {spec!r}: expected '>=X.Y'"
     floor = (int(m.group(1)), int(m.group(2)))
-    used = {mod: since for p in PACKAGES for f in (ROOT / p).rglob("*.py") for mod in _imports(f)
-            if (since := STDLIB_SINCE.get(mod))}
+    used = {
+        mod: since
+        for p in PACKAGES
+        for f in (ROOT / p).rglob("*.py")
+        for mod in _imports(f)
+        if (since := STDLIB_SINCE.get(mod))
+    }
     for mod, since in used.items():
         assert floor >= since, f"the code imports {mod} (Python {since[0]}.{since[1]}+) but requires-python is {spec!r}"
     assert sys.version_info[:2] >= floor
@@ -45,5 +50,7 @@ def test_every_script_the_makefile_runs_exists():
     for m in modules:
         top = m.split(".")[0]
         if top in PACKAGES:
-            assert (ROOT / Path(*m.split("."))).with_suffix(".py").is_file() or (ROOT / Path(*m.split(".")) / "__main__.py").is_file(), m
+            assert (ROOT / Path(*m.split("."))).with_suffix(".py").is_file() or (
+                ROOT / Path(*m.split(".")) / "__main__.py"
+            ).is_file(), m
     assert "benchmarks/run_all.py" in scripts

@@ -30,30 +30,57 @@ RUN = "run"
 # checked. "checked" = each `nli` line parses with the real CLI and uses only options of its --help; `make`
 # targets exist in the Makefile; `python benchmarks/...` scripts exist and take the options given.
 BLOCKS = {
-    ("README.md", "bash", "make demo"):
-        "checked: `make demo` installs everything and runs every part end to end (many minutes); "
-        "`make test` is this suite",
+    (
+        "README.md",
+        "bash",
+        "make demo",
+    ): "checked: `make demo` installs everything and runs every part end to end (many minutes); "
+    "`make test` is this suite",
     ("README.md", "python", "from nli_taxonomy import Interpreter, load_taxonomy"): RUN,
-    ("README.md", "bash", 'nli predict "you blew a stop sign"'):
-        "partly run: both `nli predict` lines run (RUN_COMMANDS); `nli train` trains the default model "
-        "(7 min) and `nli evaluate --folds 5` cross-validates it: checked",
-    ("README.md", "bash", "nli corpus synth --sessions 4 --duration 60 --out runs/sessions --seed 0"):
-        "checked: four minutes of synthetic sessions through TTS, VAD and Whisper, and `nli record` needs a "
-        "person at a microphone (`nli corpus demo`, which runs, does the same on 2 short sessions)",
-    ("README.md", "bash", "nli annotate runs/dataset"):
-        "checked: starts a web server or an interactive terminal on the pipeline's output "
-        "(`nli annotate demo`, which runs, covers the rest on embedded data)",
-    ("README.md", "bash", "nli rl compare --config demo --out runs/rl_demo"):
-        "checked: trains agents for minutes (tests/test_rl_compare.py runs the smoke preset), and `nli live` "
-        "needs a coach.wav (tests/test_live_e2e.py runs it on a synthesized one)",
-    ("rl_eval/README.md", "bash", "nli rl compare --config demo --out runs/rl_demo"):
-        "partly run: `nli rl check-envs` runs; the others train or evaluate agents for minutes to hours",
-    ("rl_eval/README.md", "bash", "nice -n 5 nli rl compare --config paper --workers 2 --no-videos --out runs/rl_paper"):
-        "checked: the paper's comparison, 100+ runs (hours)",
-    ("rl_eval/README.md", "bash", "nice -n 5 nli rl compare --config paper --methods dyna_ppo,dyna_ppo_nli_text,dyna_ppo_nli_bc_text --workers 2 --no-videos --out runs/rl_paper_bc"):
-        "checked: the paper's comparison with BC, 100+ runs (hours)",
-    ("annotation/README.md", "bash", "nli annotate runs/dataset"):
-        "partly run: `nli annotate demo` runs; the others serve, wait for a person, or need a labelled dataset",
+    (
+        "README.md",
+        "bash",
+        'nli predict "you blew a stop sign"',
+    ): "partly run: both `nli predict` lines run (RUN_COMMANDS); `nli train` trains the default model "
+    "(7 min) and `nli evaluate --folds 5` cross-validates it: checked",
+    (
+        "README.md",
+        "bash",
+        "nli corpus synth --sessions 4 --duration 60 --out runs/sessions --seed 0",
+    ): "checked: four minutes of synthetic sessions through TTS, VAD and Whisper, and `nli record` needs a "
+    "person at a microphone (`nli corpus demo`, which runs, does the same on 2 short sessions)",
+    (
+        "README.md",
+        "bash",
+        "nli annotate runs/dataset",
+    ): "checked: starts a web server or an interactive terminal on the pipeline's output "
+    "(`nli annotate demo`, which runs, covers the rest on embedded data)",
+    (
+        "README.md",
+        "bash",
+        "nli rl compare --config demo --out runs/rl_demo",
+    ): "checked: trains agents for minutes (tests/test_rl_compare.py runs the smoke preset), and `nli live` "
+    "needs a coach.wav (tests/test_live_e2e.py runs it on a synthesized one)",
+    (
+        "rl_eval/README.md",
+        "bash",
+        "nli rl compare --config demo --out runs/rl_demo",
+    ): "partly run: `nli rl check-envs` runs; the others train or evaluate agents for minutes to hours",
+    (
+        "rl_eval/README.md",
+        "bash",
+        "nice -n 5 nli rl compare --config paper --workers 2 --no-videos --out runs/rl_paper",
+    ): "checked: the paper's comparison, 100+ runs (hours)",
+    (
+        "rl_eval/README.md",
+        "bash",
+        "nice -n 5 nli rl compare --config paper --methods dyna_ppo,dyna_ppo_nli_text,dyna_ppo_nli_bc_text --workers 2 --no-videos --out runs/rl_paper_bc",
+    ): "checked: the paper's comparison with BC, 100+ runs (hours)",
+    (
+        "annotation/README.md",
+        "bash",
+        "nli annotate runs/dataset",
+    ): "partly run: `nli annotate demo` runs; the others serve, wait for a person, or need a labelled dataset",
 }
 # Shell commands (as written in a README, comment cut) that run, in a scratch folder, with what to check.
 RUN_COMMANDS = {
@@ -67,11 +94,15 @@ RUN_COMMANDS = {
 }
 # What the Python blocks' comments claim, checked on the value of each expression statement (repr).
 PY_CLAIMS = {
-    "ins.subtype, ins.confidence, ins.command":
-        lambda r: r.startswith("('turn_left', ") and float(r.split(", ")[1]) > 0.99
-        and "ActionOverride(steer=-0.2," in r and "duration_s=1.0" in r,
-    "ins.command.apply([0.3, 0.5, 0.0])":
-        lambda r: [round(float(x), 6) for x in re.findall(r"-?\d+\.?\d*", r)] == [-0.2, 0.5, 0.0],
+    "ins.subtype, ins.confidence, ins.command": lambda r: (
+        r.startswith("('turn_left', ")
+        and float(r.split(", ")[1]) > 0.99
+        and "ActionOverride(steer=-0.2," in r
+        and "duration_s=1.0" in r
+    ),
+    "ins.command.apply([0.3, 0.5, 0.0])": lambda r: (
+        [round(float(x), 6) for x in re.findall(r"-?\d+\.?\d*", r)] == [-0.2, 0.5, 0.0]
+    ),
     "ins.subtype, ins.then": lambda r: r.startswith("('go_straight', (ActionOverride(steer=0.2,"),
     "ins.command": lambda r: "throttle_delta=0.15" not in r and (r.startswith("NoOp(") or "brake=" in r),
 }
@@ -169,17 +200,26 @@ def nli_bin(tmp_path_factory) -> Path:
     written, whatever state the installed script is in: test_installed_nli_is_the_declared_console_script)."""
     module, func = nli_console_script()
     d = tmp_path_factory.mktemp("bin")
-    (d / "nli").write_text(f"#!{sys.executable}\nimport sys\nfrom {module} import {func}\n"  # what pip writes
-                           f"if __name__ == '__main__':\n    sys.exit({func}())\n")
+    (d / "nli").write_text(
+        f"#!{sys.executable}\nimport sys\nfrom {module} import {func}\n"  # what pip writes
+        f"if __name__ == '__main__':\n    sys.exit({func}())\n"
+    )
     (d / "nli").chmod(0o755)
     return d
 
 
 def _env(nli_bin: Path) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k != "CI"}
-    env.update(PATH=f"{nli_bin}{os.pathsep}{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}",
-               PYTHONPATH=str(REPO), COLUMNS="250", HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1",
-               TOKENIZERS_PARALLELISM="false", MPLBACKEND="Agg", NO_COLOR="1")
+    env.update(
+        PATH=f"{nli_bin}{os.pathsep}{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}",
+        PYTHONPATH=str(REPO),
+        COLUMNS="250",
+        HF_HUB_OFFLINE="1",
+        TRANSFORMERS_OFFLINE="1",
+        TOKENIZERS_PARALLELISM="false",
+        MPLBACKEND="Agg",
+        NO_COLOR="1",
+    )
     return env
 
 
@@ -204,8 +244,10 @@ def test_every_readme_block_is_run_or_listed_with_a_reason():
     found = {(n, lang, first) for n, lang, first, _ in _blocks()}
     assert found, "no code blocks found in the READMEs"
     unlisted = sorted(found - set(BLOCKS))
-    assert not unlisted, ("README example(s) this test does not know: add each to BLOCKS as RUN, or with the reason "
-                          f"it is only checked: {unlisted}")
+    assert not unlisted, (
+        "README example(s) this test does not know: add each to BLOCKS as RUN, or with the reason "
+        f"it is only checked: {unlisted}"
+    )
     stale = sorted(set(BLOCKS) - found)
     assert not stale, f"BLOCKS lists example(s) no README has any more: {stale}"
     for key, how in BLOCKS.items():
@@ -242,10 +284,17 @@ def test_python_blocks_run_and_give_what_their_comments_say(key, nli_bin, tmp_pa
     ast.parse(body)  # valid Python, whether it runs or not
     if BLOCKS[key] != RUN:
         return
-    r = subprocess.run([sys.executable, "-c", _RUNNER], input=body, env=_env(nli_bin), cwd=tmp_path,
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-c", _RUNNER],
+        input=body,
+        env=_env(nli_bin),
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, f"{key[0]} block failed:\n{body}\n{r.stderr[-3000:]}"
-    values = json.loads(r.stdout[r.stdout.rindex("READMEVALUES") + len("READMEVALUES"):])
+    values = json.loads(r.stdout[r.stdout.rindex("READMEVALUES") + len("READMEVALUES") :])
     checked = 0
     for v in values:
         claim = PY_CLAIMS.get(v["source"])
@@ -268,7 +317,14 @@ def _nli_commands():
 
 def test_the_readmes_have_nli_examples():
     cmds = _nli_commands()
-    assert len(cmds) > 30 and {c[2][0] for c in cmds if c[2]} >= {"predict", "train", "corpus", "annotate", "rl", "live"}
+    assert len(cmds) > 30 and {c[2][0] for c in cmds if c[2]} >= {
+        "predict",
+        "train",
+        "corpus",
+        "annotate",
+        "rl",
+        "live",
+    }
 
 
 @pytest.mark.parametrize("name,cmd,args,block", _nli_commands(), ids=lambda x: x if isinstance(x, str) else None)
@@ -288,8 +344,9 @@ def test_every_nli_example_uses_a_real_subcommand_and_real_options(name, cmd, ar
     text = help_text(path)  # `nli <subcommand> --help`, for real
     opts = [t.split("=", 1)[0] for t in args if t.startswith("-") and t != "-" and not re.fullmatch(r"-\d.*", t)]
     for o in opts:
-        assert re.search(rf"(?<![\w-]){re.escape(o)}(?![\w-])", text), \
+        assert re.search(rf"(?<![\w-]){re.escape(o)}(?![\w-])", text), (
             f"{name}: `{cmd}` uses {o}, which `nli {' '.join(path)} --help` does not list"
+        )
     if ctx is None:
         return
     config = ctx.params.get("config") if path[:1] == ["rl"] else None
@@ -355,8 +412,15 @@ def _check_output(kind: str, r, cwd: Path) -> None:
 
 @pytest.mark.parametrize("cmd", sorted(RUN_COMMANDS))
 def test_fast_shell_examples_run_as_written(cmd, nli_bin, tmp_path):
-    r = subprocess.run(["bash", "-c", f"set -o pipefail; {cmd}"], env=_env(nli_bin), cwd=tmp_path,
-                       capture_output=True, text=True, timeout=240, stdin=subprocess.DEVNULL)
+    r = subprocess.run(
+        ["bash", "-c", f"set -o pipefail; {cmd}"],
+        env=_env(nli_bin),
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        stdin=subprocess.DEVNULL,
+    )
     assert r.returncode == 0, f"`{cmd}` exited {r.returncode}:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
     _check_output(RUN_COMMANDS[cmd], r, tmp_path)
 
@@ -368,7 +432,11 @@ def test_installed_nli_is_the_declared_console_script():
 
     module, func = nli_console_script()
     installed = [ep.value.replace(" ", "") for ep in entry_points(group="console_scripts", name="nli")]
-    assert installed == [f"{module}:{func}"], f"installed `nli` is {installed}, pyproject says {module}:{func}: run `make install`"
+    assert installed == [f"{module}:{func}"], (
+        f"installed `nli` is {installed}, pyproject says {module}:{func}: run `make install`"
+    )
     exe = Path(sys.executable).parent / "nli"
-    r = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "200"})
+    r = subprocess.run(
+        [str(exe), "--help"], capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "200"}
+    )
     assert r.returncode == 0 and "rl" in r.stdout and "annotate" in r.stdout, r.stdout + r.stderr

@@ -34,8 +34,10 @@ CASES = {
 @pytest.fixture(scope="module")
 def clips_dir() -> Path:
     if not (CLIPS / "manifest.jsonl").is_file():
-        pytest.fail(f"{CLIPS}: the real-speech clips are missing (expected shared/realspeech beside the repo, "
-                    "or set NLI_REALSPEECH)")
+        pytest.fail(
+            f"{CLIPS}: the real-speech clips are missing (expected shared/realspeech beside the repo, "
+            "or set NLI_REALSPEECH)"
+        )
     return CLIPS
 
 
@@ -71,7 +73,7 @@ def test_endpointer_finds_every_word_after_digital_silence(clips_dir):
         t += a.size / SAMPLE_RATE + 1.2
     audio = np.concatenate(parts)
     ep = StreamingEndpointer()
-    utts = [u for i in range(0, audio.size, 1600) for u in ep.feed(audio[i:i + 1600], i / SAMPLE_RATE) if u.final]
+    utts = [u for i in range(0, audio.size, 1600) for u in ep.feed(audio[i : i + 1600], i / SAMPLE_RATE) if u.final]
     found = sum(any(u.start_s < b + 0.3 and u.end_s > a - 0.3 for u in utts) for a, b in spans)
     assert found >= len(spans) - 1, f"only {found} of {len(spans)} words were endpointed"
 
@@ -97,8 +99,11 @@ def test_transcribe_and_live_paths_agree_on_real_clips(clips_dir, interpreter, t
     via_live, _ = bench.live_path(clips, interpreter)
     for c, a, b in zip(clips, via_transcribe, via_live):
         assert a.commands == b.commands == ([c.expected] if c.expected else []), (c.word, a, b)
-    rows = [json.loads(x) for f in sorted((tmp_path / "dataset" / "sessions").glob("*/utterances.jsonl"))
-            for x in f.read_text().splitlines()]
+    rows = [
+        json.loads(x)
+        for f in sorted((tmp_path / "dataset" / "sessions").glob("*/utterances.jsonl"))
+        for x in f.read_text().splitlines()
+    ]
     assert rows and all(r["hypotheses"] and r["phrases_scored"] and r["text_source"] == "timing pass" for r in rows)
     for r in rows:  # the readings ordered by the recogniser's own score (issue 20)
         lps = [h["logprob"] for h in r["hypotheses"]]
@@ -126,8 +131,25 @@ def test_real_speech_benchmark_writes_its_report(clips_dir, tmp_path):
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import bench_real_speech as bench
 
-    assert bench.main(["--clips", str(sub), "--out", str(tmp_path / "out"), "--paths", "live", "--half", "all",
-                       "--synthetic-voices", "espeak:en-us", "--snr", "10"]) == 0
+    assert (
+        bench.main(
+            [
+                "--clips",
+                str(sub),
+                "--out",
+                str(tmp_path / "out"),
+                "--paths",
+                "live",
+                "--half",
+                "all",
+                "--synthetic-voices",
+                "espeak:en-us",
+                "--snr",
+                "10",
+            ]
+        )
+        == 0
+    )
     res = json.loads((tmp_path / "out" / "real_speech.json").read_text())
     live = res["paths"]["live"]
     assert (live["command_n"], live["command_right"], live["noncommand_n"], live["false_triggers"]) == (2, 2, 2, 0)
@@ -182,13 +204,20 @@ def test_endpointer_can_drop_a_murmur_at_the_noise_level(clips_dir):
     level = np.percentile(np.sqrt((frames.astype(np.float64) ** 2).mean(axis=1)), 90)  # the word's loud frames
     loud = word / level * noise_rms * 10 ** (15 / 20)
     quiet = word / level * noise_rms * 10 ** (-3 / 20)
-    track = np.concatenate([np.zeros(int(3.0 * SAMPLE_RATE)), loud, np.zeros(int(1.5 * SAMPLE_RATE)), quiet,
-                            np.zeros(int(1.5 * SAMPLE_RATE))]).astype(np.float32)
+    track = np.concatenate(
+        [
+            np.zeros(int(3.0 * SAMPLE_RATE)),
+            loud,
+            np.zeros(int(1.5 * SAMPLE_RATE)),
+            quiet,
+            np.zeros(int(1.5 * SAMPLE_RATE)),
+        ]
+    ).astype(np.float32)
     track += (rng.standard_normal(track.size) * noise_rms).astype(np.float32)
 
     def utterances(opts):
         ep = StreamingEndpointer(opts)
-        got = [u for i in range(0, track.size, 1600) for u in ep.feed(track[i:i + 1600], i / SAMPLE_RATE) if u.final]
+        got = [u for i in range(0, track.size, 1600) for u in ep.feed(track[i : i + 1600], i / SAMPLE_RATE) if u.final]
         return got + [u for u in ep.flush(track.size / SAMPLE_RATE)], ep
 
     quiet_at = 3.0 + word.size / SAMPLE_RATE + 1.5

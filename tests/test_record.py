@@ -29,6 +29,7 @@ def _fake_sd(devices, block=800):
                     self.cb(np.full((block, 1), 0.01 * (k % 7), np.float32), block, None, None)
                     k += 1
                     time.sleep(block / self.rate)
+
             self.t = threading.Thread(target=run, daemon=True)
             self.t.start()
             return self
@@ -37,16 +38,21 @@ def _fake_sd(devices, block=800):
             self.stop.set()
             self.t.join()
 
-    sd = types.SimpleNamespace(query_devices=lambda: devices, InputStream=Stream, PortAudioError=RuntimeError,
-                               default=types.SimpleNamespace(device=[0, 0]))
+    sd = types.SimpleNamespace(
+        query_devices=lambda: devices,
+        InputStream=Stream,
+        PortAudioError=RuntimeError,
+        default=types.SimpleNamespace(device=[0, 0]),
+    )
     return sd
 
 
 def test_no_input_device_is_a_clear_error_and_exit_1(tmp_path, monkeypatch):
     import sys
 
-    monkeypatch.setitem(sys.modules, "sounddevice",
-                        _fake_sd([{"name": "HDMI out", "max_input_channels": 0, "max_output_channels": 2}]))
+    monkeypatch.setitem(
+        sys.modules, "sounddevice", _fake_sd([{"name": "HDMI out", "max_input_channels": 0, "max_output_channels": 2}])
+    )
     from nli_coach.cli import app
 
     v = write_video(tmp_path / "v.mp4", 5)
@@ -58,15 +64,19 @@ def test_no_input_device_is_a_clear_error_and_exit_1(tmp_path, monkeypatch):
 def test_record_writes_a_session_with_a_known_offset(tmp_path, monkeypatch):
     import sys
 
-    monkeypatch.setitem(sys.modules, "sounddevice",
-                        _fake_sd([{"name": "fake mic", "max_input_channels": 1, "default_samplerate": 16000}]))
+    monkeypatch.setitem(
+        sys.modules,
+        "sounddevice",
+        _fake_sd([{"name": "fake mic", "max_input_channels": 1, "default_samplerate": 16000}]),
+    )
     from corpus.speech.audio import load_audio
     from corpus.record import record_session
     from corpus.session import Manifest
 
     v = write_video(tmp_path / "v.mp4", 8, fps=10)
-    path = record_session(v, tmp_path / "rec", session_id="p01-test", participant_id="p01",
-                          training_level="trained", show=False)
+    path = record_session(
+        v, tmp_path / "rec", session_id="p01-test", participant_id="p01", training_level="trained", show=False
+    )
     doc = json.loads(path.read_text())
     assert 0.25 <= doc["offset_s"] <= 0.6  # 0.3 s lead-in + 0.02 s latency, give or take scheduling
     (s,) = Manifest.load(path).sessions  # nli transcribe accepts it as is
@@ -77,8 +87,11 @@ def test_record_writes_a_session_with_a_known_offset(tmp_path, monkeypatch):
 def test_unknown_device_lists_the_inputs(monkeypatch):
     import sys
 
-    monkeypatch.setitem(sys.modules, "sounddevice",
-                        _fake_sd([{"name": "USB mic", "max_input_channels": 1, "default_samplerate": 48000}]))
+    monkeypatch.setitem(
+        sys.modules,
+        "sounddevice",
+        _fake_sd([{"name": "USB mic", "max_input_channels": 1, "default_samplerate": 48000}]),
+    )
     from corpus.record import RecordError, find_input_device
 
     with pytest.raises(RecordError, match="0: USB mic"):

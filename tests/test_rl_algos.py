@@ -1,6 +1,5 @@
 """PPO pieces (GAE, the paper's modified ratio), Dyna relabeling, determinism, the wrapper."""
 
-
 import numpy as np
 import pytest
 
@@ -64,8 +63,13 @@ def _rewards(info) -> list[tuple[float, int]]:
 
 def _coach(overridden=False, human_action=None, voice=()) -> dict:
     """The ``info`` an InstructionWrapper would add."""
-    return {CoachStep.KEY: CoachStep(overridden=overridden, human_action=human_action,
-                                     voice_rewards=tuple(VoiceRewardEvent(r, g, None) for r, g in voice))}
+    return {
+        CoachStep.KEY: CoachStep(
+            overridden=overridden,
+            human_action=human_action,
+            voice_rewards=tuple(VoiceRewardEvent(r, g, None) for r, g in voice),
+        )
+    }
 
 
 def _ins(cmd, sub="turn_left"):
@@ -150,8 +154,11 @@ def test_relabeling_applies_r_h_g_steps_earlier():
     """A voice reward arriving at step t sets the reward of step t-g (Algorithm 1 lines 12-16)."""
     from rl_eval.algos.ppo import train
 
-    env = toy_env(lambda t: {"reward_features": np.array([1.0, 1.0, 1.0]), **_coach(voice=[(-30.0, 3)] if t == 10 else [])},
-                  reward=1.0, horizon=16)
+    env = toy_env(
+        lambda t: {"reward_features": np.array([1.0, 1.0, 1.0]), **_coach(voice=[(-30.0, 3)] if t == 10 else [])},
+        reward=1.0,
+        horizon=16,
+    )
 
     seen = {}
 
@@ -174,7 +181,11 @@ def test_relabeling_applies_r_h_g_steps_earlier():
 
     ppo.compute_gae = spy_gae
     try:
-        train(env, PPOConfig(total_timesteps=16, num_steps=16, num_minibatches=2, update_epochs=1), rewards=DynaRewards(rm))
+        train(
+            env,
+            PPOConfig(total_timesteps=16, num_steps=16, num_minibatches=2, update_epochs=1),
+            rewards=DynaRewards(rm),
+        )
     finally:
         ppo.compute_gae = orig
     # the voice reward arrived on the 10th step (index 9): it targets index 6, relabels 6..9
@@ -202,12 +213,13 @@ def test_override_bc_term_pulls_the_policy_to_the_coach_and_is_off_by_default():
     from rl_eval.algos.ppo import train
 
     def always_coached():  # every step overridden with a hard left; no reward signal at all
-        return toy_env(lambda t: _coach(True, np.array([-0.8, 0.5, 0.0], np.float32)),
-                       reward=0.0, horizon=64)
+        return toy_env(lambda t: _coach(True, np.array([-0.8, 0.5, 0.0], np.float32)), reward=0.0, horizon=64)
 
     steer = {}
     for coef in (0.0, 1.0):
-        cfg = PPOConfig(total_timesteps=1920, num_steps=64, num_minibatches=2, update_epochs=4, seed=0, override_bc_coef=coef)
+        cfg = PPOConfig(
+            total_timesteps=1920, num_steps=64, num_minibatches=2, update_epochs=4, seed=0, override_bc_coef=coef
+        )
         steer[coef] = float(train(always_coached(), cfg).policy(deterministic=True)(np.zeros(2, np.float32))[0])
     assert steer[1.0] < -0.4  # cloned towards -0.8
     assert abs(steer[0.0]) < 0.2  # zero advantage: the paper's update has nothing to learn from
@@ -230,8 +242,13 @@ def test_epoch_log_reports_how_ppo_treats_the_overrides():
     def run(info_at, coef):
         logs = Logs()
         env = toy_env(info_at, reward=0.0, horizon=64)
-        train(env, PPOConfig(total_timesteps=256, num_steps=64, num_minibatches=2, update_epochs=4, seed=0,
-                             override_bc_coef=coef), callback=logs)
+        train(
+            env,
+            PPOConfig(
+                total_timesteps=256, num_steps=64, num_minibatches=2, update_epochs=4, seed=0, override_bc_coef=coef
+            ),
+            callback=logs,
+        )
         return logs.logs
 
     coached = run(lambda t: _coach(True, np.array([-0.8, 0.5, 0.0], np.float32)), 1.0)

@@ -30,10 +30,19 @@ TIMING = ("train_s", "env_steps_per_s")  # wall-clock figures: the only fields t
 
 def _cfg(methods, **kw) -> ExperimentConfig:
     """The `smoke` preset's sizes (rl_eval/experiment.py) for one task and seed."""
-    base = dict(name="baselines-test", methods=list(methods), tasks=[TASK], seeds=[1], total_timesteps=BUDGET,
-                eval_episodes=2, lap_eval_episodes=2, curve_episodes=1, save_video=False,
-                ppo=PPOConfig(num_steps=256, num_minibatches=4, update_epochs=2),
-                coach=CoachConfig(channel="oracle", start_epoch=1))
+    base = dict(
+        name="baselines-test",
+        methods=list(methods),
+        tasks=[TASK],
+        seeds=[1],
+        total_timesteps=BUDGET,
+        eval_episodes=2,
+        lap_eval_episodes=2,
+        curve_episodes=1,
+        save_video=False,
+        ppo=PPOConfig(num_steps=256, num_minibatches=4, update_epochs=2),
+        coach=CoachConfig(channel="oracle", start_epoch=1),
+    )
     base.update(kw)
     return ExperimentConfig(**base)
 
@@ -56,7 +65,9 @@ def _check_finished_run(result, run_dir, cfg_episodes=2):
     assert (result["method"], result["task"]) == (run_dir.parent.name, TASK)
     config = json.loads((run_dir / "config.json").read_text())
     assert config["method"] == result["method"] and config["experiment"]["total_timesteps"] == BUDGET
-    assert result["env_steps"] == BUDGET, f"{result['method']} trained {result['env_steps']} env steps on a budget of {BUDGET}"
+    assert result["env_steps"] == BUDGET, (
+        f"{result['method']} trained {result['env_steps']} env steps on a budget of {BUDGET}"
+    )
 
 
 def _saved_agent(run_dir):
@@ -74,8 +85,9 @@ def _saved_agent(run_dir):
 def deep_coach_runs(tmp_path_factory):
     """The same seed twice: with the coach speaking from epoch 1, and with a coach that never starts."""
     coached = _run(tmp_path_factory.mktemp("dc"), "deep_coach_oracle")
-    silent = _run(tmp_path_factory.mktemp("dc_silent"), "deep_coach_oracle",
-                  coach=CoachConfig(channel="oracle", start_epoch=99))
+    silent = _run(
+        tmp_path_factory.mktemp("dc_silent"), "deep_coach_oracle", coach=CoachConfig(channel="oracle", start_epoch=99)
+    )
     return coached, silent
 
 
@@ -96,7 +108,9 @@ def test_deep_coach_hears_only_evaluative_feedback_and_it_changes_the_policy(dee
     tax = load_taxonomy()
     rewards = {s.id for s in tax.subtypes if tax.type_of(s.id) == "reward"}
     assert result["instructions_spoken"] > 0, "the coach said nothing to Deep COACH"
-    assert result["instructions_by_intent"] and set(result["instructions_by_intent"]) <= rewards, result["instructions_by_intent"]
+    assert result["instructions_by_intent"] and set(result["instructions_by_intent"]) <= rewards, result[
+        "instructions_by_intent"
+    ]
     assert sum(result["instructions_by_intent"].values()) >= result["instructions_spoken"] > 0
     assert result["overridden_share"] == 0.0  # feedback only: no action ever overridden
     # the silent coach's run, same seed and same initialisation: no feedback, no update
@@ -113,7 +127,7 @@ def test_deep_coach_saved_agent_loads_and_scores_what_result_json_says(deep_coac
     (result, run_dir), _ = deep_coach_runs
     r = CliRunner().invoke(nli_app, ["rl", "eval", str(run_dir), "--episodes", "2", "--seed", "10000"])
     assert r.exit_code == 0, r.output
-    scored = json.loads(r.stdout[r.stdout.index("{"):])
+    scored = json.loads(r.stdout[r.stdout.index("{") :])
     assert scored["task"] == TASK
     for k in TEST_METRICS:
         assert scored[k] == pytest.approx(result[k], rel=1e-9, abs=1e-9), k
@@ -179,7 +193,10 @@ def test_the_smoke_preset_sizes_used_here_are_the_presets(tmp_path):
     mine = _cfg(["deep_coach_oracle"])
     for k in ("total_timesteps", "eval_episodes", "lap_eval_episodes", "curve_episodes"):
         assert getattr(mine, k) == getattr(smoke, k), k
-    assert (mine.ppo.num_steps, mine.ppo.num_minibatches, mine.ppo.update_epochs) == \
-        (smoke.ppo.num_steps, smoke.ppo.num_minibatches, smoke.ppo.update_epochs)
+    assert (mine.ppo.num_steps, mine.ppo.num_minibatches, mine.ppo.update_epochs) == (
+        smoke.ppo.num_steps,
+        smoke.ppo.num_minibatches,
+        smoke.ppo.update_epochs,
+    )
     assert (mine.coach.channel, mine.coach.start_epoch) == (smoke.coach.channel, smoke.coach.start_epoch)
     assert replace(mine, methods=["sb3_ppo", "sb3_sac"]).methods == ["sb3_ppo", "sb3_sac"]  # the methods exist

@@ -27,8 +27,16 @@ class WrongAboutLeft:
         for t in texts:
             sub = self.truth[t]
             sub = "turn_right" if sub == "turn_left" else sub
-            out.append(Instruction(text=t, type=self.tax.type_of(sub), subtype=sub, confidence=0.9,
-                                   command=command_for(self.tax, sub), labels=(sub,)))
+            out.append(
+                Instruction(
+                    text=t,
+                    type=self.tax.type_of(sub),
+                    subtype=sub,
+                    confidence=0.9,
+                    command=command_for(self.tax, sub),
+                    labels=(sub,),
+                )
+            )
         return out
 
 
@@ -39,7 +47,9 @@ def test_text_channel_speaks_only_test_utterances_and_passes_on_classifier_error
     import json
     from corpus.instructions import DEFAULT_DATA_DIR
 
-    train_texts = {json.loads(l)["text"] for l in (DEFAULT_DATA_DIR / "train.jsonl").read_text().splitlines() if l.strip()}
+    train_texts = {
+        json.loads(l)["text"] for l in (DEFAULT_DATA_DIR / "train.jsonl").read_text().splitlines() if l.strip()
+    }
     ch = TextChannel(tax, np.random.default_rng(0), interpreter=WrongAboutLeft(tax, truth), utterances=utts)
     for _ in range(20):
         ins = ch.say("turn_left")
@@ -135,7 +145,10 @@ def test_steer_duration_overrides_t_d_for_steering_commands_only():
     assert coach.speaker.say("turn_left").command.duration_s == 0.5
     assert coach.speaker.say("go_straight").command.duration_s == 0.5
     assert coach.speaker.say("speed_up").command.duration_s == load_taxonomy().default_duration_s
-    assert coach.speaker.say("turn_left").command.steer == load_taxonomy(profile="racetrack").subtype("turn_left").implementation.steer
+    assert (
+        coach.speaker.say("turn_left").command.steer
+        == load_taxonomy(profile="racetrack").subtype("turn_left").implementation.steer
+    )
 
 
 @pytest.mark.integration
@@ -169,7 +182,7 @@ def _taxonomy_without(subtype: str, path):
 
     blocks = DEFAULT_TAXONOMY_PATH.read_text().split("  [[types.subtypes]]\n")
     text = "  [[types.subtypes]]\n".join(b for b in blocks if not b.lstrip().startswith(f'id = "{subtype}"'))
-    text = re.sub(rf'(?m)^{subtype} = \{{.*\}}\n', "", text)
+    text = re.sub(rf"(?m)^{subtype} = \{{.*\}}\n", "", text)
     text = re.sub(rf'"{subtype}",\s*|,\s*"{subtype}"', "", text)
     path.write_text(text)
     tax = load_taxonomy(path)

@@ -18,6 +18,7 @@ from conftest import nli_cli_app as _nli_app  # noqa: E402  (the app behind the 
 
 def _strict_json(text: str):
     """json.loads that refuses NaN / Infinity, as strict parsers do."""
+
     def bad(c):
         raise ValueError(f"non-standard JSON constant {c}")
 
@@ -57,8 +58,12 @@ def test_smoke_comparison_writes_every_run_with_config_and_seed(smoke_dir):
                 curve = _strict_json((d / "curve.json").read_text())
                 assert len(curve) >= 1
                 # one learning-curve point per epoch, at the end of each rollout
-                assert [p["global_step"] for p in curve] == [cfg.ppo.num_steps * (i + 1) for i in range(epochs // cfg.curve_every_epochs)]
-                assert (d / "agent" / "model.safetensors").stat().st_size > 1000 and (d / "agent" / "config.json").is_file()
+                assert [p["global_step"] for p in curve] == [
+                    cfg.ppo.num_steps * (i + 1) for i in range(epochs // cfg.curve_every_epochs)
+                ]
+                assert (d / "agent" / "model.safetensors").stat().st_size > 1000 and (
+                    d / "agent" / "config.json"
+                ).is_file()
                 if m == "dyna_ppo_nli_oracle":  # coached from epoch 1 (coach.start_epoch): it spoke and overrode
                     assert res["instructions_spoken"] > 0 and 0 < res["overridden_share"] < 1
                     assert [p["coach_active"] for p in curve] == [e >= cfg.coach.start_epoch for e in range(epochs)]
@@ -71,12 +76,16 @@ def test_smoke_comparison_writes_every_run_with_config_and_seed(smoke_dir):
     import pyarrow.parquet as pq
 
     res = json.loads((RunSpec("dyna_ppo_nli_oracle", "full_lap", 1).dir(smoke_dir) / "result.json").read_text())
-    rows = pq.read_table(RunSpec("dyna_ppo_nli_oracle", "full_lap", 1).dir(smoke_dir) / "override_log.parquet").to_pylist()
+    rows = pq.read_table(
+        RunSpec("dyna_ppo_nli_oracle", "full_lap", 1).dir(smoke_dir) / "override_log.parquet"
+    ).to_pylist()
     assert len(rows) == round(res["overridden_share"] * res["env_steps"]) > 0  # every overridden transition is logged
     steer = {"turn_left": -0.3, "turn_right": 0.3, "go_straight": 0.0}
     for r in rows:
         if r["subtype"] in steer:
-            assert r["action"][0] == pytest.approx(steer[r["subtype"]]) and r["env_action"][0] == pytest.approx(steer[r["subtype"]])
+            assert r["action"][0] == pytest.approx(steer[r["subtype"]]) and r["env_action"][0] == pytest.approx(
+                steer[r["subtype"]]
+            )
 
 
 def test_smoke_report_has_the_paper_table(smoke_dir):
@@ -85,9 +94,12 @@ def test_smoke_report_has_the_paper_table(smoke_dir):
     assert "| DynaPPO |" in md and "| DynaPPO+NLI (oracle) |" in md
     assert (smoke_dir / "curve_full_lap.png").stat().st_size > 1000
     cfg = preset("smoke")
-    table = md[md.index("**Table 2"):md.index("## Targets")]
-    rows = {line.split(" | ")[0].lstrip("| "): line.strip("| ").split(" | ") for line in table.splitlines()
-            if line.startswith("| DynaPPO")}
+    table = md[md.index("**Table 2") : md.index("## Targets")]
+    rows = {
+        line.split(" | ")[0].lstrip("| "): line.strip("| ").split(" | ")
+        for line in table.splitlines()
+        if line.startswith("| DynaPPO")
+    }
     assert set(rows) == {"DynaPPO", "DynaPPO+NLI (oracle)"}
     for label, cells in rows.items():  # every method has both tasks: lane-following success and the lap columns
         assert "–" not in cells[1:7], (label, cells)
@@ -197,8 +209,10 @@ def test_cli_compare_and_eval(tmp_path):
 
     app = _nli_app()
 
-    r = CliRunner().invoke(app, ["rl", "compare", "--config", "smoke", "--out", str(tmp_path), "--seed", "3",
-                                 "--workers", "1", "--no-videos"])
+    r = CliRunner().invoke(
+        app,
+        ["rl", "compare", "--config", "smoke", "--out", str(tmp_path), "--seed", "3", "--workers", "1", "--no-videos"],
+    )
     assert r.exit_code == 0, r.output
     assert (tmp_path / "REPORT.md").is_file()
     summary = _strict_json((tmp_path / "summary.json").read_text())  # no NaN: null (channel accuracy of uncoached runs)
@@ -219,14 +233,30 @@ def test_missing_classifier_fails_clearly_or_falls_back_loudly(tmp_path, monkeyp
     from typer.testing import CliRunner
 
     import rl_eval.commands
+
     app = _nli_app()
 
     def no_model(model=None, *, taxonomy=None, profile=None, num_threads=1):
         raise RuntimeError("model directory not found")
 
     monkeypatch.setattr(rl_eval.commands, "load_interpreter", no_model)
-    args = ["rl", "compare", "--config", "smoke", "--methods", "dyna_ppo_nli_text", "--tasks", "lane_following",
-            "--seed", "1", "--steps", "256", "--workers", "1", "--no-videos"]
+    args = [
+        "rl",
+        "compare",
+        "--config",
+        "smoke",
+        "--methods",
+        "dyna_ppo_nli_text",
+        "--tasks",
+        "lane_following",
+        "--seed",
+        "1",
+        "--steps",
+        "256",
+        "--workers",
+        "1",
+        "--no-videos",
+    ]
     r = CliRunner().invoke(app, args + ["--out", str(tmp_path / "a")])
     assert r.exit_code == 2 and "model directory not found" in r.output and "--if-no-classifier oracle" in r.output
     r = CliRunner().invoke(app, args + ["--out", str(tmp_path / "b"), "--if-no-classifier", "oracle"])
@@ -241,12 +271,23 @@ def test_robustness_sweep_runs_each_variant(tmp_path):
     from rl_eval.coach import CoachConfig
     from rl_eval.robustness import robustness_table, run_robustness
 
-    cfg = replace(preset("smoke"), methods=["dyna_ppo_nli_oracle"], tasks=["lane_following"], seeds=[1],
-                  coach=CoachConfig(channel="oracle", start_epoch=0))
-    summary = run_robustness(cfg, tmp_path, task="lane_following", sweep={"clean": {}, "drop1": {"drop_prob": 1.0}}, workers=1)
+    cfg = replace(
+        preset("smoke"),
+        methods=["dyna_ppo_nli_oracle"],
+        tasks=["lane_following"],
+        seeds=[1],
+        coach=CoachConfig(channel="oracle", start_epoch=0),
+    )
+    summary = run_robustness(
+        cfg, tmp_path, task="lane_following", sweep={"clean": {}, "drop1": {"drop_prob": 1.0}}, workers=1
+    )
     assert set(summary) == {"no coach (DynaPPO)", "clean", "drop1"}
-    dropped = json.loads(RunSpec("dyna_ppo_nli_oracle", "lane_following", 1).dir(tmp_path / "drop1").joinpath("result.json").read_text())
-    clean = json.loads(RunSpec("dyna_ppo_nli_oracle", "lane_following", 1).dir(tmp_path / "clean").joinpath("result.json").read_text())
+    dropped = json.loads(
+        RunSpec("dyna_ppo_nli_oracle", "lane_following", 1).dir(tmp_path / "drop1").joinpath("result.json").read_text()
+    )
+    clean = json.loads(
+        RunSpec("dyna_ppo_nli_oracle", "lane_following", 1).dir(tmp_path / "clean").joinpath("result.json").read_text()
+    )
     assert dropped["instructions_spoken"] == 0 and clean["instructions_spoken"] > 0
     assert "| drop1 |" in robustness_table(summary)
 
@@ -256,11 +297,19 @@ def test_steps_to_match_counts_seeds_that_never_reach_the_target():
     from rl_eval.report import steps_to_match
 
     def run(m, seed, ys):
-        return {"task": "full_lap", "method": m, "seed": seed,
-                "curve": [{"global_step": 1024 * (i + 1), "lap_completion_pct": y} for i, y in enumerate(ys)]}
+        return {
+            "task": "full_lap",
+            "method": m,
+            "seed": seed,
+            "curve": [{"global_step": 1024 * (i + 1), "lap_completion_pct": y} for i, y in enumerate(ys)],
+        }
 
-    results = [run("dyna_ppo", 1, [10, 10, 20, 60]), run("dyna_ppo", 2, [10, 10, 10, 20]),  # level = 40 at 4096
-               run("dyna_ppo_nli_text", 1, [10, 100, 100, 100]), run("dyna_ppo_nli_text", 2, [10, 10, 10, 10])]
+    results = [
+        run("dyna_ppo", 1, [10, 10, 20, 60]),
+        run("dyna_ppo", 2, [10, 10, 10, 20]),  # level = 40 at 4096
+        run("dyna_ppo_nli_text", 1, [10, 100, 100, 100]),
+        run("dyna_ppo_nli_text", 2, [10, 10, 10, 10]),
+    ]
     md, d = steps_to_match(results)
     assert d["budget"] == 4096 and d["level"] == pytest.approx(40.0)
     t = d["methods"]["dyna_ppo_nli_text"]
@@ -284,6 +333,7 @@ def test_bc_method_keeps_its_name_through_channel_mapping_and_gets_the_bc_weight
     from typer.testing import CliRunner
 
     import rl_eval.algos.ppo as ppo
+
     app = _nli_app()
     from rl_eval.methods import get_method
 
@@ -299,9 +349,30 @@ def test_bc_method_keeps_its_name_through_channel_mapping_and_gets_the_bc_weight
         return orig(env, cfg, **kw)
 
     monkeypatch.setattr(ppo, "train", spy)
-    r = CliRunner().invoke(app, ["rl", "compare", "--config", "smoke", "--methods", "dyna_ppo_nli_bc_text,dyna_ppo_nli_text",
-                                 "--channel", "oracle", "--tasks", "lane_following", "--seed", "1", "--steps", "256",
-                                 "--workers", "1", "--no-videos", "--out", str(tmp_path)])
+    r = CliRunner().invoke(
+        app,
+        [
+            "rl",
+            "compare",
+            "--config",
+            "smoke",
+            "--methods",
+            "dyna_ppo_nli_bc_text,dyna_ppo_nli_text",
+            "--channel",
+            "oracle",
+            "--tasks",
+            "lane_following",
+            "--seed",
+            "1",
+            "--steps",
+            "256",
+            "--workers",
+            "1",
+            "--no-videos",
+            "--out",
+            str(tmp_path),
+        ],
+    )
     assert r.exit_code == 0, r.output
     run = RunSpec("dyna_ppo_nli_bc_oracle", "lane_following", 1).dir(tmp_path)
     assert json.loads((run / "config.json").read_text())["experiment"]["override_bc_coef"] == 0.5
@@ -318,8 +389,15 @@ def test_gain_summary_reports_the_targets_for_the_paper_method_and_the_bc_extens
     def lap(mean, half):
         return {"lap_completion_pct": {"mean": mean, "lo": mean - half, "hi": mean + half, "n": 20}}
 
-    agg = {"full_lap": {"dyna_ppo": lap(40.0, 15.0), "dyna_ppo_nli_text": lap(44.0, 15.0), "dyna_ppo_nli_voice": lap(41.0, 15.0),
-                        "dyna_ppo_nli_bc_text": lap(90.0, 8.0), "dyna_ppo_nli_bc_voice": lap(85.0, 9.0)}}
+    agg = {
+        "full_lap": {
+            "dyna_ppo": lap(40.0, 15.0),
+            "dyna_ppo_nli_text": lap(44.0, 15.0),
+            "dyna_ppo_nli_voice": lap(41.0, 15.0),
+            "dyna_ppo_nli_bc_text": lap(90.0, 8.0),
+            "dyna_ppo_nli_bc_voice": lap(85.0, 9.0),
+        }
+    }
     lines = "\n".join(gain_summary(agg))
     assert "DynaPPO+NLI+BC (text) / DynaPPO lap completion = 2.25x (90.0% vs 40.0%); 95% CIs do not overlap" in lines
     assert "DynaPPO+NLI (text) / DynaPPO lap completion = 1.10x" in lines and "CIs overlap" in lines
@@ -364,16 +442,37 @@ def test_bc_weight_follows_the_method_whatever_the_experiment_weight(tmp_path, m
         return orig(env, cfg, **kw)
 
     monkeypatch.setattr(ppo, "train", spy)
-    cfg = replace(preset("smoke"), tasks=["lane_following"], seeds=[1], total_timesteps=256, override_bc_coef=0.7,
-                  methods=["dyna_ppo", "dyna_ppo_nli_oracle", "dyna_ppo_nli_bc_oracle"])
+    cfg = replace(
+        preset("smoke"),
+        tasks=["lane_following"],
+        seeds=[1],
+        total_timesteps=256,
+        override_bc_coef=0.7,
+        methods=["dyna_ppo", "dyna_ppo_nli_oracle", "dyna_ppo_nli_bc_oracle"],
+    )
     for m in cfg.methods:
         run_one(RunSpec(m, "lane_following", 1), cfg, tmp_path)
     assert seen == {0.0: 2, 0.7: 1}
 
 
 def test_rerun_into_the_same_folder_with_another_budget_is_refused(tmp_path):
-    args = ["rl", "compare", "--config", "smoke", "--methods", "dyna_ppo", "--tasks", "lane_following", "--seed", "1",
-            "--workers", "1", "--no-videos", "--out", str(tmp_path)]
+    args = [
+        "rl",
+        "compare",
+        "--config",
+        "smoke",
+        "--methods",
+        "dyna_ppo",
+        "--tasks",
+        "lane_following",
+        "--seed",
+        "1",
+        "--workers",
+        "1",
+        "--no-videos",
+        "--out",
+        str(tmp_path),
+    ]
     r = _cli(args + ["--steps", "256"])
     assert r.exit_code == 0, r.output
     res = RunSpec("dyna_ppo", "lane_following", 1).dir(tmp_path) / "result.json"
@@ -387,8 +486,23 @@ def test_rerun_into_the_same_folder_with_another_budget_is_refused(tmp_path):
     assert r.exit_code == 0, r.output
     assert json.loads(res.read_text())["env_steps"] == 512
     # adding a method and a seed with the same settings is fine; experiment.json then lists them all
-    r = _cli(args[:5] + ["ppo", "--tasks", "lane_following", "--seeds", "1,2", "--workers", "1", "--no-videos",
-                         "--out", str(tmp_path), "--steps", "512"])
+    r = _cli(
+        args[:5]
+        + [
+            "ppo",
+            "--tasks",
+            "lane_following",
+            "--seeds",
+            "1,2",
+            "--workers",
+            "1",
+            "--no-videos",
+            "--out",
+            str(tmp_path),
+            "--steps",
+            "512",
+        ]
+    )
     assert r.exit_code == 0, r.output
     exp = json.loads((tmp_path / "experiment.json").read_text())
     assert exp["methods"] == ["ppo", "dyna_ppo"] and exp["seeds"] == [1, 2] and exp["total_timesteps"] == 512
@@ -400,26 +514,32 @@ def test_rerun_into_the_same_folder_with_another_budget_is_refused(tmp_path):
     assert r.exit_code != 0 and "experiment.json" in r.output and "ppo.learning_rate" in r.output, r.output
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--steps", "-5"], "--steps"),
-    (["--steps", "0"], "--steps"),
-    (["--steps", "300"], "total_timesteps (--steps) must be a multiple of ppo.num_steps (256), got 300"),
-    (["--seeds", "1,1"], "given twice"),
-    (["--seeds", "1,x"], "--seeds: expected comma-separated integers"),
-    (["--eval-episodes", "0"], "--eval-episodes"),
-    (["--methods", "dqn"], "unknown method 'dqn'; known: ppo, dyna_ppo,"),
-    (["--tasks", "full_lap,full_lap"], "listed twice: full_lap"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--steps", "-5"], "--steps"),
+        (["--steps", "0"], "--steps"),
+        (["--steps", "300"], "total_timesteps (--steps) must be a multiple of ppo.num_steps (256), got 300"),
+        (["--seeds", "1,1"], "given twice"),
+        (["--seeds", "1,x"], "--seeds: expected comma-separated integers"),
+        (["--eval-episodes", "0"], "--eval-episodes"),
+        (["--methods", "dqn"], "unknown method 'dqn'; known: ppo, dyna_ppo,"),
+        (["--tasks", "full_lap,full_lap"], "listed twice: full_lap"),
+    ],
+)
 def test_cli_refuses_bad_options_with_a_message(tmp_path, args, message):
     r = _cli(["rl", "compare", "--config", "smoke", "--out", str(tmp_path), "--workers", "1"] + args)
     assert r.exit_code == 2 and message in r.output, r.output
     assert "Traceback" not in r.output and not (tmp_path / "experiment.json").exists()
 
 
-@pytest.mark.parametrize("suffix, text", [
-    (".json", '{"total_timesteps": "8192"}'),
-    (".toml", 'total_timesteps = "8192"\n'),
-])
+@pytest.mark.parametrize(
+    "suffix, text",
+    [
+        (".json", '{"total_timesteps": "8192"}'),
+        (".toml", 'total_timesteps = "8192"\n'),
+    ],
+)
 def test_a_wrongly_typed_config_value_is_one_message_naming_key_and_type(tmp_path, suffix, text):
     p = tmp_path / f"bad{suffix}"
     p.write_text(text)
@@ -435,11 +555,24 @@ def _compare_cmd(tmp_path, task: str, seeds: int, steps: int, ppo: str) -> list[
     import sys
 
     cfg = tmp_path / "cfg.toml"
-    cfg.write_text(f'name = "sub"\nmethods = ["dyna_ppo"]\ntasks = ["{task}"]\nseeds = {list(range(1, seeds + 1))}\n'
-                   f'total_timesteps = {steps}\neval_episodes = 1\nlap_eval_episodes = 1\ncurve_episodes = 1\n'
-                   f'save_video = false\n[ppo]\n{ppo}\n')
-    return [sys.executable, "-m", "nli_coach.cli", "rl", "compare", "--config", str(cfg), "--out", str(tmp_path / "out"),
-            "--workers", "2"]
+    cfg.write_text(
+        f'name = "sub"\nmethods = ["dyna_ppo"]\ntasks = ["{task}"]\nseeds = {list(range(1, seeds + 1))}\n'
+        f"total_timesteps = {steps}\neval_episodes = 1\nlap_eval_episodes = 1\ncurve_episodes = 1\n"
+        f"save_video = false\n[ppo]\n{ppo}\n"
+    )
+    return [
+        sys.executable,
+        "-m",
+        "nli_coach.cli",
+        "rl",
+        "compare",
+        "--config",
+        str(cfg),
+        "--out",
+        str(tmp_path / "out"),
+        "--workers",
+        "2",
+    ]
 
 
 def test_compare_workers_die_with_a_killed_parent(tmp_path):
@@ -451,10 +584,17 @@ def test_compare_workers_die_with_a_killed_parent(tmp_path):
     from conftest import child_pids, pid_alive, reap, wait_for
 
     cmd = _compare_cmd(tmp_path, "full_lap", seeds=4, steps=20480, ppo="num_steps = 1024")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
     workers: list[int] = []
     try:
+
         def training() -> bool:  # two workers have started a run (each writes its config.json first)
             return len(list((tmp_path / "out").glob("full_lap/dyna_ppo/seed*/config.json"))) >= 2
 
@@ -476,8 +616,9 @@ def test_compare_with_two_workers_finishes_more_runs_than_workers(tmp_path):
     """Pool workers are replaced after each run (maxtasksperchild=1); ending the pool must not hang on a lost lock."""
     import subprocess
 
-    cmd = _compare_cmd(tmp_path, "lane_following", seeds=5, steps=256,
-                       ppo="num_steps = 256\nnum_minibatches = 4\nupdate_epochs = 1")
+    cmd = _compare_cmd(
+        tmp_path, "lane_following", seeds=5, steps=256, ppo="num_steps = 256\nnum_minibatches = 4\nupdate_epochs = 1"
+    )
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr[-2000:]
     assert len(list((tmp_path / "out").glob("lane_following/dyna_ppo/seed*/result.json"))) == 5

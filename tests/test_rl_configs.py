@@ -65,8 +65,20 @@ def test_presets_keep_their_settings():
     smoke, paper = preset("smoke"), preset("paper")
     assert smoke.total_timesteps == 512 and smoke.ppo.num_steps == 256 and smoke.coach.channel == "oracle"
     assert paper.seeds == list(range(300, 320)) and paper.total_timesteps == 8192 and paper.override_bc_coef == 0.5
-    assert (paper.coach.start_epoch, paper.coach.min_gap_s, paper.coach.praise_every_s, paper.coach.steer_duration_s) == (0, 4.0, 6.0, 0.5)
-    assert preset("full").methods == ["ppo", "dyna_ppo", "dyna_ppo_nli_oracle", "dyna_ppo_nli_text", "dyna_ppo_nli_voice", "deep_coach_text"]
+    assert (
+        paper.coach.start_epoch,
+        paper.coach.min_gap_s,
+        paper.coach.praise_every_s,
+        paper.coach.steer_duration_s,
+    ) == (0, 4.0, 6.0, 0.5)
+    assert preset("full").methods == [
+        "ppo",
+        "dyna_ppo",
+        "dyna_ppo_nli_oracle",
+        "dyna_ppo_nli_text",
+        "dyna_ppo_nli_voice",
+        "deep_coach_text",
+    ]
     assert preset("reference").methods == ["ppo", "sb3_ppo", "sb3_sac"]
 
 
@@ -102,7 +114,9 @@ def test_the_tuning_history_is_data_not_package_code():
     assert not list(TUNING_DIR.rglob("*.py"))
     cfg = load_config(str(TUNING_DIR / "pass4" / "bc0.5_start0.toml"))
     assert cfg.name == "bc0.5_start0"
-    with pytest.raises(ValueError, match=r"moved out of the package: --config benchmarks/data/rl_tuning/pass4/bc0.5_start0.toml"):
+    with pytest.raises(
+        ValueError, match=r"moved out of the package: --config benchmarks/data/rl_tuning/pass4/bc0.5_start0.toml"
+    ):
         load_config("tuning/pass4/bc0.5_start0")
 
 
@@ -115,7 +129,10 @@ def test_json_configs_are_accepted_too(tmp_path):
         load_config(str(tmp_path / "x.yaml"))
     with pytest.raises(ValueError, match="config file not found"):
         load_config(str(tmp_path / "missing.toml"))
-    with pytest.raises(ValueError, match="unknown config 'nope'; packaged: ablation, demo, full, paper, reference, smoke, traffic, traffic2"):
+    with pytest.raises(
+        ValueError,
+        match="unknown config 'nope'; packaged: ablation, demo, full, paper, reference, smoke, traffic, traffic2",
+    ):
         load_config("nope")
     with pytest.raises(ValueError, match="unknown config"):
         load_config("../configs/paper")
@@ -124,45 +141,63 @@ def test_json_configs_are_accepted_too(tmp_path):
         load_config(str(tmp_path / "broken.toml"))
 
 
-@pytest.mark.parametrize("d, message", [
-    ({"total_timesteps": "8192"}, "total_timesteps: expected int, got str '8192'"),
-    ({"total_timesteps": True}, "total_timesteps: expected int, got bool True"),
-    ({"seeds": [1, "2"]}, "seeds: expected a list of int"),
-    ({"lap_eval_episodes": 2.5}, "lap_eval_episodes: expected int or null, got float 2.5"),
-    ({"save_video": "no"}, "save_video: expected bool"),
-    ({"ppo": {"learning_rate": "fast"}}, "ppo.learning_rate: expected float, got str 'fast'"),
-    ({"ppo": {"num_steps": 256.0}}, "ppo.num_steps: expected int, got float 256.0"),
-    ({"coach": {"start_epoch": 1.5}}, "coach.start_epoch: expected int, got float 1.5"),
-    ({"coach": {"channel": 3}}, "coach.channel: expected str, got int 3"),
-    ({"reward_model": {"beta_init": [1, 1]}}, r"reward_model.beta_init: expected a list of float \(3 values\), got list \[1, 1\]"),
-    ({"ppo": 3}, "ppo: expected a table of PPOConfig fields, got int 3"),
-    ({"coach": {"volume": 3}}, r"unknown key\(s\) \['volume'\] in 'coach'"),
-    ({"total_timesteps": "x", "coach": {"start_epoch": "y"}}, "total_timesteps: expected int.*coach.start_epoch: expected int"),
-])
+@pytest.mark.parametrize(
+    "d, message",
+    [
+        ({"total_timesteps": "8192"}, "total_timesteps: expected int, got str '8192'"),
+        ({"total_timesteps": True}, "total_timesteps: expected int, got bool True"),
+        ({"seeds": [1, "2"]}, "seeds: expected a list of int"),
+        ({"lap_eval_episodes": 2.5}, "lap_eval_episodes: expected int or null, got float 2.5"),
+        ({"save_video": "no"}, "save_video: expected bool"),
+        ({"ppo": {"learning_rate": "fast"}}, "ppo.learning_rate: expected float, got str 'fast'"),
+        ({"ppo": {"num_steps": 256.0}}, "ppo.num_steps: expected int, got float 256.0"),
+        ({"coach": {"start_epoch": 1.5}}, "coach.start_epoch: expected int, got float 1.5"),
+        ({"coach": {"channel": 3}}, "coach.channel: expected str, got int 3"),
+        (
+            {"reward_model": {"beta_init": [1, 1]}},
+            r"reward_model.beta_init: expected a list of float \(3 values\), got list \[1, 1\]",
+        ),
+        ({"ppo": 3}, "ppo: expected a table of PPOConfig fields, got int 3"),
+        ({"coach": {"volume": 3}}, r"unknown key\(s\) \['volume'\] in 'coach'"),
+        (
+            {"total_timesteps": "x", "coach": {"start_epoch": "y"}},
+            "total_timesteps: expected int.*coach.start_epoch: expected int",
+        ),
+    ],
+)
 def test_from_dict_checks_every_fields_type_naming_the_key(d, message):
     with pytest.raises(ValueError, match=message):
         ExperimentConfig.from_dict(d, where="cfg.toml")
 
 
 def test_from_dict_accepts_ints_for_floats_and_null_for_optionals():
-    cfg = ExperimentConfig.from_dict({"override_bc_coef": 1, "ppo": {"learning_rate": 1, "target_kl": None},
-                                      "coach": {"stop_after_epochs": None, "min_gap_s": 4},
-                                      "reward_model": {"beta_init": [1, 2, 3]}, "lap_eval_episodes": None})
+    cfg = ExperimentConfig.from_dict(
+        {
+            "override_bc_coef": 1,
+            "ppo": {"learning_rate": 1, "target_kl": None},
+            "coach": {"stop_after_epochs": None, "min_gap_s": 4},
+            "reward_model": {"beta_init": [1, 2, 3]},
+            "lap_eval_episodes": None,
+        }
+    )
     assert isinstance(cfg.override_bc_coef, float) and isinstance(cfg.ppo.learning_rate, float)
     assert cfg.reward_model.beta_init == (1.0, 2.0, 3.0) and cfg.lap_eval_episodes is None
     assert ExperimentConfig.from_dict(cfg.to_dict()) == cfg  # to_dict round-trips
 
 
-@pytest.mark.parametrize("over, message", [
-    ({"total_timesteps": 0}, "total_timesteps must be >= 1"),
-    ({"total_timesteps": 1000}, "must be a multiple of ppo.num_steps"),
-    ({"seeds": [1, 1]}, "seeds: listed twice: 1"),
-    ({"seeds": [-1]}, "seeds must be >= 0"),
-    ({"seeds": []}, "need at least one seed"),
-    ({"methods": ["dyna_ppo", "dyna_ppo"]}, "methods: listed twice"),
-    ({"eval_episodes": 0}, "eval_episodes must be >= 1"),
-    ({"override_bc_coef": -1.0}, "override_bc_coef must be >= 0"),
-])
+@pytest.mark.parametrize(
+    "over, message",
+    [
+        ({"total_timesteps": 0}, "total_timesteps must be >= 1"),
+        ({"total_timesteps": 1000}, "must be a multiple of ppo.num_steps"),
+        ({"seeds": [1, 1]}, "seeds: listed twice: 1"),
+        ({"seeds": [-1]}, "seeds must be >= 0"),
+        ({"seeds": []}, "need at least one seed"),
+        ({"methods": ["dyna_ppo", "dyna_ppo"]}, "methods: listed twice"),
+        ({"eval_episodes": 0}, "eval_episodes must be >= 1"),
+        ({"override_bc_coef": -1.0}, "override_bc_coef must be >= 0"),
+    ],
+)
 def test_experiment_config_refuses_bad_values(over, message):
     with pytest.raises(ValueError, match=message):
         dataclasses.replace(ExperimentConfig(), **over)
@@ -172,12 +207,20 @@ def test_experiment_config_refuses_bad_values(over, message):
 # The method registry
 # ------------------------------------------------------------------------------------------------
 OLD_LABELS = {  # METHOD_LABELS before the registry: ids, folders and labels must not change
-    "ppo": "PPO", "dyna_ppo": "DynaPPO",
-    "dyna_ppo_nli_oracle": "DynaPPO+NLI (oracle)", "dyna_ppo_nli_text": "DynaPPO+NLI (text)", "dyna_ppo_nli_voice": "DynaPPO+NLI (voice)",
-    "dyna_ppo_nli_bc_oracle": "DynaPPO+NLI+BC (oracle)", "dyna_ppo_nli_bc_text": "DynaPPO+NLI+BC (text)",
+    "ppo": "PPO",
+    "dyna_ppo": "DynaPPO",
+    "dyna_ppo_nli_oracle": "DynaPPO+NLI (oracle)",
+    "dyna_ppo_nli_text": "DynaPPO+NLI (text)",
+    "dyna_ppo_nli_voice": "DynaPPO+NLI (voice)",
+    "dyna_ppo_nli_bc_oracle": "DynaPPO+NLI+BC (oracle)",
+    "dyna_ppo_nli_bc_text": "DynaPPO+NLI+BC (text)",
     "dyna_ppo_nli_bc_voice": "DynaPPO+NLI+BC (voice)",
-    "deep_coach": "Deep COACH (text)", "deep_coach_text": "Deep COACH (text)", "deep_coach_oracle": "Deep COACH (oracle)",
-    "deep_coach_voice": "Deep COACH (voice)", "sb3_ppo": "SB3 PPO", "sb3_sac": "SB3 SAC",
+    "deep_coach": "Deep COACH (text)",
+    "deep_coach_text": "Deep COACH (text)",
+    "deep_coach_oracle": "Deep COACH (oracle)",
+    "deep_coach_voice": "Deep COACH (voice)",
+    "sb3_ppo": "SB3 PPO",
+    "sb3_sac": "SB3 SAC",
 }
 
 
@@ -196,9 +239,16 @@ def test_method_registry_keeps_ids_labels_and_folders():
     assert _family_channel("dyna_ppo_nli") == ("dyna_ppo_nli", "text")
     assert _family_channel("deep_coach") == ("deep_coach", "text") and _family_channel("ppo") == ("ppo", None)
     bc = {m.id for m in methods.METHODS.values() if m.bc}
-    assert bc == {"dyna_ppo_nli_bc", "dyna_ppo_nli_bc_oracle", "dyna_ppo_nli_bc_text", "dyna_ppo_nli_bc_voice"} | ISSUE15
+    assert (
+        bc == {"dyna_ppo_nli_bc", "dyna_ppo_nli_bc_oracle", "dyna_ppo_nli_bc_text", "dyna_ppo_nli_bc_voice"} | ISSUE15
+    )
     masked = methods.get_method("dyna_ppo_nli_awbc_text").ppo_config(ExperimentConfig(), seed=3)
-    assert (masked.bc_components, masked.bc_weighting, masked.seed, masked.override_bc_coef) == ("commanded", "advantage", 3, 0.5)
+    assert (masked.bc_components, masked.bc_weighting, masked.seed, masked.override_bc_coef) == (
+        "commanded",
+        "advantage",
+        3,
+        0.5,
+    )
     cfg = dataclasses.replace(ExperimentConfig(), override_bc_coef=0.7)
     assert {m.bc_coef(cfg) for m in methods.METHODS.values() if not m.bc} == {0.0}
     assert methods.get_method("dyna_ppo_nli_bc_voice").bc_coef(cfg) == 0.7
@@ -206,8 +256,16 @@ def test_method_registry_keeps_ids_labels_and_folders():
     assert methods.get_method("deep_coach").with_channel("oracle").id == "deep_coach_oracle"
     assert methods.get_method("dyna_ppo").with_channel("oracle").id == "dyna_ppo"
     dc = methods.get_method("deep_coach_voice").coach_config(ExperimentConfig(), seed=4, root=Path("/r"))
-    assert (dc.channel, dc.kinds, dc.praise_every_s, dc.seed, dc.cache_dir) == ("voice", "rewards", 1.0, 4, "/r/voice_cache")
-    assert {m.id for m in methods.METHODS.values() if m.needs_classifier} == {m for m in methods.METHODS if m.endswith(("_text", "_voice"))} | {"deep_coach", "dyna_ppo_nli", "dyna_ppo_nli_bc"}
+    assert (dc.channel, dc.kinds, dc.praise_every_s, dc.seed, dc.cache_dir) == (
+        "voice",
+        "rewards",
+        1.0,
+        4,
+        "/r/voice_cache",
+    )
+    assert {m.id for m in methods.METHODS.values() if m.needs_classifier} == {
+        m for m in methods.METHODS if m.endswith(("_text", "_voice"))
+    } | {"deep_coach", "dyna_ppo_nli", "dyna_ppo_nli_bc"}
 
 
 def test_unknown_method_lists_the_known_ids_and_ids_register_once():
@@ -217,7 +275,9 @@ def test_unknown_method_lists_the_known_ids_and_ids_register_once():
         methods.register_method(methods.get_method("ppo"))
     m = methods.register_method(methods.Method("my_ppo", "My PPO", methods.get_method("ppo").trainer, family="my_ppo"))
     try:
-        assert ExperimentConfig(methods=["my_ppo"]).methods == ["my_ppo"] and methods.METHOD_LABELS["my_ppo"] == "My PPO"
+        assert (
+            ExperimentConfig(methods=["my_ppo"]).methods == ["my_ppo"] and methods.METHOD_LABELS["my_ppo"] == "My PPO"
+        )
     finally:
         del methods.METHODS[m.id]
 
@@ -252,14 +312,23 @@ def test_every_cli_default_equals_the_dataclass_default():
     checked = 0
     from nli_taxonomy import classifier_cli
 
-    for fn in (rl_cli.compare, rl_cli.train, rl_cli.evaluate_cmd, rl_cli.robustness_cmd, live_cli.live,
-               classifier_cli.train):
+    for fn in (
+        rl_cli.compare,
+        rl_cli.train,
+        rl_cli.evaluate_cmd,
+        rl_cli.robustness_cmd,
+        live_cli.live,
+        classifier_cli.train,
+    ):
         for pname, info, src in _cli_options(fn):
             if src is None:
                 continue
             obj = _resolve(src.target)
-            real = (_real_default(obj, src.name) if dataclasses.is_dataclass(obj)
-                    else inspect.signature(obj).parameters[src.name].default)
+            real = (
+                _real_default(obj, src.name)
+                if dataclasses.is_dataclass(obj)
+                else inspect.signature(obj).parameters[src.name].default
+            )
             if src.override:  # "keep the config's value"; the help names the built-in default
                 assert info.default is None and "Default: the config's value" in info.help, (fn.__name__, pname)
                 assert real is None or "built-in default" in info.help, (fn.__name__, pname, info.help)
@@ -281,8 +350,13 @@ def test_every_cli_default_equals_the_dataclass_default():
     # nli rl compare: the options that override the config are all built from ExperimentConfig
     comp = {pname: src for pname, _, src in _cli_options(rl_cli.compare)}
     assert {p: comp[p].name for p in ("steps", "seeds", "methods", "tasks", "eval_episodes", "videos")} == {
-        "steps": "total_timesteps", "seeds": "seeds", "methods": "methods", "tasks": "tasks",
-        "eval_episodes": "eval_episodes", "videos": "save_video"}
+        "steps": "total_timesteps",
+        "seeds": "seeds",
+        "methods": "methods",
+        "tasks": "tasks",
+        "eval_episodes": "eval_episodes",
+        "videos": "save_video",
+    }
     assert comp["workers"].target == "rl_eval.experiment:run_experiment"
     assert checked >= 25
     # nli train: every TrainingArguments option is made from its field
@@ -297,15 +371,28 @@ def test_live_help_text_is_the_field_docstring():
     from nli_taxonomy.cli_options import field_help
 
     assert field_help("rl_eval.live.session:LiveConfig", "min_silence_ms") == "Trailing silence that ends an utterance"
-    out = " ".join(CliRunner().invoke(app, ["live", "--help"], env={"COLUMNS": "400", "TERMINAL_WIDTH": "400"}).output.split())
+    out = " ".join(
+        CliRunner().invoke(app, ["live", "--help"], env={"COLUMNS": "400", "TERMINAL_WIDTH": "400"}).output.split()
+    )
     assert "Trailing silence that ends an utterance [default: 250]" in out
-    out = " ".join(CliRunner().invoke(app, ["rl", "compare", "--help"], env={"COLUMNS": "400", "TERMINAL_WIDTH": "400"}).output.split())
+    out = " ".join(
+        CliRunner()
+        .invoke(app, ["rl", "compare", "--help"], env={"COLUMNS": "400", "TERMINAL_WIDTH": "400"})
+        .output.split()
+    )
     assert "Env-step budget per run" in out and "built-in default 12288" in out
 
 
-@pytest.mark.parametrize("target", ["rl_eval.config:ExperimentConfig", "rl_eval.live.session:LiveConfig",
-                                    "rl_eval.algos.ppo:PPOConfig", "rl_eval.coach:CoachConfig",
-                                    "rl_eval.algos.dyna_ppo:RewardModelConfig"])
+@pytest.mark.parametrize(
+    "target",
+    [
+        "rl_eval.config:ExperimentConfig",
+        "rl_eval.live.session:LiveConfig",
+        "rl_eval.algos.ppo:PPOConfig",
+        "rl_eval.coach:CoachConfig",
+        "rl_eval.algos.dyna_ppo:RewardModelConfig",
+    ],
+)
 def test_source_parser_reads_the_real_defaults_and_docstrings(target):
     """nli_taxonomy.cli_options reads defaults from the source (no import): they must be the dataclass's."""
     from nli_taxonomy.cli_options import MISSING, dataclass_fields
@@ -342,17 +429,32 @@ def _fake_folder(root: Path, seeds, cfg=None, with_runs=True):
     """A comparison folder: experiment.json and finished runs (result.json + curve.json) with made-up metrics."""
     from rl_eval.report import aggregate, steps_to_match
 
-    cfg = cfg or dataclasses.replace(preset("paper"), seeds=list(seeds), tasks=["full_lap"], methods=["dyna_ppo", "dyna_ppo_nli_bc_text"])
+    cfg = cfg or dataclasses.replace(
+        preset("paper"), seeds=list(seeds), tasks=["full_lap"], methods=["dyna_ppo", "dyna_ppo_nli_bc_text"]
+    )
     atomic_write_json(root / "experiment.json", cfg.to_dict(), strict=True)
     results = []
     for m in cfg.methods:
         for s in cfg.seeds:
             rng = np.random.default_rng(s * 7 + len(m))
             lap = float(rng.uniform(10, 100))
-            r = {"method": m, "task": "full_lap", "seed": s, "success_rate": float(lap > 90) * 100, "lap_completion_pct": lap,
-                 "cumulative_reward": lap * 3, "avg_deviation_m": 0.5, "instructions_spoken": 0, "overridden_share": 0.0,
-                 "env_steps_per_s": 900.0, "episodes": 30}
-            curve = [{"global_step": 1024 * (i + 1), "lap_completion_pct": lap * (i + 1) / 8, "success_rate": 0.0} for i in range(8)]
+            r = {
+                "method": m,
+                "task": "full_lap",
+                "seed": s,
+                "success_rate": float(lap > 90) * 100,
+                "lap_completion_pct": lap,
+                "cumulative_reward": lap * 3,
+                "avg_deviation_m": 0.5,
+                "instructions_spoken": 0,
+                "overridden_share": 0.0,
+                "env_steps_per_s": 900.0,
+                "episodes": 30,
+            }
+            curve = [
+                {"global_step": 1024 * (i + 1), "lap_completion_pct": lap * (i + 1) / 8, "success_rate": 0.0}
+                for i in range(8)
+            ]
             results.append({**r, "curve": curve})
             if with_runs:
                 d = ex.RunSpec(m, "full_lap", s).dir(root)
@@ -373,7 +475,9 @@ def test_pool_folders_gives_the_report_statistics_of_all_seeds(tmp_path, with_ru
 
     a = _fake_folder(tmp_path / "a", range(300, 305), with_runs=with_runs)
     b = _fake_folder(tmp_path / "b", range(400, 403), with_runs=with_runs)
-    r = CliRunner().invoke(app, ["rl", "report", "--pool", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "p")])
+    r = CliRunner().invoke(
+        app, ["rl", "report", "--pool", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "p")]
+    )
     assert r.exit_code == 0, r.output
     pooled = _strict_json((tmp_path / "p" / "summary.json").read_text())
     ref = aggregate(a + b)
@@ -385,11 +489,14 @@ def test_pool_folders_gives_the_report_statistics_of_all_seeds(tmp_path, with_ru
     stm = _strict_json((tmp_path / "p" / "steps_to_match.json").read_text())
     ref_stm = steps_to_match(a + b)[1]
     assert {m: (v["reached"], v["seeds"]) for m, v in stm["methods"].items()} == {
-        m: (v["reached"], v["seeds"]) for m, v in ref_stm["methods"].items()}
+        m: (v["reached"], v["seeds"]) for m, v in ref_stm["methods"].items()
+    }
     md = (tmp_path / "p" / "REPORT.md").read_text()
     assert "# Pooled RL comparison: 8 seeds from 2 folders" in md and "| DynaPPO+NLI+BC (text) |" in md
     assert f"nli rl report --pool {tmp_path / 'a'} {tmp_path / 'b'} --out {tmp_path / 'p'}" in md
-    assert _strict_json((tmp_path / "p" / "pooled_from.json").read_text())["sources"][1]["folder"] == str(tmp_path / "b")
+    assert _strict_json((tmp_path / "p" / "pooled_from.json").read_text())["sources"][1]["folder"] == str(
+        tmp_path / "b"
+    )
 
 
 def test_pool_refuses_overlapping_seeds_and_different_configs(tmp_path):
@@ -401,10 +508,16 @@ def test_pool_refuses_overlapping_seeds_and_different_configs(tmp_path):
     _fake_folder(tmp_path / "b", range(302, 305))
     with pytest.raises(ValueError, match="seed 302 is in both"):
         rl_report.pool_folders([tmp_path / "a", tmp_path / "b"])
-    other = dataclasses.replace(preset("paper"), seeds=[500], tasks=["full_lap"], methods=["dyna_ppo"], total_timesteps=4096)
+    other = dataclasses.replace(
+        preset("paper"), seeds=[500], tasks=["full_lap"], methods=["dyna_ppo"], total_timesteps=4096
+    )
     _fake_folder(tmp_path / "c", [500], cfg=other)
-    r = CliRunner().invoke(app, ["rl", "report", "--pool", str(tmp_path / "a"), str(tmp_path / "c"), "--out", str(tmp_path / "p")])
-    assert r.exit_code == 2 and "ran different configurations" in r.output and "total_timesteps: 8192 -> 4096" in r.output
+    r = CliRunner().invoke(
+        app, ["rl", "report", "--pool", str(tmp_path / "a"), str(tmp_path / "c"), "--out", str(tmp_path / "p")]
+    )
+    assert (
+        r.exit_code == 2 and "ran different configurations" in r.output and "total_timesteps: 8192 -> 4096" in r.output
+    )
     r = CliRunner().invoke(app, ["rl", "report", str(tmp_path / "a"), str(tmp_path / "c")])
     assert r.exit_code == 2 and "--pool" in r.output
 
@@ -415,17 +528,23 @@ def test_the_committed_40_seed_table_is_the_pool_of_the_two_seed_sets(tmp_path):
     res = ROOT / "benchmarks" / "results" / "rl_compare"
     committed = res / "pooled_40seeds"
     rl_report.write_pooled_report([res, res / "seeds400-419"], tmp_path)
-    assert _strict_json((tmp_path / "summary.json").read_text()) == _strict_json((committed / "summary.json").read_text())
+    assert _strict_json((tmp_path / "summary.json").read_text()) == _strict_json(
+        (committed / "summary.json").read_text()
+    )
     assert (tmp_path / "steps_to_match.json").read_text() == (committed / "steps_to_match.json").read_text()
     pooled = _strict_json((committed / "summary.json").read_text())
     reached = _strict_json((committed / "steps_to_match.json").read_text())["methods"]
     readme = (ROOT / "rl_eval" / "README.md").read_text()
-    section = readme[readme.index("| **all 40 seeds** |"):].split("\n\n")[0].splitlines()[1:]
+    section = readme[readme.index("| **all 40 seeds** |") :].split("\n\n")[0].splitlines()[1:]
     cells = [[c.strip().replace("*", "") for c in line.strip().strip("|").split("|")] for line in section]
     rows = {c[0]: c for c in cells}
-    labels = {"DynaPPO": "dyna_ppo", "DynaPPO+NLI (text), the paper's method": "dyna_ppo_nli_text",
-              "DynaPPO+NLI (voice), the paper's method": "dyna_ppo_nli_voice",
-              "DynaPPO+NLI+BC (text)": "dyna_ppo_nli_bc_text", "DynaPPO+NLI+BC (voice)": "dyna_ppo_nli_bc_voice"}
+    labels = {
+        "DynaPPO": "dyna_ppo",
+        "DynaPPO+NLI (text), the paper's method": "dyna_ppo_nli_text",
+        "DynaPPO+NLI (voice), the paper's method": "dyna_ppo_nli_voice",
+        "DynaPPO+NLI+BC (text)": "dyna_ppo_nli_bc_text",
+        "DynaPPO+NLI+BC (voice)": "dyna_ppo_nli_bc_voice",
+    }
     assert set(rows) == set(labels)
     fl, lf = pooled["full_lap"], pooled["lane_following"]
     base = fl["dyna_ppo"]["lap_completion_pct"]["mean"]

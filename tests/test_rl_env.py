@@ -151,8 +151,11 @@ def test_front_view_image_and_the_residual_cnn_agent_train():
         def on_update_end(self, log):
             logs.append(log)
 
-    trained = train(env, PPOConfig(total_timesteps=64, num_steps=64, num_minibatches=2, update_epochs=1, encoder="cnn", hidden_size=16),
-                    callback=Hooks())
+    trained = train(
+        env,
+        PPOConfig(total_timesteps=64, num_steps=64, num_minibatches=2, update_epochs=1, encoder="cnn", hidden_size=16),
+        callback=Hooks(),
+    )
     a, v = acted["a"], acted["v"]
     assert a.shape == (1, 3) and v.shape == (1, 1)
     assert [entry.global_step for entry in logs] == [64]

@@ -49,18 +49,32 @@ def _results(rng: np.random.Generator) -> list[dict]:
         for method in ("dyna_ppo", "dyna_ppo_nli_bc_text"):
             for seed in range(12):
                 lap = float(rng.choice([100.0, 100.0, 100.0, rng.uniform(0, 100)]))
-                out.append({
-                    "task": task, "method": method, "seed": seed,
-                    "success_rate": float(rng.choice([0.0, 100.0, 100.0])), "lap_completion_pct": lap,
-                    "collision_free_pct": float(rng.choice([100.0, 100.0, 90.0])),
-                    "cumulative_reward": float(rng.normal(200, 80)), "avg_deviation_m": float(rng.uniform(0, 1)),
-                    "instructions_spoken": int(rng.integers(0, 200)), "overridden_share": float(rng.uniform(0, 0.02)),
-                    "env_steps_per_s": float(rng.uniform(100, 900)), "channel_accuracy": 1.0,
-                    "collisions_per_1k_steps": float(rng.choice([0.0, 0.0, 3.0])),
-                    "train_collisions_per_1k_steps": float(rng.uniform(0, 2)),
-                    "curve": [{"global_step": 1024 * (i + 1), "success_rate": 100.0 * (i > 3),
-                               "lap_completion_pct": min(100.0, 20.0 * i)} for i in range(8)],
-                })
+                out.append(
+                    {
+                        "task": task,
+                        "method": method,
+                        "seed": seed,
+                        "success_rate": float(rng.choice([0.0, 100.0, 100.0])),
+                        "lap_completion_pct": lap,
+                        "collision_free_pct": float(rng.choice([100.0, 100.0, 90.0])),
+                        "cumulative_reward": float(rng.normal(200, 80)),
+                        "avg_deviation_m": float(rng.uniform(0, 1)),
+                        "instructions_spoken": int(rng.integers(0, 200)),
+                        "overridden_share": float(rng.uniform(0, 0.02)),
+                        "env_steps_per_s": float(rng.uniform(100, 900)),
+                        "channel_accuracy": 1.0,
+                        "collisions_per_1k_steps": float(rng.choice([0.0, 0.0, 3.0])),
+                        "train_collisions_per_1k_steps": float(rng.uniform(0, 2)),
+                        "curve": [
+                            {
+                                "global_step": 1024 * (i + 1),
+                                "success_rate": 100.0 * (i > 3),
+                                "lap_completion_pct": min(100.0, 20.0 * i),
+                            }
+                            for i in range(8)
+                        ],
+                    }
+                )
     return out
 
 

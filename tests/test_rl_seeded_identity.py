@@ -37,14 +37,22 @@ CASES = {
 }
 RECORDED = {
     # the default since issue 23 (1), ppo.action_dist = "tanh_gaussian": recorded when the default changed
-    "text": {"weights": "0e380edf87baacfcf5f646b197afaedd7ad65732c886c172fbb34c218e3f5357",
-             "instructions": "2c6dc14f3eca36ba53cf3fc594de0d8f72f8b0c4d47f3f72ded3f7b28ef2f569"},
-    "traffic": {"weights": "95e25fae115e17a861d674481b20ca683b361ed19b2771cdc3ecb12f72e529de",
-                "instructions": "f5ad8ea365857023dbe894dfa4459b6d8c6fb653b29981ce6d0d45119222a20b"},
-    "text_gaussian": {"weights": "9353e17093c9169efeef7a3179014327941281048b2509daeda75fc753c93415",
-                      "instructions": "0e214626063e0cafc7e6a851abda2d3beaa07a3f7b765502b7c340894a5a47ba"},
-    "traffic_gaussian": {"weights": "f35052e4fb69f12087454b3a729853dc0006dd294c3a4995d3a40a9b55cc76e5",
-                         "instructions": "be507a66b7f81c3adcd6ff9f71332640d31d29fad003f37b588f70903cbb6d03"},
+    "text": {
+        "weights": "0e380edf87baacfcf5f646b197afaedd7ad65732c886c172fbb34c218e3f5357",
+        "instructions": "2c6dc14f3eca36ba53cf3fc594de0d8f72f8b0c4d47f3f72ded3f7b28ef2f569",
+    },
+    "traffic": {
+        "weights": "95e25fae115e17a861d674481b20ca683b361ed19b2771cdc3ecb12f72e529de",
+        "instructions": "f5ad8ea365857023dbe894dfa4459b6d8c6fb653b29981ce6d0d45119222a20b",
+    },
+    "text_gaussian": {
+        "weights": "9353e17093c9169efeef7a3179014327941281048b2509daeda75fc753c93415",
+        "instructions": "0e214626063e0cafc7e6a851abda2d3beaa07a3f7b765502b7c340894a5a47ba",
+    },
+    "traffic_gaussian": {
+        "weights": "f35052e4fb69f12087454b3a729853dc0006dd294c3a4995d3a40a9b55cc76e5",
+        "instructions": "be507a66b7f81c3adcd6ff9f71332640d31d29fad003f37b588f70903cbb6d03",
+    },
 }
 """sha256 of the saved agent's tensors and of the coach's instruction log. ``traffic_gaussian`` keeps the digests
 recorded before issue 22 (4), for ``ppo.action_dist = "gaussian"`` (issue 23's faster PPO gives the same bits); the
@@ -55,11 +63,26 @@ corpus v4 and the model retrained on it (d8d8221: the coach's test-split sentenc
 def _cfg(spec: RunSpec, ppo: dict | None = None, **coach) -> ExperimentConfig:
     """5 rollouts of 96 steps: coach off in epoch 0, on in 1-2, off in 3-4."""
     return ExperimentConfig(
-        name="seeded-identity", methods=[spec.method], tasks=[spec.task], seeds=[spec.seed], total_timesteps=480,
-        eval_episodes=1, lap_eval_episodes=1, curve_episodes=1, save_video=False,
+        name="seeded-identity",
+        methods=[spec.method],
+        tasks=[spec.task],
+        seeds=[spec.seed],
+        total_timesteps=480,
+        eval_episodes=1,
+        lap_eval_episodes=1,
+        curve_episodes=1,
+        save_video=False,
         ppo=PPOConfig(num_steps=96, num_minibatches=4, update_epochs=2, **(ppo or {})),
-        coach=CoachConfig(**{"channel": "text", "start_epoch": 1, "stop_after_epochs": 2, "silence_prob": 0.0,
-                             "min_gap_s": 1.0, **coach}),
+        coach=CoachConfig(
+            **{
+                "channel": "text",
+                "start_epoch": 1,
+                "stop_after_epochs": 2,
+                "silence_prob": 0.0,
+                "min_gap_s": 1.0,
+                **coach,
+            }
+        ),
     )
 
 
@@ -92,9 +115,17 @@ def seeded_run(request, tmp_path_factory):
         result = run_one(spec, _cfg(spec, ppo, **coach), root)
     finally:
         mp.undo()
-    said = [{"subtype": it.instruction.subtype, "text": it.instruction.text, "source": it.source,
-             "confidence": round(float(it.instruction.confidence), 6), "applied_step": it.applied_step,
-             **{k: it.stamps[k] for k in ("seen_step", "spoken_step")}} for it in items]
+    said = [
+        {
+            "subtype": it.instruction.subtype,
+            "text": it.instruction.text,
+            "source": it.source,
+            "confidence": round(float(it.instruction.confidence), 6),
+            "applied_step": it.applied_step,
+            **{k: it.stamps[k] for k in ("seen_step", "spoken_step")},
+        }
+        for it in items
+    ]
     return request.param, result, spec.dir(root), said
 
 
@@ -110,6 +141,8 @@ def test_the_schedule_is_crossed_both_ways(seeded_run):
 
 def test_seeded_run_gives_the_recorded_weights_and_words(seeded_run):
     case, _, run_dir, said = seeded_run
-    got = {"weights": _weights_digest(run_dir),
-           "instructions": hashlib.sha256(json.dumps(said, sort_keys=True).encode()).hexdigest()}
+    got = {
+        "weights": _weights_digest(run_dir),
+        "instructions": hashlib.sha256(json.dumps(said, sort_keys=True).encode()).hexdigest(),
+    }
     assert got == RECORDED[case], f"the seeded {case} run changed: {got} (instructions: {said})"

@@ -14,8 +14,18 @@ import pyarrow as pa
 import pytest
 
 from corpus.export import read_session_rows, read_session_utterances, write_dataset
-from corpus.rows import (FIELD_NAMES, UTTERANCE_COLUMNS, HypothesisRecord, RowError, UtteranceRow, WordRecord,
-                         arrow_schema, columns, doc, hf_features)
+from corpus.rows import (
+    FIELD_NAMES,
+    UTTERANCE_COLUMNS,
+    HypothesisRecord,
+    RowError,
+    UtteranceRow,
+    WordRecord,
+    arrow_schema,
+    columns,
+    doc,
+    hf_features,
+)
 
 # a line exactly as `nli transcribe` wrote it (tests/test_pipeline's fixture session, this code's parent commit)
 PIPELINE_LINE = (
@@ -60,8 +70,11 @@ def test_the_parquet_schema_and_features_are_the_dataclass():
     schema, feats = arrow_schema(), hf_features()
     assert schema.names == names == list(feats) == list(FIELD_NAMES) == list(UTTERANCE_COLUMNS)
     assert feats.arrow_schema.remove_metadata().equals(schema)  # HF writes exactly the Parquet schema
-    assert schema.field("words").type == pa.list_(pa.struct([("word", pa.string()), ("start_s", pa.float64()),
-                                                             ("end_s", pa.float64()), ("probability", pa.float64())]))
+    assert schema.field("words").type == pa.list_(
+        pa.struct(
+            [("word", pa.string()), ("start_s", pa.float64()), ("end_s", pa.float64()), ("probability", pa.float64())]
+        )
+    )
     assert schema.field("labels").type == pa.list_(pa.string()) and schema.field("phrases_scored").type == pa.bool_()
     assert UTTERANCE_COLUMNS["start_frame"].startswith("int64: index of the video frame")
     assert all(f.metadata["doc"] for f in fields(UtteranceRow))  # every column says what it means
@@ -105,16 +118,21 @@ def test_a_written_dataset_has_the_generated_schema(tmp_path):
     assert read_session_utterances(tmp_path)[0].utterance_id == "s1-0000"
 
 
-@pytest.mark.parametrize("change, says", [
-    ({"start_frame": 9.5}, "field 'start_frame' must be int64, got float"),
-    ({"phrases_scored": "yes"}, "field 'phrases_scored' must be bool, got str"),
-    ({"hypotheses": [{"text": "Stop."}]}, "missing required field 'logprob' in 'hypotheses[0]'"),
-    ({"words": [{"word": "a", "start_s": "0", "end_s": 1.0, "probability": 0.5}]},
-     "field 'words[0].start_s' must be a number, got str"),
-    ({"labels": "stop"}, "field 'labels' must be a list, got str"),
-    ({"lable": "stop"}, "unknown field 'lable'"),
-    ({"text": None}, "field 'text' must be string, got null"),
-])
+@pytest.mark.parametrize(
+    "change, says",
+    [
+        ({"start_frame": 9.5}, "field 'start_frame' must be int64, got float"),
+        ({"phrases_scored": "yes"}, "field 'phrases_scored' must be bool, got str"),
+        ({"hypotheses": [{"text": "Stop."}]}, "missing required field 'logprob' in 'hypotheses[0]'"),
+        (
+            {"words": [{"word": "a", "start_s": "0", "end_s": 1.0, "probability": 0.5}]},
+            "field 'words[0].start_s' must be a number, got str",
+        ),
+        ({"labels": "stop"}, "field 'labels' must be a list, got str"),
+        ({"lable": "stop"}, "unknown field 'lable'"),
+        ({"text": None}, "field 'text' must be string, got null"),
+    ],
+)
 def test_a_malformed_row_is_named_by_file_line_utterance_and_field(tmp_path, change, says):
     bad = json.loads(PIPELINE_LINE) | {"utterance_id": "s1-0001"} | change
     f = _session(tmp_path, [PIPELINE_LINE, "", json.dumps(bad)])

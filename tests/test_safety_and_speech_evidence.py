@@ -105,25 +105,64 @@ def test_safety_rule_defaults_are_permissive():
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (lambda s: s.update(speeed_up={"min_confidence": 0.9}), r"^edited\.toml: safety\.speeed_up: 'speeed_up' is not a subtype"),
+        (
+            lambda s: s.update(speeed_up={"min_confidence": 0.9}),
+            r"^edited\.toml: safety\.speeed_up: 'speeed_up' is not a subtype",
+        ),
         (lambda s: s["stop"].update(min_conf=0.5), r"safety\.stop: unknown key\(s\) \['min_conf'\]"),
-        (lambda s: s["stop"].update(min_confidence=1.5), r"safety\.stop\.min_confidence: expected a number in \[0, 1\], got 1\.5"),
-        (lambda s: s["stop"].update(min_confidence=-0.1), r"safety\.stop\.min_confidence: expected a number in \[0, 1\]"),
-        (lambda s: s["stop"].update(min_confidence="high"), r"safety\.stop\.min_confidence: expected a number in \[0, 1\], got 'high'"),
-        (lambda s: s["stop"].update(min_confidence=float("nan")), r"safety\.stop\.min_confidence: expected a number in \[0, 1\]"),
-        (lambda s: s["speed_up"].update(max_opposing=2), r"safety\.speed_up\.max_opposing: expected a number in \[0, 1\], got 2"),
-        (lambda s: s["speed_up"].update(opposes=["stopp"]), r"safety\.speed_up\.opposes: expected a list of subtype ids"),
+        (
+            lambda s: s["stop"].update(min_confidence=1.5),
+            r"safety\.stop\.min_confidence: expected a number in \[0, 1\], got 1\.5",
+        ),
+        (
+            lambda s: s["stop"].update(min_confidence=-0.1),
+            r"safety\.stop\.min_confidence: expected a number in \[0, 1\]",
+        ),
+        (
+            lambda s: s["stop"].update(min_confidence="high"),
+            r"safety\.stop\.min_confidence: expected a number in \[0, 1\], got 'high'",
+        ),
+        (
+            lambda s: s["stop"].update(min_confidence=float("nan")),
+            r"safety\.stop\.min_confidence: expected a number in \[0, 1\]",
+        ),
+        (
+            lambda s: s["speed_up"].update(max_opposing=2),
+            r"safety\.speed_up\.max_opposing: expected a number in \[0, 1\], got 2",
+        ),
+        (
+            lambda s: s["speed_up"].update(opposes=["stopp"]),
+            r"safety\.speed_up\.opposes: expected a list of subtype ids",
+        ),
         (lambda s: s["speed_up"].update(opposes="stop"), r"safety\.speed_up\.opposes: expected a list of subtype ids"),
-        (lambda s: s["stop"].update(fallback="brake_hard"), r"safety\.stop\.fallback: expected another subtype id .*'brake_hard'"),
+        (
+            lambda s: s["stop"].update(fallback="brake_hard"),
+            r"safety\.stop\.fallback: expected another subtype id .*'brake_hard'",
+        ),
         (lambda s: s["stop"].update(fallback="stop"), r"safety\.stop\.fallback: expected another subtype id .*'stop'"),
         (lambda s: s.update(slow_down={"fallback": "stop"}), r"safety: fallback loop stop -> slow_down -> stop"),
-        (lambda s: s.update(slow_down={"fallback": "go_straight"}, go_straight={"fallback": "stop"}),
-         r"safety: fallback loop stop -> slow_down -> go_straight -> stop"),
+        (
+            lambda s: s.update(slow_down={"fallback": "go_straight"}, go_straight={"fallback": "stop"}),
+            r"safety: fallback loop stop -> slow_down -> go_straight -> stop",
+        ),
         (lambda s: s.update(stop=0.6), r"safety\.stop: expected a table"),
     ],
-    ids=["unknown-subtype", "unknown-key", "min-above-1", "min-below-0", "min-not-number", "min-nan",
-         "max-opposing-above-1", "opposes-unknown", "opposes-not-list", "fallback-unknown", "fallback-self",
-         "fallback-loop", "fallback-loop-3", "rule-not-table"],
+    ids=[
+        "unknown-subtype",
+        "unknown-key",
+        "min-above-1",
+        "min-below-0",
+        "min-not-number",
+        "min-nan",
+        "max-opposing-above-1",
+        "opposes-unknown",
+        "opposes-not-list",
+        "fallback-unknown",
+        "fallback-self",
+        "fallback-loop",
+        "fallback-loop-3",
+        "rule-not-table",
+    ],
 )
 def test_bad_safety_rules_are_clear_errors(edit, message):
     raw = raw_copy()
@@ -139,8 +178,11 @@ def test_safety_must_be_a_table():
         parse_taxonomy(raw, "edited.toml")
 
 
-@pytest.mark.parametrize("edit", [lambda s: s["stop"].update(fallback=["slow_down"]),
-                                  lambda s: s["speed_up"].update(opposes=[["stop"]])], ids=["fallback-list", "opposes-nested"])
+@pytest.mark.parametrize(
+    "edit",
+    [lambda s: s["stop"].update(fallback=["slow_down"]), lambda s: s["speed_up"].update(opposes=[["stop"]])],
+    ids=["fallback-list", "opposes-nested"],
+)
 def test_unhashable_safety_values_are_taxonomy_errors(edit):
     raw = raw_copy()
     edit(raw["safety"])
@@ -308,13 +350,20 @@ def test_heard_from_text_text_and_to_dict():
     assert Heard().text == "" and Heard().weights().size == 0
     h = Heard((Hypothesis("Stop.", -1.23456789), Hypothesis("Start.", -2.5)), no_speech_prob=0.123456, engine="whisper")
     assert h.text == "Stop."
-    assert h.to_dict() == {"hypotheses": [{"text": "Stop.", "logprob": -1.2346}, {"text": "Start.", "logprob": -2.5}],
-                           "no_speech_prob": 0.1235, "engine": "whisper", "phrases_scored": False}
+    assert h.to_dict() == {
+        "hypotheses": [{"text": "Stop.", "logprob": -1.2346}, {"text": "Start.", "logprob": -2.5}],
+        "no_speech_prob": 0.1235,
+        "engine": "whisper",
+        "phrases_scored": False,
+    }
     json.dumps(h.to_dict(), allow_nan=False)
 
 
-@pytest.mark.parametrize("heard", [Heard(), Heard((Hypothesis("", -0.1), Hypothesis("   ", -0.3)), engine="w")],
-                         ids=["no-hypotheses", "blank-hypotheses"])
+@pytest.mark.parametrize(
+    "heard",
+    [Heard(), Heard((Hypothesis("", -0.1), Hypothesis("   ", -0.3)), engine="w")],
+    ids=["no-hypotheses", "blank-hypotheses"],
+)
 def test_heard_nothing_is_a_noop(interp, heard):
     ins = interp.interpret_heard(heard)
     assert isinstance(ins.command, NoOp) and ins.command.reason == "heard nothing"
@@ -322,8 +371,9 @@ def test_heard_nothing_is_a_noop(interp, heard):
     assert ins.heard is heard
 
 
-@pytest.mark.parametrize("text", ["take a left", "stop stop stop", "great job", "um okay so", "right then left",
-                                  "左に曲がってください"])
+@pytest.mark.parametrize(
+    "text", ["take a left", "stop stop stop", "great job", "um okay so", "right then left", "左に曲がってください"]
+)
 def test_single_hypothesis_is_the_same_as_interpret(interp, text):
     heard = Heard((Hypothesis(text, -3.7),), 0.2, "engine")
     ins = interp.interpret_heard(heard)
@@ -334,12 +384,18 @@ def test_single_hypothesis_is_the_same_as_interpret(interp, text):
 
 def without_acoustic_rules(tax):
     """The taxonomy with its [safety] heard_* margins off: the fusion alone decides."""
-    return replace(tax, safety={k: replace(r, heard_near_nats=None, heard_support_nats=None) for k, r in tax.safety.items()})
+    return replace(
+        tax, safety={k: replace(r, heard_near_nats=None, heard_support_nats=None) for k, r in tax.safety.items()}
+    )
 
 
 def test_hypotheses_are_fused_with_the_recognisers_weights(interp, monkeypatch):
-    monkeypatch.setattr(interp, "taxonomy", without_acoustic_rules(interp.taxonomy))  # the tiny model's readings are arbitrary
-    heard = Heard((Hypothesis("take a left", -0.2), Hypothesis("take a right", -1.1), Hypothesis("stop stop stop", -1.6)))
+    monkeypatch.setattr(
+        interp, "taxonomy", without_acoustic_rules(interp.taxonomy)
+    )  # the tiny model's readings are arbitrary
+    heard = Heard(
+        (Hypothesis("take a left", -0.2), Hypothesis("take a right", -1.1), Hypothesis("stop stop stop", -1.6))
+    )
     texts = [h.text for h in heard.hypotheses]
     p = interp.classifier.predict_scores(texts).probs.astype(np.float64)
     fused = heard.weights() @ p
@@ -438,9 +494,22 @@ def test_after_that_without_a_pause_is_not_a_connective():
     assert split_clauses("Turn right after that truck") == ["Turn right after that truck"]
 
 
-@pytest.mark.parametrize("text", ["Then what?", "what happens then", "what happens then?", "and", "and then",
-                                  "Then turn left", "Go straight then.", "strengthen your grip", "take a left",
-                                  "left then 2", ""])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "Then what?",
+        "what happens then",
+        "what happens then?",
+        "and",
+        "and then",
+        "Then turn left",
+        "Go straight then.",
+        "strengthen your grip",
+        "take a left",
+        "left then 2",
+        "",
+    ],
+)
 def test_non_compounds_stay_whole(text):
     assert split_clauses(text) == [text]
 
@@ -583,10 +652,17 @@ def test_shipped_acoustic_rules_and_spoken_phrases_load():
     assert all(sid in NAMES for sid in phrases.values())
 
 
-@pytest.mark.parametrize("spoken, message", [
-    (["Stop"], "not a short phrase"), (["stop!"], "not a short phrase"), ("stop", "expected a list"),
-    (["stop", "stop"], "listed twice"), (["a b c d e"], "not a short phrase"), ([3], "expected a list"),
-])
+@pytest.mark.parametrize(
+    "spoken, message",
+    [
+        (["Stop"], "not a short phrase"),
+        (["stop!"], "not a short phrase"),
+        ("stop", "expected a list"),
+        (["stop", "stop"], "listed twice"),
+        (["a b c d e"], "not a short phrase"),
+        ([3], "expected a list"),
+    ],
+)
 def test_bad_spoken_phrases_are_clear_errors(spoken, message):
     raw = raw_copy()
     raw["types"][0]["subtypes"][5]["spoken"] = spoken  # the stop subtype
@@ -594,10 +670,15 @@ def test_bad_spoken_phrases_are_clear_errors(spoken, message):
         parse_taxonomy(raw, "t.toml")
 
 
-@pytest.mark.parametrize("edit, message", [
-    ({"heard_near_nats": 2.0}, "go together"), ({"heard_near_nats": -1, "heard_at_least": "slow_down"}, "nats"),
-    ({"heard_near_nats": 2.0, "heard_at_least": "brake_hard"}, "heard_at_least"), ({"heard_support_nats": True}, "nats"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        ({"heard_near_nats": 2.0}, "go together"),
+        ({"heard_near_nats": -1, "heard_at_least": "slow_down"}, "nats"),
+        ({"heard_near_nats": 2.0, "heard_at_least": "brake_hard"}, "heard_at_least"),
+        ({"heard_support_nats": True}, "nats"),
+    ],
+)
 def test_bad_acoustic_rules_are_clear_errors(edit, message):
     raw = raw_copy()
     raw["safety"]["stop"] = {"min_confidence": 0.6, "fallback": "slow_down"} | edit
@@ -636,8 +717,9 @@ def test_a_speed_up_the_audio_does_not_support_does_nothing(scripted):
     script["Go."] = {"speed_up": 0.999}
     alone = interp.interpret_heard(Heard((Hypothesis("Run.", -0.5), Hypothesis("Fun.", -9.0)), phrases_scored=True))
     assert alone.is_noop and "spoken phrases" in alone.command.reason
-    far = interp.interpret_heard(Heard((Hypothesis("Run.", -0.5), Hypothesis("Go.", -0.5 - support - 0.5)),
-                                       phrases_scored=True))
+    far = interp.interpret_heard(
+        Heard((Hypothesis("Run.", -0.5), Hypothesis("Go.", -0.5 - support - 0.5)), phrases_scored=True)
+    )
     assert far.is_noop
     near = interp.interpret_heard(Heard((Hypothesis("Go.", -0.3), Hypothesis("Fun.", -9.0)), phrases_scored=True))
     assert near.subtype == "speed_up" and throttle_up(near.command)
@@ -653,8 +735,11 @@ def test_acoustic_rules_come_from_the_taxonomy_file(scripted, monkeypatch):
     script["stop"] = {"stop": 0.97}
     heard = Heard((Hypothesis("Start.", -1.0), Hypothesis("stop", -1.5)))
     assert not interp.interpret_heard(heard).is_noop
-    monkeypatch.setattr(interp, "taxonomy", replace(
-        TAX, safety=dict(TAX.safety) | {"stop": replace(TAX.safety["stop"], heard_near_nats=0.0)}))
+    monkeypatch.setattr(
+        interp,
+        "taxonomy",
+        replace(TAX, safety=dict(TAX.safety) | {"stop": replace(TAX.safety["stop"], heard_near_nats=0.0)}),
+    )
     assert interp.interpret_heard(heard).is_noop
 
 

@@ -25,14 +25,17 @@ def test_manifest_resolves_relative_paths_and_defaults(tmp_path):
     assert s.audio_path == (tmp_path / "a.wav").resolve() and s.video_path is None and s.offset_s is None
 
 
-@pytest.mark.parametrize("entry,field,problem", [
-    ({"session_id": "s1", "audio": "missing.wav"}, "audio", "file not found"),
-    ({"session_id": "s1"}, "audio", "required"),
-    ({"session_id": "bad id!", "audio": "a.wav"}, "session_id", "letters"),
-    ({"session_id": "s1", "audio": "a.wav", "training_level": "expert"}, "training_level", "not one of"),
-    ({"session_id": "s1", "audio": "a.wav", "offset_s": "soon"}, "offset_s", "expected seconds"),
-    ({"session_id": "s1", "audio": "a.wav", "vidoe": "x.mp4"}, "vidoe", "unknown field"),
-])
+@pytest.mark.parametrize(
+    "entry,field,problem",
+    [
+        ({"session_id": "s1", "audio": "missing.wav"}, "audio", "file not found"),
+        ({"session_id": "s1"}, "audio", "required"),
+        ({"session_id": "bad id!", "audio": "a.wav"}, "session_id", "letters"),
+        ({"session_id": "s1", "audio": "a.wav", "training_level": "expert"}, "training_level", "not one of"),
+        ({"session_id": "s1", "audio": "a.wav", "offset_s": "soon"}, "offset_s", "expected seconds"),
+        ({"session_id": "s1", "audio": "a.wav", "vidoe": "x.mp4"}, "vidoe", "unknown field"),
+    ],
+)
 def test_bad_session_fields_are_named(tmp_path, entry, field, problem):
     _wav(tmp_path)
     p = tmp_path / "m.json"
@@ -43,8 +46,9 @@ def test_bad_session_fields_are_named(tmp_path, entry, field, problem):
 
 def test_lenient_load_keeps_good_sessions_and_reports_bad_ones(tmp_path):
     _wav(tmp_path)
-    p = write_manifest(tmp_path / "m.json", [{"session_id": "good", "audio": "a.wav"},
-                                             {"session_id": "gone", "audio": "gone.wav"}])
+    p = write_manifest(
+        tmp_path / "m.json", [{"session_id": "good", "audio": "a.wav"}, {"session_id": "gone", "audio": "gone.wav"}]
+    )
     m, bad = Manifest.load_lenient(p)
     assert [s.session_id for s in m.sessions] == ["good"]
     assert bad[0][0] == "gone" and "field 'audio'" in bad[0][1]
@@ -71,11 +75,16 @@ def test_bare_audio_file_is_a_session(tmp_path):
 
 def test_lenient_load_isolates_a_bad_metadata_field_per_session(tmp_path):
     _wav(tmp_path)
-    p = write_manifest(tmp_path / "m.json", [{"session_id": "good", "audio": "a.wav"},
-                                             {"session_id": "lvl", "audio": "a.wav", "training_level": "expert"},
-                                             {"session_id": "off", "audio": "a.wav", "offset_s": "soon"},
-                                             {"session_id": "bad id!", "audio": "a.wav"},
-                                             {"session_id": "gone", "audio": "gone.wav"}])
+    p = write_manifest(
+        tmp_path / "m.json",
+        [
+            {"session_id": "good", "audio": "a.wav"},
+            {"session_id": "lvl", "audio": "a.wav", "training_level": "expert"},
+            {"session_id": "off", "audio": "a.wav", "offset_s": "soon"},
+            {"session_id": "bad id!", "audio": "a.wav"},
+            {"session_id": "gone", "audio": "gone.wav"},
+        ],
+    )
     m, bad = Manifest.load_lenient(p)
     assert [s.session_id for s in m.sessions] == ["good"]
     errors = dict(bad)
@@ -87,11 +96,14 @@ def test_lenient_load_isolates_a_bad_metadata_field_per_session(tmp_path):
         Manifest.load(p)
 
 
-@pytest.mark.parametrize("doc,match", [
-    ({"version": 99}, r"m.json: 'version' 99 is not supported \(supported: 1\)"),
-    ({"version": True}, r"m.json: 'version' True is not supported"),
-    ({"version": 1, "notes": "x", "sesions": []}, r"m.json: unknown top-level key 'sesions'.*supported.*version 1"),
-])
+@pytest.mark.parametrize(
+    "doc,match",
+    [
+        ({"version": 99}, r"m.json: 'version' 99 is not supported \(supported: 1\)"),
+        ({"version": True}, r"m.json: 'version' True is not supported"),
+        ({"version": 1, "notes": "x", "sesions": []}, r"m.json: unknown top-level key 'sesions'.*supported.*version 1"),
+    ],
+)
 def test_unknown_top_level_keys_and_versions_are_refused(tmp_path, doc, match):
     _wav(tmp_path)
     (tmp_path / "m.json").write_text(json.dumps({**doc, "sessions": [{"session_id": "s", "audio": "a.wav"}]}))

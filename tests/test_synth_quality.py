@@ -19,9 +19,26 @@ def synth_dir(tmp_path_factory):
     from nli_coach.cli import app
 
     out = tmp_path_factory.mktemp("synth")
-    res = CliRunner().invoke(app, ["corpus", "synth", "--out", str(out), "--sessions", "1", "--duration", "14",
-                                   "--seed", "3", "--level", "non_trained", "--voice", "espeaklib:en-us"],
-                             catch_exceptions=False)
+    res = CliRunner().invoke(
+        app,
+        [
+            "corpus",
+            "synth",
+            "--out",
+            str(out),
+            "--sessions",
+            "1",
+            "--duration",
+            "14",
+            "--seed",
+            "3",
+            "--level",
+            "non_trained",
+            "--voice",
+            "espeaklib:en-us",
+        ],
+        catch_exceptions=False,
+    )
     assert res.exit_code == 0, res.output
     return out
 
@@ -58,7 +75,7 @@ def test_synth_writes_video_audio_gold_from_the_test_split_only(synth_dir):
         # the speech is really in the audio where the gold says
         i = int((gold["offset_s"] + u["start_s"]) * SAMPLE_RATE)
         j = int((gold["offset_s"] + u["end_s"]) * SAMPLE_RATE)
-        assert np.sqrt(np.mean(audio[i:j] ** 2)) > 3 * np.sqrt(np.mean(audio[:int(0.4 * SAMPLE_RATE)] ** 2))
+        assert np.sqrt(np.mean(audio[i:j] ** 2)) > 3 * np.sqrt(np.mean(audio[: int(0.4 * SAMPLE_RATE)] ** 2))
     cfg = json.loads((synth_dir / "synth_config.json").read_text())
     assert cfg["seed"] == 3 and cfg["voices_used"] == ["espeaklib:en-us"]
 

@@ -65,7 +65,10 @@ def test_praise_levels_are_defined_next_to_their_subtypes():
 def test_environment_profile_overrides_only_named_fields():
     tax = load_taxonomy(profile="racetrack")
     assert tax.subtype("turn_left").implementation.steer == -0.3
-    assert tax.subtype("turn_left").implementation.duration_s == load_taxonomy().subtype("turn_left").implementation.duration_s
+    assert (
+        tax.subtype("turn_left").implementation.duration_s
+        == load_taxonomy().subtype("turn_left").implementation.duration_s
+    )
     assert tax.subtype("stop").implementation == load_taxonomy().subtype("stop").implementation
     with pytest.raises(TaxonomyError, match="no environment profile 'carla'"):
         load_taxonomy(profile="carla")
@@ -76,13 +79,28 @@ def test_environment_profile_overrides_only_named_fields():
     [
         (lambda d: d.pop("version"), "missing required key 'version'"),
         (lambda d: d.update(colour="red"), r"unknown top-level key\(s\) \['colour'\]"),
-        (lambda d: d["types"][0]["subtypes"][1]["implementation"].update(steer=-3), r"subtype 'turn_left'.implementation.steer: must be in \[-1, 1\]"),
-        (lambda d: d["types"][1]["subtypes"][0]["implementation"].update(reward="lots"), "reward: expected a finite number"),
+        (
+            lambda d: d["types"][0]["subtypes"][1]["implementation"].update(steer=-3),
+            r"subtype 'turn_left'.implementation.steer: must be in \[-1, 1\]",
+        ),
+        (
+            lambda d: d["types"][1]["subtypes"][0]["implementation"].update(reward="lots"),
+            "reward: expected a finite number",
+        ),
         (lambda d: d["types"][0]["subtypes"][0].update(id="turn_left"), "duplicate subtype id"),
-        (lambda d: d["types"][0]["subtypes"][0]["implementation"].update(sterr=0), r"unknown implementation key\(s\) \['sterr'\]"),
+        (
+            lambda d: d["types"][0]["subtypes"][0]["implementation"].update(sterr=0),
+            r"unknown implementation key\(s\) \['sterr'\]",
+        ),
         (lambda d: d["environments"]["racetrack"].update(turn_up={"steer": 0}), "unknown subtype"),
-        (lambda d: d["types"][1]["subtypes"][0].update(definition=""), r"subtype 'great'.definition: expected a non-empty string"),
-        (lambda d: d["types"][1]["subtypes"][0].update(definition_examples="Wow!"), r"great'.definition_examples: expected a list"),
+        (
+            lambda d: d["types"][1]["subtypes"][0].update(definition=""),
+            r"subtype 'great'.definition: expected a non-empty string",
+        ),
+        (
+            lambda d: d["types"][1]["subtypes"][0].update(definition_examples="Wow!"),
+            r"great'.definition_examples: expected a list",
+        ),
         (lambda d: d["types"][1]["subtypes"][0].update(definition_examples=["Wow!", "Wow!"]), "listed twice"),
         (lambda d: d["types"][1]["subtypes"][2].update(definition_examples=["Oops."]), "given without a 'definition'"),
         (lambda d: d["types"][1]["subtypes"][0].update(definitions="typo"), r"unknown key\(s\) \['definitions'\]"),

@@ -26,12 +26,15 @@ def _coach_at(gap, closing, speed=6.0, **cfg):
     return coach, env, info
 
 
-@pytest.mark.parametrize("gap, closing, want", [
-    (12.0, 10.0, "stop"),       # 1.2 s to collision
-    (20.0, 7.0, "slow_down"),   # 2.9 s
-    (20.0, 2.0, None),          # 10 s: nothing to say about traffic
-    (4.5, 0.0, "stop"),         # too close, whatever the speeds
-])
+@pytest.mark.parametrize(
+    "gap, closing, want",
+    [
+        (12.0, 10.0, "stop"),  # 1.2 s to collision
+        (20.0, 7.0, "slow_down"),  # 2.9 s
+        (20.0, 2.0, None),  # 10 s: nothing to say about traffic
+        (4.5, 0.0, "stop"),  # too close, whatever the speeds
+    ],
+)
 def test_anticipating_coach_judges_time_to_collision(gap, closing, want):
     coach, env, info = _coach_at(gap, closing)
     got = _says(coach, env, info)
@@ -163,7 +166,7 @@ def test_the_turn_toward_the_other_lane_leads_there():
     coach = _passing_coach()
     for lane in (0, 1):
         env, info = _scene(lane, lead_gap=None)
-        (side, other), = adjacent_lanes(env).items()
+        ((side, other),) = adjacent_lanes(env).items()
         assert (side, other) == (("right", 1) if lane == 0 else ("left", 0))
         turn = getattr(coach.says, f"steer_{side}")
         assert turn == ("turn_right" if side == "right" else "turn_left")
@@ -185,15 +188,21 @@ def test_closing_on_a_slower_car_with_the_lane_beside_clear_the_coach_says_pass(
     assert _says(old, env, info) not in ("turn_left", "turn_right", "slow_down", "stop")
     env, info = _scene(lane, lead_gap=10.0, ego_speed=7.0)
     assert _says(_passing_coach(), env, info) == want
-    assert _says(SimulatedCoach(CoachConfig(channel="oracle", traffic="anticipate"), InstructionQueue()), env, info) == "slow_down"
+    assert (
+        _says(SimulatedCoach(CoachConfig(channel="oracle", traffic="anticipate"), InstructionQueue()), env, info)
+        == "slow_down"
+    )
 
 
-@pytest.mark.parametrize("beside", [
-    (0.0, 6.0),     # alongside
-    (-9.0, 6.0),    # just behind
-    (-13.0, 8.5),   # farther behind, but 1.5 m/s faster than the ego: it closes the gap
-    (13.0, 4.0),    # ahead in the lane beside, as slow as the car ahead
-])
+@pytest.mark.parametrize(
+    "beside",
+    [
+        (0.0, 6.0),  # alongside
+        (-9.0, 6.0),  # just behind
+        (-13.0, 8.5),  # farther behind, but 1.5 m/s faster than the ego: it closes the gap
+        (13.0, 4.0),  # ahead in the lane beside, as slow as the car ahead
+    ],
+)
 def test_with_the_lane_beside_occupied_the_coach_slows_down(beside):
     ahead, speed = beside
     env, info = _scene(0, lead_gap=10.0, ego_speed=7.0, others=[(1, ahead, speed)])  # 3.3 s to collision
@@ -224,7 +233,9 @@ def test_mid_pass_the_coach_does_not_steer_it_back():
     fresh._heading_hist = coach._heading_hist = [env.vehicle.heading] * 3
     assert _says(fresh, env, info) == "turn_left"  # a coach that did not ask for it corrects
     assert _says(coach, env, info) not in ("turn_left", "go_straight", "bad", "terrible")
-    settled = lambda: env.vehicle.lane_index[2] == 1 and abs(info["lateral_m"]) < 0.5 and abs(info["heading_error_rad"]) < 0.1
+    settled = lambda: (
+        env.vehicle.lane_index[2] == 1 and abs(info["lateral_m"]) < 0.5 and abs(info["heading_error_rad"]) < 0.1
+    )
     for _ in range(40):
         if settled():
             break
@@ -243,7 +254,9 @@ def test_following_the_coach_changes_lane_and_passes_the_slower_car():
     coach = SimulatedCoach(CoachConfig(channel="oracle", traffic="anticipate", pass_lane_change=True), q)
     wrapped = InstructionWrapper(env, q, coach=coach)
     policy = _Follower()
-    fwd = lambda: float((lead.position - env.vehicle.position) @ [np.cos(env.vehicle.heading), np.sin(env.vehicle.heading)])
+    fwd = lambda: float(
+        (lead.position - env.vehicle.position) @ [np.cos(env.vehicle.heading), np.sin(env.vehicle.heading)]
+    )
     for _ in range(150):
         _, _, term, _, info = wrapped.step(policy(env, info))
         assert not term
@@ -267,8 +280,18 @@ def _episode_intents(seed, steps=320, **cfg):
 
 def test_without_pass_lane_change_the_coach_says_exactly_what_it_said_before():
     """Recorded with the coach before pass_lane_change existed (9459d4b): an episode that ends in a collision."""
-    before = [(35, "great"), (58, "turn_left"), (82, "turn_left"), (140, "turn_left"), (161, "good"), (182, "turn_left"),
-              (202, "bad"), (220, "slow_down"), (271, "good"), (292, "slow_down")]
+    before = [
+        (35, "great"),
+        (58, "turn_left"),
+        (82, "turn_left"),
+        (140, "turn_left"),
+        (161, "good"),
+        (182, "turn_left"),
+        (202, "bad"),
+        (220, "slow_down"),
+        (271, "good"),
+        (292, "slow_down"),
+    ]
     assert CoachConfig().pass_lane_change is False
     assert _episode_intents(6) == _episode_intents(6, pass_lane_change=False) == before
     assert _episode_intents(6, pass_lane_change=True)[-1] == (291, "turn_right")  # where it would pass instead

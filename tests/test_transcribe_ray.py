@@ -31,8 +31,10 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 def manifest(tmp_path_factory):
     """Two sessions with video and sync tone, one audio-only."""
     root = tmp_path_factory.mktemp("ray-sessions")
-    entries = [make_session(root / "s0", "s0", offset_s=0.8),
-               make_session(root / "s1", "s1", offset_s=0.5, starts=(0.7, 3.2), texts=TEXTS[1:], seed=1)]
+    entries = [
+        make_session(root / "s0", "s0", offset_s=0.8),
+        make_session(root / "s1", "s1", offset_s=0.5, starts=(0.7, 3.2), texts=TEXTS[1:], seed=1),
+    ]
     make_session(root / "s2", "s2", offset_s=0.6, starts=(1.5, 5.0), texts=TEXTS[:2], seed=2)
     entries.append({"session_id": "s2", "audio": "s2/audio.wav", "training_level": "autopilot"})
     return write_manifest(root / "manifest.json", entries)
@@ -45,8 +47,12 @@ def faults(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ray_local(faults):
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {FAULT_ENV: str(faults), "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}})
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {FAULT_ENV: str(faults), "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}},
+    )
     yield
     ray.shutdown()
 
@@ -61,18 +67,23 @@ def local_run(manifest, tmp_path_factory):
 
 def _files(out, sid):
     root = out / "sessions" / sid
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name != "session.json"}
+    return {
+        p.relative_to(root).as_posix(): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name != "session.json"
+    }
 
 
-def test_ray_gives_the_local_rows_byte_for_byte_and_survives_a_killed_worker(ray_local, manifest, local_run,
-                                                                              faults, tmp_path):
+def test_ray_gives_the_local_rows_byte_for_byte_and_survives_a_killed_worker(
+    ray_local, manifest, local_run, faults, tmp_path
+):
     (faults / "s1").write_text("1")  # s1's first attempt kills its worker process mid-job
     out = tmp_path / "ds"
     from nli_coach.cli import app
 
-    res = CliRunner().invoke(app, ["transcribe", str(manifest), "-o", str(out), "--ray", "local"],
-                             catch_exceptions=False)
+    res = CliRunner().invoke(
+        app, ["transcribe", str(manifest), "-o", str(out), "--ray", "local"], catch_exceptions=False
+    )
     assert res.exit_code == 0, res.output
     assert (faults / "s1").read_text() == "0"  # it did die once, and the retry finished it
     summary = json.loads((out / "summary.json").read_text())
@@ -84,8 +95,9 @@ def test_ray_gives_the_local_rows_byte_for_byte_and_survives_a_killed_worker(ray
         assert a["fingerprint"] == b["fingerprint"] and a["session"] == b["session"]
     import pandas as pd
 
-    pd.testing.assert_frame_equal(pd.read_parquet(out / "utterances.parquet"),
-                                  pd.read_parquet(local_run / "utterances.parquet"))
+    pd.testing.assert_frame_equal(
+        pd.read_parquet(out / "utterances.parquet"), pd.read_parquet(local_run / "utterances.parquet")
+    )
     assert len(pd.read_parquet(out / "utterances.parquet")) == 7
     # the folder is the same resumable folder: a local re-run skips all three, a Ray re-run too
     again = run_pipeline(Manifest.load(manifest), out, TranscribeConfig(workers=1))
@@ -126,7 +138,7 @@ def _procs() -> dict[int, tuple[int, str, str, str]]:
                 cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
         except OSError:
             continue
-        rest = stat[stat.rindex(")") + 2:].split()
+        rest = stat[stat.rindex(")") + 2 :].split()
         out[int(d)] = (int(rest[1]), rest[19], rest[0], cmd)
     return out
 
@@ -149,8 +161,13 @@ def test_a_killed_transcribe_leaves_no_process_of_its_private_ray_instance(manif
     env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}  # never join the suite's own instance
     env.update(HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1")
     nli = Path(sys.executable).with_name("nli")
-    p = subprocess.Popen([str(nli), "transcribe", str(manifest), "-o", str(tmp_path / "ds"), "--ray", "local"], env=env,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    p = subprocess.Popen(
+        [str(nli), "transcribe", str(manifest), "-o", str(tmp_path / "ds"), "--ray", "local"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     seen: dict[int, tuple[int, str, str, str]] = {}
     try:
         deadline = time.monotonic() + 45
@@ -160,7 +177,9 @@ def test_a_killed_transcribe_leaves_no_process_of_its_private_ray_instance(manif
             if "ray::DashboardAgent" in names and "ray::RuntimeEnvAgent" in names:
                 break
             time.sleep(0.1)
-        assert p.poll() is None, f"nli transcribe ended before its Ray agents were seen: {p.stderr.read().decode()[-2000:]}"
+        assert p.poll() is None, (
+            f"nli transcribe ended before its Ray agents were seen: {p.stderr.read().decode()[-2000:]}"
+        )
         assert "ray::DashboardAgent" in " ".join(i[3] for i in seen.values()), seen
         seen.update(_descendants(p.pid, _procs()))
         os.kill(p.pid, signal.SIGKILL)
@@ -168,7 +187,11 @@ def test_a_killed_transcribe_leaves_no_process_of_its_private_ray_instance(manif
         deadline = time.monotonic() + 15
         while True:
             now = _procs()
-            alive = {pid: info[3] for pid, info in seen.items() if pid in now and now[pid][1] == info[1] and now[pid][2] != "Z"}
+            alive = {
+                pid: info[3]
+                for pid, info in seen.items()
+                if pid in now and now[pid][1] == info[1] and now[pid][2] != "Z"
+            }
             if not alive or time.monotonic() > deadline:
                 break
             time.sleep(0.25)

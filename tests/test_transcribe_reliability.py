@@ -60,8 +60,17 @@ def assert_all_json_strict(out: Path) -> int:
 def recordings(tmp_path_factory):
     """Three small sessions (audio + video + gold) and two *different* recordings both named good.wav."""
     root = tmp_path_factory.mktemp("rec")
-    entries = [make_session(root / f"s{i}", f"s{i}", offset_s=0.5 + 0.1 * i, seed=i,
-                            starts=(1.0, 3.6, 6.4)[: 3 - i % 2], texts=TEXTS[i % 2:]) for i in range(3)]
+    entries = [
+        make_session(
+            root / f"s{i}",
+            f"s{i}",
+            offset_s=0.5 + 0.1 * i,
+            seed=i,
+            starts=(1.0, 3.6, 6.4)[: 3 - i % 2],
+            texts=TEXTS[i % 2 :],
+        )
+        for i in range(3)
+    ]
     (root / "a").mkdir()
     (root / "other").mkdir()
     shutil.copy(root / "s0" / "audio.wav", root / "a" / "good.wav")
@@ -71,9 +80,14 @@ def recordings(tmp_path_factory):
 
 # --------------------------------------------------------------------------- 1. resume by content + settings
 @pytest.mark.integration
-@pytest.mark.parametrize("option,value,field", [("--beam-size", "3", "beam_size"),
-                                                ("--vad-threshold", "0.6", "vad.threshold"),
-                                                ("--reaction-lag", "0.5", "reaction_lag_s")])
+@pytest.mark.parametrize(
+    "option,value,field",
+    [
+        ("--beam-size", "3", "beam_size"),
+        ("--vad-threshold", "0.6", "vad.threshold"),
+        ("--reaction-lag", "0.5", "reaction_lag_s"),
+    ],
+)
 def test_changed_settings_are_refused_not_skipped(recordings, tmp_path, option, value, field):
     root, entries = recordings
     out = tmp_path / "ds"
@@ -138,7 +152,9 @@ def test_a_different_recording_with_the_same_stem_is_refused(recordings, tmp_pat
     redo = _run(["transcribe", root / "other" / "good.wav", "-o", out, "-j", "1", "--overwrite"])
     assert redo.exit_code == 0, redo.output
     assert (out / "sessions" / "good" / "utterances.jsonl").read_bytes() != rows_before
-    assert strict_json(out / "sessions" / "good" / "session.json")["session"]["audio_path"] == str(root / "other" / "good.wav")
+    assert strict_json(out / "sessions" / "good" / "session.json")["session"]["audio_path"] == str(
+        root / "other" / "good.wav"
+    )
 
 
 @pytest.mark.integration
@@ -184,10 +200,19 @@ def test_an_overwrite_stopped_halfway_records_which_session_has_which_settings(r
 
 
 # --------------------------------------------------------------------------- 3. numbers and paths
-@pytest.mark.parametrize("option,value", [("--offset", "inf"), ("--offset", "nan"), ("--offset", "-inf"),
-                                          ("--reaction-lag", "nan"), ("--reaction-lag", "inf"),
-                                          ("--vad-threshold", "nan"), ("--max-utterance-s", "inf"),
-                                          ("--max-utterance-s", "nan")])
+@pytest.mark.parametrize(
+    "option,value",
+    [
+        ("--offset", "inf"),
+        ("--offset", "nan"),
+        ("--offset", "-inf"),
+        ("--reaction-lag", "nan"),
+        ("--reaction-lag", "inf"),
+        ("--vad-threshold", "nan"),
+        ("--max-utterance-s", "inf"),
+        ("--max-utterance-s", "nan"),
+    ],
+)
 def test_non_finite_numbers_are_usage_errors_naming_the_option(tmp_path, option, value):
     a = write_wav(tmp_path / "a.wav", np.zeros(SAMPLE_RATE, np.float32))
     res = _run(["transcribe", a, "-o", tmp_path / "o", option, value])
@@ -200,8 +225,13 @@ def test_config_refuses_non_finite_numbers():
     from corpus.pipeline import TranscribeConfig
     from corpus.speech.vad import VadOptions
 
-    for kw in ({"offset_s": math.inf}, {"offset_s": math.nan}, {"reaction_lag_s": math.nan},
-               {"sync_search_s": math.inf}, {"beam_size": 0}):
+    for kw in (
+        {"offset_s": math.inf},
+        {"offset_s": math.nan},
+        {"reaction_lag_s": math.nan},
+        {"sync_search_s": math.inf},
+        {"beam_size": 0},
+    ):
         with pytest.raises(ValueError, match=next(iter(kw))):
             TranscribeConfig(**kw)
     for kw in ({"max_utterance_s": math.nan}, {"max_utterance_s": math.inf}, {"threshold": math.nan}):
@@ -229,8 +259,9 @@ def test_out_that_is_a_file_or_unwritable_is_a_clear_error(tmp_path):
 
 def test_manifest_offset_nan_is_a_named_field_error(tmp_path):
     write_wav(tmp_path / "a.wav", np.zeros(SAMPLE_RATE, np.float32))
-    (tmp_path / "m.json").write_text('{"version": 1, "sessions": [{"session_id": "s", "audio": "a.wav", '
-                                     '"offset_s": NaN}]}')
+    (tmp_path / "m.json").write_text(
+        '{"version": 1, "sessions": [{"session_id": "s", "audio": "a.wav", "offset_s": NaN}]}'
+    )
     from corpus.session import Manifest, SessionError
 
     with pytest.raises(SessionError, match=r"m.json: session 's': field 'offset_s': .*finite"):
@@ -287,8 +318,10 @@ def test_one_bad_field_fails_only_its_session(recordings, tmp_path):
     assert (out / "sessions" / "s0" / "session.json").exists()
 
 
-@pytest.mark.parametrize("doc,needle", [({"version": 99}, "version"), ({"version": 1, "sesions": []}, "sesions"),
-                                        ({"version": "1"}, "version")])
+@pytest.mark.parametrize(
+    "doc,needle",
+    [({"version": 99}, "version"), ({"version": 1, "sesions": []}, "sesions"), ({"version": "1"}, "version")],
+)
 def test_unknown_manifest_keys_and_versions_are_usage_errors(tmp_path, doc, needle):
     write_wav(tmp_path / "a.wav", np.zeros(SAMPLE_RATE, np.float32))
     (tmp_path / "m.json").write_text(json.dumps({**doc, "sessions": [{"session_id": "s", "audio": "a.wav"}]}))
@@ -305,8 +338,9 @@ def _wait(cond, timeout: float, what: str, proc=None):
     deadline = time.monotonic() + timeout
     while not cond():
         if proc is not None and proc.poll() is not None:
-            raise AssertionError(f"the process ended (rc {proc.returncode}) before {what}: "
-                                 f"{proc.stderr.read() if proc.stderr else ''}")
+            raise AssertionError(
+                f"the process ended (rc {proc.returncode}) before {what}: {proc.stderr.read() if proc.stderr else ''}"
+            )
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(0.05)
@@ -322,8 +356,9 @@ def six_sessions(tmp_path_factory):
 def _transcribe_proc(manifest: Path, out: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "nli_coach.cli", "transcribe", str(manifest), "-o", str(out), "-j", "2"]
     env = dict(os.environ, HF_DATASETS_OFFLINE="1", HF_HUB_OFFLINE="1", PYTHONUNBUFFERED="1")
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            start_new_session=True)
+    return subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True
+    )
 
 
 def _finished(out: Path) -> list[str]:

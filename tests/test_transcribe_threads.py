@@ -35,10 +35,12 @@ ROOT = Path(__file__).resolve().parents[1]
 BLAS_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 # the control: the pin taken out before any speech module binds it (stt.py, short_window.py import the name)
 UNPINNED = "import contextlib, corpus.speech.threads as t\nt.one_blas_thread = contextlib.nullcontext\n"
-REPORT_BLAS = ("import atexit, json\n"
-               "from threadpoolctl import threadpool_info\n"
-               "atexit.register(lambda: print('BLAS_THREADS', json.dumps(sorted({i['num_threads'] for i in "
-               "threadpool_info() if i['user_api'] == 'blas'}))))\n")
+REPORT_BLAS = (
+    "import atexit, json\n"
+    "from threadpoolctl import threadpool_info\n"
+    "atexit.register(lambda: print('BLAS_THREADS', json.dumps(sorted({i['num_threads'] for i in "
+    "threadpool_info() if i['user_api'] == 'blas'}))))\n"
+)
 
 
 @pytest.fixture(scope="module")
@@ -55,10 +57,13 @@ def transcribe(manifest: Path, out: Path, blas: int | None, cpu_threads: int, pi
     if blas is not None:
         env.update(dict.fromkeys(BLAS_VARS, str(blas)))
     argv = ["nli", "transcribe", str(manifest), "-o", str(out), "-j", "1", "--cpu-threads", str(cpu_threads)]
-    code = (REPORT_BLAS + ("" if pinned else UNPINNED) + f"import sys\nsys.argv = {argv!r}\n"
-            "from nli_coach.cli import main\nmain()\n")
-    res = subprocess.run([sys.executable, "-c", code], env=env, cwd=str(ROOT), capture_output=True, text=True,
-                         timeout=300, check=False)
+    code = (
+        REPORT_BLAS + ("" if pinned else UNPINNED) + f"import sys\nsys.argv = {argv!r}\n"
+        "from nli_coach.cli import main\nmain()\n"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code], env=env, cwd=str(ROOT), capture_output=True, text=True, timeout=300, check=False
+    )
     assert res.returncode == 0, f"blas={blas} cpu_threads={cpu_threads}: {res.stderr[-3000:]}"
     files: dict[str, bytes] = {}
     for p in sorted((out / "sessions").rglob("*")):
@@ -93,8 +98,10 @@ def test_the_rows_are_the_same_bytes_at_every_thread_count(manifest, tmp_path):
     assert len(rows) == 3 and all(r["text"] and r["hypotheses"] for r in rows), rows
     for (blas, cpu, _), files in zip(settings[1:], runs[1:]):
         diff = differing(ref, files)
-        assert not diff, (f"OMP/OPENBLAS/MKL_NUM_THREADS={blas} --cpu-threads {cpu} wrote other bytes than with "
-                          f"them unset and --cpu-threads 1: {diff}")
+        assert not diff, (
+            f"OMP/OPENBLAS/MKL_NUM_THREADS={blas} --cpu-threads {cpu} wrote other bytes than with "
+            f"them unset and --cpu-threads 1: {diff}"
+        )
 
 
 def test_without_the_blas_pin_the_same_session_gives_other_rows(manifest, tmp_path):
@@ -102,9 +109,11 @@ def test_without_the_blas_pin_the_same_session_gives_other_rows(manifest, tmp_pa
     one, two = run_all(manifest, tmp_path, [(1, 1, False), (2, 1, False)])
     assert two["(BLAS threads at exit)"] == b"BLAS_THREADS [2]", (
         f"BLAS did not run on 2 threads ({two['(BLAS threads at exit)']!r}; os.cpu_count()={os.cpu_count()}): "
-        "this machine cannot show the thread dependence the other test guards against")
+        "this machine cannot show the thread dependence the other test guards against"
+    )
     diff = differing(one, two)
     assert "sessions/s0/utterances.jsonl" in diff, (
         "without one_blas_thread the rows at 1 and 2 BLAS threads are the same bytes: this session no longer "
         "shows the thread dependence, so test_the_rows_are_the_same_bytes_at_every_thread_count cannot tell a "
-        "pinned pipeline from an unpinned one; choose a session (or a check) that does")
+        "pinned pipeline from an unpinned one; choose a session (or a check) that does"
+    )

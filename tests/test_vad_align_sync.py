@@ -17,7 +17,7 @@ FRAME = 0.032
 def _probs(spans, total_s):
     p = np.zeros(int(total_s / FRAME))
     for s, e in spans:
-        p[int(s / FRAME):int(e / FRAME)] = 0.9
+        p[int(s / FRAME) : int(e / FRAME)] = 0.9
     return p
 
 
@@ -57,7 +57,7 @@ def _words(times):
 
 
 def test_long_region_is_split_at_the_longest_word_pauses():
-    ws = _words([(0, .4), (.5, .9), (1.0, 1.4), (2.4, 2.8), (2.9, 3.3), (3.4, 3.8), (5.0, 5.4), (5.5, 6.0)])
+    ws = _words([(0, 0.4), (0.5, 0.9), (1.0, 1.4), (2.4, 2.8), (2.9, 3.3), (3.4, 3.8), (5.0, 5.4), (5.5, 6.0)])
     parts = split_at_word_pauses(ws, max_utterance_s=2.5, min_word_pause_ms=150)
     assert [len(p) for p in parts] == [3, 3, 2]  # cut at the 1.0 s and 1.2 s pauses
     assert split_at_word_pauses(ws, max_utterance_s=10, min_word_pause_ms=150) == [ws]
@@ -74,7 +74,7 @@ def test_silero_finds_tts_speech_and_nothing_in_noise():
     assert vad.regions(noise) == []
     a = noise.copy()
     s = speech("You need to slow down.")
-    a[SAMPLE_RATE:SAMPLE_RATE + s.size] += s
+    a[SAMPLE_RATE : SAMPLE_RATE + s.size] += s
     r = vad.regions(a)
     assert len(r) == 1
     assert abs(r[0].start_s - 1.0) < 0.12 and abs(r[0].end_s - (1.0 + s.size / SAMPLE_RATE)) < 0.2
@@ -87,7 +87,7 @@ def test_align_to_frames_constant_and_variable_frame_rate():
     # exactly on a frame time shows that frame
     assert frame_at(3.0, ft) == 30
     # before the first frame / after the last: clamped
-    assert align_to_frames(0.1, 20.0, ft, reaction_lag_s=1.0) .reaction_frame == 0
+    assert align_to_frames(0.1, 20.0, ft, reaction_lag_s=1.0).reaction_frame == 0
     assert align_to_frames(0.1, 20.0, ft).end_frame == 99
     # variable frame rate: a 1 s freeze between frames 2 and 3
     vfr = np.array([0.0, 0.1, 0.2, 1.2, 1.3])
@@ -106,11 +106,11 @@ def test_sync_tone_onset_is_found_to_a_few_ms_among_speech_and_noise(seed):
     n = SAMPLE_RATE * 7
     a = (0.01 * rng.normal(size=n)).astype(np.float32)
     s = speech("Take a right.")
-    a[:s.size] += 0.5 * s  # speech before the tone (and noise) must not fool it
-    a[int(5.5 * SAMPLE_RATE):int(5.5 * SAMPLE_RATE) + s.size] += s
+    a[: s.size] += 0.5 * s  # speech before the tone (and noise) must not fool it
+    a[int(5.5 * SAMPLE_RATE) : int(5.5 * SAMPLE_RATE) + s.size] += s
     i = int(round(offset * SAMPLE_RATE))
     tone = sync_tone(amplitude=float(rng.uniform(0.05, 0.6)))
-    a[i:i + tone.size] += tone
+    a[i : i + tone.size] += tone
     r = detect_sync_tone(a)
     assert r is not None and r.method == "sync_tone"
     assert abs(r.offset_s - offset) < 0.005
@@ -123,5 +123,5 @@ def test_no_sync_tone_in_speech_and_noise():
     a = (0.01 * rng.normal(size=SAMPLE_RATE * 5)).astype(np.float32)
     for k, t in enumerate(("Take a right.", "You need to slow down.")):
         s = speech(t)
-        a[SAMPLE_RATE * 2 * k:SAMPLE_RATE * 2 * k + s.size] += s
+        a[SAMPLE_RATE * 2 * k : SAMPLE_RATE * 2 * k + s.size] += s
     assert detect_sync_tone(a) is None

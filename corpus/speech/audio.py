@@ -25,8 +25,7 @@ class AudioError(ValueError):
     """Audio could not be read or is unusable; the message names the file and the problem."""
 
 
-def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, *,
-               allow_truncated: bool = False) -> np.ndarray:
+def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, *, allow_truncated: bool = False) -> np.ndarray:
     """Decode the first audio stream of ``path`` (wav, flac, mp3, ogg, m4a, or a video's audio track).
 
     Resamples to ``sample_rate`` Hz and downmixes to mono.
@@ -52,8 +51,9 @@ def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, *,
     container = open_media(p, AudioError, "audio")
     with container:
         if not container.streams.audio:
-            raise AudioError(f"{p}: the file has no audio stream (streams: "
-                             f"{[s.type for s in container.streams] or 'none'})")
+            raise AudioError(
+                f"{p}: the file has no audio stream (streams: {[s.type for s in container.streams] or 'none'})"
+            )
         stream = container.streams.audio[0]
         in_rate = stream.rate or stream.codec_context.sample_rate or 0
         if in_rate and in_rate < MIN_INPUT_RATE_HZ:
@@ -75,15 +75,19 @@ def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, *,
     wav_short = _wav_truncation(p)
     if wav_short and not allow_truncated:
         declared, present = wav_short
-        raise AudioError(f"{p}: truncated WAV: the header declares {declared} bytes of samples but only {present} "
-                         f"are in the file. {_truncated_remedy(p)}")
+        raise AudioError(
+            f"{p}: truncated WAV: the header declares {declared} bytes of samples but only {present} "
+            f"are in the file. {_truncated_remedy(p)}"
+        )
     audio = np.concatenate(chunks).astype(np.float32, copy=False) if chunks else np.zeros(0, np.float32)
     if audio.size == 0:
         raise AudioError(f"{p}: the audio stream decodes to 0 samples (empty recording)")
     got_s = audio.size / sample_rate
     if declared_s and declared_s > 1.0 and got_s < 0.9 * declared_s and not allow_truncated:
-        raise AudioError(f"{p}: truncated: the header declares {declared_s:.2f} s but only {got_s:.2f} s decode. "
-                         f"{_truncated_remedy(p)}")
+        raise AudioError(
+            f"{p}: truncated: the header declares {declared_s:.2f} s but only {got_s:.2f} s decode. "
+            f"{_truncated_remedy(p)}"
+        )
     if not np.all(np.isfinite(audio)):
         raise AudioError(f"{p}: audio contains NaN/inf samples")
     return np.clip(audio, -1.0, 1.0)
@@ -94,9 +98,11 @@ def _truncated_remedy(p: Path) -> str:
     import shlex
 
     src, dst = shlex.quote(str(p)), shlex.quote(str(p.with_name(p.stem + "-fixed.wav")))
-    return (f"To use what is there, save a copy whose header matches it, e.g. `sox --ignore-length {src} {dst}` "
-            f"(or `ffmpeg -i {src} {dst}`), and give the copy instead; or record / export the file again. "
-            "(In Python: load_audio(path, allow_truncated=True).)")
+    return (
+        f"To use what is there, save a copy whose header matches it, e.g. `sox --ignore-length {src} {dst}` "
+        f"(or `ffmpeg -i {src} {dst}`), and give the copy instead; or record / export the file again. "
+        "(In Python: load_audio(path, allow_truncated=True).)"
+    )
 
 
 def _wav_truncation(p: Path) -> tuple[int, int] | None:

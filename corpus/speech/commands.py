@@ -112,8 +112,14 @@ class PhraseScorer:
             self._variants[key] = tuple(sorted(tuple(self.tok.encode(f)) for f in forms if f.strip()))
         return self._variants[key]
 
-    def score(self, encoded: np.ndarray, texts: list[str], *, always: set[str] | frozenset[str] = frozenset(),
-              prunable: set[str] | frozenset[str] | None = None) -> dict[str, float]:
+    def score(
+        self,
+        encoded: np.ndarray,
+        texts: list[str],
+        *,
+        always: set[str] | frozenset[str] = frozenset(),
+        prunable: set[str] | frozenset[str] | None = None,
+    ) -> dict[str, float]:
         """``{normalised text: log p(text | audio)}`` for the texts that survive pruning.
 
         Args:
@@ -131,13 +137,16 @@ class PhraseScorer:
         form = {k: max(self.variants(k), key=lambda v: first[v[0]]) for k in keys}
         best = max(first[v[0]] for v in form.values())
         o = self.options
-        kept = [k for k in keys
-                if (prunable is not None and k not in prunable)
-                or first[form[k][0]] >= best - (o.watched_prune_nats if k in always else o.prune_nats)]
+        kept = [
+            k
+            for k in keys
+            if (prunable is not None and k not in prunable)
+            or first[form[k][0]] >= best - (o.watched_prune_nats if k in always else o.prune_nats)
+        ]
         seqs = sorted({form[k] for k in kept})
         logp: dict[tuple[int, ...], float] = {}
         for i in range(0, len(seqs), o.max_batch):
-            batch = seqs[i:i + o.max_batch]
+            batch = seqs[i : i + o.max_batch]
             for v, steps in zip(batch, self._forced(encoded, batch)):
                 lp = sum(float(steps[j][v[j]]) for j in range(len(v)))
                 logp[v] = lp + float(np.logaddexp.reduce(steps[len(v)][self.end_ids]))
@@ -156,12 +165,18 @@ class PhraseScorer:
         n = len(seqs)
         feats = ctranslate2.StorageView.from_array(np.ascontiguousarray(np.repeat(encoded, n, axis=0)))
         longest = max(len(v) for v in seqs)
-        res = self.model.generate(feats, [self.start + list(v) + [self.tok.eot] for v in seqs], beam_size=1,
-                                  max_length=len(self.start) + 2 * longest + 8, return_logits_vocab=True,
-                                  suppress_blank=False, suppress_tokens=[])
+        res = self.model.generate(
+            feats,
+            [self.start + list(v) + [self.tok.eot] for v in seqs],
+            beam_size=1,
+            max_length=len(self.start) + 2 * longest + 8,
+            return_logits_vocab=True,
+            suppress_blank=False,
+            suppress_tokens=[],
+        )
         out = []
         for v, r in zip(seqs, res):
-            steps = [_log_softmax(np.asarray(x, dtype=np.float64)) for x in r.logits[0][:len(v) + 1]]
+            steps = [_log_softmax(np.asarray(x, dtype=np.float64)) for x in r.logits[0][: len(v) + 1]]
             if len(steps) < len(v) + 1:  # cannot happen with max_length above; fail loudly, never mis-score
                 raise RuntimeError(f"forced decoding returned {len(steps)} steps for {len(v)} tokens")
             out.append(steps)

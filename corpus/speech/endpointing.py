@@ -72,11 +72,15 @@ class EndpointerOptions(SpeechDetectionOptions):
         if self.pre_roll_ms < 0:
             raise ValueError(f"EndpointerOptions.pre_roll_ms must be >= 0, got {self.pre_roll_ms}")
         if self.min_silence_ms < FRAME_S * 1000:
-            raise ValueError(f"EndpointerOptions.min_silence_ms must be >= one VAD frame ({FRAME_S * 1000:.0f} ms), "
-                             f"got {self.min_silence_ms}")
+            raise ValueError(
+                f"EndpointerOptions.min_silence_ms must be >= one VAD frame ({FRAME_S * 1000:.0f} ms), "
+                f"got {self.min_silence_ms}"
+            )
         if self.speculate_ms is not None and not 0 < self.speculate_ms < self.min_silence_ms:
-            raise ValueError(f"EndpointerOptions.speculate_ms must be in (0, min_silence_ms={self.min_silence_ms}) "
-                             f"or None, got {self.speculate_ms}")
+            raise ValueError(
+                f"EndpointerOptions.speculate_ms must be in (0, min_silence_ms={self.min_silence_ms}) "
+                f"or None, got {self.speculate_ms}"
+            )
         if self.max_utterance_s <= 0.5:
             raise ValueError(f"EndpointerOptions.max_utterance_s must be > 0.5, got {self.max_utterance_s}")
 
@@ -133,8 +137,9 @@ class StreamingEndpointer:
         threads: onnxruntime intra-op threads (1: the VAD must not compete with training).
     """
 
-    def __init__(self, options: EndpointerOptions | None = None, model_path: str | Path | None = None,
-                 threads: int = 1) -> None:
+    def __init__(
+        self, options: EndpointerOptions | None = None, model_path: str | Path | None = None, threads: int = 1
+    ) -> None:
         import onnxruntime as ort
 
         self.options = options or EndpointerOptions()
@@ -142,8 +147,9 @@ class StreamingEndpointer:
         so.intra_op_num_threads = threads
         so.inter_op_num_threads = 1
         so.log_severity_level = 3
-        self._session = ort.InferenceSession(str(model_path or silero_model_path()), sess_options=so,
-                                             providers=["CPUExecutionProvider"])
+        self._session = ort.InferenceSession(
+            str(model_path or silero_model_path()), sess_options=so, providers=["CPUExecutionProvider"]
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -182,7 +188,8 @@ class StreamingEndpointer:
         ctx[1:] = frames[:-1, -_CONTEXT:]
         self._ctx = frames[-1, -_CONTEXT:].copy()
         probs, self._h, self._c = self._session.run(
-            ["speech_probs", "hn", "cn"], {"input": np.concatenate([ctx, frames], axis=1), "h": self._h, "c": self._c})
+            ["speech_probs", "hn", "cn"], {"input": np.concatenate([ctx, frames], axis=1), "h": self._h, "c": self._c}
+        )
         return np.asarray(probs, dtype=np.float64).reshape(-1)
 
     def feed(self, samples: np.ndarray, t_end: float) -> list[Utterance]:
@@ -190,10 +197,10 @@ class StreamingEndpointer:
         x = np.asarray(samples, dtype=np.float32).reshape(-1)
         buf = np.concatenate([self._pending, x]) if self._pending.size else x
         k = buf.size // FRAME_SAMPLES
-        self._pending = buf[k * FRAME_SAMPLES:].copy()
+        self._pending = buf[k * FRAME_SAMPLES :].copy()
         if k == 0:
             return []
-        frames = buf[:k * FRAME_SAMPLES].reshape(k, FRAME_SAMPLES)
+        frames = buf[: k * FRAME_SAMPLES].reshape(k, FRAME_SAMPLES)
         o = self.options
         loud = np.abs(frames).max(axis=1) >= 10.0 ** (o.floor_dbfs / 20.0)
         probs = np.zeros(k, np.float64)
@@ -267,17 +274,25 @@ class StreamingEndpointer:
             return None
         n_pre = len(op.chunks) - (self._frame - op.start_frame)  # pre-roll frames kept in front
         if o.min_snr_db is not None and len(self._background) >= int(1.0 / FRAME_S):
-            speech = [_level_db(c) for c in op.chunks[n_pre:n_pre + speech_frames]]
+            speech = [_level_db(c) for c in op.chunks[n_pre : n_pre + speech_frames]]
             if speech and np.percentile(speech, 90) - np.median(self._background) < o.min_snr_db:
                 if final:
                     self.dropped_quiet += 1
                 return None  # no louder than the cabin: not the coach
         keep_until = n_pre + speech_frames + 2  # +2 frames (64 ms) after the last speech frame
         audio = np.concatenate(op.chunks[:keep_until])
-        return Utterance(audio=audio, start_s=op.start_frame * FRAME_S, end_s=(op.last_speech_frame + 1) * FRAME_S,
-                         t_speech_start=op.t_start, t_speech_end=op.t_last_speech, t_closed=t_now,
-                         forced=forced, index=self._n_closed, final=final,
-                         key=(op.start_frame, op.last_speech_frame))
+        return Utterance(
+            audio=audio,
+            start_s=op.start_frame * FRAME_S,
+            end_s=(op.last_speech_frame + 1) * FRAME_S,
+            t_speech_start=op.t_start,
+            t_speech_end=op.t_last_speech,
+            t_closed=t_now,
+            forced=forced,
+            index=self._n_closed,
+            final=final,
+            key=(op.start_frame, op.last_speech_frame),
+        )
 
     def _close(self, op: _Open, t_now: float, forced: bool) -> Utterance | None:
         self._open = None

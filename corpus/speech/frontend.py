@@ -61,8 +61,9 @@ import os
 from corpus.speech.short_window import ShortWindowOptions, ShortWindowWhisperTranscriber
 from nli_taxonomy.taxonomy import Taxonomy, load_taxonomy
 
-COMMAND_OPTIONS = ShortWindowOptions(min_window_s=5.0, pre_pad_s=0.3, post_pad_s=0.5, beam_size=1, n_best=3,
-                                     repetition_penalty=1.3)
+COMMAND_OPTIONS = ShortWindowOptions(
+    min_window_s=5.0, pre_pad_s=0.3, post_pad_s=0.5, beam_size=1, n_best=3, repetition_penalty=1.3
+)
 """The front end's decoding options (greedy for plain transcripts, a 3-wide beam for ``hear``: with the phrases
 scored, 3 free readings decide as 5 did on the tune half, 45/48 command words, 8 false triggers, at ~20 ms less)."""
 
@@ -85,14 +86,25 @@ def command_phrases(taxonomy: Taxonomy | None = None) -> tuple[list[str], list[s
     return [p for p, _ in pairs], [p for p, sid in pairs if sid in watched]
 
 
-def load_front_end(model: str | os.PathLike | None = None, *, options: ShortWindowOptions | None = None,
-                   cpu_threads: int = 1, word_timestamps: bool = False,
-                   taxonomy: Taxonomy | None = None) -> ShortWindowWhisperTranscriber:
+def load_front_end(
+    model: str | os.PathLike | None = None,
+    *,
+    options: ShortWindowOptions | None = None,
+    cpu_threads: int = 1,
+    word_timestamps: bool = False,
+    taxonomy: Taxonomy | None = None,
+) -> ShortWindowWhisperTranscriber:
     """The shared command front end (default: bundled ``tiny.en`` with :data:`COMMAND_OPTIONS`, scoring
     the phrases of ``taxonomy``, default the shipped one)."""
     phrases, watched = command_phrases(taxonomy)
-    return ShortWindowWhisperTranscriber(model, options=options or COMMAND_OPTIONS, cpu_threads=cpu_threads,
-                                         word_timestamps=word_timestamps, phrases=phrases, always_scored=watched)
+    return ShortWindowWhisperTranscriber(
+        model,
+        options=options or COMMAND_OPTIONS,
+        cpu_threads=cpu_threads,
+        word_timestamps=word_timestamps,
+        phrases=phrases,
+        always_scored=watched,
+    )
 
 
 def front_end_key(options: ShortWindowOptions | None = None, taxonomy: Taxonomy | None = None, sep: str = ":") -> str:
@@ -108,6 +120,9 @@ def front_end_key(options: ShortWindowOptions | None = None, taxonomy: Taxonomy 
 def describe_front_end(options: ShortWindowOptions | None = None) -> str:
     """One line for reports: the engine and the options that change what it hears."""
     o = options or COMMAND_OPTIONS
-    phr = (f", taxonomy phrases scored on utterances up to {o.score_phrases_max_s:g} s (prune {o.prune_nats:g} nats)"
-           if o.score_phrases_max_s else "")
+    phr = (
+        f", taxonomy phrases scored on utterances up to {o.score_phrases_max_s:g} s (prune {o.prune_nats:g} nats)"
+        if o.score_phrases_max_s
+        else ""
+    )
     return f"short-window tiny.en, {o.n_best}-best, window {o.min_window_s:g} s{phr}"

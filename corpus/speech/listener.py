@@ -57,9 +57,11 @@ def describe_command(ins: Instruction) -> str:
     cmd = ins.command
     kind = getattr(cmd, "kind", "noop")
     if kind == "action":
-        parts = [f"steer={cmd.steer:g}" if cmd.steer is not None else "",
-                 f"throttle{cmd.throttle_delta:+g}" if cmd.throttle_delta is not None else "",
-                 f"brake={cmd.brake:g}" if cmd.brake is not None else ""]
+        parts = [
+            f"steer={cmd.steer:g}" if cmd.steer is not None else "",
+            f"throttle{cmd.throttle_delta:+g}" if cmd.throttle_delta is not None else "",
+            f"brake={cmd.brake:g}" if cmd.brake is not None else "",
+        ]
         return f"{ins.subtype}: " + " ".join(p for p in parts if p) + f" for {cmd.duration_s:g}s"
     if kind == "reward":
         return f"{ins.subtype}: r_h={cmd.reward:+g}"
@@ -98,9 +100,17 @@ class LiveListener:
             this many seconds (``None``: stop listening; whatever consumes the queue goes on either way).
     """
 
-    def __init__(self, source: AudioSource, transcriber, interpreter: Interprets, queue: Puts, *,
-                 endpointer: StreamingEndpointer | None = None, live_log: ListenerLog | None = None,
-                 reconnect_s: float | None = None) -> None:
+    def __init__(
+        self,
+        source: AudioSource,
+        transcriber,
+        interpreter: Interprets,
+        queue: Puts,
+        *,
+        endpointer: StreamingEndpointer | None = None,
+        live_log: ListenerLog | None = None,
+        reconnect_s: float | None = None,
+    ) -> None:
         self.reconnect_s = reconnect_s
         self.reconnects = 0
         self.source = source
@@ -261,8 +271,11 @@ class LiveListener:
                 self._spec = None
             return
         self.stats.utterances += 1
-        stamps = {"speech_start": utt.t_speech_start, "speech_end": utt.t_speech_end,
-                  "utterance_closed": max(time.monotonic(), utt.t_closed)}
+        stamps = {
+            "speech_start": utt.t_speech_start,
+            "speech_end": utt.t_speech_end,
+            "utterance_closed": max(time.monotonic(), utt.t_closed),
+        }
         spec, self._spec = self._spec, None
         if spec is not None and spec[0] == utt.key:  # same audio: the transcript is already there
             heard = spec[1]
@@ -276,8 +289,10 @@ class LiveListener:
             try:
                 heard = self._transcribe(utt)
             except Exception as e:
-                self._fail(f"speech-to-text failed on utterance #{utt.index} ({utt.start_s:.2f}-{utt.end_s:.2f} s): "
-                           f"{e.__class__.__name__}: {e}")
+                self._fail(
+                    f"speech-to-text failed on utterance #{utt.index} ({utt.start_s:.2f}-{utt.end_s:.2f} s): "
+                    f"{e.__class__.__name__}: {e}"
+                )
                 return
             stamps["transcript_ready"] = stamps["stt_end"] = time.monotonic()
         text = heard.text.strip()
@@ -287,8 +302,11 @@ class LiveListener:
                 self.live_log.note(f"(utterance #{utt.index} {utt.start_s:.2f}-{utt.end_s:.2f} s: no words)")
             return
         try:
-            ins = (self.interpreter.interpret_heard(heard) if hasattr(self.interpreter, "interpret_heard")
-                   else self.interpreter.interpret(text))
+            ins = (
+                self.interpreter.interpret_heard(heard)
+                if hasattr(self.interpreter, "interpret_heard")
+                else self.interpreter.interpret(text)
+            )
         except Exception as e:
             self._fail(f"interpreter failed on {text!r}: {e.__class__.__name__}: {e}")
             return

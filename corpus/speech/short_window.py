@@ -94,7 +94,9 @@ class ShortWindowOptions(ConfigBase):
         if not self.score_phrases_max_s >= 0:
             raise ValueError(f"ShortWindowOptions.score_phrases_max_s must be >= 0, got {self.score_phrases_max_s}")
         if self.score_phrases_max_words < 1:
-            raise ValueError(f"ShortWindowOptions.score_phrases_max_words must be >= 1, got {self.score_phrases_max_words}")
+            raise ValueError(
+                f"ShortWindowOptions.score_phrases_max_words must be >= 1, got {self.score_phrases_max_words}"
+            )
         if not self.prune_nats > 0:
             raise ValueError(f"ShortWindowOptions.prune_nats must be > 0, got {self.prune_nats}")
         if not 0.0 < self.min_window_s <= 30.0:
@@ -115,8 +117,14 @@ class ShortWindowOptions(ConfigBase):
 
     def key(self, sep: str = ":") -> str:
         """The options that change what is heard, as one string (records and cache keys)."""
-        parts = [f"win{self.min_window_s:g}", f"pre{self.pre_pad_s:g}", f"post{self.post_pad_s:g}",
-                 f"beam{self.beam_size}", f"n{self.n_best}", f"rep{self.repetition_penalty:g}"]
+        parts = [
+            f"win{self.min_window_s:g}",
+            f"pre{self.pre_pad_s:g}",
+            f"post{self.post_pad_s:g}",
+            f"beam{self.beam_size}",
+            f"n{self.n_best}",
+            f"rep{self.repetition_penalty:g}",
+        ]
         if self.score_phrases_max_s:
             parts.append(f"phr{self.score_phrases_max_s:g}/{self.score_phrases_max_words}w/{self.prune_nats:g}")
         return sep.join(parts)
@@ -129,7 +137,7 @@ def _norm_words(text: str) -> tuple[str, ...]:
 def _restarts(words: tuple[str, ...], said: list[str]) -> bool:
     """Does ``words`` start like something already said (its first two words, or its only word)?"""
     head = list(words[:2])
-    return any(said[i:i + len(head)] == head for i in range(len(said) - len(head) + 1))
+    return any(said[i : i + len(head)] == head for i in range(len(said) - len(head) + 1))
 
 
 def looks_like_a_loop(words: tuple[str, ...] | list[str]) -> bool:
@@ -165,10 +173,10 @@ def trim_loops(words) -> list[str]:
             i = 0
             while i + p * reps <= len(w):
                 k = 1
-                while w[i + k * p:i + (k + 1) * p] == w[i:i + p]:
+                while w[i + k * p : i + (k + 1) * p] == w[i : i + p]:
                     k += 1
                 if k >= reps:
-                    w = w[:i + keep * p] + w[i + k * p:]
+                    w = w[: i + keep * p] + w[i + k * p :]
                     changed = True
                 i += 1
     return w
@@ -191,20 +199,31 @@ class ShortWindowWhisperTranscriber:
 
     engine = "whisper-short"
 
-    def __init__(self, model: str | os.PathLike | None = None, *, options: ShortWindowOptions | None = None,
-                 cpu_threads: int = 2, compute_type: str = "int8", word_timestamps: bool = False,
-                 phrases: Sequence[str] = (), always_scored: Sequence[str] = ()) -> None:
+    def __init__(
+        self,
+        model: str | os.PathLike | None = None,
+        *,
+        options: ShortWindowOptions | None = None,
+        cpu_threads: int = 2,
+        compute_type: str = "int8",
+        word_timestamps: bool = False,
+        phrases: Sequence[str] = (),
+        always_scored: Sequence[str] = (),
+    ) -> None:
         from faster_whisper import WhisperModel
         from faster_whisper.tokenizer import Tokenizer
 
         model_ref = str(model) if model else default_whisper_model()
         local = Path(model_ref).expanduser()
         if not (local / "model.bin").is_file():
-            raise SttError(f"{local}: not a CTranslate2 Whisper model folder (no model.bin); pass the folder "
-                           "of a converted model (default: the bundled tiny.en)")
+            raise SttError(
+                f"{local}: not a CTranslate2 Whisper model folder (no model.bin); pass the folder "
+                "of a converted model (default: the bundled tiny.en)"
+            )
         try:
-            self._wm = WhisperModel(str(local), device="cpu", compute_type=compute_type,
-                                    cpu_threads=cpu_threads, local_files_only=True)
+            self._wm = WhisperModel(
+                str(local), device="cpu", compute_type=compute_type, cpu_threads=cpu_threads, local_files_only=True
+            )
         except Exception as e:  # ctranslate2 raises RuntimeError/ValueError with the reason
             raise SttError(f"{local}: could not load the Whisper model ({e.__class__.__name__}: {e})") from e
         if self._wm.model.is_multilingual:
@@ -225,8 +244,11 @@ class ShortWindowWhisperTranscriber:
         self.phrases = tuple(dict.fromkeys(normalise(p) for p in phrases if normalise(p)))
         """command phrases scored against every short utterance (``hear``); () = free decoding only"""
         self.always_scored = frozenset(normalise(p) for p in always_scored)
-        self._scorer = PhraseScorer(self._wm.model, self._tok, ScorerOptions(prune_nats=self.options.prune_nats)) \
-            if self.phrases else None
+        self._scorer = (
+            PhraseScorer(self._wm.model, self._tok, ScorerOptions(prune_nats=self.options.prune_nats))
+            if self.phrases
+            else None
+        )
 
     # ------------------------------------------------------------------ features
     def window(self, n_samples: int, min_window_s: float | None = None) -> tuple[np.ndarray, float, int]:
@@ -245,7 +267,7 @@ class ShortWindowWhisperTranscriber:
         buf, offset_s, frames = self.window(audio.size, min_window_s)
         pre = int(round(offset_s * SAMPLE_RATE))
         n = min(audio.size, buf.size - pre)
-        buf[pre:pre + n] = audio[:n]
+        buf[pre : pre + n] = audio[:n]
         with one_blas_thread():  # the same bits at any thread count (corpus.speech.threads)
             feats = self._fe(buf, padding=0)[:, :frames]
         if feats.shape[1] < frames:  # the STFT drops the last partial hop
@@ -282,22 +304,34 @@ class ShortWindowWhisperTranscriber:
                 hyps[key] = Hypothesis(text, logprob, "free")
         o = self.options
         best_words = len(next(iter(hyps)).split()) if hyps else 0
-        if (self._scorer is not None and hyps and self._encoded_np is not None
-                and 0 < audio.size / SAMPLE_RATE <= o.score_phrases_max_s and best_words <= o.score_phrases_max_words):
+        if (
+            self._scorer is not None
+            and hyps
+            and self._encoded_np is not None
+            and 0 < audio.size / SAMPLE_RATE <= o.score_phrases_max_s
+            and best_words <= o.score_phrases_max_words
+        ):
             for text in also:
                 if normalise(text) and normalise(text) not in hyps:
                     hyps[normalise(text)] = Hypothesis(text, -np.inf, "timing")
             try:
-                scores = self._scorer.score(self._encoded_np, list(hyps) + list(self.phrases),
-                                            always=self.always_scored, prunable=frozenset(self.phrases) - set(hyps))
+                scores = self._scorer.score(
+                    self._encoded_np,
+                    list(hyps) + list(self.phrases),
+                    always=self.always_scored,
+                    prunable=frozenset(self.phrases) - set(hyps),
+                )
             except RuntimeError as e:  # never lose what free decoding heard over the scoring
                 log.warning("phrase scoring failed (%s); keeping the free readings", e)
                 free = tuple(h for h in hyps.values() if h.source == "free")
                 return Heard(free, nsp, self.describe())
             # a reading that is a taxonomy phrase is written as one ("yes" -> "Yes."): the classifier then
             # reads the same words the same way, whatever case and marks the decoder chose
-            merged = {k: Hypothesis(canonical(k) if k in self.phrases else h.text, scores[k], h.source)
-                      for k, h in hyps.items() if k in scores}
+            merged = {
+                k: Hypothesis(canonical(k) if k in self.phrases else h.text, scores[k], h.source)
+                for k, h in hyps.items()
+                if k in scores
+            }
             merged.update({k: Hypothesis(canonical(k), v, "phrase") for k, v in scores.items() if k not in merged})
             hyps = dict(sorted(merged.items(), key=lambda kv: -kv[1].logprob))
             return Heard(tuple(hyps.values()), nsp, self.describe(), phrases_scored=True)
@@ -342,24 +376,35 @@ class ShortWindowWhisperTranscriber:
         max_len = min(int(o.max_tokens_per_s * duration_s) + 12, 440 - len(self._prompt))
         beam = max(o.beam_size, n_best)
         res = self._wm.model.generate(
-            encoded, [self._prompt], beam_size=beam, num_hypotheses=min(n_best, beam), max_length=max_len,
-            return_scores=True, return_no_speech_prob=True, suppress_blank=True,
-            repetition_penalty=o.repetition_penalty, max_initial_timestamp_index=50)[0]
+            encoded,
+            [self._prompt],
+            beam_size=beam,
+            num_hypotheses=min(n_best, beam),
+            max_length=max_len,
+            return_scores=True,
+            return_no_speech_prob=True,
+            suppress_blank=True,
+            repetition_penalty=o.repetition_penalty,
+            max_initial_timestamp_index=50,
+        )[0]
         self._last_no_speech_prob = float(res.no_speech_prob)
         out = []
         for k, (seq, score) in enumerate(zip(res.sequences_ids, res.scores)):
             tokens = [t for t in seq if t != self._tok.eot]
             n_tok = max(len(tokens), 1)
-            avg_logprob = float(score) * (n_tok ** 1.0) / (n_tok + 1)  # length_penalty 1 (CT2 default)
-            if k == 0 and (res.no_speech_prob > o.no_speech_only_threshold
-                           or (res.no_speech_prob > o.no_speech_threshold and avg_logprob < o.log_prob_threshold)):
+            avg_logprob = float(score) * (n_tok**1.0) / (n_tok + 1)  # length_penalty 1 (CT2 default)
+            if k == 0 and (
+                res.no_speech_prob > o.no_speech_only_threshold
+                or (res.no_speech_prob > o.no_speech_threshold and avg_logprob < o.log_prob_threshold)
+            ):
                 log.debug("no speech (p=%.2f, avg_logprob=%.2f): dropped", res.no_speech_prob, avg_logprob)
                 return []
             out.append((self._segments(tokens, encoded, n_frames, offset_s, speech_end_s), float(score) * n_tok))
         return out
 
-    def _segments(self, tokens: list[int], encoded, n_frames: int, offset_s: float,
-                  speech_end_s: float) -> list[Segment]:
+    def _segments(
+        self, tokens: list[int], encoded, n_frames: int, offset_s: float, speech_end_s: float
+    ) -> list[Segment]:
         pieces = self._split_segments(tokens)
         out: list[Segment] = []
         prev: tuple[str, ...] | None = None
@@ -379,8 +424,9 @@ class ShortWindowWhisperTranscriber:
             words: tuple[Word, ...] = ()
             if self.word_timestamps:
                 words = self._align(toks, encoded, n_frames, offset_s, speech_end_s - offset_s)
-            out.append(Segment(max(start_s - offset_s, 0.0), max(min(end_s, speech_end_s) - offset_s, 0.0),
-                               text, words))
+            out.append(
+                Segment(max(start_s - offset_s, 0.0), max(min(end_s, speech_end_s) - offset_s, 0.0), text, words)
+            )
         return out
 
     def _split_segments(self, tokens: list[int]) -> list[tuple[float, float, list[int]]]:

@@ -91,8 +91,15 @@ class ArraySource(AudioSource):
         name: shown in logs and reports.
     """
 
-    def __init__(self, audio: np.ndarray, *, realtime: bool = True, chunk_s: float = CHUNK_S,
-                 max_buffer_s: float = 10.0, name: str = "array") -> None:
+    def __init__(
+        self,
+        audio: np.ndarray,
+        *,
+        realtime: bool = True,
+        chunk_s: float = CHUNK_S,
+        max_buffer_s: float = 10.0,
+        name: str = "array",
+    ) -> None:
         super().__init__()
         self.audio = np.ascontiguousarray(audio, dtype=np.float32).reshape(-1)
         if chunk_s <= 0:
@@ -124,7 +131,7 @@ class ArraySource(AudioSource):
             raise SourceEnded(self.name)
         end = min(self._pos + self.chunk, self.audio.size)
         if not self.realtime:
-            chunk = AudioChunk(self.audio[self._pos:end], time.monotonic(), self._pos / SAMPLE_RATE)
+            chunk = AudioChunk(self.audio[self._pos : end], time.monotonic(), self._pos / SAMPLE_RATE)
             self._pos = end
             return chunk
         now = time.monotonic()
@@ -134,8 +141,12 @@ class ArraySource(AudioSource):
             self._pos += drop
             self.overrun_s += drop / SAMPLE_RATE
             self.overrun_events += 1
-            log.warning("%s: consumer fell %.1f s behind; dropped %.2f s of audio (overrun)",
-                        self.name, (captured - self._pos) / SAMPLE_RATE, drop / SAMPLE_RATE)
+            log.warning(
+                "%s: consumer fell %.1f s behind; dropped %.2f s of audio (overrun)",
+                self.name,
+                (captured - self._pos) / SAMPLE_RATE,
+                drop / SAMPLE_RATE,
+            )
             end = min(self._pos + self.chunk, self.audio.size)
             if self._pos >= self.audio.size:
                 raise SourceEnded(self.name)
@@ -146,7 +157,7 @@ class ArraySource(AudioSource):
             return None
         if wait > 0:
             time.sleep(wait)
-        chunk = AudioChunk(self.audio[self._pos:end], due, self._pos / SAMPLE_RATE)
+        chunk = AudioChunk(self.audio[self._pos : end], due, self._pos / SAMPLE_RATE)
         self._pos = end
         return chunk
 
@@ -174,8 +185,14 @@ class GeneratedSource(AudioSource):
 
     realtime = False
 
-    def __init__(self, make: Callable[[int, int], np.ndarray], duration_s: float, *, chunk_s: float = 1.0,
-                 name: str = "generated") -> None:
+    def __init__(
+        self,
+        make: Callable[[int, int], np.ndarray],
+        duration_s: float,
+        *,
+        chunk_s: float = 1.0,
+        name: str = "generated",
+    ) -> None:
         super().__init__()
         self.make, self.name = make, name
         self.total = int(duration_s * SAMPLE_RATE)
@@ -195,8 +212,9 @@ class GeneratedSource(AudioSource):
 FRAME_MIN = 512
 
 
-def silence_source(duration_s: float, *, noise_rms: float = 0.0, seed: int = 0, name: str | None = None,
-                   chunk_s: float = 1.0) -> GeneratedSource:
+def silence_source(
+    duration_s: float, *, noise_rms: float = 0.0, seed: int = 0, name: str | None = None, chunk_s: float = 1.0
+) -> GeneratedSource:
     """``duration_s`` of silence (``noise_rms = 0``) or white noise at ``noise_rms``."""
     rng = np.random.default_rng(seed)
 
@@ -205,8 +223,9 @@ def silence_source(duration_s: float, *, noise_rms: float = 0.0, seed: int = 0, 
             return np.zeros(n, np.float32)
         return (rng.standard_normal(n) * noise_rms).astype(np.float32)
 
-    return GeneratedSource(make, duration_s, chunk_s=chunk_s,
-                           name=name or ("silence" if noise_rms <= 0 else f"noise(rms={noise_rms:g})"))
+    return GeneratedSource(
+        make, duration_s, chunk_s=chunk_s, name=name or ("silence" if noise_rms <= 0 else f"noise(rms={noise_rms:g})")
+    )
 
 
 # --------------------------------------------------------------------------- microphone
@@ -214,8 +233,10 @@ def _sounddevice():
     try:
         import sounddevice as sd
     except OSError as e:  # the wheel is there but the PortAudio library is not
-        raise SourceError(f"microphone input needs PortAudio ({e}); install it (Debian: apt-get install "
-                          "libportaudio2) or use --source FILE.wav") from e
+        raise SourceError(
+            f"microphone input needs PortAudio ({e}); install it (Debian: apt-get install "
+            "libportaudio2) or use --source FILE.wav"
+        ) from e
     except ImportError as e:
         raise SourceError("microphone input needs sounddevice: pip install sounddevice") from e
     return sd
@@ -235,8 +256,14 @@ class MicrophoneSource(AudioSource):
 
     name = "microphone"
 
-    def __init__(self, device: int | str | None = None, *, chunk_s: float = CHUNK_S, max_buffer_s: float = 10.0,
-                 stall_s: float = 2.0) -> None:
+    def __init__(
+        self,
+        device: int | str | None = None,
+        *,
+        chunk_s: float = CHUNK_S,
+        max_buffer_s: float = 10.0,
+        stall_s: float = 2.0,
+    ) -> None:
         super().__init__()
         self.device = int(device) if isinstance(device, str) and device.strip().isdigit() else device
         self.chunk_s = chunk_s
@@ -257,9 +284,11 @@ class MicrophoneSource(AudioSource):
         try:
             info = sd.query_devices(self.device, kind="input")
         except (sd.PortAudioError, ValueError) as e:
-            raise SourceError(f"no audio input device{'' if self.device is None else f' {self.device!r}'} "
-                              f"({e}); plug in a microphone, pick one with --device (see "
-                              "`python -m sounddevice`), or use --source FILE.wav") from e
+            raise SourceError(
+                f"no audio input device{'' if self.device is None else f' {self.device!r}'} "
+                f"({e}); plug in a microphone, pick one with --device (see "
+                "`python -m sounddevice`), or use --source FILE.wav"
+            ) from e
         if int(info.get("max_input_channels", 0)) < 1:
             raise SourceError(f"audio device {info.get('name')!r} has no input channels; pick another with --device")
         self.name = f"microphone:{info.get('name')}"
@@ -270,9 +299,15 @@ class MicrophoneSource(AudioSource):
             self._rate = int(info.get("default_samplerate") or 48000)
             log.info("%s does not take 16 kHz; capturing at %d Hz and resampling", self.name, self._rate)
         try:
-            self._stream = sd.InputStream(device=self.device, channels=1, samplerate=self._rate, dtype="float32",
-                                          blocksize=int(self.chunk_s * self._rate), callback=self._callback,
-                                          finished_callback=self._finished)
+            self._stream = sd.InputStream(
+                device=self.device,
+                channels=1,
+                samplerate=self._rate,
+                dtype="float32",
+                blocksize=int(self.chunk_s * self._rate),
+                callback=self._callback,
+                finished_callback=self._finished,
+            )
             self._stream.start()
         except Exception as e:
             raise SourceError(f"could not open {self.name} ({e.__class__.__name__}: {e})") from e

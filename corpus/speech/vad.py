@@ -65,8 +65,9 @@ class SpeechDetectionOptions(ConfigBase):
         if not 0.0 < self.threshold < 1.0:
             raise ValueError(f"{name_}.threshold must be in (0, 1), got {self.threshold}")
         if self.neg_threshold is not None and not 0.0 <= self.neg_threshold <= self.threshold:
-            raise ValueError(f"{name_}.neg_threshold must be in [0, threshold={self.threshold}], "
-                             f"got {self.neg_threshold}")
+            raise ValueError(
+                f"{name_}.neg_threshold must be in [0, threshold={self.threshold}], got {self.neg_threshold}"
+            )
         for name in ("min_silence_ms", "min_speech_ms"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name_}.{name} must be >= 0, got {getattr(self, name)}")
@@ -136,8 +137,7 @@ class SileroVad:
         so.inter_op_num_threads = 1
         so.log_severity_level = 3
         self.model_path = Path(model_path) if model_path else silero_model_path()
-        self._session = ort.InferenceSession(str(self.model_path), sess_options=so,
-                                             providers=["CPUExecutionProvider"])
+        self._session = ort.InferenceSession(str(self.model_path), sess_options=so, providers=["CPUExecutionProvider"])
 
     def speech_probs(self, audio: np.ndarray) -> np.ndarray:
         """Per-frame (32 ms) speech probability, shape ``(ceil(n / 512),)``."""
@@ -151,15 +151,16 @@ class SileroVad:
         out = []
         for first in range(0, n_frames, _BLOCK_FRAMES):
             k = min(_BLOCK_FRAMES, n_frames - first)
-            seg = audio[first * FRAME_SAMPLES:(first + k) * FRAME_SAMPLES]
+            seg = audio[first * FRAME_SAMPLES : (first + k) * FRAME_SAMPLES]
             frames = np.zeros((k, FRAME_SAMPLES), np.float32)
-            frames.reshape(-1)[:seg.size] = seg
+            frames.reshape(-1)[: seg.size] = seg
             ctx = np.empty((k, _CONTEXT_SAMPLES), np.float32)
             ctx[0] = prev_ctx
             ctx[1:] = frames[:-1, -_CONTEXT_SAMPLES:]
             prev_ctx = frames[-1, -_CONTEXT_SAMPLES:].copy()
-            probs, h, c = self._session.run(["speech_probs", "hn", "cn"],
-                                            {"input": np.concatenate([ctx, frames], axis=1), "h": h, "c": c})
+            probs, h, c = self._session.run(
+                ["speech_probs", "hn", "cn"], {"input": np.concatenate([ctx, frames], axis=1), "h": h, "c": c}
+            )
             out.append(np.asarray(probs).reshape(-1))
         return np.concatenate(out)
 
@@ -169,8 +170,9 @@ class SileroVad:
         return regions_from_probs(self.speech_probs(audio), opts, duration_s=len(audio) / SAMPLE_RATE)
 
 
-def regions_from_probs(probs: np.ndarray, options: VadOptions, duration_s: float,
-                       frame_s: float = FRAME_SAMPLES / SAMPLE_RATE) -> list[SpeechRegion]:
+def regions_from_probs(
+    probs: np.ndarray, options: VadOptions, duration_s: float, frame_s: float = FRAME_SAMPLES / SAMPLE_RATE
+) -> list[SpeechRegion]:
     """Hysteresis state machine over per-frame probabilities (pure function, unit-tested directly)."""
     neg = options.end_threshold
     raw: list[list[float]] = []
@@ -217,12 +219,18 @@ def split_at_word_pauses(words: Sequence, max_utterance_s: float, min_word_pause
     gap, i = max(gaps)
     if gap * 1000.0 < min_word_pause_ms:
         return [words]
-    return (split_at_word_pauses(words[:i + 1], max_utterance_s, min_word_pause_ms)
-            + split_at_word_pauses(words[i + 1:], max_utterance_s, min_word_pause_ms))
+    return split_at_word_pauses(words[: i + 1], max_utterance_s, min_word_pause_ms) + split_at_word_pauses(
+        words[i + 1 :], max_utterance_s, min_word_pause_ms
+    )
 
 
-def refine_to_energy(audio: np.ndarray, regions: list[SpeechRegion], options: VadOptions,
-                     max_shift_ms: int = 200, sample_rate: int = SAMPLE_RATE) -> list[SpeechRegion]:
+def refine_to_energy(
+    audio: np.ndarray,
+    regions: list[SpeechRegion],
+    options: VadOptions,
+    max_shift_ms: int = 200,
+    sample_rate: int = SAMPLE_RATE,
+) -> list[SpeechRegion]:
     """Tighten each region to where its signal energy really starts and ends.
 
     Silero's recurrent state keeps the speech probability high for ~60-120 ms after a word ends, so raw

@@ -71,15 +71,18 @@ class VoskStreamingTranscriber(VoskTranscriber):
         self.reset()
         a = np.asarray(audio, np.float32).reshape(-1)
         for i in range(0, a.size, 8000):
-            self.accept(a[i:i + 8000])
+            self.accept(a[i : i + 8000])
         return self.final()
 
 
 def _segments(results: list[dict]) -> list[Segment]:
     out = []
     for r in results:
-        words = tuple(Word(w["word"], float(w["start"]), float(w["end"]), float(w.get("conf", 1.0)))
-                      for w in r.get("result", []) if w.get("word") and w["word"] != "[unk]")
+        words = tuple(
+            Word(w["word"], float(w["start"]), float(w["end"]), float(w.get("conf", 1.0)))
+            for w in r.get("result", [])
+            if w.get("word") and w["word"] != "[unk]"
+        )
         if words:
             out.append(Segment(words[0].start_s, words[-1].end_s, " ".join(w.word for w in words), words))
     return out

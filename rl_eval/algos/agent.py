@@ -67,12 +67,22 @@ class AgentConfig(ConfigBase):
             from nli_taxonomy.instruction import ACTION_HIGH, ACTION_LOW
 
             box = self.act_dim == len(ACTION_LOW)
-            low = self.action_low if self.action_low is not None else (ACTION_LOW.tolist() if box else [-1.0] * self.act_dim)
-            high = self.action_high if self.action_high is not None else (ACTION_HIGH.tolist() if box else [1.0] * self.act_dim)
+            low = (
+                self.action_low
+                if self.action_low is not None
+                else (ACTION_LOW.tolist() if box else [-1.0] * self.act_dim)
+            )
+            high = (
+                self.action_high
+                if self.action_high is not None
+                else (ACTION_HIGH.tolist() if box else [1.0] * self.act_dim)
+            )
             low, high = tuple(float(v) for v in low), tuple(float(v) for v in high)
             if len(low) != self.act_dim or len(high) != self.act_dim or not all(lo < hi for lo, hi in zip(low, high)):
-                raise ValueError(f"AgentConfig: action_low / action_high must be {self.act_dim} bounds with low < high, "
-                                 f"got {low} / {high}")
+                raise ValueError(
+                    f"AgentConfig: action_low / action_high must be {self.act_dim} bounds with low < high, "
+                    f"got {low} / {high}"
+                )
             object.__setattr__(self, "action_low", low)
             object.__setattr__(self, "action_high", high)
         if self.obs_dim < 1 or self.act_dim < 1 or self.hidden_size < 1:
@@ -104,7 +114,9 @@ class Agent(nn.Module):
                 return [ResidualCNN(out_dim=h)]
             return []
 
-        self.critic = nn.Sequential(*encoders(), _layer(enc_dim, h), nn.Tanh(), _layer(h, h), nn.Tanh(), _layer(h, 1, 1.0))
+        self.critic = nn.Sequential(
+            *encoders(), _layer(enc_dim, h), nn.Tanh(), _layer(h, h), nn.Tanh(), _layer(h, 1, 1.0)
+        )
         self.actor_mean = nn.Sequential(
             *encoders(), _layer(enc_dim, h), nn.Tanh(), _layer(h, h), nn.Tanh(), _layer(h, config.act_dim, 0.01)
         )
@@ -117,7 +129,9 @@ class Agent(nn.Module):
         # not parameters nor buffers: a gaussian agent's state_dict (and its saved weights) is what it always was
         self._squash = config.action_dist == "tanh_gaussian"
         if self._squash:
-            low, high = (torch.tensor(b, dtype=torch.float32).unsqueeze(0) for b in (config.action_low, config.action_high))
+            low, high = (
+                torch.tensor(b, dtype=torch.float32).unsqueeze(0) for b in (config.action_low, config.action_high)
+            )
             self._center, self._half = (high + low) / 2, (high - low) / 2
             self._log_half = torch.log(self._half)
 
@@ -158,7 +172,9 @@ class Agent(nn.Module):
         ``2 (log 2 - u - softplus(-2u))`` (no cancellation for large |u|)."""
         return self._log_half + 2.0 * (LOG_2 - u - F.softplus(-2.0 * u))
 
-    def _log_prob_components_of(self, mean: torch.Tensor, u: torch.Tensor, two_var: torch.Tensor | None = None) -> torch.Tensor:
+    def _log_prob_components_of(
+        self, mean: torch.Tensor, u: torch.Tensor, two_var: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The tanh_gaussian's per-component log density of ``env_action(u)`` (one formula for rollout and update;
         the rollout passes its cached ``two_var``, the same bits)."""
         logstd = self.actor_logstd
@@ -173,8 +189,9 @@ class Agent(nn.Module):
             return u
         return self._center + self._half * torch.tanh(u)
 
-    def raw_action(self, action: torch.Tensor, raw: torch.Tensor | None = None,
-                   executed: torch.Tensor | None = None) -> torch.Tensor:
+    def raw_action(
+        self, action: torch.Tensor, raw: torch.Tensor | None = None, executed: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The raw sample that gives ``action`` (the coach's a_h): the inverse of :meth:`env_action`.
 
         tanh_gaussian: an action on the box edge (brake = 1, throttle = 0) has no finite pre-image, so it is

@@ -106,7 +106,9 @@ class LinearRewardModel:
         self.beta_history.append(self.beta.tolist())
         return self.beta
 
-    def voice(self, features_prev: np.ndarray, r_h: float, window_features: np.ndarray, window_terminal: np.ndarray) -> np.ndarray:
+    def voice(
+        self, features_prev: np.ndarray, r_h: float, window_features: np.ndarray, window_terminal: np.ndarray
+    ) -> np.ndarray:
         """Apply a voice reward to the state t-g: refit beta, return relabeled rewards for t-g..t."""
         target = float(r_h) * self.cfg.voice_scale
         f = np.clip(np.asarray(features_prev, dtype=np.float64), self.EPS, None)
@@ -151,7 +153,9 @@ class DynaRewards:
         self.model.fit()
 
 
-def train_dyna_ppo(env, cfg: PPOConfig, rm_cfg: RewardModelConfig | None = None, **kwargs) -> tuple[Agent, LinearRewardModel]:
+def train_dyna_ppo(
+    env, cfg: PPOConfig, rm_cfg: RewardModelConfig | None = None, **kwargs
+) -> tuple[Agent, LinearRewardModel]:
     """Train Dyna-PPO (Dyna-PPO+NLI when ``env`` is wrapped with a coach); returns (agent, reward model)."""
     model = LinearRewardModel(rm_cfg)
     agent = train(env, cfg, rewards=DynaRewards(model), **kwargs)

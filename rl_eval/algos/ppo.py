@@ -222,12 +222,17 @@ class Rollout:
     @classmethod
     def empty(cls, n: int, obs_dim: int, act_dim: int) -> "Rollout":
         return cls(
-            obs=np.zeros((n, obs_dim), dtype=np.float32), actions=np.zeros((n, act_dim), dtype=np.float32),
-            logprobs=np.zeros(n, dtype=np.float32), rewards=np.zeros(n, dtype=np.float64),
-            dones=np.zeros(n, dtype=np.float32), values=np.zeros(n, dtype=np.float32),
-            overridden=np.zeros(n, dtype=np.float32), commanded=np.zeros((n, act_dim), dtype=np.float32),
+            obs=np.zeros((n, obs_dim), dtype=np.float32),
+            actions=np.zeros((n, act_dim), dtype=np.float32),
+            logprobs=np.zeros(n, dtype=np.float32),
+            rewards=np.zeros(n, dtype=np.float64),
+            dones=np.zeros(n, dtype=np.float32),
+            values=np.zeros(n, dtype=np.float32),
+            overridden=np.zeros(n, dtype=np.float32),
+            commanded=np.zeros((n, act_dim), dtype=np.float32),
             features=np.zeros((n, 3), dtype=np.float64),
-            terminal=np.zeros(n, dtype=bool), bootstrap=np.zeros(n, dtype=np.float64),
+            terminal=np.zeros(n, dtype=bool),
+            bootstrap=np.zeros(n, dtype=np.float64),
             takeover=np.zeros(n, dtype=np.float64),
         )
 
@@ -287,8 +292,16 @@ class UpdateStats:
     clipfrac: float
 
 
-def update(agent: Agent, optimizer: optim.Optimizer, rollout: Rollout, advantages: np.ndarray, returns: np.ndarray,
-           cfg: PPOConfig, rng: np.random.Generator, train_policy: bool = True) -> UpdateStats:
+def update(
+    agent: Agent,
+    optimizer: optim.Optimizer,
+    rollout: Rollout,
+    advantages: np.ndarray,
+    returns: np.ndarray,
+    cfg: PPOConfig,
+    rng: np.random.Generator,
+    train_policy: bool = True,
+) -> UpdateStats:
     """``update_epochs`` passes of minibatch SGD over one rollout (cleanrl's update).
 
     ``train_policy=False`` (the critic warm-up): the loss is the value loss alone, so the actor does not move.
@@ -335,21 +348,34 @@ def update(agent: Agent, optimizer: optim.Optimizer, rollout: Rollout, advantage
             if not train_policy:
                 loss = v_loss * cfg.vf_coef
             if bc and over[mb_inds].any():
-                loss = loss - cfg.override_bc_coef * bc_log_likelihood(agent, b_obs[mb], b_act[mb], newlogprob,
-                                                                       b_over[mb], b_cmd[mb], mb_adv, cfg)
+                loss = loss - cfg.override_bc_coef * bc_log_likelihood(
+                    agent, b_obs[mb], b_act[mb], newlogprob, b_over[mb], b_cmd[mb], mb_adv, cfg
+                )
             optimizer.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
             optimizer.step()
         if cfg.target_kl is not None and approx_kl > cfg.target_kl:
             break
-    return UpdateStats(value_loss=float(v_loss.item()), policy_loss=float(pg_loss.item()),
-                       entropy=float(entropy_loss.item()), approx_kl=float(approx_kl.item()),
-                       clipfrac=float(np.mean(torch.stack(clipfracs).tolist())))
+    return UpdateStats(
+        value_loss=float(v_loss.item()),
+        policy_loss=float(pg_loss.item()),
+        entropy=float(entropy_loss.item()),
+        approx_kl=float(approx_kl.item()),
+        clipfrac=float(np.mean(torch.stack(clipfracs).tolist())),
+    )
 
 
-def bc_log_likelihood(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, logprob: torch.Tensor,
-                      overridden: torch.Tensor, commanded: torch.Tensor, adv: torch.Tensor, cfg: PPOConfig) -> torch.Tensor:
+def bc_log_likelihood(
+    agent: Agent,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    logprob: torch.Tensor,
+    overridden: torch.Tensor,
+    commanded: torch.Tensor,
+    adv: torch.Tensor,
+    cfg: PPOConfig,
+) -> torch.Tensor:
     """The BC term's log pi_theta(a_h|s), averaged over a minibatch's overridden steps (beyond the paper).
 
     ``bc_components="commanded"`` sums only the components the instruction set; ``bc_weighting="advantage"``
@@ -407,10 +433,21 @@ def train(
     act_dim = int(np.prod(env.action_space.shape))
     box = {}
     if cfg.action_dist == "tanh_gaussian":  # squashed onto the env's own action box
-        box = {"action_low": tuple(env.action_space.low.reshape(-1).tolist()),
-               "action_high": tuple(env.action_space.high.reshape(-1).tolist())}
-    agent = Agent(AgentConfig(obs_dim=obs_dim, act_dim=act_dim, hidden_size=cfg.hidden_size,
-                              init_logstd=cfg.init_logstd, encoder=cfg.encoder, action_dist=cfg.action_dist, **box))
+        box = {
+            "action_low": tuple(env.action_space.low.reshape(-1).tolist()),
+            "action_high": tuple(env.action_space.high.reshape(-1).tolist()),
+        }
+    agent = Agent(
+        AgentConfig(
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            hidden_size=cfg.hidden_size,
+            init_logstd=cfg.init_logstd,
+            encoder=cfg.encoder,
+            action_dist=cfg.action_dist,
+            **box,
+        )
+    )
     # foreach: one multi-tensor kernel per step instead of a Python loop over the parameters; on the CPU it is the
     # same arithmetic in the same order as the default single-tensor loop (the same weights, bit for bit)
     optimizer = optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5, foreach=True)
@@ -450,8 +487,13 @@ def train(
                     logprob = agent.log_prob(x, raw)
             a = a_env if raw is executed else raw.numpy()[0]
             ro.takeover[step] = 0.0
-            if coach.overridden and step > 0 and not ro.overridden[step - 1] and not ro.dones[step] and (
-                    not cfg.takeover_subtypes or coach.override_subtype in cfg.takeover_subtypes):
+            if (
+                coach.overridden
+                and step > 0
+                and not ro.overridden[step - 1]
+                and not ro.dones[step]
+                and (not cfg.takeover_subtypes or coach.override_subtype in cfg.takeover_subtypes)
+            ):
                 ro.takeover[step - 1] = 1.0  # the coach stepped in after the agent's own action at step - 1
             ro.overridden[step] = float(coach.overridden)
             ro.commanded[step] = coach.commanded[:act_dim]
@@ -488,21 +530,40 @@ def train(
         if cfg.takeover_cost > 0:  # beyond the paper: what the coach had to prevent costs the agent
             gae_rewards = gae_rewards - cfg.takeover_cost * cfg.reward_scale * ro.takeover
         advantages, returns = compute_gae(
-            gae_rewards, ro.values.astype(np.float64), ro.dones, next_value, next_done, cfg.gamma, cfg.gae_lambda,
+            gae_rewards,
+            ro.values.astype(np.float64),
+            ro.dones,
+            next_value,
+            next_done,
+            cfg.gamma,
+            cfg.gae_lambda,
         )
 
         # ---- optimise policy and value ------------------------------------------------------
-        stats = update(agent, optimizer, ro, advantages, returns, cfg, np.random.default_rng(cfg.seed * 100_003 + epoch),
-                       train_policy=epoch >= cfg.critic_warmup_epochs)
+        stats = update(
+            agent,
+            optimizer,
+            ro,
+            advantages,
+            returns,
+            cfg,
+            np.random.default_rng(cfg.seed * 100_003 + epoch),
+            train_policy=epoch >= cfg.critic_warmup_epochs,
+        )
 
         y_pred, var_y = ro.values.astype(np.float64), np.var(returns)
-        callback.on_update_end(RolloutLog(
-            global_step=global_step, epoch=epoch, sps=global_step / (time.time() - start),
-            episodic_return=float(np.mean(finished_returns)) if finished_returns else None,
-            episodic_length=float(np.mean(finished_lengths)) if finished_lengths else None,
-            **asdict(stats),
-            explained_variance=float(np.nan if var_y == 0 else 1 - np.var(returns - y_pred) / var_y),
-            overridden_frac=float(ro.overridden.mean()), voice_rewards=n_voice,
-            **override_stats(agent, ro, advantages, cfg),
-        ))
+        callback.on_update_end(
+            RolloutLog(
+                global_step=global_step,
+                epoch=epoch,
+                sps=global_step / (time.time() - start),
+                episodic_return=float(np.mean(finished_returns)) if finished_returns else None,
+                episodic_length=float(np.mean(finished_lengths)) if finished_lengths else None,
+                **asdict(stats),
+                explained_variance=float(np.nan if var_y == 0 else 1 - np.var(returns - y_pred) / var_y),
+                overridden_frac=float(ro.overridden.mean()),
+                voice_rewards=n_voice,
+                **override_stats(agent, ro, advantages, cfg),
+            )
+        )
     return agent

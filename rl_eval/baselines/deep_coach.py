@@ -57,7 +57,9 @@ def train_deep_coach(env, cfg: DeepCoachConfig, callback: Callback | None = None
     rng = np.random.default_rng(cfg.seed)
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
-    agent = Agent(AgentConfig(obs_dim=obs_dim, act_dim=act_dim, hidden_size=cfg.hidden_size, init_logstd=cfg.init_logstd))
+    agent = Agent(
+        AgentConfig(obs_dim=obs_dim, act_dim=act_dim, hidden_size=cfg.hidden_size, init_logstd=cfg.init_logstd)
+    )
     opt = torch.optim.Adam(list(agent.actor_mean.parameters()) + [agent.actor_logstd], lr=cfg.learning_rate)
     weights = cfg.trace_decay ** np.arange(cfg.window)[::-1]  # newest step has weight 1
     replay: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]] = []
@@ -103,8 +105,21 @@ def train_deep_coach(env, cfg: DeepCoachConfig, callback: Callback | None = None
                 hist_o, hist_a = [], []
                 rets.append(ep_ret)
                 ep_ret = 0.0
-        callback.on_update_end(RolloutLog(global_step=step, epoch=epoch, sps=step / (time.time() - start),
-                                          episodic_return=float(np.mean(rets)) if rets else None, episodic_length=None,
-                                          value_loss=0.0, policy_loss=0.0, entropy=0.0, approx_kl=0.0, clipfrac=0.0,
-                                          explained_variance=0.0, overridden_frac=0.0, voice_rewards=n_fb))
+        callback.on_update_end(
+            RolloutLog(
+                global_step=step,
+                epoch=epoch,
+                sps=step / (time.time() - start),
+                episodic_return=float(np.mean(rets)) if rets else None,
+                episodic_length=None,
+                value_loss=0.0,
+                policy_loss=0.0,
+                entropy=0.0,
+                approx_kl=0.0,
+                clipfrac=0.0,
+                explained_variance=0.0,
+                overridden_frac=0.0,
+                voice_rewards=n_fb,
+            )
+        )
     return agent

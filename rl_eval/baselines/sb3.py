@@ -20,8 +20,17 @@ class SB3Learner:
         return lambda o: model.predict(o, deterministic=True)[0]
 
 
-def train_sb3(algo: str, env, total_timesteps: int, seed: int, callback: Callback | None = None, log_every: int = 1024,
-              n_steps: int = 1024, batch_size: int = 128, n_epochs: int = 8):
+def train_sb3(
+    algo: str,
+    env,
+    total_timesteps: int,
+    seed: int,
+    callback: Callback | None = None,
+    log_every: int = 1024,
+    n_steps: int = 1024,
+    batch_size: int = 128,
+    n_epochs: int = 8,
+):
     """Train SB3 ``sb3_ppo`` or ``sb3_sac`` (MlpPolicy, SB3 defaults otherwise).
 
     PPO collects ``n_steps`` per rollout, as our PPO's ``num_steps``: SB3 trains whole rollouts, so the
@@ -37,8 +46,16 @@ def train_sb3(algo: str, env, total_timesteps: int, seed: int, callback: Callbac
     if algo == "sb3_ppo":
         if total_timesteps % n_steps:
             raise ValueError(f"sb3_ppo: total_timesteps ({total_timesteps}) must be a multiple of n_steps ({n_steps})")
-        model = PPO("MlpPolicy", env, n_steps=n_steps, batch_size=batch_size, n_epochs=n_epochs, seed=seed, device="cpu",
-                    verbose=0)
+        model = PPO(
+            "MlpPolicy",
+            env,
+            n_steps=n_steps,
+            batch_size=batch_size,
+            n_epochs=n_epochs,
+            seed=seed,
+            device="cpu",
+            verbose=0,
+        )
     elif algo == "sb3_sac":
         model = SAC("MlpPolicy", env, learning_starts=1000, seed=seed, device="cpu", verbose=0)
     else:
@@ -60,11 +77,23 @@ def train_sb3(algo: str, env, total_timesteps: int, seed: int, callback: Callbac
 
         def _on_step(self) -> bool:
             if self.num_timesteps % log_every == 0:
-                hooks.on_update_end(RolloutLog(global_step=self.num_timesteps, epoch=self.epoch,
-                                               sps=self.num_timesteps / (time.time() - self.t0), episodic_return=None,
-                                               episodic_length=None, value_loss=0.0, policy_loss=0.0, entropy=0.0,
-                                               approx_kl=0.0, clipfrac=0.0, explained_variance=0.0, overridden_frac=0.0,
-                                               voice_rewards=0))
+                hooks.on_update_end(
+                    RolloutLog(
+                        global_step=self.num_timesteps,
+                        epoch=self.epoch,
+                        sps=self.num_timesteps / (time.time() - self.t0),
+                        episodic_return=None,
+                        episodic_length=None,
+                        value_loss=0.0,
+                        policy_loss=0.0,
+                        entropy=0.0,
+                        approx_kl=0.0,
+                        clipfrac=0.0,
+                        explained_variance=0.0,
+                        overridden_frac=0.0,
+                        voice_rewards=0,
+                    )
+                )
                 self.epoch += 1
                 if self.num_timesteps < total_timesteps:
                     hooks.on_rollout_start(self.epoch)

@@ -98,16 +98,40 @@ def _stock_sources() -> list:
     from rl_eval.envs import observation, track
 
     return [
-        Vehicle.step, Vehicle.velocity.fget, RoadObject.direction.fget, RoadObject._is_colliding,
-        RoadObject.handle_collisions, IDMVehicle.act, IDMVehicle.step, IDMVehicle.acceleration,
-        ControlledVehicle.steering_control, Road.neighbour_vehicles, Road.close_objects_to,
-        RoadNetwork.get_closest_lane_index, AbstractLane.distance_with_heading, AbstractLane.local_angle,
-        AbstractLane.on_lane, StraightLane.__init__, StraightLane.local_coordinates, StraightLane.heading_at,
-        StraightLane.width_at, CircularLane.__init__, CircularLane.local_coordinates, CircularLane.heading_at,
-        CircularLane.width_at, utils.wrap_to_pi, utils.not_zero, KinematicObservation.observe,
-        AbstractEnv.reset, AbstractEnv._info,
-        observation._vehicle_row, observation.kinematics_features, observation.LaneObservation.observe,
-        track.Track.pose, track.Track.heading_ahead, track._wrap,
+        Vehicle.step,
+        Vehicle.velocity.fget,
+        RoadObject.direction.fget,
+        RoadObject._is_colliding,
+        RoadObject.handle_collisions,
+        IDMVehicle.act,
+        IDMVehicle.step,
+        IDMVehicle.acceleration,
+        ControlledVehicle.steering_control,
+        Road.neighbour_vehicles,
+        Road.close_objects_to,
+        RoadNetwork.get_closest_lane_index,
+        AbstractLane.distance_with_heading,
+        AbstractLane.local_angle,
+        AbstractLane.on_lane,
+        StraightLane.__init__,
+        StraightLane.local_coordinates,
+        StraightLane.heading_at,
+        StraightLane.width_at,
+        CircularLane.__init__,
+        CircularLane.local_coordinates,
+        CircularLane.heading_at,
+        CircularLane.width_at,
+        utils.wrap_to_pi,
+        utils.not_zero,
+        KinematicObservation.observe,
+        AbstractEnv.reset,
+        AbstractEnv._info,
+        observation._vehicle_row,
+        observation.kinematics_features,
+        observation.LaneObservation.observe,
+        track.Track.pose,
+        track.Track.heading_ahead,
+        track._wrap,
     ]
 
 
@@ -152,7 +176,8 @@ def matches_stock() -> bool:
         logging.getLogger("rl_eval").warning(
             "rl_eval.envs.fast_road: the highway-env / observation code differs from the code the exact fast paths "
             "were checked against; the env runs the plain path (same results, ~3x slower). Re-check with "
-            "tests/test_env_speed_identity.py and update STOCK_DIGEST.")
+            "tests/test_env_speed_identity.py and update STOCK_DIGEST."
+        )
     return same
 
 
@@ -186,10 +211,15 @@ class FastStraightLane(_CachedLane, StraightLane):
         self._nli_lc = {}
         self._nli_kind = 0
         self._nli_k = (
-            float(self.start[0]), float(self.start[1]),
-            float(self.direction[0]), float(self.direction[1]),
-            float(self.direction_lateral[0]), float(self.direction_lateral[1]),
-            float(self.length), float(self.heading), float(self.width),
+            float(self.start[0]),
+            float(self.start[1]),
+            float(self.direction[0]),
+            float(self.direction[1]),
+            float(self.direction_lateral[0]),
+            float(self.direction_lateral[1]),
+            float(self.length),
+            float(self.heading),
+            float(self.width),
         )
 
     def surely_off(self, px: float, py: float, margin: float) -> bool:
@@ -210,8 +240,14 @@ class FastCircularLane(_CachedLane, CircularLane):
         self._nli_lc = {}
         self._nli_kind = 1
         self._nli_k = (
-            float(self.center[0]), float(self.center[1]), float(self.radius), float(self.start_phase),
-            float(self.direction), float(self.length), float(np.pi / 2 * self.direction), float(self.width),
+            float(self.center[0]),
+            float(self.center[1]),
+            float(self.radius),
+            float(self.start_phase),
+            float(self.direction),
+            float(self.length),
+            float(np.pi / 2 * self.direction),
+            float(self.width),
         )
 
     def surely_off(self, px: float, py: float, margin: float) -> bool:
@@ -503,7 +539,9 @@ class FastIDMMixin(FastVehicleMixin):
         action["steering"] = self.steering_control(self.target_lane_index)
         action["steering"] = _clip(action["steering"], -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
         front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.lane_index)
-        action["acceleration"] = self.acceleration(ego_vehicle=self, front_vehicle=front_vehicle, rear_vehicle=rear_vehicle)
+        action["acceleration"] = self.acceleration(
+            ego_vehicle=self, front_vehicle=front_vehicle, rear_vehicle=rear_vehicle
+        )
         if self.lane_index != self.target_lane_index:
             front_vehicle, rear_vehicle = self.road.neighbour_vehicles(self, self.target_lane_index)
             target_idm_acceleration = self.acceleration(
@@ -542,4 +580,3 @@ class FastIDMMixin(FastVehicleMixin):
                 self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2
             )
         return acceleration
-

@@ -184,7 +184,9 @@ class RacetrackTaskEnv(RacetrackEnv):
         lane_index = ("a", "b", int(rng.integers(2)))
         ego_class = self.ego_class or (TrackVehicle if self.fast_paths else PlainTrackVehicle)
         traffic_class = self.traffic_class or (TrackIDMVehicle if self.fast_paths else PlainTrackIDMVehicle)
-        ego = ego_class.make_on_lane(self.road, lane_index, longitudinal=float(rng.uniform(20, 50)), speed=self.task.start_speed_mps)
+        ego = ego_class.make_on_lane(
+            self.road, lane_index, longitudinal=float(rng.uniform(20, 50)), speed=self.task.start_speed_mps
+        )
         ego.MAX_SPEED = 15.0
         self.controlled_vehicles = [ego]
         self.road.vehicles.append(ego)
@@ -197,7 +199,9 @@ class RacetrackTaskEnv(RacetrackEnv):
             v = traffic_class.make_on_lane(
                 self.road, idx, longitudinal=float(rng.uniform(0, lane.length)), speed=3.0 + float(rng.uniform(0, 2.0))
             )
-            v.target_speed = 3.0 + float(rng.uniform(0, 2.0))  # slower than the ego's target: it must be passed or followed
+            v.target_speed = 3.0 + float(
+                rng.uniform(0, 2.0)
+            )  # slower than the ego's target: it must be passed or followed
             if all(np.linalg.norm(v.position - o.position) > 20 for o in self.road.vehicles):
                 self.road.vehicles.append(v)
                 placed += 1

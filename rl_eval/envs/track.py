@@ -123,4 +123,3 @@ class Track:
         idx = (j + np.round(np.asarray(distances_m) * scale / self.step_m).astype(int)) % n
         h = self.heading[k]
         return _wrap(h[idx] - h[j])
-

@@ -75,8 +75,10 @@ def nearby_edges(network, edge: tuple[str, str], hops: int = 2) -> set[tuple[str
 
 def _in_lane(v, edges: set[tuple[str, str]], lane: int) -> bool:
     """In ``lane`` near the ego, or changing into it (an IDM car's target lane)."""
-    return any(idx is not None and tuple(idx[:2]) in edges and idx[2] == lane
-               for idx in (getattr(v, "lane_index", None), getattr(v, "target_lane_index", None)))
+    return any(
+        idx is not None and tuple(idx[:2]) in edges and idx[2] == lane
+        for idx in (getattr(v, "lane_index", None), getattr(v, "target_lane_index", None))
+    )
 
 
 def lane_traffic(env, lane: int) -> LaneTraffic:

@@ -50,12 +50,25 @@ def live(
     from corpus.speech.sources import SourceError
 
     try:
-        cfg = LiveConfig(source=source, realtime=realtime, device=device, env=env, mode=mode.value,
-                         model=str(model) if model else None, stt=stt.value,
-                         stt_model=str(stt_model) if stt_model else None, stt_threads=stt_threads,
-                         min_silence_ms=min_silence_ms, vad_threshold=vad_threshold, steps=steps,
-                         keyboard=keyboard, reward_mode=reward_mode.value, video=str(video) if video else None,
-                         seed=seed, out=str(out) if out else None)
+        cfg = LiveConfig(
+            source=source,
+            realtime=realtime,
+            device=device,
+            env=env,
+            mode=mode.value,
+            model=str(model) if model else None,
+            stt=stt.value,
+            stt_model=str(stt_model) if stt_model else None,
+            stt_threads=stt_threads,
+            min_silence_ms=min_silence_ms,
+            vad_threshold=vad_threshold,
+            steps=steps,
+            keyboard=keyboard,
+            reward_mode=reward_mode.value,
+            video=str(video) if video else None,
+            seed=seed,
+            out=str(out) if out else None,
+        )
     except ValueError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
@@ -83,8 +96,10 @@ def live(
         raise
     tot = result.summary.get("total")
     applied = sum(1 for r in result.rows if r.get("applied_step") is not None)
-    typer.echo(f"{applied} instruction(s) applied of {len(result.rows)} heard; {result.steps} env steps "
-               f"({result.steps_per_s:.0f}/s); listener {result.listener_state}")
+    typer.echo(
+        f"{applied} instruction(s) applied of {len(result.rows)} heard; {result.steps} env steps "
+        f"({result.steps_per_s:.0f}/s); listener {result.listener_state}"
+    )
     if tot:
         typer.echo(f"end of speech -> applied: p50 {tot.p50_ms:.0f} ms, p95 {tot.p95_ms:.0f} ms")
     for f in result.failures:

@@ -23,8 +23,9 @@ class SpokenCommand:
     """voiced end (TTS silence trimmed)"""
 
 
-def test_split_commands(n: int, *, min_words: int = 1, max_words: int = 7, actionable_only: bool = True,
-                        seed: int = 0) -> list[tuple[str, str]]:
+def test_split_commands(
+    n: int, *, min_words: int = 1, max_words: int = 7, actionable_only: bool = True, seed: int = 0
+) -> list[tuple[str, str]]:
     """``n`` (text, label) pairs from the corpus test split, one label after another (round robin over
     the actionable subtypes, so a short track still covers actions and rewards)."""
     from corpus.instructions import load_instruction_records
@@ -54,9 +55,16 @@ def test_split_commands(n: int, *, min_words: int = 1, max_words: int = 7, actio
     return out
 
 
-def synthesize_track(items: list[tuple[str, str]], *, gap_s: float = 1.5, lead_s: float = 0.5,
-                     voice: str = "espeak:en-us", rate_wpm: int = 160, min_s: float = 0.0,
-                     max_s: float = 99.0) -> tuple[np.ndarray, list[SpokenCommand]]:
+def synthesize_track(
+    items: list[tuple[str, str]],
+    *,
+    gap_s: float = 1.5,
+    lead_s: float = 0.5,
+    voice: str = "espeak:en-us",
+    rate_wpm: int = 160,
+    min_s: float = 0.0,
+    max_s: float = 99.0,
+) -> tuple[np.ndarray, list[SpokenCommand]]:
     """TTS each ``(text, label)``, trim its silences, and join them with ``gap_s`` of silence.
 
     Utterances whose voiced length falls outside ``[min_s, max_s]`` are skipped.
@@ -69,7 +77,7 @@ def synthesize_track(items: list[tuple[str, str]], *, gap_s: float = 1.5, lead_s
     for text, label in items:
         a = synthesize(text, voice=voice, rate_wpm=rate_wpm)
         s, e = voiced_extent(a)
-        a = a[int(s * SAMPLE_RATE):int(e * SAMPLE_RATE)]
+        a = a[int(s * SAMPLE_RATE) : int(e * SAMPLE_RATE)]
         d = a.size / SAMPLE_RATE
         if not min_s <= d <= max_s:
             continue

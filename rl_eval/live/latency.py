@@ -80,8 +80,13 @@ def summarize(records: Iterable[dict[str, float]]) -> dict[str, StageSummary]:
     for name in STAGE_NAMES:
         vals = np.array([r[name] for r in recs if name in r and math.isfinite(r[name])], dtype=np.float64)
         if vals.size:
-            out[name] = StageSummary(int(vals.size), float(np.percentile(vals, 50)), float(np.percentile(vals, 95)),
-                                     float(vals.mean()), float(vals.max()))
+            out[name] = StageSummary(
+                int(vals.size),
+                float(np.percentile(vals, 50)),
+                float(np.percentile(vals, 95)),
+                float(vals.mean()),
+                float(vals.max()),
+            )
     return out
 
 
@@ -119,8 +124,14 @@ def plot_latency(rows: Sequence[dict], path: Path, title: str = "Live latency pe
     return path
 
 
-def write_report(out_dir: str | os.PathLike, rows: Sequence[dict], *, meta: dict | None = None,
-                 failures: Sequence[str] = (), name: str = "latency") -> dict[str, Path]:
+def write_report(
+    out_dir: str | os.PathLike,
+    rows: Sequence[dict],
+    *,
+    meta: dict | None = None,
+    failures: Sequence[str] = (),
+    name: str = "latency",
+) -> dict[str, Path]:
     """Write ``<name>.json``, ``<name>.md`` and ``<name>.png`` into ``out_dir``.
 
     ``rows`` are the live log's instruction records (``text``, ``subtype``, ``command``, ``source``,
@@ -143,26 +154,43 @@ def write_report(out_dir: str | os.PathLike, rows: Sequence[dict], *, meta: dict
     lines = ["# Live coaching latency", ""]
     for k, v in (meta or {}).items():
         lines.append(f"- **{k}**: {v}")
-    lines += ["", f"Instructions applied: {sum(1 for r in rows if r.get('applied_step') is not None)} "
-                  f"of {len(rows)} heard.", ""]
+    lines += [
+        "",
+        f"Instructions applied: {sum(1 for r in rows if r.get('applied_step') is not None)} of {len(rows)} heard.",
+        "",
+    ]
     if total:
         verdict = "meets" if total.p95_ms <= TARGET_P95_MS else "MISSES"
-        lines.append(f"End of speech to command applied: p50 **{total.p50_ms:.0f} ms**, p95 **{total.p95_ms:.0f} ms** "
-                     f"({verdict} the {TARGET_P95_MS:.0f} ms p95 target).")
+        lines.append(
+            f"End of speech to command applied: p50 **{total.p50_ms:.0f} ms**, p95 **{total.p95_ms:.0f} ms** "
+            f"({verdict} the {TARGET_P95_MS:.0f} ms p95 target)."
+        )
         lines.append("")
     lines += ["| stage | n | p50 ms | p95 ms | mean ms | max ms |", "|---|---:|---:|---:|---:|---:|"]
     for k, v in summary.items():
         lines.append(f"| {k} | {v.n} | {v.p50_ms:.1f} | {v.p95_ms:.1f} | {v.mean_ms:.1f} | {v.max_ms:.1f} |")
-    lines += ["", "`stt` is the wait for the transcript after the endpoint; speech-to-text starts 100 ms into the "
-                  "trailing silence (speculatively), so its compute (`stt_compute`) mostly hides in `endpoint`.",
-              "", f"![latency]({paths['png'].name})", ""]
+    lines += [
+        "",
+        "`stt` is the wait for the transcript after the endpoint; speech-to-text starts 100 ms into the "
+        "trailing silence (speculatively), so its compute (`stt_compute`) mostly hides in `endpoint`.",
+        "",
+        f"![latency]({paths['png'].name})",
+        "",
+    ]
     if failures:
         lines += ["## Failures reported", ""] + [f"- {f}" for f in failures] + [""]
-    lines += ["## Instructions", "", "| # | heard | subtype | command | step | total ms |", "|---:|---|---|---|---:|---:|"]
+    lines += [
+        "## Instructions",
+        "",
+        "| # | heard | subtype | command | step | total ms |",
+        "|---:|---|---|---|---:|---:|",
+    ]
     for i, r in enumerate(rows):
         tot = r.get("stages_ms", {}).get("total")
-        lines.append(f"| {i} | {r.get('text', '')} | {r.get('subtype') or ''} | {r.get('command', '')} | "
-                     f"{'' if r.get('applied_step') is None else r['applied_step']} | "
-                     f"{'' if tot is None else f'{tot:.0f}'} |")
+        lines.append(
+            f"| {i} | {r.get('text', '')} | {r.get('subtype') or ''} | {r.get('command', '')} | "
+            f"{'' if r.get('applied_step') is None else r['applied_step']} | "
+            f"{'' if tot is None else f'{tot:.0f}'} |"
+        )
     atomic_write_text(paths["md"], "\n".join(lines) + "\n")
     return paths

@@ -27,8 +27,16 @@ from nli_taxonomy.keymap import Keymap
 from rl_eval.commands import InstructionQueue, TimedInstruction
 from rl_eval.live.latency import stage_ms
 
-__all__ = ["Interprets", "KeyboardShortcuts", "ListenerStats", "LiveListener", "LiveLog", "describe_command",
-           "instruction_row", "keymap"]
+__all__ = [
+    "Interprets",
+    "KeyboardShortcuts",
+    "ListenerStats",
+    "LiveListener",
+    "LiveLog",
+    "describe_command",
+    "instruction_row",
+    "keymap",
+]
 
 
 def instruction_row(item: TimedInstruction, *, heard_index: int | None = None) -> dict:
@@ -76,9 +84,11 @@ class LiveLog:
             timing += f" (stt compute {st['stt_compute']:.0f})"
         with self._lock:
             self.rows.append(row)
-        self._emit(f"[{item.stamps.get('applied', time.monotonic()) - self.t0:7.2f}s] step {item.applied_step:>6} "
-                   f"{item.source:8s} {item.instruction.text!r} -> {describe_command(item.instruction)} | {timing}"
-                   + (f" = total {st['total']:.0f} ms" if "total" in st else ""))
+        self._emit(
+            f"[{item.stamps.get('applied', time.monotonic()) - self.t0:7.2f}s] step {item.applied_step:>6} "
+            f"{item.source:8s} {item.instruction.text!r} -> {describe_command(item.instruction)} | {timing}"
+            + (f" = total {st['total']:.0f} ms" if "total" in st else "")
+        )
 
     def not_applied(self, item: TimedInstruction, why: str) -> None:
         row = instruction_row(item)
@@ -87,8 +97,7 @@ class LiveLog:
             self.rows.append(row)
         if self.on_not_applied is not None:
             self.on_not_applied(row)
-        self._emit(f"[{time.monotonic() - self.t0:7.2f}s] {'':11s} {item.source:8s} {item.instruction.text!r} -> "
-                   f"{why}")
+        self._emit(f"[{time.monotonic() - self.t0:7.2f}s] {'':11s} {item.source:8s} {item.instruction.text!r} -> {why}")
 
     def note(self, msg: str) -> None:
         self._emit(f"[{time.monotonic() - self.t0:7.2f}s] {msg}")
@@ -109,8 +118,15 @@ class KeyboardShortcuts:
     instruction, stamped as applied-on-arrival (no speech stages). The help key (``?``) prints the keys.
     """
 
-    def __init__(self, taxonomy, queue: InstructionQueue, *, stream: TextIO | None = None,
-                 live_log: LiveLog | None = None, on_key: Callable[[str], None] | None = None) -> None:
+    def __init__(
+        self,
+        taxonomy,
+        queue: InstructionQueue,
+        *,
+        stream: TextIO | None = None,
+        live_log: LiveLog | None = None,
+        on_key: Callable[[str], None] | None = None,
+    ) -> None:
         self.taxonomy = taxonomy
         self.queue = queue
         self.stream = stream if stream is not None else sys.stdin
@@ -125,8 +141,14 @@ class KeyboardShortcuts:
 
     def instruction(self, key: str) -> Instruction:
         sid = self.keys[key]
-        return Instruction(text=f"[key {key}]", type=self.taxonomy.type_of(sid), subtype=sid, confidence=1.0,
-                           command=command_for(self.taxonomy, sid), labels=(sid,))
+        return Instruction(
+            text=f"[key {key}]",
+            type=self.taxonomy.type_of(sid),
+            subtype=sid,
+            confidence=1.0,
+            command=command_for(self.taxonomy, sid),
+            labels=(sid,),
+        )
 
     def press(self, key: str) -> TimedInstruction | None:
         if key not in self.keys:

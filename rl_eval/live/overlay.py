@@ -36,8 +36,9 @@ class OverlayVideo:
     """Stream env frames into an mp4 (H.264 via PyAV) with captions; frames are timed by the wall
     clock since ``start(t0)`` so they line up with the coach audio muxed in as AAC."""
 
-    def __init__(self, path: str | Path, *, fps: float = 10.0, audio: np.ndarray | None = None,
-                 size: int = 480) -> None:
+    def __init__(
+        self, path: str | Path, *, fps: float = 10.0, audio: np.ndarray | None = None, size: int = 480
+    ) -> None:
         self.path = Path(path)
         self.fps = fps
         self.audio = audio
@@ -95,8 +96,11 @@ class OverlayVideo:
 
                 lat = latency_s(item.stamps)
                 self._heard = (t, item.instruction.text)
-                self._applied = (t, f"{describe_command(item.instruction)}  @step {item.applied_step}"
-                                    + (f"  ({lat * 1000:.0f} ms)" if lat is not None else ""))
+                self._applied = (
+                    t,
+                    f"{describe_command(item.instruction)}  @step {item.applied_step}"
+                    + (f"  ({lat * 1000:.0f} ms)" if lat is not None else ""),
+                )
         img = Image.fromarray(np.ascontiguousarray(frame)).convert("RGB").resize((self.size, self.size))
         d = ImageDraw.Draw(img)
         d.rectangle([0, 0, self.size, 64], fill=(0, 0, 0))
@@ -105,8 +109,13 @@ class OverlayVideo:
         d.text((8, 6), f"heard: {heard}", fill=(255, 255, 120), font=self._font)
         d.text((8, 30), f"command: {applied}", fill=(120, 255, 160), font=self._font)
         over = " VOICE OVERRIDE" if CoachStep.of(info).overridden else ""
-        d.text((8, self.size - 20), f"t={now - self._t0:5.1f}s  step {getattr(env, 'total_steps', 0)}  "
-               f"speed {info.get('speed', 0.0):4.1f} m/s{over}", fill=(255, 255, 255), font=self._small)
+        d.text(
+            (8, self.size - 20),
+            f"t={now - self._t0:5.1f}s  step {getattr(env, 'total_steps', 0)}  "
+            f"speed {info.get('speed', 0.0):4.1f} m/s{over}",
+            fill=(255, 255, 255),
+            font=self._small,
+        )
         vf = av.VideoFrame.from_image(img)
         vf.pts = pts
         vf.time_base = Fraction(1, 1000)
@@ -126,11 +135,12 @@ class OverlayVideo:
                 container.mux(packet)
             if self._a is not None:  # the coach audio, on the same clock as the frames (t0 = playback start)
                 dur = max(self._last_pts / 1000.0, 0.0)
-                a = np.asarray(self.audio[:int(dur * SAMPLE_RATE)], dtype=np.float32)
+                a = np.asarray(self.audio[: int(dur * SAMPLE_RATE)], dtype=np.float32)
                 block = 16000
                 for i in range(0, a.size, block):
-                    af = av.AudioFrame.from_ndarray(np.ascontiguousarray(a[None, i:i + block]), format="fltp",
-                                                    layout="mono")
+                    af = av.AudioFrame.from_ndarray(
+                        np.ascontiguousarray(a[None, i : i + block]), format="fltp", layout="mono"
+                    )
                     af.sample_rate = SAMPLE_RATE
                     af.pts = i
                     for packet in self._a.encode(af):

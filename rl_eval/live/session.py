@@ -93,8 +93,9 @@ class LiveConfig(ConfigBase):
             self.stt_threads = 1 if self.mode == "train" else 2
         if self.stt_threads < 1:
             raise ValueError(f"--stt-threads must be >= 1, got {self.stt_threads}")
-        EndpointerOptions(threshold=self.vad_threshold, min_silence_ms=self.min_silence_ms,
-                          max_utterance_s=self.max_utterance_s)  # validates
+        EndpointerOptions(
+            threshold=self.vad_threshold, min_silence_ms=self.min_silence_ms, max_utterance_s=self.max_utterance_s
+        )  # validates
 
 
 def make_transcriber(engine: str = "whisper-short", model: str | None = None, *, threads: int = 2):
@@ -138,8 +139,15 @@ class LiveResult:
     paths: dict = field(default_factory=dict)
 
 
-def run_live(cfg: LiveConfig, *, source: AudioSource | None = None, transcriber=None, interpreter=None,
-             log_stream: TextIO | None | str = "stderr", on_frame: Callable | None = None) -> LiveResult:
+def run_live(
+    cfg: LiveConfig,
+    *,
+    source: AudioSource | None = None,
+    transcriber=None,
+    interpreter=None,
+    log_stream: TextIO | None | str = "stderr",
+    on_frame: Callable | None = None,
+) -> LiveResult:
     """Run one live session (see :class:`LiveConfig`); objects passed in replace the configured ones."""
     from rl_eval.envs import make_env
 
@@ -153,10 +161,20 @@ def run_live(cfg: LiveConfig, *, source: AudioSource | None = None, transcriber=
     queue = InstructionQueue()
     live_log = LiveLog(stream=log_stream)
     env = InstructionWrapper(base_env, queue, reward_mode=cfg.reward_mode, on_applied=live_log.applied, at_reset="keep")
-    endpointer = StreamingEndpointer(EndpointerOptions(threshold=cfg.vad_threshold, min_silence_ms=cfg.min_silence_ms,
-                                                       max_utterance_s=cfg.max_utterance_s))
-    listener = LiveListener(src, stt, interp, queue, endpointer=endpointer, live_log=live_log,
-                            reconnect_s=2.0 if isinstance(src, MicrophoneSource) else None)
+    endpointer = StreamingEndpointer(
+        EndpointerOptions(
+            threshold=cfg.vad_threshold, min_silence_ms=cfg.min_silence_ms, max_utterance_s=cfg.max_utterance_s
+        )
+    )
+    listener = LiveListener(
+        src,
+        stt,
+        interp,
+        queue,
+        endpointer=endpointer,
+        live_log=live_log,
+        reconnect_s=2.0 if isinstance(src, MicrophoneSource) else None,
+    )
     keys = None
     if cfg.keyboard:
         from nli_taxonomy import load_taxonomy
@@ -168,9 +186,13 @@ def run_live(cfg: LiveConfig, *, source: AudioSource | None = None, transcriber=
         from rl_eval.live.overlay import OverlayVideo
 
         recorder = OverlayVideo(cfg.video, fps=env.fps, audio=getattr(src, "audio", None))
-        live_log.on_not_applied = lambda row: recorder.caption(heard=row["text"], applied=f"none ({row['not_applied']})")
-    live_log.note(f"setup {time.monotonic() - t_setup:.1f} s; listening on {src.name} "
-                  f"(stt={stt.engine}, env={cfg.env}, mode={cfg.mode})")
+        live_log.on_not_applied = lambda row: recorder.caption(
+            heard=row["text"], applied=f"none ({row['not_applied']})"
+        )
+    live_log.note(
+        f"setup {time.monotonic() - t_setup:.1f} s; listening on {src.name} "
+        f"(stt={stt.engine}, env={cfg.env}, mode={cfg.mode})"
+    )
     pace = cfg.pace if cfg.pace is not None else (cfg.mode == "drive" and src.realtime)
     t0 = time.monotonic()
     live_log.t0 = t0
@@ -204,11 +226,20 @@ def run_live(cfg: LiveConfig, *, source: AudioSource | None = None, transcriber=
         failures.append(f"audio overrun: {src.overrun_s:.2f} s of audio dropped in {src.overrun_events} event(s)")
     if env.duplicates:
         failures.append(f"{env.duplicates} duplicate deliveries refused")
-    result = LiveResult(rows=rows, summary=summarize(r["stages_ms"] for r in rows if r.get("applied_step") is not None),
-                        failures=failures, steps=steps, steps_per_s=steps / max(elapsed, 1e-9),
-                        duplicates=env.duplicates, listener_state=listener.state,
-                        stats={**{k: v for k, v in asdict(listener.stats).items() if k != "failures"},
-                               "overridden_steps": env.overridden_steps, "elapsed_s": elapsed})
+    result = LiveResult(
+        rows=rows,
+        summary=summarize(r["stages_ms"] for r in rows if r.get("applied_step") is not None),
+        failures=failures,
+        steps=steps,
+        steps_per_s=steps / max(elapsed, 1e-9),
+        duplicates=env.duplicates,
+        listener_state=listener.state,
+        stats={
+            **{k: v for k, v in asdict(listener.stats).items() if k != "failures"},
+            "overridden_steps": env.overridden_steps,
+            "elapsed_s": elapsed,
+        },
+    )
     if cfg.out:
         result.paths = write_outputs(cfg, result, stt_engine=stt.engine)
     return result
@@ -262,7 +293,9 @@ def _train(env: InstructionWrapper, cfg: LiveConfig, listener, recorder, on_fram
     if recorder or on_frame:
         _hook_frames(env, recorder, on_frame)
     try:
-        train_dyna_ppo(env, train_config(cfg.steps or 10_000_000, cfg.seed), callback=_UntilTheSourceEnds(cfg, listener))
+        train_dyna_ppo(
+            env, train_config(cfg.steps or 10_000_000, cfg.seed), callback=_UntilTheSourceEnds(cfg, listener)
+        )
     except _StopTraining:
         pass
     return env.total_steps
@@ -289,8 +322,13 @@ def train_config(total_steps: int, seed: int):
     from rl_eval.algos.ppo import PPOConfig
 
     num_steps = 512 if total_steps >= 512 else max(8, total_steps - total_steps % 8)
-    return PPOConfig(total_timesteps=total_steps, num_steps=num_steps, num_minibatches=8 if num_steps >= 64 else 1,
-                     seed=seed, torch_threads=1)
+    return PPOConfig(
+        total_timesteps=total_steps,
+        num_steps=num_steps,
+        num_minibatches=8 if num_steps >= 64 else 1,
+        seed=seed,
+        torch_threads=1,
+    )
 
 
 def _hook_frames(env: InstructionWrapper, recorder, on_frame) -> None:
@@ -312,9 +350,17 @@ def write_outputs(cfg: LiveConfig, result: LiveResult, *, stt_engine: str) -> di
     """Report (latency.md/json/png), the live log (live_log.jsonl) and config.json into ``cfg.out``."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"source": cfg.source, "stt": stt_engine, "env": cfg.env, "mode": cfg.mode, "env steps": result.steps,
-            "env steps/s": round(result.steps_per_s, 1), "listener": result.listener_state,
-            "min_silence_ms": cfg.min_silence_ms, **{k: v for k, v in result.stats.items()}}
+    meta = {
+        "source": cfg.source,
+        "stt": stt_engine,
+        "env": cfg.env,
+        "mode": cfg.mode,
+        "env steps": result.steps,
+        "env steps/s": round(result.steps_per_s, 1),
+        "listener": result.listener_state,
+        "min_silence_ms": cfg.min_silence_ms,
+        **{k: v for k, v in result.stats.items()},
+    }
     paths = write_report(out, result.rows, meta=meta, failures=result.failures)
     paths["log"] = out / "live_log.jsonl"
     atomic_write_jsonl(paths["log"], result.rows, default=str)
