@@ -191,7 +191,7 @@ class Interpreter:
             if cl:
                 steps = probs[later : later + len(cl)]
                 later += len(cl)
-                ins = self._with_sequence(ins, steps) if kind == "sequence" else self._with_correction(ins, steps)
+                ins = self._with_parts(kind, ins, steps, cl)
             out.append(ins)
         return out
 
@@ -248,8 +248,7 @@ class Interpreter:
         if best is not None:
             kind, cl = _parts(best)
             if cl:
-                steps = self._probs(cl, batch_size)
-                ins = self._with_sequence(ins, steps) if kind == "sequence" else self._with_correction(ins, steps)
+                ins = self._with_parts(kind, ins, self._probs(cl, batch_size), cl)
         names = self.taxonomy.label_names
         readings = [(names[int(np.argmax(scored[i][0]))], float(lps[i])) for i in look]
         return replace(self._heard_rules(ins, heard, readings, best_lp, fused / fused.sum()), heard=heard)
@@ -391,6 +390,47 @@ class Interpreter:
         scores = {n: float(p) for n, p in zip(names, probs)}
         return Instruction(text, self.taxonomy.type_of(subtype), subtype, conf, command, tuple(labels), scores)
 
+    def _with_parts(
+        self, kind: str, ins: Instruction, parts: list[tuple[np.ndarray, np.ndarray]], texts: list[str]
+    ) -> Instruction:
+        if kind == "sequence":
+            return self._with_sequence(ins, parts)
+        if kind == "correction":
+            return self._with_correction(ins, parts)
+        return self._with_request(ins, parts, [len(t.split()) for t in texts])
+
+    def _with_request(
+        self, ins: Instruction, parts: list[tuple[np.ndarray, np.ndarray]], sentence_words: list[int]
+    ) -> Instruction:
+        """A scene and a request ("that's my brother, pull up next to him"; "there's a parking bay, stop in it").
+
+        The whole often reads as the scene (``describe``, ``none``), a no-op, though a passenger asked for an
+        action. When the whole reads as ``describe`` or ``none`` (not an explanation, ``causal``, which names the
+        actions it is about, nor an abstained command or a reward), the most confident sentence that decides an
+        action, through the same safety rules, is the instruction; the whole's ``describe`` is kept beside it.
+        Measured by leaving phrasing families out (``benchmarks/bench_external_text.py --families``): without
+        the word and speed-up limits, sentence fragments ("counting down, three, two, one"; "heads up, merging
+        traffic") became commands."""
+        if ins.subtype not in (
+            "describe",
+            "none",
+        ):  # an explanation (causal) is left alone: it names actions it is about
+            return ins
+        best = None
+        for (probs, multi), words in zip(parts, sentence_words):
+            subtype, conf, cmd = self.decide(probs)
+            # a fragment of one or two words ("right", "go on", "three") is no request; and a sentence is never
+            # read as a speed-up: accelerating on a guess is the costly error
+            if words < 3 or subtype == "speed_up" or not isinstance(cmd, ActionOverride):
+                continue
+            if best is None or conf > best[0]:
+                best = (conf, probs, multi)
+        if best is None:
+            return ins
+        ask = self._instruction(ins.text, best[1], best[2])
+        extra = tuple(x for x in ins.labels if x not in ask.labels and x != "none")
+        return replace(ask, labels=ask.labels + extra, heard=ins.heard)
+
     def _with_correction(self, ins: Instruction, parts: list[tuple[np.ndarray, np.ndarray]]) -> Instruction:
         """A remark and its correction ("nice, but a bit slower"): the correction is the command.
 
@@ -469,13 +509,31 @@ def split_correction(text: str) -> list[str]:
     return [m.group("first").strip(), m.group("rest").strip()]
 
 
+_BREAK = re.compile(r"\s*[,;:.!?]+\s+|\s+-+\s+")
+
+
+def split_sentences(text: str) -> list[str]:
+    """The comma- and sentence-separated parts of an utterance (2 to 4 of them, each with a word), else ``[]``.
+
+    >>> split_sentences("That's my brother, pull up next to him.")
+    ["That's my brother", 'pull up next to him.']
+    """
+    parts = [p.strip() for p in _BREAK.split(text.strip())]
+    parts = [p for p in parts if re.search(r"[^\W\d_]{2}", p)]
+    return parts if 2 <= len(parts) <= 4 else []
+
+
 def _parts(text: str) -> tuple[str, list[str]]:
-    """The parts the interpreter scores besides the whole: a sequence's clauses, or a remark and its correction."""
+    """The parts the interpreter scores besides the whole: a sequence's clauses, a remark and its correction, or
+    the sentences of a scene-and-request ("there's a parking bay, stop in it")."""
     clauses = split_clauses(text)
     if len(clauses) > 1:
         return "sequence", clauses
     correction = split_correction(text)
-    return ("correction", correction) if correction else ("", [])
+    if correction:
+        return "correction", correction
+    sentences = split_sentences(text)
+    return ("request", sentences) if sentences else ("", [])
 
 
 def split_clauses(text: str) -> list[str]:

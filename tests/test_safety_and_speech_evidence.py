@@ -586,6 +586,28 @@ def test_praise_with_a_correction_gives_the_correction(scripted):
     assert interp.interpret("fine, but stop").subtype == "stop"
 
 
+def test_a_request_about_a_person_or_a_place_gives_the_action_it_asks_for(scripted):
+    """Issue 24: "that's my brother, pull up next to him" read as none; "there's a parking bay, stop in it" as
+    describe."""
+    interp, script = scripted
+    script["there's a parking bay, stop in it"] = {"describe": 0.9}
+    script["there's a parking bay"] = {"describe": 0.95}
+    script["stop in it"] = {"stop": 0.95}
+    ins = interp.interpret("there's a parking bay, stop in it")
+    assert ins.command == command_for(TAX, "stop") and "describe" in ins.labels
+    assert interp.interpret_batch(["there's a parking bay, stop in it"])[0] == ins
+    # never a speed-up read from one sentence, never a fragment of one or two words, never an explanation
+    script["heads up, merging traffic now"] = {"describe": 0.9}
+    script["merging traffic now"] = {"speed_up": 0.97}
+    assert interp.interpret("heads up, merging traffic now").subtype == "describe"
+    script["counting down, three, two, one"] = {"none": 0.9}
+    script["one"] = {"stop": 0.97}
+    assert interp.interpret("counting down, three, two, one").is_noop
+    script["the rule is: stop there first"] = {"causal": 0.9}
+    script["stop there first"] = {"stop": 0.97}
+    assert interp.interpret("the rule is: stop there first").subtype == "causal"
+
+
 def test_later_clauses_obey_the_safety_rules(scripted):
     interp, script = scripted
     script["slow down, then speed up"] = {"slow_down": 0.9}
