@@ -177,10 +177,12 @@ class Interpreter:
         """Many utterances at once (faster per utterance); results in input order."""
         screened = [screen_input(t, self.max_chars, self._vocab) for t in texts]
         parts = [_parts(s.text) if s.text is not None else ("", []) for s in screened]
+        # first pass: every utterance, and the clauses of its sequence (always used: they give `then`)
         to_score = [s.text for s in screened if s.text is not None]
-        to_score += [c for _, cl in parts for c in cl]
+        to_score += [c for kind, cl in parts if kind == "sequence" for c in cl]
         probs = self._probs(to_score, batch_size)
-        out: list[Instruction] = []
+        out: list[Instruction | None] = []
+        pending: list[tuple[int, str, Instruction, list[str]]] = []
         k, later = 0, len([s for s in screened if s.text is not None])
         for raw, s, (kind, cl) in zip(texts, screened, parts):
             if s.text is None:
@@ -188,12 +190,19 @@ class Interpreter:
                 continue
             ins = self._instruction(_as_text(raw), probs[k][0], probs[k][1])
             k += 1
-            if cl:
-                steps = probs[later : later + len(cl)]
+            if kind == "sequence":
+                ins = self._with_parts(kind, ins, probs[later : later + len(cl)], cl)
                 later += len(cl)
-                ins = self._with_parts(kind, ins, steps, cl)
+            elif cl and _parts_can_change(kind, ins):
+                pending.append((len(out), kind, ins, cl))
             out.append(ins)
-        return out
+        # second pass, only where the parts can change the reading (the whole is no command)
+        more = self._probs([c for *_, cl in pending for c in cl], batch_size)
+        j = 0
+        for i, kind, ins, cl in pending:
+            out[i] = self._with_parts(kind, ins, more[j : j + len(cl)], cl)
+            j += len(cl)
+        return out  # type: ignore[return-value]
 
     __call__ = interpret
 
@@ -247,7 +256,7 @@ class Interpreter:
         best = screened[0].text
         if best is not None:
             kind, cl = _parts(best)
-            if cl:
+            if cl and (kind == "sequence" or _parts_can_change(kind, ins)):
                 ins = self._with_parts(kind, ins, self._probs(cl, batch_size), cl)
         names = self.taxonomy.label_names
         readings = [(names[int(np.argmax(scored[i][0]))], float(lps[i])) for i in look]
@@ -521,6 +530,13 @@ def split_sentences(text: str) -> list[str]:
     parts = [p.strip() for p in _BREAK.split(text.strip())]
     parts = [p for p in parts if re.search(r"[^\W\d_]{2}", p)]
     return parts if 2 <= len(parts) <= 4 else []
+
+
+def _parts_can_change(kind: str, ins: Instruction) -> bool:
+    """Whether a correction's or a request's parts can change the whole's reading (so are worth scoring)."""
+    if isinstance(ins.command, ActionOverride):
+        return False
+    return kind == "correction" or ins.subtype in ("describe", "none")
 
 
 def _parts(text: str) -> tuple[str, list[str]]:
