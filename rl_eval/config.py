@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from nli_taxonomy.config_base import ConfigBase, read_config_file
+from nli_taxonomy.config_base import ConfigBase, ConfigError, read_config_file
 from rl_eval.algos.dyna_ppo import RewardModelConfig
 from rl_eval.algos.ppo import PPOConfig
 from rl_eval.coach import CoachConfig
@@ -51,7 +51,7 @@ class ExperimentConfig(ConfigBase):
     steps_target_pct: float = 90.0
     """lap completion the 'env steps to target' metric waits for"""
     ppo: PPOConfig = field(default_factory=PPOConfig)
-    """PPO hyperparameters shared by every PPO-based method (seed, total_timesteps and override_bc_coef are set per run)"""
+    """PPO hyperparameters shared by every PPO-based method (seed, total_timesteps and bc.coef are set per run)"""
     reward_model: RewardModelConfig = field(default_factory=RewardModelConfig)
     """the Dyna methods' learned reward model"""
     coach: CoachConfig = field(default_factory=CoachConfig)
@@ -112,12 +112,12 @@ class ExperimentConfig(ConfigBase):
         if self.lat_s < 0 or self.override_bc_coef < 0:
             bad = "lat_s" if self.lat_s < 0 else "override_bc_coef"
             raise ValueError(f"ExperimentConfig.{bad} must be >= 0, got {getattr(self, bad)}")
-        if self.ppo.override_bc_coef != 0:
+        if self.ppo.bc.coef != 0:
             raise ValueError(
-                f"ExperimentConfig: ppo.override_bc_coef = {self.ppo.override_bc_coef} is not allowed: the BC weight "
-                "comes from the method, not from the PPO settings. Set ExperimentConfig.override_bc_coef (the "
-                "top-level `override_bc_coef` of a config file) and use a dyna_ppo_nli_bc_* method; every other "
-                "method, the paper's dyna_ppo_nli_* included, trains with 0."
+                f"ExperimentConfig: ppo.bc.coef = {self.ppo.bc.coef} (an older file's ppo.override_bc_coef) is not "
+                "allowed: the BC weight comes from the method, not from the PPO settings. Set "
+                "ExperimentConfig.override_bc_coef (the top-level `override_bc_coef` of a config file) and use a "
+                "dyna_ppo_nli_bc_* method; every other method, the paper's dyna_ppo_nli_* included, trains with 0."
             )
         if self.ppo.takeover_subtypes:
             from nli_taxonomy.taxonomy import load_taxonomy
@@ -153,8 +153,14 @@ class ExperimentConfig(ConfigBase):
     @classmethod
     def from_dict(cls, d: Any, where: str | None = "config") -> "ExperimentConfig":
         """Build from a (TOML/JSON) dict: unknown keys and wrongly typed values are refused, naming the key
-        (:meth:`nli_taxonomy.config_base.ConfigBase.from_dict`, with ``where`` = ``config`` by default)."""
-        return super().from_dict(d, where=where)
+        (:meth:`nli_taxonomy.config_base.ConfigBase.from_dict`, with ``where`` = ``config`` by default). An older
+        file's keys are read as today's (:meth:`PPOConfig.migrate`: the flat BC keys into ``[ppo.bc]``)."""
+        try:
+            return super().from_dict(d, where=where)
+        except ConfigError as e:  # a migrate hook's refusal does not know the file: name it
+            if where and not str(e).startswith(f"{where}:"):
+                raise ConfigError(f"{where}: {e}") from None
+            raise
 
     @classmethod
     def from_file(cls, path: str | os.PathLike) -> "ExperimentConfig":

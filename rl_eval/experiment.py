@@ -18,17 +18,20 @@ Runs go to worker processes (``workers``), or to a Ray cluster with ``ray_addres
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
 import shutil
 import time
+import typing
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 
 from nli_taxonomy.atomic import atomic_write_json, json_safe
+from nli_taxonomy.config_base import ConfigBase
 from nli_taxonomy.outdir import folder_lock
 from rl_eval.algos.callbacks import Callback, CallbackList
 from rl_eval.config import ExperimentConfig
@@ -134,16 +137,37 @@ made with this value (issue 23: every run before ``ppo.action_dist`` used the Ga
 tanh-squashed one)"""
 
 
+def migrate_stored(cls: type, d: Any) -> Any:
+    """``d``, a stored dict of the config class ``cls`` (a config.json's ``experiment``), with its old keys read as
+    today's: each class's :meth:`~nli_taxonomy.config_base.ConfigBase.migrate`, the nested configs' too (issue 22
+    (3): the flat ``ppo.override_bc_coef`` and ``ppo.bc_*`` became the ``ppo.bc`` table). A run folder written
+    before a setting moved compares with today's ``cfg.to_dict()`` key for key."""
+    if not isinstance(d, dict) or not (isinstance(cls, type) and issubclass(cls, ConfigBase)):
+        return d
+    d = cls.migrate(dict(d))
+    try:
+        hints = typing.get_type_hints(cls)
+    except Exception:  # a name only a type checker sees: no nested config to walk into there
+        hints = {}
+    for f in dataclasses.fields(cls):
+        sub = hints.get(f.name)
+        if f.name in d and isinstance(sub, type) and dataclasses.is_dataclass(sub):
+            d[f.name] = migrate_stored(sub, d[f.name])
+    return d
+
+
 def with_new_defaults(old: dict[str, Any], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
-    """``old`` (a stored experiment dict) with every key it lacks set to today's default.
+    """``old`` (a stored experiment dict) with its old keys read as today's (:func:`migrate_stored`) and every key
+    it lacks set to today's default.
 
     A setting added after a run was made is absent from its config.json; new settings default to the
     behaviour before them, so the run was made with the default and stays reusable. Where a new setting's
     default is not that behaviour, :data:`CHANGED_DEFAULTS` gives the value the stored run was made with.
+    A setting that moved (``ppo.override_bc_coef`` -> ``ppo.bc.coef``) is read where it is now.
     """
     if defaults is None:
         defaults = ExperimentConfig().to_dict()
-        old = with_new_defaults(old, CHANGED_DEFAULTS)
+        old = with_new_defaults(migrate_stored(ExperimentConfig, old), CHANGED_DEFAULTS)
     out = dict(old)
     for k, v in defaults.items():
         if k not in out:
@@ -239,7 +263,6 @@ def run_one(
     env = make_env(spec.task, observation=cfg.observation)
     eval_env = make_env(spec.task, observation=cfg.observation)
     ppo_cfg = method.ppo_config(cfg, spec.seed)
-    bc = ppo_cfg.override_bc_coef
     run_cfg = {
         "method": spec.method,
         "task": spec.task,
@@ -249,7 +272,7 @@ def run_one(
         "trained_with": {
             "label": method.label,
             "channel": method.channel,
-            "override_bc_coef": bc,
+            "bc": ppo_cfg.bc.to_dict(),
             **dict(method.ppo_overrides),
         },
     }

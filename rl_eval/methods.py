@@ -77,7 +77,10 @@ class Method:
     reward_model: bool = False
     """Dyna: the learned reward model relabels the rewards"""
     ppo_overrides: tuple[tuple[str, Any], ...] = ()
-    """PPOConfig fields this method always trains with (how its BC term clones the coach)"""
+    """PPOConfig fields this method always trains with"""
+    bc_overrides: tuple[tuple[str, Any], ...] = ()
+    """:class:`~rl_eval.algos.ppo.BCConfig` fields (``PPOConfig.bc``) this method always trains with: how its BC
+    term clones the coach (``components``, ``weighting``)"""
     coach_overrides: tuple[tuple[str, Any], ...] = ()
     """CoachConfig fields this method's coach always uses (Deep COACH: evaluative feedback only, more of it)"""
     nli: bool = False
@@ -102,12 +105,13 @@ class Method:
         return get_method(f"{self.family}_{channel}")
 
     def ppo_config(self, cfg: ComparisonSettings, seed: int) -> PPOConfig:
-        """The PPO settings of one run: the config's, with the run's seed and budget and this method's BC."""
+        """The PPO settings of one run: the config's, with the run's seed and budget and this method's BC
+        (``bc.coef`` its weight, :meth:`bc_coef`, and its :attr:`bc_overrides`)."""
         return replace(
             cfg.ppo,
             seed=seed,
             total_timesteps=cfg.total_timesteps,
-            override_bc_coef=self.bc_coef(cfg),
+            bc=replace(cfg.ppo.bc, coef=self.bc_coef(cfg), **dict(self.bc_overrides)),
             **dict(self.ppo_overrides),
         )
 
@@ -237,7 +241,7 @@ def _register_builtin_methods() -> None:
             )
         )
     # issue 15: BC on the commanded components only, and weighted by advantage (AWR-style)
-    masked = (("bc_components", "commanded"),)
+    masked = (("components", "commanded"),)
     for ch in ("oracle", "text", "voice"):
         register_method(
             Method(
@@ -249,7 +253,7 @@ def _register_builtin_methods() -> None:
                 bc=True,
                 reward_model=True,
                 nli=True,
-                ppo_overrides=masked,
+                bc_overrides=masked,
             )
         )
         register_method(
@@ -262,7 +266,7 @@ def _register_builtin_methods() -> None:
                 bc=True,
                 reward_model=True,
                 nli=True,
-                ppo_overrides=masked + (("bc_weighting", "advantage"),),
+                bc_overrides=masked + (("weighting", "advantage"),),
             )
         )
     # the bare family names ran (and still run) on the text channel, in their own results folders

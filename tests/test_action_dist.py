@@ -18,7 +18,7 @@ from torch.distributions import AffineTransform, Normal, TanhTransform, Transfor
 from nli_taxonomy import load_taxonomy
 from nli_taxonomy.instruction import ACTION_HIGH, ACTION_LOW, ActionOverride, command_for
 from rl_eval.algos.agent import Agent, AgentConfig
-from rl_eval.algos.ppo import PPOConfig, ppo_ratio
+from rl_eval.algos.ppo import BCConfig, PPOConfig, ppo_ratio
 from rl_eval.coach_step import CoachStep
 
 LOW, HIGH = torch.tensor(ACTION_LOW, dtype=torch.float32), torch.tensor(ACTION_HIGH, dtype=torch.float32)
@@ -172,7 +172,7 @@ def test_the_ratio_floor_and_the_override_in_training_with_tanh():
             num_minibatches=2,
             update_epochs=4,
             seed=0,
-            override_bc_coef=coef,
+            bc=BCConfig(coef=coef),
             action_dist="tanh_gaussian",
         )
         agent = train(toy_env(info_at, reward=0.0, horizon=64), cfg, callback=logs)

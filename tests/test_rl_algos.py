@@ -209,8 +209,8 @@ def test_same_seed_gives_identical_actions():
 
 
 def test_override_bc_term_pulls_the_policy_to_the_coach_and_is_off_by_default():
-    """PPOConfig.override_bc_coef (beyond the paper) imitates a_h; at 0 the paper's update is unchanged."""
-    from rl_eval.algos.ppo import train
+    """PPOConfig.bc.coef (beyond the paper) imitates a_h; at 0 the paper's update is unchanged."""
+    from rl_eval.algos.ppo import BCConfig, train
 
     def always_coached():  # every step overridden with a hard left; no reward signal at all
         return toy_env(lambda t: _coach(True, np.array([-0.8, 0.5, 0.0], np.float32)), reward=0.0, horizon=64)
@@ -218,19 +218,19 @@ def test_override_bc_term_pulls_the_policy_to_the_coach_and_is_off_by_default():
     steer = {}
     for coef in (0.0, 1.0):
         cfg = PPOConfig(
-            total_timesteps=1920, num_steps=64, num_minibatches=2, update_epochs=4, seed=0, override_bc_coef=coef
+            total_timesteps=1920, num_steps=64, num_minibatches=2, update_epochs=4, seed=0, bc=BCConfig(coef=coef)
         )
         steer[coef] = float(train(always_coached(), cfg).policy(deterministic=True)(np.zeros(2, np.float32))[0])
     assert steer[1.0] < -0.4  # cloned towards -0.8
     assert abs(steer[0.0]) < 0.2  # zero advantage: the paper's update has nothing to learn from
-    with pytest.raises(ValueError, match="override_bc_coef"):
-        PPOConfig(override_bc_coef=-1.0)
+    with pytest.raises(ValueError, match=r"BCConfig\.coef: must be >= 0"):
+        PPOConfig(bc=BCConfig(coef=-1.0))
 
 
 def test_epoch_log_reports_how_ppo_treats_the_overrides():
     """RolloutLog.override_* say whether an update moved pi(a_h|s) towards the coach; None without overrides."""
     from rl_eval.algos.callbacks import Callback
-    from rl_eval.algos.ppo import train
+    from rl_eval.algos.ppo import BCConfig, train
 
     class Logs(Callback):
         def __init__(self):
@@ -245,7 +245,7 @@ def test_epoch_log_reports_how_ppo_treats_the_overrides():
         train(
             env,
             PPOConfig(
-                total_timesteps=256, num_steps=64, num_minibatches=2, update_epochs=4, seed=0, override_bc_coef=coef
+                total_timesteps=256, num_steps=64, num_minibatches=2, update_epochs=4, seed=0, bc=BCConfig(coef=coef)
             ),
             callback=logs,
         )

@@ -52,7 +52,7 @@ def test_smoke_comparison_writes_every_run_with_config_and_seed(smoke_dir):
                 res = _strict_json((d / "result.json").read_text())
                 conf = _strict_json((d / "config.json").read_text())
                 assert conf["seed"] == s and conf["method"] == m and res["env_steps"] == cfg.total_timesteps
-                assert conf["experiment"] == cfg.to_dict() and conf["trained_with"]["override_bc_coef"] == 0.0
+                assert conf["experiment"] == cfg.to_dict() and conf["trained_with"]["bc"]["coef"] == 0.0
                 assert 0 <= res["lap_completion_pct"] <= 100
                 assert res["episodes"] == (cfg.eval_episodes if task == "lane_following" else cfg.lap_eval_episodes)
                 curve = _strict_json((d / "curve.json").read_text())
@@ -164,6 +164,38 @@ def test_a_run_made_before_a_setting_existed_is_reused(smoke_dir, monkeypatch, t
     trained = []
     monkeypatch.setattr(ppo, "train", lambda *a, **k: trained.append(1))
     run_experiment(preset("smoke"), root, workers=1, progress=False)
+    assert trained == []
+
+
+def test_a_run_folder_written_before_the_bc_table_is_reused(smoke_dir, monkeypatch, tmp_path):
+    """Issue 22 (3): PPOConfig's flat BC fields (ppo.override_bc_coef, ppo.bc_components, ...) became the ppo.bc
+    table; a folder whose experiment.json and config.json files have the flat keys resumes (the stored side is
+    migrated before it is compared), and a flat key that differs from today's setting is still a mismatch."""
+    import shutil
+
+    import rl_eval.algos.ppo as ppo
+    from rl_eval.algos.ppo import OLD_BC_KEYS
+
+    root = tmp_path / "old"
+    shutil.copytree(smoke_dir, root)
+    files = [root / "experiment.json", *root.glob("*/*/seed*/config.json")]
+    for p in files:
+        d = json.loads(p.read_text())
+        exp = d.get("experiment", d)
+        bc = exp["ppo"].pop("bc")
+        exp["ppo"].update({old: bc[new] for old, new in OLD_BC_KEYS.items()})  # as the code before wrote it
+        p.write_text(json.dumps(d))
+    assert '"override_bc_coef": 0.0' in (root / "full_lap" / "dyna_ppo" / "seed1" / "config.json").read_text()
+    trained = []
+    monkeypatch.setattr(ppo, "train", lambda *a, **k: trained.append(1))
+    results = run_experiment(preset("smoke"), root, workers=1, progress=False)
+    assert trained == [] and len(results) == 8 and not any("error" in r for r in results)
+    run = root / "full_lap" / "dyna_ppo" / "seed1" / "config.json"
+    d = json.loads(run.read_text())
+    d["experiment"]["ppo"]["bc_temperature"] = 2.0
+    run.write_text(json.dumps(d))
+    with pytest.raises(ConfigMismatch, match=r"experiment\.ppo\.bc\.temperature: 2\.0 -> 1\.0"):
+        run_experiment(preset("smoke"), root, workers=1, progress=False)
     assert trained == []
 
 
@@ -345,7 +377,7 @@ def test_bc_method_keeps_its_name_through_channel_mapping_and_gets_the_bc_weight
     seen, orig = {}, ppo.train
 
     def spy(env, cfg, **kw):
-        seen[cfg.override_bc_coef] = True
+        seen[cfg.bc.coef] = True
         return orig(env, cfg, **kw)
 
     monkeypatch.setattr(ppo, "train", spy)
@@ -377,9 +409,9 @@ def test_bc_method_keeps_its_name_through_channel_mapping_and_gets_the_bc_weight
     run = RunSpec("dyna_ppo_nli_bc_oracle", "lane_following", 1).dir(tmp_path)
     assert json.loads((run / "config.json").read_text())["experiment"]["override_bc_coef"] == 0.5
     assert seen == {0.5: True, 0.0: True}
-    assert json.loads((run / "config.json").read_text())["trained_with"]["override_bc_coef"] == 0.5
+    assert json.loads((run / "config.json").read_text())["trained_with"]["bc"]["coef"] == 0.5
     paper_run = RunSpec("dyna_ppo_nli_oracle", "lane_following", 1).dir(tmp_path)
-    assert json.loads((paper_run / "config.json").read_text())["trained_with"]["override_bc_coef"] == 0.0
+    assert json.loads((paper_run / "config.json").read_text())["trained_with"]["bc"]["coef"] == 0.0
     assert "DynaPPO+NLI+BC (oracle)" in (tmp_path / "REPORT.md").read_text()
 
 
@@ -409,8 +441,9 @@ def test_gain_summary_reports_the_targets_for_the_paper_method_and_the_bc_extens
 # The issue's bugs (each test failed on the code before the fix)
 # ------------------------------------------------------------------------------------------------
 def test_bc_weight_in_the_ppo_settings_is_refused_pointing_at_the_method_weight(tmp_path, monkeypatch):
-    """A run labelled as the paper's method must not train with the BC term (PPOConfig.override_bc_coef):
-    the weight comes only from the method (dyna_ppo_nli_bc_*: ExperimentConfig.override_bc_coef; others 0)."""
+    """A run labelled as the paper's method must not train with the BC term (PPOConfig.bc.coef; an older file's
+    ppo.override_bc_coef): the weight comes only from the method (dyna_ppo_nli_bc_*: ExperimentConfig.override_bc_coef;
+    others 0)."""
     from dataclasses import replace
 
     p = tmp_path / "bc.json"
@@ -421,9 +454,12 @@ def test_bc_weight_in_the_ppo_settings_is_refused_pointing_at_the_method_weight(
     t.write_text('methods = ["dyna_ppo_nli_text"]\n[ppo]\noverride_bc_coef = 0.5\n')
     with pytest.raises(ValueError, match=r"ExperimentConfig\.override_bc_coef"):
         load_config(str(t))
+    t.write_text('methods = ["dyna_ppo_nli_text"]\n[ppo.bc]\ncoef = 0.5\n')  # today's form: refused the same
+    with pytest.raises(ValueError, match=r"ppo\.bc\.coef = 0\.5 .* ExperimentConfig\.override_bc_coef"):
+        load_config(str(t))
     smoke = preset("smoke")
     with pytest.raises(ValueError, match=r"ExperimentConfig\.override_bc_coef"):
-        replace(smoke, ppo=replace(smoke.ppo, override_bc_coef=0.5))
+        replace(smoke, ppo=replace(smoke.ppo, bc=replace(smoke.ppo.bc, coef=0.5)))
     r = _cli(["rl", "compare", "--config", str(p), "--out", str(tmp_path / "out"), "--workers", "1"])
     assert r.exit_code == 2 and "ExperimentConfig.override_bc_coef" in r.output, r.output
     assert not (tmp_path / "out" / "full_lap").exists()
@@ -438,7 +474,7 @@ def test_bc_weight_follows_the_method_whatever_the_experiment_weight(tmp_path, m
     seen, orig = {}, ppo.train
 
     def spy(env, cfg, **kw):
-        seen[cfg.override_bc_coef] = seen.get(cfg.override_bc_coef, 0) + 1
+        seen[cfg.bc.coef] = seen.get(cfg.bc.coef, 0) + 1
         return orig(env, cfg, **kw)
 
     monkeypatch.setattr(ppo, "train", spy)

@@ -53,7 +53,7 @@ def test_every_packaged_config_validates_and_preset_is_its_file():
             continue
         cfg = ExperimentConfig.from_file(p)  # validates: types, methods, tasks, budget, BC weight
         assert preset(n) == cfg == load_config(n) == load_config(str(p))
-        assert cfg.ppo.override_bc_coef == 0.0
+        assert cfg.ppo.bc.coef == 0.0
         assert rl_config.config_description(n), f"{p}: starts with a comment line saying what it is"
         for part in (p.parent, *p.parent.parents):  # shipped as package data: every folder is a package
             if part == ROOT / "rl_eval":
@@ -83,7 +83,8 @@ def test_presets_keep_their_settings():
 
 
 def test_tuning_configs_put_the_bc_weight_on_the_bc_method():
-    """The old scripts set PPOConfig.override_bc_coef on dyna_ppo_nli_text; the configs name the method that trains so."""
+    """The old scripts set PPOConfig.override_bc_coef (now PPOConfig.bc.coef) on dyna_ppo_nli_text; the configs
+    name the method that trains so."""
     from rl_eval.ablation import is_ablation
 
     for p in TUNING:
@@ -91,7 +92,7 @@ def test_tuning_configs_put_the_bc_weight_on_the_bc_method():
             continue
         cfg = load_config(str(p))
         assert cfg.name == p.stem and len(cfg.methods) == 1 and cfg.save_video is False
-        assert cfg.ppo.override_bc_coef == 0.0 and rl_config.read_config_file(p) and p.read_text().startswith("#")
+        assert cfg.ppo.bc.coef == 0.0 and rl_config.read_config_file(p) and p.read_text().startswith("#")
         m = methods.get_method(cfg.methods[0])
         assert m.bc == (m.family == "dyna_ppo_nli_bc")
     tune = lambda name: load_config(TUNING_DIR / f"{name}.toml")  # noqa: E731
@@ -118,6 +119,60 @@ def test_the_tuning_history_is_data_not_package_code():
         ValueError, match=r"moved out of the package: --config benchmarks/data/rl_tuning/pass4/bc0.5_start0.toml"
     ):
         load_config("tuning/pass4/bc0.5_start0")
+
+
+def test_every_tuning_file_still_loads_its_old_flat_keys_read_into_ppo_bc():
+    """Issue 22 (3): the tuning history stays as it was written (the flat keys of its day); every file loads (an
+    ablation's arms too), PPOConfig.migrate reading old flat BC keys into ppo.bc. The presets are written in
+    today's form: no old flat BC key under [ppo] or in an arm's ppo table."""
+    from rl_eval.ablation import is_ablation, load_ablation
+    from rl_eval.algos.ppo import OLD_BC_KEYS
+
+    for p in TUNING:
+        cfgs = [a.config for a in load_ablation(str(p)).arms] if is_ablation(str(p)) else [load_config(str(p))]
+        assert cfgs and all(c.ppo.bc.coef == 0.0 for c in cfgs), p
+    for n in config_names():
+        d = rl_config.read_config_file(config_path(n))
+        tables = [d.get("ppo", {}), *(a.get("ppo", {}) for a in d.get("arms", {}).values())]
+        assert not [k for t in tables for k in t if k in OLD_BC_KEYS], f"{n}: write [ppo.bc], not the flat keys"
+
+
+def test_old_flat_bc_keys_load_into_the_bc_table_and_both_at_once_are_refused(tmp_path):
+    from rl_eval.algos.ppo import BCConfig, PPOConfig
+    from rl_eval.experiment import with_new_defaults
+
+    want = BCConfig(components="commanded", weighting="advantage", temperature=2.0)
+    old = tmp_path / "old.toml"
+    old.write_text('[ppo]\nbc_components = "commanded"\nbc_weighting = "advantage"\nbc_temperature = 2\n')
+    new = tmp_path / "new.toml"
+    new.write_text('[ppo.bc]\ncomponents = "commanded"\nweighting = "advantage"\ntemperature = 2.0\n')
+    assert load_config(old).ppo.bc == load_config(new).ppo.bc == want
+    assert load_config(old) == load_config(new) and "bc_components" not in load_config(old).ppo.to_dict()
+    js = tmp_path / "old.json"  # a stored config.json's experiment dict, as written before the bc table
+    flat = {**ExperimentConfig().to_dict(), "ppo": {**PPOConfig().to_dict(), "bc_weighting": "advantage"}}
+    flat["ppo"].pop("bc")
+    js.write_text(json.dumps(flat))
+    assert load_config(js).ppo.bc == BCConfig(weighting="advantage")
+    assert (
+        with_new_defaults(flat)
+        == dataclasses.replace(ExperimentConfig(), ppo=PPOConfig(bc=BCConfig(weighting="advantage"))).to_dict()
+    )
+    assert PPOConfig.from_dict({"override_bc_coef": 0.5}).bc == BCConfig(coef=0.5)  # a PPOConfig on its own
+    assert PPOConfig.from_dict({"override_bc_coef": 0.5}) == PPOConfig.from_dict({"bc": {"coef": 0.5}})
+    both = tmp_path / "both.toml"
+    both.write_text('[ppo]\nbc_components = "commanded"\n[ppo.bc]\nweighting = "advantage"\n')
+    with pytest.raises(
+        ValueError, match=r"both\.toml: PPOConfig: both the old flat key\(s\) bc_components .*\[ppo\.bc\]"
+    ):
+        load_config(both)
+
+
+def test_a_committed_folder_with_the_old_flat_keys_still_matches_its_preset():
+    """benchmarks/results/rl_compare/traffic_seeds500-509 was run before the bc table (ppo.bc_components, ...
+    in its experiment.json): read as today's, it is the traffic preset, key for key."""
+    d = json.loads((ROOT / "benchmarks/results/rl_compare/traffic_seeds500-509/experiment.json").read_text())
+    assert "bc_components" in d["ppo"] and "bc" not in d["ppo"]
+    assert ex.config_diff(ex.with_new_defaults(d), preset("traffic").to_dict()) == []
 
 
 def test_json_configs_are_accepted_too(tmp_path):
@@ -243,7 +298,7 @@ def test_method_registry_keeps_ids_labels_and_folders():
         bc == {"dyna_ppo_nli_bc", "dyna_ppo_nli_bc_oracle", "dyna_ppo_nli_bc_text", "dyna_ppo_nli_bc_voice"} | ISSUE15
     )
     masked = methods.get_method("dyna_ppo_nli_awbc_text").ppo_config(ExperimentConfig(), seed=3)
-    assert (masked.bc_components, masked.bc_weighting, masked.seed, masked.override_bc_coef) == (
+    assert (masked.bc.components, masked.bc.weighting, masked.seed, masked.bc.coef) == (
         "commanded",
         "advantage",
         3,

@@ -57,7 +57,7 @@ def test_the_gap_coach_is_the_default_and_unchanged():
 def test_commanded_components_and_masked_bc():
     """'slow down' commands the throttle only: the masked BC term has no gradient on steering or brake."""
     from rl_eval.algos.agent import Agent, AgentConfig
-    from rl_eval.algos.ppo import PPOConfig, bc_log_likelihood
+    from rl_eval.algos.ppo import BCConfig, PPOConfig, bc_log_likelihood
 
     slow = ActionOverride(steer=None, throttle_delta=-0.15, brake=None, duration_s=1.0)
     stop = ActionOverride(steer=None, throttle_delta=None, brake=1.0, duration_s=1.0)
@@ -68,16 +68,17 @@ def test_commanded_components_and_masked_bc():
     for comps in ("all", "commanded"):
         agent.zero_grad()
         _, lp, _, _ = agent.get_action_and_value(obs, act)
-        bc_log_likelihood(agent, obs, act, lp, over, cmd, adv, PPOConfig(bc_components=comps)).backward()
+        bc_log_likelihood(agent, obs, act, lp, over, cmd, adv, PPOConfig(bc=BCConfig(components=comps))).backward()
         g = agent.actor_logstd.grad[0]
         assert (g[0] != 0) == (comps == "all") and g[1] != 0
     # advantage weighting: the step that did best counts most
     _, lp, _, _ = agent.get_action_and_value(obs, act)
     per = torch.tensor([1.0, 0.0, 0.0, 0.0])
-    w = bc_log_likelihood(agent, obs, act, per, over, cmd, adv, PPOConfig(bc_weighting="advantage", bc_temperature=1.0))
+    aw = PPOConfig(bc=BCConfig(weighting="advantage", temperature=1.0))
+    w = bc_log_likelihood(agent, obs, act, per, over, cmd, adv, aw)
     assert float(w) == pytest.approx(np.exp(2) / (np.exp(2) + 1 + np.exp(-2) + 1))
-    with pytest.raises(ValueError, match="bc_components"):
-        PPOConfig(bc_components="some")
+    with pytest.raises(ValueError, match=r"BCConfig\.components"):
+        BCConfig(components="some")
 
 
 def test_the_wrapper_reports_what_the_command_set():

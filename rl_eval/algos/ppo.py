@@ -5,7 +5,7 @@ for Policy Learning"): on a step where a voice action a_h replaced the sampled a
 :class:`~rl_eval.coach_step.CoachStep` says ``overridden``), the probability ratio is
 ``pi_theta(a_h|s) / max(pi_old(a_h|s), old_prob_floor)`` (the paper's floor: 0.05) instead of
 ``pi_theta(a|s) / pi_old(a|s)``. Ordinary steps are unchanged. Beyond the paper,
-``override_bc_coef > 0`` also adds a behaviour-cloning term on those steps; the paper's method is
+``bc.coef > 0`` (:class:`BCConfig`) also adds a behaviour-cloning term on those steps; the paper's method is
 ``0``, the default (``rl_eval/README.md``, "Beyond the paper").
 
 The file, in order: the hyperparameters; GAE and the ratio (tested on their own); the rollout
@@ -18,20 +18,57 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass
-from typing import Protocol, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.optim as optim
 
-from nli_taxonomy.config_base import ConfigBase
+from nli_taxonomy.config_base import ConfigBase, ConfigError
 from rl_eval.algos.agent import ACTION_DISTS, Agent, AgentConfig
 from rl_eval.algos.callbacks import Callback
 from rl_eval.coach_step import CoachStep, VoiceRewardEvent, reward_features
 
 log = logging.getLogger("rl_eval")
+
+
+@dataclass
+class BCConfig(ConfigBase):
+    """Beyond the paper: a behaviour-cloning term on the voice-overridden steps, ``PPOConfig.bc``."""
+
+    coef: float = 0.0
+    """beyond the paper (0 = the paper): weight of a behaviour-cloning term, the mean -log pi_theta(a_h|s)
+    over the voice-overridden steps of a minibatch, added to the loss"""
+    components: str = "all"
+    """which components of a_h the BC term clones: ``all`` (a_h as executed, the agent's own sample in the
+    uncommanded components) or ``commanded`` (only those the instruction set: "slow down" teaches the
+    throttle, not the steering the agent happened to sample)"""
+    weighting: str = "uniform"
+    """``uniform`` (every overridden step alike) or ``advantage`` (AWR-style: exp(A / temperature), A the
+    normalised advantage, capped at 20: the coach's actions that turned out well count more)"""
+    temperature: float = 1.0
+    """temperature of the advantage weighting"""
+
+    def validate(self) -> None:
+        if self.coef < 0:
+            raise self.fail("coef", f"must be >= 0, got {self.coef}")
+        if self.components not in ("all", "commanded"):
+            raise self.fail("components", f"expected all or commanded, got {self.components!r}")
+        if self.weighting not in ("uniform", "advantage"):
+            raise self.fail("weighting", f"expected uniform or advantage, got {self.weighting!r}")
+        if not self.temperature > 0:
+            raise self.fail("temperature", f"must be > 0, got {self.temperature}")
+
+
+OLD_BC_KEYS = {
+    "override_bc_coef": "coef",
+    "bc_components": "components",
+    "bc_weighting": "weighting",
+    "bc_temperature": "temperature",
+}
+"""PPOConfig's flat BC fields before issue 22 (3) -> their :class:`BCConfig` field (:meth:`PPOConfig.migrate`)"""
 
 
 @dataclass
@@ -82,18 +119,9 @@ class PPOConfig(ConfigBase):
     action is the unclipped mean); a stored run without the key was made with ``gaussian``"""
     old_prob_floor: float = 0.05
     """the paper's floor on pi_old(a_h|s) for voice-overridden steps"""
-    override_bc_coef: float = 0.0
-    """beyond the paper (0 = the paper): weight of a behaviour-cloning term, the mean -log pi_theta(a_h|s)
-    over the voice-overridden steps of a minibatch, added to the loss"""
-    bc_components: str = "all"
-    """which components of a_h the BC term clones: ``all`` (a_h as executed, the agent's own sample in the
-    uncommanded components) or ``commanded`` (only those the instruction set: "slow down" teaches the
-    throttle, not the steering the agent happened to sample)"""
-    bc_weighting: str = "uniform"
-    """``uniform`` (every overridden step alike) or ``advantage`` (AWR-style: exp(A / bc_temperature), A the
-    normalised advantage, capped at 20: the coach's actions that turned out well count more)"""
-    bc_temperature: float = 1.0
-    """temperature of the advantage weighting"""
+    bc: BCConfig = field(default_factory=BCConfig)
+    """beyond the paper: the behaviour-cloning term on the voice-overridden steps (:class:`BCConfig`; its
+    ``coef`` 0 = the paper); a ``[ppo.bc]`` table in a config file"""
     critic_warmup_epochs: int = 0
     """issue 15's ablation (0 = the paper): for the first this many rollouts only the critic learns (the actor is
     frozen while the coach overrides), so that when the policy starts learning, the advantages of the coach's
@@ -125,14 +153,6 @@ class PPOConfig(ConfigBase):
             raise ValueError(f"PPOConfig.action_dist: expected one of {ACTION_DISTS}, got {self.action_dist!r}")
         if not 0 < self.old_prob_floor < 1:
             raise ValueError(f"PPOConfig.old_prob_floor must be in (0, 1), got {self.old_prob_floor}")
-        if self.override_bc_coef < 0:
-            raise ValueError(f"PPOConfig.override_bc_coef must be >= 0, got {self.override_bc_coef}")
-        if self.bc_components not in ("all", "commanded"):
-            raise ValueError(f"PPOConfig.bc_components: expected all or commanded, got {self.bc_components!r}")
-        if self.bc_weighting not in ("uniform", "advantage"):
-            raise ValueError(f"PPOConfig.bc_weighting: expected uniform or advantage, got {self.bc_weighting!r}")
-        if not self.bc_temperature > 0:
-            raise ValueError(f"PPOConfig.bc_temperature must be > 0, got {self.bc_temperature}")
         if self.takeover_cost < 0:
             raise ValueError(f"PPOConfig.takeover_cost must be >= 0, got {self.takeover_cost}")
         if self.critic_warmup_epochs < 0:
@@ -141,6 +161,23 @@ class PPOConfig(ConfigBase):
     @property
     def minibatch_size(self) -> int:
         return self.num_steps // self.num_minibatches
+
+    @classmethod
+    def migrate(cls, d: dict[str, Any]) -> dict[str, Any]:
+        """The BC settings were four flat fields until issue 22 (3): ``override_bc_coef``, ``bc_components``,
+        ``bc_weighting``, ``bc_temperature`` (the tuning history's files, every stored run's config.json) are
+        read into ``bc``; a table that gives an old key and ``bc`` both is refused (which one would count?)."""
+        old = {k: d.pop(k) for k in list(d) if k in OLD_BC_KEYS}
+        if not old:
+            return d
+        if "bc" in d:
+            given = ", ".join(f"{k} (= bc.{OLD_BC_KEYS[k]})" for k in old)
+            raise ConfigError(
+                f"PPOConfig: both the old flat key(s) {given} and the bc table are given; the BC settings are "
+                "one table now: move them into [ppo.bc] (coef, components, weighting, temperature)"
+            )
+        d["bc"] = {OLD_BC_KEYS[k]: v for k, v in old.items()}
+        return d
 
 
 # ------------------------------------------------------------------------------------------------
@@ -316,7 +353,7 @@ def update(
     b_over = torch.as_tensor(rollout.overridden)
     b_cmd = torch.as_tensor(rollout.commanded)
     over = rollout.overridden > 0
-    bc = train_policy and cfg.override_bc_coef > 0 and bool(over.any())  # not in the paper: imitate the coach's a_h
+    bc = train_policy and cfg.bc.coef > 0 and bool(over.any())  # not in the paper: imitate the coach's a_h
     clipfracs = []  # 0-d tensors, read once at the end: no .item() per minibatch
     approx_kl = torch.tensor(0.0)
     for _ in range(cfg.update_epochs):
@@ -348,7 +385,7 @@ def update(
             if not train_policy:
                 loss = v_loss * cfg.vf_coef
             if bc and over[mb_inds].any():
-                loss = loss - cfg.override_bc_coef * bc_log_likelihood(
+                loss = loss - cfg.bc.coef * bc_log_likelihood(
                     agent, b_obs[mb], b_act[mb], newlogprob, b_over[mb], b_cmd[mb], mb_adv, cfg
                 )
             optimizer.zero_grad()
@@ -378,15 +415,15 @@ def bc_log_likelihood(
 ) -> torch.Tensor:
     """The BC term's log pi_theta(a_h|s), averaged over a minibatch's overridden steps (beyond the paper).
 
-    ``bc_components="commanded"`` sums only the components the instruction set; ``bc_weighting="advantage"``
+    ``bc.components="commanded"`` sums only the components the instruction set; ``bc.weighting="advantage"``
     weights each step by exp(A / T) (capped at 20). With ``all`` and ``uniform`` it is the mean of ``logprob``.
     """
     lp = logprob
-    if cfg.bc_components == "commanded":
+    if cfg.bc.components == "commanded":
         lp = (agent.log_prob_components(obs, actions) * commanded).sum(1)
     w = overridden
-    if cfg.bc_weighting == "advantage":
-        w = w * torch.clamp(torch.exp(adv.detach() / cfg.bc_temperature), max=20.0)
+    if cfg.bc.weighting == "advantage":
+        w = w * torch.clamp(torch.exp(adv.detach() / cfg.bc.temperature), max=20.0)
     return (lp * w).sum() / w.sum().clamp_min(1e-8)
 
 
