@@ -437,8 +437,7 @@ class Interpreter:
         if best is None:
             return ins
         ask = self._instruction(ins.text, best[1], best[2])
-        extra = tuple(x for x in ins.labels if x not in ask.labels and x != "none")
-        return replace(ask, labels=ask.labels + extra, heard=ins.heard)
+        return _part_reading(ask, ins)
 
     def _with_correction(self, ins: Instruction, parts: list[tuple[np.ndarray, np.ndarray]]) -> Instruction:
         """A remark and its correction ("nice, but a bit slower"): the correction is the command.
@@ -454,8 +453,7 @@ class Interpreter:
         fix = self._instruction(ins.text, parts[1][0], parts[1][1])
         if not isinstance(fix.command, ActionOverride):
             return ins
-        extra = tuple(x for x in (remark, *ins.labels) if x not in fix.labels and x != "none")
-        return replace(fix, labels=fix.labels + extra, heard=ins.heard)
+        return _part_reading(fix, ins, remark)
 
     def _with_sequence(self, ins: Instruction, clauses: list[tuple[np.ndarray, np.ndarray]]) -> Instruction:
         """A compound's clauses (scores of each, in order), each decided like an utterance.
@@ -467,9 +465,7 @@ class Interpreter:
         action ("good, then turn left"). Later clauses add only confident actions, and only after an action
         (a reward or a no-op first makes it no sequence to carry out)."""
         if isinstance(self.decide(clauses[0][0])[2], ActionOverride):
-            first = self._instruction(ins.text, clauses[0][0], clauses[0][1])
-            labels = first.labels + tuple(x for x in ins.labels if x not in first.labels and x != "none")
-            ins = replace(first, labels=labels, heard=ins.heard)
+            ins = _part_reading(self._instruction(ins.text, clauses[0][0], clauses[0][1]), ins)
         if not isinstance(ins.command, ActionOverride):
             return ins
         then = []
@@ -530,6 +526,13 @@ def split_sentences(text: str) -> list[str]:
     parts = [p.strip() for p in _BREAK.split(text.strip())]
     parts = [p for p in parts if re.search(r"[^\W\d_]{2}", p)]
     return parts if 2 <= len(parts) <= 4 else []
+
+
+def _part_reading(part: Instruction, whole: Instruction, *also: str) -> Instruction:
+    """A part's reading as the utterance's: its command, with ``also`` and the whole's labels kept beside its own
+    (never ``none``), and the whole's hearing."""
+    extra = tuple(x for x in (*also, *whole.labels) if x not in part.labels and x != "none")
+    return replace(part, labels=part.labels + tuple(dict.fromkeys(extra)), heard=whole.heard)
 
 
 def _parts_can_change(kind: str, ins: Instruction) -> bool:
