@@ -106,16 +106,35 @@ def run_families(args) -> dict:
             for s, ex in splits.items()
         }
     )
+    import inspect
+
+    import nli_taxonomy.model
+    import nli_taxonomy.onnx_runtime
+    import nli_taxonomy.training
+    from nli_taxonomy.encoder import resolve_encoder
+    from nli_taxonomy.onnx_runtime import encoder_fingerprint
+
+    def source_hash(*modules) -> str:
+        return hashlib.sha256("".join(inspect.getsource(m) for m in modules).encode()).hexdigest()
+
     models_key = _fingerprint(
-        {"training": dataclasses.asdict(targs), "corpus": corpus_hash, "families": families, "folds": folds}
+        {
+            "training": dataclasses.asdict(targs),
+            "corpus": corpus_hash,
+            "families": families,
+            "folds": folds,
+            # the sentence vectors (weights, exported graph, pooling) and the trainer's code: a fold model made
+            # under another of either is not reused
+            "encoder": encoder_fingerprint(resolve_encoder(targs.encoder), targs.pool_layers),
+            "trainer": source_hash(nli_taxonomy.training),
+        }
     )
     # the scores also depend on how the plug-in reads the model's outputs (clauses, safety rules, thresholds):
     # a change there re-scores the saved fold models without training them again
-    import inspect
-
     taxonomy_file = Path(tax.source)
     reading = {
-        "interpreter": hashlib.sha256(inspect.getsource(inspect.getmodule(Interpreter)).encode()).hexdigest(),
+        "interpreter": source_hash(inspect.getmodule(Interpreter)),
+        "head": source_hash(nli_taxonomy.model, nli_taxonomy.onnx_runtime),
         "taxonomy": hashlib.sha256(taxonomy_file.read_bytes()).hexdigest() if taxonomy_file.is_file() else "",
     }
     key = _fingerprint({"models": models_key, "reading": reading})

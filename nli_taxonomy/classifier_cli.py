@@ -122,7 +122,7 @@ def train(
         clf, res = train_classifier(splits["train"], splits["validation"], tax, args)
     except EncoderError as e:
         raise fail(str(e)) from None
-    clf.config.metrics["data"] = str(data)
+    clf.config.metrics["data"] = _portable_path(data)
     try:
         claim_output(out, "nli train")
     except ForeignOutputError as e:
@@ -399,6 +399,16 @@ def _describe_override(c) -> str:
     return Implementation(
         steer=c.steer, throttle_delta=c.throttle_delta, brake=c.brake, duration_s=c.duration_s
     ).describe()
+
+
+def _portable_path(path: str | Path) -> str:
+    """``path`` relative to the working directory when it lies inside it (a model's config then names
+    no machine's folders), else absolute."""
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(p)
 
 
 def register(app: typer.Typer, *, default_data: str | Path | None = None) -> None:

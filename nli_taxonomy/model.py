@@ -9,8 +9,8 @@ Stop + Causal). A model directory holds:
 * ``head.safetensors`` - the MLP weights;
 * ``encoder/`` - only for a fine-tuned model: its BERT weights (safetensors) and tokenizer files.
 
-Nothing is pickled. Inference runs the encoder with ONNX Runtime (default) or PyTorch and the head
-in numpy; training (:mod:`nli_taxonomy.training`) uses the PyTorch path.
+Nothing is pickled. Inference runs the encoder and the head with ONNX Runtime (default) or the encoder with
+PyTorch and the head in numpy; training (:mod:`nli_taxonomy.training`) uses the PyTorch path.
 """
 
 from __future__ import annotations
@@ -288,6 +288,7 @@ class InstructionClassifier:
         self._encoder_module = encoder_module
         self._tokenizer = None
         self._ort = None
+        self._ort_head = None  # OrtHead, built on first use; False: no onnxruntime (numpy's head)
 
     # --- inference -------------------------------------------------------------------------
     @property
@@ -332,7 +333,20 @@ class InstructionClassifier:
         return embed_torch(self._encoder_module, self._tokenizer, texts, batch_size)
 
     def scores_from_embeddings(self, emb: np.ndarray) -> Scores:
-        probs, multi = head_forward_numpy(self.head_weights, emb, self.config.normalize, len(self.config.pool_layers))
+        """The head on sentence vectors: ONNX Runtime's (:class:`~nli_taxonomy.onnx_runtime.OrtHead`, faster)
+        unless the backend is ``torch`` or onnxruntime is missing, then numpy's (:func:`head_forward_numpy`)."""
+        blocks = len(self.config.pool_layers)
+        use_ort = self.backend != "torch" and len(emb) > 0
+        if use_ort and self._ort_head is None:
+            try:
+                from nli_taxonomy.onnx_runtime import OrtHead
+
+                self._ort_head = OrtHead(self.head_weights, self.config.normalize, blocks, self.num_threads)
+            except ImportError:
+                self._ort_head = False
+        if use_ort and self._ort_head:
+            return Scores(*self._ort_head(emb))
+        probs, multi = head_forward_numpy(self.head_weights, emb, self.config.normalize, blocks)
         return Scores(probs, multi)
 
     def predict_scores(self, texts: Sequence[str], batch_size: int = 64) -> Scores:

@@ -38,16 +38,16 @@ CASES = {
 RECORDED = {
     # the default since issue 23 (1), ppo.action_dist = "tanh_gaussian": recorded when the default changed
     "text": {
-        "weights": "0e380edf87baacfcf5f646b197afaedd7ad65732c886c172fbb34c218e3f5357",
-        "instructions": "2c6dc14f3eca36ba53cf3fc594de0d8f72f8b0c4d47f3f72ded3f7b28ef2f569",
+        "weights": "c06e97420b194e36e361b3affd1d17529b352be7fef7094160e57678bd25b765",
+        "instructions": "6e002ceb411887cafb0b86b355f864adc370dc3c415b0459e6ae759a8da27d32",
     },
     "traffic": {
         "weights": "95e25fae115e17a861d674481b20ca683b361ed19b2771cdc3ecb12f72e529de",
         "instructions": "f5ad8ea365857023dbe894dfa4459b6d8c6fb653b29981ce6d0d45119222a20b",
     },
     "text_gaussian": {
-        "weights": "9353e17093c9169efeef7a3179014327941281048b2509daeda75fc753c93415",
-        "instructions": "0e214626063e0cafc7e6a851abda2d3beaa07a3f7b765502b7c340894a5a47ba",
+        "weights": "9f51a7ca41d6404041c09f1f4469382cd38a4216998ab7d302324409634c41c8",
+        "instructions": "dfc45a34a3458233dcaf14c220e0946c4700dc1663fd3695dcad243ca13b514b",
     },
     "traffic_gaussian": {
         "weights": "f35052e4fb69f12087454b3a729853dc0006dd294c3a4995d3a40a9b55cc76e5",
@@ -57,7 +57,9 @@ RECORDED = {
 """sha256 of the saved agent's tensors and of the coach's instruction log. ``traffic_gaussian`` keeps the digests
 recorded before issue 22 (4), for ``ppo.action_dist = "gaussian"`` (issue 23's faster PPO gives the same bits); the
 default cases were re-recorded when the default became ``tanh_gaussian`` (issue 23 (1)); the text cases again with
-corpus v4 and the model retrained on it (d8d8221: the coach's test-split sentences and their readings changed)"""
+corpus v4 and the model retrained on it (d8d8221: the coach's test-split sentences and their readings changed), and
+once more when the model was retrained on the fused encoder export with the fused AdamW (issue 24: some test-split
+sentences are read differently; the traffic coach's words are the oracle's, so its digests stand)"""
 
 
 def _cfg(spec: RunSpec, ppo: dict | None = None, **coach) -> ExperimentConfig:
