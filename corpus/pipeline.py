@@ -1056,9 +1056,9 @@ def run_pipeline(
                 record.finished(r.session_id)
             on_result and on_result(r)
 
+        todo: list[Session] = []
         with _StopSignals() as stop:
             try:
-                todo: list[Session] = []
                 for sid, msg in invalid or []:
                     on_done(SessionResult(sid, "failed", error=msg))
                 for s in manifest.sessions:
@@ -1096,6 +1096,9 @@ def run_pipeline(
             if stop.signum is not None:
                 clean_stale(out)  # the stopped workers' half-built folders
             seen = {r.session_id for r in results}
+            if stop.signum is not None:  # a worker can install its session just before the stop reaches the parent
+                results += _installed_unreported(out, todo, seen, finished)
+                seen = {r.session_id for r in results}
             results += [SessionResult(s.session_id, "not_run") for s in manifest.sessions if s.session_id not in seen]
             partial = stop.signum is not None
             _write_summary(out, results, partial)
@@ -1103,6 +1106,27 @@ def run_pipeline(
     if partial:
         raise PipelineInterrupted(results, stop.signum)
     return results
+
+
+def _installed_unreported(
+    out: Path, todo: list[Session], seen: set[str], before: dict[str, dict]
+) -> list[SessionResult]:
+    """``done`` results, read back from their ``session.json``, for sessions of ``todo`` that a worker installed in
+    this run (a ``session.json`` that was not there, or not this one, when the run began) but whose result the
+    interrupted parent never received: the summary then agrees with the folder (a resume skips them either way)."""
+    now = scan_finished(out)
+    late = []
+    for s in todo:
+        info = now.get(s.session_id)
+        if s.session_id in seen or not info or info == before.get(s.session_id):
+            continue
+        total = float(info.get("timings_s", {}).get("total", 0.0))
+        late.append(
+            SessionResult(
+                s.session_id, "done", int(info.get("n_utterances", 0)), float(info.get("audio_s", 0.0)), total
+            )
+        )
+    return late
 
 
 def _write_summary(out: Path, results: list[SessionResult], partial: bool) -> None:

@@ -435,3 +435,22 @@ def test_workers_die_with_a_killed_parent(six_sessions, tmp_path):
     assert again.returncode == 0, err
     assert _finished(out) == [f"s{i}" for i in range(6)]
     assert not [p for p in (out / "sessions").iterdir() if p.name.startswith(".")]
+
+
+def test_an_interrupted_run_counts_a_session_its_worker_installed_before_the_stop(tmp_path):
+    """The race behind a once-flaky Ctrl-C test: a worker installs its session, the stop reaches the parent before
+    the result does; the summary must still call that session done, as the folder does."""
+    import json
+    from types import SimpleNamespace
+
+    from corpus.pipeline import _installed_unreported
+
+    for sid, n in (("a", 3), ("b", 5)):
+        (tmp_path / "sessions" / sid).mkdir(parents=True)
+        info = {"n_utterances": n, "audio_s": 2.0, "timings_s": {"total": 1.5}, "fingerprint": {"run": sid}}
+        (tmp_path / "sessions" / sid / "session.json").write_text(json.dumps(info))
+    todo = [SimpleNamespace(session_id=s) for s in ("a", "b", "c")]
+    before = {"b": json.loads((tmp_path / "sessions" / "b" / "session.json").read_text())}  # b was there already
+    late = _installed_unreported(tmp_path, todo, seen=set(), before=before)
+    assert [(r.session_id, r.status, r.n_utterances) for r in late] == [("a", "done", 3)]
+    assert _installed_unreported(tmp_path, todo, seen={"a"}, before=before) == []
