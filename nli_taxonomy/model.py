@@ -361,6 +361,33 @@ class InstructionClassifier:
         p = self.predict_scores(texts).probs
         return [self.config.label_names[i] for i in p.argmax(axis=1)]
 
+    def fingerprint(self) -> str:
+        """A key that changes when what this classifier reads from a text can change: its labels, thresholds,
+        head weights, pooling and encoder (its weights and the exported graph's recipe). Results made from
+        its readings (an RL run's text or voice coach) are keyed by it, so a retrained model is never taken
+        for the one that made them."""
+        import hashlib
+
+        from nli_taxonomy.onnx_runtime import encoder_fingerprint
+
+        c = self.config
+        h = hashlib.sha256()
+        reading = {
+            "labels": list(c.label_names),
+            "threshold": c.threshold,
+            "margin": c.margin,
+            "multilabel_threshold": c.multilabel_threshold,
+            "normalize": c.normalize,
+            "pool_layers": list(c.pool_layers),
+            "max_length": c.max_length,
+            "encoder": encoder_fingerprint(self.encoder_dir, c.pool_layers),
+        }
+        h.update(json.dumps(reading, sort_keys=True).encode())
+        for k in sorted(self.head_weights):
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(self.head_weights[k]).tobytes())
+        return h.hexdigest()[:16]
+
     # --- persistence -----------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path) -> Path:
         """Write ``config.json`` + ``head.safetensors`` (+ ``encoder/`` when fine-tuned), atomically per file."""

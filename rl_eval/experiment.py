@@ -7,7 +7,8 @@ written last, atomically: a run with a ``result.json`` is finished), ``agent/`` 
 coached runs, ``override_log.parquet``. ``OUT/experiment.json`` describes the whole folder.
 
 Resuming: a finished run is reused only when its ``config.json`` matches what the current config would
-write (the keys that run depends on: see :func:`run_identity`); a run made with another config is
+write (the keys that run depends on, and for a text or voice coach the classifier's fingerprint: see
+:func:`run_identity`); a run made with another config or classifier is
 refused (:class:`ConfigMismatch`, naming the run and the keys) unless ``overwrite`` asks to redo it.
 Adding methods, tasks or seeds to a folder is fine: ``experiment.json`` then lists the union.
 
@@ -27,7 +28,7 @@ import time
 import typing
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 
 from nli_taxonomy.atomic import atomic_write_json, json_safe
@@ -68,11 +69,14 @@ _NOT_RUN_KEYS = ("name", "methods", "tasks", "seeds", "save_video")
 """ExperimentConfig keys no single run depends on (which other runs share the folder; the report's videos)"""
 
 
-def run_identity(spec: RunSpec, experiment: dict[str, Any], task_config: dict[str, Any] | None) -> dict[str, Any]:
-    """The part of a run's config.json that defines it: method, task, seed, the settings it reads, the task.
+def run_identity(
+    spec: RunSpec, experiment: dict[str, Any], task_config: dict[str, Any] | None, classifier: str | None = None
+) -> dict[str, Any]:
+    """The part of a run's config.json that defines it: method, task, seed, the settings it reads, the task, and,
+    for a text or voice coach, the classifier that reads the coach's words (:func:`classifier_fingerprint`).
 
-    An uncoached run does not read the coach (nor lat_s), a non-BC run not override_bc_coef: a baseline stays
-    valid when only the coach changes (the README's classifier re-runs reused them).
+    An uncoached run does not read the coach (nor lat_s), a non-BC run not override_bc_coef, an oracle coach not
+    the classifier: a baseline stays valid when only the coach or the classifier changes.
     """
     method = get_method(spec.method)
     exp = {k: v for k, v in experiment.items() if k not in _NOT_RUN_KEYS}
@@ -81,7 +85,26 @@ def run_identity(spec: RunSpec, experiment: dict[str, Any], task_config: dict[st
         exp.pop("lat_s", None)
     if not method.bc:
         exp.pop("override_bc_coef", None)
-    return {"method": spec.method, "task": spec.task, "seed": spec.seed, "experiment": exp, "task_config": task_config}
+    ident = {"method": spec.method, "task": spec.task, "seed": spec.seed, "experiment": exp, "task_config": task_config}
+    if method.needs_classifier:
+        ident["classifier"] = classifier  # None: a run made before the classifier was recorded, never resumed
+    return ident
+
+
+_DEFAULT_CLASSIFIER: list[str] = []
+
+
+def classifier_fingerprint(interpreter=None) -> str:
+    """The fingerprint of the classifier a text or voice coach reads with: ``interpreter``'s, or the shipped
+    default's (what :func:`rl_eval.commands.load_interpreter` loads); see ``InstructionClassifier.fingerprint``."""
+    if interpreter is not None:
+        clf = getattr(interpreter, "classifier", None)
+        return clf.fingerprint() if clf is not None else f"custom:{type(interpreter).__name__}"
+    if not _DEFAULT_CLASSIFIER:
+        from nli_taxonomy.model import InstructionClassifier
+
+        _DEFAULT_CLASSIFIER.append(InstructionClassifier.from_pretrained(None).fingerprint())
+    return _DEFAULT_CLASSIFIER[0]
 
 
 def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -178,12 +201,19 @@ def with_new_defaults(old: dict[str, Any], defaults: dict[str, Any] | None = Non
 
 
 def _mismatch(
-    spec: RunSpec, stored: dict[str, Any], cfg_dict: dict[str, Any], tcfg: dict[str, Any] | None
+    spec: RunSpec,
+    stored: dict[str, Any],
+    cfg_dict: dict[str, Any],
+    tcfg: dict[str, Any] | None,
+    classifier: Callable[[], str],
 ) -> list[str]:
     if not stored:
         return ["config.json: missing or unreadable"]
-    old = run_identity(spec, with_new_defaults(stored.get("experiment", {})), stored.get("task_config"))
-    new = run_identity(spec, cfg_dict, tcfg)
+    reads = get_method(spec.method).needs_classifier
+    old = run_identity(
+        spec, with_new_defaults(stored.get("experiment", {})), stored.get("task_config"), stored.get("classifier")
+    )
+    new = run_identity(spec, cfg_dict, tcfg, classifier() if reads else None)
     return config_diff(old, new)
 
 
@@ -269,6 +299,7 @@ def run_one(
         "seed": spec.seed,
         "experiment": cfg.to_dict(),
         "task_config": env.unwrapped.task.to_dict(),
+        "classifier": classifier_fingerprint(interpreter) if method.needs_classifier else None,
         "trained_with": {
             "label": method.label,
             "channel": method.channel,
@@ -278,7 +309,7 @@ def run_one(
     }
     stored = _finished_config(out)
     if stored is not None:
-        diff = _mismatch(spec, stored, run_cfg["experiment"], run_cfg["task_config"])
+        diff = _mismatch(spec, stored, run_cfg["experiment"], run_cfg["task_config"], lambda: run_cfg["classifier"])
         if not diff:
             return json.loads((out / "result.json").read_text())
         if not overwrite:
@@ -423,7 +454,9 @@ def check_folder(cfg: ExperimentConfig, root: str | Path, overwrite: bool = Fals
     for spec in runs:
         if spec.task not in tcfgs:
             tcfgs[spec.task] = task_config(spec.task, cfg.observation)
-        diff = _mismatch(spec, _finished_config(spec.dir(root)) or {}, cfg_dict, tcfgs[spec.task])
+        diff = _mismatch(
+            spec, _finished_config(spec.dir(root)) or {}, cfg_dict, tcfgs[spec.task], classifier_fingerprint
+        )
         if diff:
             bad[spec] = diff
     if (bad or exp_diff) and not overwrite:

@@ -659,3 +659,30 @@ def test_compare_with_two_workers_finishes_more_runs_than_workers(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert len(list((tmp_path / "out").glob("lane_following/dyna_ppo/seed*/result.json"))) == 5
     assert (tmp_path / "out" / "REPORT.md").is_file()
+
+
+def test_a_text_coached_run_made_with_another_classifier_is_not_resumed(tmp_path, monkeypatch):
+    """The text coach's readings come from the classifier: a run made with another one (a retrained default
+    model) is refused, naming the classifier, while the uncoached baseline in the same folder stays valid."""
+    from dataclasses import replace
+
+    import rl_eval.algos.ppo as ppo
+    from rl_eval.experiment import classifier_fingerprint
+
+    cfg = replace(preset("smoke"), methods=["dyna_ppo", "dyna_ppo_nli_text"], tasks=["lane_following"], seeds=[1])
+    run_experiment(cfg, tmp_path, workers=1, progress=False)
+    text_run = RunSpec("dyna_ppo_nli_text", "lane_following", 1).dir(tmp_path)
+    stored = json.loads((text_run / "config.json").read_text())
+    assert stored["classifier"] == classifier_fingerprint() and len(stored["classifier"]) == 16
+    baseline = json.loads((RunSpec("dyna_ppo", "lane_following", 1).dir(tmp_path) / "config.json").read_text())
+    assert baseline["classifier"] is None
+    stored["classifier"] = "0" * 16  # as if made by another model
+    (text_run / "config.json").write_text(json.dumps(stored))
+    trained = []
+    monkeypatch.setattr(ppo, "train", lambda *a, **k: trained.append(1))
+    with pytest.raises(ConfigMismatch) as e:
+        run_experiment(cfg, tmp_path, workers=1, progress=False)
+    msg = str(e.value)
+    assert f'classifier: "{"0" * 16}" -> "{classifier_fingerprint()}"' in msg and str(text_run) in msg
+    assert "dyna_ppo/seed1" not in msg.replace("dyna_ppo_nli_text/seed1", "")
+    assert trained == []
