@@ -62,6 +62,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="folds trained side by side (one core each)")
     ap.add_argument("--seed", type=int, default=0, help="training seed of every fold")
     ap.add_argument("--data", type=Path, default=None, help="instruction corpus folder (default: the shipped one)")
+    ap.add_argument(
+        "--train-arg",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a candidate recipe for the fold models: a TrainingArguments field and its value as JSON, e.g. "
+        "'pool_layers=[4,5,6]' (repeatable; give another --out to keep the default recipe's figures)",
+    )
     args = ap.parse_args(argv)
     if args.families_only and args.families is None:
         args.families = "all"

@@ -74,6 +74,27 @@ def family_folds(sizes: dict[str, int], groups: int) -> list[list[str]]:
     return [sorted(fold) for fold in folds]
 
 
+def _train_args(pairs: list[str]) -> dict[str, Any]:
+    """``["pool_layers=[4,5,6]", "dropout=0.5"]`` -> TrainingArguments overrides; an unknown field or a value that
+    is not JSON is refused, naming it."""
+    from nli_taxonomy.training import TrainingArguments
+
+    known = {f.name for f in dataclasses.fields(TrainingArguments)}
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or key not in known or key in ("ensemble", "seed"):
+            raise SystemExit(
+                f"--train-arg {pair!r}: expected KEY=VALUE with KEY a TrainingArguments field other than ensemble and "
+                f"seed (--fold-ensemble, --seed): {', '.join(sorted(known - {'ensemble', 'seed'}))}"
+            )
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise SystemExit(f"--train-arg {pair!r}: the value must be JSON (a string in double quotes)") from None
+    return out
+
+
 def run_families(args) -> dict:
     """Train and score one fold per family (resumable); write ``families.json`` / ``families.md``."""
     from corpus.build_instruction_corpus import record_families
@@ -97,7 +118,9 @@ def run_families(args) -> dict:
             raise SystemExit(f"--families: unknown family {unknown}; the corpus has: {', '.join(names)}")
         names = wanted
     folds = family_folds({f: sum(f == g for fs in fam_of.values() for g in fs) for f in names}, args.groups)
-    targs = TrainingArguments(ensemble=args.fold_ensemble, seed=args.seed)
+    targs = TrainingArguments(
+        ensemble=args.fold_ensemble, seed=args.seed, **_train_args(getattr(args, "train_arg", []))
+    )
     corpus_hash = _fingerprint(
         {
             s: hashlib.sha256(
@@ -257,13 +280,16 @@ def run_families(args) -> dict:
         if args.groups == 0
         else f"the families dealt into {len(folds)} folds of about equal size, each fold held out in turn"
     )
+    overrides = list(getattr(args, "train_arg", []))
+    recipe = "default recipe" + (f" with {', '.join(overrides)}" if overrides else "")
+    flags = "".join(f" --train-arg '{o}'" for o in overrides)
     lines = [
         "# Leave families out (issue 24)",
         "",
         f"{res['date']}. The phrasing families of `corpus/data/instructions/sources/` ({how}); the model "
-        f"(default recipe, {args.fold_ensemble} head(s), seed {args.seed}) trained on the rest, scored on "
+        f"({recipe}, {args.fold_ensemble} head(s), seed {args.seed}) trained on the rest, scored on "
         "every item of the held-out families. Command: `python benchmarks/bench_external_text.py --families "
-        f"--groups {args.groups} --fold-ensemble {args.fold_ensemble} --seed {args.seed}`.",
+        f"--groups {args.groups} --fold-ensemble {args.fold_ensemble} --seed {args.seed}{flags}`.",
         "",
         f"**Mean command accuracy over {len(names)} families: {100 * mean:.1f}%**; lowest "
         f"{100 * res['min_command_accuracy']:.1f}% (`{worst}`); pooled over all "

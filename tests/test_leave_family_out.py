@@ -38,3 +38,12 @@ def test_folds_hold_every_family_out_exactly_once(groups):
         load = sorted(sum(sizes[f] for f in fold) for fold in folds)
         assert load[-1] - load[0] <= max(sizes.values())  # dealt about evenly
     assert family_folds(sizes, groups) == folds  # deterministic
+
+
+def test_a_candidate_recipe_is_parsed_and_a_bad_one_is_refused_naming_it():
+    from leave_family_out import _train_args
+
+    assert _train_args(["pool_layers=[4,5,6]", "dropout=0.5"]) == {"pool_layers": [4, 5, 6], "dropout": 0.5}
+    for bad, says in (("pool=[1]", "TrainingArguments field"), ("dropout=high", "JSON"), ("seed=3", "--seed")):
+        with pytest.raises(SystemExit, match=says):
+            _train_args([bad])
