@@ -59,7 +59,7 @@ recorded before issue 22 (4), for ``ppo.action_dist = "gaussian"`` (issue 23's f
 default cases were re-recorded when the default became ``tanh_gaussian`` (issue 23 (1)); the text cases again with
 corpus v4 and the model retrained on it (d8d8221: the coach's test-split sentences and their readings changed), and
 once more when the model was retrained on the fused encoder export with the fused AdamW (issue 24: some test-split
-sentences are read differently; the traffic coach's words are the oracle's, so its digests stand)"""
+sentences are read differently; the traffic cases' coach speaks through the oracle channel, so theirs stand)"""
 
 
 def _cfg(spec: RunSpec, ppo: dict | None = None, **coach) -> ExperimentConfig:
