@@ -72,3 +72,24 @@ def make_tiny_bert(directory: str | Path, extra_words: tuple[str, ...] = (), see
     torch.manual_seed(seed)
     BertModel(cfg, add_pooling_layer=False).save_pretrained(str(d), safe_serialization=True)
     return d
+
+
+def tiny_training_args(encoder: str | Path, **overrides):
+    """Training arguments that overfit a tiny BERT's classifier to :func:`fixture_examples` in seconds (the tests'
+    recipe: 200 epochs, no dropout, no early stop, one pooled layer); ``overrides`` replace any field."""
+    from nli_taxonomy.training import TrainingArguments
+
+    base = dict(
+        encoder=str(encoder),
+        epochs=200,
+        lr=1e-2,
+        patience=200,
+        dropout=0.0,
+        batch_size=8,
+        hidden_sizes=[64, 32],
+        min_coverage=1.0,
+        pool_layers=[-1],
+        seed=0,
+    )
+    base.update(overrides)
+    return TrainingArguments(**base)

@@ -122,8 +122,8 @@ def model_dir(tmp_path_factory):
     import torch
 
     from nli_taxonomy import load_taxonomy
-    from nli_taxonomy.tiny import fixture_examples, make_tiny_bert
-    from nli_taxonomy.training import TrainingArguments, train_classifier
+    from nli_taxonomy.tiny import fixture_examples, make_tiny_bert, tiny_training_args
+    from nli_taxonomy.training import train_classifier
 
     mp = pytest.MonkeyPatch()
     mp.setenv("NLI_COACH_CACHE", str(tmp_path_factory.mktemp("onnx-cache")))
@@ -131,17 +131,7 @@ def model_dir(tmp_path_factory):
     tax = load_taxonomy()
     enc = make_tiny_bert(tmp_path_factory.mktemp("bert"))
     ex = fixture_examples(tax)
-    args = TrainingArguments(
-        encoder=str(enc),
-        epochs=200,
-        lr=1e-2,
-        patience=200,
-        dropout=0.0,
-        batch_size=8,
-        hidden_sizes=[64, 32],
-        min_coverage=1.0,
-        pool_layers=[-1],
-    )
+    args = tiny_training_args(enc)
     clf, _ = train_classifier(ex, ex, tax, args, on_epoch=lambda e: None, progress=False)
     yield clf.save_pretrained(tmp_path_factory.mktemp("m") / "model")
     mp.undo()

@@ -19,26 +19,15 @@ TAX = load_taxonomy()
 
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory):
-    from nli_taxonomy.tiny import fixture_examples, make_tiny_bert
-    from nli_taxonomy.training import TrainingArguments, train_classifier
+    from nli_taxonomy.tiny import fixture_examples, make_tiny_bert, tiny_training_args
+    from nli_taxonomy.training import train_classifier
 
     mp = pytest.MonkeyPatch()
     mp.setenv("NLI_COACH_CACHE", str(tmp_path_factory.mktemp("onnx-cache")))
     torch.set_num_threads(1)
     bert = make_tiny_bert(tmp_path_factory.mktemp("tiny-bert"))
     ex = fixture_examples(TAX)
-    args = TrainingArguments(
-        encoder=str(bert),
-        epochs=200,
-        lr=1e-2,
-        patience=200,
-        dropout=0.0,
-        batch_size=8,
-        hidden_sizes=[64, 32],
-        min_coverage=1.0,
-        pool_layers=[-1],
-        seed=0,
-    )
+    args = tiny_training_args(bert)
     clf, _ = train_classifier(ex, ex, TAX, args, on_epoch=lambda e: None, progress=False)
     yield clf.save_pretrained(tmp_path_factory.mktemp("model") / "m"), ex
     mp.undo()

@@ -21,7 +21,7 @@ from nli_taxonomy.evaluation import (  # noqa: E402
 )
 from nli_taxonomy.model import InstructionClassifier, ModelLoadError  # noqa: E402
 from nli_taxonomy.taxonomy import TaxonomyError  # noqa: E402
-from nli_taxonomy.tiny import fixture_examples, make_tiny_bert  # noqa: E402
+from nli_taxonomy.tiny import fixture_examples, make_tiny_bert, tiny_training_args  # noqa: E402
 from nli_taxonomy.training import TrainingArguments, class_weight_vector, train_classifier  # noqa: E402
 
 TAX = load_taxonomy()
@@ -42,20 +42,7 @@ def tiny_bert(tmp_path_factory):
 
 
 def tiny_args(encoder, **kw) -> TrainingArguments:
-    base = dict(
-        encoder=str(encoder),
-        epochs=200,
-        lr=1e-2,
-        patience=200,
-        dropout=0.0,
-        batch_size=8,
-        hidden_sizes=[64, 32],
-        min_coverage=1.0,
-        pool_layers=[-1],
-        seed=0,
-    )
-    base.update(kw)
-    return TrainingArguments(**base)
+    return tiny_training_args(encoder, **kw)
 
 
 @pytest.fixture(scope="module")

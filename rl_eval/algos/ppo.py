@@ -316,6 +316,28 @@ class RolloutLog:
     override_floor_frac: float | None = None
     """share of the overridden steps whose pi_old(a_h|s) was below the paper's floor (old_prob_floor)"""
 
+    @classmethod
+    def progress(
+        cls, global_step: int, epoch: int, sps: float, episodic_return: float | None = None, voice_rewards: int = 0
+    ) -> "RolloutLog":
+        """The log of a learner with no PPO update to report (Deep COACH, SB3's callbacks): its losses, KL, clip
+        fraction and explained variance are 0."""
+        return cls(
+            global_step=global_step,
+            epoch=epoch,
+            sps=sps,
+            episodic_return=episodic_return,
+            episodic_length=None,
+            value_loss=0.0,
+            policy_loss=0.0,
+            entropy=0.0,
+            approx_kl=0.0,
+            clipfrac=0.0,
+            explained_variance=0.0,
+            overridden_frac=0.0,
+            voice_rewards=voice_rewards,
+        )
+
 
 # ------------------------------------------------------------------------------------------------
 # The update: clipped surrogate with the paper's ratio, value loss, optional BC on a_h

@@ -106,20 +106,8 @@ def train_deep_coach(env, cfg: DeepCoachConfig, callback: Callback | None = None
                 rets.append(ep_ret)
                 ep_ret = 0.0
         callback.on_update_end(
-            RolloutLog(
-                global_step=step,
-                epoch=epoch,
-                sps=step / (time.time() - start),
-                episodic_return=float(np.mean(rets)) if rets else None,
-                episodic_length=None,
-                value_loss=0.0,
-                policy_loss=0.0,
-                entropy=0.0,
-                approx_kl=0.0,
-                clipfrac=0.0,
-                explained_variance=0.0,
-                overridden_frac=0.0,
-                voice_rewards=n_fb,
+            RolloutLog.progress(
+                step, epoch, step / (time.time() - start), float(np.mean(rets)) if rets else None, voice_rewards=n_fb
             )
         )
     return agent

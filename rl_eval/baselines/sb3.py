@@ -78,21 +78,7 @@ def train_sb3(
         def _on_step(self) -> bool:
             if self.num_timesteps % log_every == 0:
                 hooks.on_update_end(
-                    RolloutLog(
-                        global_step=self.num_timesteps,
-                        epoch=self.epoch,
-                        sps=self.num_timesteps / (time.time() - self.t0),
-                        episodic_return=None,
-                        episodic_length=None,
-                        value_loss=0.0,
-                        policy_loss=0.0,
-                        entropy=0.0,
-                        approx_kl=0.0,
-                        clipfrac=0.0,
-                        explained_variance=0.0,
-                        overridden_frac=0.0,
-                        voice_rewards=0,
-                    )
+                    RolloutLog.progress(self.num_timesteps, self.epoch, self.num_timesteps / (time.time() - self.t0))
                 )
                 self.epoch += 1
                 if self.num_timesteps < total_timesteps:
