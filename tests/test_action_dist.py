@@ -13,11 +13,12 @@ import json
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
 
 from nli_taxonomy import load_taxonomy
 from nli_taxonomy.instruction import ACTION_HIGH, ACTION_LOW, ActionOverride, command_for
-from rl_eval.algos.agent import Agent, AgentConfig
+from rl_eval.algos.agent import LOG_2, LOG_SQRT_2PI, Agent, AgentConfig
 from rl_eval.algos.ppo import BCConfig, PPOConfig, ppo_ratio
 from rl_eval.coach_step import CoachStep
 
@@ -58,6 +59,48 @@ def test_log_prob_equals_the_transformed_distribution_reference():
     np.testing.assert_allclose(lp.detach().numpy(), ours.sum(1).numpy(), rtol=1e-6)
     raw, lp_act, _ = agent.act(x[:1])
     assert torch.equal(lp_act, agent.log_prob(x[:1], raw).detach())  # ratio exactly 1 before the first update
+
+
+def _torch_act(agent: Agent, x: torch.Tensor):
+    """The rollout's fast path as it was before issue 23 (4), every operation a torch kernel."""
+    with torch.inference_mode():
+        mean = agent.actor_mean(x)
+        logstd = agent.actor_logstd
+        std = torch.exp(logstd)
+        a = mean + std * torch.randn_like(mean)
+        if agent.config.action_dist == "tanh_gaussian":
+            normal = (a - mean).pow_(2).neg_().div_(2 * torch.exp(2 * logstd)).sub_(logstd).sub_(LOG_SQRT_2PI)
+            corr = torch.rsub(a, LOG_2).sub_(F.softplus(a * -2.0)).mul_(2.0).add_(agent._log_half)
+            logp = normal.sub_(corr).sum(1)
+        else:
+            logp = (-((a - mean) ** 2) / (2 * std**2) - logstd - LOG_SQRT_2PI).sum(1)
+        return a, logp, agent.critic(x)
+
+
+@pytest.mark.parametrize("dist", ["tanh_gaussian", "gaussian"])
+def test_act_gives_the_bits_of_the_torch_formula(dist):
+    """act()'s log-density arithmetic runs in numpy (fewer torch dispatches); its sample, log-prob and value are the
+    all-torch formula's to the bit, over log-stds and means far from the start (softplus's linear branch included),
+    and after the log-std moves (the cached copies follow it)."""
+    rng = np.random.default_rng(0)
+    for k in range(24):
+        torch.manual_seed(k)
+        agent = Agent(AgentConfig(obs_dim=6, action_dist=dist, init_logstd=float(rng.uniform(-3.0, 1.5))))
+        scale = (0.1, 1.0, 10.0, 100.0)[k % 4]
+        with torch.no_grad():
+            agent.actor_mean[-1].bias.add_(torch.randn(3) * scale)
+        for step in range(60):
+            if step == 30:
+                with torch.no_grad():
+                    agent.actor_logstd.add_(0.25)
+            x = torch.randn(1, 6) * scale
+            torch.manual_seed(1000 * k + step)
+            want = _torch_act(agent, x)
+            torch.manual_seed(1000 * k + step)
+            got = agent.act(x)
+            for w, g in zip(want, got):
+                assert w.dtype == g.dtype and w.shape == g.shape
+                assert w.numpy().tobytes() == g.numpy().tobytes(), (dist, k, step, want, got)
 
 
 def test_log_prob_is_a_density_on_the_box_and_stable_far_out():

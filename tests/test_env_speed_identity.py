@@ -9,6 +9,7 @@ equal to the last bit at every step.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -18,6 +19,8 @@ from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from rl_eval import exact_clip
+from rl_eval.actions import ACTION_HIGH, ACTION_LOW, ActionMap
 from rl_eval.envs import fast_road
 from rl_eval.envs.fast_observation import FastLaneObservation
 from rl_eval.envs.fast_track import FastTrack
@@ -279,7 +282,8 @@ def test_fast_road_is_in_use():
 
 
 def test_clip_matches_numpy():
-    assert fast_road._clip is not np.clip  # the installed numpy follows the rule _clip implements
+    assert exact_clip.clip_scalar is not np.clip  # the installed numpy follows the rule clip_scalar implements
+    assert fast_road._clip is exact_clip.clip_scalar
     vals = [-2.0, -1.0, -0.0, 0.0, 0.5, 1.0, 2.0, math.inf, -math.inf, math.nan, 3, -3, np.float64(0.7)]
     for x in vals:
         for lo, hi in [
@@ -291,8 +295,36 @@ def test_clip_matches_numpy():
             (-0.0, 0.0),
             (math.nan, 1.0),
         ]:
-            want, got = np.clip(x, lo, hi), fast_road._clip(x, lo, hi)
+            want, got = np.clip(x, lo, hi), exact_clip.clip_scalar(x, lo, hi)
             assert _bits(np.float64(want)) == _bits(np.float64(got)), (x, lo, hi, want, got)
+
+
+def test_action_map_clips_as_numpy_clips_to_the_box():
+    """The env's action clip and the physics frame's controls pick, in scalars, what np.clip with the box's bounds
+    picks (array bounds: numpy's other rule, a -0.0 throttle becomes 0.0), to the bit."""
+    assert exact_clip._ELEMENTWISE_AGREES
+    am = ActionMap()
+
+    def reference_controls(action, speed):  # the method before issue 23 (4)'s scalar clip
+        steer, throttle, brake = (
+            float(x) for x in np.clip(np.asarray(action, dtype=np.float64), ACTION_LOW, ACTION_HIGH)
+        )
+        accel = throttle * am.accel_max_mps2 - am.drag_per_s * speed
+        if speed > 0:
+            accel -= brake * am.brake_max_mps2
+        return round(accel, 12), round(steer * am.steer_max_rad, 12)
+
+    edges = [-2.0, -1.0, -0.0, 0.0, 0.3, 1.0, 1.5, math.inf, -math.inf, math.nan]
+    actions = [np.array(a) for a in itertools.product(edges, repeat=3)]
+    actions += list(np.random.default_rng(0).normal(scale=2.0, size=(2000, 3)))
+    for a in actions:
+        for x in (a, a.astype(np.float32)):
+            want = np.clip(np.asarray(x, dtype=np.float64), ACTION_LOW, ACTION_HIGH)
+            assert _bits(am.clip(x)) == _bits(want), x
+            for speed in (0.0, 3.0):
+                assert _bits(np.array(am.controls(x, speed))) == _bits(np.array(reference_controls(x, speed))), x
+    batch = np.random.default_rng(1).normal(size=(5, 3))  # more than one action: numpy's own clip
+    assert _bits(am.clip(batch)) == _bits(np.clip(batch, ACTION_LOW, ACTION_HIGH))
 
 
 def _track_lanes():

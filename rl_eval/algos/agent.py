@@ -33,6 +33,8 @@ ACTION_DISTS = ("gaussian", "tanh_gaussian")
 SQUASH_EPS = 1e-3
 """tanh_gaussian: an action on the box edge (the coach's brake = 1, throttle = 0) is scored as the point this
 fraction of the half-range inside it (brake 0.9995 of [0, 1]): atanh(1) is infinite"""
+_F32_LOG_SQRT_2PI, _F32_LOG_2, _F32_2, _F32_MINUS_2 = (np.float32(v) for v in (LOG_SQRT_2PI, LOG_2, 2.0, -2.0))
+"""the constants as torch's float32 kernels apply a Python scalar to a float32 tensor: rounded to float32"""
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 
@@ -134,6 +136,7 @@ class Agent(nn.Module):
             )
             self._center, self._half = (high + low) / 2, (high - low) / 2
             self._log_half = torch.log(self._half)
+            self._log_half_np = self._log_half.numpy()
 
         def linears(seq: nn.Sequential):  # (weight, bias) per layer of a plain MLP head: the rollout's fast path
             mods = list(seq)
@@ -156,16 +159,18 @@ class Agent(nn.Module):
         (w1, b1), (w2, b2), (w3, b3) = layers
         return F.linear(torch.tanh(F.linear(torch.tanh(F.linear(x, w1, b1)), w2, b2)), w3, b3)
 
-    def _std_terms(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(std, 2 var) of the actor's current log-std, cached until the parameter changes (its version); 2 var is
-        computed as the distribution's own log-density computes it (gaussian: 2 std^2; tanh_gaussian: 2 exp(2 logstd))."""
+    def _std_terms(self) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray, np.ndarray]:
+        """(std, 2 var) of the actor's current log-std, and numpy float32 copies of std, 2 var and the log-std for
+        :meth:`act`, cached until the parameter changes (its version). 2 var is computed as the distribution's own
+        log-density computes it (gaussian: 2 std^2; tanh_gaussian: 2 exp(2 logstd))."""
         version = self.actor_logstd._version
         if self._std_cache is None or self._std_cache[0] != version:
             with torch.no_grad():
                 std = torch.exp(self.actor_logstd)
                 two_var = 2 * torch.exp(2 * self.actor_logstd) if self._squash else 2 * std**2
-                self._std_cache = (version, std, two_var)
-        return self._std_cache[1], self._std_cache[2]
+                arrays = (t.detach().numpy().copy() for t in (std, two_var, self.actor_logstd))
+                self._std_cache = (version, std, two_var, *arrays)
+        return self._std_cache[1:]
 
     def _squash_correction(self, u: torch.Tensor) -> torch.Tensor:
         """Per component log |d env_action / du| = log(half) + log(1 - tanh(u)^2), in the stable form
@@ -219,19 +224,26 @@ class Agent(nn.Module):
     def act(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Rollout fast path: (raw sample u, its log-prob, value), no gradients, no distribution object.
 
-        The env gets :meth:`env_action` of u. Bit for bit what the plain module calls give.
+        The env gets :meth:`env_action` of u. Bit for bit what the plain module calls give: the networks, the
+        draw, softplus and the sum are torch's kernels; the log-density's arithmetic on the (1, act_dim) rows is
+        numpy's, because torch's dispatch (5-10 us an op) costs more than the arithmetic, and numpy rounds the same
+        float32 additions, products and quotients the same way (IEEE; ``test_action_dist`` checks the bits).
         """
         with torch.inference_mode():
             mean = self._mlp(self._actor_layers, self.actor_mean, x)
-            std, two_var = self._std_terms()
-            a = mean + std * torch.randn_like(mean)
-            if self._squash:  # _log_prob_components_of's operations in place: the same bits, fewer allocations
-                normal = (a - mean).pow_(2).neg_().div_(two_var).sub_(self.actor_logstd).sub_(LOG_SQRT_2PI)
-                corr = torch.rsub(a, LOG_2).sub_(F.softplus(a * -2.0)).mul_(2.0).add_(self._log_half)
-                logp = normal.sub_(corr).sum(1)
-            else:
-                logp = (-((a - mean) ** 2) / two_var - self.actor_logstd - LOG_SQRT_2PI).sum(1)
-            return a, logp, self._mlp(self._critic_layers, self.critic, x)
+            noise = torch.randn_like(mean)
+            value = self._mlp(self._critic_layers, self.critic, x)
+        _, _, std, two_var, logstd = self._std_terms()
+        m = mean.numpy()
+        a = m + std * noise.numpy()
+        d = a - m
+        logp = -(d * d) / two_var - logstd - _F32_LOG_SQRT_2PI
+        if self._squash:  # _log_prob_components_of: normal - (log half + 2 (log 2 - u - softplus(-2u)))
+            with torch.inference_mode():
+                softplus = F.softplus(torch.from_numpy(a * _F32_MINUS_2)).numpy()
+            logp -= ((_F32_LOG_2 - a) - softplus) * _F32_2 + self._log_half_np
+        with torch.inference_mode():
+            return torch.from_numpy(a), torch.from_numpy(logp).sum(1), value
 
     def log_prob_components(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """(n, act_dim) log densities per component of the action ``env_action(u)`` (they sum to the log-prob)."""

@@ -378,6 +378,7 @@ def update(
     bc = train_policy and cfg.bc.coef > 0 and bool(over.any())  # not in the paper: imitate the coach's a_h
     clipfracs = []  # 0-d tensors, read once at the end: no .item() per minibatch
     approx_kl = torch.tensor(0.0)
+    params = list(agent.parameters())  # once: nn.Module walks its tree on every parameters() call
     for _ in range(cfg.update_epochs):
         inds = rng.permutation(n)
         for s0 in range(0, n, cfg.minibatch_size):
@@ -412,7 +413,7 @@ def update(
                 )
             optimizer.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             optimizer.step()
         if cfg.target_kl is not None and approx_kl > cfg.target_kl:
             break

@@ -43,6 +43,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark
 
 from rl_eval.envs.traffic import nearby_edges
+from rl_eval.exact_clip import clip_scalar as _clip
 
 _F64 = np.dtype(np.float64)
 _PI = math.pi
@@ -52,38 +53,6 @@ _MARGIN = 1e-6
 track a few hundred metres across; a million times that is still far below any distance that matters."""
 _CACHE_SIZE = 64
 """Positions remembered per lane (cleared when full): a frame asks for at most a handful."""
-
-
-def _clip(x, lo, hi):
-    """``np.clip(x, lo, hi)`` for scalars, without the ufunc machinery: the same value.
-
-    numpy 2's float clip loop with constant bounds (``numpy/_core/src/npymath/clip.cpp``) is
-    ``if (x < lo) x = lo; if (x > hi) x = hi;``, and a NaN bound gives that bound; this is that
-    rule (a NaN ``x`` passes through, a tie keeps ``x``: -0.0 stays -0.0). A clip only selects one
-    of its arguments, it computes nothing, so no rounding can differ. ``_check_clip`` confirms the
-    rule on the edge cases against the installed numpy at import, else ``np.clip`` is used.
-    """
-    if lo != lo or hi != hi:
-        return lo if lo != lo else hi
-    if x < lo:
-        x = lo
-    if x > hi:
-        x = hi
-    return x
-
-
-def _check_clip() -> bool:
-    vals = (-2.0, -1.0, -0.0, 0.0, 0.5, 1.0, 2.0, math.inf, -math.inf, math.nan)
-    bounds = ((-1.0, 1.0), (0.0, 0.0), (-0.0, 0.0), (0.0, -0.0), (-0.0, -0.0), (math.nan, 1.0), (-1.0, math.nan))
-    for x in vals:
-        for lo, hi in bounds:
-            if np.float64(np.clip(x, lo, hi)).tobytes() != np.float64(_clip(x, lo, hi)).tobytes():
-                return False
-    return True
-
-
-if not _check_clip():  # another numpy's rule: use numpy itself
-    _clip = np.clip
 
 
 def _stock_sources() -> list:
