@@ -237,7 +237,10 @@ def record(
 ) -> None:
     """Play VIDEO and record the coach's voice at the same time: a session with an exactly known offset."""
     from corpus.record import RecordError, record_session
+    from nli_taxonomy.outdir import ForeignOutputError, check_output
 
+    with _exit_on(2, ForeignOutputError):  # before the device and the video: the cheapest mistake to report
+        check_output(out, "nli record")
     with _exit_on(1, RecordError):
         path = record_session(
             video,

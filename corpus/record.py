@@ -19,6 +19,7 @@ import numpy as np
 
 from corpus.speech.audio import SAMPLE_RATE, write_wav
 from nli_taxonomy.atomic import atomic_write_json
+from nli_taxonomy.outdir import ForeignOutputError, claim_output
 
 
 class RecordError(RuntimeError):
@@ -83,6 +84,12 @@ def record_session(
 
     sid = session_id or f"{Path(video).stem}-{datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%S')}"
     sdir = Path(out_dir) / sid
+    if sdir.exists() and (not sdir.is_dir() or any(sdir.iterdir())):
+        raise RecordError(f"{sdir}: this session exists already; give another --session-id (nothing was recorded)")
+    try:
+        claim_output(out_dir, "nli record")
+    except ForeignOutputError as e:
+        raise RecordError(str(e)) from None
     sdir.mkdir(parents=True, exist_ok=True)
     rate = int(dev.get("default_samplerate") or SAMPLE_RATE)
     chunks: list[np.ndarray] = []

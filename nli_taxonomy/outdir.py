@@ -46,6 +46,7 @@ LEGACY_SIGNATURES: tuple[frozenset[str], ...] = tuple(
         {"demo_config.json"},  # nli annotate agreement / demo
         {"demo_summary.json"},
         {"demo.log"},  # make demo: its root and its step folders
+        {"live_log.jsonl"},  # nli live
     )
 )
 """Files that only nli-coach writes, each set found together: a folder from before :data:`MARKER` existed."""
@@ -59,8 +60,12 @@ def is_nli_output(folder: Path) -> bool:
     """True when ``folder`` holds :data:`MARKER` or the files of an older nli-coach output."""
     if (folder / MARKER).is_file():
         return True
-    names = {p.name for p in folder.iterdir()}
-    return any(sig <= names for sig in LEGACY_SIGNATURES)
+    entries = list(folder.iterdir())
+    names = {p.name for p in entries}
+    if any(sig <= names for sig in LEGACY_SIGNATURES):
+        return True
+    # nli record's folder from before the marker: one session folder per recording, each with its session.json
+    return bool(entries) and all(p.is_dir() and (p / "session.json").is_file() for p in entries)
 
 
 def check_output(out: str | os.PathLike, command: str, option: str = "--out") -> Path:

@@ -445,6 +445,23 @@ def test_cli_rejects_unknown_stt_engine(nli_app):
     assert "bogus" in r.output and "whisper-short" in r.output  # names the bad value and the choices
 
 
+def test_live_refuses_a_foreign_out_folder_before_anything_runs(nli_app, tmp_path):
+    """`nli live --out` (and run_live for a library caller) writes its report, log and config.json only into a new,
+    empty or nli-coach folder: someone else's folder is refused before the source opens, and left as it was."""
+    from rl_eval.live.session import LiveConfig, run_live
+    from nli_taxonomy.outdir import ForeignOutputError
+
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    (theirs / "config.json").write_text('{"mine": true}')
+    r = _nli(nli_app, "--source", str(tmp_path / "nope.wav"), "--out", str(theirs))
+    assert r.exit_code == 2 and "not written by nli-coach" in r.output and "config.json" in r.output, r.output
+    with pytest.raises(ForeignOutputError, match="not written by nli-coach"):
+        run_live(LiveConfig(source=str(tmp_path / "nope.wav"), out=str(theirs)))  # the source is never opened
+    assert [p.name for p in theirs.iterdir()] == ["config.json"]
+    assert (theirs / "config.json").read_text() == '{"mine": true}'
+
+
 def test_cli_mic_without_device_exits_nonzero(nli_app, tmp_path):
     for device in _missing_input_devices():
         r = _nli(nli_app, "--source", "mic", "--out", str(tmp_path / "o"), *(["--device", device] if device else []))

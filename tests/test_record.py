@@ -97,3 +97,38 @@ def test_unknown_device_lists_the_inputs(monkeypatch):
     with pytest.raises(RecordError, match="0: USB mic"):
         find_input_device("Blue Yeti")
     assert find_input_device("usb")[0] == 0
+
+
+def test_record_refuses_a_foreign_folder_and_an_existing_session(tmp_path, monkeypatch):
+    """`nli record -o` writes only into a new, empty or nli-coach folder (an older recordings folder counts), and never
+    records over a session that exists; each refusal happens before the device opens and leaves the files alone."""
+    import sys
+
+    monkeypatch.setitem(
+        sys.modules,
+        "sounddevice",
+        _fake_sd([{"name": "fake mic", "max_input_channels": 1, "default_samplerate": 16000}]),
+    )
+    from corpus.record import RecordError, record_session
+    from nli_coach.cli import app
+    from nli_taxonomy.outdir import MARKER
+
+    v = write_video(tmp_path / "v.mp4", 5, fps=10)
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / "notes.txt").write_text("mine")
+    res = CliRunner().invoke(app, ["record", str(v), "-o", str(home), "--no-window"])
+    assert res.exit_code == 2 and "not written by nli-coach" in res.output and "notes.txt" in res.output
+    assert sorted(p.name for p in home.iterdir()) == ["notes.txt"]
+
+    rec = tmp_path / "rec"
+    record_session(v, rec, session_id="s1", show=False)
+    assert (rec / MARKER).is_file()
+    before = (rec / "s1" / "audio.wav").read_bytes()
+    with pytest.raises(RecordError, match="exists already"):
+        record_session(v, rec, session_id="s1", show=False)
+    assert (rec / "s1" / "audio.wav").read_bytes() == before
+
+    (rec / MARKER).unlink()  # a recordings folder from before the marker: still nli-coach's
+    record_session(v, rec, session_id="s2", show=False)
+    assert (rec / "s2" / "session.json").is_file() and (rec / MARKER).is_file()

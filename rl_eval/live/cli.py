@@ -72,6 +72,14 @@ def live(
     except ValueError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
+    if cfg.out:
+        from nli_taxonomy.outdir import ForeignOutputError, check_output
+
+        try:  # before the microphone and the models: the cheapest mistake to report
+            check_output(cfg.out, "nli live")
+        except ForeignOutputError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
     if cfg.source in ("mic", "microphone"):
         from corpus.speech.sources import MicrophoneSource
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from nli_taxonomy.atomic import atomic_write_json, atomic_write_jsonl
 from nli_taxonomy.config_base import ConfigBase
+from nli_taxonomy.outdir import check_output, claim_output
 from rl_eval.algos.callbacks import Callback
 from rl_eval.commands import InstructionQueue, load_interpreter
 from corpus.speech.endpointing import EndpointerOptions, StreamingEndpointer
@@ -152,6 +153,8 @@ def run_live(
     from rl_eval.envs import make_env
 
     t_setup = time.monotonic()
+    if cfg.out:  # before the models load and the session runs: a foreign folder is refused, not found at the end
+        check_output(cfg.out, "nli live")
     src = source or open_source(cfg.source, realtime=cfg.realtime, device=cfg.device)
     stt = transcriber or make_transcriber(cfg.stt, cfg.stt_model, threads=cfg.stt_threads)
     interp = interpreter or load_interpreter(cfg.model, profile="racetrack")  # the live envs are racetracks
@@ -347,9 +350,9 @@ def _hook_frames(env: InstructionWrapper, recorder, on_frame) -> None:
 
 
 def write_outputs(cfg: LiveConfig, result: LiveResult, *, stt_engine: str) -> dict[str, Path]:
-    """Report (latency.md/json/png), the live log (live_log.jsonl) and config.json into ``cfg.out``."""
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    """Report (latency.md/json/png), the live log (live_log.jsonl) and config.json into ``cfg.out`` (a new, empty
+    or nli-coach folder: :func:`~nli_taxonomy.outdir.claim_output`)."""
+    out = claim_output(cfg.out, "nli live")
     meta = {
         "source": cfg.source,
         "stt": stt_engine,
