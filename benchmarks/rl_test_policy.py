@@ -1,4 +1,4 @@
-"""Test the trained agents of a comparison both ways: the Gaussian's mean (every table's protocol) and sampled.
+"""Test the trained agents of a comparison under several test policies: deterministic (every table's), sampled, mean.
 
 Issue 15's traffic runs crash in test far more often than in training (0.5-1.0 against 0.02-0.1 collisions per
 1,000 steps). Is the test policy a different driver from the one that trained? Training samples its actions, and
@@ -25,7 +25,13 @@ def _runs(root: Path) -> list[Path]:
     return sorted(p.parent for p in root.rglob("agent") if p.is_dir() and (p.parent / "config.json").is_file())
 
 
-def evaluate_run(run: Path, episodes: int | None = None) -> dict:
+PROTOCOLS = ("deterministic", "sampled", "mean")
+"""``deterministic``: every table's test policy (the env action of the Gaussian's mean: for tanh_gaussian the median
+action); ``sampled``: the agent's seeded samples, the driver that trained; ``mean``: the mean of those samples'
+env actions (:meth:`rl_eval.algos.agent.Agent.mean_policy`), deterministic"""
+
+
+def evaluate_run(run: Path, episodes: int | None = None, protocols: tuple[str, ...] = PROTOCOLS[:2]) -> dict:
     from rl_eval.envs import make_env
     from rl_eval.experiment import TEST_SEED0, load_agent
     from rl_eval.metrics import run_episode, summarize_episodes
@@ -39,10 +45,13 @@ def evaluate_run(run: Path, episodes: int | None = None) -> dict:
     )
     agent = load_agent(run)
     out = {"run": str(run), "task": cfg["task"], "method": cfg["method"], "seed": cfg["seed"], "episodes": n}
-    for name, policy in (
-        ("deterministic", agent.policy()),
-        ("sampled", agent.policy(deterministic=False, seed=TEST_SEED0)),
-    ):
+    make = {
+        "deterministic": agent.policy,
+        "sampled": lambda: agent.policy(deterministic=False, seed=TEST_SEED0),
+        "mean": agent.mean_policy,
+    }
+    for name in protocols:
+        policy = make[name]()
         env = make_env(cfg["task"], observation=exp.get("observation", "kinematic"))
         speeds: list[float] = []
 
@@ -64,7 +73,16 @@ def main() -> None:
     ap.add_argument("root", type=Path, help="a comparison or ablation folder (nli rl compare --out)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--episodes", type=int, default=None, help="test episodes per run (default: the config's)")
+    ap.add_argument(
+        "--protocols",
+        default="deterministic,sampled",
+        help=f"comma-separated test policies, of {', '.join(PROTOCOLS)} (PROTOCOLS says what each is)",
+    )
+    ap.add_argument("--workers", type=int, default=1, help="processes, a run each at a time (the same figures)")
     args = ap.parse_args()
+    protocols = tuple(x.strip() for x in args.protocols.split(",") if x.strip())
+    if not protocols or set(protocols) - set(PROTOCOLS):
+        raise SystemExit(f"error: --protocols {args.protocols!r}: choose from {', '.join(PROTOCOLS)}")
     from tqdm import tqdm
 
     from nli_taxonomy.atomic import atomic_write_json, atomic_write_text
@@ -73,14 +91,22 @@ def main() -> None:
     runs = _runs(args.root)
     if not runs:
         raise SystemExit(f"error: {args.root}: no run folders with an agent/ (nli rl compare --out writes them)")
-    rows = [evaluate_run(r, args.episodes) for r in tqdm(runs, desc="runs")]
+    if args.workers > 1:
+        import multiprocessing as mp
+        from functools import partial
+
+        with mp.get_context("spawn").Pool(args.workers) as pool:
+            work = partial(evaluate_run, episodes=args.episodes, protocols=protocols)
+            rows = list(tqdm(pool.imap(work, runs), total=len(runs), desc="runs"))  # in the order of runs
+    else:
+        rows = [evaluate_run(r, args.episodes, protocols) for r in tqdm(runs, desc="runs")]
     groups: dict[str, list[dict]] = {}
     for r in rows:
         rel = Path(r["run"]).relative_to(args.root)
         groups.setdefault(str(rel.parent), []).append(r)  # arm/task/method or task/method
     table = {}
     md = [
-        f"# Test policy: the Gaussian's mean vs sampled actions ({args.root.name})",
+        f"# Test policy: {', '.join(protocols)} ({args.root.name})",
         "",
         "Same test episodes (seeds from 10,000), no coach. Mean [95% CI] over seeds.",
         "",
@@ -89,7 +115,7 @@ def main() -> None:
     ]
     for g, rs in groups.items():
         table[g] = {}
-        for pol in ("deterministic", "sampled"):
+        for pol in protocols:
             agg = {k: mean_ci([r[pol][k] for r in rs]).to_dict() for k in rs[0][pol]}
             table[g][pol] = agg
 

@@ -130,6 +130,19 @@ class Instruction:
         """Every command in the order the agent should carry them out: ``command`` then ``then``."""
         return (self.command, *self.then)
 
+    @classmethod
+    def certain(cls, taxonomy: Taxonomy, subtype: str, text: str) -> "Instruction":
+        """A subtype given outright, not read from words (the oracle coach, a key press): confidence 1, the
+        taxonomy's command for it, and the subtype as its only label."""
+        return cls(
+            text=text,
+            type=taxonomy.type_of(subtype),
+            subtype=subtype,
+            confidence=1.0,
+            command=command_for(taxonomy, subtype),
+            labels=(subtype,),
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form: ``type``, ``subtype``, ``confidence``, ``labels``, ``command``."""
         d = asdict(self)

@@ -365,7 +365,11 @@ def evaluate_cmd(
     sampled: bool = typer.Option(
         False,
         help="Sample actions as in training (seeded by --seed) instead of taking the "
-        "Gaussian's mean (ExperimentConfig.test_policy's two protocols).",
+        "Gaussian's mean (ExperimentConfig.test_policy = sampled).",
+    ),
+    mean: bool = typer.Option(
+        False,
+        help="Drive by the mean of the sampled actions (deterministic; ExperimentConfig.test_policy = mean).",
     ),
 ) -> None:
     """Evaluate a trained agent: success rate, lap completion, cumulative reward, lane deviation, collisions."""
@@ -383,15 +387,21 @@ def evaluate_cmd(
         agent = load_agent(run)
     except (OSError, ValueError) as e:
         raise fail(str(e)) from None
-    policy = agent.policy(deterministic=not sampled, seed=seed)
-    m = evaluate(env, policy, episodes, seed0=seed)
-    typer.echo(json.dumps({"task": t, "policy": "sampled" if sampled else "deterministic", **m}, indent=2))
+    if sampled and mean:
+        raise fail("--sampled and --mean are two test policies: give one")
+
+    def make_policy():
+        return agent.mean_policy() if mean else agent.policy(deterministic=not sampled, seed=seed)
+
+    m = evaluate(env, make_policy(), episodes, seed0=seed)
+    name = "sampled" if sampled else "mean" if mean else "deterministic"
+    typer.echo(json.dumps({"task": t, "policy": name, **m}, indent=2))
     if video:
         from rl_eval.report import write_video
 
         venv = make_env(t, render_mode="rgb_array")
         frames: list = []
-        run_episode(venv, agent.policy(deterministic=not sampled, seed=seed), seed, frames=frames)
+        run_episode(venv, make_policy(), seed, frames=frames)
         write_video(frames, video)
         typer.echo(f"video: {video}")
 

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from nli_taxonomy.config_base import ConfigBase
-from nli_taxonomy.instruction import Instruction, command_for
+from nli_taxonomy.instruction import Instruction
 from nli_taxonomy.taxonomy import Taxonomy, TaxonomyError, load_taxonomy
 from rl_eval.algos.callbacks import Callback
 from rl_eval.coach_step import reward_features
@@ -240,14 +240,7 @@ class OracleChannel(CoachChannel):
     name = "oracle"
 
     def say(self, intent: str) -> Instruction:
-        return Instruction(
-            text=f"<{intent}>",
-            type=self.taxonomy.type_of(intent),
-            subtype=intent,
-            confidence=1.0,
-            command=command_for(self.taxonomy, intent),
-            labels=(intent,),
-        )
+        return Instruction.certain(self.taxonomy, intent, f"<{intent}>")
 
 
 def heldout_utterances(taxonomy: Taxonomy, data_dir=None) -> dict[str, list[tuple[str, str]]]:

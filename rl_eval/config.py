@@ -26,6 +26,10 @@ TUNING_DIR_IN_REPO = "benchmarks/data/rl_tuning"
 """where the tuning passes' variants are, in a checkout (data, not package code: run them by path)"""
 
 
+TEST_POLICIES = ("deterministic", "sampled", "mean")
+"""the test protocols (:attr:`ExperimentConfig.test_policy`)"""
+
+
 @dataclass
 class ExperimentConfig(ConfigBase):
     """One comparison: which methods on which tasks with which seeds, for how many env steps."""
@@ -67,10 +71,12 @@ class ExperimentConfig(ConfigBase):
     save_video: bool = True
     """render one test episode per method (first seed, full-lap-type task) in the report"""
     test_policy: str = "deterministic"
-    """how test episodes (and the learning curve) drive: ``deterministic`` (the Gaussian's mean, the tables'
-    protocol) or ``sampled`` (actions sampled as in training, seeded: the driver that trained; the mean of a
-    policy whose sampling noise, clipped to the action box, brakes now and then can be a faster driver than
-    any it was trained as)"""
+    """how test episodes (and the learning curve) drive: ``deterministic`` (the env action of the Gaussian's mean,
+    the tables' protocol), ``sampled`` (actions sampled as in training, seeded: the driver that trained; the mean of
+    a policy whose sampling noise, clipped to the action box, brakes now and then can be a faster driver than any it
+    was trained as) or ``mean`` (the mean of the sampled env actions, :meth:`rl_eval.algos.agent.Agent.mean_policy`:
+    deterministic, and on average the driver that trained; tanh(mean), the deterministic action of a tanh_gaussian
+    policy, is the median)"""
 
     def validate(self) -> None:
         self.check_types(skip=("ppo", "reward_model", "coach"))
@@ -129,15 +135,15 @@ class ExperimentConfig(ConfigBase):
                     f"ExperimentConfig: ppo.takeover_subtypes {bad} are not action subtypes of the taxonomy; "
                     f"expected some of {list(known)}"
                 )
-        if self.test_policy not in ("deterministic", "sampled"):
+        if self.test_policy not in TEST_POLICIES:
             raise ValueError(
-                f"ExperimentConfig.test_policy: expected deterministic or sampled, got {self.test_policy!r}"
+                f"ExperimentConfig.test_policy: expected one of {', '.join(TEST_POLICIES)}, got {self.test_policy!r}"
             )
-        if self.test_policy == "sampled":
+        if self.test_policy != "deterministic":
             sb3 = [m for m in self.methods if get_method(m).family.startswith("sb3_")]
             if sb3:
                 raise ValueError(
-                    f"ExperimentConfig.test_policy = 'sampled' needs our agents' Gaussian policy; {sb3} "
+                    f"ExperimentConfig.test_policy = {self.test_policy!r} needs our agents' Gaussian policy; {sb3} "
                     "are tested by SB3's own predict (use test_policy = 'deterministic')"
                 )
         if self.observation not in ("kinematic", "front_view"):

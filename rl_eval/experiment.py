@@ -254,7 +254,10 @@ class LearningCurve(Callback):
         cfg, spec = self.cfg, self.spec
         if (log_entry.epoch + 1) % cfg.curve_every_epochs:
             return
-        policy = self.learner.policy(deterministic=cfg.test_policy != "sampled", seed=CURVE_SEED0)
+        if cfg.test_policy == "mean":
+            policy = self.learner.mean_policy()
+        else:
+            policy = self.learner.policy(deterministic=cfg.test_policy != "sampled", seed=CURVE_SEED0)
         m = evaluate(self.eval_env, policy, cfg.curve_episodes, seed0=CURVE_SEED0)
         self.points.append(
             {**asdict(log_entry), **m, "coach_active": bool(self.coach is not None and self.coach.active)}
@@ -339,16 +342,21 @@ def run_one(
     if trained.agent is not None:
         trained.agent.save_pretrained(out / AGENT_DIR)
 
-    # 4. test: the deterministic policy (or, test_policy = "sampled", the agent's sampled actions), no coach
+    # 4. test: the deterministic policy (or test_policy = "sampled": the agent's sampled actions; "mean": their
+    # mean), no coach
     lane = spec.task == "lane_following" or cfg.lap_eval_episodes is None
     policy = trained.policy
-    if cfg.test_policy == "sampled":
+    if cfg.test_policy != "deterministic":
         if trained.agent is None:
             raise ValueError(
-                f"{spec.method}: test_policy = 'sampled' needs an agent with a Gaussian policy (PPO, "
+                f"{spec.method}: test_policy = {cfg.test_policy!r} needs an agent with a Gaussian policy (PPO, "
                 "Dyna-PPO, Deep COACH methods)"
             )
-        policy = trained.agent.policy(deterministic=False, seed=TEST_SEED0)
+        policy = (
+            trained.agent.mean_policy()
+            if cfg.test_policy == "mean"
+            else trained.agent.policy(deterministic=False, seed=TEST_SEED0)
+        )
     test = evaluate(eval_env, policy, cfg.eval_episodes if lane else cfg.lap_eval_episodes, seed0=TEST_SEED0)
 
     # 5. write (result.json last: it marks the run finished)

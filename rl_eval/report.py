@@ -371,11 +371,10 @@ def write_report(root: str | Path, out: str | Path | None = None, videos: bool =
                 else " to the end"
             )
             + f"; rollout {exp['ppo']['num_steps']} steps/epoch. Test episodes run the "
-            + (
-                "policy's sampled actions (test_policy = sampled)"
-                if exp.get("test_policy") == "sampled"
-                else "deterministic policy"
-            )
+            + {
+                "sampled": "policy's sampled actions (test_policy = sampled)",
+                "mean": "mean of the policy's sampled actions (test_policy = mean)",
+            }.get(exp.get("test_policy"), "deterministic policy")
             + " without the coach.",
             "",
         ]

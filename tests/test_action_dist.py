@@ -133,6 +133,27 @@ def test_the_deterministic_action_is_inside_the_box(bias):
     assert np.allclose(mean, bias, atol=0.1)
 
 
+@pytest.mark.parametrize("dist", ["tanh_gaussian", "gaussian"])
+def test_the_mean_policy_is_the_average_of_the_samples_env_actions(dist):
+    """mean_policy: deterministic, inside the box, and the average env action of the policy's samples (the env clips
+    the Gaussian's); where tanh bends it throttles less and brakes more than tanh(mean), as the samples do."""
+    agent = _agent(dist, bias=[0.3, 1.5, -1.2])
+    with torch.no_grad():
+        agent.actor_logstd.fill_(0.0)
+    obs = np.zeros(4, np.float32)
+    mean = agent.mean_policy()(obs)
+    assert np.array_equal(mean, agent.mean_policy()(obs))
+    assert np.all(mean >= ACTION_LOW) and np.all(mean <= ACTION_HIGH)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        u = agent.actor_mean(torch.as_tensor(obs)[None]) + torch.exp(agent.actor_logstd) * torch.randn(200_000, 3)
+        env = agent.env_action(u) if dist == "tanh_gaussian" else torch.clamp(u, LOW, HIGH)
+    np.testing.assert_allclose(mean, env.mean(0).numpy(), atol=0.006)  # 4 standard errors of the Monte Carlo mean
+    if dist == "tanh_gaussian":
+        mode = agent.policy()(obs)
+        assert mean[1] < mode[1] - 0.05 and mean[2] > mode[2] + 0.05, (mean, mode)
+
+
 def _taxonomy_overrides() -> list[tuple[str, ActionOverride]]:
     out = []
     for profile in (None, "racetrack"):

@@ -208,8 +208,11 @@ def test_sampled_test_policy_drives_the_agent_as_it_trained(tmp_path):
     det = run_experiment(replace(cfg, test_policy="deterministic"), tmp_path / "det", workers=1, progress=False)[0]
     assert det["test_policy"] == "deterministic" and det["lap_completion_pct"] != r["lap_completion_pct"]
     assert "sampled actions (test_policy = sampled)" in write_report(tmp_path).read_text()
-    with pytest.raises(ValueError, match="test_policy: expected deterministic or sampled"):
-        replace(cfg, test_policy="mean")
+    mean = run_experiment(replace(cfg, test_policy="mean"), tmp_path / "mean", workers=1, progress=False)[0]
+    assert mean["test_policy"] == "mean"
+    assert "mean of the policy's sampled actions (test_policy = mean)" in write_report(tmp_path / "mean").read_text()
+    with pytest.raises(ValueError, match="test_policy: expected one of deterministic, sampled, mean"):
+        replace(cfg, test_policy="median")
     with pytest.raises(ValueError, match=r"needs our agents' Gaussian policy; \['sb3_ppo'\]"):
         replace(cfg, methods=["sb3_ppo"])  # refused before anything trains
 
@@ -257,6 +260,11 @@ def test_cli_compare_and_eval(tmp_path):
     r = CliRunner().invoke(app, ["rl", "eval", str(run), "--episodes", "2", "--sampled"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.output)["policy"] == "sampled"
+    r = CliRunner().invoke(app, ["rl", "eval", str(run), "--episodes", "2", "--mean"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["policy"] == "mean"
+    r = CliRunner().invoke(app, ["rl", "eval", str(run), "--sampled", "--mean"])
+    assert r.exit_code != 0 and "give one" in r.output
     r = CliRunner().invoke(app, ["rl", "eval", str(tmp_path / "nope")])
     assert r.exit_code != 0 and "not a run folder" in r.output
 

@@ -35,6 +35,8 @@ SQUASH_EPS = 1e-3
 fraction of the half-range inside it (brake 0.9995 of [0, 1]): atanh(1) is infinite"""
 _F32_LOG_SQRT_2PI, _F32_LOG_2, _F32_2, _F32_MINUS_2 = (np.float32(v) for v in (LOG_SQRT_2PI, LOG_2, 2.0, -2.0))
 """the constants as torch's float32 kernels apply a Python scalar to a float32 tensor: rounded to float32"""
+MEAN_ACTION_NODES = 16
+"""Gauss-Hermite nodes per action component for :meth:`Agent.mean_policy`"""
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 
@@ -287,6 +289,40 @@ class Agent(nn.Module):
                     return self.env_action(mean)[0].numpy()
                 std = torch.exp(self.actor_logstd)
                 return self.env_action(mean + std * torch.randn(mean.shape, generator=gen))[0].numpy()
+
+        return act
+
+    def mean_policy(self, nodes: int = MEAN_ACTION_NODES) -> Callable[[np.ndarray], np.ndarray]:
+        """obs -> the mean of the env actions the policy samples, E[env_action(u)], u ~ N(mean, std^2) per component:
+        deterministic, and the average of what the sampled driver does. tanh_gaussian: ``center + half * tanh(mean)``
+        is the median, which throttles harder and brakes less than the samples do where tanh bends; its mean is
+        computed by Gauss-Hermite quadrature with ``nodes`` nodes per component (error ~1e-6 here). gaussian: the env
+        clips the samples, and the mean of a clipped normal has a closed form."""
+        z, w = np.polynomial.hermite.hermgauss(nodes)
+        z = torch.tensor(np.sqrt(2.0) * z, dtype=torch.float32)
+        w = torch.tensor(w / np.sqrt(np.pi), dtype=torch.float32)
+        if not self._squash:
+            from nli_taxonomy.instruction import ACTION_HIGH, ACTION_LOW
+
+            box = self.config.act_dim == len(ACTION_LOW)
+            low = torch.tensor(ACTION_LOW if box else [-1.0] * self.config.act_dim, dtype=torch.float64)
+            high = torch.tensor(ACTION_HIGH if box else [1.0] * self.config.act_dim, dtype=torch.float64)
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            with torch.inference_mode():
+                x = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+                mean = self.actor_mean(x)
+                std = torch.exp(self.actor_logstd)
+                if self._squash:
+                    u = mean.unsqueeze(-1) + std.unsqueeze(-1) * z  # (1, act_dim, nodes)
+                    a = self._center.unsqueeze(-1) + self._half.unsqueeze(-1) * torch.tanh(u)
+                    return (a * w).sum(-1)[0].numpy()
+                m, s = mean.double()[0], std.double()[0]  # E[clip(u, lo, hi)] of u ~ N(m, s^2)
+                al, be = (low - m) / s, (high - m) / s
+                pdf = lambda t: torch.exp(-0.5 * t * t) / np.sqrt(2 * np.pi)  # noqa: E731
+                cdf_a, cdf_b = torch.special.ndtr(al), torch.special.ndtr(be)
+                e = low * cdf_a + high * (1 - cdf_b) + m * (cdf_b - cdf_a) + s * (pdf(al) - pdf(be))
+                return e.float().numpy()
 
         return act
 

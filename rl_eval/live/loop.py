@@ -22,7 +22,7 @@ import time
 from typing import Callable, TextIO
 
 from corpus.speech.listener import Interprets, ListenerStats, LiveListener, describe_command
-from nli_taxonomy.instruction import Instruction, command_for
+from nli_taxonomy.instruction import Instruction
 from nli_taxonomy.keymap import Keymap
 from rl_eval.commands import InstructionQueue, TimedInstruction
 from rl_eval.live.latency import stage_ms
@@ -140,15 +140,7 @@ class KeyboardShortcuts:
         return "keys: " + "  ".join(f"{k}={sid}" for k, sid in self.keys.items())
 
     def instruction(self, key: str) -> Instruction:
-        sid = self.keys[key]
-        return Instruction(
-            text=f"[key {key}]",
-            type=self.taxonomy.type_of(sid),
-            subtype=sid,
-            confidence=1.0,
-            command=command_for(self.taxonomy, sid),
-            labels=(sid,),
-        )
+        return Instruction.certain(self.taxonomy, self.keys[key], f"[key {key}]")
 
     def press(self, key: str) -> TimedInstruction | None:
         if key not in self.keys:
