@@ -119,6 +119,7 @@ def bench_training(steps: int = 8192, reps: int = 3, action_dist: str | None = N
         "ratio": float(np.median(a) / np.median(b)),
         "ours_all": a,
         "sb3_all": b,
+        "pair_ratios": [x / y for x, y in zip(a, b)],  # each repetition's two runs, back to back: the load they shared
         "steps": steps,
         "action_dist": action_dist or getattr(PPOConfig(), "action_dist", "gaussian"),
         "note": "same env (nli/FullLap-v0), rollout 1024, 8 epochs x 8 minibatches of 128, 1 torch thread, median of alternating reps",

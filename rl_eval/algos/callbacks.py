@@ -3,7 +3,8 @@
 A trainer (PPO, Deep COACH, the SB3 baselines) calls one :class:`Callback` at three points:
 
 * ``on_training_start(learner)``: once, before the first rollout; ``learner`` has
-  ``policy(deterministic, seed)`` (an :class:`~rl_eval.algos.agent.Agent`, or the SB3 adapter);
+  ``policy(deterministic, seed)`` (an :class:`~rl_eval.algos.agent.Agent`, which also has ``mean_policy()``, or
+  the SB3 adapter);
 * ``on_rollout_start(epoch)``: before each rollout of ``num_steps`` env steps (the coach's schedule);
 * ``on_update_end(log)``: after each rollout's update, with its :class:`~rl_eval.algos.ppo.RolloutLog`
   (the learning curve). SB3's ``on_rollout_end`` comes before the update; this one after it, so a callback
