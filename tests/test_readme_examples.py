@@ -77,6 +77,11 @@ BLOCKS = {
         "nice -n 5 nli rl compare --config paper --methods dyna_ppo,dyna_ppo_nli_text,dyna_ppo_nli_bc_text --workers 2 --no-videos --out runs/rl_paper_bc",
     ): "checked: the paper's comparison with BC, 100+ runs (hours)",
     (
+        "rl_eval/README.md",
+        "bash",
+        "nli rl compare --config benchmarks/data/rl_fresh/traffic2_mean.toml --workers 2 --no-videos --out runs/issue23/traffic2_mean",
+    ): "checked: a registered run, 20 agents trained (12 min), then tested under three protocols (14 min)",
+    (
         "annotation/README.md",
         "bash",
         "nli annotate runs/dataset",

@@ -10,6 +10,7 @@ Saved and loaded as a plain directory, like Hugging Face models::
     agent.save_pretrained("runs/x/agent")        # config.json + model.safetensors
     agent = Agent.from_pretrained("runs/x/agent")
     act = agent.policy()                           # obs -> action (the env action of the Gaussian's mean)
+    act = agent.mean_policy()                      # obs -> the mean of its sampled env actions (deterministic)
 """
 
 from __future__ import annotations
