@@ -19,16 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
+from rl_eval.algos.agent import TEST_POLICIES as PROTOCOLS  # Agent.test_policy says what each is
+
 
 def _runs(root: Path) -> list[Path]:
     """Run folders (config.json + agent/) under ``root``: a comparison's or every arm's of an ablation."""
     return sorted(p.parent for p in root.rglob("agent") if p.is_dir() and (p.parent / "config.json").is_file())
-
-
-PROTOCOLS = ("deterministic", "sampled", "mean")
-"""``deterministic``: every table's test policy (the env action of the Gaussian's mean: for tanh_gaussian the median
-action); ``sampled``: the agent's seeded samples, the driver that trained; ``mean``: the mean of those samples'
-env actions (:meth:`rl_eval.algos.agent.Agent.mean_policy`), deterministic"""
 
 
 def evaluate_run(run: Path, episodes: int | None = None, protocols: tuple[str, ...] = PROTOCOLS[:2]) -> dict:
@@ -45,13 +41,8 @@ def evaluate_run(run: Path, episodes: int | None = None, protocols: tuple[str, .
     )
     agent = load_agent(run)
     out = {"run": str(run), "task": cfg["task"], "method": cfg["method"], "seed": cfg["seed"], "episodes": n}
-    make = {
-        "deterministic": agent.policy,
-        "sampled": lambda: agent.policy(deterministic=False, seed=TEST_SEED0),
-        "mean": agent.mean_policy,
-    }
     for name in protocols:
-        policy = make[name]()
+        policy = agent.test_policy(name, seed=TEST_SEED0)
         env = make_env(cfg["task"], observation=exp.get("observation", "kinematic"))
         speeds: list[float] = []
 
@@ -76,7 +67,7 @@ def main() -> None:
     ap.add_argument(
         "--protocols",
         default="deterministic,sampled",
-        help=f"comma-separated test policies, of {', '.join(PROTOCOLS)} (PROTOCOLS says what each is)",
+        help=f"comma-separated test policies, of {', '.join(PROTOCOLS)} (Agent.test_policy says what each is)",
     )
     ap.add_argument("--workers", type=int, default=1, help="processes, a run each at a time (the same figures)")
     args = ap.parse_args()

@@ -23,7 +23,20 @@ ACTION_LOW = instruction.ACTION_LOW.astype(np.float32)
 """the taxonomy's action box as the env's float32 ``Box`` bounds"""
 ACTION_HIGH = instruction.ACTION_HIGH.astype(np.float32)
 _BOX = tuple(zip(ACTION_LOW.tolist(), ACTION_HIGH.tolist()))
-"""(low, high) per component, as floats (:meth:`ActionMap.controls` clips in scalars)"""
+"""(low, high) per component, as floats"""
+
+
+def _in_box(action) -> tuple[float, float, float]:
+    """``np.clip(action, ACTION_LOW, ACTION_HIGH)`` for one action, in scalars (clip_elementwise picks what np.clip
+    picks): the env clips once a step and the action map at every physics frame, where np.clip's machinery costs
+    more than the rest of the work."""
+    (s_lo, s_hi), (t_lo, t_hi), (b_lo, b_hi) = _BOX
+    steer, throttle, brake = action
+    return (
+        clip_elementwise(float(steer), s_lo, s_hi),
+        clip_elementwise(float(throttle), t_lo, t_hi),
+        clip_elementwise(float(brake), b_lo, b_hi),
+    )
 
 
 @dataclass(frozen=True)
@@ -42,8 +55,8 @@ class ActionMap(ConfigBase):
     def clip(self, action: np.ndarray) -> np.ndarray:
         """Clip to the valid box: steer in [-1, 1], throttle and brake in [0, 1] (float64)."""
         a = np.asarray(action, dtype=np.float64)
-        if a.shape == (len(_BOX),):  # one action, as the env steps it: np.clip's selection in scalars
-            return np.array([clip_elementwise(x, lo, hi) for x, (lo, hi) in zip(a.tolist(), _BOX)])
+        if a.shape == (len(_BOX),):  # one action, as the env steps it
+            return np.array(_in_box(a.tolist()))
         return np.clip(a, ACTION_LOW, ACTION_HIGH)
 
     def controls(self, action: np.ndarray, speed_mps: float) -> tuple[float, float]:
@@ -52,13 +65,7 @@ class ActionMap(ConfigBase):
         >>> ActionMap().controls(np.array([0.0, 0.6, 0.0]), 6.0)
         (0.0, 0.0)
         """
-        # = self.clip(action), in scalars (clip_elementwise picks what np.clip picks): this runs at every physics
-        # frame, where np.clip's machinery costs more than the rest of the method
-        (s_lo, s_hi), (t_lo, t_hi), (b_lo, b_hi) = _BOX
-        steer, throttle, brake = action
-        steer = clip_elementwise(float(steer), s_lo, s_hi)
-        throttle = clip_elementwise(float(throttle), t_lo, t_hi)
-        brake = clip_elementwise(float(brake), b_lo, b_hi)
+        steer, throttle, brake = _in_box(action)  # = self.clip(action)
         accel = throttle * self.accel_max_mps2 - self.drag_per_s * speed_mps
         if speed_mps > 0:  # the env clamps the speed at 0: brakes never drive the car backwards
             accel -= brake * self.brake_max_mps2

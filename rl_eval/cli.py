@@ -390,18 +390,15 @@ def evaluate_cmd(
     if sampled and mean:
         raise fail("--sampled and --mean are two test policies: give one")
 
-    def make_policy():
-        return agent.mean_policy() if mean else agent.policy(deterministic=not sampled, seed=seed)
-
-    m = evaluate(env, make_policy(), episodes, seed0=seed)
     name = "sampled" if sampled else "mean" if mean else "deterministic"
+    m = evaluate(env, agent.test_policy(name, seed), episodes, seed0=seed)
     typer.echo(json.dumps({"task": t, "policy": name, **m}, indent=2))
     if video:
         from rl_eval.report import write_video
 
         venv = make_env(t, render_mode="rgb_array")
         frames: list = []
-        run_episode(venv, make_policy(), seed, frames=frames)
+        run_episode(venv, agent.test_policy(name, seed), seed, frames=frames)
         write_video(frames, video)
         typer.echo(f"video: {video}")
 

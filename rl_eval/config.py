@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from nli_taxonomy.config_base import ConfigBase, ConfigError, read_config_file
+from rl_eval.algos.agent import TEST_POLICIES
 from rl_eval.algos.dyna_ppo import RewardModelConfig
 from rl_eval.algos.ppo import PPOConfig
 from rl_eval.coach import CoachConfig
@@ -24,10 +25,6 @@ CONFIG_DIR = Path(__file__).with_name("configs")
 """the packaged configurations: ``<name>.toml`` (a bare ``--config NAME``)"""
 TUNING_DIR_IN_REPO = "benchmarks/data/rl_tuning"
 """where the tuning passes' variants are, in a checkout (data, not package code: run them by path)"""
-
-
-TEST_POLICIES = ("deterministic", "sampled", "mean")
-"""the test protocols (:attr:`ExperimentConfig.test_policy`)"""
 
 
 @dataclass

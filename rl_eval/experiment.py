@@ -254,10 +254,10 @@ class LearningCurve(Callback):
         cfg, spec = self.cfg, self.spec
         if (log_entry.epoch + 1) % cfg.curve_every_epochs:
             return
-        if cfg.test_policy == "mean":
-            policy = self.learner.mean_policy()
-        else:
-            policy = self.learner.policy(deterministic=cfg.test_policy != "sampled", seed=CURVE_SEED0)
+        if cfg.test_policy == "deterministic":  # every learner (SB3's adapter too)
+            policy = self.learner.policy(deterministic=True, seed=CURVE_SEED0)
+        else:  # an Agent (the config refuses SB3 methods here)
+            policy = self.learner.test_policy(cfg.test_policy, seed=CURVE_SEED0)
         m = evaluate(self.eval_env, policy, cfg.curve_episodes, seed0=CURVE_SEED0)
         self.points.append(
             {**asdict(log_entry), **m, "coach_active": bool(self.coach is not None and self.coach.active)}
@@ -352,11 +352,7 @@ def run_one(
                 f"{spec.method}: test_policy = {cfg.test_policy!r} needs an agent with a Gaussian policy (PPO, "
                 "Dyna-PPO, Deep COACH methods)"
             )
-        policy = (
-            trained.agent.mean_policy()
-            if cfg.test_policy == "mean"
-            else trained.agent.policy(deterministic=False, seed=TEST_SEED0)
-        )
+        policy = trained.agent.test_policy(cfg.test_policy, seed=TEST_SEED0)
     test = evaluate(eval_env, policy, cfg.eval_episodes if lane else cfg.lap_eval_episodes, seed0=TEST_SEED0)
 
     # 5. write (result.json last: it marks the run finished)

@@ -36,10 +36,21 @@ SQUASH_EPS = 1e-3
 fraction of the half-range inside it (brake 0.9995 of [0, 1]): atanh(1) is infinite"""
 _F32_LOG_SQRT_2PI, _F32_LOG_2, _F32_2, _F32_MINUS_2 = (np.float32(v) for v in (LOG_SQRT_2PI, LOG_2, 2.0, -2.0))
 """the constants as torch's float32 kernels apply a Python scalar to a float32 tensor: rounded to float32"""
+TEST_POLICIES = ("deterministic", "sampled", "mean")
+"""the test protocols (:meth:`Agent.test_policy`; ``ExperimentConfig.test_policy``)"""
 MEAN_ACTION_NODES = 16
 """Gauss-Hermite nodes per action component for :meth:`Agent.mean_policy`"""
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
+
+
+def default_box(act_dim: int) -> tuple[list[float], list[float]]:
+    """The action box's (low, high) bounds: the taxonomy's [steer, throttle, brake] box for 3 actions, else [-1, 1]."""
+    from nli_taxonomy.instruction import ACTION_HIGH, ACTION_LOW
+
+    if act_dim == len(ACTION_LOW):
+        return ACTION_LOW.tolist(), ACTION_HIGH.tolist()
+    return [-1.0] * act_dim, [1.0] * act_dim
 
 
 @dataclass(frozen=True)
@@ -69,19 +80,9 @@ class AgentConfig(ConfigBase):
         if self.action_dist not in ACTION_DISTS:
             raise ValueError(f"AgentConfig.action_dist: expected one of {ACTION_DISTS}, got {self.action_dist!r}")
         if self.action_dist == "tanh_gaussian":
-            from nli_taxonomy.instruction import ACTION_HIGH, ACTION_LOW
-
-            box = self.act_dim == len(ACTION_LOW)
-            low = (
-                self.action_low
-                if self.action_low is not None
-                else (ACTION_LOW.tolist() if box else [-1.0] * self.act_dim)
-            )
-            high = (
-                self.action_high
-                if self.action_high is not None
-                else (ACTION_HIGH.tolist() if box else [1.0] * self.act_dim)
-            )
+            default_low, default_high = default_box(self.act_dim)
+            low = self.action_low if self.action_low is not None else default_low
+            high = self.action_high if self.action_high is not None else default_high
             low, high = tuple(float(v) for v in low), tuple(float(v) for v in high)
             if len(low) != self.act_dim or len(high) != self.act_dim or not all(lo < hi for lo, hi in zip(low, high)):
                 raise ValueError(
@@ -302,12 +303,8 @@ class Agent(nn.Module):
         z, w = np.polynomial.hermite.hermgauss(nodes)
         z = torch.tensor(np.sqrt(2.0) * z, dtype=torch.float32)
         w = torch.tensor(w / np.sqrt(np.pi), dtype=torch.float32)
-        if not self._squash:
-            from nli_taxonomy.instruction import ACTION_HIGH, ACTION_LOW
-
-            box = self.config.act_dim == len(ACTION_LOW)
-            low = torch.tensor(ACTION_LOW if box else [-1.0] * self.config.act_dim, dtype=torch.float64)
-            high = torch.tensor(ACTION_HIGH if box else [1.0] * self.config.act_dim, dtype=torch.float64)
+        if not self._squash:  # the box the env clips to
+            low, high = (torch.tensor(b, dtype=torch.float64) for b in default_box(self.config.act_dim))
 
         def act(obs: np.ndarray) -> np.ndarray:
             with torch.inference_mode():
@@ -326,6 +323,15 @@ class Agent(nn.Module):
                 return e.float().numpy()
 
         return act
+
+    def test_policy(self, protocol: str, seed: int = 0) -> Callable[[np.ndarray], np.ndarray]:
+        """The policy a test protocol drives by (:data:`TEST_POLICIES`): ``deterministic`` (:meth:`policy`),
+        ``sampled`` (:meth:`policy` with seeded samples) or ``mean`` (:meth:`mean_policy`)."""
+        if protocol not in TEST_POLICIES:
+            raise ValueError(f"test policy {protocol!r}: expected one of {', '.join(TEST_POLICIES)}")
+        if protocol == "mean":
+            return self.mean_policy()
+        return self.policy(deterministic=protocol == "deterministic", seed=seed)
 
     # ---- a plain directory: config.json + model.safetensors ------------------------------------
     def save_pretrained(self, directory: str | Path) -> Path:
